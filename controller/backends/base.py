@@ -1,0 +1,43 @@
+"""What every backend shares: the interface and the input checks."""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """A controller: ``U = control(tau, x, u)``.
+
+    ``tau`` and ``x`` have shape (n+1,) on the grid ``s_i = i/n``; ``u`` has shape
+    (n+1, n+1) with ``u[i, j] = u(s_i, r_j)``, ``r_j = j/n``. Returns U as a float.
+    Raises ValueError (with the reason) for malformed or out-of-domain input.
+    """
+
+    name: str
+    n: int
+
+    def control(self, tau: np.ndarray, x: np.ndarray, u: np.ndarray) -> float:  # pragma: no cover
+        ...
+
+
+def check_state(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validate shapes and finiteness; return float64 arrays ``tau (n+1,)``, ``x (n+1,)``, ``u (n+1, n+1)``.
+
+    Raises
+    ------
+    ValueError
+        Naming the array and what is wrong (shape, or the first non-finite entry).
+    """
+    tau = np.asarray(tau, dtype=float)
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    for name, arr, shape in (("tau", tau, (n + 1,)), ("x", x, (n + 1,)), ("u", u, (n + 1, n + 1))):
+        if arr.shape != shape:
+            raise ValueError(f"{name}: expected shape {shape} for n = {n}, got {arr.shape}")
+        if not np.isfinite(arr).all():
+            idx = tuple(int(v) for v in np.argwhere(~np.isfinite(arr))[0])
+            raise ValueError(f"{name}: non-finite value {arr[idx]} at index {idx}")
+    return tau, x, u

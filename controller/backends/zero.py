@@ -1,0 +1,24 @@
+"""The zero controller, U = 0: shows that the open loop is unstable."""
+
+from __future__ import annotations
+
+from controller.backends.base import check_state
+
+
+class ZeroBackend:
+    """``U = 0`` for every (validated) state."""
+
+    name = "zero"
+
+    def __init__(self, n: int = 20):
+        self.n = int(n)
+
+    def control(self, tau, x, u) -> float:
+        """Return 0.0 after checking shapes and finiteness."""
+        check_state(self.n, tau, x, u)
+        return 0.0
+
+
+def make(n: int = 20, c=None, f=None) -> ZeroBackend:
+    """Factory for the registry; ``c`` and ``f`` are accepted for a uniform interface and unused."""
+    return ZeroBackend(n)

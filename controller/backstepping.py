@@ -1,0 +1,302 @@
+"""The backstepping kernel K(s, q) on 0 <= s <= q <= 1, marched diagonal by diagonal.
+
+Integrating the kernel PDE ``K_s + K_q = f(s,q) - int_s^q K(s,r) f(r,q) dr`` along its
+characteristic from ``(sigma, 1)``, ``sigma = s + 1 - q``, gives (``shared/notes/math.md``)
+
+    K(s,q) = B(sigma) - int_q^1 f(theta - d, theta) dtheta
+             + int_s^sigma int_theta^{theta+d} K(theta, r) f(r, theta + d) dr dtheta,   d = q - s,
+
+    B(sigma) = 0                                                      if sigma >= gbar,
+    B(sigma) = int_{g^-1(sigma)}^1 c(p) K(sigma + tau(p), p) dp - c(g^-1 sigma) / g'(g^-1 sigma)   otherwise.
+
+Every term uses K on diagonals ``d' <= d`` only, so the diagonals are marched in order
+``d = 0, h, 2h, ...``. On a diagonal the trapezoid rule couples each point to the points
+nearer ``q = 1`` through the inner integral's ``r = q`` end; that coupling is a first-order
+linear recurrence, solved in closed form with cumulative products (no per-point Python loop).
+The boundary term reads K off-grid through piecewise-linear interpolation on the triangulated
+grid; when ``tau(1) < h`` it touches the current diagonal's ``q = 1`` end, the unknown
+``B`` itself, and that linear dependence is solved exactly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from pide.delay import DelayProfile
+from pide.problem import paper_c, paper_f
+
+#: 2-point Gauss-Legendre nodes and weights on [0, 1]
+_GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+_GL_W = np.array([0.5, 0.5])
+
+
+@dataclass(frozen=True)
+class Kernel:
+    """A solved kernel.
+
+    Attributes
+    ----------
+    s : ndarray, shape (n+1,)
+        Grid ``s_i = i/n``.
+    K : ndarray, shape (n+1, n+1)
+        ``K[i, j] = K(s_i, s_j)`` for ``j >= i``; zero below the diagonal.
+    profile : DelayProfile
+        The delay profile it was solved for.
+    """
+
+    s: np.ndarray
+    K: np.ndarray
+    profile: DelayProfile
+
+    @property
+    def n(self) -> int:
+        """Number of grid cells."""
+        return self.s.size - 1
+
+    def __call__(self, s: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """K at arbitrary points ``s <= q`` by piecewise-linear interpolation; shape of the broadcast."""
+        s, q = np.broadcast_arrays(np.asarray(s, float), np.asarray(q, float))
+        return interpolate_triangle(self.K, s.ravel(), q.ravel()).reshape(s.shape)
+
+
+def as_profile(tau) -> DelayProfile:
+    """Turn ``tau`` (a :class:`DelayProfile`, a callable, or samples on a uniform grid) into a profile."""
+    if isinstance(tau, DelayProfile):
+        return tau
+    if callable(tau):
+        return DelayProfile.from_callable(tau)
+    return DelayProfile.from_samples(np.asarray(tau, dtype=float))
+
+
+def triangle_stencil(N: int, sp: np.ndarray, qp: np.ndarray):
+    """Vertices and weights of piecewise-linear interpolation on the triangle ``s <= q``.
+
+    Each grid square is split along its ``(i, j) - (i+1, j+1)`` diagonal, so every
+    point with ``s <= q`` lies in a triangle whose three vertices are all in the domain.
+
+    Parameters
+    ----------
+    N : int
+        Grid cells per side (grid ``i/N``).
+    sp, qp : ndarray, shape (m,)
+        Points, ``0 <= sp <= qp <= 1``.
+
+    Returns
+    -------
+    flat : ndarray of int, shape (m, 3)
+        Flat indices ``i * (N+1) + j`` of the three vertices.
+    weights : ndarray, shape (m, 3)
+        Barycentric weights (non-negative, rows sum to 1).
+    diag : ndarray of int, shape (m, 3)
+        ``j - i`` of each vertex.
+    """
+    a = np.clip(np.asarray(sp, float) * N, 0.0, N)
+    b = np.clip(np.asarray(qp, float) * N, 0.0, N)
+    i0 = np.minimum(np.floor(a).astype(np.intp), N - 1)
+    j0 = np.minimum(np.floor(b).astype(np.intp), N - 1)
+    fa = a - i0
+    fb = b - j0
+    # a point in a square on the diagonal can only use its upper-left triangle
+    fa = np.where(i0 >= j0, np.minimum(fa, fb), fa)
+    upper = fb >= fa
+    # upper-left: (i0,j0), (i0,j0+1), (i0+1,j0+1); lower-right: (i0,j0), (i0+1,j0), (i0+1,j0+1)
+    i_mid = np.where(upper, i0, i0 + 1)
+    j_mid = np.where(upper, j0 + 1, j0)
+    M = N + 1
+    flat = np.stack([i0 * M + j0, i_mid * M + j_mid, (i0 + 1) * M + j0 + 1], axis=1)
+    weights = np.stack([np.where(upper, 1.0 - fb, 1.0 - fa), np.where(upper, fb - fa, fa - fb),
+                        np.where(upper, fa, fb)], axis=1)
+    diag = np.stack([j0 - i0, j_mid - i_mid, j0 - i0], axis=1)
+    return flat, weights, diag
+
+
+def interpolate_triangle(K: np.ndarray, sp: np.ndarray, qp: np.ndarray) -> np.ndarray:
+    """Piecewise-linear interpolation of ``K`` (shape (N+1, N+1), used for ``j >= i``) at points
+    ``(sp, qp)`` of shape (m,), ``sp <= qp``; returns shape (m,). See :func:`triangle_stencil`."""
+    flat, weights, _ = triangle_stencil(K.shape[0] - 1, sp, qp)
+    return (K.reshape(-1)[flat] * weights).sum(axis=1)
+
+
+def _boundary_quadrature(prof: DelayProfile, N: int, c: Callable) -> dict:
+    """Quadrature of the boundary integral for every diagonal with ``sigma < gbar``.
+
+    Composite 2-point Gauss on sub-intervals of ``[g^-1(sigma), 1]`` no longer than ``h/2``.
+
+    Returns
+    -------
+    dict
+        ``k -> (sp, p, cw, xi2)``: the points ``(sp, p) = (sigma + tau(p), p)`` where K is read,
+        shape (m,); the weights ``c(p) * w``, shape (m,); and ``Xi2 = c(g^-1 sigma) / g'(g^-1 sigma)``.
+    """
+    if prof.domain != "D2":
+        return {}
+    h = 1.0 / N
+    ks = np.arange(N + 1)
+    sigma = 1.0 - ks * h
+    ks = ks[sigma < prof.gbar - 1e-14]
+    if ks.size == 0:
+        return {}
+    sigma = 1.0 - ks * h
+    pa = prof.g_inverse(sigma)
+    nsub = np.maximum(2, np.ceil(2.0 * (1.0 - pa) / h).astype(int))
+    pieces_p, pieces_w, owner = [], [], []
+    for j, (a, ns) in enumerate(zip(pa, nsub)):
+        width = (1.0 - a) / ns
+        left = a + width * np.arange(ns)
+        pieces_p.append((left[:, None] + width * _GL_X[None, :]).ravel())
+        pieces_w.append(np.full(2 * ns, 0.5 * width))
+        owner.append(np.full(2 * ns, j))
+    p = np.concatenate(pieces_p)
+    w = np.concatenate(pieces_w)
+    owner = np.concatenate(owner)
+    sp = np.minimum(sigma[owner] + prof.tau(p), p)
+    cw = w * np.asarray(c(p), dtype=float)
+    xi2 = np.asarray(c(pa), dtype=float) / (1.0 - prof.dtau(pa))
+    flat, wts, diag = triangle_stencil(N, sp, p)
+    wts = wts * cw[:, None]
+    on_own = diag == ks[owner][:, None]
+    bounds = np.concatenate([[0], np.cumsum(2 * nsub)])
+    out = {}
+    for j, k in enumerate(ks):
+        sl = slice(bounds[j], bounds[j + 1])
+        out[int(k)] = (flat[sl].ravel(), wts[sl].ravel(), float((wts[sl] * on_own[sl]).sum()), float(xi2[j]))
+    return out
+
+
+def solve_kernel(tau, n: int, *, c: Callable | None = None, f: Callable | None = None) -> Kernel:
+    """Solve the backstepping kernel on the grid ``s_i = i/n``.
+
+    Parameters
+    ----------
+    tau : DelayProfile, callable or ndarray
+        The delay: a profile, a vectorised callable ``tau(s)``, or samples on a uniform
+        grid of any size >= 4 (a not-a-knot cubic spline then gives tau, tau' and g^-1).
+    n : int
+        Number of cells (n+1 points); the step is ``h = 1/n``.
+    c : callable, optional
+        ``c(s)``; default the paper's ``20 (1 - s)``.
+    f : callable, optional
+        ``f(s, q)``; default the paper's ``5 cos(2 pi s) + 5 sin(2 pi q)``.
+
+    Returns
+    -------
+    Kernel
+        With ``K`` of shape (n+1, n+1). Second order in ``h`` where K is smooth, first
+        order near the line ``q - s = tau(1)`` where its derivative jumps.
+    """
+    if int(n) != n or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    n = int(n)
+    prof = as_profile(tau)
+    c = paper_c() if c is None else c
+    f = paper_f() if f is None else f
+    N = n
+    h = 1.0 / N
+    s = np.linspace(0.0, 1.0, N + 1)
+    F = np.asarray(f(s[:, None], s[None, :]), dtype=float)  # F[j, l] = f(s_j, s_l)
+    if F.shape != (N + 1, N + 1):
+        F = np.broadcast_to(F, (N + 1, N + 1)).copy()
+    K = np.zeros((N + 1, N + 1))
+    Kflat = K.reshape(-1)  # a view: entries written into K are seen here
+    Kd = np.zeros((N + 1, N + 1))  # Kd[k, m] = K(s_m, s_{m+k})
+    idx = np.arange(N + 1)
+    boundary = _boundary_quadrature(prof, N, c)
+    for k in range(N + 1):
+        L = N + 1 - k
+        m = idx[:L]
+        # ---- boundary value B(sigma) = K(s_{N-k}, 1), sigma = 1 - k h
+        B = 0.0
+        if k in boundary:
+            flat, wts, gamma, xi2 = boundary[k]
+            B = (float(wts @ Kflat[flat]) - xi2) / (1.0 - gamma)
+        # ---- Xi1 along the diagonal: int_{q}^{1} f(theta - d, theta) dtheta (reverse cumulative trapezoid)
+        phi = F[m, m + k]
+        X = np.zeros(L)
+        if L > 1:
+            seg = 0.5 * h * (phi[:-1] + phi[1:])
+            X[:-1] = np.cumsum(seg[::-1])[::-1]
+        if k == 0:
+            row = B - X
+        else:
+            # known part of the inner integral I(m) = int_{s_m}^{s_m + d} K(s_m, r) f(r, s_m + d) dr
+            band = Kd[:k, :L]  # (k, L): K(s_m, s_{m+k'}), k' < k
+            fb = F[idx[:k, None] + m[None, :], (m + k)[None, :]]  # f(s_{m+k'}, s_{m+k})
+            prod = band * fb
+            A = h * (prod.sum(axis=0) - 0.5 * prod[0])
+            alpha = 0.5 * h * F[m + k, m + k]  # weight of the unknown K(s_m, s_{m+k}) in I(m)
+            # P_i = trapezoid of A over [s_i, s_{L-1}]
+            P = np.zeros(L)
+            if L > 1:
+                segA = 0.5 * h * (A[:-1] + A[1:])
+                P[:-1] = np.cumsum(segA[::-1])[::-1]
+            row = np.empty(L)
+            row[L - 1] = B
+            if L > 1:
+                # K_i (1 - h alpha_i / 2) = e_i + h R_i,  R_i = sum_{m=i+1}^{L-2} alpha_m K_m
+                beta_i = 1.0 - 0.5 * h * alpha[: L - 1]
+                e = B - X[: L - 1] + P[: L - 1] + 0.5 * h * alpha[L - 1] * B
+                a = 1.0 + h * alpha[: L - 1] / beta_i
+                b = alpha[: L - 1] * e / beta_i
+                # R_{i-1} = a_i R_i + b_i, R_{L-2} = 0  ->  R_j = sum_{i=j+1}^{L-2} b_i prod_{l=j+1}^{i-1} a_l
+                cp = np.cumprod(a)
+                t = np.zeros(L - 1)
+                t[1:] = b[1:] * cp[:-1]
+                rc = np.cumsum(t[::-1])[::-1]
+                R = np.zeros(L - 1)
+                R[:-1] = rc[1:] / cp[:-1]
+                row[: L - 1] = (e + h * R) / beta_i
+        Kd[k, :L] = row
+        K[m, m + k] = row
+    return Kernel(s=s, K=K, profile=prof)
+
+
+def kernel_residual(kernel: Kernel, *, c: Callable | None = None, f: Callable | None = None):
+    """Residuals of the kernel PDE and of its ``q = 1`` boundary condition, on the kernel's own grid.
+
+    The PDE residual ``K_s + K_q - f + int_s^q K(s,r) f(r,q) dr`` is formed with central
+    differences along the characteristic direction at interior points away from the line
+    ``q - s = tau(1)`` (where K has a derivative jump), and the trapezoid rule for the integral.
+
+    Returns
+    -------
+    pde : float
+        Max |residual| over interior points more than 2h from the kink line.
+    boundary : float
+        Max over the grid's ``sigma`` of ``|K(sigma, 1) - B(sigma)|`` with B evaluated by an
+        independent fine Gauss quadrature and linear interpolation of K.
+    """
+    c = paper_c() if c is None else c
+    f = paper_f() if f is None else f
+    K, s, prof = kernel.K, kernel.s, kernel.profile
+    N = kernel.n
+    h = 1.0 / N
+    tau1 = float(prof.tau(np.array([1.0]))[0])
+    worst = 0.0
+    for i in range(1, N):
+        for j in range(i + 1, N):
+            d = (j - i) * h
+            if abs(d - tau1) < 2.5 * h:
+                continue
+            deriv = (K[i + 1, j + 1] - K[i - 1, j - 1]) / (2 * h)
+            r = s[i:j + 1]
+            integrand = K[i, i:j + 1] * np.asarray(f(r, np.full_like(r, s[j])))
+            integral = np.trapezoid(integrand, r) if r.size > 1 else 0.0
+            res = deriv - float(f(np.array([s[i]]), np.array([s[j]]))[0]) + integral
+            worst = max(worst, abs(res))
+    bworst = 0.0
+    xg, wg = np.polynomial.legendre.leggauss(64)
+    for i in range(N + 1):
+        sigma = s[i]
+        if prof.domain == "D2" and sigma < prof.gbar:
+            pa = float(prof.g_inverse(np.array([sigma]))[0])
+            p = pa + (1 - pa) * (xg + 1) / 2
+            w = (1 - pa) / 2 * wg
+            kv = kernel(np.minimum(sigma + prof.tau(p), p), p)
+            B = float(np.sum(w * c(p) * kv)) - float(c(np.array([pa]))[0]) / (1 - float(prof.dtau(np.array([pa]))[0]))
+        else:
+            B = 0.0
+        bworst = max(bworst, abs(K[i, N] - B))
+    return worst, bworst

@@ -1,0 +1,155 @@
+"""Gain arrays of the exact backstepping law for one delay profile.
+
+For fixed tau the law is linear in the measured state (``shared/notes/math.md``):
+
+    U = int_0^1 K(0,q) x(q) dq - int_0^{q*} c(q) u(q, q/tau(q)) dq
+        + int_0^1 int_0^{min(tau(q), q)} c(q) K(p,q) u(q, p/tau(q)) dp dq        (D2; D1: q* = 1, min = q)
+
+The sampled law replaces x by its piecewise-linear interpolant in s and u by its bilinear
+interpolant in (s, r), and integrates those interpolants against the kernel with composite
+Gauss quadrature (sub-intervals <= h/2, breakpoints at q*). The result is
+
+    U = w_x @ x + (W_u * u).sum()
+
+with gains built once per tau; a control step is one dot product.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.backstepping import Kernel, as_profile, interpolate_triangle, solve_kernel
+from pide.problem import paper_c, paper_f
+
+_GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains of the sampled exact law on the grid ``s_i = i/n``, ``r_j = j/n``.
+
+    Attributes
+    ----------
+    w_x : ndarray, shape (n+1,)
+        Weights of ``x(s_i)``.
+    W_u : ndarray, shape (n+1, n+1)
+        Weights of ``u(s_i, r_j)``.
+    domain : str
+        ``"D1"`` or ``"D2"``.
+    q_star : float
+        ``g^{-1}(0)`` (1.0 in D1).
+    kernel : Kernel
+        The kernel the gains were built from (possibly on a finer grid than n).
+    """
+
+    w_x: np.ndarray
+    W_u: np.ndarray
+    domain: str
+    q_star: float
+    kernel: Kernel
+
+    @property
+    def n(self) -> int:
+        """Number of grid cells."""
+        return self.w_x.size - 1
+
+    def control(self, x: np.ndarray, u: np.ndarray) -> float:
+        """``U = w_x @ x + <W_u, u>`` for ``x`` shape (n+1,) and ``u`` shape (n+1, n+1)."""
+        return float(self.w_x @ x + self.W_u.ravel() @ u.ravel())
+
+
+def _composite_gauss(breaks: np.ndarray, max_width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights of 2-point Gauss on sub-intervals of ``breaks`` no wider than ``max_width``."""
+    nodes, weights = [], []
+    for a, b in zip(breaks[:-1], breaks[1:]):
+        if b <= a:
+            continue
+        ns = max(1, int(np.ceil((b - a) / max_width - 1e-12)))
+        w = (b - a) / ns
+        left = a + w * np.arange(ns)
+        nodes.append((left[:, None] + w * _GL_X[None, :]).ravel())
+        weights.append(np.full(2 * ns, 0.5 * w))
+    return np.concatenate(nodes), np.concatenate(weights)
+
+
+def hat_stencil(n: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear-interpolation stencil on the grid ``i/n``: indices (m, 2) and weights (m, 2)."""
+    a = np.clip(np.asarray(s, float) * n, 0.0, n)
+    i0 = np.minimum(np.floor(a).astype(np.intp), n - 1)
+    t = a - i0
+    return np.stack([i0, i0 + 1], axis=1), np.stack([1.0 - t, t], axis=1)
+
+
+def bilinear_stencil(n: int, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear stencil on the ``(n+1) x (n+1)`` grid: flat indices (m, 4) and weights (m, 4)."""
+    si, sw = hat_stencil(n, s)
+    ri, rw = hat_stencil(n, r)
+    flat = (si[:, :, None] * (n + 1) + ri[:, None, :]).reshape(-1, 4)
+    wts = (sw[:, :, None] * rw[:, None, :]).reshape(-1, 4)
+    return flat, wts
+
+
+def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = None,
+                kernel_n: int | None = None, kernel: Kernel | None = None) -> Gains:
+    """Build the gain arrays of the exact law for one delay profile.
+
+    Parameters
+    ----------
+    tau : DelayProfile, callable or ndarray
+        As in :func:`controller.backstepping.solve_kernel` (samples of any uniform grid).
+    n : int
+        Published grid: x has shape (n+1,), u has shape (n+1, n+1).
+    c, f : callable, optional
+        Plant coefficients; default the paper's.
+    kernel_n : int, optional
+        Grid on which the kernel is solved (default ``n``); a multiple of ``n`` or any
+        larger grid gives a more accurate kernel for the same sensor grid.
+    kernel : Kernel, optional
+        A kernel already solved for this tau (then ``kernel_n`` is ignored).
+
+    Returns
+    -------
+    Gains
+    """
+    if int(n) != n or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    n = int(n)
+    c = paper_c() if c is None else c
+    f = paper_f() if f is None else f
+    prof = as_profile(tau) if kernel is None else kernel.profile
+    if kernel is None:
+        kernel = solve_kernel(prof, int(kernel_n or n), c=c, f=f)
+    h = 1.0 / n
+    q_star = prof.q_star
+    breaks = np.unique(np.concatenate([np.linspace(0.0, 1.0, n + 1), [q_star]]))
+    q, wq = _composite_gauss(breaks, 0.5 * h)
+    cq = np.asarray(c(q), dtype=float)
+    tq = prof.tau(q)
+
+    # term 1: int K(0,q) x_hat(q) dq
+    k0 = kernel(np.zeros_like(q), q)
+    xi, xw = hat_stencil(n, q)
+    w_x = np.bincount(xi.ravel(), weights=(xw * (wq * k0)[:, None]).ravel(), minlength=n + 1)
+
+    W = np.zeros((n + 1) * (n + 1))
+    # term 2: - int_0^{q*} c(q) u_hat(q, q/tau(q)) dq
+    sel = q < q_star
+    if sel.any():
+        flat, wts = bilinear_stencil(n, q[sel], np.minimum(q[sel] / tq[sel], 1.0))
+        W -= np.bincount(flat.ravel(), weights=(wts * (wq[sel] * cq[sel])[:, None]).ravel(), minlength=W.size)
+
+    # term 3: int_0^1 c(q) int_0^{min(tau(q), q)} K(p,q) u_hat(q, p/tau(q)) dp dq
+    mq = np.minimum(tq, q)
+    nsub = 2 * n
+    frac = ((np.arange(nsub)[:, None] + _GL_X[None, :]) / nsub).ravel()  # (2 nsub,) on [0, 1]
+    P = mq[:, None] * frac[None, :]  # (nq, 2 nsub)
+    WP = (wq * cq * mq / nsub * 0.5)[:, None] * np.ones_like(frac)[None, :]
+    Q = np.broadcast_to(q[:, None], P.shape)
+    kv = interpolate_triangle(kernel.K, P.ravel(), Q.ravel())
+    flat, wts = bilinear_stencil(n, Q.ravel(), np.minimum(P.ravel() / np.broadcast_to(tq[:, None], P.shape).ravel(), 1.0))
+    W += np.bincount(flat.ravel(), weights=(wts * (WP.ravel() * kv)[:, None]).ravel(), minlength=W.size)
+
+    return Gains(w_x=w_x, W_u=W.reshape(n + 1, n + 1), domain=prof.domain, q_star=q_star, kernel=kernel)

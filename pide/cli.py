@@ -1,0 +1,59 @@
+"""The ``pide`` console script.
+
+Each sub-command lives in the module that owns it; this file only maps names to
+modules so that ``pide simulate`` never pays for importing torch or zenoh.
+A command module provides ``configure(parser)`` and ``run(args) -> int``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: sub-command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("pide.simulate_cmd", "run the closed loop in one process (no middleware)"),
+    "plant": ("plant_sim.node", "plant simulator node: publishes x and u on Zenoh"),
+    "controller": ("controller.node", "controller node: answers each state with U(t)"),
+    "recorder": ("recorder.node", "recorder node: logs every pide/** message to MCAP"),
+    "up": ("services.up", "start plant, controller and recorder locally and summarise the run"),
+    "replay": ("recorder.replay", "replay an MCAP run onto the bus or offline through a backend"),
+    "report": ("recorder.report", "latency, state and control report of an MCAP run"),
+    "bench": ("services.bench", "latency benchmarks"),
+    "dataset": ("pide.dataset", "generate closed-loop training data under the exact law"),
+    "train": ("pide.train", "train a learned backend"),
+    "evaluate": ("pide.evaluate", "accuracy and closed-loop evaluation of a learned backend"),
+}
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    """Return the top-level parser, configuring only the sub-command named in ``argv``."""
+    parser = argparse.ArgumentParser(prog="pide", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    wanted = next((a for a in argv if not a.startswith("-")), None)
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == wanted:
+            mod = importlib.import_module(module)
+            mod.configure(p)
+            p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``pide`` console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""``pide simulate``: the closed loop in one process, with JSON summary, trajectory file and plot."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from pide.scenario import ScenarioError, load_scenario
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    """Add the flags of ``pide simulate``."""
+    p.add_argument("--scenario", default="paper-d2", help="preset name (paper-d1, paper-d2) or path to a TOML file")
+    p.add_argument("--scheme", choices=["upwind", "characteristics"], help="plant scheme (default: the scenario's)")
+    p.add_argument("--n", type=int, help="published grid cells (default: the scenario's, 20 for the presets)")
+    p.add_argument("--T", type=float, help="horizon (default: the scenario's)")
+    p.add_argument("--control-period", type=float, help="sample-and-hold period of U")
+    p.add_argument("--dt", type=float, help="upwind plant step (default: from CFL)")
+    p.add_argument("--plant-cells", type=int, help="characteristics plant grid M (multiple of n)")
+    p.add_argument("--backend", default="exact", help="controller backend (exact, zero, deeponet, gain-operator)")
+    p.add_argument("--checkpoint", help="checkpoint for a learned backend")
+    p.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default n)")
+    p.add_argument("--json", action="store_true", help="print one JSON object with the summary")
+    p.add_argument("--json-every", type=float, default=0.1, help="spacing of the times listed in --json output")
+    p.add_argument("--out", help="write the trajectory to this .npz file")
+    p.add_argument("--plot", help="write the paper's Fig. 4 layout (x(s,t), U(t), log ||x||) to this PNG")
+    p.add_argument("--progress", action="store_true", help="show a progress bar (default: on a terminal for long runs)")
+
+
+def backend_options(args, scenario) -> dict:
+    """Options for :func:`controller.backends.make_backend` from the common flags and the scenario."""
+    opts: dict = {"n": scenario.n, "c": scenario.problem.c, "f": scenario.problem.f}
+    if getattr(args, "checkpoint", None):
+        opts["checkpoint"] = args.checkpoint
+    if getattr(args, "kernel_n", None):
+        if args.backend != "exact":
+            raise ValueError("--kernel-n applies to the exact backend only")
+        opts["kernel_n"] = args.kernel_n
+    return opts
+
+
+def run(args) -> int:
+    """Run ``pide simulate``; returns the exit status."""
+    from controller.backends import make_backend
+    from pide.closed_loop import simulate
+
+    try:
+        sc = load_scenario(args.scenario, n=args.n, T=args.T, scheme=args.scheme, control_period=args.control_period,
+                           dt=args.dt, plant_cells=args.plant_cells)
+    except ScenarioError as exc:
+        print(f"pide simulate: {exc}", file=sys.stderr)
+        return 2
+    try:
+        backend = make_backend(args.backend, **backend_options(args, sc))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"pide simulate: {exc}", file=sys.stderr)
+        return 2
+    from controller.backstepping import solve_kernel
+    from pide.delay import DelayProfile
+
+    # the kernel solve and the backend's first call (gain build for the exact law) are timed on their own
+    profile = DelayProfile.from_samples(sc.tau_samples())
+    t0 = time.perf_counter()
+    solve_kernel(profile, args.kernel_n or sc.n, c=sc.problem.c, f=sc.problem.f)
+    kernel_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        backend.control(sc.tau_samples(), np.zeros(sc.n + 1), np.zeros((sc.n + 1, sc.n + 1)))
+    except ValueError as exc:
+        print(f"pide simulate: {exc}", file=sys.stderr)
+        return 2
+    first_call_s = time.perf_counter() - t0
+    show = args.progress or (sys.stderr.isatty() and sc.steps * sc.substeps() > 20000)
+    traj = simulate(sc, backend, progress=show)
+    xn = traj.x_norm()
+    stride = max(1, int(round(args.json_every / sc.control_period)))
+    idx = np.arange(0, traj.t.size, stride)
+    if idx[-1] != traj.t.size - 1:
+        idx = np.append(idx, traj.t.size - 1)
+    summary = {
+        "scenario": sc.name,
+        "domain": sc.domain,
+        "scheme": sc.scheme,
+        "backend": backend.name,
+        "n": sc.n,
+        "T": sc.T,
+        "control_period": sc.control_period,
+        "plant_dt": sc.plant_dt(),
+        "steps": int(traj.U.size),
+        "t": [round(float(v), 12) for v in traj.t[idx]],
+        "x_norm": [float(v) for v in xn[idx]],
+        "x_norm_final": float(xn[-1]),
+        "x_norm_ratio": float(xn[-1] / xn[0]) if xn[0] > 0 else None,
+        "U_max_abs": float(np.abs(traj.U).max()) if traj.U.size else 0.0,
+        "kernel_solve_s": kernel_s,
+        "first_control_s": first_call_s,
+        "control_step_us": float(np.median(traj.control_s) * 1e6) if traj.U.size else 0.0,
+        "wall_s": traj.wall_s,
+    }
+    if args.out:
+        np.savez_compressed(args.out, t=traj.t, x=traj.x, U=traj.U, s=sc.grid(), tau=sc.tau_samples(),
+                            scenario=json.dumps(sc.to_dict()), backend=backend.name)
+    if args.plot:
+        from pide.plots import plot_closed_loop
+
+        plot_closed_loop(traj, sc, args.plot, title=f"{sc.name} ({sc.scheme}, n={sc.n}, backend {backend.name})")
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{sc.name} [{sc.domain}] scheme={sc.scheme} n={sc.n} backend={backend.name}: "
+              f"{summary['steps']} steps in {traj.wall_s:.3f} s, kernel {kernel_s * 1e3:.2f} ms, "
+              f"first control (gains) {first_call_s * 1e3:.2f} ms, "
+              f"U step {summary['control_step_us']:.1f} us (median)")
+        for t_int in range(int(sc.T) + 1):
+            k = int(round(t_int / sc.control_period))
+            if k < xn.size:
+                print(f"  t = {t_int:4d}   ||x|| = {xn[k]:.3e}")
+        print(f"  ||x(T)|| / ||x0|| = {summary['x_norm_ratio']:.3e},  max |U| = {summary['U_max_abs']:.3f}")
+        if args.out:
+            print(f"  trajectory: {args.out}")
+        if args.plot:
+            print(f"  plot: {args.plot}")
+    return 0

@@ -1,0 +1,133 @@
+"""High-fidelity plant: exact transport along characteristics, with the history of y(t) = x(1, t).
+
+The plant has its own fine grid ``s_m = m/M`` and step ``dt = 1/M``, so the transport
+``x_t + x_s`` moves exactly one cell per step. The sources (the integral term and the
+delayed term) are integrated along each characteristic with Heun's method (second order):
+
+    x_m^{k+1} = x_{m-1}^k + dt/2 [ S_{m-1}(t_k) + S~_m(t_{k+1}) ],   S = A x + c(s) y(t - tau(s)),
+
+with ``S~`` evaluated on the Euler predictor. The delay state is the history of
+``y(t) = x(1, t)`` (``y = 0`` for ``t < 0``), read by linear interpolation in time; the
+2-D ``u(s, r, t) = y(t - tau(s) (1 - r))`` is *sampled* from it onto the published grid, and
+``x`` is sampled by striding, for the controller.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from plant_sim.base import Observation, check_control, integral_matrix
+
+
+class _Lag:
+    """Fixed lags ``y(t_k - lag)`` as linear interpolation between two history entries.
+
+    For lags ``nu = lag / dt``: ``y(t_k - lag) = (1-th) y[k - m] + th y[k - m - 1]`` with
+    ``m = floor(nu)``, ``th = nu - m``; entries before ``t = 0`` are 0.
+    """
+
+    def __init__(self, lag: np.ndarray, dt: float):
+        nu = np.asarray(lag, dtype=float) / dt
+        self.m = np.floor(nu).astype(np.intp)
+        self.th = nu - self.m
+        self.nu = nu
+
+    def __call__(self, y: np.ndarray, k: int) -> np.ndarray:
+        i0 = k - self.m
+        i1 = i0 - 1
+        v0 = np.where(i0 >= 0, y[np.maximum(i0, 0)], 0.0)
+        v1 = np.where(i1 >= 0, y[np.maximum(i1, 0)], 0.0)
+        out = (1.0 - self.th) * v0 + self.th * v1
+        # y jumps at t = 0 (from 0 to x0(1)): times before 0 read exactly 0
+        return np.where(k - self.nu < 0.0, 0.0, out)
+
+
+class CharacteristicsPlant:
+    """The exact-transport plant.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Validated scenario with ``scheme == "characteristics"``; ``plant_cells`` = M, a
+        multiple of the published ``n``.
+
+    Notes
+    -----
+    Sample and hold as in :class:`plant_sim.upwind.UpwindPlant`: ``step(U_k)`` holds
+    ``x(0) = U_k`` over ``(t_k, t_{k+1}]``.
+    """
+
+    scheme = "characteristics"
+
+    def __init__(self, scenario):
+        sc = scenario if scenario._checked else scenario.validate()
+        self.scenario = sc
+        self.n = sc.n
+        self.M = int(sc.plant_cells)
+        self.stride = self.M // self.n
+        self.dt = 1.0 / self.M
+        self.substeps = sc.substeps()
+        self.control_period = sc.control_period
+        self.s_plant = np.linspace(0.0, 1.0, self.M + 1)
+        self.s = sc.grid()
+        self.tau = sc.tau_samples()
+        self._A = integral_matrix(sc.problem.f, self.s_plant)
+        self._c = np.asarray(sc.problem.c(self.s_plant), dtype=float)
+        tau_plant = np.asarray(sc.problem.tau(self.s_plant), dtype=float)
+        self._delay = _Lag(tau_plant, self.dt)
+        r = self.s
+        self._u_lag = _Lag((self.tau[:, None] * (1.0 - r[None, :])).ravel(), self.dt)
+        self._capacity = sc.steps * self.substeps + 2
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to ``t = 0``: ``x = x0``, ``y(t) = 0`` for ``t < 0``."""
+        self.k = 0
+        self.j = 0  # plant step index
+        self.xs = np.asarray(self.scenario.problem.x0(self.s_plant), dtype=float).copy()
+        self.y = np.zeros(self._capacity)
+        self.y[0] = self.xs[-1]
+
+    @property
+    def t(self) -> float:
+        """Current time ``k * control_period``."""
+        return self.k * self.control_period
+
+    def observe(self) -> Observation:
+        """The state sampled onto the published grid (copies)."""
+        x = self.xs[:: self.stride].copy()
+        u = self._u_lag(self.y, self.j).reshape(self.n + 1, self.n + 1)
+        return Observation(self.k, self.t, self.tau.copy(), x, u)
+
+    def _source(self, x: np.ndarray, j: int) -> np.ndarray:
+        return self._A @ x + self._c * self._delay(self.y, j)
+
+    def step(self, U: float) -> None:
+        """Hold ``U`` on the boundary for one control period and advance (Heun along characteristics).
+
+        Raises
+        ------
+        ValueError
+            If ``U`` is not finite (the state is left unchanged).
+        """
+        U = check_control(U)
+        dt = self.dt
+        for _ in range(self.substeps):
+            j = self.j
+            if j + 1 >= self.y.size:
+                self.y = np.concatenate([self.y, np.zeros(self.y.size)])
+            x = self.xs
+            x[0] = U
+            S0 = self._source(x, j)
+            pred = np.empty_like(x)
+            pred[0] = U
+            pred[1:] = x[:-1] + dt * S0[:-1]
+            self.y[j + 1] = pred[-1]  # provisional, for lags shorter than dt
+            S1 = self._source(pred, j + 1)
+            new = np.empty_like(x)
+            new[0] = U
+            new[1:] = x[:-1] + 0.5 * dt * (S0[:-1] + S1[1:])
+            self.xs = new
+            self.y[j + 1] = new[-1]
+            self.j = j + 1
+        self.k += 1

@@ -1,0 +1,84 @@
+"""The paper's scheme: explicit first-order upwind for x and for the 2-D transport of u.
+
+On the published grid ``s_i = i/n`` (and ``r_j = j/n``), with step ``dt``:
+
+    x_i <- x_i - (dt/ds) (x_i - x_{i-1}) + dt [ (A x)_i + c_i u_{i,0} ],   i >= 1,   x_0 <- U
+    u_{i,j} <- u_{i,j} + dt / (tau_i ds) (u_{i,j+1} - u_{i,j}),           j < n,   u_{i,n} <- x_n
+
+where A is the trapezoid integral operator. Both Courant numbers ``dt/ds`` and
+``dt/(tau_min ds)`` must be at most 1 (checked by :meth:`pide.scenario.Scenario.validate`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from plant_sim.base import Observation, check_control, integral_matrix
+
+
+class UpwindPlant:
+    """The upwind plant on the published grid.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Validated scenario with ``scheme == "upwind"``.
+
+    Notes
+    -----
+    Sample and hold: :meth:`observe` at ``t_k`` shows ``x[0]`` = the boundary value of the
+    previous period; :meth:`step` ``(U_k)`` sets ``x(0) = U_k`` and then advances
+    ``substeps`` upwind steps, so ``U_k`` first acts on the step that starts at ``t_k``.
+    """
+
+    scheme = "upwind"
+
+    def __init__(self, scenario):
+        sc = scenario if scenario._checked else scenario.validate()
+        self.scenario = sc
+        self.n = sc.n
+        self.s = sc.grid()
+        self.tau = sc.tau_samples()
+        self.dt = sc.plant_dt()
+        self.substeps = sc.substeps()
+        self.control_period = sc.control_period
+        ds = 1.0 / self.n
+        self._lam = self.dt / ds
+        self._mu = (self.dt / (ds * self.tau))[:, None]
+        self._A = integral_matrix(sc.problem.f, self.s)
+        self._c = np.asarray(sc.problem.c(self.s), dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to ``t = 0``: ``x = x0`` on the grid, ``u = 0``."""
+        self.k = 0
+        self.x = np.asarray(self.scenario.problem.x0(self.s), dtype=float).copy()
+        self.u = np.zeros((self.n + 1, self.n + 1))
+
+    @property
+    def t(self) -> float:
+        """Current time ``k * control_period``."""
+        return self.k * self.control_period
+
+    def observe(self) -> Observation:
+        """The state at the current sample time (arrays are copies)."""
+        return Observation(self.k, self.t, self.tau.copy(), self.x.copy(), self.u.copy())
+
+    def step(self, U: float) -> None:
+        """Hold ``U`` on the boundary for one control period and advance.
+
+        Raises
+        ------
+        ValueError
+            If ``U`` is not finite (the state is left unchanged).
+        """
+        U = check_control(U)
+        x, u, lam, dt = self.x, self.u, self._lam, self.dt
+        A, c, mu = self._A, self._c, self._mu
+        for _ in range(self.substeps):
+            x[0] = U
+            src = A @ x + c * u[:, 0]
+            x[1:] = x[1:] - lam * (x[1:] - x[:-1]) + dt * src[1:]
+            u[:, :-1] += mu * (u[:, 1:] - u[:, :-1])
+            u[:, -1] = x[-1]
+        self.k += 1
