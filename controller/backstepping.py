@@ -266,7 +266,8 @@ def kernel_residual(kernel: Kernel, *, c: Callable | None = None, f: Callable | 
         Max |residual| over interior points more than 2h from the kink line.
     boundary : float
         Max over the grid's ``sigma`` of ``|K(sigma, 1) - B(sigma)|`` with B evaluated by an
-        independent fine Gauss quadrature and linear interpolation of K.
+        independent, finer quadrature (3-point Gauss on sub-intervals of h/16) of the
+        piecewise-linear interpolant of K.
     """
     c = paper_c() if c is None else c
     f = paper_f() if f is None else f
@@ -287,13 +288,17 @@ def kernel_residual(kernel: Kernel, *, c: Callable | None = None, f: Callable | 
             res = deriv - float(f(np.array([s[i]]), np.array([s[j]]))[0]) + integral
             worst = max(worst, abs(res))
     bworst = 0.0
-    xg, wg = np.polynomial.legendre.leggauss(64)
+    # independent quadrature: composite 3-point Gauss on sub-intervals of h/16
+    xg, wg = np.polynomial.legendre.leggauss(3)
     for i in range(N + 1):
         sigma = s[i]
         if prof.domain == "D2" and sigma < prof.gbar:
             pa = float(prof.g_inverse(np.array([sigma]))[0])
-            p = pa + (1 - pa) * (xg + 1) / 2
-            w = (1 - pa) / 2 * wg
+            nsub = max(1, int(np.ceil(16 * (1 - pa) / h)))
+            edges = np.linspace(pa, 1.0, nsub + 1)
+            half = 0.5 * (edges[1] - edges[0])
+            p = ((edges[:-1] + half)[:, None] + half * xg[None, :]).ravel()
+            w = np.tile(half * wg, nsub)
             kv = kernel(np.minimum(sigma + prof.tau(p), p), p)
             B = float(np.sum(w * c(p) * kv)) - float(c(np.array([pa]))[0]) / (1 - float(prof.dtau(np.array([pa]))[0]))
         else:

@@ -69,6 +69,10 @@ class DelayProfile:
         vals = np.asarray(tau(s), dtype=float)
         if vals.shape != s.shape:
             raise DelayDomainError(f"{name}: callable returned shape {vals.shape} for input shape {s.shape}")
+        bad = ~np.isfinite(vals)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise DelayDomainError(f"{name}: tau is not finite at s = {s[i]:.4g} ({vals[i]})")
         spline = CubicSpline(s, vals)
         d = spline.derivative()
 
