@@ -1,0 +1,403 @@
+"""``pide plant``: the plant simulator as a Zenoh node.
+
+Publishes ``State`` on ``pide/<run>/state`` once per control period (seq k = 0..K, the last
+one, at t = T, flagged ``final`` and not answered), applies ``Control`` from
+``pide/<run>/control``, publishes ``RunMeta`` on ``pide/<run>/meta`` (put at start and served
+by a queryable for late joiners), events on ``pide/<run>/event/plant`` and, at the end, its
+``NodeSummary`` on ``pide/<run>/end/plant`` (the end-of-run signal).
+
+Modes
+-----
+lockstep (default)
+    After publishing state k it waits (``--timeout`` seconds) for the control answering seq
+    k and applies exactly that one: the run is deterministic and its trajectory equals
+    ``pide simulate`` of the same scenario. Controls answering another seq, or with a
+    non-finite U, are rejected (logged) and never applied; a timeout ends the run with an
+    error status.
+realtime ``--rate HZ``
+    A fixed-rate monotonic clock: state k is published at ``t0 + k/HZ``; at the next tick
+    the newest valid U received so far is applied. A tick without the control answering
+    the previous state is a deadline miss; the plant then holds the newest valid U for at
+    most ``--hold`` seconds (since it arrived), then applies U = 0 — both logged as events —
+    and logs the recovery when answers come back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import sys
+import time
+
+import numpy as np
+
+from services import keys, runtime, schema
+from services.session import add_session_args, open_session, options_from_args
+
+NODE = "plant"
+
+
+def add_scenario_args(p: argparse.ArgumentParser) -> None:
+    """The scenario flags, spelled as in ``pide simulate``."""
+    p.add_argument("--scenario", default="paper-d2", help="preset name (paper-d1, paper-d2) or path to a TOML file")
+    p.add_argument("--scheme", choices=["upwind", "characteristics"], help="plant scheme (default: the scenario's)")
+    p.add_argument("--n", type=int, help="published grid cells (default: the scenario's)")
+    p.add_argument("--T", type=float, help="horizon (default: the scenario's)")
+    p.add_argument("--control-period", type=float, help="sample-and-hold period of U")
+    p.add_argument("--dt", type=float, help="upwind plant step (default: from CFL)")
+    p.add_argument("--plant-cells", type=int, help="characteristics plant grid M (multiple of n)")
+
+
+def scenario_from_args(args):
+    """``load_scenario`` with the overrides given on the command line."""
+    from pide.scenario import load_scenario
+
+    return load_scenario(args.scenario, n=args.n, T=args.T, scheme=args.scheme, control_period=args.control_period,
+                         dt=args.dt, plant_cells=args.plant_cells)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the plant's options."""
+    add_scenario_args(parser)
+    parser.add_argument("--run", default="default", help="run id (key prefix pide/<run>/)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--rate", type=float, default=200.0, help="realtime: control periods per wall second [Hz]")
+    parser.add_argument("--timeout", type=float, default=5.0, help="lockstep: seconds to wait for each control")
+    parser.add_argument("--hold", type=float, default=0.25,
+                        help="realtime fallback: hold the newest valid U at most this long [s], then U = 0")
+    parser.add_argument("--wait-for", default="controller",
+                        help="comma-separated nodes to wait for before starting (liveliness), '' for none")
+    parser.add_argument("--wait-timeout", type=float, default=30.0, help="seconds to wait for --wait-for nodes")
+    parser.add_argument("--linger", type=float, default=0.2,
+                        help="seconds to keep the session after the end message (lets it drain)")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    add_session_args(parser)
+
+
+def _hist():
+    from hdrh.histogram import HdrHistogram
+
+    return HdrHistogram(1, 60 * 10**9, 3)
+
+
+def hist_stats(h, scale: float = 1e-3) -> dict:
+    """p50/p90/p99/p99.9/max/mean/count of an HdrHistogram in ``scale`` units (default ns -> us)."""
+    if h.get_total_count() == 0:
+        return {"count": 0}
+    return {
+        "count": int(h.get_total_count()),
+        "p50": h.get_value_at_percentile(50) * scale,
+        "p90": h.get_value_at_percentile(90) * scale,
+        "p99": h.get_value_at_percentile(99) * scale,
+        "p99.9": h.get_value_at_percentile(99.9) * scale,
+        "max": h.get_max_value() * scale,
+        "mean": h.get_mean_value() * scale,
+    }
+
+
+def l2_norm(x: np.ndarray) -> float:
+    """L2 norm on [0, 1] of grid samples (trapezoid), as ``pide simulate`` reports it."""
+    n = x.size - 1
+    w = np.full(n + 1, 1.0 / n)
+    w[[0, -1]] *= 0.5
+    return float(np.sqrt((x**2) @ w))
+
+
+class PlantNode:
+    """The plant loop on a :class:`services.runtime.Bus`.
+
+    Parameters
+    ----------
+    bus : services.runtime.Bus
+    scenario : pide.scenario.Scenario
+    mode : {"lockstep", "realtime"}
+    rate : float
+        Realtime ticks per second [Hz].
+    timeout : float
+        Lockstep wait per control [s].
+    hold : float
+        Realtime: longest hold of the newest valid U [s] before U = 0.
+    """
+
+    MAX_EVENTS_PER_KIND = 20  # events of one kind published per run (all are counted)
+
+    def __init__(self, bus, scenario, mode: str = "lockstep", rate: float = 200.0, timeout: float = 5.0,
+                 hold: float = 0.25):
+        from plant_sim import make_plant
+
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"plant mode must be 'lockstep' or 'realtime', got {mode!r}")
+        if mode == "realtime" and not (rate > 0 and math.isfinite(rate)):
+            raise ValueError(f"--rate must be a positive number of Hz, got {rate}")
+        if not timeout > 0:
+            raise ValueError(f"--timeout must be > 0 s, got {timeout}")
+        if not hold >= 0:
+            raise ValueError(f"--hold must be >= 0 s, got {hold}")
+        self.bus, self.sc, self.mode, self.rate, self.timeout, self.hold = bus, scenario, mode, rate, timeout, hold
+        self.plant = make_plant(scenario)
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.event_counts: dict[str, int] = {}
+        self.rtt = _hist()
+        self.rejected = 0
+        self.stale = 0
+        self.deadline_misses = 0
+        self.overruns = 0
+        self.fallbacks = 0
+        self.gain_solve_steps = 0
+        self.U_applied: list[float] = []
+        self._subs = []
+        self.meta_payload = schema.encode_meta(
+            bus.run, scenario.to_dict(), n=scenario.n, control_period=scenario.control_period,
+            steps=scenario.steps, mode=mode, rate_hz=rate if mode == "realtime" else 0.0,
+            versions=runtime.versions(), scheme=scenario.scheme, domain=scenario.domain)
+
+    # ------------------------------------------------------------------ wiring
+    def start(self) -> None:
+        """Declare the control subscriber and the meta queryable, then the liveliness token."""
+        import zenoh
+
+        run = self.bus.run
+
+        def on_control(smp):
+            t = time.monotonic_ns()
+            try:
+                self.q.put((t, schema.decode_control(smp.payload.to_bytes(), run_id=run), None))
+            except schema.SchemaError as exc:
+                self.q.put((t, None, str(exc)))
+
+        def on_query(query):
+            query.reply(keys.meta(run), self.meta_payload)
+
+        s = self.bus.session
+        self._subs.append(s.declare_subscriber(keys.control(run), zenoh.handlers.Callback(on_control, indirect=False)))
+        self._subs.append(s.declare_queryable(keys.meta(run), zenoh.handlers.Callback(on_query, indirect=False)))
+        self.bus.publisher(keys.state(run))
+        self.bus.declare_alive()
+
+    def _event(self, level: str, kind: str, text: str, seq: int = 0, value: float = 0.0) -> None:
+        c = self.event_counts.get(kind, 0)
+        self.event_counts[kind] = c + 1
+        if c < self.MAX_EVENTS_PER_KIND:
+            self.bus.event(level, kind, text, seq=seq, value=value)
+        elif c == self.MAX_EVENTS_PER_KIND:
+            self.bus.event(level, kind, f"more '{kind}' events suppressed (all are counted in the summary)", seq=seq)
+
+    def _record_rtt(self, rtt_ns: int, ctrl) -> None:
+        # a step whose control re-solved gains (new tau) is timed apart, as a solve, not as latency
+        if ctrl.gain_solve_ns > 0:
+            self.gain_solve_steps += 1
+        else:
+            self.rtt.record_value(max(1, rtt_ns))
+
+    def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False) -> int:
+        t_send = time.monotonic_ns()
+        payload = schema.encode_state(self.bus.run, obs.k, obs.t, obs.tau, obs.x, obs.u, u_applied=u_prev,
+                                      last_rtt_ns=last_rtt, send_mono_ns=t_send, final=final)
+        self.bus.put(keys.state(self.bus.run), payload)
+        return t_send
+
+    # ------------------------------------------------------------------ loops
+    def run(self, stop=None) -> dict:
+        """Run the scenario to T (or until ``stop`` is set / a lockstep timeout); return the summary dict."""
+        self.bus.put(keys.meta(self.bus.run), self.meta_payload)
+        t0 = time.perf_counter()
+        if self.mode == "lockstep":
+            status = self._lockstep(stop)
+        else:
+            status = self._realtime(stop)
+        wall = time.perf_counter() - t0
+        obs = self.plant.observe()
+        steps = len(self.U_applied)
+        stats = {
+            "mode": self.mode, "rate_hz": self.rate if self.mode == "realtime" else 0.0, "wall_s": wall,
+            "steps_per_s": steps / wall if wall > 0 else 0.0, "rtt_us": hist_stats(self.rtt),
+            "rejected_controls": self.rejected, "gain_solve_steps": self.gain_solve_steps, "stale_controls": self.stale, "overruns": self.overruns,
+            "events": dict(self.event_counts), "scenario": self.sc.name, "n": self.sc.n,
+            "scheme": self.sc.scheme, "domain": self.sc.domain, "t_final": obs.t, "steps_planned": self.sc.steps,
+        }
+        final_norm = l2_norm(obs.x)
+        self.bus.end(status, steps=steps, deadline_misses=self.deadline_misses, fallbacks=self.fallbacks,
+                     final_x_norm=final_norm, stats=stats)
+        return {"status": status, "steps": steps, "deadline_misses": self.deadline_misses,
+                "fallbacks": self.fallbacks, "final_x_norm": final_norm, "published": dict(self.bus.published),
+                **stats}
+
+    def _wait_control(self, k: int, deadline_ns: int):
+        """Lockstep: the first valid control answering seq ``k`` before ``deadline_ns``, or None."""
+        while True:
+            remaining = (deadline_ns - time.monotonic_ns()) / 1e9
+            if remaining <= 0:
+                return None
+            try:
+                t, ctrl, err = self.q.get(timeout=remaining)
+            except queue.Empty:
+                return None
+            if err is not None:
+                self.rejected += 1
+                self._event("warning", "rejected_control", f"control rejected, not applied: {err}", seq=k)
+                continue
+            if ctrl.seq != k:
+                self.stale += 1
+                self._event("warning", "stale_control",
+                            f"control answering seq {ctrl.seq} ignored while waiting for seq {k}", seq=k)
+                continue
+            return t, ctrl
+
+    def _lockstep(self, stop) -> str:
+        K = self.sc.steps
+        plant = self.plant
+        u_prev = float(self.sc.problem.x0(np.array([0.0]))[0])
+        last_rtt = -1
+        timeout_ns = int(self.timeout * 1e9)
+        for k in range(K):
+            if stop is not None and stop.is_set():
+                return f"stopped at seq {k} (signal)"
+            obs = plant.observe()
+            t_send = self._publish_state(obs, u_prev, last_rtt)
+            got = self._wait_control(k, t_send + timeout_ns)
+            if got is None:
+                self._event("error", "timeout", f"no valid control for seq {k} within {self.timeout} s; run stopped",
+                            seq=k)
+                return f"timeout: no valid control for seq {k} within {self.timeout} s"
+            t_recv, ctrl = got
+            last_rtt = t_recv - t_send
+            self._record_rtt(last_rtt, ctrl)
+            plant.step(ctrl.u)
+            u_prev = ctrl.u
+            self.U_applied.append(ctrl.u)
+        self._publish_state(plant.observe(), u_prev, last_rtt, final=True)
+        return "ok"
+
+    def _realtime(self, stop) -> str:
+        K = self.sc.steps
+        plant = self.plant
+        period_ns = int(round(1e9 / self.rate))
+        hold_ns = int(self.hold * 1e9)
+        send_times: dict[int, int] = {}
+        newest = None           # (recv_ns, ControlData): valid control with the highest seq so far
+        in_fallback = None      # None | "hold" | "zero"
+        miss_streak = 0
+        u_prev = float(self.sc.problem.x0(np.array([0.0]))[0])
+        last_rtt = -1
+        tick = time.monotonic_ns()
+        obs = plant.observe()
+        send_times[0] = self._publish_state(obs, u_prev, last_rtt)
+        for k in range(1, K + 1):
+            if stop is not None and stop.is_set():
+                return f"stopped at seq {k - 1} (signal)"
+            tick += period_ns
+            now = time.monotonic_ns()
+            if now < tick:
+                time.sleep((tick - now) / 1e9)
+            elif now - tick > period_ns:
+                self.overruns += 1
+                tick = now  # re-phase; the schedule does not try to catch up
+            now = time.monotonic_ns()
+            # drain everything received before this deadline
+            fresh = None
+            while True:
+                try:
+                    t, ctrl, err = self.q.get_nowait()
+                except queue.Empty:
+                    break
+                if err is not None:
+                    self.rejected += 1
+                    self._event("warning", "rejected_control", f"control rejected, not applied: {err}", seq=k - 1)
+                    continue
+                if ctrl.seq > k - 1:
+                    self.rejected += 1
+                    self._event("warning", "rejected_control",
+                                f"control answers seq {ctrl.seq}, which was not published yet", seq=k - 1)
+                    continue
+                if ctrl.seq in send_times:
+                    rtt = t - send_times.pop(ctrl.seq)
+                    self._record_rtt(rtt, ctrl)
+                    last_rtt = rtt
+                if newest is None or ctrl.seq > newest[1].seq:
+                    newest = (t, ctrl)
+                if ctrl.seq == k - 1:
+                    fresh = ctrl
+            for old in [s for s in send_times if s < k - 64]:
+                del send_times[old]
+            if fresh is not None:
+                U = fresh.u
+                if in_fallback is not None:
+                    self._event("info", "recovered",
+                                f"control back at seq {k - 1} after {miss_streak} missed deadline(s)",
+                                seq=k - 1, value=miss_streak)
+                    in_fallback, miss_streak = None, 0
+            else:
+                self.deadline_misses += 1
+                miss_streak += 1
+                if newest is not None and now - newest[0] <= hold_ns:
+                    U = newest[1].u
+                    if in_fallback is None:
+                        self.fallbacks += 1
+                        self._event("warning", "fallback_hold",
+                                    f"no control for seq {k - 1} by its deadline: holding U = {U:.6g} "
+                                    f"(answer to seq {newest[1].seq}) for at most {self.hold} s", seq=k - 1,
+                                    value=self.hold)
+                        in_fallback = "hold"
+                else:
+                    U = 0.0
+                    if in_fallback != "zero":
+                        if in_fallback is None:
+                            self.fallbacks += 1
+                        self._event("warning", "fallback_zero",
+                                    f"no valid control for {self.hold} s (seq {k - 1}): applying U = 0", seq=k - 1)
+                        in_fallback = "zero"
+            plant.step(U)
+            u_prev = U
+            self.U_applied.append(U)
+            obs = plant.observe()
+            send_times[k] = self._publish_state(obs, u_prev, last_rtt, final=(k == K))
+        return "ok"
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``pide plant``."""
+    from pide.scenario import ScenarioError
+
+    log = runtime.setup_logging(NODE)
+    try:
+        keys.check_chunk(args.run, "run id")
+        sc = scenario_from_args(args)
+        opts = options_from_args(args)
+    except (ScenarioError, ValueError) as exc:
+        print(f"pide plant: {exc}", file=sys.stderr)
+        return 2
+    stop = runtime.stop_event()
+    bus = runtime.Bus(open_session(opts), args.run, NODE, log)
+    try:
+        node = PlantNode(bus, sc, mode=args.mode, rate=args.rate, timeout=args.timeout, hold=args.hold)
+    except ValueError as exc:
+        bus.close()
+        print(f"pide plant: {exc}", file=sys.stderr)
+        return 2
+    try:
+        node.start()
+        wait = [w.strip() for w in args.wait_for.split(",") if w.strip()]
+        if wait:
+            missing = bus.wait_for(wait, args.wait_timeout, stop)
+            if missing:
+                msg = f"node(s) {sorted(missing)} not alive on pide/{args.run}/alive/* after {args.wait_timeout} s"
+                if args.mode == "lockstep":
+                    node._event("error", "timeout", msg + "; not starting")
+                    bus.end(f"error: {msg}")
+                    print(f"pide plant: {msg}", file=sys.stderr)
+                    return 1
+                log.warning(msg + "; starting anyway (realtime)")
+        log.info(f"run {args.run}: {sc.name} [{sc.domain}] n={sc.n} scheme={sc.scheme} steps={sc.steps} "
+                 f"mode={args.mode}" + (f" rate={args.rate} Hz" if args.mode == "realtime" else ""))
+        summary = node.run(stop)
+        time.sleep(args.linger)
+    finally:
+        bus.close()
+    log.info(f"run {args.run} {summary['status']}: {summary['steps']} steps in {summary['wall_s']:.3f} s "
+             f"({summary['steps_per_s']:.0f} steps/s), deadline misses {summary['deadline_misses']}, "
+             f"final ||x|| {summary['final_x_norm']:.3e}, rtt p50 {summary['rtt_us'].get('p50', float('nan')):.1f} us")
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    return 0 if summary["status"] == "ok" else 1

@@ -1,0 +1,233 @@
+"""Reading and writing pide MCAP files.
+
+Layout written by the recorder:
+
+- one channel per Zenoh key (topic = the key, e.g. ``pide/r1/state``), ``message_encoding`` =
+  ``"protobuf"``, schema = the ``pide.v1.*`` type with encoding ``"protobuf"`` and the
+  FileDescriptorSet of ``pide.proto`` as data (Foxglove decodes these natively);
+- message data = the Zenoh payload bytes unchanged; ``log_time`` = recorder's Unix time when
+  the sample arrived [ns]; ``publish_time`` = sender's ``send_wall_ns``; ``sequence`` = the
+  message's ``seq`` (mod 2^32);
+- zstd-compressed chunks, flushed at least every ``flush_interval`` seconds, so a recorder
+  killed with SIGKILL leaves a file readable up to its last complete chunk;
+- metadata records ``pide.run`` (scenario, grids, versions) and ``pide.recorder`` (counts).
+
+:func:`read_run` reads such a file (also a truncated one) into a :class:`RunLog`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from services import keys, schema
+
+
+class McapLog:
+    """An MCAP file being written with pide channels.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (parent directories are created).
+    chunk_size : int
+        Uncompressed bytes after which a chunk is closed.
+    """
+
+    def __init__(self, path: str | Path, chunk_size: int = 512 * 1024):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # our own buffered stream, flushed after every chunk, so closed chunks reach the OS
+        self._stream = io.BufferedWriter(io.FileIO(self.path, "w"))
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="pide-recorder")
+        self._fds = schema.file_descriptor_set()
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[str, int] = {}
+        self.counts: dict[str, int] = defaultdict(int)
+        self.finished = False
+
+    def channel(self, topic: str, type_name: str) -> int:
+        """Channel id of ``topic`` (registered on first use with the schema ``type_name``)."""
+        cid = self._channel_ids.get(topic)
+        if cid is None:
+            sid = self._schema_ids.get(type_name)
+            if sid is None:
+                sid = self._writer.register_schema(name=type_name, encoding="protobuf", data=self._fds)
+                self._schema_ids[type_name] = sid
+            cid = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=sid,
+                                                metadata={"zenoh_key": topic})
+            self._channel_ids[topic] = cid
+        return cid
+
+    def write(self, topic: str, type_name: str, data: bytes, log_time: int, publish_time: int, sequence: int) -> None:
+        """Append one message (times in ns)."""
+        self._writer.add_message(self.channel(topic, type_name), log_time=int(log_time), data=data,
+                                 publish_time=int(publish_time), sequence=int(sequence) & 0xFFFFFFFF)
+        self.counts[topic] += 1
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        """Write a metadata record (values must be strings)."""
+        self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+        self._stream.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push everything to the OS."""
+        self._writer.flush()
+
+    def sync_closed_chunks(self) -> None:
+        """Push bytes of chunks already closed by the writer to the OS (cheap if none)."""
+        self._stream.flush()
+
+    def finish(self) -> None:
+        """Write the summary section and close the file (idempotent)."""
+        if not self.finished:
+            self._writer.finish()
+            self._stream.flush()
+            self._stream.close()
+            self.finished = True
+
+
+@dataclass
+class Record:
+    """One message read back: ``topic``, ``log_time``/``publish_time`` [ns], ``sequence``, raw ``data``."""
+
+    topic: str
+    type_name: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: bytes
+
+
+@dataclass
+class RunLog:
+    """Everything in a pide MCAP file.
+
+    Attributes
+    ----------
+    records : list of Record
+        In file order.
+    metadata : dict of str -> dict
+        Metadata records by name.
+    complete : bool
+        False when the file ended before its footer (recorder killed); the records are those
+        of every complete chunk.
+    error : str
+        Why reading stopped early ("" if complete).
+    """
+
+    path: str
+    records: list[Record] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    complete: bool = True
+    error: str = ""
+
+    def topics(self) -> dict[str, int]:
+        """topic -> message count."""
+        out: dict[str, int] = defaultdict(int)
+        for r in self.records:
+            out[r.topic] += 1
+        return dict(out)
+
+    def of_kind(self, kind: str, detail: str | None = None) -> list[Record]:
+        """Records on keys of one kind (``state``, ``control``, ``shadow``, ...), optionally one name."""
+        out = []
+        for r in self.records:
+            try:
+                _, k, d = keys.parse(r.topic)
+            except ValueError:
+                continue
+            if k == kind and (detail is None or d == detail):
+                out.append(r)
+        return out
+
+    def states(self) -> list[schema.StateData]:
+        """Decoded states in seq order."""
+        return sorted((schema.decode_state(r.data) for r in self.of_kind("state")), key=lambda s: s.seq)
+
+    def controls(self, shadow_backend: str | None = None) -> list[schema.ControlData]:
+        """Decoded applied controls (or those of one shadow backend) in seq order."""
+        recs = self.of_kind("control") if shadow_backend is None else self.of_kind("shadow", shadow_backend)
+        return sorted((schema.decode_control(r.data, require_finite=False) for r in recs), key=lambda c: c.seq)
+
+    def shadow_backends(self) -> list[str]:
+        """Names of the shadow backends present."""
+        return sorted({keys.parse(r.topic)[2] for r in self.of_kind("shadow")})
+
+    def summaries(self) -> dict[str, schema.SummaryData]:
+        """node -> its end-of-run summary."""
+        return {keys.parse(r.topic)[2]: schema.decode_summary(r.data) for r in self.of_kind("end")}
+
+    def events(self) -> list[schema.EventData]:
+        """All events in file order."""
+        return [schema.decode_event(r.data) for r in self.of_kind("event")]
+
+    def meta(self) -> schema.MetaData | None:
+        """The run metadata message, if recorded."""
+        recs = self.of_kind("meta")
+        return schema.decode_meta(recs[0].data) if recs else None
+
+
+def read_run(path: str | Path) -> RunLog:
+    """Read a pide MCAP file, tolerating a missing end (reads every complete chunk).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    RunLog
+
+    Raises
+    ------
+    FileNotFoundError
+        No such file.
+    ValueError
+        Not an MCAP file at all.
+    """
+    path = Path(path)
+    log = RunLog(path=str(path))
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if head != b"\x89MCAP0\r\n":
+            raise ValueError(f"{path}: not an MCAP file (bad magic {head!r})")
+        f.seek(0)
+        reader = StreamReader(f, validate_crcs=True)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ch = channels[rec.channel_id]
+                    type_name = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+                    log.records.append(Record(ch.topic, type_name, rec.log_time, rec.publish_time,
+                                              rec.sequence, bytes(rec.data)))
+                elif isinstance(rec, Metadata):
+                    log.metadata[rec.name] = dict(rec.metadata)
+        except (McapError, EOFError, ValueError, KeyError) as exc:  # truncated or damaged tail
+            log.complete = False
+            log.error = f"{type(exc).__name__}: {exc}"
+    if log.complete and "pide.recorder" not in log.metadata:
+        # a file whose writer finished normally always has it; keep complete=True but say so
+        log.error = "no pide.recorder metadata (not written by pide recorder?)"
+    return log
+
+
+def decode_metadata_json(log: RunLog, name: str, key: str):
+    """``json.loads`` of one metadata value, or None if absent."""
+    val = log.metadata.get(name, {}).get(key)
+    return None if val is None else json.loads(val)

@@ -1,0 +1,136 @@
+"""Zenoh session configuration shared by every pide node.
+
+Every node takes the same options (added by :func:`add_session_args`):
+
+``--zenoh-mode peer|client``
+    ``peer`` (default) talks directly to the other nodes; ``client`` goes through a router
+    (``--connect tcp/router:7447``).
+``--listen ENDPOINT`` (repeatable)
+    e.g. ``tcp/127.0.0.1:7451``. Not allowed in client mode.
+``--connect ENDPOINT`` (repeatable)
+    e.g. ``tcp/127.0.0.1:7451``. Required in client mode.
+``--zenoh-config FILE``
+    a Zenoh JSON5 config file loaded first; the options above then override it.
+``--multicast-scouting``
+    turn UDP multicast scouting on (it is off by default: nodes find each other only through
+    the endpoints given, which keeps tests and CI hermetic).
+
+Environment fallbacks (used by docker-compose): ``PIDE_ZENOH_MODE``, ``PIDE_CONNECT`` and
+``PIDE_LISTEN`` (comma-separated endpoints), ``PIDE_ZENOH_CONFIG``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
+
+
+@dataclass
+class SessionOptions:
+    """What a node needs to open its Zenoh session.
+
+    Attributes
+    ----------
+    mode : str
+        ``"peer"`` or ``"client"``.
+    listen, connect : list of str
+        Zenoh endpoints (``proto/address``).
+    config_file : str or None
+        JSON5 config loaded before the options are applied.
+    multicast_scouting : bool
+        UDP multicast scouting (default off).
+    """
+
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    config_file: str | None = None
+    multicast_scouting: bool = False
+
+    def validate(self) -> "SessionOptions":
+        """Raise ``ValueError`` naming the bad option; return self."""
+        if self.mode not in ("peer", "client"):
+            raise ValueError(f"--zenoh-mode must be 'peer' or 'client', got {self.mode!r}")
+        for ep in self.listen + self.connect:
+            if not _ENDPOINT.match(ep):
+                raise ValueError(
+                    f"invalid Zenoh endpoint {ep!r}: expected PROTO/ADDRESS such as tcp/127.0.0.1:7447"
+                )
+        if self.mode == "client" and self.listen:
+            raise ValueError("--listen is not allowed in client mode (clients connect to a router)")
+        if self.mode == "client" and not self.connect and not self.config_file and not self.multicast_scouting:
+            raise ValueError("client mode needs --connect ENDPOINT of a Zenoh router (or --zenoh-config)")
+        if self.config_file is not None and not Path(self.config_file).is_file():
+            raise ValueError(f"--zenoh-config {self.config_file!r}: no such file")
+        return self
+
+    def to_args(self) -> list[str]:
+        """Command-line options that reproduce these settings (for spawning nodes)."""
+        out = ["--zenoh-mode", self.mode]
+        for ep in self.listen:
+            out += ["--listen", ep]
+        for ep in self.connect:
+            out += ["--connect", ep]
+        if self.config_file:
+            out += ["--zenoh-config", self.config_file]
+        if self.multicast_scouting:
+            out.append("--multicast-scouting")
+        return out
+
+
+def _env_list(name: str) -> list[str]:
+    return [p.strip() for p in os.environ.get(name, "").split(",") if p.strip()]
+
+
+def add_session_args(parser: argparse.ArgumentParser) -> None:
+    """Add the Zenoh session options to a node's parser."""
+    g = parser.add_argument_group("Zenoh session")
+    g.add_argument("--zenoh-mode", choices=("peer", "client"), default=os.environ.get("PIDE_ZENOH_MODE", "peer"),
+                   help="peer (default) or client of a router")
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7451 (repeatable)")
+    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7451 (repeatable)")
+    g.add_argument("--zenoh-config", default=os.environ.get("PIDE_ZENOH_CONFIG") or None, metavar="FILE",
+                   help="Zenoh JSON5 config file, applied before the options above")
+    g.add_argument("--multicast-scouting", action="store_true",
+                   help="enable UDP multicast scouting (off by default)")
+
+
+def options_from_args(args: argparse.Namespace) -> SessionOptions:
+    """Build validated :class:`SessionOptions` from parsed arguments (env fallbacks applied)."""
+    return SessionOptions(
+        mode=args.zenoh_mode,
+        listen=list(args.listen) if args.listen else _env_list("PIDE_LISTEN"),
+        connect=list(args.connect) if args.connect else _env_list("PIDE_CONNECT"),
+        config_file=args.zenoh_config,
+        multicast_scouting=bool(args.multicast_scouting),
+    ).validate()
+
+
+def make_config(opts: SessionOptions):
+    """Return a ``zenoh.Config`` for ``opts`` (validated first)."""
+    import zenoh
+
+    opts.validate()
+    cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(opts.mode))
+    if opts.listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(opts.listen))
+    if opts.connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(opts.connect))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(opts.multicast_scouting)))
+    return cfg
+
+
+def open_session(opts: SessionOptions):
+    """Open and return a ``zenoh.Session`` configured by ``opts``."""
+    import zenoh
+
+    return zenoh.open(make_config(opts))
