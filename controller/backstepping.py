@@ -128,8 +128,10 @@ def _boundary_quadrature(prof: DelayProfile, N: int, c: Callable) -> dict:
     Returns
     -------
     dict
-        ``k -> (sp, p, cw, xi2)``: the points ``(sp, p) = (sigma + tau(p), p)`` where K is read,
-        shape (m,); the weights ``c(p) * w``, shape (m,); and ``Xi2 = c(g^-1 sigma) / g'(g^-1 sigma)``.
+        ``k -> (flat, weights, gamma, xi2)``: flat indices into K (shape (3m,)) and weights
+        (quadrature x c(p) x interpolation) such that the integral is ``weights @ K.flat[flat]``
+        at the points ``(sigma + tau(p), p)``; ``gamma``, the part of the weight that falls on
+        diagonal k itself (non-zero only when tau(1) < h); ``Xi2 = c(g^-1 sigma) / g'(g^-1 sigma)``.
     """
     if prof.domain != "D2":
         return {}
@@ -141,28 +143,24 @@ def _boundary_quadrature(prof: DelayProfile, N: int, c: Callable) -> dict:
         return {}
     sigma = 1.0 - ks * h
     pa = prof.g_inverse(sigma)
-    nsub = np.maximum(2, np.ceil(2.0 * (1.0 - pa) / h).astype(int))
-    pieces_p, pieces_w, owner = [], [], []
-    for j, (a, ns) in enumerate(zip(pa, nsub)):
-        width = (1.0 - a) / ns
-        left = a + width * np.arange(ns)
-        pieces_p.append((left[:, None] + width * _GL_X[None, :]).ravel())
-        pieces_w.append(np.full(2 * ns, 0.5 * width))
-        owner.append(np.full(2 * ns, j))
-    p = np.concatenate(pieces_p)
-    w = np.concatenate(pieces_w)
-    owner = np.concatenate(owner)
+    # sub-intervals no wider than h/2 on each [g^-1(sigma), 1], built without a Python loop
+    nsub = np.maximum(2, np.ceil(2.0 * (1.0 - pa) / h).astype(np.intp))
+    npts = 2 * nsub
+    bounds = np.concatenate([[0], np.cumsum(npts)])
+    owner = np.repeat(np.arange(ks.size), npts)
+    local = np.arange(bounds[-1]) - bounds[owner]
+    width = ((1.0 - pa) / nsub)[owner]
+    p = pa[owner] + width * (local // 2 + _GL_X[local % 2])
     sp = np.minimum(sigma[owner] + prof.tau(p), p)
-    cw = w * np.asarray(c(p), dtype=float)
+    cw = 0.5 * width * np.asarray(c(p), dtype=float)
     xi2 = np.asarray(c(pa), dtype=float) / (1.0 - prof.dtau(pa))
     flat, wts, diag = triangle_stencil(N, sp, p)
     wts = wts * cw[:, None]
-    on_own = diag == ks[owner][:, None]
-    bounds = np.concatenate([[0], np.cumsum(2 * nsub)])
+    gamma = np.bincount(owner, weights=(wts * (diag == ks[owner][:, None])).sum(axis=1), minlength=ks.size)
     out = {}
     for j, k in enumerate(ks):
         sl = slice(bounds[j], bounds[j + 1])
-        out[int(k)] = (flat[sl].ravel(), wts[sl].ravel(), float((wts[sl] * on_own[sl]).sum()), float(xi2[j]))
+        out[int(k)] = (flat[sl].ravel(), wts[sl].ravel(), float(gamma[j]), float(xi2[j]))
     return out
 
 
@@ -199,6 +197,10 @@ def solve_kernel(tau, n: int, *, c: Callable | None = None, f: Callable | None =
     F = np.asarray(f(s[:, None], s[None, :]), dtype=float)  # F[j, l] = f(s_j, s_l)
     if F.shape != (N + 1, N + 1):
         F = np.broadcast_to(F, (N + 1, N + 1)).copy()
+    # Fd[e, l] = f(s_{l-e}, s_l): f along diagonals, so that the values a diagonal needs are slices
+    rows = np.arange(N + 1)[None, :] - np.arange(N + 1)[:, None]
+    Fd = np.where(rows >= 0, F[np.maximum(rows, 0), np.arange(N + 1)[None, :]], 0.0)
+    Fdiag = np.diagonal(F).copy()
     K = np.zeros((N + 1, N + 1))
     Kflat = K.reshape(-1)  # a view: entries written into K are seen here
     Kd = np.zeros((N + 1, N + 1))  # Kd[k, m] = K(s_m, s_{m+k})
@@ -213,7 +215,7 @@ def solve_kernel(tau, n: int, *, c: Callable | None = None, f: Callable | None =
             flat, wts, gamma, xi2 = boundary[k]
             B = (float(wts @ Kflat[flat]) - xi2) / (1.0 - gamma)
         # ---- Xi1 along the diagonal: int_{q}^{1} f(theta - d, theta) dtheta (reverse cumulative trapezoid)
-        phi = F[m, m + k]
+        phi = Fd[k, k:]  # f(s_m, s_{m+k})
         X = np.zeros(L)
         if L > 1:
             seg = 0.5 * h * (phi[:-1] + phi[1:])
@@ -223,10 +225,10 @@ def solve_kernel(tau, n: int, *, c: Callable | None = None, f: Callable | None =
         else:
             # known part of the inner integral I(m) = int_{s_m}^{s_m + d} K(s_m, r) f(r, s_m + d) dr
             band = Kd[:k, :L]  # (k, L): K(s_m, s_{m+k'}), k' < k
-            fb = F[idx[:k, None] + m[None, :], (m + k)[None, :]]  # f(s_{m+k'}, s_{m+k})
+            fb = Fd[k:0:-1, k:]  # (k, L): f(s_{m+k'}, s_{m+k}) = Fd[k - k', m + k]
             prod = band * fb
             A = h * (prod.sum(axis=0) - 0.5 * prod[0])
-            alpha = 0.5 * h * F[m + k, m + k]  # weight of the unknown K(s_m, s_{m+k}) in I(m)
+            alpha = 0.5 * h * Fdiag[k:]  # weight of the unknown K(s_m, s_{m+k}) in I(m)
             # P_i = trapezoid of A over [s_i, s_{L-1}]
             P = np.zeros(L)
             if L > 1:

@@ -27,20 +27,24 @@ def exact_kernel_f0(s, q, a, tau0):
     return out
 
 
-def test_matches_exact_solution_with_second_order():
-    a, tau0 = 20.0, 0.3
+@pytest.mark.parametrize("tau0, min_order, tol", [
+    (0.3, 1.8, 2e-4),    # kink line q - s = tau(1) on grid diagonals: second order
+    (0.237, 1.0, 1e-3),  # kink between diagonals: first order near it (math.md)
+])
+def test_matches_exact_solution(tau0, min_order, tol):
+    a = 20.0
     c = Expression(f"{a}*(1-s)")
     f = Expression("0*s*q", ("s", "q"))
     errs = []
-    for n in (20, 40, 80, 160):
+    for n in (20, 40, 80, 160, 320):
         k = solve_kernel(Expression(f"{tau0} + 0*s"), n, c=c, f=f)
         S, Q = np.meshgrid(k.s, k.s, indexing="ij")
         upper = S <= Q
         ref = exact_kernel_f0(S, Q, a, tau0)
         errs.append(np.abs(k.K - ref)[upper].max())
     assert abs(exact_kernel_f0(np.array(0.0), np.array(1.0), a, tau0)) > 10  # not a trivial solution
-    assert errs[-1] < 2e-3
-    assert observed_order(errs).min() > 1.8, errs
+    assert errs[-1] < tol, errs
+    assert observed_order(errs).min() > min_order, errs
 
 
 def test_D1_kernel_does_not_depend_on_tau():
