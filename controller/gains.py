@@ -7,7 +7,7 @@ For fixed tau the law is linear in the measured state (``shared/notes/math.md``)
 
 The sampled law replaces x by its piecewise-linear interpolant in s and u by its bilinear
 interpolant in (s, r), and integrates those interpolants against the kernel with composite
-Gauss quadrature (sub-intervals <= h/2, breakpoints at q*). The result is
+Gauss quadrature (2 points per sub-interval of at most h, breakpoints at q*). The result is
 
     U = w_x @ x + (W_u * u).sum()
 
@@ -125,7 +125,7 @@ def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = 
     h = 1.0 / n
     q_star = prof.q_star
     breaks = np.unique(np.concatenate([np.linspace(0.0, 1.0, n + 1), [q_star]]))
-    q, wq = _composite_gauss(breaks, 0.5 * h)
+    q, wq = _composite_gauss(breaks, h)
     cq = np.asarray(c(q), dtype=float)
     tq = prof.tau(q)
 
@@ -143,7 +143,7 @@ def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = 
 
     # term 3: int_0^1 c(q) int_0^{min(tau(q), q)} K(p,q) u_hat(q, p/tau(q)) dp dq
     mq = np.minimum(tq, q)
-    nsub = 2 * n
+    nsub = n
     frac = ((np.arange(nsub)[:, None] + _GL_X[None, :]) / nsub).ravel()  # (2 nsub,) on [0, 1]
     P = mq[:, None] * frac[None, :]  # (nq, 2 nsub)
     WP = (wq * cq * mq / nsub * 0.5)[:, None] * np.ones_like(frac)[None, :]
