@@ -17,6 +17,7 @@ A scenario is a TOML file (or a shipped preset, ``pide/presets/NAME.toml``)::
     scheme = "upwind"      # or "characteristics"
     # dt = 0.005           # upwind step (default: largest divisor of control_period meeting CFL)
     cells = 200            # characteristics: fine plant grid M (multiple of n)
+    sensor = "point"       # characteristics: "point" samples or cell "average"s for the controller
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import numpy as np
 from pide.problem import Problem
 
 SCHEMES = ("upwind", "characteristics")
+SENSORS = ("point", "average")
 
 
 class ScenarioError(ValueError):
@@ -64,6 +66,8 @@ class Scenario:
         Upwind plant step; None = chosen from CFL (see :meth:`plant_dt`).
     plant_cells : int
         Characteristics plant grid M (its step is ``1/M`` in s and in t).
+    sensor : str
+        Characteristics plant: ``"point"`` samples or local ``"average"`` s on the published grid.
     """
 
     name: str
@@ -74,6 +78,7 @@ class Scenario:
     scheme: str = "upwind"
     dt: float | None = None
     plant_cells: int = 200
+    sensor: str = "point"
     description: str = ""
     _checked: bool = field(default=False, repr=False, compare=False)
 
@@ -114,6 +119,11 @@ class Scenario:
 
     def substeps(self) -> int:
         """Plant steps per control period."""
+        if self.sensor not in SENSORS:
+            raise ScenarioError(f"scenario {self.name!r}: plant.sensor must be one of {SENSORS}, got {self.sensor!r}")
+        if self.sensor != "point" and self.scheme != "characteristics":
+            raise ScenarioError(f"scenario {self.name!r}: plant.sensor = {self.sensor!r} needs scheme 'characteristics' "
+                                f"(the upwind plant lives on the published grid)")
         dt = self.plant_dt()
         k = self.control_period / dt
         return int(round(k))
@@ -138,6 +148,11 @@ class Scenario:
                                 f"control_period = {self.control_period}")
         if self.scheme not in SCHEMES:
             raise ScenarioError(f"scenario {self.name!r}: plant.scheme must be one of {SCHEMES}, got {self.scheme!r}")
+        if self.sensor not in SENSORS:
+            raise ScenarioError(f"scenario {self.name!r}: plant.sensor must be one of {SENSORS}, got {self.sensor!r}")
+        if self.sensor != "point" and self.scheme != "characteristics":
+            raise ScenarioError(f"scenario {self.name!r}: plant.sensor = {self.sensor!r} needs scheme 'characteristics' "
+                                f"(the upwind plant lives on the published grid)")
         dt = self.plant_dt()
         k = self.control_period / dt
         if abs(k - round(k)) > 1e-6 or round(k) < 1:
@@ -169,7 +184,7 @@ class Scenario:
             "functions": {"c": p.c.text, "f": p.f.text, "tau": p.tau.text, "x0": p.x0.text},
             "grid": {"n": int(self.n)},
             "time": {"T": float(self.T), "control_period": float(self.control_period)},
-            "plant": {"scheme": self.scheme, "dt": self.dt, "cells": int(self.plant_cells)},
+            "plant": {"scheme": self.scheme, "dt": self.dt, "cells": int(self.plant_cells), "sensor": self.sensor},
             "domain": self.domain,
         }
 
@@ -199,13 +214,14 @@ class Scenario:
             scheme=str(plant.get("scheme", "upwind")),
             dt=None if plant.get("dt") is None else float(plant["dt"]),
             plant_cells=int(plant.get("cells", 200)),
+            sensor=str(plant.get("sensor", "point")),
             description=str(d.get("description", "")),
         )
 
     def with_overrides(self, **overrides) -> "Scenario":
         """A copy with some fields replaced (None values are ignored), re-validated."""
         kw = {k: v for k, v in overrides.items() if v is not None}
-        unknown = set(kw) - {"n", "T", "control_period", "scheme", "dt", "plant_cells", "name"}
+        unknown = set(kw) - {"n", "T", "control_period", "scheme", "dt", "plant_cells", "sensor", "name"}
         if unknown:
             raise ScenarioError(f"scenario: cannot override {sorted(unknown)}")
         return replace(self, **kw, _checked=False).validate()
@@ -218,7 +234,7 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
     ----------
     name_or_path : str or Path
     **overrides
-        ``n``, ``T``, ``control_period``, ``scheme``, ``dt``, ``plant_cells`` (None = keep).
+        ``n``, ``T``, ``control_period``, ``scheme``, ``dt``, ``plant_cells``, ``sensor`` (None = keep).
     """
     text = None
     path = Path(str(name_or_path))

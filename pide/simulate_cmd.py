@@ -21,6 +21,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-period", type=float, help="sample-and-hold period of U")
     p.add_argument("--dt", type=float, help="upwind plant step (default: from CFL)")
     p.add_argument("--plant-cells", type=int, help="characteristics plant grid M (multiple of n)")
+    p.add_argument("--sensor", choices=["point", "average"], help="characteristics plant: point samples or local averages")
     p.add_argument("--backend", default="exact", help="controller backend (exact, zero, deeponet, gain-operator)")
     p.add_argument("--checkpoint", help="checkpoint for a learned backend")
     p.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default n)")
@@ -50,7 +51,7 @@ def run(args) -> int:
 
     try:
         sc = load_scenario(args.scenario, n=args.n, T=args.T, scheme=args.scheme, control_period=args.control_period,
-                           dt=args.dt, plant_cells=args.plant_cells)
+                           dt=args.dt, plant_cells=args.plant_cells, sensor=args.sensor)
     except ScenarioError as exc:
         print(f"pide simulate: {exc}", file=sys.stderr)
         return 2

@@ -10,6 +10,17 @@ with ``S~`` evaluated on the Euler predictor. The delay state is the history of
 ``y(t) = x(1, t)`` (``y = 0`` for ``t < 0``), read by linear interpolation in time; the
 2-D ``u(s, r, t) = y(t - tau(s) (1 - r))`` is *sampled* from it onto the published grid, and
 ``x`` is sampled by striding, for the controller.
+
+Sensors (``scenario.sensor``):
+
+- ``"point"``: point samples, as above.
+- ``"average"``: each published value is a hat-weighted local average of width one
+  published cell (x over ``[s_i - ds, s_i + ds]``; u over the lags
+  ``tau_i (1 - r_j) +- tau_i / n``), the analogue of a sensor with a finite aperture.
+  Point samples alias the plant's short waves onto the sensor grid, where the sampled
+  law's quadrature sees them at full weight: with ``|K(0, 1)| ~ 15`` in D2 that feedback
+  path has gain above one and the loop diverges on a fine plant. Averaging removes it
+  (README, "Sensitivity of the sampled law").
 """
 
 from __future__ import annotations
@@ -40,6 +51,38 @@ class _Lag:
         out = (1.0 - self.th) * v0 + self.th * v1
         # y jumps at t = 0 (from 0 to x0(1)): times before 0 read exactly 0
         return np.where(k - self.nu < 0.0, 0.0, out)
+
+
+def _hat_average_matrix(n: int, M: int) -> np.ndarray:
+    """Rows of hat weights (half-width M/n plant cells, renormalised at the ends), shape (n+1, M+1)."""
+    r = M // n
+    m = np.arange(M + 1)[None, :]
+    centre = (np.arange(n + 1) * r)[:, None]
+    A = np.maximum(0.0, 1.0 - np.abs(m - centre) / r)
+    return A / A.sum(axis=1, keepdims=True)
+
+
+def _lag_average_matrix(tau: np.ndarray, r: np.ndarray, n: int, dt: float) -> tuple[np.ndarray, int]:
+    """Hat-weighted averages of the history over the lags ``tau_i (1 - r_j) +- tau_i / n``.
+
+    Returns ``H`` of shape ((n+1)^2, W) acting on ``y(t - c dt)``, ``c = 0..W-1``, and W.
+    Lags below 0 are folded onto 0 (the newest value), so rows at r = 1 are one-sided.
+    """
+    lag = (tau[:, None] * (1.0 - r[None, :])).ravel()
+    half = np.repeat(tau / n, r.size)
+    q = max(2, int(np.ceil(half.max() / dt)))  # offsets no further apart than dt
+    off = np.linspace(-1.0, 1.0, 2 * q + 1)
+    hat = 1.0 - np.abs(off)
+    nu = np.maximum(lag[:, None] + off[None, :] * half[:, None], 0.0) / dt  # (rows, 2q+1)
+    wts = np.broadcast_to(hat / hat.sum(), nu.shape)
+    m = np.floor(nu).astype(np.intp)
+    th = nu - m
+    W = int(m.max()) + 2
+    H = np.zeros((lag.size, W))
+    rows = np.broadcast_to(np.arange(lag.size)[:, None], nu.shape)
+    np.add.at(H, (rows, m), wts * (1.0 - th))
+    np.add.at(H, (rows, m + 1), wts * th)
+    return H, W
 
 
 class CharacteristicsPlant:
@@ -78,6 +121,10 @@ class CharacteristicsPlant:
         r = self.s
         self._u_lag = _Lag((self.tau[:, None] * (1.0 - r[None, :])).ravel(), self.dt)
         self._capacity = sc.steps * self.substeps + 2
+        self.sensor = sc.sensor
+        if self.sensor == "average":
+            self._Ax = _hat_average_matrix(self.n, self.M)
+            self._Hu, self._window = _lag_average_matrix(self.tau, r, self.n, self.dt)
         self.reset()
 
     def reset(self) -> None:
@@ -94,9 +141,15 @@ class CharacteristicsPlant:
         return self.k * self.control_period
 
     def observe(self) -> Observation:
-        """The state sampled onto the published grid (copies)."""
-        x = self.xs[:: self.stride].copy()
-        u = self._u_lag(self.y, self.j).reshape(self.n + 1, self.n + 1)
+        """The state on the published grid, point-sampled or averaged per ``sensor`` (copies)."""
+        if self.sensor == "average":
+            x = self._Ax @ self.xs
+            j, W = self.j, self._window
+            recent = self.y[max(0, j - W + 1): j + 1][::-1]  # y(t_j - c dt), c = 0, 1, ...
+            u = (self._Hu[:, : recent.size] @ recent).reshape(self.n + 1, self.n + 1)
+        else:
+            x = self.xs[:: self.stride].copy()
+            u = self._u_lag(self.y, self.j).reshape(self.n + 1, self.n + 1)
         return Observation(self.k, self.t, self.tau.copy(), x, u)
 
     def _source(self, x: np.ndarray, j: int) -> np.ndarray:

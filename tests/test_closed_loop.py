@@ -62,3 +62,17 @@ def test_cli_reports_bad_input():
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "breaks CFL" in out.stderr
+
+
+def test_sampled_law_on_a_fine_plant_needs_anti_aliased_sensors():
+    """math.md: the sampled exact law diverges in D2 on an accurate plant with point samples.
+
+    The published grid (n = 20) aliases the plant's short waves (M = 200); the law's
+    quadrature weights them fully, with |K(0,1)| ~ 15. Local averages remove that path."""
+    ratios = {}
+    for sensor in ("point", "average"):
+        sc = load_scenario("paper-d2", scheme="characteristics", plant_cells=200, sensor=sensor)
+        xn = simulate(sc, make_backend("exact", n=20)).x_norm()
+        ratios[sensor] = xn[-1] / xn[0]
+    assert ratios["point"] > 1e3, ratios
+    assert ratios["average"] < 5e-3, ratios
