@@ -101,6 +101,8 @@ class ControllerNode:
         self.backends: dict[str, object] = {}
         # newest-state-only mailbox: the loop drains it and keeps the last state (C-level queue: fast wake-up)
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._handle_lock = threading.Lock()
+        self.inline = False  # set by prepare() for lockstep runs
         self.ended = threading.Event()
         self.received = 0
         self.skipped = 0
@@ -121,7 +123,18 @@ class ControllerNode:
         run = self.bus.run
 
         def on_state(smp):
-            self._inbox.put((smp.payload.to_bytes(), time.monotonic_ns()))
+            item = (smp.payload.to_bytes(), time.monotonic_ns())
+            if self.inline:
+                # lockstep: the plant has one state outstanding, so newest-only holds trivially and the
+                # state is answered right on the Zenoh thread (no hand-off to the loop thread)
+                self.received += 1
+                try:
+                    with self._handle_lock:
+                        self.handle(*item)
+                except Exception as exc:  # never let an exception escape into Zenoh
+                    self.bus.log.error(f"state handling failed: {exc!r}")
+                return
+            self._inbox.put(item)
 
         def on_meta(smp):
             try:
@@ -167,6 +180,7 @@ class ControllerNode:
                                   f"{time.perf_counter() - t0:.3f} s")
         except ValueError as exc:  # tau of the scenario not in D: states will be rejected with the reason
             self._event("warning", "rejected_state", f"cannot prepare gains for the scenario's tau: {exc}")
+        self.inline = self.meta.mode == "lockstep"
         self.bus.declare_alive()
         return True
 
@@ -317,7 +331,8 @@ class ControllerNode:
         while status == "ok":
             item = self._next_state(timeout=0.1)
             if item is not None:
-                self.handle(*item)
+                with self._handle_lock:
+                    self.handle(*item)
                 continue
             if stop is not None and stop.is_set():
                 status = "stopped (signal)"

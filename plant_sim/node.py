@@ -147,6 +147,11 @@ class PlantNode:
         self.fallbacks = 0
         self.gain_solve_steps = 0
         self.U_applied: list[float] = []
+        self.last_state_payload = b""
+        import threading
+
+        self._ls_lock = threading.Lock()
+        self._ls = None  # lockstep progress, shared with the Zenoh callback
         self._subs = []
         self.meta_payload = schema.encode_meta(
             bus.run, scenario.to_dict(), n=scenario.n, control_period=scenario.control_period,
@@ -160,12 +165,18 @@ class PlantNode:
 
         run = self.bus.run
 
+        lockstep = self.mode == "lockstep"
+
         def on_control(smp):
             t = time.monotonic_ns()
             try:
-                self.q.put((t, schema.decode_control(smp.payload.to_bytes(), run_id=run), None))
+                item = (t, schema.decode_control(smp.payload.to_bytes(), run_id=run), None)
             except schema.SchemaError as exc:
-                self.q.put((t, None, str(exc)))
+                item = (t, None, str(exc))
+            if lockstep:
+                self._lockstep_on_control(*item)
+            else:
+                self.q.put(item)
 
         def on_query(query):
             query.reply(keys.meta(run), self.meta_payload)
@@ -196,6 +207,7 @@ class PlantNode:
         payload = schema.encode_state(self.bus.run, obs.k, obs.t, obs.tau, obs.x, obs.u, u_applied=u_prev,
                                       last_rtt_ns=last_rtt, send_mono_ns=t_send, final=final)
         self.bus.put(keys.state(self.bus.run), payload)
+        self.last_state_payload = payload
         return t_send
 
     # ------------------------------------------------------------------ loops
@@ -224,51 +236,66 @@ class PlantNode:
                 "fallbacks": self.fallbacks, "final_x_norm": final_norm, "published": dict(self.bus.published),
                 **stats}
 
-    def _wait_control(self, k: int, deadline_ns: int):
-        """Lockstep: the first valid control answering seq ``k`` before ``deadline_ns``, or None."""
-        while True:
-            remaining = (deadline_ns - time.monotonic_ns()) / 1e9
-            if remaining <= 0:
-                return None
-            try:
-                t, ctrl, err = self.q.get(timeout=remaining)
-            except queue.Empty:
-                return None
+    def _lockstep_on_control(self, t_recv: int, ctrl, err) -> None:
+        """Lockstep, on the Zenoh thread: apply the control answering the current seq and publish the next state.
+
+        Stepping right in the subscriber callback saves a thread hand-off per step; the main
+        thread only watches for the end, a timeout or a stop signal.
+        """
+        with self._ls_lock:
+            ls = self._ls
+            if ls is None or ls["status"] is not None:
+                return
+            k = ls["k"]
             if err is not None:
                 self.rejected += 1
                 self._event("warning", "rejected_control", f"control rejected, not applied: {err}", seq=k)
-                continue
+                return
             if ctrl.seq != k:
                 self.stale += 1
                 self._event("warning", "stale_control",
                             f"control answering seq {ctrl.seq} ignored while waiting for seq {k}", seq=k)
-                continue
-            return t, ctrl
+                return
+            rtt = t_recv - ls["t_send"]
+            self._record_rtt(rtt, ctrl)
+            self.plant.step(ctrl.u)  # finite: decode_control rejected anything else
+            self.U_applied.append(ctrl.u)
+            ls["k"] = k = k + 1
+            obs = self.plant.observe()
+            final = k == self.sc.steps
+            ls["t_send"] = self._publish_state(obs, ctrl.u, rtt, final=final)
+            if final:
+                ls["status"] = "ok"
+                ls["done"].set()
 
     def _lockstep(self, stop) -> str:
-        K = self.sc.steps
-        plant = self.plant
+        import threading
+
+        if self.sc.steps == 0:
+            self._publish_state(self.plant.observe(), float(self.sc.problem.x0(np.array([0.0]))[0]), -1, final=True)
+            return "ok"
         u_prev = float(self.sc.problem.x0(np.array([0.0]))[0])
-        last_rtt = -1
         timeout_ns = int(self.timeout * 1e9)
-        for k in range(K):
-            if stop is not None and stop.is_set():
-                return f"stopped at seq {k} (signal)"
-            obs = plant.observe()
-            t_send = self._publish_state(obs, u_prev, last_rtt)
-            got = self._wait_control(k, t_send + timeout_ns)
-            if got is None:
-                self._event("error", "timeout", f"no valid control for seq {k} within {self.timeout} s; run stopped",
-                            seq=k)
-                return f"timeout: no valid control for seq {k} within {self.timeout} s"
-            t_recv, ctrl = got
-            last_rtt = t_recv - t_send
-            self._record_rtt(last_rtt, ctrl)
-            plant.step(ctrl.u)
-            u_prev = ctrl.u
-            self.U_applied.append(ctrl.u)
-        self._publish_state(plant.observe(), u_prev, last_rtt, final=True)
-        return "ok"
+        done = threading.Event()
+        with self._ls_lock:
+            self._ls = {"k": 0, "t_send": 0, "status": None, "done": done}
+            self._ls["t_send"] = self._publish_state(self.plant.observe(), u_prev, -1)
+        while not done.wait(0.02):
+            with self._ls_lock:
+                ls = self._ls
+                if ls["status"] is not None:
+                    break
+                k = ls["k"]
+                if stop is not None and stop.is_set():
+                    ls["status"] = f"stopped at seq {k} (signal)"
+                elif time.monotonic_ns() - ls["t_send"] > timeout_ns:
+                    ls["status"] = f"timeout: no valid control for seq {k} within {self.timeout} s"
+                    self._event("error", "timeout", f"no valid control for seq {k} within {self.timeout} s; "
+                                                    "run stopped", seq=k)
+        with self._ls_lock:
+            status = self._ls["status"]
+            self._ls = None
+        return status
 
     def _realtime(self, stop) -> str:
         K = self.sc.steps

@@ -1,0 +1,209 @@
+"""``pide bench latency``: round trip plant -> controller -> plant against the raw Zenoh floor.
+
+For each grid size n it measures, on loopback in peer mode:
+
+- **loop**: the real nodes — an in-process :class:`plant_sim.node.PlantNode` (lockstep, or
+  realtime with ``--rate``) and a ``pide controller`` subprocess with the exact backend —
+  timing each state publication to the arrival of the control answering it;
+- **raw floor**: a ping with the same payload size as that State message to a ``pide bench
+  pong`` subprocess that answers every ping, from its Zenoh callback, with a payload the
+  size of a Control message; the ping side waits exactly as the plant does.
+
+Both use HdrHistogram (3 significant digits); the table gives p50/p90/p99/p99.9/max in
+microseconds and the ratio loop/raw. ``pide bench pong`` is the echo half (internal).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import subprocess
+import sys
+import time
+
+from plant_sim.node import hist_stats
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the ``bench`` sub-commands."""
+    sub = parser.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    lat = sub.add_parser("latency", help="networked loop vs raw Zenoh ping-pong round trip")
+    lat.add_argument("--n", type=int, nargs="+", default=[20, 40, 100], help="grid sizes (default 20 40 100)")
+    lat.add_argument("--count", type=int, default=2000, help="round trips per measurement (default 2000)")
+    lat.add_argument("--rate", type=float, default=0.0,
+                     help="pace both measurements at this rate [Hz] (realtime plant); 0: back to back (lockstep)")
+    lat.add_argument("--backend", default="exact", help="controller backend of the loop")
+    lat.add_argument("--scenario", default="paper-d2", help="scenario of the loop")
+    lat.add_argument("--base-port", type=int, default=0, help="first loopback port (default: free ports)")
+    lat.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    pong = sub.add_parser("pong", help="(internal) raw Zenoh echo for the latency floor")
+    pong.add_argument("--listen", required=True, help="endpoint to listen on")
+    pong.add_argument("--reply-bytes", type=int, default=96, help="size of each reply [bytes]")
+    pong.add_argument("--key", default="pide/bench/ping", help="key to answer (replies on <key>/pong)")
+
+
+def _ports(base: int, k: int) -> list[int]:
+    if base:
+        return list(range(base, base + k))
+    from services.up import free_ports
+
+    return free_ports(k)
+
+
+def run_pong(args) -> int:
+    """Answer every sample on ``--key`` with ``--reply-bytes`` bytes on ``<key>/pong`` until SIGTERM/SIGINT."""
+    import zenoh
+
+    from services import runtime
+    from services.session import SessionOptions, open_session
+
+    stop = runtime.stop_event()
+    s = open_session(SessionOptions(listen=[args.listen]))
+    pub = s.declare_publisher(args.key + "/pong", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    reply = bytes(args.reply_bytes)
+    sub = s.declare_subscriber(args.key, zenoh.handlers.Callback(lambda smp: pub.put(reply), indirect=False))
+    tok = s.liveliness().declare_token(args.key + "/alive")
+    while not stop.wait(0.2):
+        pass
+    tok.undeclare()
+    sub.undeclare()
+    s.close()
+    return 0
+
+
+def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, reply_bytes: int) -> dict:
+    """Raw Zenoh ping-pong round trip with State-sized pings and Control-sized replies."""
+    import zenoh
+    from hdrh.histogram import HdrHistogram
+
+    from services.session import SessionOptions, open_session
+
+    key = f"pide/bench/ping{n}"
+    pong = subprocess.Popen([sys.executable, "-m", "pide.cli", "bench", "pong", "--listen", f"tcp/127.0.0.1:{port}",
+                             "--reply-bytes", str(reply_bytes), "--key", key])
+    s = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        q: queue.SimpleQueue = queue.SimpleQueue()
+        sub = s.declare_subscriber(key + "/pong", zenoh.handlers.Callback(
+            lambda smp: q.put(time.monotonic_ns()), indirect=False))
+        pub = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if any(r.ok is not None for r in s.liveliness().get(key + "/alive", timeout=0.5)):
+                break
+            time.sleep(0.05)
+        else:
+            raise RuntimeError("bench pong did not come up within 30 s")
+        payload = bytes(state_bytes)
+        h = HdrHistogram(1, 60 * 10**9, 3)
+        period = int(1e9 / rate) if rate > 0 else 0
+        lost = 0
+        tick = time.monotonic_ns()
+        for _ in range(count):
+            if period:
+                tick += period
+                now = time.monotonic_ns()
+                if now < tick:
+                    time.sleep((tick - now) / 1e9)
+            t0 = time.monotonic_ns()
+            pub.put(payload)
+            try:
+                t1 = q.get(timeout=5)
+            except queue.Empty:
+                lost += 1
+                continue
+            h.record_value(max(1, t1 - t0))
+        sub.undeclare()
+        out = hist_stats(h)
+        out["lost"] = lost
+        return out
+    finally:
+        s.close()
+        pong.terminate()
+        try:
+            pong.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            pong.kill()
+            pong.wait()
+
+
+def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str, scenario: str) -> dict:
+    """Round trip of the real plant node to a ``pide controller`` subprocess."""
+    from pide.scenario import load_scenario
+    from plant_sim.node import PlantNode
+    from services import runtime
+    from services.session import SessionOptions, open_session
+
+    base = load_scenario(scenario, n=n)
+    sc = load_scenario(scenario, n=n, T=round(count * base.control_period, 12))
+    run = f"bench-n{n}-{int(time.time())}"
+    ctl_ep, plant_ep = (f"tcp/127.0.0.1:{p}" for p in ports)
+    ctl = subprocess.Popen([sys.executable, "-m", "pide.cli", "controller", "--run", run, "--backend", backend,
+                            "--exit-on-end", "--listen", ctl_ep], stdout=subprocess.DEVNULL)
+    log = runtime.setup_logging("bench-plant", level="WARNING")
+    bus = runtime.Bus(open_session(SessionOptions(listen=[plant_ep], connect=[ctl_ep])), run, "plant", log)
+    try:
+        node = PlantNode(bus, sc, mode="realtime" if rate > 0 else "lockstep", rate=rate or 1.0, timeout=10.0)
+        node.start()
+        if bus.wait_for(["controller"], 120):
+            raise RuntimeError("controller did not come up within 120 s")
+        summ = node.run()
+        out = dict(summ["rtt_us"])
+        out.update({"steps": summ["steps"], "steps_per_s": summ["steps_per_s"], "status": summ["status"],
+                    "deadline_misses": summ["deadline_misses"], "gain_solve_steps": summ["gain_solve_steps"],
+                    "state_bytes": len(node.last_state_payload)})
+        return out
+    finally:
+        time.sleep(0.2)
+        bus.close()
+        try:
+            ctl.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            ctl.kill()
+            ctl.wait()
+
+
+def run(args) -> int:
+    """Entry point of ``pide bench``."""
+    if args.bench == "pong":
+        return run_pong(args)
+    from services import schema
+
+    if args.count < 10:
+        print("pide bench latency: --count must be >= 10", file=sys.stderr)
+        return 2
+    results = []
+    port_base = args.base_port
+    for i, n in enumerate(args.n):
+        if n < 4:
+            print(f"pide bench latency: --n {n}: grid sizes must be >= 4", file=sys.stderr)
+            return 2
+        ports = _ports(port_base + 3 * i if port_base else 0, 3)
+        loop = loop_latency(n, args.count, args.rate, ports[:2], args.backend, args.scenario)
+        reply = len(schema.encode_control("bench-run-id-0000000000", 123456, 1.0, args.backend, compute_ns=12345,
+                                          state_send_mono_ns=time.monotonic_ns(),
+                                          state_recv_mono_ns=time.monotonic_ns(), t=1.0))
+        state_bytes = loop["state_bytes"]
+        raw = raw_floor(n, args.count, args.rate, ports[2], state_bytes, reply)
+        row = {"n": n, "state_bytes": state_bytes, "control_bytes": reply, "loop_us": loop, "raw_us": raw,
+               "ratio_p50": loop["p50"] / raw["p50"], "ratio_p99": loop["p99"] / raw["p99"],
+               "lockstep_steps_per_s": loop["steps_per_s"] if args.rate <= 0 else None}
+        results.append(row)
+        if not args.json:
+            print(f"n={n}: loop p50 {loop['p50']:.0f} us, raw p50 {raw['p50']:.0f} us", file=sys.stderr)
+    out = {"count": args.count, "rate_hz": args.rate, "backend": args.backend, "results": results}
+    if args.json:
+        print(json.dumps(out, sort_keys=True))
+        return 0
+    print(f"round trip plant -> controller -> plant vs raw Zenoh ping-pong, {args.count} round trips each, "
+          + (f"paced at {args.rate} Hz" if args.rate > 0 else "back to back (lockstep)") + ", loopback peer mode")
+    hdr = f"{'n':>4} {'bytes':>6} | {'':4} {'p50':>7} {'p90':>7} {'p99':>7} {'p99.9':>7} {'max':>8} [us]"
+    print(hdr)
+    for r in results:
+        for label, d in (("loop", r["loop_us"]), ("raw", r["raw_us"])):
+            print(f"{r['n']:>4} {r['state_bytes']:>6} | {label:4} {d['p50']:7.0f} {d['p90']:7.0f} {d['p99']:7.0f} "
+                  f"{d['p99.9']:7.0f} {d['max']:8.0f}")
+        extra = f", lockstep {r['lockstep_steps_per_s']:.0f} steps/s" if r["lockstep_steps_per_s"] else ""
+        print(f"{'':>4} {'':>6} | ratio loop/raw: p50 {r['ratio_p50']:.2f}, p99 {r['ratio_p99']:.2f}{extra}")
+    return 0
