@@ -50,7 +50,11 @@ class UpwindPlant:
         self.reset()
 
     def reset(self) -> None:
-        """Back to ``t = 0``: ``x = x0`` on the grid, ``u = 0``."""
+        """Back to ``t = 0``: ``x = x0`` on the grid, ``u = u0 = 0`` as in the paper.
+
+        So ``u[:, n] = x[n]`` holds from the first step on, not at ``t = 0`` (where the
+        exact-transport plant has ``u[:, n] = x0(1)``).
+        """
         self.k = 0
         self.x = np.asarray(self.scenario.problem.x0(self.s), dtype=float).copy()
         self.u = np.zeros((self.n + 1, self.n + 1))
