@@ -1,0 +1,142 @@
+"""The MCAP recorder as a real process on real Zenoh sessions, its files read back with the mcap reader."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import numpy as np
+from mcap.reader import NonSeekingReader, make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from svc_util import ep, finish, peer, ports, spawn, wait_until
+
+from recorder.mcapfile import read_run
+from services import keys, runtime, schema
+
+
+def _start_recorder(tmp_path, run, port, *extra):
+    out = tmp_path / f"{run}.mcap"
+    p = spawn(["recorder", "--run", run, "--out", str(out), "--listen", ep(port), *extra], tmp_path / "rec.log")
+    return p, out
+
+
+def _bus(run, port):
+    bus = runtime.Bus(peer(connect=[ep(port)]), run, "plant", runtime.setup_logging("test-plant"))
+    wait_until(lambda: "recorder" in bus.alive_nodes(), 30, "the recorder's liveliness token")
+    return bus
+
+
+def _publish_states(bus, k0, k1, n=4):
+    rng = np.random.default_rng(k0)
+    for k in range(k0, k1):
+        bus.put(keys.state(bus.run), schema.encode_state(bus.run, k, k * 0.005, np.full(n + 1, 0.5),
+                                                         rng.normal(size=n + 1), rng.normal(size=(n + 1, n + 1))))
+
+
+def test_recorder_counts_channels_times_and_metadata(tmp_path):
+    run = "rec-a"
+    (port,) = ports(1)
+    proc, out = _start_recorder(tmp_path, run, port, "--exit-on-end")
+    bus = _bus(run, port)
+    try:
+        bus.put(keys.meta(run), schema.encode_meta(run, {"name": "t"}, n=4, control_period=0.005, steps=50,
+                                                   mode="lockstep", versions=runtime.versions()))
+        t_before = time.time_ns()
+        _publish_states(bus, 0, 50)
+        for i in range(3):
+            bus.event("info", "test", f"event {i}", seq=i)
+        bus.end("ok", steps=50)
+    finally:
+        bus.close()
+    assert finish(proc, 30) == 0, (tmp_path / "rec.log").read_text()
+    with open(out, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {keys.meta(run), keys.state(run), keys.event(run, "plant"), keys.end(run, "plant")}
+        assert all(c.message_encoding == "protobuf" for c in topics.values())
+        names = {summary.schemas[c.schema_id].name for c in topics.values()}
+        assert names == {"pide.v1.RunMeta", "pide.v1.State", "pide.v1.Event", "pide.v1.NodeSummary"}
+        assert all(s.encoding == "protobuf" for s in summary.schemas.values())
+        counts = {topics_c.topic: summary.statistics.channel_message_counts[cid]
+                  for cid, topics_c in summary.channels.items()}
+        assert counts == {keys.meta(run): 1, keys.state(run): 50, keys.event(run, "plant"): 3,
+                          keys.end(run, "plant"): 1}
+        assert all(ci.compression == "zstd" for ci in summary.chunk_indexes)
+        seqs, decoded = [], []
+        for sch, ch, msg, dec in reader.iter_decoded_messages(topics=[keys.state(run)], log_time_order=False):
+            seqs.append(msg.sequence)
+            decoded.append(dec)
+            assert msg.publish_time == dec.send_wall_ns >= t_before
+            assert msg.log_time >= msg.publish_time  # receive time, after the send time (same host clock)
+        assert seqs == list(range(50))  # no drop, no duplicate, no off-by-one
+        assert [d.seq for d in decoded] == seqs and len(decoded[0].u) == 25
+    log = read_run(out)
+    assert log.complete and log.error == ""
+    assert json.loads(log.metadata["pide.run"]["scenario"]) == {"name": "t"}
+    rc = json.loads(log.metadata["pide.recorder"]["counts"])
+    assert rc["lost_total"] == 0 and rc["published"][keys.state(run)] == 50 and rc["recorded"][keys.state(run)] == 50
+
+
+def test_recorder_reports_lost_messages(tmp_path):
+    """A node that claims one more state than the recorder saw shows up as lost = 1."""
+    run = "rec-b"
+    (port,) = ports(1)
+    proc, out = _start_recorder(tmp_path, run, port, "--exit-on-end")
+    bus = _bus(run, port)
+    try:
+        _publish_states(bus, 0, 10)
+        bus.published[keys.state(run)] += 1  # as if one state had been dropped on the way
+        bus.end("ok", steps=10)
+    finally:
+        bus.close()
+    assert finish(proc, 30) == 0
+    rc = json.loads(read_run(out).metadata["pide.recorder"]["counts"])
+    assert rc["lost"][keys.state(run)] == 1 and rc["lost_total"] == 1 and rc["recorded"][keys.state(run)] == 10
+
+
+def test_recorder_finishes_the_file_on_sigterm(tmp_path):
+    run = "rec-c"
+    (port,) = ports(1)
+    proc, out = _start_recorder(tmp_path, run, port)
+    bus = _bus(run, port)
+    try:
+        _publish_states(bus, 0, 20)
+        time.sleep(0.5)
+    finally:
+        bus.close()
+    proc.send_signal(signal.SIGTERM)
+    assert finish(proc, 20) == 0
+    log = read_run(out)
+    assert log.complete and "signal" in log.metadata["pide.recorder"]["reason"]
+    assert [s.seq for s in log.states()] == list(range(20))
+
+
+def test_sigkilled_recorder_leaves_a_file_readable_to_its_last_chunk(tmp_path):
+    run = "rec-d"
+    (port,) = ports(1)
+    proc, out = _start_recorder(tmp_path, run, port, "--flush-interval", "0.2")
+    bus = _bus(run, port)
+    try:
+        _publish_states(bus, 0, 30)
+        time.sleep(1.0)  # several flush intervals: these 30 are in closed chunks
+        _publish_states(bus, 30, 35)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        bus.close()
+    log = read_run(out)
+    assert not log.complete  # no footer: the recorder never finished
+    seqs = [s.seq for s in log.states()]
+    assert 30 <= len(seqs) <= 35 and seqs == list(range(len(seqs)))
+    # the plain mcap stream reader sees the same messages, then the truncated end
+    got, err = 0, None
+    with open(out, "rb") as f:
+        try:
+            for _sch, _ch, _msg in NonSeekingReader(f).iter_messages(log_time_order=False):
+                got += 1
+        except Exception as exc:  # the truncated tail (no footer)
+            err = exc
+    assert err is not None, "a killed recorder's file has no footer; the stream reader must say so"
+    assert got == len(log.records)

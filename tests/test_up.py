@@ -1,0 +1,77 @@
+"""End to end: ``pide up`` (three processes, peer mode on loopback) against ``pide simulate``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from recorder.mcapfile import read_run
+from services import keys
+
+
+def _pide(*args, timeout=180):
+    return subprocess.run([sys.executable, "-m", "pide.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_up_lockstep_equals_simulate_and_loses_nothing(tmp_path):
+    T, K = "0.5", 100  # control_period 0.005
+    r = _pide("up", "--scenario", "paper-d2", "--T", T, "--shadow", "zero", "--out", str(tmp_path), "--run", "e2e",
+              "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = json.loads(r.stdout)
+    assert s["status"] == "ok" and s["exit_codes"] == {"plant": 0, "controller": 0, "recorder": 0}
+    assert s["steps"] == K and s["states_recorded"] == K + 1 and s["controls_recorded"] == K
+    assert s["lost"] == 0 and s["published"] == s["recorded"] > 3 * K
+    assert s["deadline_misses"] == 0 and s["rtt_us"]["count"] + s["gain_solve_steps"] == K
+    assert s["shadow"]["zero"]["compared"] == K
+    log = read_run(s["mcap"])
+    assert log.complete
+    topics = log.topics()
+    assert topics[keys.state("e2e")] == K + 1 and topics[keys.control("e2e")] == K
+    assert topics[keys.shadow("e2e", "zero")] == K and topics[keys.meta("e2e")] == 1
+    assert [st.seq for st in log.states()] == list(range(K + 1))
+    assert [c.seq for c in log.controls()] == list(range(K))
+    assert [c.seq for c in log.controls("zero")] == list(range(K))
+    assert [st.final for st in log.states()] == [False] * K + [True]
+    # the MCAP sequence field is the seq
+    assert [rec.sequence for rec in log.of_kind("state")] == list(range(K + 1))
+    # same trajectory as the in-process closed loop
+    npz = tmp_path / "sim.npz"
+    r2 = _pide("simulate", "--scenario", "paper-d2", "--T", T, "--out", str(npz))
+    assert r2.returncode == 0, r2.stderr
+    sim = np.load(npz)
+    X = np.array([st.x for st in log.states()])
+    U = np.array([c.u for c in log.controls()])
+    assert X.shape == sim["x"].shape and U.shape == sim["U"].shape
+    assert np.abs(X - sim["x"]).max() <= 1e-12
+    assert np.abs(U - sim["U"]).max() <= 1e-12
+    # the shadow (zero backend) differs from the applied law by |U| exactly
+    assert abs(s["max_abs_U_minus_shadow"] - np.abs(U).max()) < 1e-12
+    assert abs(s["final_x_norm"] - sim_norm(sim["x"][-1])) < 1e-12
+    assert json.loads(log.metadata["pide.run"]["scenario"])["name"] == "paper-d2"
+    # human-readable report and offline replay of the same file
+    rep = _pide("report", s["mcap"], "--plot", str(tmp_path / "plots"))
+    assert rep.returncode == 0, rep.stderr
+    assert "round_trip" in rep.stdout and (tmp_path / "plots" / "latency.png").stat().st_size > 1000
+    off = _pide("replay", s["mcap"], "--offline", "--backend", "exact", "--json")
+    assert off.returncode == 0, off.stderr
+    o = json.loads(off.stdout)
+    assert o["evaluated"] == K and o["vs_recorded"]["compared"] == K and o["vs_recorded"]["max_abs_diff"] == 0.0
+    assert o["vs_shadow"]["zero"]["max_abs_diff"] == np.abs(U).max()
+
+
+def sim_norm(x):
+    n = x.size - 1
+    w = np.full(n + 1, 1.0 / n)
+    w[[0, -1]] *= 0.5
+    return float(np.sqrt((x**2) @ w))
+
+
+def test_up_rejects_bad_arguments_with_a_clear_error(tmp_path):
+    r = _pide("up", "--backend", "nonesuch", "--out", str(tmp_path), timeout=60)
+    assert r.returncode == 2 and "unknown backend 'nonesuch'" in r.stderr
+    r = _pide("up", "--run", "a/b", "--out", str(tmp_path), timeout=60)
+    assert r.returncode == 2 and "invalid run id 'a/b'" in r.stderr
