@@ -187,10 +187,13 @@ class PlantNode:
         self.bus.publisher(keys.state(run))
         self.bus.declare_alive()
 
+    #: event kinds that are always published (fallback transitions); others are capped per run
+    ALWAYS = ("fallback_hold", "fallback_zero", "recovered", "timeout")
+
     def _event(self, level: str, kind: str, text: str, seq: int = 0, value: float = 0.0) -> None:
         c = self.event_counts.get(kind, 0)
         self.event_counts[kind] = c + 1
-        if c < self.MAX_EVENTS_PER_KIND:
+        if c < self.MAX_EVENTS_PER_KIND or kind in self.ALWAYS:
             self.bus.event(level, kind, text, seq=seq, value=value)
         elif c == self.MAX_EVENTS_PER_KIND:
             self.bus.event(level, kind, f"more '{kind}' events suppressed (all are counted in the summary)", seq=seq)

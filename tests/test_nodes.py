@@ -1,0 +1,215 @@
+"""Plant and controller nodes on real Zenoh sessions: rejection of bad input, timeouts, the realtime
+fallback and recovery when the controller is killed and restarted."""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import signal
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from svc_util import ep, finish, peer, ports, spawn, wait_until
+
+from pide.closed_loop import simulate
+from pide.scenario import load_scenario
+from plant_sim.node import PlantNode
+from recorder.mcapfile import read_run
+from services import keys, runtime, schema
+from services import pide_pb2 as pb
+
+
+class _Law:
+    """A fixed linear law U = 0.3 x(s_10) - 0.1 x(1): deterministic, easy to evaluate twice."""
+
+    name = "law"
+    n = 20
+
+    def control(self, tau, x, u):
+        return 0.3 * x[10] - 0.1 * x[-1]
+
+
+def test_plant_applies_only_finite_controls_answering_its_seq():
+    """For every state the responder first sends a NaN U, garbage, an answer to the next seq, a control of
+    another run, then the right one: the trajectory must equal the in-process loop under the same law."""
+    run = "pl-a"
+    p_plant, = ports(1)
+    sc = load_scenario("paper-d2", T=0.1)  # 20 steps
+    K = sc.steps
+    bus = runtime.Bus(peer(listen=[ep(p_plant)]), run, "plant", runtime.setup_logging("plant"))
+    resp = peer(connect=[ep(p_plant)])
+    law = _Law()
+    try:
+        node = PlantNode(bus, sc, mode="lockstep", timeout=5.0)
+        node.start()
+        pub = resp.declare_publisher(keys.control(run), congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def answer(smp):
+            st = schema.decode_state(smp.payload.to_bytes())
+            if st.final:
+                return
+            pub.put(schema.encode_control(run, st.seq, float("nan"), "law"))
+            pub.put(b"\x08\x01\x12garbage")
+            pub.put(schema.encode_control(run, st.seq + 1, 123.0, "law"))
+            pub.put(schema.encode_control("other-run", st.seq, 77.0, "law"))
+            pub.put(schema.encode_control(run, st.seq, law.control(st.tau, st.x, st.u), "law"))
+
+        sub = resp.declare_subscriber(keys.state(run), zenoh.handlers.Callback(answer, indirect=False))
+        wait_until(lambda: pub.matching_status, 10, "the plant's control subscriber")
+        time.sleep(0.2)
+        out = node.run()
+        sub.undeclare()
+    finally:
+        resp.close()
+        bus.close()
+    assert out["status"] == "ok" and out["steps"] == K
+    assert out["rejected_controls"] == 3 * K  # NaN, garbage, other run
+    assert out["stale_controls"] == K          # answer to the next seq
+    ref = simulate(sc, law)
+    np.testing.assert_array_equal(np.array(node.U_applied), ref.U)
+    np.testing.assert_array_equal(node.plant.observe().x, ref.x[-1])
+
+
+def test_plant_lockstep_times_out_with_an_error_status():
+    run = "pl-b"
+    (port,) = ports(1)
+    sc = load_scenario("paper-d2", T=0.05)
+    bus = runtime.Bus(peer(listen=[ep(port)]), run, "plant", runtime.setup_logging("plant"))
+    try:
+        node = PlantNode(bus, sc, mode="lockstep", timeout=0.3)
+        node.start()
+        t0 = time.monotonic()
+        out = node.run()
+        assert 0.25 < time.monotonic() - t0 < 3.0
+    finally:
+        bus.close()
+    assert out["status"].startswith("timeout: no valid control for seq 0 within 0.3 s")
+    assert out["steps"] == 0
+
+
+def test_plant_rejects_bad_options():
+    sc = load_scenario("paper-d2", T=0.05)
+    with pytest.raises(ValueError, match="plant mode must be"):
+        PlantNode(None, sc, mode="fast")
+    with pytest.raises(ValueError, match="--rate must be a positive"):
+        PlantNode(None, sc, mode="realtime", rate=0.0)
+
+
+def _state_pb(run, seq, n, **over):
+    m = n + 1
+    d = dict(schema_version=1, run_id=run, seq=seq, t=seq * 0.005, n=n, tau=[0.5] * m, x=[1.0] * m,
+             u=[0.0] * (m * m), u_shape=[m, m])
+    d.update(over)
+    return pb.State(**d).SerializeToString()
+
+
+def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving(tmp_path):
+    run = "ctl-a"
+    p_ctl, p_me = ports(2)
+    sc = load_scenario("paper-d2", T=1.0)
+    n = sc.n
+    ctl = spawn(["controller", "--run", run, "--backend", "exact", "--exit-on-end", "--listen", ep(p_ctl)],
+                tmp_path / "ctl.log")
+    bus = runtime.Bus(peer(listen=[ep(p_me)], connect=[ep(p_ctl)]), run, "plant", runtime.setup_logging("plant"))
+    controls, events = queue.SimpleQueue(), queue.SimpleQueue()
+    meta = schema.encode_meta(run, sc.to_dict(), n=n, control_period=sc.control_period, steps=sc.steps,
+                              mode="lockstep")
+    try:
+        s = bus.session
+        s.declare_queryable(keys.meta(run), zenoh.handlers.Callback(lambda q: q.reply(keys.meta(run), meta)))
+        s.declare_subscriber(keys.control(run), zenoh.handlers.Callback(
+            lambda smp: controls.put(schema.decode_control(smp.payload.to_bytes()))))
+        s.declare_subscriber(keys.event(run, "controller"), zenoh.handlers.Callback(
+            lambda smp: events.put(schema.decode_event(smp.payload.to_bytes()))))
+        bus.declare_alive()
+        assert not bus.wait_for(["controller"], 60), (tmp_path / "ctl.log").read_text()
+        tau = sc.tau_samples()
+        m = n + 1
+        bad = [
+            (b"\x00\x01garbage", "not a pide.v1.State protobuf"),
+            (_state_pb(run, 1, n, schema_version=2), "schema_version 2, expected 1"),
+            (_state_pb(run, 2, 10), "n = 10, this node expects n = 20"),
+            (_state_pb(run, 3, n, x=[1.0] * 20 + [float("nan")]), "x has 1 non-finite"),
+            (_state_pb(run, 4, n, u=[0.0] * (m * m - 1)), "u has 440 values"),
+            (_state_pb(run, 5, n, tau=(-tau).tolist()), "rejected by backend exact"),
+            (_state_pb("other", 6, n), "run_id 'other', expected 'ctl-a'"),
+        ]
+        for payload, reason in bad:
+            bus.put(keys.state(run), payload)
+            e = events.get(timeout=10)
+            while e.kind == "gains":
+                e = events.get(timeout=10)
+            assert e.kind == "rejected_state" and reason in e.text, (reason, e.text)
+        assert controls.empty()
+        rng = np.random.default_rng(3)
+        x, u = rng.normal(size=m), rng.normal(size=(m, m))
+        bus.put(keys.state(run), schema.encode_state(run, 7, 0.035, tau, x, u))
+        c = controls.get(timeout=10)
+        from controller.backends import make_backend
+
+        assert c.seq == 7 and c.backend == "exact"
+        assert c.u == make_backend("exact", n=n).control(tau, x, u)
+        bus.end("ok")
+        assert finish(ctl, 20) == 0
+    finally:
+        bus.close()
+        if ctl.poll() is None:
+            ctl.kill()
+    summary = json.loads((tmp_path / "ctl.log").read_text().strip().splitlines()[-1])
+    assert summary["rejected"] == len(bad) and summary["answered"] == 1
+    assert "rejected by backend exact" in (tmp_path / "ctl.log").read_text()
+
+
+def test_realtime_fallback_then_recovery_when_the_controller_is_killed_and_restarted(tmp_path):
+    run = "rt-a"
+    p_rec, p_c1, p_c2, p_plant = ports(4)
+    rate, T = 200.0, 4.0  # 800 steps, 4 s of wall time
+    rec = spawn(["recorder", "--run", run, "--out", str(tmp_path / "rt.mcap"), "--exit-on-end",
+                 "--listen", ep(p_rec)], tmp_path / "rec.log")
+    ctl_args = ["controller", "--run", run, "--backend", "exact", "--exit-on-end", "--connect", ep(p_rec)]
+    c1 = spawn(ctl_args + ["--listen", ep(p_c1)], tmp_path / "c1.log")
+    plant = spawn(["plant", "--run", run, "--scenario", "paper-d2", "--T", str(T), "--mode", "realtime",
+                   "--rate", str(rate), "--hold", "0.2", "--wait-for", "controller,recorder",
+                   "--listen", ep(p_plant), "--connect", ep(p_rec), "--connect", ep(p_c1), "--connect", ep(p_c2)],
+                  tmp_path / "plant.log")
+    c2 = None
+    try:
+        wait_until(lambda: "mode=realtime" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")
+        time.sleep(1.0)
+        c1.send_signal(signal.SIGKILL)
+        c1.wait(timeout=10)
+        time.sleep(0.8)  # > hold: hold, then U = 0
+        c2 = spawn(ctl_args + ["--listen", ep(p_c2)], tmp_path / "c2.log")
+        finish(plant, 60)  # exit code checked below, with the log
+        assert finish(c2, 20) == 0, (tmp_path / "c2.log").read_text()
+        assert finish(rec, 30) == 0, (tmp_path / "rec.log").read_text()
+    finally:
+        for p in (c1, c2, plant, rec):
+            if p is not None and p.poll() is None:
+                p.kill()
+    assert plant.returncode == 0, (tmp_path / "plant.log").read_text()
+    log = read_run(tmp_path / "rt.mcap")
+    K = int(round(T / 0.005))
+    states = log.states()
+    assert [s.seq for s in states] == list(range(K + 1))
+    kinds = [e.kind for e in log.events() if e.node == "plant"]
+    assert "fallback_hold" in kinds and "fallback_zero" in kinds and "recovered" in kinds
+    # (isolated misses under load also give hold/recovered pairs; the kill gives hold -> zero -> recovered)
+    iz = kinds.index("fallback_zero")
+    assert kinds[iz - 1] == "fallback_hold" and kinds[iz + 1] == "recovered", kinds
+    plant_log = (tmp_path / "plant.log").read_text()
+    assert "[fallback_hold]" in plant_log and "[fallback_zero]" in plant_log and "[recovered]" in plant_log
+    summ = log.summaries()
+    p = summ["plant"]
+    assert p.status == "ok" and p.steps == K and p.fallbacks >= 1
+    assert p.deadline_misses >= 0.8 * rate * 0.8  # at least most of the 0.8 s gap
+    # while in fallback_zero the plant applied exactly 0; controls from both controller processes were applied
+    zero_from = next(e.seq for e in log.events() if e.kind == "fallback_zero")
+    assert states[zero_from + 1].u_applied == 0.0
+    assert "controller" in summ  # the restarted controller's summary
+    assert all(math.isfinite(s.u_applied) for s in states)
+    # what the plant published was all recorded
+    assert log.topics()[keys.state(run)] == p.published[keys.state(run)] == K + 1
