@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import queue
 import sys
 import threading
@@ -39,8 +40,9 @@ NODE = "controller"
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the controller's options."""
     parser.add_argument("--backend", default="exact", help="backend applied (exact, zero, deeponet, gain-operator)")
-    parser.add_argument("--shadow", default=None, help="second backend computed on the same input, published on "
-                                                       "pide/<run>/shadow/<name> and never applied")
+    parser.add_argument("--shadow", default=os.environ.get("PIDE_SHADOW") or None,
+                        help="second backend computed on the same input, published on pide/<run>/shadow/<name> "
+                             "and never applied (env PIDE_SHADOW)")
     parser.add_argument("--checkpoint", help="checkpoint for a learned --backend")
     parser.add_argument("--shadow-checkpoint", help="checkpoint for a learned --shadow backend")
     parser.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default n)")
