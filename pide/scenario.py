@@ -119,11 +119,6 @@ class Scenario:
 
     def substeps(self) -> int:
         """Plant steps per control period."""
-        if self.sensor not in SENSORS:
-            raise ScenarioError(f"scenario {self.name!r}: plant.sensor must be one of {SENSORS}, got {self.sensor!r}")
-        if self.sensor != "point" and self.scheme != "characteristics":
-            raise ScenarioError(f"scenario {self.name!r}: plant.sensor = {self.sensor!r} needs scheme 'characteristics' "
-                                f"(the upwind plant lives on the published grid)")
         dt = self.plant_dt()
         k = self.control_period / dt
         return int(round(k))

@@ -9,19 +9,13 @@ import time
 
 import numpy as np
 
-from pide.scenario import ScenarioError, load_scenario
+from pide.cli_args import add_scenario_args, backend_options, scenario_from_args
+from pide.scenario import ScenarioError
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     """Add the flags of ``pide simulate``."""
-    p.add_argument("--scenario", default="paper-d2", help="preset name (paper-d1, paper-d2) or path to a TOML file")
-    p.add_argument("--scheme", choices=["upwind", "characteristics"], help="plant scheme (default: the scenario's)")
-    p.add_argument("--n", type=int, help="published grid cells (default: the scenario's, 20 for the presets)")
-    p.add_argument("--T", type=float, help="horizon (default: the scenario's)")
-    p.add_argument("--control-period", type=float, help="sample-and-hold period of U")
-    p.add_argument("--dt", type=float, help="upwind plant step (default: from CFL)")
-    p.add_argument("--plant-cells", type=int, help="characteristics plant grid M (multiple of n)")
-    p.add_argument("--sensor", choices=["point", "average"], help="characteristics plant: point samples or local averages")
+    add_scenario_args(p)
     p.add_argument("--backend", default="exact", help="controller backend (exact, zero, deeponet, gain-operator)")
     p.add_argument("--checkpoint", help="checkpoint for a learned backend")
     p.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default n)")
@@ -32,26 +26,13 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--progress", action="store_true", help="show a progress bar (default: on a terminal for long runs)")
 
 
-def backend_options(args, scenario) -> dict:
-    """Options for :func:`controller.backends.make_backend` from the common flags and the scenario."""
-    opts: dict = {"n": scenario.n, "c": scenario.problem.c, "f": scenario.problem.f}
-    if getattr(args, "checkpoint", None):
-        opts["checkpoint"] = args.checkpoint
-    if getattr(args, "kernel_n", None):
-        if args.backend != "exact":
-            raise ValueError("--kernel-n applies to the exact backend only")
-        opts["kernel_n"] = args.kernel_n
-    return opts
-
-
 def run(args) -> int:
     """Run ``pide simulate``; returns the exit status."""
     from controller.backends import make_backend
     from pide.closed_loop import simulate
 
     try:
-        sc = load_scenario(args.scenario, n=args.n, T=args.T, scheme=args.scheme, control_period=args.control_period,
-                           dt=args.dt, plant_cells=args.plant_cells, sensor=args.sensor)
+        sc = scenario_from_args(args)
     except ScenarioError as exc:
         print(f"pide simulate: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,43 @@
+"""Command-line flags shared by every command that builds a scenario or a backend."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_scenario_args(p: argparse.ArgumentParser) -> None:
+    """``--scenario`` and its overrides, spelled the same in every command."""
+    p.add_argument("--scenario", default="paper-d2", help="preset name (paper-d1, paper-d2) or path to a TOML file")
+    p.add_argument("--scheme", choices=["upwind", "characteristics"], help="plant scheme (default: the scenario's)")
+    p.add_argument("--n", type=int, help="published grid cells (default: the scenario's, 20 for the presets)")
+    p.add_argument("--T", type=float, help="horizon (default: the scenario's)")
+    p.add_argument("--control-period", type=float, help="sample-and-hold period of U")
+    p.add_argument("--dt", type=float, help="upwind plant step (default: from CFL)")
+    p.add_argument("--plant-cells", type=int, help="characteristics plant grid M (multiple of n)")
+    p.add_argument("--sensor", choices=["point", "average"], help="characteristics plant: point samples or local averages")
+
+
+def scenario_from_args(args):
+    """:func:`pide.scenario.load_scenario` with the overrides given on the command line.
+
+    Raises
+    ------
+    pide.scenario.ScenarioError
+        Naming the field that is wrong.
+    """
+    from pide.scenario import load_scenario
+
+    return load_scenario(args.scenario, n=args.n, T=args.T, scheme=args.scheme, control_period=args.control_period,
+                         dt=args.dt, plant_cells=args.plant_cells, sensor=getattr(args, "sensor", None))
+
+
+def backend_options(args, scenario) -> dict:
+    """Options for :func:`controller.backends.make_backend` from ``--checkpoint``/``--kernel-n`` and the scenario."""
+    opts: dict = {"n": scenario.n, "c": scenario.problem.c, "f": scenario.problem.f}
+    if getattr(args, "checkpoint", None):
+        opts["checkpoint"] = args.checkpoint
+    if getattr(args, "kernel_n", None):
+        if args.backend != "exact":
+            raise ValueError("--kernel-n applies to the exact backend only")
+        opts["kernel_n"] = args.kernel_n
+    return opts
