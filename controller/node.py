@@ -269,11 +269,7 @@ class ControllerNode:
                             f"state seq {st.seq} rejected: n = {st.n} but the run metadata says n = {meta.n}",
                             seq=st.seq)
                 return
-            try:
-                self._build_backends(meta)
-            except (ValueError, FileNotFoundError, OSError) as exc:
-                self._event("error", "backend_error", f"cannot build backend: {exc}", seq=st.seq)
-                raise
+            self._build_backends(meta)
         try:
             U, dt, gain_ns = self._control(self.backend_name, st)
         except ValueError as exc:
@@ -380,7 +376,18 @@ def run(args: argparse.Namespace) -> int:
         node.start()
         log.info(f"run {args.run}: backend {args.backend}" + (f", shadow {args.shadow}" if args.shadow else "")
                  + f", listening on {keys.state(args.run)}")
-        summary = node.run(stop, exit_on_end=args.exit_on_end)
+        try:
+            summary = node.run(stop, exit_on_end=args.exit_on_end)
+        except (ValueError, OSError) as exc:  # e.g. a learned backend without its checkpoint
+            msg = f"cannot serve run {args.run} with backend {args.backend}" + \
+                  (f" / shadow {args.shadow}" if args.shadow else "") + f": {exc}"
+            try:
+                node._event("error", "backend_error", msg)
+                bus.end(f"error: {msg}")
+            except Exception:
+                pass
+            print(f"pide controller: {msg}", file=sys.stderr)
+            return 2
         time.sleep(0.1)
     finally:
         bus.close()

@@ -41,7 +41,7 @@ class State(_message.Message):
     def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., seq: _Optional[int] = ..., t: _Optional[float] = ..., n: _Optional[int] = ..., tau: _Optional[_Iterable[float]] = ..., x: _Optional[_Iterable[float]] = ..., u: _Optional[_Iterable[float]] = ..., u_shape: _Optional[_Iterable[int]] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., u_applied: _Optional[float] = ..., x_norm: _Optional[float] = ..., last_rtt_ns: _Optional[int] = ..., final: _Optional[bool] = ...) -> None: ...
 
 class Control(_message.Message):
-    __slots__ = ("schema_version", "run_id", "seq", "u", "backend", "compute_ns", "send_mono_ns", "send_wall_ns", "state_send_mono_ns", "t", "shadow", "gain_solve_ns", "state_recv_mono_ns")
+    __slots__ = ("schema_version", "run_id", "seq", "u", "backend", "compute_ns", "send_mono_ns", "send_wall_ns", "state_send_mono_ns", "t", "shadow", "gain_solve_ns", "state_recv_mono_ns", "state_latency_ns")
     SCHEMA_VERSION_FIELD_NUMBER: _ClassVar[int]
     RUN_ID_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -55,6 +55,7 @@ class Control(_message.Message):
     SHADOW_FIELD_NUMBER: _ClassVar[int]
     GAIN_SOLVE_NS_FIELD_NUMBER: _ClassVar[int]
     STATE_RECV_MONO_NS_FIELD_NUMBER: _ClassVar[int]
+    STATE_LATENCY_NS_FIELD_NUMBER: _ClassVar[int]
     schema_version: int
     run_id: str
     seq: int
@@ -68,7 +69,8 @@ class Control(_message.Message):
     shadow: bool
     gain_solve_ns: int
     state_recv_mono_ns: int
-    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., seq: _Optional[int] = ..., u: _Optional[float] = ..., backend: _Optional[str] = ..., compute_ns: _Optional[int] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., state_send_mono_ns: _Optional[int] = ..., t: _Optional[float] = ..., shadow: _Optional[bool] = ..., gain_solve_ns: _Optional[int] = ..., state_recv_mono_ns: _Optional[int] = ...) -> None: ...
+    state_latency_ns: int
+    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., seq: _Optional[int] = ..., u: _Optional[float] = ..., backend: _Optional[str] = ..., compute_ns: _Optional[int] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., state_send_mono_ns: _Optional[int] = ..., t: _Optional[float] = ..., shadow: _Optional[bool] = ..., gain_solve_ns: _Optional[int] = ..., state_recv_mono_ns: _Optional[int] = ..., state_latency_ns: _Optional[int] = ...) -> None: ...
 
 class RunMeta(_message.Message):
     __slots__ = ("schema_version", "run_id", "scenario_json", "n", "s", "r", "control_period", "steps", "mode", "rate_hz", "versions", "scheme", "domain", "start_wall_ns")

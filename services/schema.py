@@ -65,20 +65,26 @@ def file_descriptor_set() -> bytes:
 # ----------------------------------------------------------------------------- wire helpers
 
 def _varint(v: int) -> bytes:
+    if 0 <= v < 0x80:
+        return _SMALL[v]
     v &= 0xFFFFFFFFFFFFFFFF  # int64 negatives: two's complement, 10 bytes
     out = bytearray()
-    while True:
-        b = v & 0x7F
+    while v >= 0x80:
+        out.append((v & 0x7F) | 0x80)
         v >>= 7
-        if v:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
+    out.append(v)
+    return bytes(out)
+
+
+_SMALL = [bytes((i,)) for i in range(0x80)]
+_KEYS: dict[tuple[int, int], bytes] = {}
 
 
 def _key(field_no: int, wire_type: int) -> bytes:
-    return _varint((field_no << 3) | wire_type)
+    k = _KEYS.get((field_no, wire_type))
+    if k is None:
+        k = _KEYS[(field_no, wire_type)] = _varint((field_no << 3) | wire_type)
+    return k
 
 
 _DBL = struct.Struct("<d")
@@ -107,9 +113,11 @@ def _f_packed_varints(field_no: int, values) -> bytes:
 
 
 def _finite(name: str, arr: np.ndarray, what: str) -> None:
-    if not np.all(np.isfinite(arr)):
-        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
-        raise SchemaError(f"{what}: {name} has {bad} non-finite value(s)")
+    # a finite sum means no NaN or inf (fast path); otherwise look element by element
+    if math.isfinite(float(arr.sum())) or np.isfinite(arr).all():
+        return
+    bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+    raise SchemaError(f"{what}: {name} has {bad} non-finite value(s)")
 
 
 def _parse(cls, payload: bytes, what: str):
@@ -233,7 +241,7 @@ def encode_state(
         raise ValueError(f"state u must have shape ({m}, {m}), got {u.shape}")
     if seq < 0:
         raise ValueError(f"seq must be >= 0, got {seq}")
-    x_norm = float(np.sqrt(np.mean(x * x)))
+    x_norm = math.sqrt(float(np.dot(x, x)) / m)
     parts = [
         _f_varint(1, SCHEMA_VERSION),
         _f_bytes(2, run_id.encode()),
@@ -322,6 +330,7 @@ class ControlData:
     shadow: bool = False
     gain_solve_ns: int = 0
     state_recv_mono_ns: int = 0
+    state_latency_ns: int = 0
 
 
 def encode_control(
@@ -346,6 +355,7 @@ def encode_control(
         send_wall_ns=wall_ns() if send_wall_ns is None else int(send_wall_ns),
         state_send_mono_ns=int(state_send_mono_ns), t=float(t), shadow=bool(shadow),
         gain_solve_ns=int(gain_solve_ns), state_recv_mono_ns=int(state_recv_mono_ns),
+        state_latency_ns=int(state_recv_mono_ns - state_send_mono_ns) if state_recv_mono_ns and state_send_mono_ns else 0,
     )
     return msg.SerializeToString()
 
@@ -368,6 +378,7 @@ def decode_control(payload: bytes, *, run_id: str | None = None, require_finite:
         send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns,
         state_send_mono_ns=msg.state_send_mono_ns, t=msg.t, shadow=msg.shadow,
         gain_solve_ns=msg.gain_solve_ns, state_recv_mono_ns=msg.state_recv_mono_ns,
+        state_latency_ns=msg.state_latency_ns,
     )
 
 

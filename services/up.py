@@ -215,13 +215,22 @@ def run(args: argparse.Namespace) -> int:
     logs = {n: out / f"{run_id}.{n}.log" for n in NODES}
     t0 = time.monotonic()
     codes: dict[str, int] = {}
+    failed_early: list[str] = []
     try:
         for name in NODES:  # recorder first, plant last
             fh = open(logs[name], "wb")
             procs[name] = subprocess.Popen(cmds[name], stdout=fh, stderr=subprocess.STDOUT, env=env)
             fh.close()
         budget = 120 + sc.steps * (1.0 / args.rate if args.mode == "realtime" else 0.02)
-        codes["plant"] = _stop(procs["plant"], budget)
+        deadline = time.monotonic() + budget
+        while procs["plant"].poll() is None and time.monotonic() < deadline:
+            dead = [n for n in ("controller", "recorder") if procs[n].poll() is not None]
+            if dead:  # a node died before the run ended: stop now rather than wait for the plant's timeout
+                failed_early = dead
+                procs["plant"].send_signal(signal.SIGTERM)
+                break
+            time.sleep(0.05)
+        codes["plant"] = _stop(procs["plant"], max(1.0, deadline - time.monotonic()))
         codes["controller"] = _stop(procs["controller"], 15)
         codes["recorder"] = _stop(procs["recorder"], 30)
     except KeyboardInterrupt:
@@ -236,6 +245,12 @@ def run(args: argparse.Namespace) -> int:
                 p.kill()
                 p.wait()
     mcap = out / f"{run_id}.mcap"
+    if failed_early:
+        for n in failed_early:
+            tail = logs[n].read_text(errors="replace").strip().splitlines()[-5:]
+            print(f"pide up: the {n} exited (code {codes.get(n)}) before the run ended; last lines of {logs[n]}:",
+                  *("    " + t for t in tail), sep="\n", file=sys.stderr)
+        return 1
     if not mcap.exists():
         print(f"pide up: no MCAP file was written ({mcap}); see {logs['recorder']}", file=sys.stderr)
         return 1

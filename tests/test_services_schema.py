@@ -27,7 +27,7 @@ def test_fast_state_encoder_is_byte_identical_to_protobuf(n, rng):
                                send_mono_ns=123, send_wall_ns=456, final=True)
     ref = pb.State(schema_version=1, run_id="run-1", seq=7, t=0.035, n=n, tau=tau.tolist(), x=x.tolist(),
                    u=u.ravel().tolist(), u_shape=[n + 1, n + 1], send_mono_ns=123, send_wall_ns=456,
-                   u_applied=-1.5, x_norm=float(np.sqrt(np.mean(x * x))), last_rtt_ns=-1, final=True)
+                   u_applied=-1.5, x_norm=math.sqrt(float(np.dot(x, x)) / (n + 1)), last_rtt_ns=-1, final=True)
     assert fast == ref.SerializeToString()
     st = schema.decode_state(fast, run_id="run-1", n=n)
     assert (st.seq, st.t, st.n, st.last_rtt_ns, st.final, st.send_wall_ns) == (7, 0.035, n, -1, True, 456)
