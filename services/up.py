@@ -224,7 +224,8 @@ def run(args: argparse.Namespace) -> int:
         budget = 120 + sc.steps * (1.0 / args.rate if args.mode == "realtime" else 0.02)
         deadline = time.monotonic() + budget
         while procs["plant"].poll() is None and time.monotonic() < deadline:
-            dead = [n for n in ("controller", "recorder") if procs[n].poll() is not None]
+            # (exit code 0 is a node that saw the end of the run before the plant process exited)
+            dead = [n for n in ("controller", "recorder") if procs[n].poll() not in (None, 0)]
             if dead:  # a node died before the run ended: stop now rather than wait for the plant's timeout
                 failed_early = dead
                 procs["plant"].send_signal(signal.SIGTERM)

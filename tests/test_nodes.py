@@ -198,8 +198,12 @@ def test_realtime_fallback_then_recovery_when_the_controller_is_killed_and_resta
     kinds = [e.kind for e in log.events() if e.node == "plant"]
     assert "fallback_hold" in kinds and "fallback_zero" in kinds and "recovered" in kinds
     # (isolated misses under load also give hold/recovered pairs; the kill gives hold -> zero -> recovered)
-    iz = kinds.index("fallback_zero")
-    assert kinds[iz - 1] == "fallback_hold" and kinds[iz + 1] == "recovered", kinds
+    # (a start-up miss before any U arrived goes straight to U = 0, also fine)
+    plant_events = [e for e in log.events() if e.node == "plant"]
+    gap = [i for i in range(1, len(kinds) - 1) if kinds[i - 1:i + 2] == ["fallback_hold", "fallback_zero", "recovered"]
+           and plant_events[i + 1].value >= 0.8 * rate * 0.8]
+    assert len(gap) == 1, [(e.kind, e.seq, e.value) for e in plant_events]
+    zero_from = plant_events[gap[0]].seq
     plant_log = (tmp_path / "plant.log").read_text()
     assert "[fallback_hold]" in plant_log and "[fallback_zero]" in plant_log and "[recovered]" in plant_log
     summ = log.summaries()
@@ -207,7 +211,6 @@ def test_realtime_fallback_then_recovery_when_the_controller_is_killed_and_resta
     assert p.status == "ok" and p.steps == K and p.fallbacks >= 1
     assert p.deadline_misses >= 0.8 * rate * 0.8  # at least most of the 0.8 s gap
     # while in fallback_zero the plant applied exactly 0; controls from both controller processes were applied
-    zero_from = next(e.seq for e in log.events() if e.kind == "fallback_zero")
     assert states[zero_from + 1].u_applied == 0.0
     assert "controller" in summ  # the restarted controller's summary
     assert all(math.isfinite(s.u_applied) for s in states)
