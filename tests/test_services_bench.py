@@ -1,0 +1,31 @@
+"""``pide bench latency`` on a short run: both measurements present, counted and compared."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def test_bench_latency_reports_loop_raw_and_ratio():
+    count = 150
+    r = subprocess.run([sys.executable, "-m", "pide.cli", "bench", "latency", "--n", "8", "--count", str(count),
+                        "--json"], capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    (row,) = out["results"]
+    loop, raw = row["loop_us"], row["raw_us"]
+    assert loop["status"] == "ok" and loop["steps"] == count
+    assert loop["count"] + loop["gain_solve_steps"] == count and raw["count"] == count and raw["lost"] == 0
+    for d in (loop, raw):
+        assert 0 < d["p50"] <= d["p90"] <= d["p99"] <= d["p99.9"] <= d["max"]
+    # the ping carries exactly the State's size: 99 packed doubles (tau, x, u at n = 8) plus a small header
+    assert 8 * 99 < row["state_bytes"] < 8 * 99 + 150
+    assert abs(row["ratio_p50"] - loop["p50"] / raw["p50"]) < 1e-12
+    assert row["lockstep_steps_per_s"] > 0
+
+
+def test_bench_rejects_bad_sizes():
+    r = subprocess.run([sys.executable, "-m", "pide.cli", "bench", "latency", "--n", "2", "--count", "20"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "grid sizes must be >= 4" in r.stderr
