@@ -122,6 +122,7 @@ class PlantNode:
     """
 
     MAX_EVENTS_PER_KIND = 20  # events of one kind published per run (all are counted)
+    LOG_EVERY_FALLBACK = 20   # fallback episodes logged even when they last one missed deadline
 
     def __init__(self, bus, scenario, mode: str = "lockstep", rate: float = 200.0, timeout: float = 5.0,
                  hold: float = 0.25):
@@ -309,6 +310,7 @@ class PlantNode:
         newest = None           # (recv_ns, ControlData): valid control with the highest seq so far
         in_fallback = None      # None | "hold" | "zero"
         miss_streak = 0
+        logged = False          # whether the current fallback episode was logged
         u_prev = float(self.sc.problem.x0(np.array([0.0]))[0])
         last_rtt = -1
         tick = time.monotonic_ns()
@@ -354,9 +356,10 @@ class PlantNode:
             if fresh is not None:
                 U = fresh.u
                 if in_fallback is not None:
-                    self._event("info", "recovered",
-                                f"control back at seq {k - 1} after {miss_streak} missed deadline(s)",
-                                seq=k - 1, value=miss_streak)
+                    if logged:
+                        self._event("info", "recovered",
+                                    f"control back at seq {k - 1} after {miss_streak} missed deadline(s)",
+                                    seq=k - 1, value=miss_streak)
                     in_fallback, miss_streak = None, 0
             else:
                 self.deadline_misses += 1
@@ -365,16 +368,23 @@ class PlantNode:
                     U = newest[1].u
                     if in_fallback is None:
                         self.fallbacks += 1
-                        self._event("warning", "fallback_hold",
-                                    f"no control for seq {k - 1} by its deadline: holding U = {U:.6g} "
-                                    f"(answer to seq {newest[1].seq}) for at most {self.hold} s", seq=k - 1,
-                                    value=self.hold)
                         in_fallback = "hold"
+                        # every episode is counted; after the first LOG_EVERY_FALLBACK ones, an episode of a
+                        # single missed deadline is not logged (at 1 kHz on a loaded machine there are thousands)
+                        logged = self.fallbacks <= self.LOG_EVERY_FALLBACK
+                    if not logged and miss_streak == 2:
+                        logged = True
+                    if logged and (miss_streak == 1 or (miss_streak == 2 and self.fallbacks > self.LOG_EVERY_FALLBACK)):
+                        self._event("warning", "fallback_hold",
+                                    f"no control for seq {k - miss_streak} by its deadline: holding U = {U:.6g} "
+                                    f"(answer to seq {newest[1].seq}) for at most {self.hold} s",
+                                    seq=k - miss_streak, value=self.hold)
                 else:
                     U = 0.0
                     if in_fallback != "zero":
                         if in_fallback is None:
                             self.fallbacks += 1
+                        logged = True
                         self._event("warning", "fallback_zero",
                                     f"no valid control for {self.hold} s (seq {k - 1}): applying U = 0", seq=k - 1)
                         in_fallback = "zero"
