@@ -166,6 +166,9 @@ def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str
 
 def run(args) -> int:
     """Entry point of ``pide bench``."""
+    from services import runtime
+
+    runtime.ensure_single_threaded_math()
     if args.bench == "pong":
         return run_pong(args)
     from services import schema

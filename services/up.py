@@ -210,7 +210,9 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     ports = list(args.ports) if args.ports else free_ports(3)
     cmds = node_commands(args, run_id, ports, out)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    from services.runtime import child_env
+
+    env = child_env()
     procs: dict[str, subprocess.Popen] = {}
     logs = {n: out / f"{run_id}.{n}.log" for n in NODES}
     t0 = time.monotonic()

@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from services.runtime import child_env
 from services.session import SessionOptions, open_session
 from services.up import free_ports
 
@@ -35,7 +36,7 @@ def peer(listen: list[str] | None = None, connect: list[str] | None = None):
 def spawn(args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
     """``python -m pide.cli ARGS`` with stdout+stderr to ``log``."""
     fh = open(log, "wb")
-    e = dict(os.environ, PYTHONUNBUFFERED="1")
+    e = child_env()
     if env:
         e.update(env)
     p = subprocess.Popen([sys.executable, "-m", "pide.cli", *args], stdout=fh, stderr=subprocess.STDOUT, env=e)
