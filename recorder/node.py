@@ -155,10 +155,23 @@ class Recorder:
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide recorder``."""
     log = runtime.setup_logging(NODE)
-    keys.check_chunk(args.run, "run id")
+    try:
+        keys.check_chunk(args.run, "run id")
+        opts = options_from_args(args)
+        if args.flush_interval <= 0 or args.chunk_size < 1024:
+            raise ValueError(f"--flush-interval must be > 0 s and --chunk-size >= 1024 bytes, "
+                             f"got {args.flush_interval} and {args.chunk_size}")
+        path = output_path(args.out, args.run)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = open(path, "wb")  # fail now, with the path, rather than after the session is up
+        probe.close()
+    except OSError as exc:
+        print(f"pide recorder: cannot write {output_path(args.out, args.run)}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"pide recorder: {exc}", file=sys.stderr)
+        return 2
     stop = runtime.stop_event()
-    opts = options_from_args(args)
-    path = output_path(args.out, args.run)
     bus = runtime.Bus(open_session(opts), args.run, NODE, log)
     rec = Recorder(bus, path, args.chunk_size)
     rec.start()

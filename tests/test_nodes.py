@@ -216,3 +216,21 @@ def test_realtime_fallback_then_recovery_when_the_controller_is_killed_and_resta
     assert all(math.isfinite(s.u_applied) for s in states)
     # what the plant published was all recorded
     assert log.topics()[keys.state(run)] == p.published[keys.state(run)] == K + 1
+
+
+@pytest.mark.parametrize("args, message", [
+    (["plant", "--scenario", "nonesuch"], "neither a preset"),
+    (["plant", "--run", "a/b"], "invalid run id 'a/b'"),
+    (["plant", "--connect", "localhost:7447"], "invalid Zenoh endpoint 'localhost:7447'"),
+    (["controller", "--backend", "nonesuch"], "unknown backend"),
+    (["controller", "--backend", "exact", "--shadow", "exact"], "same backend"),
+    (["recorder", "--run", "x y"], "invalid run id 'x y'"),
+    (["recorder", "--out", "/proc/no/such/dir/x.mcap"], "cannot write /proc/no/such/dir/x.mcap"),
+    (["plant", "--mode", "realtime", "--rate", "-5", "--wait-for", ""], "--rate must be a positive"),
+])
+def test_nodes_refuse_bad_options_with_a_clear_message(args, message):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "pide.cli", *args], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and message in r.stderr, (r.returncode, r.stderr)
