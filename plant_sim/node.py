@@ -12,7 +12,9 @@ lockstep (default)
     After publishing state k it waits (``--timeout`` seconds) for the control answering seq
     k and applies exactly that one: the run is deterministic and its trajectory equals
     ``pide simulate`` of the same scenario. Controls answering another seq, or with a
-    non-finite U, are rejected (logged) and never applied; a timeout ends the run with an
+    non-finite U, are rejected (logged) and never applied. Without an answer the same state is
+    published again every ``--republish`` seconds (so a restarted controller picks the run up
+    where it was); ``--timeout`` seconds after its first publication the run ends with an
     error status.
 realtime ``--rate HZ``
     A fixed-rate monotonic clock: state k is published at ``t0 + k/HZ``; at the next tick
@@ -65,6 +67,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--rate", type=float, default=200.0, help="realtime: control periods per wall second [Hz]")
     parser.add_argument("--timeout", type=float, default=5.0, help="lockstep: seconds to wait for each control")
+    parser.add_argument("--republish", type=float, default=1.0,
+                        help="lockstep: publish the awaited state again after this many seconds (0: never)")
     parser.add_argument("--hold", type=float, default=0.25,
                         help="realtime fallback: hold the newest valid U at most this long [s], then U = 0")
     parser.add_argument("--wait-for", default="controller",
@@ -119,13 +123,16 @@ class PlantNode:
         Lockstep wait per control [s].
     hold : float
         Realtime: longest hold of the newest valid U [s] before U = 0.
+    republish : float
+        Lockstep: publish the awaited state again after this many seconds without its control
+        (0: never), so a controller (re)started after the state went out still answers it.
     """
 
     MAX_EVENTS_PER_KIND = 20  # events of one kind published per run (all are counted)
     LOG_EVERY_FALLBACK = 20   # fallback episodes logged even when they last one missed deadline
 
     def __init__(self, bus, scenario, mode: str = "lockstep", rate: float = 200.0, timeout: float = 5.0,
-                 hold: float = 0.25):
+                 hold: float = 0.25, republish: float = 1.0):
         from plant_sim import make_plant
 
         if mode not in ("lockstep", "realtime"):
@@ -137,6 +144,8 @@ class PlantNode:
         if not hold >= 0:
             raise ValueError(f"--hold must be >= 0 s, got {hold}")
         self.bus, self.sc, self.mode, self.rate, self.timeout, self.hold = bus, scenario, mode, rate, timeout, hold
+        self.republish = republish
+        self.republished = 0
         self.plant = make_plant(scenario)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.event_counts: dict[str, int] = {}
@@ -189,7 +198,7 @@ class PlantNode:
         self.bus.declare_alive()
 
     #: event kinds that are always published (fallback transitions); others are capped per run
-    ALWAYS = ("fallback_hold", "fallback_zero", "recovered", "timeout")
+    ALWAYS = ("fallback_hold", "fallback_zero", "recovered", "timeout", "republish")
 
     def _event(self, level: str, kind: str, text: str, seq: int = 0, value: float = 0.0) -> None:
         c = self.event_counts.get(kind, 0)
@@ -229,7 +238,8 @@ class PlantNode:
         stats = {
             "mode": self.mode, "rate_hz": self.rate if self.mode == "realtime" else 0.0, "wall_s": wall,
             "steps_per_s": steps / wall if wall > 0 else 0.0, "rtt_us": hist_stats(self.rtt),
-            "rejected_controls": self.rejected, "gain_solve_steps": self.gain_solve_steps, "stale_controls": self.stale, "overruns": self.overruns,
+            "rejected_controls": self.rejected, "gain_solve_steps": self.gain_solve_steps,
+            "republished": self.republished, "stale_controls": self.stale, "overruns": self.overruns,
             "events": dict(self.event_counts), "scenario": self.sc.name, "n": self.sc.n,
             "scheme": self.sc.scheme, "domain": self.sc.domain, "t_final": obs.t, "steps_planned": self.sc.steps,
         }
@@ -267,7 +277,8 @@ class PlantNode:
             ls["k"] = k = k + 1
             obs = self.plant.observe()
             final = k == self.sc.steps
-            ls["t_send"] = self._publish_state(obs, ctrl.u, rtt, final=final)
+            ls["t_send"] = ls["t_first"] = self._publish_state(obs, ctrl.u, rtt, final=final)
+            ls["obs"], ls["u_prev"], ls["rtt"] = obs, ctrl.u, rtt
             if final:
                 ls["status"] = "ok"
                 ls["done"].set()
@@ -281,21 +292,31 @@ class PlantNode:
         u_prev = float(self.sc.problem.x0(np.array([0.0]))[0])
         timeout_ns = int(self.timeout * 1e9)
         done = threading.Event()
+        republish_ns = int(self.republish * 1e9) if self.republish > 0 else None
         with self._ls_lock:
-            self._ls = {"k": 0, "t_send": 0, "status": None, "done": done}
-            self._ls["t_send"] = self._publish_state(self.plant.observe(), u_prev, -1)
+            obs = self.plant.observe()
+            t = self._publish_state(obs, u_prev, -1)
+            self._ls = {"k": 0, "t_send": t, "t_first": t, "status": None, "done": done, "obs": obs,
+                        "u_prev": u_prev, "rtt": -1}
         while not done.wait(0.02):
             with self._ls_lock:
                 ls = self._ls
                 if ls["status"] is not None:
                     break
                 k = ls["k"]
+                now = time.monotonic_ns()
                 if stop is not None and stop.is_set():
                     ls["status"] = f"stopped at seq {k} (signal)"
-                elif time.monotonic_ns() - ls["t_send"] > timeout_ns:
+                elif now - ls["t_first"] > timeout_ns:
                     ls["status"] = f"timeout: no valid control for seq {k} within {self.timeout} s"
                     self._event("error", "timeout", f"no valid control for seq {k} within {self.timeout} s; "
                                                     "run stopped", seq=k)
+                elif republish_ns is not None and now - ls["t_send"] > republish_ns:
+                    # e.g. a controller restarted after the state went out: publish the same state again
+                    self.republished += 1
+                    self._event("warning", "republish", f"no control for seq {k} after "
+                                f"{(now - ls['t_first']) / 1e9:.2f} s: publishing state {k} again", seq=k)
+                    ls["t_send"] = self._publish_state(ls["obs"], ls["u_prev"], ls["rtt"])
         with self._ls_lock:
             status = self._ls["status"]
             self._ls = None
@@ -412,7 +433,8 @@ def run(args: argparse.Namespace) -> int:
     stop = runtime.stop_event()
     bus = runtime.Bus(open_session(opts), args.run, NODE, log)
     try:
-        node = PlantNode(bus, sc, mode=args.mode, rate=args.rate, timeout=args.timeout, hold=args.hold)
+        node = PlantNode(bus, sc, mode=args.mode, rate=args.rate, timeout=args.timeout, hold=args.hold,
+                         republish=args.republish)
     except ValueError as exc:
         bus.close()
         print(f"pide plant: {exc}", file=sys.stderr)

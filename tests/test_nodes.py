@@ -234,3 +234,38 @@ def test_nodes_refuse_bad_options_with_a_clear_message(args, message):
 
     r = subprocess.run([sys.executable, "-m", "pide.cli", *args], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and message in r.stderr, (r.returncode, r.stderr)
+
+
+def test_lockstep_survives_a_controller_restart_and_still_equals_simulate(tmp_path):
+    run = "ls-restart"
+    p_c1, p_c2, p_plant = ports(3)
+    T = 8.0  # 1600 steps: about a second or more of run to kill the controller in
+    ctl_args = ["controller", "--run", run, "--backend", "exact", "--exit-on-end"]
+    c1 = spawn(ctl_args + ["--listen", ep(p_c1)], tmp_path / "c1.log")
+    plant = spawn(["plant", "--run", run, "--scenario", "paper-d2", "--T", str(T), "--timeout", "30",
+                   "--republish", "0.5", "--json", "--listen", ep(p_plant), "--connect", ep(p_c1),
+                   "--connect", ep(p_c2)], tmp_path / "plant.log")
+    c2 = None
+    try:
+        wait_until(lambda: "mode=lockstep" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")
+        c1.send_signal(signal.SIGKILL)  # mid-run (the run takes well over the time to get here)
+        c1.wait(timeout=10)
+        c2 = spawn(ctl_args + ["--listen", ep(p_c2)], tmp_path / "c2.log")
+        rc = finish(plant, 90)
+        assert finish(c2, 20) == 0
+    finally:
+        for p in (c1, c2, plant):
+            if p is not None and p.poll() is None:
+                p.kill()
+    text = (tmp_path / "plant.log").read_text()
+    assert rc == 0, text
+    out = json.loads(text.strip().splitlines()[-1])
+    K = int(round(T / 0.005))
+    assert out["status"] == "ok" and out["steps"] == K
+    if out["republished"] == 0:
+        pytest.skip("the run finished before the controller was killed (machine too fast for this test)")
+    assert "[republish]" in text
+    assert out["published"][keys.state(run)] == K + 1 + out["republished"]
+    ref = simulate(load_scenario("paper-d2", T=T), __import__("controller.backends", fromlist=["x"])
+                   .make_backend("exact", n=20))
+    assert abs(out["final_x_norm"] - float(ref.x_norm()[-1])) < 1e-12
