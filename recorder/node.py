@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import sys
 import time
@@ -39,6 +40,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="close the current chunk at least this often [s] (bounds loss on SIGKILL)")
     parser.add_argument("--chunk-size", type=int, default=512 * 1024, help="uncompressed chunk size [bytes]")
     parser.add_argument("--max-duration", type=float, default=0.0, help="stop after this many seconds (0: no limit)")
+    parser.add_argument("--nice", type=int, default=10,
+                        help="lower the recorder's CPU priority by this much (os.nice), so that on a small machine "
+                             "the plant-controller loop gets the CPU first; it queues and loses nothing (0: off)")
     add_session_args(parser)
 
 
@@ -172,6 +176,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"pide recorder: {exc}", file=sys.stderr)
         return 2
     stop = runtime.stop_event()
+    if args.nice > 0:
+        try:
+            os.nice(args.nice)
+        except OSError as exc:
+            log.warning(f"could not lower the priority (--nice {args.nice}): {exc}")
     bus = runtime.Bus(open_session(opts), args.run, NODE, log)
     rec = Recorder(bus, path, args.chunk_size)
     rec.start()
