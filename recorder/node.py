@@ -26,6 +26,7 @@ from services import keys, runtime, schema
 from services.session import add_session_args, open_session, options_from_args
 
 NODE = "recorder"
+STOP_GRACE = 1.0  # s: after SIGINT/SIGTERM, wait this long at most for the live nodes' summaries
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -189,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     last_flush = time.monotonic()
     end_at: float | None = None
+    stop_at: float | None = None
     reason = "signal"
     try:
         while True:
@@ -209,8 +211,14 @@ def run(args: argparse.Namespace) -> int:
                 rec.mcap.flush()
                 last_flush = now
             if stop.is_set():
-                reason = "signal"
-                break
+                # nodes stopped by the same signal (Ctrl-C on a terminal reaches them all) send their summaries
+                # right away: take them, for at most STOP_GRACE seconds, so the counts are complete
+                if stop_at is None:
+                    stop_at = now
+                waiting = {n for n in rec.alive_now - {NODE} - set(rec.summaries)}
+                if not waiting or now - stop_at > STOP_GRACE:
+                    reason = "signal"
+                    break
             if args.max_duration and now - t_start > args.max_duration:
                 reason = "max-duration"
                 break

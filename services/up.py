@@ -218,6 +218,11 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     codes: dict[str, int] = {}
     failed_early: list[str] = []
+
+    def _on_term(signum, frame):  # SIGTERM: the same clean shutdown as Ctrl-C
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _on_term)
     try:
         for name in NODES:  # recorder first, plant last
             fh = open(logs[name], "wb")

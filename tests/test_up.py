@@ -75,3 +75,23 @@ def test_up_rejects_bad_arguments_with_a_clear_error(tmp_path):
     assert r.returncode == 2 and "unknown backend 'nonesuch'" in r.stderr
     r = _pide("up", "--run", "a/b", "--out", str(tmp_path), timeout=60)
     assert r.returncode == 2 and "invalid run id 'a/b'" in r.stderr
+
+
+def test_up_shuts_everything_down_cleanly_on_sigterm(tmp_path):
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "pide.cli", "up", "--T", "400", "--out", str(tmp_path), "--run",
+                          "term", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    plant_log = tmp_path / "term.plant.log"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (plant_log.exists() and "mode=lockstep" in plant_log.read_text()):
+        time.sleep(0.05)
+    time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 1, err  # a run stopped before T is not a clean run
+    s = json.loads(out)
+    assert s["status"].startswith("stopped at seq") and s["exit_codes"] == {"plant": 1, "controller": 0, "recorder": 0}
+    assert 0 < s["steps"] < 80000 and s["lost"] == 0 and s["states_recorded"] == s["steps"] + 1
+    assert read_run(s["mcap"]).complete
