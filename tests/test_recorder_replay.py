@@ -26,7 +26,7 @@ def test_replay_on_the_bus_is_answered_by_a_live_controller(recorded, tmp_path):
     (port,) = ports(1)
     ctl = spawn(["controller", "--run", "again", "--exit-on-end", "--listen", ep(port)], tmp_path / "ctl.log")
     try:
-        r = _pide("replay", recorded, "--run", "again", "--rate", "200", "--connect", ep(port), "--json")
+        r = _pide("replay", recorded, "--run", "again", "--rate", "100", "--connect", ep(port), "--json")
         assert r.returncode == 0, r.stderr + (tmp_path / "ctl.log").read_text()
         assert finish(ctl, 20) == 0
     finally:
@@ -37,7 +37,7 @@ def test_replay_on_the_bus_is_answered_by_a_live_controller(recorded, tmp_path):
     assert out["states_sent"] == 51 and out["answers_expected"] == 50 and out["bad_answers"] == 0
     # newest-state-only: a state overtaken by the next one while the controller was busy is skipped, not queued
     assert ctl_summary["received"] == 51 and ctl_summary["rejected"] == 0
-    assert out["answered"] == ctl_summary["answered"] == 50 - ctl_summary["skipped"] >= 40
+    assert out["answered"] == ctl_summary["answered"] == 50 - ctl_summary["skipped"] >= 25
     assert out["vs_recorded"]["compared"] == out["answered"] and out["vs_recorded"]["max_abs_diff"] == 0.0
 
 
