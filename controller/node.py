@@ -52,16 +52,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_session_args(parser)
 
 
-def backend_options(name: str, n: int, checkpoint: str | None = None, kernel_n: int | None = None) -> dict:
-    """Options for ``make_backend`` exactly as ``pide simulate`` builds them."""
-    opts: dict = {"n": n}
-    if checkpoint:
-        opts["checkpoint"] = checkpoint
-    if kernel_n:
-        if name != "exact":
-            raise ValueError("--kernel-n applies to the exact backend only")
-        opts["kernel_n"] = kernel_n
-    return opts
+def backend_options(name: str, scenario, checkpoint: str | None = None, kernel_n: int | None = None) -> dict:
+    """Options for ``make_backend`` exactly as ``pide simulate`` builds them (``pide.cli_args.backend_options``):
+    the scenario's grid n and coefficients c, f, plus the checkpoint / kernel grid if given."""
+    from types import SimpleNamespace
+
+    from pide.cli_args import backend_options as core_options
+
+    return core_options(SimpleNamespace(backend=name, checkpoint=checkpoint, kernel_n=kernel_n), scenario)
 
 
 class ControllerNode:
@@ -212,11 +210,15 @@ class ControllerNode:
 
     def _build_backends(self, meta: schema.MetaData) -> None:
         from controller.backends import make_backend
+        from pide.scenario import Scenario
 
+        sc = Scenario.from_dict(meta.scenario)
+        if sc.n != meta.n:
+            raise ValueError(f"run metadata: scenario grid n = {sc.n} but RunMeta.n = {meta.n}")
         for name, ckpt in ((self.backend_name, self.checkpoint), (self.shadow_name, self.shadow_checkpoint)):
             if name is None:
                 continue
-            opts = backend_options(name, meta.n, ckpt, self.kernel_n if name == self.backend_name else None)
+            opts = backend_options(name, sc, ckpt, self.kernel_n if name == self.backend_name else None)
             t0 = time.perf_counter()
             self.backends[name] = make_backend(name, **opts)
             self.bus.log.info(f"backend {name} for n = {meta.n} built in {time.perf_counter() - t0:.3f} s")

@@ -35,29 +35,12 @@ import time
 
 import numpy as np
 
+# the scenario flags and their parsing are shared with ``pide simulate`` (re-exported for ``pide up``)
+from pide.cli_args import add_scenario_args, scenario_from_args  # noqa: F401
 from services import keys, runtime, schema
 from services.session import add_session_args, open_session, options_from_args
 
 NODE = "plant"
-
-
-def add_scenario_args(p: argparse.ArgumentParser) -> None:
-    """The scenario flags, spelled as in ``pide simulate``."""
-    p.add_argument("--scenario", default="paper-d2", help="preset name (paper-d1, paper-d2) or path to a TOML file")
-    p.add_argument("--scheme", choices=["upwind", "characteristics"], help="plant scheme (default: the scenario's)")
-    p.add_argument("--n", type=int, help="published grid cells (default: the scenario's)")
-    p.add_argument("--T", type=float, help="horizon (default: the scenario's)")
-    p.add_argument("--control-period", type=float, help="sample-and-hold period of U")
-    p.add_argument("--dt", type=float, help="upwind plant step (default: from CFL)")
-    p.add_argument("--plant-cells", type=int, help="characteristics plant grid M (multiple of n)")
-
-
-def scenario_from_args(args):
-    """``load_scenario`` with the overrides given on the command line."""
-    from pide.scenario import load_scenario
-
-    return load_scenario(args.scenario, n=args.n, T=args.T, scheme=args.scheme, control_period=args.control_period,
-                         dt=args.dt, plant_cells=args.plant_cells)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -56,11 +56,15 @@ def offline(log, backend: str, checkpoint: str | None) -> dict:
     from controller.backends import make_backend
     from controller.node import backend_options
 
+    from pide.scenario import Scenario
+
     states = [s for s in log.states() if not s.final]
     if not states:
         raise ValueError(f"{log.path}: no recorded states to replay")
-    n = states[0].n
-    b = make_backend(backend, **backend_options(backend, n, checkpoint))
+    meta = log.meta()
+    if meta is None:
+        raise ValueError(f"{log.path}: no recorded run metadata (pide/<run>/meta): the scenario is unknown")
+    b = make_backend(backend, **backend_options(backend, Scenario.from_dict(meta.scenario), checkpoint))
     ours: dict[int, float] = {}
     rejected: list[str] = []
     t0 = time.perf_counter()

@@ -79,7 +79,7 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
                     "--rate", repr(args.rate), "--hold", repr(args.hold), "--timeout", repr(args.timeout),
                     "--wait-for", "controller,recorder", "--listen", ep["plant"],
                     "--connect", ep["recorder"], "--connect", ep["controller"]]
-    for flag in ("scheme", "n", "T", "control_period", "dt", "plant_cells"):
+    for flag in ("scheme", "n", "T", "control_period", "dt", "plant_cells", "sensor"):
         v = getattr(args, flag, None)
         if v is not None:
             plant += [f"--{flag.replace('_', '-')}", str(v)]

@@ -149,9 +149,10 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
         bus.put(keys.state(run), schema.encode_state(run, 7, 0.035, tau, x, u))
         c = controls.get(timeout=10)
         from controller.backends import make_backend
+        from controller.node import backend_options
 
         assert c.seq == 7 and c.backend == "exact"
-        assert c.u == make_backend("exact", n=n).control(tau, x, u)
+        assert c.u == make_backend("exact", **backend_options("exact", sc)).control(tau, x, u)
         bus.end("ok")
         assert finish(ctl, 20) == 0
     finally:
@@ -266,6 +267,9 @@ def test_lockstep_survives_a_controller_restart_and_still_equals_simulate(tmp_pa
         pytest.skip("the run finished before the controller was killed (machine too fast for this test)")
     assert "[republish]" in text
     assert out["published"][keys.state(run)] == K + 1 + out["republished"]
-    ref = simulate(load_scenario("paper-d2", T=T), __import__("controller.backends", fromlist=["x"])
-                   .make_backend("exact", n=20))
+    from controller.backends import make_backend
+    from controller.node import backend_options
+
+    sc = load_scenario("paper-d2", T=T)
+    ref = simulate(sc, make_backend("exact", **backend_options("exact", sc)))
     assert abs(out["final_x_norm"] - float(ref.x_norm()[-1])) < 1e-12
