@@ -359,7 +359,6 @@ def _hist():
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide controller``."""
-    runtime.ensure_single_threaded_math()
     log = runtime.setup_logging(NODE)
     try:
         keys.check_chunk(args.run, "run id")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: sub-command -> (module, one-line help)
@@ -25,6 +26,23 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("pide.train", "train a learned backend"),
     "evaluate": ("pide.evaluate", "accuracy and closed-loop evaluation of a learned backend"),
 }
+
+
+#: commands bound by latency, not throughput: each step is one small matrix-vector product,
+#: where BLAS worker threads only add wake-up time (measured: controller compute p90 7 ms
+#: instead of 54 us at n = 100 on 2 cores). Training keeps its thread pools.
+SINGLE_THREADED = {"simulate", "plant", "controller", "recorder", "up", "replay", "report", "bench"}
+THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def limit_math_threads(command: str | None) -> None:
+    """Pin BLAS/OpenMP pools to one thread for latency-bound commands (``PIDE_KEEP_THREADS=1`` opts out).
+
+    Effective only before numpy is first imported, which is why it runs before the command module loads.
+    """
+    if command in SINGLE_THREADED and os.environ.get("PIDE_KEEP_THREADS") != "1":
+        for var in THREAD_VARS:
+            os.environ.setdefault(var, "1")
 
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
@@ -44,6 +62,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``pide`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    limit_math_threads(next((a for a in argv if not a.startswith("-")), None))
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     if getattr(args, "_run", None) is None:

@@ -403,7 +403,6 @@ class PlantNode:
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide plant``."""
     from pide.scenario import ScenarioError
-    runtime.ensure_single_threaded_math()
 
     log = runtime.setup_logging(NODE)
     try:

@@ -168,7 +168,6 @@ def run(args) -> int:
     """Entry point of ``pide bench``."""
     from services import runtime
 
-    runtime.ensure_single_threaded_math()
     if args.bench == "pong":
         return run_pong(args)
     from services import schema

@@ -50,39 +50,20 @@ def versions() -> dict[str, str]:
     return out
 
 
-#: math-library thread pools a latency-bound node keeps at one thread (set before numpy loads)
-THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-
-
 def child_env(env: dict | None = None) -> dict:
-    """``env`` (default: this process's environment) with single-threaded BLAS/OpenMP unless set."""
+    """``env`` (default: this process's environment) with single-threaded BLAS/OpenMP unless set.
+
+    See :func:`pide.cli.limit_math_threads`, which does the same for a command started directly.
+    """
     import os
+
+    from pide.cli import THREAD_VARS
 
     out = dict(os.environ if env is None else env)
     for v in THREAD_VARS:
         out.setdefault(v, "1")
     out.setdefault("PYTHONUNBUFFERED", "1")
     return out
-
-
-def ensure_single_threaded_math() -> None:
-    """Re-execute this command with single-threaded BLAS/OpenMP if they are not set yet.
-
-    A node answers one small matrix-vector product per message; BLAS worker threads only add
-    wake-up latency (measured: controller compute p90 7 ms instead of 54 us at n = 100 on 2
-    cores). The variables must be set before numpy is loaded, hence the re-exec (same pid).
-    ``PIDE_KEEP_THREADS=1`` opts out.
-    """
-    import os
-
-    if os.environ.get("PIDE_KEEP_THREADS") == "1" or all(os.environ.get(v) for v in THREAD_VARS):
-        return
-    if os.path.basename(sys.argv[0]) not in ("pide", "cli.py"):
-        return  # called as a library (e.g. pide.cli.main([...]) from tests): never re-exec someone else
-    argv = [sys.executable, "-m", "pide.cli", *sys.argv[1:]]
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.execve(sys.executable, argv, child_env())
 
 
 def stop_event() -> threading.Event:
