@@ -324,7 +324,26 @@ _G = (0.25 - 0.25 / 3 ** 0.5, 0.25 + 0.25 / 3 ** 0.5, 0.75 - 0.25 / 3 ** 0.5, 0.
 ROW_OFFSETS = tuple(sorted([-g for g in _G] + [0.0] + list(_G)))
 
 
-def row_features(tau: torch.Tensor) -> torch.Tensor:
+def spline_matrix(n: int, offsets=ROW_OFFSETS) -> np.ndarray:
+    """Linear map from delay samples to their not-a-knot cubic spline at ``q = s_i + o h``.
+
+    The exact law evaluates ``tau`` between the grid points through that spline
+    (:meth:`pide.delay.DelayProfile.from_samples`); it is linear in the samples.
+
+    Returns
+    -------
+    ndarray, shape (len(offsets), n+1, n+1)
+        ``P[k, i, m]``: weight of sample ``m`` in ``tau(clip(s_i + offsets[k] / n, 0, 1))``.
+    """
+    from scipy.interpolate import CubicSpline
+
+    s = np.linspace(0.0, 1.0, n + 1)
+    eye = np.eye(n + 1)
+    sp = CubicSpline(s, eye, axis=0)
+    return np.stack([sp(np.clip(s + o / n, 0.0, 1.0)) for o in offsets])
+
+
+def row_features(tau: torch.Tensor, spline: torch.Tensor | None = None) -> torch.Tensor:
     """Per-row input features of the gain operator.
 
     Row ``i`` of ``W_u`` weighs ``u(s_i, r_j)``; the exact law reads ``u`` at
@@ -336,28 +355,29 @@ def row_features(tau: torch.Tensor) -> torch.Tensor:
     ----------
     tau : Tensor, shape (B, n+1)
         Delay samples (positive), seconds.
+    spline : Tensor, shape (9, n+1, n+1), optional
+        :func:`spline_matrix` of the grid (computed when omitted).
 
     Returns
     -------
     Tensor, shape (B, n+1, 3 + 9 (n+1))
         For each row ``i``: ``[s_i, log tau_i, rho_i]`` and, for the nine points
-        ``q = s_i + o h`` with ``o`` in :data:`ROW_OFFSETS` (clipped to [0, 1], tau
-        linearly interpolated), the hats ``hat_j(rho(q))`` of the r-grid nodes
-        ``r_j = j/n``, ``rho`` clipped to [0, 1.5].
+        ``q = s_i + o h`` with ``o`` in :data:`ROW_OFFSETS` (clipped to [0, 1]; tau from
+        the cubic spline of the samples, floored at 1e-3), the hats
+        ``hat_j(rho(q))`` of the r-grid nodes ``r_j = j/n``, ``rho`` clipped to [0, 1.5].
     """
     n1 = tau.shape[-1]
     n = n1 - 1
+    if spline is None:
+        spline = torch.as_tensor(spline_matrix(n), dtype=tau.dtype, device=tau.device)
     s = torch.linspace(0.0, 1.0, n1, dtype=tau.dtype, device=tau.device)
     nodes = torch.arange(n1, dtype=tau.dtype, device=tau.device)
     rho0 = torch.clamp(s / tau, 0.0, 1.5)
     feats = [s.expand_as(tau)[..., None], torch.log(tau)[..., None], rho0[..., None]]
-    for o in ROW_OFFSETS:
+    tq_all = torch.einsum("kim,bm->bki", spline.to(tau.dtype), tau).clamp_min(1e-3)   # (B, K, n+1)
+    for k, o in enumerate(ROW_OFFSETS):
         q = torch.clamp(s + o / n, 0.0, 1.0)
-        pos = q * n
-        i0 = torch.clamp(torch.floor(pos), max=n - 1).long()
-        w = (pos - i0)
-        tq = tau[..., i0] * (1 - w) + tau[..., i0 + 1] * w                      # (B, n+1)
-        rho = torch.clamp(q / tq, 0.0, 1.5)
+        rho = torch.clamp(q / tq_all[:, k], 0.0, 1.5)
         feats.append(torch.clamp(1.0 - torch.abs(rho[..., None] * n - nodes), min=0.0))
     return torch.cat(feats, dim=-1)
 
@@ -411,6 +431,7 @@ class GainOperatorNet(nn.Module):
         self.wx_head = _mlp([latent, hidden, n1])
         self.row_mlp = _mlp([self.n_row + latent, row_hidden, row_hidden, n1])
         self.alpha = nn.Parameter(torch.zeros(n1, len(ROW_OFFSETS)))
+        self.register_buffer("spline", torch.as_tensor(spline_matrix(self.n), dtype=torch.float32))
         self.register_buffer("feat_mean", torch.zeros(self.n_in))
         self.register_buffer("feat_std", torch.ones(self.n_in))
         self.register_buffer("row_mean", torch.zeros(self.n_row))
@@ -432,7 +453,7 @@ class GainOperatorNet(nn.Module):
         """Scaled gains, shape (B, (n+1) + (n+1)^2), of delays of shape (B, n+1)."""
         z = self.encoder((tau_features(tau) - self.feat_mean) / self.feat_std)      # (B, latent)
         wx = self.wx_head(z)                                                      # (B, n+1)
-        raw = row_features(tau)                                                   # (B, n+1, n_row)
+        raw = row_features(tau, self.spline)                                      # (B, n+1, n_row)
         rows = (raw - self.row_mean) / self.row_std
         zr = z[:, None, :].expand(-1, rows.shape[1], -1)
         wu = self.row_mlp(torch.cat([rows, zr], dim=-1))                          # (B, n+1, n+1)

@@ -251,6 +251,9 @@ def _summarize(kind: str, r: dict) -> dict:
              "stabilized_5pct": int(np.sum(ratios <= 0.05)),
              "below_1pct": int(np.sum(ratios <= 0.01)),
              "within_10x_exact": int(np.sum(ratios <= 10 * np.maximum(ex, 1e-300))),
+             # the same, counting a loop below 1e-6 ||x0|| as converged (10x of 1e-12 is round-off)
+             "within_10x_exact_or_1e-6": int(np.sum(ratios <= np.maximum(10 * ex, 1e-6))),
+             "below_1pct_or_exact": int(np.sum(ratios <= np.maximum(1e-2, ex))),
              "worst_ratio": float(np.max(ratios)) if ratios.size else None,
              "worst_ratio_exact": float(np.nanmax(ex)) if ex.size else None}
         for name, lp in paper.items():
@@ -260,14 +263,14 @@ def _summarize(kind: str, r: dict) -> dict:
     if kind == "deeponet":
         c = out["clean"]
         out["targets"] = {
-            "U error median <= 2%": h["sample_median"] <= 0.02, "U error p95 <= 5%": h["sample_p95"] <= 0.05,
+            "U error median <= 2%": h["active_median"] <= 0.02, "U error p95 <= 5%": h["active_p95"] <= 0.05,
             "every held-out pair ||x(T)|| <= 0.05 ||x0||": c["stabilized_5pct"] == c["held_out_pairs"],
             "paper examples e(T) <= 0.02": all((c[p]["e_final"] or np.inf) <= 0.02 for p in ("paper-d1", "paper-d2")),
         }
     else:
         c = out["clean"]
         out["targets"] = {
-            "U error median <= 0.5%": h["sample_median"] <= 0.005, "U error p95 <= 1%": h["sample_p95"] <= 0.01,
+            "U error median <= 0.5%": h["active_median"] <= 0.005, "U error p95 <= 1%": h["active_p95"] <= 0.01,
             "every held-out loop within 10x exact": c["within_10x_exact"] == c["held_out_pairs"],
             "every held-out loop ||x(T)|| <= 1e-2 ||x0||": c["below_1pct"] == c["held_out_pairs"],
         }
@@ -276,12 +279,17 @@ def _summarize(kind: str, r: dict) -> dict:
 
 def format_table(results: dict) -> str:
     """Markdown tables of the held-out errors and the closed loops."""
-    lines = ["| model | params | U err/sample median | p95 | U err/traj median | p95 | max |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines = ["| model | params | class | U err, active samples: median | p95 | all samples (floored): median | p95 "
+             "| per trajectory: median | p95 | max |",
+             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for kind, r in results["models"].items():
-        h = r["held_out"]
-        lines.append(f"| {kind} | {r.get('parameters') or ''} | {h['sample_median']:.2%} | {h['sample_p95']:.2%} | "
-                     f"{h['traj_median']:.2%} | {h['traj_p95']:.2%} | {h['traj_max']:.2%} |")
+        for key, cls in (("held_out", "all"), ("held_out_D1", "D1"), ("held_out_D2", "D2")):
+            h = r.get(key)
+            if h is None:
+                continue
+            lines.append(f"| {kind} | {r.get('parameters') or ''} | {cls} | {h['active_median']:.2%} | "
+                         f"{h['active_p95']:.2%} | {h['sample_median']:.2%} | {h['sample_p95']:.2%} | "
+                         f"{h['traj_median']:.2%} | {h['traj_p95']:.2%} | {h['traj_max']:.2%} |")
     lines += ["", "| model | delay input | case | ‖x(T)‖/‖x0‖ learned | exact (same τ input) | e(T) | max e |",
               "| --- | --- | --- | ---: | ---: | ---: | ---: |"]
     for kind, r in results["models"].items():
@@ -294,7 +302,9 @@ def format_table(results: dict) -> str:
                              f"{_g(lp.get('e_max'))} |")
             s = r["summary"]["noisy" if noisy else "clean"]
             lines.append(f"| {kind} | {'noisy σ=0.05' if noisy else 'clean'} | {s['held_out_pairs']} held-out pairs: "
-                         f"{s['stabilized_5pct']} ≤5%, {s['below_1pct']} ≤1%, {s['within_10x_exact']} within 10× exact | "
+                         f"{s['stabilized_5pct']} ≤5%, {s['below_1pct']} ≤1% ({s['below_1pct_or_exact']} ≤ max(1%, exact)), "
+                         f"{s['within_10x_exact']} within 10× exact ({s['within_10x_exact_or_1e-6']} counting < 1e-6 as "
+                         f"converged) | "
                          f"worst {_g(s['worst_ratio'])} | worst {_g(s['worst_ratio_exact'])} | | |")
     lines += ["", "| model | target | met |", "| --- | --- | --- |"]
     for kind, r in results["models"].items():

@@ -40,7 +40,8 @@ CONFIGS = {
                   "model_args": {"state_scaling": "rms"}},
     },
     "gain-operator": {
-        "cpu": {"epochs": 150, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 1,
+        # ~6 min on one shared CPU core for 16000 (tau, gains) pairs
+        "cpu": {"epochs": 100, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 1,
                 "schedule": "cosine", "model_args": {}},
         "paper": {"epochs": 1000, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 0,
                   "schedule": "cosine", "model_args": {"hidden": 512, "row_hidden": 256}},
@@ -112,7 +113,7 @@ def _normalization(kind: str, tr: _Arrays, model) -> dict:
         return {"in_mean": mean.tolist(), "in_std": std.tolist(),
                 "out_mean": float(y.mean()), "out_std": float(y.std())}
     feats = tau_features(tr.tau.double())
-    rows = row_features(tr.tau.double()).reshape(-1, model.n_row)
+    rows = row_features(tr.tau.double(), model.spline.double()).reshape(-1, model.n_row)
     y = tr.y.double()
     n1 = model.n + 1
     s_w, s_W = float(y[:, :n1].std()), float(y[:, n1:].std())

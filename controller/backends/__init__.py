@@ -18,6 +18,8 @@ from controller.backends.base import Backend, check_state  # noqa: F401  (re-exp
 REGISTRY: dict[str, str] = {
     "exact": "controller.backends.exact:make",
     "zero": "controller.backends.zero:make",
+    "deeponet": "controller.backends.deeponet:make",
+    "gain-operator": "controller.backends.gain_operator:make",
 }
 
 

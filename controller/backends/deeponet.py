@@ -42,7 +42,10 @@ class DeepONetBackend:
         self._buf = np.zeros((1, 3, n1, n1), dtype=np.float32)
         self._inp = torch.from_numpy(self._buf)       # shares memory with _buf
         if optimized:
-            with torch.no_grad():
+            import warnings
+
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)   # torch.jit is deprecated in 2.13, still the fastest here
                 self._fn = torch.jit.freeze(torch.jit.trace(self.model.folded().eval(), self._inp))
         else:
             self._fn = self.model

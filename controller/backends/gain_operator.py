@@ -49,6 +49,7 @@ class GainOperatorBackend:
         self.n = model.n
         self.model = model
         sd = {k: v.double().numpy() for k, v in model.state_dict().items()}
+        f32 = np.float32
         self._feat_mean, self._feat_std = sd["feat_mean"], sd["feat_std"]
         self._row_mean, self._row_std = sd["row_mean"], sd["row_std"]
         self._out_mean, self._out_std = sd["out_mean"], sd["out_std"]
@@ -58,23 +59,31 @@ class GainOperatorBackend:
             idx = sorted({int(k.split(".")[1]) for k in sd if k.startswith(prefix + ".") and k.endswith(".weight")})
             return [(np.ascontiguousarray(sd[f"{prefix}.{i}.weight"].T), sd[f"{prefix}.{i}.bias"]) for i in idx]
 
-        self._enc = layers("encoder")
-        self._head = layers("wx_head")
+        enc = layers("encoder")
+        W0, b0 = enc[0]                           # fold the feature standardisation into layer 0
+        W0s = W0 / self._feat_std[:, None]
+        enc[0] = (W0s, b0 - (self._feat_mean / self._feat_std) @ W0)
+        self._enc = [(W.astype(f32), b.astype(f32)) for W, b in enc]
+        self._head = [(W.astype(f32), b.astype(f32)) for W, b in layers("wx_head")]
         row = layers("row_mlp")
         W1, b1 = row[0]
-        self._row_first = (np.ascontiguousarray(W1[:model.n_row]), np.ascontiguousarray(W1[model.n_row:]), b1)
-        self._row_rest = row[1:]
-        self._alpha = sd["alpha"]
+        nr = model.n_row
+        W1r = W1[:nr] / self._row_std[:, None]    # fold the row standardisation
+        b1 = b1 - (self._row_mean / self._row_std) @ W1[:nr]
+        self._row_first = (np.ascontiguousarray(W1r[:3]).astype(f32), np.ascontiguousarray(W1[nr:]).astype(f32),
+                           b1.astype(f32))
+        self._Wh = np.ascontiguousarray(W1r[3:]).astype(f32)                    # hat features
+        self._row_rest = [(W.astype(f32), b.astype(f32)) for W, b in row[1:]]
+        self._alpha = sd["alpha"].astype(f32)
         n1 = self.n + 1
         self._s = np.linspace(0.0, 1.0, n1)
-        self._nodes = np.arange(n1, dtype=float)
-        self._n_row = model.n_row
-        self._row_points = []
-        for o in ROW_OFFSETS:
-            q = np.clip(self._s + o / self.n, 0.0, 1.0)
-            pos = q * self.n
-            i0 = np.minimum(np.floor(pos), self.n - 1).astype(int)
-            self._row_points.append((q, i0, pos - i0))
+        K = len(ROW_OFFSETS)
+        self._q = np.stack([np.clip(self._s + o / self.n, 0.0, 1.0) for o in ROW_OFFSETS])   # (K, n+1)
+        self._spline = sd["spline"]                                              # (K, n+1, n+1)
+        self._kk, self._ii = np.meshgrid(np.arange(K), np.arange(n1), indexing="ij")
+        self._rows = np.zeros((n1, 3), dtype=f32)
+        self._rows[:, 0] = self._s
+        self._hats = np.zeros((n1, K, n1), dtype=f32)
         self._cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._cache_size = int(cache_size)
         self._last_key: bytes | None = None
@@ -83,7 +92,9 @@ class GainOperatorBackend:
     def predict_flat(self, tau) -> np.ndarray:
         """Flat gains ``[w_x, W_u.ravel()]`` of one delay, shape ((n+1) + (n+1)^2,), no cache.
 
-        The same computation as :class:`controller.nets.GainOperatorNet`, in NumPy float64.
+        The computation of :class:`controller.nets.GainOperatorNet` in NumPy float32 (the
+        weights' precision), with the input standardisation folded into the first layers;
+        returned as float64.
 
         Parameters
         ----------
@@ -92,31 +103,40 @@ class GainOperatorBackend:
         """
         t = sanitize_tau(tau, self._floor)
         s, n = self._s, self.n
-        z = (np.concatenate([np.log(t), np.clip(s / t, 0.0, 2.0)]) - self._feat_mean) / self._feat_std
-        for W, b in self._enc:
+        z = np.concatenate([np.log(t), np.clip(s / t, 0.0, 2.0)]).astype(np.float32)
+        W, b = self._enc[0]
+        z = _gelu(z @ W + b)
+        for W, b in self._enc[1:]:
             z = _gelu(z @ W + b)
         wx = z
         for i, (W, b) in enumerate(self._head):
             wx = wx @ W + b
             if i < len(self._head) - 1:
                 wx = _gelu(wx)
-        rows = np.empty((n + 1, self._n_row))
-        rows[:, 0], rows[:, 1], rows[:, 2] = s, np.log(t), np.clip(s / t, 0.0, 1.5)
-        for k, (q, i0, w) in enumerate(self._row_points):
-            rho = np.clip(q / (t[i0] * (1 - w) + t[i0 + 1] * w), 0.0, 1.5)
-            rows[:, 3 + k * (n + 1):3 + (k + 1) * (n + 1)] = np.maximum(
-                1.0 - np.abs(rho[:, None] * n - self._nodes[None, :]), 0.0)
+        rows = self._rows
+        rows[:, 1] = np.log(t)
+        rows[:, 2] = np.clip(s / t, 0.0, 1.5)
+        hats = self._hats
+        hats[:] = 0.0
+        tq = np.maximum(self._spline @ t, 1e-3)                                  # (K, n+1)
+        rho = np.clip(self._q / tq, 0.0, 1.5) * n                                # (K, n+1)
+        j0 = np.floor(rho).astype(np.intp)
+        f = rho - j0
+        ok0 = j0 <= n
+        ok1 = j0 + 1 <= n
+        kk, ii = self._kk, self._ii
+        hats[ii[ok0], kk[ok0], j0[ok0]] = 1.0 - f[ok0]
+        hats[ii[ok1], kk[ok1], j0[ok1] + 1] = f[ok1]
+        point = np.einsum("ikj,ik->ij", hats, self._alpha)
         Wr, Wz, b1 = self._row_first
-        point = np.einsum("ikj,ik->ij", rows[:, 3:].reshape(n + 1, len(ROW_OFFSETS), n + 1), self._alpha)
-        rows = (rows - self._row_mean) / self._row_std
-        h = _gelu(rows @ Wr + (z @ Wz + b1))
+        h = _gelu(rows @ Wr + hats.reshape(n + 1, -1) @ self._Wh + (z @ Wz + b1))
         last = len(self._row_rest) - 1
         for i, (W, b) in enumerate(self._row_rest):
             h = h @ W + b
             if i < last:
                 h = _gelu(h)
         h = h + point
-        return np.concatenate([wx, h.ravel()]) * self._out_std + self._out_mean
+        return np.concatenate([wx, h.ravel()]).astype(np.float64) * self._out_std + self._out_mean
 
     def gains(self, tau) -> tuple[np.ndarray, np.ndarray]:
         """``(w_x, W_u)`` of one delay, shapes (n+1,) and (n+1, n+1), cached per delay."""

@@ -1,0 +1,151 @@
+"""Cost table of the controllers: per-step latency at batch 1 on one CPU thread, p50 / p99.
+
+    python benchmarks/bench_learned.py [--calls 2000] [--out docs/results/bench_learned]
+
+Rows: (a) exact law, gains cached; (b) exact law re-solving kernel and gains every step
+(what a noisy or changing tau forces); (c) the DeepONet, eager and folded + TorchScript;
+(d) the gain operator with cached gains and with a new tau every step. Each row is
+measured on the states of the exact closed loop of the paper's D1 and D2 examples, with
+their accuracy (from ``pide evaluate --out docs/results/learned_eval.json`` when present)
+and training time (from the checkpoints) beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+
+def _states(name: str, count: int):
+    from controller.backends import make_backend
+    from pide.closed_loop import simulate
+    from pide.scenario import load_scenario
+
+    sc = load_scenario(name, T=3.0)
+    tr = simulate(sc, make_backend("exact", n=sc.n), keep_u=True)
+    idx = np.linspace(0, tr.U.size - 1, count).astype(int)
+    return sc.tau_samples(), tr.x[idx], tr.u[idx]
+
+
+def _time(fn, states, calls: int, taus=None) -> np.ndarray:
+    tau0, X, Uu = states
+    k = len(X)
+    for i in range(min(20, calls)):            # warm-up
+        fn(tau0 if taus is None else taus[i % len(taus)], X[i % k], Uu[i % k])
+    out = np.empty(calls)
+    clock = time.perf_counter_ns
+    for i in range(calls):
+        tau = tau0 if taus is None else taus[(i + 20) % len(taus)]
+        t0 = clock()
+        fn(tau, X[i % k], Uu[i % k])
+        out[i] = clock() - t0
+    return out / 1e3                            # microseconds
+
+
+def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
+    """Measure every row; returns JSON-able results."""
+    from controller.backends import make_backend
+
+    torch.set_num_threads(1)
+    rows = []
+    for name in ("paper-d1", "paper-d2"):
+        st = _states(name, 200)
+        tau0 = st[0]
+        # a new tau every step: the same profile with a relative perturbation of 1e-9 * k (cache miss each time)
+        new_taus = [tau0 * (1 + 1e-9 * (k + 1)) for k in range(max(calls, resolve_calls) + 40)]
+        exact = make_backend("exact", n=20)
+        cases = [("(a) exact, cached gains", exact.control, calls, None),
+                 ("(b) exact, kernel + gains re-solved every step", make_backend("exact", n=20, cache_size=1).control,
+                  resolve_calls, new_taus)]
+        try:
+            d_eager = make_backend("deeponet", optimized=False)
+            d_fast = make_backend("deeponet")
+            cases += [("(c) DeepONet, eager", d_eager.control, calls, None),
+                      ("(c) DeepONet, folded + TorchScript", d_fast.control, calls, None)]
+        except Exception as exc:  # noqa: BLE001 - a missing checkpoint leaves its rows out
+            print(f"deeponet: {exc}")
+        try:
+            g = make_backend("gain-operator")
+            g2 = make_backend("gain-operator", cache_size=1)
+            cases += [("(d) gain operator, cached gains", g.control, calls, None),
+                      ("(d) gain operator, new tau every step", g2.control, calls, new_taus)]
+        except Exception as exc:  # noqa: BLE001
+            print(f"gain-operator: {exc}")
+        for label, fn, n_calls, taus in cases:
+            us = _time(fn, st, n_calls, taus)
+            rows.append({"case": name, "backend": label, "calls": n_calls, "p50_us": float(np.median(us)),
+                         "p99_us": float(np.percentile(us, 99)), "mean_us": float(us.mean())})
+            print(f"{name:9s} {label:48s} p50 {rows[-1]['p50_us']:9.1f} us  p99 {rows[-1]['p99_us']:9.1f} us")
+    return {"rows": rows, "threads": torch.get_num_threads(), "torch": torch.__version__,
+            "machine": platform.machine(), "cpus": os.cpu_count(), "load_avg": os.getloadavg()}
+
+
+def _training_and_accuracy() -> dict:
+    from controller.learned import DEFAULT_CHECKPOINTS, load_checkpoint
+
+    out = {}
+    ev_path = Path("docs/results/learned_eval.json")
+    ev = json.loads(ev_path.read_text()) if ev_path.is_file() else None
+    for kind in ("deeponet", "gain-operator"):
+        try:
+            ck = load_checkpoint(DEFAULT_CHECKPOINTS[kind], kind)
+        except Exception:  # noqa: BLE001
+            continue
+        info = {"train_seconds": ck["metrics"]["train_seconds"], "parameters": ck["metrics"]["parameters"]}
+        if ev and kind in ev["models"]:
+            m = ev["models"][kind]
+            info.update({"U_err_active_median": m["held_out"]["active_median"],
+                         "U_err_active_p95": m["held_out"]["active_p95"],
+                         "held_out_stabilized": f"{m['summary']['clean']['stabilized_5pct']}/"
+                                                f"{m['summary']['clean']['held_out_pairs']}",
+                         "worst_ratio": m["summary"]["clean"]["worst_ratio"]})
+        out[kind] = info
+    return out
+
+
+def format_markdown(res: dict) -> str:
+    lines = [f"Per-step latency, batch 1, {res['threads']} CPU thread (torch {res['torch']}, load average "
+             f"{res['load_avg'][0]:.2f} while measuring: the machine is shared).", "",
+             "| backend | case | p50 µs | p99 µs |", "| --- | --- | ---: | ---: |"]
+    for r in res["rows"]:
+        lines.append(f"| {r['backend']} | {r['case']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} |")
+    if res.get("learned"):
+        lines += ["", "| learned backend | parameters | training time (s) | U error median / p95 (active samples) |"
+                      " held-out pairs stabilised | worst ‖x(T)‖/‖x0‖ |",
+                  "| --- | ---: | ---: | --- | --- | ---: |"]
+        for kind, i in res["learned"].items():
+            acc = (f"{i['U_err_active_median']:.2%} / {i['U_err_active_p95']:.2%}" if "U_err_active_median" in i
+                   else "—")
+            lines.append(f"| {kind} | {i['parameters']} | {i['train_seconds']:.0f} | {acc} | "
+                         f"{i.get('held_out_stabilized', '—')} | {i.get('worst_ratio', float('nan')):.3g} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--calls", type=int, default=2000)
+    p.add_argument("--resolve-calls", type=int, default=200)
+    p.add_argument("--out", type=Path, default=Path("docs/results/bench_learned"),
+                   help="writes OUT.json and OUT.md")
+    a = p.parse_args()
+    res = run(a.calls, a.resolve_calls)
+    res["learned"] = _training_and_accuracy()
+    md = format_markdown(res)
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.with_suffix(".json").write_text(json.dumps(res, indent=1))
+    a.out.with_suffix(".md").write_text(md + "\n")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
