@@ -13,9 +13,8 @@ COPY plant_sim ./plant_sim
 COPY controller ./controller
 COPY services ./services
 COPY recorder ./recorder
-COPY models ./models
-# editable, so that the shipped checkpoints under controller/checkpoints are found in place
-RUN pip install -e .
+# the shipped checkpoints (controller/checkpoints/*.pt) are package data
+RUN pip install .
 
 RUN mkdir -p /app/runs
 CMD ["pide", "--help"]

@@ -40,8 +40,6 @@ services:
       PIDE_CONNECT: tcp/router:7447
       PIDE_SHADOW: "${SHADOW:-}"
     ipc: "service:router"
-    volumes:
-      - ./models:/app/models:ro
     command: ["pide", "controller", "--run", "${RUN:-compose}", "--backend", "${BACKEND:-exact}", "--exit-on-end"]
 
   plant:
