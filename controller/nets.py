@@ -91,10 +91,13 @@ def sanitize_tau(tau, floor: float = TAU_FLOOR, min_slope: float = 0.5) -> np.nd
     g = s - tau
     if g.max() <= 0:
         return tau
-    gp = g.copy()
+    # gp[i] = max(g[i], gp[i-1]) until gp first turns positive (at i0, where gp[i0] = g[i0]), then
+    # gp[i] = max(g[i], gp[i-1] + step), i.e. gp[i] = step*i + max_{i0 <= k <= i} (g[k] - step*k)
+    gp = np.maximum.accumulate(g)
     step = min_slope / n
-    for i in range(1, gp.size):
-        gp[i] = max(g[i], gp[i - 1] + (step if gp[i - 1] > 0 else 0.0))
+    i0 = int(np.argmax(gp > 0))
+    k = np.arange(i0, gp.size)
+    gp[i0:] = step * k + np.maximum.accumulate(g[i0:] - step * k)
     pos = (gp > 0) & (gp != g)
     tau[pos] = np.maximum(s[pos] - gp[pos], floor)
     return tau
