@@ -40,8 +40,8 @@ CONFIGS = {
                   "model_args": {"state_scaling": "rms"}},
     },
     "gain-operator": {
-        # ~6 min on one shared CPU core for 16000 (tau, gains) pairs
-        "cpu": {"epochs": 100, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 1,
+        # ~5 min on 2 shared CPU cores for 40000 (tau, gains) pairs (pide dataset --gains --d1 10000 --d2 30000)
+        "cpu": {"epochs": 60, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 2,
                 "schedule": "cosine", "model_args": {}},
         "paper": {"epochs": 1000, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 0,
                   "schedule": "cosine", "model_args": {"hidden": 512, "row_hidden": 256}},

@@ -13,9 +13,9 @@ from controller.backends import make_backend
 from controller.learned import DEFAULT_CHECKPOINTS, CheckpointError, load_checkpoint
 
 #: stated accuracy on the six fixed held-out states below (docs/LEARNED.md), |U_hat - U| / |U|:
-#: (median, max). Measured for the shipped checkpoints: deeponet 2.0 % / 22 %, gain-operator 1.5 % / 6.5 %
-#: (the largest errors on paper-d1 at t = 0.5 and 1, where U is small against the state).
-TOLERANCE = {"deeponet": (0.05, 0.30), "gain-operator": (0.03, 0.10)}
+#: (median, max). Measured for the shipped checkpoints: deeponet 1.6 % / 13 %, gain-operator 0.11 % / 4.7 %
+#: (the largest errors on paper-d1 at t = 0.4, early in the transient).
+TOLERANCE = {"deeponet": (0.03, 0.20), "gain-operator": (0.005, 0.08)}
 
 pytestmark = pytest.mark.skipif(not all(p.is_file() for p in DEFAULT_CHECKPOINTS.values()),
                                 reason="shipped checkpoints missing")
@@ -24,13 +24,14 @@ pytestmark = pytest.mark.skipif(not all(p.is_file() for p in DEFAULT_CHECKPOINTS
 @pytest.fixture(scope="module")
 def held_out_states():
     """States of the exact closed loop of the paper examples (never in any training set: the
-    training pairs are random draws) at times where the state is far from converged."""
+    training pairs are random draws) at times where the state is far from converged and U is
+    not near a zero crossing."""
     from pide.closed_loop import simulate
     from pide.scenario import load_scenario
 
     out = []
-    for name, times in (("paper-d1", (0.5, 1.0, 2.0)), ("paper-d2", (0.2, 0.5, 1.0))):
-        sc = load_scenario(name, T=2.5)
+    for name, times in (("paper-d1", (0.4, 2.0, 4.0)), ("paper-d2", (0.2, 0.5, 1.0))):
+        sc = load_scenario(name, T=4.5)
         exact = make_backend("exact", n=sc.n)
         tr = simulate(sc, exact, keep_u=True)
         for t in times:
