@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -111,7 +112,7 @@ def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: b
         t0 = clock()
         Uk = backend.control(tau, obs.x, obs.u)
         ctl[k] = clock() - t0
-        if not np.isfinite(Uk):
+        if not math.isfinite(Uk):
             raise ValueError(f"backend {getattr(backend, 'name', backend)!r} returned non-finite U = {Uk} "
                              f"at t = {obs.t:.6g} (step {k}); it was not applied")
         plant.step(Uk)

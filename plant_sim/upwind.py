@@ -45,8 +45,15 @@ class UpwindPlant:
         ds = 1.0 / self.n
         self._lam = self.dt / ds
         self._mu = (self.dt / (ds * self.tau))[:, None]
-        self._A = integral_matrix(sc.problem.f, self.s)
-        self._c = np.asarray(sc.problem.c(self.s), dtype=float)
+        # x_i <- x_i - lam (x_i - x_{i-1}) + dt (A x)_i + dt c_i u_{i,0} as one matrix for the x part
+        n1 = self.n + 1
+        B = self.dt * integral_matrix(sc.problem.f, self.s)
+        B[np.arange(1, n1), np.arange(1, n1)] += 1.0 - self._lam
+        B[np.arange(1, n1), np.arange(0, n1 - 1)] += self._lam
+        B[0] = 0.0  # x_0 is the boundary value, set from U
+        self._B = B
+        self._dtc = self.dt * np.asarray(sc.problem.c(self.s), dtype=float)
+        self._dtc[0] = 0.0
         self.reset()
 
     def reset(self) -> None:
@@ -77,12 +84,13 @@ class UpwindPlant:
             If ``U`` is not finite (the state is left unchanged).
         """
         U = check_control(U)
-        x, u, lam, dt = self.x, self.u, self._lam, self.dt
-        A, c, mu = self._A, self._c, self._mu
+        u, B, dtc, mu = self.u, self._B, self._dtc, self._mu
+        x = self.x
         for _ in range(self.substeps):
             x[0] = U
-            src = A @ x + c * u[:, 0]
-            x[1:] = x[1:] - lam * (x[1:] - x[:-1]) + dt * src[1:]
+            x = B @ x + dtc * u[:, 0]
+            x[0] = U
             u[:, :-1] += mu * (u[:, 1:] - u[:, :-1])
             u[:, -1] = x[-1]
+        self.x = x
         self.k += 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -34,10 +35,13 @@ def check_state(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     tau = np.asarray(tau, dtype=float)
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    for name, arr, shape in (("tau", tau, (n + 1,)), ("x", x, (n + 1,)), ("u", u, (n + 1, n + 1))):
-        if arr.shape != shape:
-            raise ValueError(f"{name}: expected shape {shape} for n = {n}, got {arr.shape}")
-        if not np.isfinite(arr).all():
-            idx = tuple(int(v) for v in np.argwhere(~np.isfinite(arr))[0])
-            raise ValueError(f"{name}: non-finite value {arr[idx]} at index {idx}")
+    if tau.shape != (n + 1,) or x.shape != (n + 1,) or u.shape != (n + 1, n + 1) or not math.isfinite(
+            tau.sum() + x.sum() + u.sum()):
+        # slow path, only to name what is wrong (a sum of finite values overflows only near 1e308)
+        for name, arr, shape in (("tau", tau, (n + 1,)), ("x", x, (n + 1,)), ("u", u, (n + 1, n + 1))):
+            if arr.shape != shape:
+                raise ValueError(f"{name}: expected shape {shape} for n = {n}, got {arr.shape}")
+            if not np.isfinite(arr).all():
+                idx = tuple(int(v) for v in np.argwhere(~np.isfinite(arr))[0])
+                raise ValueError(f"{name}: non-finite value {arr[idx]} at index {idx}")
     return tau, x, u
