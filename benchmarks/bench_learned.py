@@ -3,7 +3,7 @@
     python benchmarks/bench_learned.py [--calls 2000] [--out docs/results/bench_learned]
 
 Rows: (a) exact law, gains cached; (b) exact law re-solving kernel and gains every step
-(what a noisy or changing tau forces); (c) the DeepONet, eager and folded + TorchScript;
+(what a noisy or changing tau forces); (c) the DeepONet, eager, folded + TorchScript and folded + ONNX Runtime;
 (d) the gain operator with cached gains and with a new tau every step. Each row is
 measured on the states of the exact closed loop of the paper's D1 and D2 examples, with
 their accuracy (from ``pide evaluate --out docs/results/learned_eval.json`` when present)
@@ -67,10 +67,12 @@ def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
                  ("(b) exact, kernel + gains re-solved every step", make_backend("exact", n=20, cache_size=1).control,
                   resolve_calls, new_taus)]
         try:
-            d_eager = make_backend("deeponet", optimized=False)
-            d_fast = make_backend("deeponet")
+            d_eager = make_backend("deeponet", runtime="eager")
+            d_ts = make_backend("deeponet", runtime="torchscript")
             cases += [("(c) DeepONet, eager", d_eager.control, calls, None),
-                      ("(c) DeepONet, folded + TorchScript", d_fast.control, calls, None)]
+                      ("(c) DeepONet, folded + TorchScript", d_ts.control, calls, None)]
+            d_ort = make_backend("deeponet", runtime="onnx")
+            cases += [("(c) DeepONet, folded + ONNX Runtime (default)", d_ort.control, calls, None)]
         except Exception as exc:  # noqa: BLE001 - a missing checkpoint leaves its rows out
             print(f"deeponet: {exc}")
         try:

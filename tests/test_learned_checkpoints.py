@@ -104,3 +104,27 @@ def test_noisy_tau_never_gives_nan():
         for _ in range(20):
             noisy = tau + rng.normal(0, 0.2, 21)
             assert np.isfinite(b.control(noisy, x, u))
+
+
+def test_deeponet_onnx_export_matches_its_checkpoint_and_torch():
+    """The shipped ONNX export is the shipped checkpoint's folded network (hash), and runs it."""
+    import numpy as np
+
+    from controller.backends import make_backend
+    from controller.learned import DEFAULT_CHECKPOINTS
+    from controller.onnx_export import METADATA_KEY, file_sha256, onnx_path_for
+
+    import onnxruntime as ort
+
+    ck = DEFAULT_CHECKPOINTS["deeponet"]
+    sess = ort.InferenceSession(str(onnx_path_for(ck)), providers=["CPUExecutionProvider"])
+    assert sess.get_modelmeta().custom_metadata_map[METADATA_KEY] == file_sha256(ck)
+    fast, eager = make_backend("deeponet"), make_backend("deeponet", runtime="eager")
+    assert fast.runtime == "onnx" and eager.runtime == "eager"
+    rng = np.random.default_rng(7)
+    s = np.linspace(0, 1, 21)
+    for tau in (0.5 * np.exp(-1.6 * s), 3 + 0.5 * np.cos(5 * np.arccos(s))):
+        x = rng.normal(scale=3, size=21)
+        u = rng.normal(scale=3, size=(21, 21))
+        a, b = fast.control(tau, x, u), eager.control(tau, x, u)
+        assert abs(a - b) <= 1e-4 * max(1.0, abs(b)), (a, b)
