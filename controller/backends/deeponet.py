@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from controller.backends.base import check_state
 from controller.learned import build_from_checkpoint, check_compatible, load_checkpoint
 from controller.nets import TAU_FLOOR, sanitize_tau
 
@@ -111,15 +112,13 @@ class DeepONetBackend:
         -------
         float
         """
-        tau = np.asarray(tau, dtype=np.float64)
+        tau, x, u = check_state(self.n, tau, x, u)
         key = tau.tobytes()
         if key != self._tau_key:
-            if tau.shape != (self.n + 1,):
-                raise ValueError(f"tau has shape {tau.shape}; this checkpoint expects ({self.n + 1},)")
             self._buf[0, 1] = sanitize_tau(tau, self._floor)[:, None]
             self._tau_key = key
         self._buf[0, 0] = u
-        self._buf[0, 2] = np.asarray(x)[:, None]
+        self._buf[0, 2] = x[:, None]
         if self._ort is not None:
             return float(self._ort.run(None, self._ort_feed)[0][0])
         with torch.inference_mode():

@@ -13,6 +13,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from controller.backends.base import check_state
 from controller.learned import build_from_checkpoint, check_compatible, load_checkpoint
 from controller.nets import ROW_OFFSETS, sanitize_tau
 
@@ -177,8 +178,9 @@ class GainOperatorBackend:
         -------
         float
         """
-        _, w, Wu = self._lookup(np.asarray(tau, dtype=np.float64))
-        return float(w @ x + Wu @ np.ravel(u))
+        tau, x, u = check_state(self.n, tau, x, u)
+        _, w, Wu = self._lookup(tau)
+        return float(w @ x + Wu @ u.ravel())
 
 
 def make(checkpoint=None, **options) -> GainOperatorBackend:
