@@ -47,7 +47,7 @@ def limit_math_threads(command: str | None) -> None:
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """Return the top-level parser, configuring only the sub-command named in ``argv``."""
-    parser = argparse.ArgumentParser(prog="pide", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pide", description="Run, compare and benchmark backstepping and neural-operator controllers of the delayed PIDE.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = next((a for a in argv if not a.startswith("-")), None)
     for name, (module, help_text) in COMMANDS.items():
@@ -74,6 +74,12 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:  # output piped into e.g. `head`
         return 0
+    except (FileNotFoundError, ValueError) as exc:
+        # bad input (missing file, invalid scenario, checkpoint or option): the message names it
+        if os.environ.get("PIDE_DEBUG") == "1":
+            raise
+        print(f"pide {args.command}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover
