@@ -86,7 +86,7 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
     return {"recorder": rec, "controller": ctl, "plant": plant}
 
 
-def _stop(proc: subprocess.Popen, grace: float) -> int:
+def stop_process(proc: subprocess.Popen, grace: float) -> int:
     """Wait ``grace`` s, then SIGTERM, then SIGKILL; return the exit code."""
     try:
         return proc.wait(timeout=grace)
@@ -238,15 +238,15 @@ def run(args: argparse.Namespace) -> int:
                 procs["plant"].send_signal(signal.SIGTERM)
                 break
             time.sleep(0.05)
-        codes["plant"] = _stop(procs["plant"], max(1.0, deadline - time.monotonic()))
-        codes["controller"] = _stop(procs["controller"], 15)
-        codes["recorder"] = _stop(procs["recorder"], 30)
+        codes["plant"] = stop_process(procs["plant"], max(1.0, deadline - time.monotonic()))
+        codes["controller"] = stop_process(procs["controller"], 15)
+        codes["recorder"] = stop_process(procs["recorder"], 30)
     except KeyboardInterrupt:
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
         for name, p in procs.items():
-            codes[name] = _stop(p, 10)
+            codes[name] = stop_process(p, 10)
     finally:
         for p in procs.values():
             if p.poll() is None:

@@ -45,15 +45,9 @@ def spawn(args: list[str], log: Path, env: dict | None = None) -> subprocess.Pop
 
 def finish(p: subprocess.Popen, timeout: float = 20.0) -> int:
     """Wait for ``p``; SIGTERM then SIGKILL it if it does not exit in time. Returns the exit code."""
-    try:
-        return p.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        p.send_signal(signal.SIGTERM)
-        try:
-            return p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            return p.wait()
+    from services.up import stop_process
+
+    return stop_process(p, timeout)
 
 
 def wait_until(pred, timeout: float, what: str, step: float = 0.05):
