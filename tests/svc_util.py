@@ -6,7 +6,6 @@ multicast scouting off (the default of :mod:`services.session`).
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import time
