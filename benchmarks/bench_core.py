@@ -21,7 +21,7 @@ import numpy as np
 from controller.backends import make_backend
 from controller.backstepping import solve_kernel
 from controller.gains import build_gains
-from pide.closed_loop import simulate
+from plant_sim.closed_loop import simulate
 from pide.delay import DelayProfile
 from pide.scenario import load_scenario
 

@@ -27,7 +27,7 @@ import torch  # noqa: E402
 
 def _states(name: str, count: int):
     from controller.backends import make_backend
-    from pide.closed_loop import simulate
+    from plant_sim.closed_loop import simulate
     from pide.scenario import load_scenario
 
     sc = load_scenario(name, T=3.0)

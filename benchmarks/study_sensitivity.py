@@ -14,7 +14,7 @@ import argparse
 import json
 
 from controller.backends import make_backend
-from pide.closed_loop import simulate
+from plant_sim.closed_loop import simulate
 from pide.scenario import load_scenario
 
 TIMES = (2, 4, 8, 16)

@@ -33,7 +33,7 @@ grid ``s_i = i/n``, ``r_j = j/n`` (``n = 20`` in the paper):
     exactly linear in ``(x, u)``.
 
 Delay samples made non-physical by measurement noise go through
-:func:`sanitize_tau` (positive floor, then projection onto the admissible class)
+:func:`controller.delay_rules.sanitize_tau` (positive floor, then projection onto the admissible class)
 before any learned model sees them; the rule never produces NaN.
 """
 
@@ -43,65 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-#: Default positive floor for noisy delay samples, seconds.  Half the smallest
-#: value of tau(1) in the paper's D2 family (0.4 e^{-2.4} = 0.036).
-TAU_FLOOR = 0.018
-
-
-# --------------------------------------------------------------------------- tau rules
-def sanitize_tau(tau, floor: float = TAU_FLOOR, min_slope: float = 0.5) -> np.ndarray:
-    """Map measured delay samples to an admissible delay, never NaN.
-
-    Rule, in order:
-
-    1. non-finite samples are replaced by the floor;
-    2. every sample is clipped to ``tau_i >= floor`` (delays are positive);
-    3. projection onto the class condition "tau' < 1 where tau(s) < s": with
-       ``g = s - tau``, build ``g_p`` from ``s = 0`` upwards as
-       ``g_p[i] = max(g[i], g_p[i-1])``, and, once ``g_p`` is positive,
-       ``g_p[i] = max(g[i], g_p[i-1] + min_slope * h)`` (so ``tau' <= 1 - min_slope``
-       between samples there, which the cubic spline of the exact law then
-       keeps below 1); where ``g_p > 0`` the delay becomes ``s - g_p``
-       (``>= floor``, since it is a previous admissible sample plus a shift).
-       Where ``g_p <= 0`` (every D1 delay, and D2 below ``q*``) the samples are kept.
-
-    A delay of the paper's D2 family has ``g' > 1`` where ``g > 0``, so clean
-    samples pass unchanged.
-
-    Parameters
-    ----------
-    tau : array_like, shape (n+1,)
-        Measured delay on the grid ``s_i = i/n``, seconds.
-    floor : float
-        Smallest admissible delay, seconds.
-    min_slope : float
-        Smallest slope of ``g`` imposed where ``g > 0`` (dimensionless, in [0, 1)).
-
-    Returns
-    -------
-    ndarray, shape (n+1,), float64
-        The sanitized delay; equal to ``tau`` when ``tau`` is already admissible
-        with margin.
-    """
-    tau = np.array(tau, dtype=np.float64, copy=True)
-    tau[~np.isfinite(tau)] = floor
-    tau = np.maximum(tau, floor)
-    n = tau.size - 1
-    s = np.linspace(0.0, 1.0, tau.size)
-    g = s - tau
-    if g.max() <= 0:
-        return tau
-    # gp[i] = max(g[i], gp[i-1]) until gp first turns positive (at i0, where gp[i0] = g[i0]), then
-    # gp[i] = max(g[i], gp[i-1] + step), i.e. gp[i] = step*i + max_{i0 <= k <= i} (g[k] - step*k)
-    gp = np.maximum.accumulate(g)
-    step = min_slope / n
-    i0 = int(np.argmax(gp > 0))
-    k = np.arange(i0, gp.size)
-    gp[i0:] = step * k + np.maximum.accumulate(g[i0:] - step * k)
-    pos = (gp > 0) & (gp != g)
-    tau[pos] = np.maximum(s[pos] - gp[pos], floor)
-    return tau
-
+from controller.delay_rules import TAU_FLOOR, sanitize_tau
 
 def tau_features(tau: torch.Tensor) -> torch.Tensor:
     """Input features of the gain operator.
@@ -505,7 +447,7 @@ def build_model(kind: str, args: dict) -> nn.Module:
 
 
 __all__ = [
-    "TAU_FLOOR", "sanitize_tau", "tau_features", "branch_input", "trunk_grid",
+    "tau_features", "branch_input", "trunk_grid",
     "DeepONet", "GainOperatorNet", "count_parameters", "build_model",
 ]
 

@@ -31,7 +31,9 @@ import time
 
 import numpy as np
 
+from controller.options import backend_options
 from services import keys, runtime, schema
+from services.metrics import hist_stats, new_histogram
 from services.session import add_session_args, open_session, options_from_args
 
 NODE = "controller"
@@ -50,16 +52,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exit-on-end", action="store_true", help="exit when the plant ends the run")
     parser.add_argument("--meta-timeout", type=float, default=5.0, help="seconds to wait for the run metadata")
     add_session_args(parser)
-
-
-def backend_options(name: str, scenario, checkpoint: str | None = None, kernel_n: int | None = None) -> dict:
-    """Options for ``make_backend`` exactly as ``pide simulate`` builds them (``pide.cli_args.backend_options``):
-    the scenario's grid n and coefficients c, f, plus the checkpoint / kernel grid if given."""
-    from types import SimpleNamespace
-
-    from pide.cli_args import backend_options as core_options
-
-    return core_options(SimpleNamespace(backend=name, checkpoint=checkpoint, kernel_n=kernel_n), scenario)
 
 
 class ControllerNode:
@@ -222,7 +214,7 @@ class ControllerNode:
             t0 = time.perf_counter()
             self.backends[name] = make_backend(name, **opts)
             self.bus.log.info(f"backend {name} for n = {meta.n} built in {time.perf_counter() - t0:.3f} s")
-            self.compute[name] = _hist()
+            self.compute[name] = new_histogram()
 
     def _control(self, name: str, st: schema.StateData) -> tuple[float, int, int]:
         """``(U, compute_ns, gain_solve_ns)``; raises ValueError with the backend's reason."""
@@ -339,8 +331,6 @@ class ControllerNode:
                 break
             if exit_on_end and self.ended.is_set():
                 break
-        from plant_sim.node import hist_stats
-
         stats = {
             "backend": self.backend_name, "shadow": self.shadow_name, "received": self.received,
             "skipped": self.skipped, "answered": self.answered, "shadowed": self.shadowed, "rejected": self.rejected,
@@ -349,12 +339,6 @@ class ControllerNode:
         }
         self.bus.end(status, steps=self.answered, stats=stats)
         return {"status": status, "published": dict(self.bus.published), **stats}
-
-
-def _hist():
-    from hdrh.histogram import HdrHistogram
-
-    return HdrHistogram(1, 60 * 10**9, 3)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,10 +1,11 @@
 """pide: control of a first-order PIDE with spatially-varying state delay.
 
-The shared, middleware-free core lives here: the problem definition
-(:mod:`pide.problem`), scenarios (:mod:`pide.scenario`), the safe expression
-language used in scenario files (:mod:`pide.expr`), the paper's random
-families (:mod:`pide.families`) and the in-process closed loop
-(:mod:`pide.closed_loop`).
+This package is the problem definition that every other layer builds on: the safe
+expression language of scenario files (:mod:`pide.expr`), delay profiles and their
+classes D1/D2 (:mod:`pide.delay`), the problem (:mod:`pide.problem`), scenarios and presets
+(:mod:`pide.scenario`), the paper's random families (:mod:`pide.families`), grid norms
+(:mod:`pide.norms`) and the scenario flags of the command line (:mod:`pide.cli_args`).
+It imports no middleware, no logging format and no other pide package.
 """
 
 __version__ = "0.1.0"

@@ -1,4 +1,4 @@
-"""Command-line flags shared by every command that builds a scenario or a backend."""
+"""Command-line flags shared by every command that builds a scenario."""
 
 from __future__ import annotations
 
@@ -29,15 +29,3 @@ def scenario_from_args(args):
 
     return load_scenario(args.scenario, n=args.n, T=args.T, scheme=args.scheme, control_period=args.control_period,
                          dt=args.dt, plant_cells=args.plant_cells, sensor=getattr(args, "sensor", None))
-
-
-def backend_options(args, scenario) -> dict:
-    """Options for :func:`controller.backends.make_backend` from ``--checkpoint``/``--kernel-n`` and the scenario."""
-    opts: dict = {"n": scenario.n, "c": scenario.problem.c, "f": scenario.problem.f}
-    if getattr(args, "checkpoint", None):
-        opts["checkpoint"] = args.checkpoint
-    if getattr(args, "kernel_n", None):
-        if args.backend != "exact":
-            raise ValueError("--kernel-n applies to the exact backend only")
-        opts["kernel_n"] = args.kernel_n
-    return opts

@@ -36,8 +36,10 @@ import time
 import numpy as np
 
 # the scenario flags and their parsing are shared with ``pide simulate`` (re-exported for ``pide up``)
-from pide.cli_args import add_scenario_args, scenario_from_args  # noqa: F401
+from pide.cli_args import add_scenario_args, scenario_from_args
+from pide.norms import l2_norm
 from services import keys, runtime, schema
+from services.metrics import hist_stats, new_histogram
 from services.session import add_session_args, open_session, options_from_args
 
 NODE = "plant"
@@ -61,35 +63,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="seconds to keep the session after the end message (lets it drain)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     add_session_args(parser)
-
-
-def _hist():
-    from hdrh.histogram import HdrHistogram
-
-    return HdrHistogram(1, 60 * 10**9, 3)
-
-
-def hist_stats(h, scale: float = 1e-3) -> dict:
-    """p50/p90/p99/p99.9/max/mean/count of an HdrHistogram in ``scale`` units (default ns -> us)."""
-    if h.get_total_count() == 0:
-        return {"count": 0}
-    return {
-        "count": int(h.get_total_count()),
-        "p50": h.get_value_at_percentile(50) * scale,
-        "p90": h.get_value_at_percentile(90) * scale,
-        "p99": h.get_value_at_percentile(99) * scale,
-        "p99.9": h.get_value_at_percentile(99.9) * scale,
-        "max": h.get_max_value() * scale,
-        "mean": h.get_mean_value() * scale,
-    }
-
-
-def l2_norm(x: np.ndarray) -> float:
-    """L2 norm on [0, 1] of grid samples (trapezoid), as ``pide simulate`` reports it."""
-    n = x.size - 1
-    w = np.full(n + 1, 1.0 / n)
-    w[[0, -1]] *= 0.5
-    return float(np.sqrt((x**2) @ w))
 
 
 class PlantNode:
@@ -132,7 +105,7 @@ class PlantNode:
         self.plant = make_plant(scenario)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.event_counts: dict[str, int] = {}
-        self.rtt = _hist()
+        self.rtt = new_histogram()
         self.rejected = 0
         self.stale = 0
         self.deadline_misses = 0

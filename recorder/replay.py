@@ -54,7 +54,7 @@ def _diff(a: dict[int, float], b: dict[int, float]) -> dict:
 def offline(log, backend: str, checkpoint: str | None) -> dict:
     """Evaluate ``backend`` on every recorded state; compare with the recorded U and shadows."""
     from controller.backends import make_backend
-    from controller.node import backend_options
+    from controller.options import backend_options
 
     from pide.scenario import Scenario
 

@@ -50,22 +50,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-def child_env(env: dict | None = None) -> dict:
-    """``env`` (default: this process's environment) with single-threaded BLAS/OpenMP unless set.
-
-    See :func:`pide.cli.limit_math_threads`, which does the same for a command started directly.
-    """
-    import os
-
-    from pide.cli import THREAD_VARS
-
-    out = dict(os.environ if env is None else env)
-    for v in THREAD_VARS:
-        out.setdefault(v, "1")
-    out.setdefault("PYTHONUNBUFFERED", "1")
-    return out
-
-
 def stop_event() -> threading.Event:
     """An event set by SIGINT or SIGTERM (installed in the main thread)."""
     ev = threading.Event()

@@ -11,9 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-from services.runtime import child_env
+from services.local import free_ports, single_threaded_env, stop_process
 from services.session import SessionOptions, open_session
-from services.up import free_ports
 
 
 def ports(k: int) -> list[int]:
@@ -32,20 +31,18 @@ def peer(listen: list[str] | None = None, connect: list[str] | None = None):
 
 
 def spawn(args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
-    """``python -m pide.cli ARGS`` with stdout+stderr to ``log``."""
+    """``python -m pide_cli ARGS`` with stdout+stderr to ``log``."""
     fh = open(log, "wb")
-    e = child_env()
+    e = single_threaded_env()
     if env:
         e.update(env)
-    p = subprocess.Popen([sys.executable, "-m", "pide.cli", *args], stdout=fh, stderr=subprocess.STDOUT, env=e)
+    p = subprocess.Popen([sys.executable, "-m", "pide_cli", *args], stdout=fh, stderr=subprocess.STDOUT, env=e)
     fh.close()
     return p
 
 
 def finish(p: subprocess.Popen, timeout: float = 20.0) -> int:
     """Wait for ``p``; SIGTERM then SIGKILL it if it does not exit in time. Returns the exit code."""
-    from services.up import stop_process
-
     return stop_process(p, timeout)
 
 

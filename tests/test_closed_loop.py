@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from controller.backends import make_backend
-from pide.closed_loop import simulate
+from plant_sim.closed_loop import simulate
 from pide.scenario import load_scenario
 
 from conftest import observed_order
@@ -44,7 +44,7 @@ def test_finite_time_convergence_on_characteristics(name, T):
 
 
 def test_cli_json_summary():
-    out = subprocess.run([sys.executable, "-m", "pide.cli", "simulate", "--scenario", "paper-d2", "--T", "4", "--json"],
+    out = subprocess.run([sys.executable, "-m", "pide_cli", "simulate", "--scenario", "paper-d2", "--T", "4", "--json"],
                          capture_output=True, text=True, timeout=120, check=True)
     d = json.loads(out.stdout)
     assert d["domain"] == "D2" and d["steps"] == 800
@@ -58,7 +58,7 @@ def test_cli_json_summary():
 
 
 def test_cli_reports_bad_input():
-    out = subprocess.run([sys.executable, "-m", "pide.cli", "simulate", "--scenario", "paper-d2", "--n", "40", "--dt", "0.005"],
+    out = subprocess.run([sys.executable, "-m", "pide_cli", "simulate", "--scenario", "paper-d2", "--n", "40", "--dt", "0.005"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "breaks CFL" in out.stderr

@@ -26,7 +26,7 @@ def held_out_states():
     """States of the exact closed loop of the paper examples (never in any training set: the
     training pairs are random draws) at times where the state is far from converged and U is
     not near a zero crossing."""
-    from pide.closed_loop import simulate
+    from plant_sim.closed_loop import simulate
     from pide.scenario import load_scenario
 
     out = []

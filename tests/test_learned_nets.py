@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from controller.nets import (DeepONet, GainOperatorNet, branch_input, count_parameters, row_features,
-                             sanitize_tau, tau_features)
+from controller.delay_rules import sanitize_tau
+from controller.nets import DeepONet, GainOperatorNet, branch_input, count_parameters, row_features, tau_features
 
 S = np.linspace(0.0, 1.0, 21)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from pide.dataset import generate_gains, generate_trajectories, load_meta, load_split, split_pairs
+from training.dataset import generate_gains, generate_trajectories, load_meta, load_split, split_pairs
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +95,7 @@ def _losses(ck):
 
 
 def test_tiny_training_lowers_the_loss_and_resumes(traj_dir, gains_dir, tmp_path):
-    from pide.train import train
+    from training.train import train
 
     ck2 = train("deeponet", traj_dir, tmp_path / "d.pt", overrides={"epochs": 4, "batch_size": 128,
                                                                     "samples_per_epoch": 2000}, progress=False)
@@ -112,7 +112,7 @@ def test_tiny_training_lowers_the_loss_and_resumes(traj_dir, gains_dir, tmp_path
 
 
 def test_resume_continues_the_same_run(gains_dir, tmp_path):
-    from pide.train import train
+    from training.train import train
 
     full = train("gain-operator", gains_dir, tmp_path / "a.pt", overrides={"epochs": 4}, progress=False)
     # the same run stopped after 2 epochs (time limit 0) and resumed
@@ -126,8 +126,8 @@ def test_resume_continues_the_same_run(gains_dir, tmp_path):
 
 
 def test_evaluation_produces_the_table(traj_dir, gains_dir, tmp_path):
-    from pide.evaluate import evaluate
-    from pide.train import train
+    from training.evaluate import evaluate
+    from training.train import train
 
     d = tmp_path / "d.pt"
     g = tmp_path / "g.pt"

@@ -14,7 +14,7 @@ import pytest
 import zenoh
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
-from pide.closed_loop import simulate
+from plant_sim.closed_loop import simulate
 from pide.scenario import load_scenario
 from plant_sim.node import PlantNode
 from recorder.mcapfile import read_run
@@ -149,7 +149,7 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
         bus.put(keys.state(run), schema.encode_state(run, 7, 0.035, tau, x, u))
         c = controls.get(timeout=10)
         from controller.backends import make_backend
-        from controller.node import backend_options
+        from controller.options import backend_options
 
         assert c.seq == 7 and c.backend == "exact"
         assert c.u == make_backend("exact", **backend_options("exact", sc)).control(tau, x, u)
@@ -233,7 +233,7 @@ def test_nodes_refuse_bad_options_with_a_clear_message(args, message):
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "pide.cli", *args], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "pide_cli", *args], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and message in r.stderr, (r.returncode, r.stderr)
 
 
@@ -268,7 +268,7 @@ def test_lockstep_survives_a_controller_restart_and_still_equals_simulate(tmp_pa
     assert "[republish]" in text
     assert out["published"][keys.state(run)] == K + 1 + out["republished"]
     from controller.backends import make_backend
-    from controller.node import backend_options
+    from controller.options import backend_options
 
     sc = load_scenario("paper-d2", T=T)
     ref = simulate(sc, make_backend("exact", **backend_options("exact", sc)))

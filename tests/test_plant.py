@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from controller.backends import make_backend
-from pide.closed_loop import simulate
+from plant_sim.closed_loop import simulate
 from pide.scenario import load_scenario
 from plant_sim import make_plant
 

@@ -11,7 +11,7 @@ from svc_util import ep, finish, ports, spawn
 
 
 def _pide(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "pide.cli", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "pide_cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import sys
 
 def test_bench_latency_reports_loop_raw_and_ratio():
     count = 150
-    r = subprocess.run([sys.executable, "-m", "pide.cli", "bench", "latency", "--n", "8", "--count", str(count),
+    r = subprocess.run([sys.executable, "-m", "pide_cli", "bench", "latency", "--n", "8", "--count", str(count),
                         "--json"], capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
@@ -26,6 +26,6 @@ def test_bench_latency_reports_loop_raw_and_ratio():
 
 
 def test_bench_rejects_bad_sizes():
-    r = subprocess.run([sys.executable, "-m", "pide.cli", "bench", "latency", "--n", "2", "--count", "20"],
+    r = subprocess.run([sys.executable, "-m", "pide_cli", "bench", "latency", "--n", "2", "--count", "20"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "grid sizes must be >= 4" in r.stderr

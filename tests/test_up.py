@@ -13,7 +13,7 @@ from services import keys
 
 
 def _pide(*args, timeout=180):
-    return subprocess.run([sys.executable, "-m", "pide.cli", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "pide_cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
 def test_up_lockstep_equals_simulate_and_loses_nothing(tmp_path):
@@ -81,7 +81,7 @@ def test_up_shuts_everything_down_cleanly_on_sigterm(tmp_path):
     import signal
     import time
 
-    p = subprocess.Popen([sys.executable, "-m", "pide.cli", "up", "--T", "400", "--out", str(tmp_path), "--run",
+    p = subprocess.Popen([sys.executable, "-m", "pide_cli", "up", "--T", "400", "--out", str(tmp_path), "--run",
                           "term", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     plant_log = tmp_path / "term.plant.log"
     deadline = time.monotonic() + 60

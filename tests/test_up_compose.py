@@ -89,7 +89,7 @@ def test_compose_commands_run_as_local_processes_against_a_local_router(tmp_path
             env["PIDE_CONNECT"] = ep(port)  # the local router instead of the compose service
             cmd = [interpolate(w, values) for w in spec["command"]]
             assert cmd[0] == "pide"
-            cmd = [sys.executable, "-m", "pide.cli", *cmd[1:]]
+            cmd = [sys.executable, "-m", "pide_cli", *cmd[1:]]
             cmd = [str(tmp_path) + "/" if w == "/app/runs/" else w for w in cmd]
             fh = open(tmp_path / f"{name}.log", "wb")
             procs[name] = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,

@@ -12,7 +12,7 @@ head layer). Runtimes (``runtime=``):
 - ``"auto"`` (default): ``"onnx"`` when onnxruntime and a matching export are there, else
   ``"torchscript"``.
 
-Delay samples pass through :func:`controller.nets.sanitize_tau` first (positive floor, class
+Delay samples pass through :func:`controller.delay_rules.sanitize_tau` first (positive floor, class
 projection).
 """
 
@@ -23,7 +23,7 @@ import torch
 
 from controller.backends.base import check_state
 from controller.learned import build_from_checkpoint, check_compatible, load_checkpoint
-from controller.nets import TAU_FLOOR, sanitize_tau
+from controller.delay_rules import TAU_FLOOR, sanitize_tau
 
 
 class DeepONetBackend:

@@ -15,7 +15,8 @@ import numpy as np
 
 from controller.backends.base import check_state
 from controller.learned import build_from_checkpoint, check_compatible, load_checkpoint
-from controller.nets import ROW_OFFSETS, sanitize_tau
+from controller.delay_rules import sanitize_tau
+from controller.nets import ROW_OFFSETS
 
 _GELU_C = float(np.sqrt(2.0 / np.pi))
 
@@ -100,7 +101,7 @@ class GainOperatorBackend:
         Parameters
         ----------
         tau : array_like, shape (n+1,)
-            Delay samples, seconds (sanitized here by :func:`controller.nets.sanitize_tau`).
+            Delay samples, seconds (sanitized here by :func:`controller.delay_rules.sanitize_tau`).
         """
         t = sanitize_tau(tau, self._floor)
         s, n = self._s, self.n

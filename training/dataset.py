@@ -12,8 +12,8 @@ train / validation / test, reproducible from the seed:
     Pairs ``(tau, w_x, W_u)``: one kernel solve per random delay, no simulation.
     ``--noisy-frac`` adds delays measured with Gaussian noise (``--noise-sigma``):
     the input stored is the sanitized measurement
-    (:func:`controller.nets.sanitize_tau`, what a learned backend is fed), the
-    target the exact gains of :func:`controller.learned.admissible_tau` of the same
+    (:func:`controller.delay_rules.sanitize_tau`, what a learned backend is fed), the
+    target the exact gains of :func:`controller.delay_rules.admissible_tau` of the same
     measurement (what the exact law is fed), so the operator also learns the law
     that the exact backend computes from a noisy measurement.
 
@@ -333,8 +333,8 @@ def generate_gains(out, d1: int, d2: int, seed: int = 0, n: int = 20, noisy_frac
     from tqdm import tqdm
 
     from controller.gains import build_gains
-    from controller.learned import admissible_tau
-    from controller.nets import sanitize_tau
+    from controller.delay_rules import admissible_tau
+    from controller.delay_rules import sanitize_tau
     from pide.delay import DelayProfile
     from pide.expr import Expression
     from pide.scenario import load_scenario
@@ -457,7 +457,7 @@ def record_closed_loop(sc, backend) -> dict:
         output for the state published at ``t_k``), and ``x0_norm``, ``final_norm``
         (L2 norms of ``x`` at ``t = 0`` and ``t = T``).
     """
-    from pide.closed_loop import simulate
+    from plant_sim.closed_loop import simulate
 
     tr = simulate(sc, backend, keep_u=True)
     nrm = tr.x_norm()

@@ -2,7 +2,7 @@
 
 No Docker, no router: the three nodes are Zenoh peers on loopback with explicit endpoints
 (recorder listens on R; controller listens on C and connects to R; plant listens on P and
-connects to R and C), multicast scouting off. Each node is ``python -m pide.cli <node> ...``
+connects to R and C), multicast scouting off. Each node is ``python -m pide_cli <node> ...``
 with its log in ``<out>/<run>.<node>.log``. The plant waits for the controller and the
 recorder, runs the scenario, publishes its end-of-run summary; controller and recorder
 exit on it; the MCAP file is then read back and summarised: steps, messages published /
@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plant_sim.node import add_scenario_args
+from pide.cli_args import add_scenario_args, scenario_from_args
+from services.local import free_ports, single_threaded_env, stop_process
 
 NODES = ("recorder", "controller", "plant")
 
@@ -47,23 +48,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
-def free_ports(k: int) -> list[int]:
-    """``k`` distinct free TCP ports on 127.0.0.1."""
-    socks, ports = [], []
-    for _ in range(k):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
-
-
 def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Path) -> dict[str, list[str]]:
-    """The three node command lines (``python -m pide.cli ...``) for this run."""
+    """The three node command lines (``python -m pide_cli ...``) for this run."""
     ep = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(NODES, ports)}
-    base = [sys.executable, "-m", "pide.cli"]
+    base = [sys.executable, "-m", "pide_cli"]
     common = ["--run", run, "--zenoh-mode", "peer"]
     rec = base + ["recorder", *common, "--out", str(out / f"{run}.mcap"), "--exit-on-end",
                   "--listen", ep["recorder"]]
@@ -84,19 +72,6 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
         if v is not None:
             plant += [f"--{flag.replace('_', '-')}", str(v)]
     return {"recorder": rec, "controller": ctl, "plant": plant}
-
-
-def stop_process(proc: subprocess.Popen, grace: float) -> int:
-    """Wait ``grace`` s, then SIGTERM, then SIGKILL; return the exit code."""
-    try:
-        return proc.wait(timeout=grace)
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(timeout=5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.wait()
 
 
 def summarize(mcap_path: str | Path) -> dict:
@@ -200,8 +175,6 @@ def run(args: argparse.Namespace) -> int:
         for nm in (args.backend, args.shadow):
             if nm is not None and nm not in available():
                 raise ValueError(f"unknown backend {nm!r}; available: {', '.join(available())}")
-        from plant_sim.node import scenario_from_args
-
         sc = scenario_from_args(args)
     except ValueError as exc:
         print(f"pide up: {exc}", file=sys.stderr)
@@ -210,9 +183,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     ports = list(args.ports) if args.ports else free_ports(3)
     cmds = node_commands(args, run_id, ports, out)
-    from services.runtime import child_env
-
-    env = child_env()
+    env = single_threaded_env()
     procs: dict[str, subprocess.Popen] = {}
     logs = {n: out / f"{run_id}.{n}.log" for n in NODES}
     t0 = time.monotonic()

@@ -22,7 +22,8 @@ import subprocess
 import sys
 import time
 
-from plant_sim.node import hist_stats
+from services.local import free_ports
+from services.metrics import hist_stats, new_histogram
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -46,8 +47,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def _ports(base: int, k: int) -> list[int]:
     if base:
         return list(range(base, base + k))
-    from services.up import free_ports
-
     return free_ports(k)
 
 
@@ -75,12 +74,10 @@ def run_pong(args) -> int:
 def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, reply_bytes: int) -> dict:
     """Raw Zenoh ping-pong round trip with State-sized pings and Control-sized replies."""
     import zenoh
-    from hdrh.histogram import HdrHistogram
-
     from services.session import SessionOptions, open_session
 
     key = f"pide/bench/ping{n}"
-    pong = subprocess.Popen([sys.executable, "-m", "pide.cli", "bench", "pong", "--listen", f"tcp/127.0.0.1:{port}",
+    pong = subprocess.Popen([sys.executable, "-m", "pide_cli", "bench", "pong", "--listen", f"tcp/127.0.0.1:{port}",
                              "--reply-bytes", str(reply_bytes), "--key", key])
     s = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
@@ -96,7 +93,7 @@ def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, repl
         else:
             raise RuntimeError("bench pong did not come up within 30 s")
         payload = bytes(state_bytes)
-        h = HdrHistogram(1, 60 * 10**9, 3)
+        h = new_histogram()
         period = int(1e9 / rate) if rate > 0 else 0
         lost = 0
         tick = time.monotonic_ns()
@@ -139,7 +136,7 @@ def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str
     sc = load_scenario(scenario, n=n, T=round(count * base.control_period, 12))
     run = f"bench-n{n}-{int(time.time())}"
     ctl_ep, plant_ep = (f"tcp/127.0.0.1:{p}" for p in ports)
-    ctl = subprocess.Popen([sys.executable, "-m", "pide.cli", "controller", "--run", run, "--backend", backend,
+    ctl = subprocess.Popen([sys.executable, "-m", "pide_cli", "controller", "--run", run, "--backend", backend,
                             "--exit-on-end", "--listen", ctl_ep], stdout=subprocess.DEVNULL)
     log = runtime.setup_logging("bench-plant", level="WARNING")
     bus = runtime.Bus(open_session(SessionOptions(listen=[plant_ep], connect=[ctl_ep])), run, "plant", log)

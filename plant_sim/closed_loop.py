@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pide.norms import l2_norm
+from plant_sim import make_plant
+
 
 @dataclass
 class Trajectory:
@@ -43,18 +46,7 @@ class Trajectory:
 
     def x_norm(self) -> np.ndarray:
         """L2 norm of x on [0, 1] at each sample (trapezoid), shape (K+1,)."""
-        n = self.x.shape[1] - 1
-        w = np.full(n + 1, 1.0 / n)
-        w[[0, -1]] *= 0.5
-        return np.sqrt((self.x**2) @ w)
-
-
-def l2_norm(x: np.ndarray) -> float:
-    """L2 norm on [0, 1] of grid samples ``x`` (shape (n+1,)), trapezoid rule."""
-    n = x.size - 1
-    w = np.full(n + 1, 1.0 / n)
-    w[[0, -1]] *= 0.5
-    return float(np.sqrt((x**2) @ w))
+        return l2_norm(self.x)
 
 
 def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: bool = False,
@@ -84,8 +76,6 @@ def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: b
     ValueError
         If the backend returns a non-finite U (it is never applied).
     """
-    from plant_sim import make_plant
-
     sc = scenario if scenario._checked else scenario.validate()
     plant = make_plant(sc) if plant is None else plant
     plant.reset()

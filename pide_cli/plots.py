@@ -11,7 +11,7 @@ def plot_closed_loop(traj, scenario, path: str, title: str | None = None) -> Non
     Parameters
     ----------
     traj : Trajectory
-        From :func:`pide.closed_loop.simulate`.
+        From :func:`plant_sim.closed_loop.simulate`.
     scenario : Scenario
     path : str
         Output PNG file.

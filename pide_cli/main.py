@@ -12,19 +12,21 @@ import importlib
 import os
 import sys
 
+from services.local import THREAD_VARS
+
 #: sub-command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": ("pide.simulate_cmd", "run the closed loop in one process (no middleware)"),
+    "simulate": ("pide_cli.simulate", "run the closed loop in one process (no middleware)"),
     "plant": ("plant_sim.node", "plant simulator node: publishes x and u on Zenoh"),
     "controller": ("controller.node", "controller node: answers each state with U(t)"),
     "recorder": ("recorder.node", "recorder node: logs every pide/** message to MCAP"),
-    "up": ("services.up", "start plant, controller and recorder locally and summarise the run"),
+    "up": ("pide_cli.up", "start plant, controller and recorder locally and summarise the run"),
     "replay": ("recorder.replay", "replay an MCAP run onto the bus or offline through a backend"),
     "report": ("recorder.report", "latency, state and control report of an MCAP run"),
-    "bench": ("services.bench", "latency benchmarks"),
-    "dataset": ("pide.dataset", "generate closed-loop training data under the exact law"),
-    "train": ("pide.train", "train a learned backend"),
-    "evaluate": ("pide.evaluate", "accuracy and closed-loop evaluation of a learned backend"),
+    "bench": ("pide_cli.bench", "latency benchmarks"),
+    "dataset": ("training.dataset", "generate closed-loop training data under the exact law"),
+    "train": ("training.train", "train a learned backend"),
+    "evaluate": ("training.evaluate", "accuracy and closed-loop evaluation of a learned backend"),
 }
 
 
@@ -32,7 +34,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 #: where BLAS worker threads only add wake-up time (measured: controller compute p90 7 ms
 #: instead of 54 us at n = 100 on 2 cores). Training keeps its thread pools.
 SINGLE_THREADED = {"simulate", "plant", "controller", "recorder", "up", "replay", "report", "bench"}
-THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def limit_math_threads(command: str | None) -> None:

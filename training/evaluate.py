@@ -20,9 +20,9 @@
 3. The same with a **noisy delay input**: Gaussian ``sigma = 0.05`` added once
    to the tau samples the controller sees (fixed per case, seeded), for the
    learned backend and for the exact law fed the same noisy samples (the
-   exact law gets them through :func:`controller.learned.admissible_tau` when the
+   exact law gets them through :func:`controller.delay_rules.admissible_tau` when the
    raw samples are not an admissible delay; the learned backends through
-   :func:`controller.nets.sanitize_tau`).
+   :func:`controller.delay_rules.sanitize_tau`).
 
 Plots like the paper's Fig. 5 (control, ``||x||`` and ``e(t)`` for both examples)
 go to ``--plots``.
@@ -87,7 +87,7 @@ def predict_dataset(backend_kind: str, model_or_backend, data: dict) -> np.ndarr
 
     if backend_kind == "deeponet":
         model = model_or_backend
-        from controller.nets import sanitize_tau
+        from controller.delay_rules import sanitize_tau
 
         tau = np.stack([sanitize_tau(t) for t in data["tau"]]).astype(np.float32)
         out = np.empty(data["U"].shape[0])
@@ -118,8 +118,8 @@ def closed_loop_case(sc, backend, exact, noise_seed: int | None = None) -> dict:
         ``ratio`` (``||x(T)||/||x0||`` of the learned loop), ``ratio_exact``, ``e_final``,
         ``e_max``, plus the time series under ``"series"`` (t, U, U_exact, xnorm, xnorm_exact, e).
     """
-    from controller.learned import admissible_tau
-    from pide.closed_loop import simulate
+    from controller.delay_rules import admissible_tau
+    from plant_sim.closed_loop import simulate
 
     tau = sc.tau_samples()
     obs_l = obs_e = None
@@ -179,7 +179,7 @@ def evaluate(checkpoints, data_dir=None, T: float = 15.0, pairs: int | None = No
 
     from controller.backends import make_backend
     from controller.learned import DEFAULT_CHECKPOINTS, build_from_checkpoint, load_checkpoint
-    from pide.dataset import load_meta, load_split, scenario_for_pair
+    from training.dataset import load_meta, load_split, scenario_for_pair
     from pide.scenario import load_scenario
 
     if not checkpoints:

@@ -158,7 +158,7 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
 
     from controller.learned import FORMAT
     from controller.nets import build_model, count_parameters
-    from pide.dataset import _code_version, dataset_hash, load_meta, load_split
+    from training.dataset import _code_version, dataset_hash, load_meta, load_split
 
     if kind not in CONFIGS:
         raise ValueError(f"unknown model {kind!r}; choose one of {sorted(CONFIGS)}")
@@ -301,7 +301,7 @@ def _val_metrics(kind: str, model, va: _Arrays) -> dict:
         pred = torch.cat(preds).double().numpy()
     y = va.y.double().numpy()
     if kind == "deeponet":
-        from pide.evaluate import relative_errors
+        from training.evaluate import relative_errors
 
         r = relative_errors(pred, y, va.traj.numpy())
         return {"val_" + k: v for k, v in r.items()}

@@ -9,7 +9,8 @@ import time
 
 import numpy as np
 
-from pide.cli_args import add_scenario_args, backend_options, scenario_from_args
+from controller.options import backend_options
+from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.scenario import ScenarioError
 
 
@@ -29,7 +30,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     """Run ``pide simulate``; returns the exit status."""
     from controller.backends import make_backend
-    from pide.closed_loop import simulate
+    from plant_sim.closed_loop import simulate
 
     try:
         sc = scenario_from_args(args)
@@ -37,7 +38,7 @@ def run(args) -> int:
         print(f"pide simulate: {exc}", file=sys.stderr)
         return 2
     try:
-        backend = make_backend(args.backend, **backend_options(args, sc))
+        backend = make_backend(args.backend, **backend_options(args.backend, sc, args.checkpoint, args.kernel_n))
     except (ValueError, FileNotFoundError) as exc:
         print(f"pide simulate: {exc}", file=sys.stderr)
         return 2
@@ -87,7 +88,7 @@ def run(args) -> int:
         np.savez_compressed(args.out, t=traj.t, x=traj.x, U=traj.U, s=sc.grid(), tau=sc.tau_samples(),
                             scenario=json.dumps(sc.to_dict()), backend=backend.name)
     if args.plot:
-        from pide.plots import plot_closed_loop
+        from pide_cli.plots import plot_closed_loop
 
         plot_closed_loop(traj, sc, args.plot, title=f"{sc.name} ({sc.scheme}, n={sc.n}, backend {backend.name})")
     if args.json:

@@ -1,0 +1,121 @@
+"""What a controller does with measured delay samples that are not an admissible delay.
+
+Measurement noise can make samples non-positive or break the class condition
+``tau' < 1 where tau(s) < s``. :func:`sanitize_tau` maps any samples to an admissible
+delay without NaN (what the learned backends are fed); :func:`admissible_tau` finds samples
+that the exact law's cubic-spline check accepts (what the exact law is fed). Pure NumPy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pide.delay import DelayDomainError, DelayProfile
+
+#: Default positive floor for noisy delay samples, seconds.  Half the smallest
+#: value of tau(1) in the paper's D2 family (0.4 e^{-2.4} = 0.036).
+TAU_FLOOR = 0.018
+
+
+def sanitize_tau(tau, floor: float = TAU_FLOOR, min_slope: float = 0.5) -> np.ndarray:
+    """Map measured delay samples to an admissible delay, never NaN.
+
+    Rule, in order:
+
+    1. non-finite samples are replaced by the floor;
+    2. every sample is clipped to ``tau_i >= floor`` (delays are positive);
+    3. projection onto the class condition "tau' < 1 where tau(s) < s": with
+       ``g = s - tau``, build ``g_p`` from ``s = 0`` upwards as
+       ``g_p[i] = max(g[i], g_p[i-1])``, and, once ``g_p`` is positive,
+       ``g_p[i] = max(g[i], g_p[i-1] + min_slope * h)`` (so ``tau' <= 1 - min_slope``
+       between samples there, which the cubic spline of the exact law then
+       keeps below 1); where ``g_p > 0`` the delay becomes ``s - g_p``
+       (``>= floor``, since it is a previous admissible sample plus a shift).
+       Where ``g_p <= 0`` (every D1 delay, and D2 below ``q*``) the samples are kept.
+
+    A delay of the paper's D2 family has ``g' > 1`` where ``g > 0``, so clean
+    samples pass unchanged.
+
+    Parameters
+    ----------
+    tau : array_like, shape (n+1,)
+        Measured delay on the grid ``s_i = i/n``, seconds.
+    floor : float
+        Smallest admissible delay, seconds.
+    min_slope : float
+        Smallest slope of ``g`` imposed where ``g > 0`` (dimensionless, in [0, 1)).
+
+    Returns
+    -------
+    ndarray, shape (n+1,), float64
+        The sanitized delay; equal to ``tau`` when ``tau`` is already admissible
+        with margin.
+    """
+    tau = np.array(tau, dtype=np.float64, copy=True)
+    tau[~np.isfinite(tau)] = floor
+    tau = np.maximum(tau, floor)
+    n = tau.size - 1
+    s = np.linspace(0.0, 1.0, tau.size)
+    g = s - tau
+    if g.max() <= 0:
+        return tau
+    # gp[i] = max(g[i], gp[i-1]) until gp first turns positive (at i0, where gp[i0] = g[i0]), then
+    # gp[i] = max(g[i], gp[i-1] + step), i.e. gp[i] = step*i + max_{i0 <= k <= i} (g[k] - step*k)
+    gp = np.maximum.accumulate(g)
+    step = min_slope / n
+    i0 = int(np.argmax(gp > 0))
+    k = np.arange(i0, gp.size)
+    gp[i0:] = step * k + np.maximum.accumulate(g[i0:] - step * k)
+    pos = (gp > 0) & (gp != g)
+    tau[pos] = np.maximum(s[pos] - gp[pos], floor)
+    return tau
+
+
+def admissible_tau(tau, max_passes: int = 50) -> tuple[np.ndarray, str]:
+    """Delay samples that the exact law accepts, for a (noisy) measurement.
+
+    The exact law checks the not-a-knot cubic spline through the samples
+    (:class:`pide.delay.DelayProfile`). Rule: the raw samples if they pass; else
+    :func:`sanitize_tau`; else that followed by passes of the
+    ``[1, 2, 1] / 4`` smoothing (end samples kept), each pass re-sanitized, until
+    the spline passes.
+
+    Parameters
+    ----------
+    tau : array_like, shape (n+1,)
+        Measured delay samples, seconds.
+    max_passes : int
+        Most smoothing passes.
+
+    Returns
+    -------
+    tau : ndarray, shape (n+1,)
+    how : str
+        ``"raw"``, ``"sanitized"`` or ``"smoothed-K"`` (K passes).
+
+    Raises
+    ------
+    ValueError
+        If no admissible samples were found within ``max_passes``.
+    """
+    t = np.asarray(tau, dtype=float)
+
+    def ok(v):
+        try:
+            DelayProfile.from_samples(v)
+            return True
+        except DelayDomainError:
+            return False
+
+    if np.isfinite(t).all() and ok(t):
+        return t.copy(), "raw"
+    t = sanitize_tau(t)
+    if ok(t):
+        return t, "sanitized"
+    for k in range(1, max_passes + 1):
+        t = t.copy()
+        t[1:-1] = 0.25 * t[:-2] + 0.5 * t[1:-1] + 0.25 * t[2:]
+        t = sanitize_tau(t)
+        if ok(t):
+            return t, f"smoothed-{k}"
+    raise ValueError("no admissible delay found for the measured samples")

@@ -1,0 +1,30 @@
+"""Norms of grid functions on [0, 1], spelled once for every report of ``||x||``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def trapezoid_weights(n: int) -> np.ndarray:
+    """Trapezoid quadrature weights of the uniform grid ``s_i = i/n``, shape (n+1,), summing to 1."""
+    w = np.full(n + 1, 1.0 / n)
+    w[[0, -1]] *= 0.5
+    return w
+
+
+def l2_norm(x: np.ndarray) -> np.ndarray | float:
+    """L2 norm on [0, 1] of grid samples (trapezoid rule).
+
+    Parameters
+    ----------
+    x : ndarray, shape (..., n+1)
+        Samples ``x(s_i)`` on ``s_i = i/n`` (dimensionless state units).
+
+    Returns
+    -------
+    float or ndarray, shape (...)
+        ``sqrt(sum_i w_i x_i^2)``; a float for one profile.
+    """
+    x = np.asarray(x, dtype=float)
+    out = np.sqrt((x**2) @ trapezoid_weights(x.shape[-1] - 1))
+    return float(out) if out.ndim == 0 else out

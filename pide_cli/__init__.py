@@ -1,0 +1,1 @@
+"""The ``pide`` command: one module a verb (top layer; see docs/ARCHITECTURE.md)."""
