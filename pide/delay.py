@@ -2,7 +2,7 @@
 
 With ``g(s) = s - tau(s)``, the classes are D1 (``tau(1) >= 1``, so ``g <= 0``) and
 D2 (``tau(1) < 1``: ``gbar = g(1) > 0``, ``g`` increasing where positive, and
-``q* = g^{-1}(0)`` is where ``tau(q*) = q*``). See ``shared/notes/math.md``.
+``q* = g^{-1}(0)`` is where ``tau(q*) = q*``). See docs/MATH.md.
 """
 
 from __future__ import annotations
@@ -13,11 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from pide.errors import InputError
+
 #: points of the fine grid on which a profile is checked and inverted.
 CHECK_POINTS = 2049
 
 
-class DelayDomainError(ValueError):
+class DelayDomainError(InputError):
     """tau is not in the admissible set D; the message names the condition and where it fails."""
 
 

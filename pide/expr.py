@@ -14,6 +14,13 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from pide.errors import InputError, quote
+
+#: longest expression accepted [characters]; scenario functions are one line of math
+MAX_LENGTH = 2000
+#: deepest expression tree accepted (nesting of operators and calls)
+MAX_DEPTH = 64
+
 #: numpy functions an expression may call, by the name it uses.
 FUNCTIONS: dict[str, Callable[..., np.ndarray]] = {
     "sin": np.sin, "cos": np.cos, "tan": np.tan,
@@ -25,6 +32,10 @@ FUNCTIONS: dict[str, Callable[..., np.ndarray]] = {
     "min": np.minimum, "max": np.maximum, "where": np.where, "clip": np.clip,
     "heaviside": np.heaviside,
 }
+#: (fewest, most) arguments of each function
+ARITY: dict[str, tuple[int, int]] = {name: (1, 1) for name in FUNCTIONS}
+ARITY.update({"arctan2": (2, 2), "minimum": (2, 2), "maximum": (2, 2), "min": (2, 2), "max": (2, 2),
+              "where": (3, 3), "clip": (3, 3), "heaviside": (2, 2)})
 #: named constants.
 CONSTANTS: dict[str, float] = {"pi": float(np.pi), "e": float(np.e)}
 
@@ -39,7 +50,18 @@ _COMPARE = {
 }
 
 
-class ExpressionError(ValueError):
+#: what a forbidden syntax element is called in messages (the keyword a user typed, not an AST node name)
+_SYNTAX_NAMES = {
+    "Lambda": "'lambda'", "IfExp": "'if ... else'", "Attribute": "attribute access ('.')",
+    "Subscript": "indexing ('[...]')", "List": "lists", "Tuple": "tuples", "Dict": "dicts", "Set": "sets",
+    "ListComp": "comprehensions", "SetComp": "comprehensions", "DictComp": "comprehensions",
+    "GeneratorExp": "comprehensions", "Starred": "'*' unpacking", "NamedExpr": "':='", "Await": "'await'",
+    "Yield": "'yield'", "YieldFrom": "'yield'", "JoinedStr": "f-strings", "BoolOp": "'and'/'or'",
+    "Slice": "slices",
+}
+
+
+class ExpressionError(InputError):
     """An expression is not valid in the scenario language; the message says why and where."""
 
 
@@ -65,21 +87,36 @@ class Expression:
         self.text = text.strip()
         self.variables = tuple(variables)
         self.name = name
+        if len(self.text) > MAX_LENGTH:
+            raise ExpressionError(f"{name}: expression {quote(self.text)} is longer than the limit of "
+                                  f"{MAX_LENGTH} characters")
         try:
             tree = ast.parse(self.text, mode="eval")
         except SyntaxError as exc:
-            raise ExpressionError(f"{name}: syntax error in {self.text!r} at column {exc.offset}: {exc.msg}") from None
+            raise ExpressionError(f"{name}: syntax error in {quote(self.text)} at column {exc.offset}: "
+                                  f"{exc.msg}") from None
+        except (RecursionError, MemoryError):
+            raise ExpressionError(f"{name}: expression {quote(self.text)} is more than {MAX_DEPTH} levels deep "
+                                  f"(nested or chained operators and calls; limit {MAX_DEPTH})") from None
+        depth = _depth(tree.body)
+        if depth > MAX_DEPTH:
+            raise ExpressionError(f"{name}: expression {quote(self.text)} is more than {MAX_DEPTH} levels deep "
+                                  f"(nested or chained operators and calls; limit {MAX_DEPTH})")
         self._check(tree.body)
         self._tree = tree.body
 
     def _fail(self, node: ast.AST, why: str) -> ExpressionError:
         col = getattr(node, "col_offset", 0) + 1
-        return ExpressionError(f"{self.name}: {why} in {self.text!r} at column {col}")
+        return ExpressionError(f"{self.name}: {why} in {quote(self.text)} at column {col}")
 
     def _check(self, node: ast.AST) -> None:
         if isinstance(node, ast.Constant):
             if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
-                raise self._fail(node, f"only numbers are allowed as constants, not {node.value!r}")
+                raise self._fail(node, f"only numbers are allowed as constants, not {quote(repr(node.value), 40)}")
+            try:
+                float(node.value)
+            except OverflowError:
+                raise self._fail(node, f"the number {quote(str(node.value), 40)} is too large") from None
         elif isinstance(node, ast.Name):
             if node.id not in self.variables and node.id not in CONSTANTS:
                 allowed = ", ".join(self.variables + tuple(CONSTANTS))
@@ -99,19 +136,28 @@ class Expression:
             self._check(node.left)
             self._check(node.comparators[0])
         elif isinstance(node, ast.Call):
+            if not isinstance(node.func, (ast.Name, ast.Attribute)):
+                self._check(node.func)  # e.g. (lambda: 1)(): report the lambda itself
             if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
-                fname = getattr(node.func, "id", ast.dump(node.func))
+                fname = node.func.id if isinstance(node.func, ast.Name) else _source(node.func)
                 raise self._fail(node, f"function {fname!r} is not allowed (allowed: {', '.join(sorted(FUNCTIONS))})")
             if node.keywords:
                 raise self._fail(node, "keyword arguments are not allowed")
+            lo, hi = ARITY[node.func.id]
+            if not lo <= len(node.args) <= hi:
+                want = str(lo) if lo == hi else f"{lo} to {hi}"
+                raise self._fail(node, f"{node.func.id}() takes {want} argument(s), got {len(node.args)}")
             for arg in node.args:
                 self._check(arg)
         else:
-            raise self._fail(node, f"{type(node).__name__} is not allowed")
+            what = _SYNTAX_NAMES.get(type(node).__name__, f"the syntax {_source(node)!r}")
+            raise self._fail(node, f"{what} is not allowed")
 
     def _eval(self, node: ast.AST, env: dict[str, np.ndarray]):
         if isinstance(node, ast.Constant):
-            return float(node.value)
+            # numpy scalars: 1/0 gives inf and 9**9**9 overflows to inf (reported by the finiteness checks)
+            # instead of raising ZeroDivisionError / OverflowError or computing a huge Python integer
+            return np.float64(node.value)
         if isinstance(node, ast.Name):
             return env[node.id] if node.id in env else CONSTANTS[node.id]
         if isinstance(node, ast.BinOp):
@@ -130,9 +176,32 @@ class Expression:
         arrays = [np.asarray(a, dtype=float) for a in args]
         env = dict(zip(self.variables, arrays))
         with np.errstate(all="ignore"):
-            out = self._eval(self._tree, env)
+            try:
+                out = self._eval(self._tree, env)
+            except (ArithmeticError, ValueError, TypeError) as exc:
+                raise ExpressionError(f"{self.name}: cannot evaluate {quote(self.text)}: {exc}") from None
         shape = np.broadcast_shapes(*(a.shape for a in arrays))
         return np.broadcast_to(np.asarray(out, dtype=float), shape).copy()
 
     def __repr__(self) -> str:
         return f"Expression({self.text!r}, variables={self.variables!r})"
+
+
+def _depth(root: ast.AST) -> int:
+    """Depth of an expression tree, computed without recursion."""
+    deepest, stack = 0, [(root, 1)]
+    while stack:
+        node, d = stack.pop()
+        deepest = max(deepest, d)
+        if d <= MAX_DEPTH:
+            stack.extend((child, d + 1) for child in ast.iter_child_nodes(node))
+    return deepest
+
+
+def _source(node: ast.AST) -> str:
+    """The source text of ``node`` (cut to 40 characters) for a message."""
+    try:
+        text = ast.unparse(node)
+    except Exception:  # pragma: no cover - unparse covers every expression node
+        text = type(node).__name__
+    return text if len(text) <= 40 else text[:37] + "..."

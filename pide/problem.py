@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pide.delay import DelayDomainError, DelayProfile
+from pide.errors import InputError, quote
 from pide.expr import Expression
 
 #: the paper's coefficients (numerical section).
@@ -30,7 +31,7 @@ PAPER_TAU_D2 = "0.5*exp(-1.6*s)"
 CHECK_POINTS = 1025
 
 
-class ProblemError(ValueError):
+class ProblemError(InputError):
     """A coefficient function violates an assumption of the problem; the message says which and where."""
 
 
@@ -93,16 +94,16 @@ class Problem:
             bad = ~np.isfinite(vals)
             if bad.any():
                 i = int(np.argmax(bad))
-                raise ProblemError(f"{name} = {expr.text}: not finite at s = {s[i]:.4g} ({vals[i]})")
+                raise ProblemError(f"{name} = {quote(expr.text)}: not finite at s = {s[i]:.4g} ({vals[i]})")
         S, Q = np.meshgrid(s[::8], s[::8], indexing="ij")
         fv = self.f(S, Q)
         bad = ~np.isfinite(fv) & (S <= Q)
         if bad.any():
             i, j = np.argwhere(bad)[0]
-            raise ProblemError(f"f = {self.f.text}: not finite at (s, q) = ({S[i, j]:.4g}, {Q[i, j]:.4g})")
+            raise ProblemError(f"f = {quote(self.f.text)}: not finite at (s, q) = ({S[i, j]:.4g}, {Q[i, j]:.4g})")
         c1 = float(self.c(np.array([1.0]))[0])
         if abs(c1) > 1e-12:
-            raise ProblemError(f"c = {self.c.text}: c(1) = 0 is required (the kernel is continuous across "
+            raise ProblemError(f"c = {quote(self.c.text)}: c(1) = 0 is required (the kernel is continuous across "
                                f"q - s = tau(1) only then), got c(1) = {c1:.6g}")
         try:
             self._profile = None

@@ -30,13 +30,29 @@ from pathlib import Path
 
 import numpy as np
 
-from pide.problem import Problem
+from pide.errors import InputError, quote
+from pide.problem import Problem, ProblemError
 
 SCHEMES = ("upwind", "characteristics")
 SENSORS = ("point", "average")
 
+#: defaults of the scenario fields (a file may omit any of them; spelled only here)
+DEFAULT_N = 20
+DEFAULT_T = 16.0
+DEFAULT_CONTROL_PERIOD = 0.005
+DEFAULT_SCHEME = "upwind"
+DEFAULT_PLANT_CELLS = 200
+DEFAULT_SENSOR = "point"
 
-class ScenarioError(ValueError):
+#: largest published grid accepted: the kernel solve is O(n^3) and a State carries (n+1)^2 doubles
+MAX_N = 1000
+#: largest characteristics plant grid accepted
+MAX_PLANT_CELLS = 20000
+#: most control periods in one run (10^7: 14 h at 200 Hz)
+MAX_STEPS = 10_000_000
+
+
+class ScenarioError(InputError):
     """A scenario file or override is invalid; the message names the field."""
 
 
@@ -72,13 +88,13 @@ class Scenario:
 
     name: str
     problem: Problem
-    n: int = 20
-    T: float = 16.0
-    control_period: float = 0.005
-    scheme: str = "upwind"
+    n: int = DEFAULT_N
+    T: float = DEFAULT_T
+    control_period: float = DEFAULT_CONTROL_PERIOD
+    scheme: str = DEFAULT_SCHEME
     dt: float | None = None
-    plant_cells: int = 200
-    sensor: str = "point"
+    plant_cells: int = DEFAULT_PLANT_CELLS
+    sensor: str = DEFAULT_SENSOR
     description: str = ""
     _checked: bool = field(default=False, repr=False, compare=False)
 
@@ -101,21 +117,25 @@ class Scenario:
         """tau on the published grid, shape (n+1,)."""
         return self.problem.tau(self.grid())
 
+    def cfl_dt(self) -> float:
+        """Largest upwind step meeting CFL on the published grid: ``ds * min(1, tau_min)``."""
+        return (1.0 / self.n) * min(1.0, self.problem.profile.tau_min)
+
+    def admissible_dt(self) -> float:
+        """Largest upwind step that meets CFL and divides the control period: ``control_period / k``."""
+        k = max(1, math.ceil(self.control_period / self.cfl_dt() - 1e-9))
+        return self.control_period / k
+
     def plant_dt(self) -> float:
         """The plant's time step.
 
-        upwind: ``dt`` if given (checked), else the largest ``control_period / k`` with both
-        Courant numbers ``dt/ds`` and ``dt/(ds tau_min)`` at most 1.
+        upwind: ``dt`` if given (checked), else :meth:`admissible_dt`, the largest
+        ``control_period / k`` with both Courant numbers ``dt/ds`` and ``dt/(ds tau_min)`` at most 1.
         characteristics: ``1/M``.
         """
         if self.scheme == "characteristics":
             return 1.0 / self.plant_cells
-        ds = 1.0 / self.n
-        dt_cfl = ds * min(1.0, self.problem.profile.tau_min)
-        if self.dt is None:
-            k = max(1, math.ceil(self.control_period / dt_cfl - 1e-9))
-            return self.control_period / k
-        return float(self.dt)
+        return self.admissible_dt() if self.dt is None else float(self.dt)
 
     def substeps(self) -> int:
         """Plant steps per control period."""
@@ -125,47 +145,68 @@ class Scenario:
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> "Scenario":
-        """Check the problem and the discretisation; raise :class:`ScenarioError` naming the field."""
-        from pide.problem import ProblemError
+        """Check the problem and the discretisation; raise :class:`ScenarioError` naming the field.
 
+        Sizes are checked before anything is computed (``grid.n <= MAX_N``, at most ``MAX_STEPS``
+        control periods, ``plant.cells <= MAX_PLANT_CELLS``); the upwind step's divisibility and
+        CFL conditions are reported together, with the largest admissible step.
+        """
+        where = f"scenario {quote(self.name, 60)}"
+        n = self.n
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+            raise ScenarioError(f"{where}: grid.n must be a whole number, got {n!r}")
+        if not 4 <= n <= MAX_N:
+            raise ScenarioError(f"{where}: grid.n must be between 4 and {MAX_N}, got {n}")
+        for key in ("T", "control_period"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ScenarioError(f"{where}: time.{key} must be a positive number, got {v!r}")
+        if self.T / self.control_period > MAX_STEPS + 0.5:
+            raise ScenarioError(f"{where}: time.T = {self.T:g} is {self.T / self.control_period:.3g} control periods "
+                                f"of {self.control_period:g}; the limit is {MAX_STEPS:,} per run")
+        if abs(self.T / self.control_period - self.steps) > 1e-6:
+            raise ScenarioError(f"{where}: time.T = {self.T} is not a multiple of "
+                                f"control_period = {self.control_period}")
+        if self.scheme not in SCHEMES:
+            raise ScenarioError(f"{where}: plant.scheme must be one of {SCHEMES}, got {self.scheme!r}")
+        if self.sensor not in SENSORS:
+            raise ScenarioError(f"{where}: plant.sensor must be one of {SENSORS}, got {self.sensor!r}")
+        if self.sensor != "point" and self.scheme != "characteristics":
+            raise ScenarioError(f"{where}: plant.sensor = {self.sensor!r} needs scheme 'characteristics' "
+                                f"(the upwind plant lives on the published grid)")
+        M = self.plant_cells
+        if self.scheme == "characteristics":
+            if isinstance(M, bool) or not isinstance(M, (int, np.integer)):
+                raise ScenarioError(f"{where}: plant.cells must be a whole number, got {M!r}")
+            if not n <= M <= MAX_PLANT_CELLS or M % n:
+                raise ScenarioError(f"{where}: plant.cells = {M} must be a multiple of grid.n = {n} "
+                                    f"and at most {MAX_PLANT_CELLS}")
         try:
             self.problem.validate()
         except ProblemError as exc:
-            raise ScenarioError(f"scenario {self.name!r}: {exc}") from None
-        if int(self.n) != self.n or self.n < 4:
-            raise ScenarioError(f"scenario {self.name!r}: grid.n must be an integer >= 4, got {self.n}")
-        for key in ("T", "control_period"):
-            v = getattr(self, key)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ScenarioError(f"scenario {self.name!r}: time.{key} must be a positive number, got {v!r}")
-        if abs(self.T / self.control_period - self.steps) > 1e-6:
-            raise ScenarioError(f"scenario {self.name!r}: time.T = {self.T} is not a multiple of "
-                                f"control_period = {self.control_period}")
-        if self.scheme not in SCHEMES:
-            raise ScenarioError(f"scenario {self.name!r}: plant.scheme must be one of {SCHEMES}, got {self.scheme!r}")
-        if self.sensor not in SENSORS:
-            raise ScenarioError(f"scenario {self.name!r}: plant.sensor must be one of {SENSORS}, got {self.sensor!r}")
-        if self.sensor != "point" and self.scheme != "characteristics":
-            raise ScenarioError(f"scenario {self.name!r}: plant.sensor = {self.sensor!r} needs scheme 'characteristics' "
-                                f"(the upwind plant lives on the published grid)")
+            raise ScenarioError(f"{where}: {exc}") from None
         dt = self.plant_dt()
-        k = self.control_period / dt
-        if abs(k - round(k)) > 1e-6 or round(k) < 1:
-            what = "1/plant.cells" if self.scheme == "characteristics" else "plant.dt"
-            raise ScenarioError(f"scenario {self.name!r}: control_period = {self.control_period} must be a "
-                                f"whole multiple of {what} = {dt:.6g}")
         if self.scheme == "upwind":
-            ds = 1.0 / self.n
+            if self.dt is not None and not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+                raise ScenarioError(f"{where}: plant.dt must be a positive number, got {self.dt!r}")
+            ds = 1.0 / n
             cx, cu = dt / ds, dt / (ds * self.problem.profile.tau_min)
+            k = self.control_period / dt
+            problems = []
+            if abs(k - round(k)) > 1e-6 or round(k) < 1:
+                problems.append(f"it must divide control_period = {self.control_period:g} a whole number of times")
             if cx > 1 + 1e-12 or cu > 1 + 1e-12:
-                raise ScenarioError(
-                    f"scenario {self.name!r}: upwind plant.dt = {dt:.6g} breaks CFL on n = {self.n}: "
-                    f"Courant numbers dt/ds = {cx:.3f} and dt/(ds*tau_min) = {cu:.3f} must be <= 1 "
-                    f"(tau_min = {self.problem.profile.tau_min:.4g}); use dt <= {ds * min(1, self.problem.profile.tau_min):.6g}")
+                problems.append(f"it breaks CFL on n = {n} (Courant numbers dt/ds = {cx:.3f} and "
+                                f"dt/(ds*tau_min) = {cu:.3f} must be <= 1, tau_min = {self.problem.profile.tau_min:.4g})")
+            if problems:
+                raise ScenarioError(f"{where}: upwind plant.dt = {dt:.6g}: " + "; ".join(problems)
+                                    + f"; the largest admissible step is dt = {self.admissible_dt():.6g} "
+                                      f"(control_period / {round(self.control_period / self.admissible_dt())})")
         else:
-            M = self.plant_cells
-            if int(M) != M or M < self.n or M % self.n:
-                raise ScenarioError(f"scenario {self.name!r}: plant.cells = {M} must be a multiple of grid.n = {self.n}")
+            k = self.control_period / dt
+            if abs(k - round(k)) > 1e-6 or round(k) < 1:
+                raise ScenarioError(f"{where}: control_period = {self.control_period} must be a "
+                                    f"whole multiple of 1/plant.cells = {dt:.6g}")
         self._checked = True
         return self
 
@@ -196,20 +237,22 @@ class Scenario:
             raise ScenarioError(f"scenario: [functions] is missing {missing}")
         plant = d.get("plant", {})
         time_ = d.get("time", {})
+        label = str(name or d.get("name", "scenario"))
         try:
             problem = Problem(c=fn["c"], f=fn["f"], tau=fn["tau"], x0=fn["x0"])
         except ValueError as exc:
-            raise ScenarioError(f"scenario: {exc}") from None
+            raise ScenarioError(f"scenario {quote(label, 60)}: {exc}") from None
+        # values are kept as written (no int()/float() truncation): validate() checks their types
         return cls(
-            name=name or d.get("name", "scenario"),
+            name=label,
             problem=problem,
-            n=int(d.get("grid", {}).get("n", 20)),
-            T=float(time_.get("T", 16.0)),
-            control_period=float(time_.get("control_period", 0.005)),
-            scheme=str(plant.get("scheme", "upwind")),
-            dt=None if plant.get("dt") is None else float(plant["dt"]),
-            plant_cells=int(plant.get("cells", 200)),
-            sensor=str(plant.get("sensor", "point")),
+            n=d.get("grid", {}).get("n", DEFAULT_N),
+            T=time_.get("T", DEFAULT_T),
+            control_period=time_.get("control_period", DEFAULT_CONTROL_PERIOD),
+            scheme=str(plant.get("scheme", DEFAULT_SCHEME)),
+            dt=plant.get("dt"),
+            plant_cells=plant.get("cells", DEFAULT_PLANT_CELLS),
+            sensor=str(plant.get("sensor", DEFAULT_SENSOR)),
             description=str(d.get("description", "")),
         )
 

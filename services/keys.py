@@ -9,8 +9,13 @@ Layout (``<run>`` is a run id, ``<node>`` a node name, ``<backend>`` a backend n
     pide/<run>/event/<node>       Event        any node: fallback, recovery, rejection, gains
     pide/<run>/end/<node>         NodeSummary  any node's last word; end/plant ends the run
     pide/<run>/alive/<node>       liveliness token of a running node (no payload)
+    pide/_replica/<group>/<name>  liveliness token of a controller replica (no payload)
 
-Run ids, node and backend names are single key chunks: letters, digits, ``_``, ``-``, ``.``.
+Node and backend names are single key chunks: letters, digits, ``_``, ``-``, ``.``, starting
+with a letter or digit. A run id is one to :data:`MAX_RUN_CHUNKS` such chunks joined by ``/``
+(e.g. ``up-20261212-1`` or ``fleet/p003``), none of which is one of the kind words above, so a
+key splits unambiguously at its first kind word. A run pattern (``--runs``) may use Zenoh's
+``*`` (one chunk) and ``**`` (any chunks) wildcards, e.g. ``fleet/*``.
 """
 
 from __future__ import annotations
@@ -19,10 +24,13 @@ import re
 
 PREFIX = "pide"
 
-#: every key of every run (what the recorder subscribes to)
+#: every key of every run (what a recorder of all runs would subscribe to)
 ALL = f"{PREFIX}/**"
 
-_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+#: most chunks in a run id
+MAX_RUN_CHUNKS = 8
+
+_CHUNK = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
 #: key kind -> protobuf message type name carried on it
 MESSAGE_TYPES: dict[str, str] = {
@@ -33,6 +41,11 @@ MESSAGE_TYPES: dict[str, str] = {
     "event": "pide.v1.Event",
     "end": "pide.v1.NodeSummary",
 }
+#: kinds with no name after them, and kinds followed by one name chunk
+_PLAIN_KINDS = ("meta", "state", "control")
+_NAMED_KINDS = ("shadow", "event", "end", "alive")
+KIND_WORDS = frozenset(_PLAIN_KINDS + _NAMED_KINDS)
+_REPLICA = "_replica"
 
 
 def check_chunk(value: str, what: str) -> str:
@@ -41,24 +54,61 @@ def check_chunk(value: str, what: str) -> str:
     Parameters
     ----------
     value : str
-        Candidate run id, node name or backend name.
+        Candidate node name or backend name.
     what : str
-        Its role, used in the error message (e.g. ``"run id"``).
+        Its role, used in the error message (e.g. ``"node name"``).
     """
     if not isinstance(value, str) or not _CHUNK.match(value):
+        shown = value[:60] if isinstance(value, str) else value
         raise ValueError(
-            f"invalid {what} {value!r}: use letters, digits, '_', '-' or '.' only (no '/', '*', spaces)"
+            f"invalid {what} {shown!r}: use letters, digits, '_', '-' or '.' only, starting with a letter or digit "
+            f"(no '/', '*', spaces)"
         )
     return value
 
 
+def check_run(value: str, what: str = "run id") -> str:
+    """Return ``value`` if it is a valid run id (1..8 chunks joined by ``/``, no kind word), else raise ``ValueError``."""
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"invalid {what} {value!r}: it must not be empty")
+    chunks = value.split("/")
+    if len(chunks) > MAX_RUN_CHUNKS:
+        raise ValueError(f"invalid {what} {value[:60]!r}: at most {MAX_RUN_CHUNKS} '/'-separated parts")
+    for c in chunks:
+        if not _CHUNK.match(c):
+            raise ValueError(f"invalid {what} {value[:60]!r}: each '/'-separated part uses letters, digits, "
+                             f"'_', '-' or '.' only, starting with a letter or digit (no '*', spaces)")
+        if c in KIND_WORDS:
+            raise ValueError(f"invalid {what} {value[:60]!r}: {c!r} is a key kind ({', '.join(sorted(KIND_WORDS))}) "
+                             f"and cannot be part of a run id")
+    return value
+
+
+def check_run_pattern(value: str) -> str:
+    """A run id that may contain the wildcard chunks ``*`` and ``**`` (``--runs``); raises ``ValueError``."""
+    if not isinstance(value, str) or not value:
+        raise ValueError("invalid run pattern '': it must not be empty")
+    concrete = "/".join("x" if c in ("*", "**") else c for c in value.split("/"))
+    try:
+        check_run(concrete, "run pattern")
+    except ValueError:
+        raise ValueError(f"invalid run pattern {value[:60]!r}: use run id parts and the wildcards '*' (one part) "
+                         f"or '**' (any parts), e.g. 'fleet/*'") from None
+    return value
+
+
+def is_pattern(run: str) -> bool:
+    """True if ``run`` contains a wildcard chunk."""
+    return any(c in ("*", "**") for c in run.split("/"))
+
+
 def run_prefix(run: str) -> str:
-    """``pide/<run>``."""
-    return f"{PREFIX}/{check_chunk(run, 'run id')}"
+    """``pide/<run>`` (``run`` may be a pattern)."""
+    return f"{PREFIX}/{check_run_pattern(run) if is_pattern(run) else check_run(run)}"
 
 
 def run_all(run: str) -> str:
-    """``pide/<run>/**``: every key of one run."""
+    """``pide/<run>/**``: every key of one run (or of every run matching a pattern)."""
     return f"{run_prefix(run)}/**"
 
 
@@ -97,6 +147,12 @@ def alive(run: str, node: str) -> str:
     return f"{run_prefix(run)}/alive/{check_chunk(node, 'node name')}"
 
 
+def replica(group: str, name: str = "*") -> str:
+    """``pide/_replica/<group>/<name>``: liveliness token of a controller replica (``*``: all of a group)."""
+    name = name if name == "*" else check_chunk(name, "replica name")
+    return f"{PREFIX}/{_REPLICA}/{check_chunk(group, 'replica group')}/{name}"
+
+
 def parse(key: str) -> tuple[str, str, str | None]:
     """Split a concrete pide key into ``(run, kind, detail)``.
 
@@ -109,19 +165,27 @@ def parse(key: str) -> tuple[str, str, str | None]:
         If ``key`` is not a pide key of the layout above.
     """
     parts = str(key).split("/")
+    shown = str(key)[:80]
     if len(parts) < 3 or parts[0] != PREFIX:
-        raise ValueError(f"not a pide key: {key!r} (expected pide/<run>/<kind>[/<name>])")
-    run, kind, rest = parts[1], parts[2], parts[3:]
-    if kind in ("meta", "state", "control") and not rest:
+        raise ValueError(f"not a pide key: {shown!r} (expected pide/<run>/<kind>[/<name>])")
+    i = next((j for j in range(1, len(parts)) if parts[j] in KIND_WORDS), None)
+    if i is None or i == 1:
+        raise ValueError(f"not a pide key: {shown!r} (no kind word after the run id)")
+    run, kind, rest = "/".join(parts[1:i]), parts[i], parts[i + 1:]
+    try:
+        check_run(run)
+    except ValueError:
+        raise ValueError(f"not a pide key: {shown!r} (invalid run id)") from None
+    if kind in _PLAIN_KINDS and not rest:
         return run, kind, None
-    if kind in ("shadow", "event", "end", "alive") and len(rest) == 1:
+    if kind in _NAMED_KINDS and len(rest) == 1 and _CHUNK.match(rest[0]):
         return run, kind, rest[0]
-    raise ValueError(f"not a pide key: {key!r} (unknown kind {kind!r} or wrong number of parts)")
+    raise ValueError(f"not a pide key: {shown!r} (unknown kind {kind!r} or wrong number of parts)")
 
 
 def message_type(key: str) -> str:
     """Full protobuf type name carried on ``key`` (e.g. ``"pide.v1.State"``)."""
     _, kind, _ = parse(key)
     if kind not in MESSAGE_TYPES:
-        raise ValueError(f"key {key!r} carries no message (liveliness tokens have no payload)")
+        raise ValueError(f"key {str(key)[:80]!r} carries no message (liveliness tokens have no payload)")
     return MESSAGE_TYPES[kind]

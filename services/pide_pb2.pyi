@@ -7,7 +7,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class State(_message.Message):
-    __slots__ = ("schema_version", "run_id", "seq", "t", "n", "tau", "x", "u", "u_shape", "send_mono_ns", "send_wall_ns", "u_applied", "x_norm", "last_rtt_ns", "final")
+    __slots__ = ("schema_version", "run_id", "seq", "t", "n", "tau", "x", "u", "u_shape", "send_mono_ns", "send_wall_ns", "u_applied", "x_rms", "last_rtt_ns", "final", "attempt")
     SCHEMA_VERSION_FIELD_NUMBER: _ClassVar[int]
     RUN_ID_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -20,9 +20,10 @@ class State(_message.Message):
     SEND_MONO_NS_FIELD_NUMBER: _ClassVar[int]
     SEND_WALL_NS_FIELD_NUMBER: _ClassVar[int]
     U_APPLIED_FIELD_NUMBER: _ClassVar[int]
-    X_NORM_FIELD_NUMBER: _ClassVar[int]
+    X_RMS_FIELD_NUMBER: _ClassVar[int]
     LAST_RTT_NS_FIELD_NUMBER: _ClassVar[int]
     FINAL_FIELD_NUMBER: _ClassVar[int]
+    ATTEMPT_FIELD_NUMBER: _ClassVar[int]
     schema_version: int
     run_id: str
     seq: int
@@ -35,10 +36,11 @@ class State(_message.Message):
     send_mono_ns: int
     send_wall_ns: int
     u_applied: float
-    x_norm: float
+    x_rms: float
     last_rtt_ns: int
     final: bool
-    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., seq: _Optional[int] = ..., t: _Optional[float] = ..., n: _Optional[int] = ..., tau: _Optional[_Iterable[float]] = ..., x: _Optional[_Iterable[float]] = ..., u: _Optional[_Iterable[float]] = ..., u_shape: _Optional[_Iterable[int]] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., u_applied: _Optional[float] = ..., x_norm: _Optional[float] = ..., last_rtt_ns: _Optional[int] = ..., final: _Optional[bool] = ...) -> None: ...
+    attempt: int
+    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., seq: _Optional[int] = ..., t: _Optional[float] = ..., n: _Optional[int] = ..., tau: _Optional[_Iterable[float]] = ..., x: _Optional[_Iterable[float]] = ..., u: _Optional[_Iterable[float]] = ..., u_shape: _Optional[_Iterable[int]] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., u_applied: _Optional[float] = ..., x_rms: _Optional[float] = ..., last_rtt_ns: _Optional[int] = ..., final: _Optional[bool] = ..., attempt: _Optional[int] = ...) -> None: ...
 
 class Control(_message.Message):
     __slots__ = ("schema_version", "run_id", "seq", "u", "backend", "compute_ns", "send_mono_ns", "send_wall_ns", "state_send_mono_ns", "t", "shadow", "gain_solve_ns", "state_recv_mono_ns", "state_latency_ns")
@@ -112,7 +114,7 @@ class RunMeta(_message.Message):
     def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., scenario_json: _Optional[str] = ..., n: _Optional[int] = ..., s: _Optional[_Iterable[float]] = ..., r: _Optional[_Iterable[float]] = ..., control_period: _Optional[float] = ..., steps: _Optional[int] = ..., mode: _Optional[str] = ..., rate_hz: _Optional[float] = ..., versions: _Optional[_Mapping[str, str]] = ..., scheme: _Optional[str] = ..., domain: _Optional[str] = ..., start_wall_ns: _Optional[int] = ...) -> None: ...
 
 class Event(_message.Message):
-    __slots__ = ("schema_version", "run_id", "node", "level", "kind", "text", "seq", "send_mono_ns", "send_wall_ns", "value")
+    __slots__ = ("schema_version", "run_id", "node", "level", "kind", "text", "seq", "send_mono_ns", "send_wall_ns", "value", "reason")
     SCHEMA_VERSION_FIELD_NUMBER: _ClassVar[int]
     RUN_ID_FIELD_NUMBER: _ClassVar[int]
     NODE_FIELD_NUMBER: _ClassVar[int]
@@ -123,6 +125,7 @@ class Event(_message.Message):
     SEND_MONO_NS_FIELD_NUMBER: _ClassVar[int]
     SEND_WALL_NS_FIELD_NUMBER: _ClassVar[int]
     VALUE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
     schema_version: int
     run_id: str
     node: str
@@ -133,10 +136,11 @@ class Event(_message.Message):
     send_mono_ns: int
     send_wall_ns: int
     value: float
-    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., node: _Optional[str] = ..., level: _Optional[str] = ..., kind: _Optional[str] = ..., text: _Optional[str] = ..., seq: _Optional[int] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., value: _Optional[float] = ...) -> None: ...
+    reason: str
+    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., node: _Optional[str] = ..., level: _Optional[str] = ..., kind: _Optional[str] = ..., text: _Optional[str] = ..., seq: _Optional[int] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., value: _Optional[float] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class NodeSummary(_message.Message):
-    __slots__ = ("schema_version", "run_id", "node", "status", "published", "steps", "deadline_misses", "fallbacks", "final_x_norm", "send_mono_ns", "send_wall_ns", "stats_json")
+    __slots__ = ("schema_version", "run_id", "node", "status", "published", "steps", "deadline_misses", "fallbacks", "final_x_norm", "send_mono_ns", "send_wall_ns", "stats_json", "reason")
     class PublishedEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -156,6 +160,7 @@ class NodeSummary(_message.Message):
     SEND_MONO_NS_FIELD_NUMBER: _ClassVar[int]
     SEND_WALL_NS_FIELD_NUMBER: _ClassVar[int]
     STATS_JSON_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
     schema_version: int
     run_id: str
     node: str
@@ -168,4 +173,5 @@ class NodeSummary(_message.Message):
     send_mono_ns: int
     send_wall_ns: int
     stats_json: str
-    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., node: _Optional[str] = ..., status: _Optional[str] = ..., published: _Optional[_Mapping[str, int]] = ..., steps: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., fallbacks: _Optional[int] = ..., final_x_norm: _Optional[float] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., stats_json: _Optional[str] = ...) -> None: ...
+    reason: str
+    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., node: _Optional[str] = ..., status: _Optional[str] = ..., published: _Optional[_Mapping[str, int]] = ..., steps: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., fallbacks: _Optional[int] = ..., final_x_norm: _Optional[float] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., stats_json: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...

@@ -1,4 +1,4 @@
-"""The wire schema of the pide service (protobuf ``pide.v1``, schema version 1).
+"""The wire schema of the pide service (protobuf ``pide.v1``, schema version 2).
 
 The messages are defined in ``services/pide.proto`` (generated code: ``pide_pb2.py``).
 This module is the only one that builds or parses payloads: every node calls the
@@ -9,16 +9,21 @@ Decoding validates: a payload that is not the expected protobuf, has another sch
 another run id, arrays of the wrong length or non-finite numbers raises :class:`SchemaError`
 (a ``ValueError``) whose message says what was wrong.
 
-``encode_state`` writes the protobuf wire format directly (packed doubles are the raw
-little-endian bytes of the arrays), which is ~20x faster than filling the generated message at
-101x101; the bytes parse with any protobuf library to the same ``pide.v1.State``.
+``encode_state`` writes the protobuf wire format directly and ``decode_state`` reads it back
+with the arrays as NumPy views of the payload (:mod:`services.wire`), falling back to the
+generated parser for any encoding the fast path was not written for; the bytes parse with any
+protobuf library to the same ``pide.v1.State``.
+
+Schema version 2 (from 1): ``State.x_norm`` was renamed ``x_rms`` (it always was the RMS of the
+grid samples, while ``NodeSummary.final_x_norm`` is the trapezoid L2 norm on [0, 1]);
+``State.attempt``, ``Event.reason`` and ``NodeSummary.reason`` are new; ``NodeSummary.status``,
+``Event.level`` and ``RunMeta.mode`` hold the values of :mod:`services.enums`.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import struct
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,9 +32,13 @@ import numpy as np
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 
+from pide.errors import PideError
+from services import keys
 from services import pide_pb2 as pb
+from services import wire
+from services.enums import LogLevel, NodeStatus, RunMode
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: full type name -> generated message class
 MESSAGE_CLASSES = {
@@ -41,7 +50,7 @@ MESSAGE_CLASSES = {
 }
 
 
-class SchemaError(ValueError):
+class SchemaError(PideError, ValueError):
     """A payload that does not decode to a valid message of the expected type."""
 
 
@@ -60,56 +69,6 @@ def file_descriptor_set() -> bytes:
     fds = descriptor_pb2.FileDescriptorSet()
     pb.DESCRIPTOR.CopyToProto(fds.file.add())
     return fds.SerializeToString()
-
-
-# ----------------------------------------------------------------------------- wire helpers
-
-def _varint(v: int) -> bytes:
-    if 0 <= v < 0x80:
-        return _SMALL[v]
-    v &= 0xFFFFFFFFFFFFFFFF  # int64 negatives: two's complement, 10 bytes
-    out = bytearray()
-    while v >= 0x80:
-        out.append((v & 0x7F) | 0x80)
-        v >>= 7
-    out.append(v)
-    return bytes(out)
-
-
-_SMALL = [bytes((i,)) for i in range(0x80)]
-_KEYS: dict[tuple[int, int], bytes] = {}
-
-
-def _key(field_no: int, wire_type: int) -> bytes:
-    k = _KEYS.get((field_no, wire_type))
-    if k is None:
-        k = _KEYS[(field_no, wire_type)] = _varint((field_no << 3) | wire_type)
-    return k
-
-
-_DBL = struct.Struct("<d")
-
-
-def _f_varint(field_no: int, v: int) -> bytes:
-    return _key(field_no, 0) + _varint(v) if v else b""
-
-
-def _f_double(field_no: int, v: float) -> bytes:
-    # proto3 omits a default (+0.0) scalar; -0.0 has a different bit pattern and is kept
-    return _key(field_no, 1) + _DBL.pack(v) if (v != 0.0 or math.copysign(1.0, v) < 0) else b""
-
-
-def _f_bytes(field_no: int, data: bytes) -> bytes:
-    return _key(field_no, 2) + _varint(len(data)) + data if data else b""
-
-
-def _f_packed_doubles(field_no: int, arr: np.ndarray) -> bytes:
-    data = np.ascontiguousarray(arr, dtype="<f8").tobytes()
-    return _f_bytes(field_no, data)
-
-
-def _f_packed_varints(field_no: int, values) -> bytes:
-    return _f_bytes(field_no, b"".join(_varint(int(v)) for v in values))
 
 
 def _finite(name: str, arr: np.ndarray, what: str) -> None:
@@ -136,7 +95,16 @@ def _parse(cls, payload: bytes, what: str):
 
 def _check_run(msg, run_id: str | None, what: str) -> None:
     if run_id is not None and msg.run_id != run_id:
-        raise SchemaError(f"{what}: run_id {msg.run_id!r}, expected {run_id!r}")
+        raise SchemaError(f"{what}: run_id {msg.run_id[:80]!r}, expected {run_id!r}")
+
+
+def _check_name(value: str, kind: str, what: str) -> None:
+    """Run ids and node names must be what the key layout allows (they become key chunks)."""
+    check = keys.check_run if kind == "run id" else keys.check_chunk
+    try:
+        check(value, kind)
+    except ValueError as exc:
+        raise SchemaError(f"{what}: {exc}") from None
 
 
 # ----------------------------------------------------------------------------- State
@@ -155,19 +123,23 @@ class StateData:
     n : int
         Grid parameter; arrays have n+1 points.
     tau : ndarray, shape (n+1,)
-        Delay samples tau(s_i) [s].
+        Delay samples tau(s_i) [s]. Read-only when decoded (a view of the payload).
     x : ndarray, shape (n+1,)
-        State samples x(s_i, t_k).
+        State samples x(s_i, t_k). Read-only when decoded.
     u : ndarray, shape (n+1, n+1)
-        Delay state u(s_i, r_j, t_k).
+        Delay state u(s_i, r_j, t_k). Read-only when decoded.
     send_mono_ns, send_wall_ns : int
         Plant monotonic / Unix clock at publication [ns].
     u_applied : float
         Boundary value held over the previous period.
-    x_norm : float
-        RMS of x on the grid.
+    x_rms : float
+        RMS of the n+1 samples of x (``sqrt(mean(x_i^2))``).
     last_rtt_ns : int
         Round trip of the previous step [ns], -1 if none.
+    final : bool
+        The last state of the run (t = T), not to be answered.
+    attempt : int
+        0 on the first publication of this seq; 1, 2, ... on lockstep republications.
     """
 
     run_id: str
@@ -180,9 +152,10 @@ class StateData:
     send_mono_ns: int = 0
     send_wall_ns: int = 0
     u_applied: float = 0.0
-    x_norm: float = 0.0
+    x_rms: float = 0.0
     last_rtt_ns: int = -1
     final: bool = False
+    attempt: int = 0
 
 
 def encode_state(
@@ -198,6 +171,7 @@ def encode_state(
     send_mono_ns: int | None = None,
     send_wall_ns: int | None = None,
     final: bool = False,
+    attempt: int = 0,
 ) -> bytes:
     """Serialize a ``pide.v1.State``.
 
@@ -218,6 +192,8 @@ def encode_state(
         Send times [ns]; default: now.
     final : bool
         The last state of the run (t = T), which no controller answers.
+    attempt : int
+        Republication count of this seq (0 the first time).
 
     Returns
     -------
@@ -241,29 +217,103 @@ def encode_state(
         raise ValueError(f"state u must have shape ({m}, {m}), got {u.shape}")
     if seq < 0:
         raise ValueError(f"seq must be >= 0, got {seq}")
-    x_norm = math.sqrt(float(np.dot(x, x)) / m)
-    parts = [
-        _f_varint(1, SCHEMA_VERSION),
-        _f_bytes(2, run_id.encode()),
-        _f_varint(3, int(seq)),
-        _f_double(4, float(t)),
-        _f_varint(5, m - 1),
-        _f_packed_doubles(6, tau),
-        _f_packed_doubles(7, x),
-        _f_packed_doubles(8, u),
-        _f_packed_varints(9, (m, m)),
-        _f_varint(10, mono_ns() if send_mono_ns is None else int(send_mono_ns)),
-        _f_varint(11, wall_ns() if send_wall_ns is None else int(send_wall_ns)),
-        _f_double(12, float(u_applied)),
-        _f_double(13, x_norm),
-        _f_varint(14, int(last_rtt_ns)),
-        _f_varint(15, 1 if final else 0),
-    ]
-    return b"".join(parts)
+    x_rms = math.sqrt(float(np.dot(x, x)) / m)
+    return b"".join((
+        wire.f_varint(1, SCHEMA_VERSION),
+        wire.f_bytes(2, run_id.encode()),
+        wire.f_varint(3, int(seq)),
+        wire.f_double(4, float(t)),
+        wire.f_varint(5, m - 1),
+        wire.f_packed_doubles(6, tau),
+        wire.f_packed_doubles(7, x),
+        wire.f_packed_doubles(8, u),
+        wire.f_packed_varints(9, (m, m)),
+        wire.f_varint(10, mono_ns() if send_mono_ns is None else int(send_mono_ns)),
+        wire.f_varint(11, wall_ns() if send_wall_ns is None else int(send_wall_ns)),
+        wire.f_double(12, float(u_applied)),
+        wire.f_double(13, x_rms),
+        wire.f_varint(14, int(last_rtt_ns)),
+        wire.f_varint(15, 1 if final else 0),
+        wire.f_varint(16, int(attempt)),
+    ))
+
+
+#: State fields: number -> (name, wire type, kind) as the fast path reads them
+_STATE_FIELDS = {
+    1: ("schema_version", wire.WIRE_VARINT, "u32"), 2: ("run_id", wire.WIRE_LEN, "str"),
+    3: ("seq", wire.WIRE_VARINT, "u64"), 4: ("t", wire.WIRE_FIXED64, "f64"), 5: ("n", wire.WIRE_VARINT, "u32"),
+    6: ("tau", wire.WIRE_LEN, "doubles"), 7: ("x", wire.WIRE_LEN, "doubles"), 8: ("u", wire.WIRE_LEN, "doubles"),
+    9: ("u_shape", wire.WIRE_LEN, "varints"), 10: ("send_mono_ns", wire.WIRE_VARINT, "i64"),
+    11: ("send_wall_ns", wire.WIRE_VARINT, "i64"), 12: ("u_applied", wire.WIRE_FIXED64, "f64"),
+    13: ("x_rms", wire.WIRE_FIXED64, "f64"), 14: ("last_rtt_ns", wire.WIRE_VARINT, "i64"),
+    15: ("final", wire.WIRE_VARINT, "bool"), 16: ("attempt", wire.WIRE_VARINT, "u32"),
+}
+_EMPTY = np.empty(0)
+_STATE_DEFAULTS = {"schema_version": 0, "run_id": "", "seq": 0, "t": 0.0, "n": 0, "tau": _EMPTY, "x": _EMPTY,
+                   "u": _EMPTY, "u_shape": [], "send_mono_ns": 0, "send_wall_ns": 0, "u_applied": 0.0,
+                   "x_rms": 0.0, "last_rtt_ns": 0, "final": False, "attempt": 0}
+
+
+def _fast_state_fields(payload: bytes) -> dict | None:
+    """The State's fields with the arrays as views of ``payload``; None to use the generic parser."""
+    fields = wire.scan(payload)
+    if fields is None:
+        return None
+    out = dict(_STATE_DEFAULTS)
+    for no, (wt, val) in fields.items():
+        spec = _STATE_FIELDS.get(no)
+        if spec is None:
+            continue                    # unknown field: ignored, as protobuf does
+        name, want_wt, kind = spec
+        if wt != want_wt:
+            return None                 # e.g. an unpacked repeated double: leave it to protobuf
+        if kind == "u32":
+            out[name] = val & 0xFFFFFFFF
+        elif kind == "u64":
+            out[name] = val
+        elif kind == "i64":
+            out[name] = wire.as_int64(val)
+        elif kind == "bool":
+            out[name] = val != 0
+        elif kind == "f64":
+            out[name] = wire.as_double(val)
+        elif kind == "str":
+            off, ln = val
+            try:
+                out[name] = payload[off:off + ln].decode("utf-8")
+            except UnicodeDecodeError:
+                return None
+        elif kind == "doubles":
+            arr = wire.packed_doubles(payload, *val)
+            if arr is None:
+                return None
+            out[name] = arr
+        else:  # varints
+            ints = wire.packed_varints(payload, *val)
+            if ints is None:
+                return None
+            out[name] = [v & 0xFFFFFFFF for v in ints]
+    return out
+
+
+def _generic_state_fields(payload: bytes, what: str) -> dict:
+    msg = pb.State()
+    try:
+        msg.ParseFromString(bytes(payload))
+    except DecodeError as exc:
+        raise SchemaError(f"{what}: payload ({len(payload)} bytes) is not a pide.v1.State protobuf: {exc}") from None
+    out = {name: getattr(msg, name) for name, _, _ in _STATE_FIELDS.values()}
+    for name in ("tau", "x", "u"):
+        out[name] = np.asarray(out[name], dtype=np.float64)
+    out["u_shape"] = list(out["u_shape"])
+    return out
 
 
 def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = None) -> StateData:
     """Parse and validate a ``pide.v1.State`` payload.
+
+    The arrays of the result are read-only views of ``payload`` when the payload uses the
+    standard packed encoding (the usual case; no copy), else fresh arrays.
 
     Parameters
     ----------
@@ -280,35 +330,41 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
     Raises
     ------
     SchemaError
-        Not a State, wrong version / run / size, or a non-finite tau, x or u.
+        Not a State, wrong version / run / size, or a non-finite t, tau, x or u.
     """
-    what = "state"
-    msg = _parse(pb.State, payload, what)
-    what = f"state seq {msg.seq}"
-    _check_run(msg, run_id, what)
-    m = msg.n + 1
-    if msg.n < 1:
-        raise SchemaError(f"{what}: n = {msg.n}, must be >= 1")
-    if n is not None and msg.n != n:
-        raise SchemaError(f"{what}: n = {msg.n}, this node expects n = {n}")
-    if len(msg.tau) != m or len(msg.x) != m:
-        raise SchemaError(f"{what}: tau has {len(msg.tau)} and x has {len(msg.x)} values, expected n+1 = {m}")
-    if len(msg.u) != m * m:
-        raise SchemaError(f"{what}: u has {len(msg.u)} values, expected (n+1)^2 = {m * m}")
-    if list(msg.u_shape) != [m, m]:
-        raise SchemaError(f"{what}: u_shape {list(msg.u_shape)}, expected [{m}, {m}]")
-    tau = np.asarray(msg.tau, dtype=np.float64)
-    x = np.asarray(msg.x, dtype=np.float64)
-    u = np.asarray(msg.u, dtype=np.float64).reshape(m, m)
+    payload = bytes(payload) if not isinstance(payload, bytes) else payload
+    f = _fast_state_fields(payload)
+    if f is None:
+        f = _generic_state_fields(payload, "state")
+    if f["schema_version"] != SCHEMA_VERSION:
+        raise SchemaError(f"state: schema_version {f['schema_version']}, expected {SCHEMA_VERSION}"
+                          + (" (field missing or payload of another type?)" if f["schema_version"] == 0 else ""))
+    what = f"state seq {f['seq']}"
+    if run_id is not None and f["run_id"] != run_id:
+        raise SchemaError(f"{what}: run_id {f['run_id']!r}, expected {run_id!r}")
+    nn = f["n"]
+    m = nn + 1
+    if nn < 1:
+        raise SchemaError(f"{what}: n = {nn}, must be >= 1")
+    if n is not None and nn != n:
+        raise SchemaError(f"{what}: n = {nn}, this node expects n = {n}")
+    tau, x, u = f["tau"], f["x"], f["u"]
+    if tau.size != m or x.size != m:
+        raise SchemaError(f"{what}: tau has {tau.size} and x has {x.size} values, expected n+1 = {m}")
+    if u.size != m * m:
+        raise SchemaError(f"{what}: u has {u.size} values, expected (n+1)^2 = {m * m}")
+    if f["u_shape"] != [m, m]:
+        raise SchemaError(f"{what}: u_shape {f['u_shape']}, expected [{m}, {m}]")
+    u = u.reshape(m, m)
     _finite("tau", tau, what)
     _finite("x", x, what)
     _finite("u", u, what)
-    if not math.isfinite(msg.t):
-        raise SchemaError(f"{what}: t is not finite ({msg.t})")
+    if not math.isfinite(f["t"]):
+        raise SchemaError(f"{what}: t is not finite ({f['t']})")
     return StateData(
-        run_id=msg.run_id, seq=msg.seq, t=msg.t, n=msg.n, tau=tau, x=x, u=u,
-        send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns,
-        u_applied=msg.u_applied, x_norm=msg.x_norm, last_rtt_ns=msg.last_rtt_ns, final=msg.final,
+        run_id=f["run_id"], seq=f["seq"], t=f["t"], n=nn, tau=tau, x=x, u=u,
+        send_mono_ns=f["send_mono_ns"], send_wall_ns=f["send_wall_ns"], u_applied=f["u_applied"],
+        x_rms=f["x_rms"], last_rtt_ns=f["last_rtt_ns"], final=f["final"], attempt=f["attempt"],
     )
 
 
@@ -386,7 +442,11 @@ def decode_control(payload: bytes, *, run_id: str | None = None, require_finite:
 
 @dataclass
 class MetaData:
-    """A decoded ``pide.v1.RunMeta``; ``scenario`` is ``Scenario.to_dict()``."""
+    """A decoded ``pide.v1.RunMeta``; ``scenario`` is ``Scenario.to_dict()``.
+
+    ``s`` and ``r`` are the grids ``i/n`` (shape (n+1,)); ``control_period`` is in seconds of
+    plant time; ``rate_hz`` is the realtime rate (0 in lockstep).
+    """
 
     run_id: str
     scenario: dict
@@ -395,7 +455,7 @@ class MetaData:
     r: np.ndarray
     control_period: float
     steps: int
-    mode: str
+    mode: RunMode
     rate_hz: float
     versions: dict[str, str]
     scheme: str
@@ -410,7 +470,7 @@ def encode_meta(
     n: int,
     control_period: float,
     steps: int,
-    mode: str,
+    mode: RunMode | str,
     rate_hz: float = 0.0,
     versions: dict[str, str] | None = None,
     scheme: str = "",
@@ -422,25 +482,42 @@ def encode_meta(
     msg = pb.RunMeta(
         schema_version=SCHEMA_VERSION, run_id=run_id, scenario_json=json.dumps(scenario, sort_keys=True),
         n=int(n), s=grid.tolist(), r=grid.tolist(), control_period=float(control_period),
-        steps=int(steps), mode=mode, rate_hz=float(rate_hz), versions=dict(versions or {}),
+        steps=int(steps), mode=RunMode(mode).value, rate_hz=float(rate_hz), versions=dict(versions or {}),
         scheme=scheme, domain=domain, start_wall_ns=wall_ns() if start_wall_ns is None else int(start_wall_ns),
     )
     return msg.SerializeToString()
 
 
 def decode_meta(payload: bytes, *, run_id: str | None = None) -> MetaData:
-    """Parse and validate a ``pide.v1.RunMeta`` payload (raises :class:`SchemaError`)."""
+    """Parse and validate a ``pide.v1.RunMeta`` payload (raises :class:`SchemaError`).
+
+    Checked: the run id (a valid key chunk sequence, and ``run_id`` if given), the scenario is a
+    JSON object, ``n >= 1`` with ``n+1`` grid values, a finite positive control period, a known
+    mode and a finite non-negative rate.
+    """
     msg = _parse(pb.RunMeta, payload, "run metadata")
     _check_run(msg, run_id, "run metadata")
+    _check_name(msg.run_id, "run id", "run metadata")
     try:
         scenario = json.loads(msg.scenario_json)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise SchemaError(f"run metadata: scenario_json is not JSON: {exc}") from None
+    if not isinstance(scenario, dict):
+        raise SchemaError(f"run metadata: scenario_json is a JSON {type(scenario).__name__}, not an object")
     if msg.n < 1 or len(msg.s) != msg.n + 1 or len(msg.r) != msg.n + 1:
         raise SchemaError(f"run metadata: n = {msg.n} with {len(msg.s)} s and {len(msg.r)} r samples")
+    if not (math.isfinite(msg.control_period) and msg.control_period > 0):
+        raise SchemaError(f"run metadata: control_period must be a positive number, got {msg.control_period}")
+    if not (math.isfinite(msg.rate_hz) and msg.rate_hz >= 0):
+        raise SchemaError(f"run metadata: rate_hz must be a finite number >= 0, got {msg.rate_hz}")
+    try:
+        mode = RunMode(msg.mode)
+    except ValueError:
+        raise SchemaError(f"run metadata: mode {msg.mode[:40]!r} is not one of "
+                          f"{', '.join(m.value for m in RunMode)}") from None
     return MetaData(
         run_id=msg.run_id, scenario=scenario, n=msg.n, s=np.asarray(msg.s), r=np.asarray(msg.r),
-        control_period=msg.control_period, steps=msg.steps, mode=msg.mode, rate_hz=msg.rate_hz,
+        control_period=msg.control_period, steps=msg.steps, mode=mode, rate_hz=msg.rate_hz,
         versions=dict(msg.versions), scheme=msg.scheme, domain=msg.domain, start_wall_ns=msg.start_wall_ns,
     )
 
@@ -449,26 +526,36 @@ def decode_meta(payload: bytes, *, run_id: str | None = None) -> MetaData:
 
 @dataclass
 class EventData:
-    """A decoded ``pide.v1.Event``."""
+    """A decoded ``pide.v1.Event``; ``reason`` is the event's stable category within its ``kind``."""
 
     run_id: str
     node: str
-    level: str
+    level: LogLevel
     kind: str
     text: str
     seq: int = 0
     value: float = 0.0
     send_mono_ns: int = 0
     send_wall_ns: int = 0
+    reason: str = ""
 
 
-def encode_event(run_id: str, node: str, level: str, kind: str, text: str, *, seq: int = 0, value: float = 0.0) -> bytes:
-    """Serialize a ``pide.v1.Event`` (``level`` is ``info``, ``warning`` or ``error``)."""
-    if level not in ("info", "warning", "error"):
-        raise ValueError(f"event level must be info, warning or error, got {level!r}")
+def encode_event(run_id: str, node: str, level: LogLevel | str, kind: str, text: str, *, seq: int = 0,
+                 value: float = 0.0, reason: str = "") -> bytes:
+    """Serialize a ``pide.v1.Event``.
+
+    Raises
+    ------
+    ValueError
+        ``level`` is not a :class:`~services.enums.LogLevel` value.
+    """
+    try:
+        level = LogLevel(level)
+    except ValueError:
+        raise ValueError(f"event level must be info, warning or error, got {level!r}") from None
     return pb.Event(
-        schema_version=SCHEMA_VERSION, run_id=run_id, node=node, level=level, kind=kind, text=text,
-        seq=int(seq), value=float(value), send_mono_ns=mono_ns(), send_wall_ns=wall_ns(),
+        schema_version=SCHEMA_VERSION, run_id=run_id, node=node, level=level.value, kind=kind, text=text,
+        seq=int(seq), value=float(value), send_mono_ns=mono_ns(), send_wall_ns=wall_ns(), reason=reason,
     ).SerializeToString()
 
 
@@ -476,19 +563,28 @@ def decode_event(payload: bytes, *, run_id: str | None = None) -> EventData:
     """Parse and validate a ``pide.v1.Event`` payload (raises :class:`SchemaError`)."""
     msg = _parse(pb.Event, payload, "event")
     _check_run(msg, run_id, "event")
-    return EventData(msg.run_id, msg.node, msg.level, msg.kind, msg.text, msg.seq, msg.value,
-                     msg.send_mono_ns, msg.send_wall_ns)
+    _check_name(msg.node, "node name", "event")
+    try:
+        level = LogLevel(msg.level)
+    except ValueError:
+        raise SchemaError(f"event: level {msg.level[:40]!r} is not one of info, warning, error") from None
+    return EventData(msg.run_id, msg.node, level, msg.kind, msg.text, msg.seq, msg.value,
+                     msg.send_mono_ns, msg.send_wall_ns, msg.reason)
 
 
 # ----------------------------------------------------------------------------- NodeSummary
 
 @dataclass
 class SummaryData:
-    """A decoded ``pide.v1.NodeSummary``; ``stats`` is the parsed ``stats_json``."""
+    """A decoded ``pide.v1.NodeSummary``; ``stats`` is the parsed ``stats_json`` (a dict).
+
+    ``published`` maps each full Zenoh key the node published on (e.g. ``pide/r1/state``) to the
+    number of messages it put there, its own summary excluded.
+    """
 
     run_id: str
     node: str
-    status: str
+    status: NodeStatus
     published: dict[str, int]
     steps: int = 0
     deadline_misses: int = 0
@@ -497,14 +593,21 @@ class SummaryData:
     stats: dict[str, Any] = field(default_factory=dict)
     send_mono_ns: int = 0
     send_wall_ns: int = 0
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        """True when the node finished its work normally."""
+        return self.status is NodeStatus.OK
 
 
 def encode_summary(
     run_id: str,
     node: str,
-    status: str,
+    status: NodeStatus | str,
     published: dict[str, int],
     *,
+    reason: str = "",
     steps: int = 0,
     deadline_misses: int = 0,
     fallbacks: int = 0,
@@ -513,26 +616,81 @@ def encode_summary(
 ) -> bytes:
     """Serialize a ``pide.v1.NodeSummary`` (``published``: key -> count, the summary itself excluded)."""
     return pb.NodeSummary(
-        schema_version=SCHEMA_VERSION, run_id=run_id, node=node, status=status,
+        schema_version=SCHEMA_VERSION, run_id=run_id, node=node, status=NodeStatus(status).value,
         published={k: int(v) for k, v in published.items()}, steps=int(steps),
         deadline_misses=int(deadline_misses), fallbacks=int(fallbacks), final_x_norm=float(final_x_norm),
-        send_mono_ns=mono_ns(), send_wall_ns=wall_ns(), stats_json=json.dumps(stats or {}, sort_keys=True),
+        send_mono_ns=mono_ns(), send_wall_ns=wall_ns(), stats_json=json.dumps(stats or {}, sort_keys=True,
+                                                                                default=_json_default),
+        reason=reason,
     ).SerializeToString()
 
 
 def decode_summary(payload: bytes, *, run_id: str | None = None) -> SummaryData:
-    """Parse and validate a ``pide.v1.NodeSummary`` payload (raises :class:`SchemaError`)."""
+    """Parse and validate a ``pide.v1.NodeSummary`` payload (raises :class:`SchemaError`).
+
+    Checked: run id and node name, a known status, ``stats_json`` a JSON object, and the keys of
+    ``published`` concrete pide keys of this summary's run.
+    """
     msg = _parse(pb.NodeSummary, payload, "node summary")
     _check_run(msg, run_id, "node summary")
+    _check_name(msg.run_id, "run id", "node summary")
+    _check_name(msg.node, "node name", "node summary")
+    try:
+        status = NodeStatus(msg.status)
+    except ValueError:
+        raise SchemaError(f"node summary: status {msg.status[:40]!r} is not one of "
+                          f"{', '.join(s.value for s in NodeStatus)}") from None
     try:
         stats = json.loads(msg.stats_json) if msg.stats_json else {}
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise SchemaError(f"node summary: stats_json is not JSON: {exc}") from None
+    if not isinstance(stats, dict):
+        raise SchemaError(f"node summary: stats_json is a JSON {type(stats).__name__}, not an object")
+    for k in msg.published:
+        try:
+            run, _, _ = keys.parse(k)
+        except ValueError:
+            raise SchemaError(f"node summary: published key {k[:80]!r} is not a pide key") from None
+        if run != msg.run_id:
+            raise SchemaError(f"node summary: published key {k[:80]!r} belongs to another run")
     return SummaryData(
-        run_id=msg.run_id, node=msg.node, status=msg.status, published=dict(msg.published),
+        run_id=msg.run_id, node=msg.node, status=status, published=dict(msg.published),
         steps=msg.steps, deadline_misses=msg.deadline_misses, fallbacks=msg.fallbacks,
         final_x_norm=msg.final_x_norm, stats=stats, send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns,
+        reason=msg.reason,
     )
+
+
+def _json_default(v):
+    """numpy scalars and enums in ``stats`` as plain JSON values."""
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise TypeError(f"not JSON serializable: {type(v).__name__}")
+
+
+# ----------------------------------------------------------------------------- any message
+
+#: message type -> decoder that fully validates a payload of that type
+DECODERS = {
+    "pide.v1.State": decode_state,
+    "pide.v1.Control": lambda p: decode_control(p, require_finite=False),
+    "pide.v1.RunMeta": decode_meta,
+    "pide.v1.Event": decode_event,
+    "pide.v1.NodeSummary": decode_summary,
+}
+
+
+def decode_any(type_name: str, payload: bytes):
+    """Decode and validate a payload of the named type (as the consumers of that key do).
+
+    Raises :class:`SchemaError` for an unknown type or an invalid payload.
+    """
+    dec = DECODERS.get(type_name)
+    if dec is None:
+        raise SchemaError(f"unknown message type {type_name!r}")
+    return dec(payload)
 
 
 def header_fields(type_name: str, payload: bytes) -> tuple[int, int]:
@@ -540,10 +698,7 @@ def header_fields(type_name: str, payload: bytes) -> tuple[int, int]:
 
     Messages without a ``seq`` field give 0. Raises :class:`SchemaError` if unparsable.
     """
-    cls = MESSAGE_CLASSES.get(type_name)
-    if cls is None:
-        raise SchemaError(f"unknown message type {type_name!r}")
-    msg = _parse(cls, payload, type_name)
+    msg = decode_any(type_name, payload)
     seq = getattr(msg, "seq", 0)
     send = getattr(msg, "send_wall_ns", 0) or getattr(msg, "start_wall_ns", 0)
     return int(seq), int(send)

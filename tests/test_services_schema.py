@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import time
+import struct
 
 import numpy as np
 import pytest
@@ -25,9 +25,9 @@ def test_fast_state_encoder_is_byte_identical_to_protobuf(n, rng):
     tau, x, u = _arrays(n, rng)
     fast = schema.encode_state("run-1", 7, 0.035, tau, x, u, u_applied=-1.5, last_rtt_ns=-1,
                                send_mono_ns=123, send_wall_ns=456, final=True)
-    ref = pb.State(schema_version=1, run_id="run-1", seq=7, t=0.035, n=n, tau=tau.tolist(), x=x.tolist(),
+    ref = pb.State(schema_version=2, run_id="run-1", seq=7, t=0.035, n=n, tau=tau.tolist(), x=x.tolist(),
                    u=u.ravel().tolist(), u_shape=[n + 1, n + 1], send_mono_ns=123, send_wall_ns=456,
-                   u_applied=-1.5, x_norm=math.sqrt(float(np.dot(x, x)) / (n + 1)), last_rtt_ns=-1, final=True)
+                   u_applied=-1.5, x_rms=math.sqrt(float(np.dot(x, x)) / (n + 1)), last_rtt_ns=-1, final=True)
     assert fast == ref.SerializeToString()
     st = schema.decode_state(fast, run_id="run-1", n=n)
     assert (st.seq, st.t, st.n, st.last_rtt_ns, st.final, st.send_wall_ns) == (7, 0.035, n, -1, True, 456)
@@ -54,7 +54,7 @@ def test_state_encoder_rejects_inconsistent_shapes(rng):
 
 def _state_pb(n=4, **over):
     m = n + 1
-    d = dict(schema_version=1, run_id="r", seq=3, t=0.1, n=n, tau=[0.5] * m, x=[1.0] * m, u=[0.0] * (m * m),
+    d = dict(schema_version=2, run_id="r", seq=3, t=0.1, n=n, tau=[0.5] * m, x=[1.0] * m, u=[0.0] * (m * m),
              u_shape=[m, m])
     d.update(over)
     return pb.State(**d).SerializeToString()
@@ -62,7 +62,7 @@ def _state_pb(n=4, **over):
 
 @pytest.mark.parametrize("payload, kw, message", [
     (b"\xff\xff\xff\xff garbage", {}, "is not a pide.v1.State protobuf"),
-    (_state_pb(schema_version=2), {}, "schema_version 2, expected 1"),
+    (_state_pb(schema_version=1), {}, "schema_version 1, expected 2"),
     (_state_pb(schema_version=0), {}, "schema_version 0"),
     (_state_pb(), {"run_id": "other"}, "run_id 'r', expected 'other'"),
     (_state_pb(), {"n": 20}, "n = 4, this node expects n = 20"),
@@ -128,22 +128,30 @@ def test_file_descriptor_set_decodes_like_a_third_party_client(rng):
     np.testing.assert_array_equal(np.array(msg.u).reshape(21, 21), u)
 
 
-def test_encode_decode_101x101_is_fast(rng):
+def test_state_arrays_are_views_of_the_payload_not_copies(rng):
     tau, x, u = _arrays(100, rng)
     payload = schema.encode_state("r", 1, 0.0, tau, x, u)
-    reps = 50
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        schema.encode_state("r", 1, 0.0, tau, x, u)
-    enc = (time.perf_counter() - t0) / reps
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        schema.decode_state(payload)
-    dec = (time.perf_counter() - t0) / reps
-    print(f"101x101 state ({len(payload)} bytes): encode {enc * 1e6:.0f} us, decode {dec * 1e6:.0f} us")
-    assert len(payload) > 8 * 101 * 103  # packed doubles, no per-element overhead
-    assert len(payload) < 8 * 101 * 103 + 200
-    assert enc < 2e-3 and dec < 2e-3  # measured ~30 us each; generous for a loaded CI machine
+    st = schema.decode_state(payload)
+    assert len(payload) > 8 * 101 * 103 and len(payload) < 8 * 101 * 103 + 200   # packed doubles
+    for arr in (st.tau, st.x, st.u):
+        assert not arr.flags.owndata and not arr.flags.writeable and np.shares_memory(arr, np.frombuffer(payload, "u1"))
+
+
+def test_unusual_but_valid_encodings_fall_back_to_the_generic_parser(rng):
+    """Field order, unknown fields and unpacked repeated doubles are all valid protobuf: same result."""
+    tau, x, u = _arrays(4, rng)
+    fast = schema.decode_state(schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=2))
+    msg = pb.State.FromString(schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=2))
+    # unpacked encoding of "repeated double x = 7" (tag 7, wire type 1, one element at a time) + unknown field 99
+    head = msg.SerializeToString()
+    msg.ClearField("x")
+    unpacked = msg.SerializeToString() + b"".join(b"\x39" + struct.pack("<d", v) for v in x) + b"\x98\x06\x01"
+    slow = schema.decode_state(unpacked)
+    for name in ("seq", "t", "n", "send_mono_ns", "send_wall_ns", "final"):
+        assert getattr(slow, name) == getattr(fast, name)
+    np.testing.assert_array_equal(slow.x, x)
+    np.testing.assert_array_equal(slow.u, fast.u)
+    assert schema.decode_state(head).seq == 3
 
 
 def test_keys_layout_and_parse():
@@ -156,9 +164,18 @@ def test_keys_layout_and_parse():
     for bad in ("a/b", "x/r1/state", "pide/r1/state/extra", "pide/r1/unknown"):
         with pytest.raises(ValueError, match="not a pide key"):
             keys.parse(bad)
-    for bad in ("a/b", "*", "", "has space"):
-        with pytest.raises(ValueError, match="invalid run id"):
+    for bad in ("a//b", "", "has space", "r/state", "_x", "/".join("abcdefghi")):
+        with pytest.raises(ValueError, match="invalid run"):
             keys.state(bad)
+    with pytest.raises(ValueError, match="invalid run id"):
+        keys.check_run("fleet/*")            # a pattern is not a run id
+    # run ids of several parts (a fleet) split at the first kind word
+    assert keys.state("fleet/p003") == "pide/fleet/p003/state"
+    assert keys.parse("pide/fleet/p003/end/plant") == ("fleet/p003", "end", "plant")
+    assert keys.parse("pide/fleet/p003/state") == ("fleet/p003", "state", None)
+    assert keys.state("fleet/*") == "pide/fleet/*/state"
+    with pytest.raises(ValueError, match="no '\\*'"):
+        keys.state("fleet/p*")             # Zenoh's '*' stands for a whole part only
     with pytest.raises(ValueError, match="carries no message"):
         keys.message_type("pide/r1/alive/plant")
 
