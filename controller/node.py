@@ -1,383 +1,634 @@
 """``pide controller``: answers each plant state with U(t) over Zenoh.
 
-Subscribes to ``pide/<run>/state`` keeping only the newest state (a one-slot mailbox: a
-state that arrives while the previous one is still being computed replaces it, and the
-replaced one is counted as skipped), computes ``U = backend.control(tau, x, u)`` and
-publishes a ``Control`` answering that seq on ``pide/<run>/control``. With ``--shadow B``
-it also computes backend B on the same input, after publishing the applied U, and
-publishes it on ``pide/<run>/shadow/<B>`` (never applied by the plant).
+Serves one run (``--run R``) or every run matching a pattern (``--runs 'fleet/*'``). For each
+state on ``pide/<run>/state`` it validates the payload, admits only the newest seq of the run
+(:class:`controller.seq_gate.SeqGate`: stale, duplicate and far-future seqs are dropped and
+counted), computes ``U = backend.control(tau, x, u)`` and publishes a ``Control`` answering that
+seq on ``pide/<run>/control``. With ``--shadow B`` it also computes backend B on the same input,
+after publishing the applied U, and publishes it on ``pide/<run>/shadow/<B>`` (never applied).
 
-The backend is built for the grid of the run's ``RunMeta`` (received on
-``pide/<run>/meta`` or fetched from the plant's queryable), with the same options as
-``pide simulate``. Gains are cached per tau by the backend; the first state with a new
-tau is timed as a gain solve, logged as a ``gains`` event and reported in
+Hot path: with one run the state is decoded, answered and its control published in the Zenoh
+callback itself (no thread hand-off). A one-slot mailbox per run keeps the newest state only:
+a state that arrives while the previous one is being computed replaces the waiting one, which is
+counted as skipped. With a run pattern a worker thread drains the mailboxes of all runs at once,
+so the learned backends evaluate the states that arrived together as one batch.
+
+A run's backends are built for the grid of its ``RunMeta`` (received on ``pide/<run>/meta`` or
+fetched from the plant's queryable), with the same options as ``pide simulate``; backends without
+per-run state are shared between the runs of the same plant coefficients, so gains are cached per
+tau across a fleet. The first state with a new tau is timed as a gain solve and reported in
 ``Control.gain_solve_ns``.
 
-Malformed input (not a State, other schema version or run, wrong sizes, NaN) and
-out-of-domain input (tau not in D: the backend's ``ValueError``) are rejected with a
-logged ``rejected_state`` event naming the reason; nothing is published for that state.
+Ends (``--exit-on-end``): when the plant's ``end/plant`` summary of the run arrives and decodes
+(status ``ok``), or when the plant's liveliness token goes without one (status ``peer_lost``,
+exit status 1, within about a second). With a pattern: when every run seen has ended.
+
+Replicas (``--replica NAME``): controllers of the same ``--replica-group`` share the runs by
+rendezvous hashing over their liveliness tokens (:mod:`controller.replicas`); when a replica
+goes, its runs move to the others at once (events ``replica_takeover`` name who took over).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
+import zenoh
 
+from controller.backends import available, make_backend
 from controller.options import backend_options
-from services import keys, runtime, schema
-from services.metrics import hist_stats, new_histogram
-from services.session import add_session_args, open_session, options_from_args
+from controller.replicas import Membership, owner
+from controller.seq_gate import SeqGate, Verdict
+from pide.scenario import Scenario
+from services import keys, schema
+from services.enums import LogLevel, NodeStatus
+from services.node import Node, NodeResult, run_node
+from services.session import add_session_args
 
 NODE = "controller"
+DEFAULT_META_TIMEOUT_S = 5.0
+#: how long a vanished plant may stay away before its run counts as lost (an end summary in flight wins)
+PEER_GRACE_S = 0.5
+#: pattern mode with --exit-on-end: wait this long after the last run ended for new ones
+IDLE_GRACE_S = 1.0
+#: gain builds recorded in the summary (all are counted)
+GAIN_SOLVES_KEPT = 32
+#: gains kept per backend: enough for a fleet with a delay per plant
+CACHE_SIZE = 1024
 
 
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the controller's options."""
-    parser.add_argument("--backend", default="exact", help="backend applied (exact, zero, deeponet, gain-operator)")
-    parser.add_argument("--shadow", default=os.environ.get("PIDE_SHADOW") or None,
-                        help="second backend computed on the same input, published on pide/<run>/shadow/<name> "
-                             "and never applied (env PIDE_SHADOW)")
-    parser.add_argument("--checkpoint", help="checkpoint for a learned --backend")
-    parser.add_argument("--shadow-checkpoint", help="checkpoint for a learned --shadow backend")
-    parser.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default n)")
-    parser.add_argument("--run", default="default", help="run id (key prefix pide/<run>/)")
-    parser.add_argument("--exit-on-end", action="store_true", help="exit when the plant ends the run")
-    parser.add_argument("--meta-timeout", type=float, default=5.0, help="seconds to wait for the run metadata")
-    add_session_args(parser)
+@dataclass
+class RunContext:
+    """What the controller knows about one run."""
+
+    run: str
+    meta: schema.MetaData | None = None
+    scenario: Scenario | None = None
+    gate: SeqGate | None = None
+    backends: dict[str, object] = field(default_factory=dict)
+    error: str = ""                         # why this run cannot be served (bad metadata, backend refused)
+    last_tau: dict[str, bytes] = field(default_factory=dict)
+    pending_unowned: tuple | None = None    # replicas: newest admitted state of a run owned by another replica
+    ended: bool = False
+    end_status: NodeStatus | None = None
+    plant_seen: bool = False
+    plant_lost_at: int | None = None
+    meta_asked_at: int = 0
+    received: int = 0
+    answered: int = 0
+    shadowed: int = 0
+    skipped: int = 0
 
 
-class ControllerNode:
-    """The controller loop on a :class:`services.runtime.Bus`.
+class ControllerNode(Node):
+    """The controller on a Zenoh session.
 
     Parameters
     ----------
-    bus : services.runtime.Bus
-    backend : str
-        Applied backend name.
-    shadow : str or None
-        Shadow backend name.
+    session : zenoh.Session
+    runs : str
+        A run id, or a run pattern with ``*`` / ``**`` chunks.
+    backend, shadow : str
+        Applied and shadow backend names (shadow may be None).
     checkpoint, shadow_checkpoint : str or None
         Checkpoints of learned backends.
     kernel_n : int or None
         Exact backend's kernel grid.
     meta_timeout : float
-        Seconds to wait for RunMeta before rejecting states.
+        Seconds to wait for a run's RunMeta at a time [s].
+    replica : str, optional
+        This controller's replica name; runs are shared with the other replicas of ``group``.
+    group : str
+        Replica group.
+    worker : bool, optional
+        Compute on a worker thread that batches the states of all runs (default: for patterns).
     """
 
-    MAX_EVENTS_PER_KIND = 20
-
-    def __init__(self, bus, backend: str = "exact", shadow: str | None = None, checkpoint: str | None = None,
-                 shadow_checkpoint: str | None = None, kernel_n: int | None = None, meta_timeout: float = 5.0):
-        from controller.backends import available
-
-        for nm, what in ((backend, "--backend"), (shadow, "--shadow")):
-            if nm is not None and nm not in available():
-                raise ValueError(f"{what} {nm!r}: unknown backend; available: {', '.join(available())}")
-            if nm is not None:
-                keys.check_chunk(nm, "backend name")
-        if shadow is not None and shadow == backend:
-            raise ValueError(f"--shadow {shadow!r} is the same backend as --backend")
-        self.bus = bus
+    def __init__(self, session, runs: str, backend: str = "exact", shadow: str | None = None,
+                 checkpoint: str | None = None, shadow_checkpoint: str | None = None, kernel_n: int | None = None,
+                 meta_timeout: float = DEFAULT_META_TIMEOUT_S, *, replica: str | None = None, group: str = "default",
+                 worker: bool | None = None, clock: Callable[[], int] = time.monotonic_ns, log=None):
+        super().__init__(session, NODE, log=log, clock=clock)
+        check_backends(backend, shadow)
+        self.pattern = keys.check_run_pattern(runs) if keys.is_pattern(runs) else keys.check_run(runs)
+        self.single = not keys.is_pattern(runs)
         self.backend_name, self.shadow_name = backend, shadow
         self.checkpoint, self.shadow_checkpoint, self.kernel_n = checkpoint, shadow_checkpoint, kernel_n
         self.meta_timeout = meta_timeout
-        self.meta: schema.MetaData | None = None
-        self.backends: dict[str, object] = {}
-        # newest-state-only mailbox: the loop drains it and keeps the last state (C-level queue: fast wake-up)
-        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
-        self._handle_lock = threading.Lock()
-        self.inline = False  # set by prepare() for lockstep runs
-        self.ended = threading.Event()
-        self.received = 0
-        self.skipped = 0
-        self.answered = 0
-        self.shadowed = 0
-        self.rejected = 0
+        self.replica = keys.check_chunk(replica, "replica name") if replica else None
+        self.group = keys.check_chunk(group, "replica group")
+        self.membership = Membership(self.replica, self._on_members) if self.replica else None
+        self.use_worker = (not self.single) if worker is None else worker
+        self.runs: dict[str, RunContext] = {}
         self.gain_solves: list[dict] = []
-        self.event_counts: dict[str, int] = {}
-        self.compute = {}
-        self._last_tau: dict[str, bytes] = {}
-        self._subs = []
+        self.gain_solve_count = 0
+        self.rejected = 0
+        self._shared: dict[tuple, object] = {}
+        self._lock = threading.RLock()            # runs, mailboxes, contexts
+        self._compute_lock = threading.Lock()     # one computation at a time (backends are not thread-safe)
+        self._mailbox: dict[str, tuple] = {}
+        self._busy = False
+        self._wake = threading.Condition(self._lock)
+        self._stop_worker = False
+        self._worker: threading.Thread | None = None
+        self._tokens: set[str] = set()
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> None:
-        """Declare the subscriptions and publishers, then the liveliness token."""
-        import zenoh
+        """Declare the subscriptions and, for replicas, the replica token and its membership subscriber."""
+        p = self.pattern
+        self.subscribe(keys.state(p), self._on_state, "state subscriber")
+        self.subscribe(keys.meta(p), self._on_meta, "meta subscriber")
+        self.subscribe(keys.end(p, "plant"), self._on_end, "end subscriber")
+        self.watch_alive(p, self._on_alive)
+        if self.replica:
+            self._own(self.session.liveliness().declare_token(keys.replica(self.group, self.replica)))
 
-        run = self.bus.run
+            def on_member(smp):
+                name = str(smp.key_expr).rsplit("/", 1)[-1]
+                self.membership.update(name, smp.kind == zenoh.SampleKind.PUT)
 
-        def on_state(smp):
-            item = (smp.payload.to_bytes(), time.monotonic_ns())
-            if self.inline:
-                # lockstep: the plant has one state outstanding, so newest-only holds trivially and the
-                # state is answered right on the Zenoh thread (no hand-off to the loop thread)
-                self.received += 1
-                try:
-                    with self._handle_lock:
-                        self.handle(*item)
-                except Exception as exc:  # never let an exception escape into Zenoh
-                    self.bus.log.error(f"state handling failed: {exc!r}")
-                return
-            self._inbox.put(item)
+            self._own(self.session.liveliness().declare_subscriber(
+                keys.replica(self.group), zenoh.handlers.Callback(self.guarded(on_member, "replica members"),
+                                                                  indirect=False), history=True))
+        if self.use_worker:
+            self._worker = threading.Thread(target=self._work, name="controller-worker", daemon=True)
+            self._worker.start()
 
-        def on_meta(smp):
-            try:
-                m = schema.decode_meta(smp.payload.to_bytes(), run_id=run)
-            except schema.SchemaError as exc:
-                self.bus.log.warning(f"ignored run metadata: {exc}")
-                return
-            if self.meta is None:
-                self.meta = m
+    def close(self) -> None:
+        with self._lock:
+            self._stop_worker = True
+            self._wake.notify_all()
+        if self._worker is not None:
+            self._worker.join(timeout=5)
+        super().close()
 
-        def on_end(smp):
-            self.ended.set()
-            self._inbox.put(None)  # wake the loop
+    # ------------------------------------------------------------------ runs, metadata, backends
+    def _context(self, run: str) -> RunContext:
+        with self._lock:
+            ctx = self.runs.get(run)
+            if ctx is None:
+                ctx = self.runs[run] = RunContext(run)
+            return ctx
 
-        s = self.bus.session
-        cb = zenoh.handlers.Callback
-        self._subs.append(s.declare_subscriber(keys.state(run), cb(on_state, indirect=False)))
-        self._subs.append(s.declare_subscriber(keys.meta(run), cb(on_meta, indirect=False)))
-        self._subs.append(s.declare_subscriber(keys.end(run, "plant"), cb(on_end, indirect=False)))
-        self.bus.publisher(keys.control(run))
-        if self.shadow_name:
-            self.bus.publisher(keys.shadow(run, self.shadow_name))
+    def _on_alive(self, node: str, alive: bool, key: str) -> None:
+        if node != "plant":
+            return
+        run = keys.parse(key)[0]
+        ctx = self._context(run)
+        with self._lock:
+            if alive:
+                ctx.plant_seen, ctx.plant_lost_at = True, None
+            elif ctx.plant_seen and not ctx.ended:
+                ctx.plant_lost_at = self.clock()
+            self._wake.notify_all()
+        if alive and ctx.meta is None:
+            self._ask_meta(ctx)
 
-    def prepare(self, stop=None) -> bool:
-        """Get the run metadata (from the plant), build and warm the backends, then declare the liveliness
-        token ``pide/<run>/alive/controller`` (a plant waits for it). Returns False if stopped first."""
-        from pide.scenario import Scenario
+    def _ask_meta(self, ctx: RunContext) -> None:
+        """Query the plant's RunMeta queryable without blocking (the reply goes through :meth:`_accept_meta`)."""
+        now = self.clock()
+        if now - ctx.meta_asked_at < 200_000_000:
+            return
+        ctx.meta_asked_at = now
 
-        while self.meta is None:
-            if (stop is not None and stop.is_set()) or self.ended.is_set():
-                return False
-            self._fetch_meta()
-        self._build_backends(self.meta)
+        def on_reply(reply):
+            if reply.ok is not None:
+                self._accept_meta(ctx.run, reply.ok.payload.to_bytes())
+
+        self.session.get(keys.meta(ctx.run), zenoh.handlers.Callback(self.guarded(on_reply, "meta reply"),
+                                                                     indirect=False), timeout=self.meta_timeout)
+
+    def _on_meta(self, smp) -> None:
+        self._accept_meta(keys.parse(str(smp.key_expr))[0], smp.payload.to_bytes())
+
+    def _accept_meta(self, run: str, payload: bytes) -> None:
+        """Validate a RunMeta (first valid one wins) and build the run's backends; never raises."""
+        ctx = self._context(run)
+        if ctx.meta is not None:
+            return
         try:
-            sc = Scenario.from_dict(self.meta.scenario)
-            tau = sc.tau_samples()
-            for name, b in self.backends.items():
-                t0 = time.perf_counter()
-                b.control(tau, np.zeros(self.meta.n + 1), np.zeros((self.meta.n + 1, self.meta.n + 1)))
-                self.gain_solves.append({"backend": name, "seq": -1, "solve_s": time.perf_counter() - t0})
-                self._last_tau[name] = np.ascontiguousarray(tau, dtype=np.float64).tobytes()
-                self.bus.log.info(f"backend {name}: gains for the scenario's tau ready in "
-                                  f"{time.perf_counter() - t0:.3f} s")
-        except ValueError as exc:  # tau of the scenario not in D: states will be rejected with the reason
-            self._event("warning", "rejected_state", f"cannot prepare gains for the scenario's tau: {exc}")
-        self.inline = self.meta.mode == "lockstep"
-        self.bus.declare_alive()
+            meta = schema.decode_meta(payload, run_id=run)
+            sc = Scenario.from_dict(meta.scenario)
+            if sc.n != meta.n:
+                raise schema.SchemaError(f"run metadata: scenario grid n = {sc.n} but RunMeta.n = {meta.n}")
+            sc.validate()
+        except (schema.SchemaError, ValueError) as exc:
+            self.rejected += 1
+            reason = exc.reason if isinstance(exc, schema.SchemaError) else "invalid scenario"
+            self.note(run, LogLevel.WARNING, "rejected_meta", f"run metadata ignored: {exc}", reason=reason)
+            return
+        with self._lock:
+            if ctx.meta is not None:
+                return
+            ctx.meta, ctx.scenario = meta, sc
+            ctx.gate = SeqGate(meta.mode, meta.rate_hz, meta.steps)
+        self._build_backends(ctx)
+        if not ctx.error and ctx.run not in self._tokens:
+            self._tokens.add(ctx.run)
+            self.declare_alive(ctx.run)   # "a controller serves this run": the plant waits for it
+
+    def _backend(self, name: str, sc: Scenario, ckpt: str | None, kernel_n: int | None):
+        opts = backend_options(name, sc, ckpt, kernel_n)
+        if name in ("exact", "gain-operator"):
+            opts["cache_size"] = CACHE_SIZE
+        key = (name, sc.n, sc.problem.c.text, sc.problem.f.text, ckpt, kernel_n)
+        b = self._shared.get(key)
+        if b is None:
+            t0 = time.perf_counter()
+            b = self._shared[key] = make_backend(name, **opts)
+            self.log.info(f"backend {name} for n = {sc.n} built in {time.perf_counter() - t0:.3f} s")
+        return b
+
+    def _build_backends(self, ctx: RunContext) -> None:
+        """Build (or share) and warm the run's backends; a failure makes the run unservable, with the reason."""
+        sc = ctx.scenario
+        try:
+            with self._compute_lock:
+                for name, ckpt in ((self.backend_name, self.checkpoint), (self.shadow_name, self.shadow_checkpoint)):
+                    if name is not None:
+                        ctx.backends[name] = self._backend(name, sc, ckpt,
+                                                           self.kernel_n if name == self.backend_name else None)
+        except (ValueError, OSError) as exc:  # e.g. a checkpoint for another grid
+            ctx.error = (f"cannot serve run {ctx.run} with backend {self.backend_name}"
+                         + (f" / shadow {self.shadow_name}" if self.shadow_name else "") + f": {exc}")
+            self.note(ctx.run, LogLevel.ERROR, "backend_error", ctx.error, always=True)
+            return
+        tau = sc.tau_samples()
+        n1 = sc.n + 1
+        for name, b in ctx.backends.items():
+            t0 = time.perf_counter()
+            try:
+                with self._compute_lock:
+                    b.control(tau, np.zeros(n1), np.zeros((n1, n1)))
+            except ValueError as exc:  # tau of the scenario not in D: its states will be rejected with the reason
+                self.note(ctx.run, LogLevel.WARNING, "rejected_state", f"cannot prepare gains for the scenario's "
+                          f"tau: {exc}", reason="tau not in D")
+                continue
+            ctx.last_tau[name] = np.ascontiguousarray(tau, dtype=np.float64).tobytes()
+            self._solved(name, -1, time.perf_counter() - t0, ctx.run)
+
+    def _solved(self, backend: str, seq: int, seconds: float, run: str) -> None:
+        self.gain_solve_count += 1
+        if len(self.gain_solves) < GAIN_SOLVES_KEPT:
+            self.gain_solves.append({"backend": backend, "run": run, "seq": seq, "solve_s": seconds})
+
+    def wait_meta(self, stop: threading.Event | None = None) -> bool:
+        """Single run: block until its RunMeta arrived and its backends are ready (False if stopped first)."""
+        ctx = self._context(self.pattern)
+        while ctx.meta is None:
+            if (stop is not None and stop.is_set()) or ctx.ended:
+                return False
+            self._ask_meta(ctx)
+            with self._lock:
+                self._wake.wait(0.25)
         return True
 
-    def _event(self, level: str, kind: str, text: str, seq: int = 0, value: float = 0.0) -> None:
-        c = self.event_counts.get(kind, 0)
-        self.event_counts[kind] = c + 1
-        if c < self.MAX_EVENTS_PER_KIND:
-            self.bus.event(level, kind, text, seq=seq, value=value)
-        elif c == self.MAX_EVENTS_PER_KIND:
-            self.bus.event(level, kind, f"more '{kind}' events suppressed (all are counted in the summary)", seq=seq)
+    # ------------------------------------------------------------------ replicas
+    def owns(self, run: str) -> bool:
+        """Whether this controller answers ``run`` (always, without replicas)."""
+        return self.membership is None or self.membership.owns(run)
 
-    # ------------------------------------------------------------------ metadata and backends
-    def _fetch_meta(self) -> schema.MetaData | None:
-        if self.meta is not None:
-            return self.meta
-        deadline = time.monotonic() + self.meta_timeout
-        while self.meta is None and time.monotonic() < deadline:
-            for reply in self.bus.session.get(keys.meta(self.bus.run), timeout=min(0.5, self.meta_timeout)):
-                if reply.ok is not None and self.meta is None:
-                    try:
-                        self.meta = schema.decode_meta(reply.ok.payload.to_bytes(), run_id=self.bus.run)
-                    except schema.SchemaError as exc:
-                        self.bus.log.warning(f"ignored run metadata reply: {exc}")
-            if self.meta is None:
-                time.sleep(0.05)
-        return self.meta
-
-    def _build_backends(self, meta: schema.MetaData) -> None:
-        from controller.backends import make_backend
-        from pide.scenario import Scenario
-
-        sc = Scenario.from_dict(meta.scenario)
-        if sc.n != meta.n:
-            raise ValueError(f"run metadata: scenario grid n = {sc.n} but RunMeta.n = {meta.n}")
-        for name, ckpt in ((self.backend_name, self.checkpoint), (self.shadow_name, self.shadow_checkpoint)):
-            if name is None:
+    def _on_members(self, old: frozenset, new: frozenset) -> None:
+        with self._lock:
+            runs = list(self.runs.values())
+        for ctx in runs:
+            before, after = owner(old, ctx.run), owner(new, ctx.run)
+            if before == after:
                 continue
-            opts = backend_options(name, sc, ckpt, self.kernel_n if name == self.backend_name else None)
-            t0 = time.perf_counter()
-            self.backends[name] = make_backend(name, **opts)
-            self.bus.log.info(f"backend {name} for n = {meta.n} built in {time.perf_counter() - t0:.3f} s")
-            self.compute[name] = new_histogram()
+            if after == self.replica:
+                why = f"replica {before} left" if before not in new else f"members now {sorted(new)}"
+                self.note(ctx.run, LogLevel.WARNING, "replica_takeover",
+                          f"replica {self.replica} took over run {ctx.run} from {before} ({why})", always=True)
+                pending, ctx.pending_unowned = ctx.pending_unowned, None
+                if pending is not None:
+                    self._submit(ctx, *pending)
+            elif before == self.replica:
+                self.note(ctx.run, LogLevel.INFO, "replica_handover",
+                          f"replica {self.replica} hands run {ctx.run} to {after} (members now {sorted(new)})",
+                          always=True)
 
-    def _control(self, name: str, st: schema.StateData) -> tuple[float, int, int]:
-        """``(U, compute_ns, gain_solve_ns)``; raises ValueError with the backend's reason."""
-        b = self.backends[name]
-        tau_key = st.tau.tobytes()
-        new_tau = self._last_tau.get(name) != tau_key
-        solves_before = getattr(b, "solves", None)
-        t0 = time.perf_counter_ns()
-        U = float(b.control(st.tau, st.x, st.u))
-        dt = time.perf_counter_ns() - t0
-        solved = (getattr(b, "solves", None) != solves_before) if solves_before is not None else new_tau
-        self._last_tau[name] = tau_key
-        gain_ns = 0
-        if solved:
-            gain_ns = int(getattr(b, "last_solve_s", dt / 1e9) * 1e9) if solves_before is not None else dt
-            self.gain_solves.append({"backend": name, "seq": st.seq, "solve_s": gain_ns / 1e9})
-            self._event("info", "gains", f"backend {name}: gains for a new tau solved in {gain_ns / 1e6:.2f} ms "
-                                         f"(seq {st.seq})", seq=st.seq, value=gain_ns / 1e9)
-        else:
-            self.compute[name].record_value(max(1, dt))
-        return U, dt, gain_ns
-
-    # ------------------------------------------------------------------ loop
-    def handle(self, payload: bytes, t_recv: int) -> None:
-        """Validate one state, compute and publish its control(s); reject with a logged reason."""
-        run = self.bus.run
+    # ------------------------------------------------------------------ hot path
+    def _on_state(self, smp) -> None:
+        t_recv = self.clock()
+        payload = smp.payload.to_bytes()
+        run = self.pattern if self.single else keys.parse(str(smp.key_expr))[0]
+        ctx = self._context(run)
+        ctx.received += 1
         try:
-            st = schema.decode_state(payload, run_id=run, n=self.meta.n if self.meta is not None else None)
+            st = schema.decode_state(payload, run_id=run, n=ctx.meta.n if ctx.meta is not None else None)
         except schema.SchemaError as exc:
-            self.rejected += 1
-            self._event("warning", "rejected_state", f"state rejected: {exc}")
+            self._reject(run, exc.reason, f"state rejected: {exc}")
             return
-        if st.final:
+        if st.final or ctx.ended:
             return
-        if not self.backends:
-            meta = self._fetch_meta()
-            if meta is None:
-                self.rejected += 1
-                self._event("warning", "rejected_state",
-                            f"state seq {st.seq} rejected: no run metadata on {keys.meta(run)} "
-                            f"within {self.meta_timeout} s", seq=st.seq)
-                return
-            if st.n != meta.n:
-                self.rejected += 1
-                self._event("warning", "rejected_state",
-                            f"state seq {st.seq} rejected: n = {st.n} but the run metadata says n = {meta.n}",
-                            seq=st.seq)
-                return
-            self._build_backends(meta)
-        try:
-            U, dt, gain_ns = self._control(self.backend_name, st)
-        except ValueError as exc:
-            self.rejected += 1
-            self._event("warning", "rejected_state",
-                        f"state seq {st.seq} rejected by backend {self.backend_name}: {exc}", seq=st.seq)
+        if ctx.meta is None:
+            self._ask_meta(ctx)
+            self._reject(run, "no metadata", f"state seq {st.seq} rejected: no run metadata on {keys.meta(run)} yet",
+                         seq=st.seq)
             return
-        if not math.isfinite(U):
-            self.rejected += 1
-            self._event("error", "rejected_state",
-                        f"backend {self.backend_name} returned non-finite U = {U} for seq {st.seq}; not published",
-                        seq=st.seq)
+        if ctx.error:
+            self._reject(run, "backend error", f"state seq {st.seq} rejected: {ctx.error}", seq=st.seq)
             return
-        self.bus.put(keys.control(run), schema.encode_control(
-            run, st.seq, U, self.backend_name, compute_ns=dt, state_send_mono_ns=st.send_mono_ns,
-            state_recv_mono_ns=t_recv, t=st.t, gain_solve_ns=gain_ns))
-        self.answered += 1
-        if self.shadow_name:
-            try:
-                Us, dts, gns = self._control(self.shadow_name, st)
-            except ValueError as exc:
-                self._event("warning", "rejected_state",
-                            f"state seq {st.seq} rejected by shadow backend {self.shadow_name}: {exc}", seq=st.seq)
-                return
-            if not math.isfinite(Us):
-                self._event("warning", "rejected_state",
-                            f"shadow backend {self.shadow_name} returned non-finite U for seq {st.seq}", seq=st.seq)
-                return
-            self.bus.put(keys.shadow(run, self.shadow_name), schema.encode_control(
-                run, st.seq, Us, self.shadow_name, compute_ns=dts, state_send_mono_ns=st.send_mono_ns,
-                state_recv_mono_ns=t_recv, t=st.t, shadow=True, gain_solve_ns=gns))
-            self.shadowed += 1
+        with self._lock:
+            verdict = ctx.gate.check(st.seq, st.attempt, t_recv)
+            if verdict is Verdict.ANSWER:
+                # admitted: newer than anything answered, so it may displace an older waiting state only
+                ctx.gate.answered(st.seq, st.attempt, t_recv)
+        if verdict is not Verdict.ANSWER:
+            self._reject(run, f"{verdict.value} seq", f"state seq {st.seq} (attempt {st.attempt}) dropped: "
+                         f"{verdict.value} (newest answered seq {ctx.gate.last_seq})", seq=st.seq,
+                         kind="dropped_state")
+            return
+        if not self.owns(run):
+            ctx.pending_unowned = (st, t_recv)
+            return
+        self._submit(ctx, st, t_recv)
 
-    def _next_state(self, timeout: float):
-        """The newest queued state ``(payload, recv_mono_ns)`` (older ones are skipped, counted), or None."""
+    def _reject(self, run: str, reason: str, text: str, seq: int = 0, kind: str = "rejected_state") -> None:
+        self.rejected += 1
+        self.note(run, LogLevel.WARNING, kind, text, reason=reason, seq=seq)
+
+    def _submit(self, ctx: RunContext, st, t_recv: int) -> None:
+        """Put a state in its run's one-slot mailbox; compute now unless another thread already is."""
+        with self._lock:
+            if ctx.run in self._mailbox:
+                ctx.skipped += 1
+            self._mailbox[ctx.run] = (ctx, st, t_recv)
+            if self.use_worker:
+                self._wake.notify_all()
+                return
+            if self._busy:
+                return
+            self._busy = True
         try:
-            item = self._inbox.get(timeout=timeout)
-        except queue.Empty:
-            return None
-        newest = None
+            while True:
+                with self._lock:
+                    if not self._mailbox:
+                        self._busy = False
+                        return
+                    items = list(self._mailbox.values())
+                    self._mailbox.clear()
+                self._compute(items)
+        except BaseException:
+            with self._lock:
+                self._busy = False
+            raise
+
+    def _work(self) -> None:
+        """Worker thread (run patterns): drain every mailbox at once and compute the states as one batch."""
         while True:
-            if item is not None:
-                self.received += 1
-                if newest is not None:
-                    self.skipped += 1
-                newest = item
+            with self._lock:
+                while not self._mailbox and not self._stop_worker:
+                    self._wake.wait(0.5)
+                if self._stop_worker:
+                    return
+                items = list(self._mailbox.values())
+                self._mailbox.clear()
             try:
-                item = self._inbox.get_nowait()
-            except queue.Empty:
-                return newest
+                self._compute(items)
+            except Exception as exc:  # noqa: BLE001 - keep serving the other runs
+                self.note(None, LogLevel.ERROR, "callback_error", f"computing controls failed: {exc!r}",
+                          reason=type(exc).__name__)
 
-    def run(self, stop=None, exit_on_end: bool = True) -> dict:
-        """Prepare, then serve states until the run ends (``exit_on_end``) or ``stop`` is set; return the summary."""
-        status = "ok"
-        if not self.backends and not self.prepare(stop):
-            status = "stopped before the run metadata arrived"
-        while status == "ok":
-            item = self._next_state(timeout=0.1)
-            if item is not None:
-                with self._handle_lock:
-                    self.handle(*item)
-                continue
+    def _compute(self, items: list[tuple]) -> None:
+        """Controls for a list of ``(ctx, state, recv_ns)``; applied ones first, then the shadows."""
+        self.record("batch_size", len(items))
+        with self._compute_lock:
+            answered = self._compute_law(items, self.backend_name, shadow=False)
+            if self.shadow_name:
+                self._compute_law(answered, self.shadow_name, shadow=True)
+
+    def _compute_law(self, items: list[tuple], name: str, shadow: bool) -> list[tuple]:
+        groups: dict[int, list[tuple]] = {}
+        for it in items:
+            groups.setdefault(id(it[0].backends[name]), []).append(it)
+        done = []
+        for group in groups.values():
+            b = group[0][0].backends[name]
+            if len(group) == 1:
+                results = [self._one(b, name, *group[0])]
+            else:
+                results = self._batch(b, name, group)
+            for (ctx, st, t_recv), (U, dt, gain_ns, err) in zip(group, results):
+                if err is not None or not math.isfinite(U):
+                    why = err or f"backend {name} returned non-finite U = {U}"
+                    self._reject(ctx.run, "backend refused" if err else "non-finite U",
+                                 f"state seq {st.seq} rejected by {'shadow ' if shadow else ''}backend {name}: {why}"
+                                 + ("" if err else "; not published"), seq=st.seq)
+                    continue
+                key = keys.shadow(ctx.run, name) if shadow else keys.control(ctx.run)
+                self.put(key, schema.encode_control(
+                    ctx.run, st.seq, U, name, compute_ns=dt, state_send_mono_ns=st.send_mono_ns,
+                    state_recv_mono_ns=t_recv, t=st.t, shadow=shadow, gain_solve_ns=gain_ns))
+                if shadow:
+                    ctx.shadowed += 1
+                else:
+                    ctx.answered += 1
+                    done.append((ctx, st, t_recv))
+            for ev in b.drain_events():
+                self.note(group[0][0].run, LogLevel.WARNING, ev.kind, ev.text, value=ev.value, always=True)
+        return done
+
+    def _one(self, b, name: str, ctx: RunContext, st, t_recv: int) -> tuple[float, int, int, str | None]:
+        tau_key = st.tau.tobytes()
+        solves = b.telemetry().solves
+        t0 = time.perf_counter_ns()
+        try:
+            U = float(b.control(st.tau, st.x, st.u))
+        except ValueError as exc:
+            return math.nan, 0, 0, str(exc)
+        dt = time.perf_counter_ns() - t0
+        gain_ns = 0
+        tel = b.telemetry()
+        # backends that count their builds say so; for the others a new tau of the run means new gains
+        solved = tel.solves != solves if (tel.solves or solves) else ctx.last_tau.get(name) != tau_key
+        if solved:
+            gain_ns = int(tel.last_solve_s * 1e9) if tel.solves != solves else dt
+            self._solved(name, st.seq, gain_ns / 1e9, ctx.run)
+            self.note(ctx.run, LogLevel.INFO, "gains", f"backend {name}: gains for a new tau solved in "
+                      f"{gain_ns / 1e6:.2f} ms (seq {st.seq})", seq=st.seq, value=gain_ns / 1e9)
+        else:
+            self.record(f"compute/{name}", dt)
+        ctx.last_tau[name] = tau_key
+        return U, dt, gain_ns, None
+
+    def _batch(self, b, name: str, group: list[tuple]) -> list[tuple[float, int, int, str | None]]:
+        taus = np.stack([st.tau for _, st, _ in group])
+        xs = np.stack([st.x for _, st, _ in group])
+        us = np.stack([st.u for _, st, _ in group])
+        solves = b.telemetry().solves
+        t0 = time.perf_counter_ns()
+        try:
+            Us = np.asarray(b.control_batch(taus, xs, us), dtype=float)
+        except ValueError:
+            return [self._one(b, name, *it) for it in group]   # find the one that is refused, answer the rest
+        dt = time.perf_counter_ns() - t0
+        tel = b.telemetry()
+        gain_ns = int(tel.last_solve_s * 1e9) if tel.solves != solves else 0
+        if gain_ns:
+            self._solved(name, group[0][1].seq, gain_ns / 1e9, group[0][0].run)
+        else:
+            self.record(f"compute/{name}", dt // len(group))
+        return [(float(U), dt, gain_ns, None) for U in Us]
+
+    # ------------------------------------------------------------------ end of runs
+    def _on_end(self, smp) -> None:
+        """``end/plant`` ends a run only when it decodes and names the run of its key."""
+        run = keys.parse(str(smp.key_expr))[0]
+        try:
+            summ = schema.decode_summary(smp.payload.to_bytes(), run_id=run)
+            if summ.node != "plant":
+                raise schema.SchemaError(f"node summary: node {summ.node!r} on the plant's end key")
+        except schema.SchemaError as exc:
+            self._reject(run, exc.reason, f"end-of-run message ignored: {exc}", kind="rejected_end")
+            return
+        ctx = self._context(run)
+        with self._lock:
+            ctx.ended, ctx.end_status = True, NodeStatus.OK
+            self._wake.notify_all()
+
+    def _run_over(self, ctx: RunContext, now: int) -> NodeStatus | None:
+        if ctx.ended:
+            return ctx.end_status
+        if ctx.plant_lost_at is not None and now - ctx.plant_lost_at > PEER_GRACE_S * 1e9:
+            ctx.ended, ctx.end_status = True, NodeStatus.PEER_LOST
+            self.note(ctx.run, LogLevel.ERROR, "peer_lost", f"the plant of run {ctx.run} went without an end-of-run "
+                      f"summary (liveliness token gone for {PEER_GRACE_S} s)", always=True)
+            return ctx.end_status
+        return None
+
+    def serve(self, stop: threading.Event | None = None, exit_on_end: bool = True) -> NodeResult:
+        """Serve until stopped, or (``exit_on_end``) until every run seen has ended; publish the summaries."""
+        if self.single and not self.wait_meta(stop):
+            status = NodeStatus.STOPPED if stop is not None and stop.is_set() else NodeStatus.OK
+            return self._finish(status, "stopped before the run metadata arrived"
+                                if status is NodeStatus.STOPPED else "")
+        if self.single and self.runs[self.pattern].error:
+            return self._finish(NodeStatus.ERROR, self.runs[self.pattern].error)
+        idle_since = None
+        while True:
             if stop is not None and stop.is_set():
-                status = "stopped (signal)"
-                break
-            if exit_on_end and self.ended.is_set():
-                break
+                return self._finish(NodeStatus.STOPPED, "stopped (signal)")
+            now = self.clock()
+            with self._lock:
+                contexts = list(self.runs.values())
+                over = [self._run_over(c, now) for c in contexts]
+            if exit_on_end and contexts and all(o is not None for o in over):
+                idle_since = idle_since or now
+                if self.single or now - idle_since > IDLE_GRACE_S * 1e9:
+                    lost = [c.run for c, o in zip(contexts, over) if o is NodeStatus.PEER_LOST]
+                    if lost:
+                        return self._finish(NodeStatus.PEER_LOST, f"the plant of run(s) {', '.join(lost[:5])} went "
+                                            f"without an end-of-run summary")
+                    return self._finish(NodeStatus.OK, "")
+            else:
+                idle_since = None
+            with self._lock:
+                self._wake.wait(0.1)
+
+    def _finish(self, status: NodeStatus, reason: str) -> NodeResult:
+        per_run = {}
+        for run, ctx in sorted(self.runs.items()):
+            per_run[run] = {"received": ctx.received, "answered": ctx.answered, "skipped": ctx.skipped,
+                            "shadowed": ctx.shadowed, "resyncs": ctx.gate.resyncs if ctx.gate else 0,
+                            "owned": self.owns(run)}
         stats = {
-            "backend": self.backend_name, "shadow": self.shadow_name, "received": self.received,
-            "skipped": self.skipped, "answered": self.answered, "shadowed": self.shadowed, "rejected": self.rejected,
-            "gain_solves": self.gain_solves, "compute_us": {k: hist_stats(h) for k, h in self.compute.items()},
-            "events": dict(self.event_counts),
+            "backend": self.backend_name, "shadow": self.shadow_name, "replica": self.replica,
+            "received": sum(c.received for c in self.runs.values()),
+            "answered": sum(c.answered for c in self.runs.values()),
+            "skipped": sum(c.skipped for c in self.runs.values()),
+            "shadowed": sum(c.shadowed for c in self.runs.values()), "rejected": self.rejected,
+            "gain_solves": self.gain_solves, "gain_solve_count": self.gain_solve_count,
+            "compute_us": {k.split("/", 1)[1]: self.histogram_stats(k) for k in list(self.histograms)
+                           if k.startswith("compute/")},
+            "batch_size": self.histogram_stats("batch_size", scale=1.0),
+            "runs": per_run if len(per_run) <= 200 else {"count": len(per_run)},
         }
-        self.bus.end(status, steps=self.answered, stats=stats)
-        return {"status": status, "published": dict(self.bus.published), **stats}
+        for run, ctx in self.runs.items():
+            if ctx.meta is not None or ctx.received:
+                run_status = ctx.end_status if ctx.end_status is not None else status
+                self.end(run, run_status if run_status is not NodeStatus.PEER_LOST else NodeStatus.PEER_LOST,
+                         "" if run_status is NodeStatus.OK else reason, steps=ctx.answered,
+                         stats={**stats, "runs": {run: per_run[run]}})
+        stats["events"] = self.events.summary()
+        return NodeResult(status, reason, {"published": dict(self.published), **stats}, stopped_is_ok=True)
+
+
+def check_backends(backend: str, shadow: str | None) -> None:
+    """Refuse unknown or identical backend names (``ValueError`` naming the option)."""
+    for nm, what in ((backend, "--backend"), (shadow, "--shadow")):
+        if nm is not None and nm not in available():
+            raise ValueError(f"{what} {nm!r}: unknown backend; available: {', '.join(available())}")
+        if nm is not None:
+            keys.check_chunk(nm, "backend name")
+    if shadow is not None and shadow == backend:
+        raise ValueError(f"--shadow {shadow!r} is the same backend as --backend")
+
+
+# ---------------------------------------------------------------------- command
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the controller's options."""
+    parser.add_argument("--backend", default="exact",
+                        help=f"backend applied: {', '.join(available())} (default: %(default)s)")
+    parser.add_argument("--shadow", default=os.environ.get("PIDE_SHADOW") or None,
+                        help="second backend computed on the same input, published on pide/<run>/shadow/<name> "
+                             "and never applied (env PIDE_SHADOW; default: none)")
+    parser.add_argument("--checkpoint", help="checkpoint of a learned --backend (default: the shipped one)")
+    parser.add_argument("--shadow-checkpoint", help="checkpoint of a learned --shadow (default: the shipped one)")
+    parser.add_argument("--kernel-n", type=int,
+                        help="exact backend: grid on which the kernel is solved (default: the run's n)")
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--run", default=None, help="run id to serve: key prefix pide/<run>/ (default: default)")
+    g.add_argument("--runs", default=None, metavar="PATTERN",
+                   help="serve every run matching PATTERN, with Zenoh wildcards: 'fleet/*' (default: one run)")
+    parser.add_argument("--replica", default=None, metavar="NAME",
+                        help="share the runs with other controllers of the same --replica-group by rendezvous "
+                             "hashing (default: serve every run alone)")
+    parser.add_argument("--replica-group", default="default", help="replica group (default: %(default)s)")
+    parser.add_argument("--exit-on-end", action="store_true",
+                        help="exit when the run ends (the plant's end summary, or its liveliness token gone); "
+                             "with --runs, when every run seen has ended")
+    parser.add_argument("--meta-timeout", type=float, default=DEFAULT_META_TIMEOUT_S,
+                        help="seconds a run metadata query may take (default: %(default)s)")
+    add_session_args(parser)
+
+
+def _prepare(args):
+    runs = args.runs or args.run or "default"
+    if args.runs:
+        keys.check_run_pattern(runs)
+    else:
+        keys.check_run(runs)
+    check_backends(args.backend, args.shadow)
+    if args.kernel_n is not None and args.backend != "exact":
+        raise ValueError("--kernel-n applies to the exact backend only")
+    if not args.meta_timeout > 0:
+        raise ValueError(f"--meta-timeout must be > 0 s, got {args.meta_timeout}")
+    return runs
+
+
+def _serve(session, args, runs, stop) -> NodeResult:
+    with ControllerNode(session, runs, args.backend, args.shadow, args.checkpoint, args.shadow_checkpoint,
+                        args.kernel_n, args.meta_timeout, replica=args.replica, group=args.replica_group) as node:
+        node.start()
+        node.log.info(f"serving {keys.state(runs)} with backend {args.backend}"
+                      + (f", shadow {args.shadow}" if args.shadow else "")
+                      + (f", replica {args.replica} of group {args.replica_group}" if args.replica else ""))
+        result = node.serve(stop, exit_on_end=args.exit_on_end)
+        time.sleep(0.1)
+    if result.status is NodeStatus.ERROR:
+        print(f"pide controller: {result.reason}", file=sys.stderr)
+    return result
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide controller``."""
-    log = runtime.setup_logging(NODE)
-    try:
-        keys.check_chunk(args.run, "run id")
-        opts = options_from_args(args)
-        bus = runtime.Bus(open_session(opts), args.run, NODE, log)
-    except ValueError as exc:
-        print(f"pide controller: {exc}", file=sys.stderr)
-        return 2
-    stop = runtime.stop_event()
-    try:
-        try:
-            node = ControllerNode(bus, args.backend, args.shadow, args.checkpoint, args.shadow_checkpoint,
-                                  args.kernel_n, args.meta_timeout)
-        except ValueError as exc:
-            print(f"pide controller: {exc}", file=sys.stderr)
-            return 2
-        node.start()
-        log.info(f"run {args.run}: backend {args.backend}" + (f", shadow {args.shadow}" if args.shadow else "")
-                 + f", listening on {keys.state(args.run)}")
-        try:
-            summary = node.run(stop, exit_on_end=args.exit_on_end)
-        except (ValueError, OSError) as exc:  # e.g. a learned backend without its checkpoint
-            msg = f"cannot serve run {args.run} with backend {args.backend}" + \
-                  (f" / shadow {args.shadow}" if args.shadow else "") + f": {exc}"
-            try:
-                node._event("error", "backend_error", msg)
-                bus.end(f"error: {msg}")
-            except Exception:
-                pass
-            print(f"pide controller: {msg}", file=sys.stderr)
-            return 2
-        time.sleep(0.1)
-    finally:
-        bus.close()
-    log.info(f"run {args.run} {summary['status']}: answered {summary['answered']} states "
-             f"(received {summary['received']}, skipped {summary['skipped']}, rejected {summary['rejected']})")
-    print(json.dumps(summary, sort_keys=True, default=float), flush=True)
-    return 0
+    return run_node(NODE, args, _prepare, _serve)

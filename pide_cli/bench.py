@@ -22,8 +22,16 @@ import subprocess
 import sys
 import time
 
-from services.local import free_ports
+import zenoh
+
+from pide.scenario import load_scenario
+from plant_sim.node import PlantNode, PlantSettings
+from services import runtime, schema
+from services.enums import RunMode
+from services.local import NODE_COMMAND, free_ports, single_threaded_env
 from services.metrics import hist_stats, new_histogram
+from services.node import stop_on_signals
+from services.session import SessionOptions, open_session
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -52,12 +60,7 @@ def _ports(base: int, k: int) -> list[int]:
 
 def run_pong(args) -> int:
     """Answer every sample on ``--key`` with ``--reply-bytes`` bytes on ``<key>/pong`` until SIGTERM/SIGINT."""
-    import zenoh
-
-    from services import runtime
-    from services.session import SessionOptions, open_session
-
-    stop = runtime.stop_event()
+    stop = stop_on_signals()
     s = open_session(SessionOptions(listen=[args.listen]))
     pub = s.declare_publisher(args.key + "/pong", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
     reply = bytes(args.reply_bytes)
@@ -73,11 +76,8 @@ def run_pong(args) -> int:
 
 def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, reply_bytes: int) -> dict:
     """Raw Zenoh ping-pong round trip with State-sized pings and Control-sized replies."""
-    import zenoh
-    from services.session import SessionOptions, open_session
-
     key = f"pide/bench/ping{n}"
-    pong = subprocess.Popen([sys.executable, "-m", "pide_cli", "bench", "pong", "--listen", f"tcp/127.0.0.1:{port}",
+    pong = subprocess.Popen([*NODE_COMMAND, "bench", "pong", "--listen", f"tcp/127.0.0.1:{port}",
                              "--reply-bytes", str(reply_bytes), "--key", key])
     s = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
@@ -127,33 +127,31 @@ def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, repl
 
 def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str, scenario: str) -> dict:
     """Round trip of the real plant node to a ``pide controller`` subprocess."""
-    from pide.scenario import load_scenario
-    from plant_sim.node import PlantNode
-    from services import runtime
-    from services.session import SessionOptions, open_session
-
     base = load_scenario(scenario, n=n)
     sc = load_scenario(scenario, n=n, T=round(count * base.control_period, 12))
     run = f"bench-n{n}-{int(time.time())}"
     ctl_ep, plant_ep = (f"tcp/127.0.0.1:{p}" for p in ports)
-    ctl = subprocess.Popen([sys.executable, "-m", "pide_cli", "controller", "--run", run, "--backend", backend,
-                            "--exit-on-end", "--listen", ctl_ep], stdout=subprocess.DEVNULL)
+    ctl = subprocess.Popen([*NODE_COMMAND, "controller", "--run", run, "--backend", backend,
+                            "--exit-on-end", "--listen", ctl_ep], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, env=single_threaded_env())
     log = runtime.setup_logging("bench-plant", level="WARNING")
-    bus = runtime.Bus(open_session(SessionOptions(listen=[plant_ep], connect=[ctl_ep])), run, "plant", log)
+    settings = PlantSettings(mode=RunMode.REALTIME if rate > 0 else RunMode.LOCKSTEP, rate_hz=rate or 1.0,
+                             timeout_s=10.0)
     try:
-        node = PlantNode(bus, sc, mode="realtime" if rate > 0 else "lockstep", rate=rate or 1.0, timeout=10.0)
-        node.start()
-        if bus.wait_for(["controller"], 120):
-            raise RuntimeError("controller did not come up within 120 s")
-        summ = node.run()
+        with PlantNode(open_session(SessionOptions(listen=[plant_ep], connect=[ctl_ep])), sc, run, settings,
+                       log=log) as node:
+            node.start()
+            if node.wait_for(run, ["controller"], 120):
+                raise RuntimeError("controller did not come up within 120 s")
+            res = node.run_loop()
+            time.sleep(0.2)
+        summ = res.summary
         out = dict(summ["rtt_us"])
-        out.update({"steps": summ["steps"], "steps_per_s": summ["steps_per_s"], "status": summ["status"],
+        out.update({"steps": summ["steps"], "steps_per_s": summ["steps_per_s"], "status": res.status.value,
                     "deadline_misses": summ["deadline_misses"], "gain_solve_steps": summ["gain_solve_steps"],
                     "state_bytes": len(node.last_state_payload)})
         return out
     finally:
-        time.sleep(0.2)
-        bus.close()
         try:
             ctl.wait(timeout=20)
         except subprocess.TimeoutExpired:
@@ -163,11 +161,8 @@ def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str
 
 def run(args) -> int:
     """Entry point of ``pide bench``."""
-    from services import runtime
-
     if args.bench == "pong":
         return run_pong(args)
-    from services import schema
 
     if args.count < 10:
         print("pide bench latency: --count must be >= 10", file=sys.stderr)

@@ -12,6 +12,7 @@ import importlib
 import os
 import sys
 
+from pide.errors import PideError
 from services.local import THREAD_VARS
 
 #: sub-command -> (module, one-line help)
@@ -75,12 +76,21 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:  # output piped into e.g. `head`
         return 0
-    except (FileNotFoundError, ValueError) as exc:
+    except (PideError, ValueError, OSError) as exc:
         # bad input (missing file, invalid scenario, checkpoint or option): the message names it
         if os.environ.get("PIDE_DEBUG") == "1":
             raise
-        print(f"pide {args.command}: {exc}", file=sys.stderr)
+        print(f"pide {args.command}: {_one_line(exc)}", file=sys.stderr)
         return 2
+
+
+def _one_line(exc: BaseException) -> str:
+    """The message of an exception on one line (an OSError as "<path>: <what>")."""
+    if isinstance(exc, FileNotFoundError) and exc.filename:
+        return f"{exc.filename}: no such file"
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.filename}: {exc.strerror.lower()}" if exc.filename else exc.strerror
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,8 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.backends import available, make_backend
+from controller.options import backend_options
 from pide.cli_args import add_scenario_args, scenario_from_args
-from services.local import free_ports, single_threaded_env, stop_process
+from pide.errors import PideError
+from plant_sim.node import add_run_args, settings_from_args
+from recorder.mcapfile import read_run
+from recorder.node import output_path
+from services import keys
+from services.enums import NodeStatus, RunMode
+from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
 
 NODES = ("recorder", "controller", "plant")
 
@@ -33,27 +40,27 @@ NODES = ("recorder", "controller", "plant")
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``pide up``."""
     add_scenario_args(parser)
-    parser.add_argument("--backend", default="exact", help="applied backend (exact, zero, deeponet, gain-operator)")
-    parser.add_argument("--shadow", default=None, help="shadow backend compared on the same inputs (e.g. deeponet)")
-    parser.add_argument("--checkpoint", help="checkpoint for a learned --backend")
-    parser.add_argument("--shadow-checkpoint", help="checkpoint for a learned --shadow")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    parser.add_argument("--rate", type=float, default=200.0, help="realtime rate [Hz]")
-    parser.add_argument("--hold", type=float, default=0.25, help="realtime fallback hold [s]")
-    parser.add_argument("--timeout", type=float, default=5.0, help="lockstep wait per control [s]")
-    parser.add_argument("--out", default="runs/", help="directory for the MCAP file and the node logs")
+    parser.add_argument("--backend", default="exact",
+                        help=f"applied backend: {', '.join(available())} (default: %(default)s)")
+    parser.add_argument("--shadow", default=None,
+                        help="shadow backend computed on the same inputs and compared, never applied (default: none)")
+    parser.add_argument("--checkpoint", help="checkpoint of a learned --backend (default: the shipped one)")
+    parser.add_argument("--shadow-checkpoint", help="checkpoint of a learned --shadow (default: the shipped one)")
+    add_run_args(parser)
+    parser.add_argument("--out", default="runs/",
+                        help="directory for the MCAP file and the node logs (default: %(default)s)")
     parser.add_argument("--run", default=None, help="run id (default: up-<date>-<time>-<pid>)")
     parser.add_argument("--ports", type=int, nargs=3, metavar=("REC", "CTL", "PLANT"),
                         help="loopback TCP ports of recorder, controller and plant (default: free ports)")
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
 
 
 def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Path) -> dict[str, list[str]]:
     """The three node command lines (``python -m pide_cli ...``) for this run."""
     ep = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(NODES, ports)}
-    base = [sys.executable, "-m", "pide_cli"]
+    base = list(NODE_COMMAND)
     common = ["--run", run, "--zenoh-mode", "peer"]
-    rec = base + ["recorder", *common, "--out", str(out / f"{run}.mcap"), "--exit-on-end",
+    rec = base + ["recorder", *common, "--out", str(output_path(str(out), run)), "--exit-on-end",
                   "--listen", ep["recorder"]]
     ctl = base + ["controller", *common, "--backend", args.backend, "--exit-on-end",
                   "--listen", ep["controller"], "--connect", ep["recorder"]]
@@ -76,8 +83,6 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
 
 def summarize(mcap_path: str | Path) -> dict:
     """The run summary computed from a recorded MCAP file (see the module docstring)."""
-    from recorder.mcapfile import read_run
-
     log = read_run(mcap_path)
     summ = log.summaries()
     plant = summ.get("plant")
@@ -94,7 +99,9 @@ def summarize(mcap_path: str | Path) -> dict:
     lost = {k: published[k] - recorded[k] for k in published}
     out: dict = {
         "mcap": str(mcap_path), "file_complete": log.complete,
-        "status": plant.status if plant else "no plant summary recorded",
+        "status": plant.status.value if plant else "no plant summary recorded",
+        "reason": plant.reason if plant else "",
+        "node_status": {n: {"status": sm.status.value, "reason": sm.reason} for n, sm in summ.items()},
         "steps": plant.steps if plant else 0,
         "states_recorded": len(states), "controls_recorded": len(controls),
         "published": sum(published.values()), "recorded": sum(recorded.values()),
@@ -124,9 +131,13 @@ def summarize(mcap_path: str | Path) -> dict:
     out["shadow"] = shadows
     out["max_abs_U_minus_shadow"] = max((v["max_abs_diff"] for v in shadows.values()
                                          if v["max_abs_diff"] is not None), default=None)
+    # every event counted by the nodes (also the ones their rate limit did not publish), by kind
     out["events"] = {}
-    for e in log.events():
-        out["events"][e.kind] = out["events"].get(e.kind, 0) + 1
+    for sm in summ.values():
+        for kind, d in (sm.stats.get("events") or {}).items():
+            if isinstance(d, dict):
+                out["events"][kind] = out["events"].get(kind, 0) + int(d.get("count", 0))
+    out["bad_samples"] = log.bad_total()
     return out
 
 
@@ -163,20 +174,22 @@ def format_summary(s: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide up``."""
-    from services import keys
-
     run_id = args.run or time.strftime("up-%Y%m%d-%H%M%S-") + str(os.getpid())
     try:
-        keys.check_chunk(run_id, "run id")
-        if args.mode == "realtime" and not args.rate > 0:
-            raise ValueError(f"--rate must be > 0 Hz, got {args.rate}")
-        from controller.backends import available
-
-        for nm in (args.backend, args.shadow):
-            if nm is not None and nm not in available():
-                raise ValueError(f"unknown backend {nm!r}; available: {', '.join(available())}")
+        keys.check_run(run_id)
+        settings = settings_from_args(args)
         sc = scenario_from_args(args)
-    except ValueError as exc:
+        # build the backends here once, so that a backend that cannot serve this scenario (a checkpoint of
+        # another grid, an unknown option) is refused in one line before any process starts
+        for nm, ckpt in ((args.backend, args.checkpoint), (args.shadow, args.shadow_checkpoint)):
+            if nm is None:
+                continue
+            if nm not in available():
+                raise ValueError(f"unknown backend {nm!r}; available: {', '.join(available())}")
+            make_backend(nm, **backend_options(nm, sc, ckpt))
+        if args.shadow is not None and args.shadow == args.backend:
+            raise ValueError(f"--shadow {args.shadow!r} is the same backend as --backend")
+    except (PideError, ValueError, OSError) as exc:
         print(f"pide up: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
@@ -185,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
     cmds = node_commands(args, run_id, ports, out)
     env = single_threaded_env()
     procs: dict[str, subprocess.Popen] = {}
-    logs = {n: out / f"{run_id}.{n}.log" for n in NODES}
+    stem = output_path(str(out), run_id).stem      # a run id of several parts: '/' becomes '.'
+    logs = {n: out / f"{stem}.{n}.log" for n in NODES}
     t0 = time.monotonic()
     codes: dict[str, int] = {}
     failed_early: list[str] = []
@@ -199,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
             fh = open(logs[name], "wb")
             procs[name] = subprocess.Popen(cmds[name], stdout=fh, stderr=subprocess.STDOUT, env=env)
             fh.close()
-        budget = 120 + sc.steps * (1.0 / args.rate if args.mode == "realtime" else 0.02)
+        budget = 120 + sc.steps * (1.0 / settings.rate_hz if settings.mode is RunMode.REALTIME else 0.02)
         deadline = time.monotonic() + budget
         while procs["plant"].poll() is None and time.monotonic() < deadline:
             # (exit code 0 is a node that saw the end of the run before the plant process exited)
@@ -223,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    mcap = out / f"{run_id}.mcap"
+    mcap = output_path(str(out), run_id)
     if failed_early:
         for n in failed_early:
             tail = logs[n].read_text(errors="replace").strip().splitlines()[-5:]
@@ -233,15 +247,27 @@ def run(args: argparse.Namespace) -> int:
     if not mcap.exists():
         print(f"pide up: no MCAP file was written ({mcap}); see {logs['recorder']}", file=sys.stderr)
         return 1
-    s = summarize(mcap)
-    s.update({"run": run_id, "exit_codes": codes, "logs": str(out / f"{run_id}.*.log"),
+    try:
+        s = summarize(mcap)
+    except PideError as exc:
+        print(f"pide up: cannot read the recording: {exc}; see {logs['recorder']}", file=sys.stderr)
+        return 1
+    s.update({"run": run_id, "exit_codes": codes, "logs": str(out / f"{stem}.*.log"),
               "up_wall_s": time.monotonic() - t0})
+    abnormal = {n: f"exit code {c}" for n, c in codes.items() if c != 0}
+    for n, st in s["node_status"].items():
+        if st["status"] != NodeStatus.OK.value:
+            abnormal[n] = f"status {st['status']}" + (f": {st['reason']}" if st["reason"] else "")
+    for n in ("plant", "controller"):   # the recorder's own summary follows its file: its exit code says it
+        if n not in s["node_status"] and n not in abnormal:
+            abnormal[n] = "no end-of-run summary recorded"
+    s["abnormal"] = abnormal
     if args.json:
         print(json.dumps(s, sort_keys=True, default=float))
     else:
         print(format_summary(s))
-    ok = all(c == 0 for c in codes.values()) and s["lost"] == 0 and s["status"] == "ok"
-    if not ok and not args.json:
-        print(f"pide up: run not clean (exit codes {codes}, lost {s['lost']}, status {s['status']}); "
-              f"see the logs {s['logs']}", file=sys.stderr)
+    ok = not abnormal and s["lost"] == 0
+    if not ok:
+        why = "; ".join(f"{n}: {w}" for n, w in sorted(abnormal.items())) or f"{s['lost']} message(s) lost"
+        print(f"pide up: run failed ({why}); see the logs {s['logs']}", file=sys.stderr)
     return 0 if ok else 1

@@ -6,416 +6,559 @@ one, at t = T, flagged ``final`` and not answered), applies ``Control`` from
 by a queryable for late joiners), events on ``pide/<run>/event/plant`` and, at the end, its
 ``NodeSummary`` on ``pide/<run>/end/plant`` (the end-of-run signal).
 
+Every control is decoded and validated first; only a finite control of this run answering the
+seq the plant awaits is ever applied. Everything else is counted per reason and never applied.
+
 Modes
 -----
 lockstep (default)
     After publishing state k it waits (``--timeout`` seconds) for the control answering seq
     k and applies exactly that one: the run is deterministic and its trajectory equals
-    ``pide simulate`` of the same scenario. Controls answering another seq, or with a
-    non-finite U, are rejected (logged) and never applied. Without an answer the same state is
-    published again every ``--republish`` seconds (so a restarted controller picks the run up
-    where it was); ``--timeout`` seconds after its first publication the run ends with an
-    error status.
+    ``pide simulate`` of the same scenario. Without an answer the same state is published again
+    every ``--republish`` seconds with ``attempt`` counting up (so a restarted controller picks
+    the run up where it was); ``--timeout`` seconds after its first publication the run ends with
+    status ``timeout``. If the controller's liveliness token goes and does not come back within
+    ``--timeout`` seconds, the run ends with status ``peer_lost``.
 realtime ``--rate HZ``
     A fixed-rate monotonic clock: state k is published at ``t0 + k/HZ``; at the next tick
-    the newest valid U received so far is applied. A tick without the control answering
-    the previous state is a deadline miss; the plant then holds the newest valid U for at
-    most ``--hold`` seconds (since it arrived), then applies U = 0 — both logged as events —
-    and logs the recovery when answers come back.
+    the control answering state k is applied if it arrived. A tick without it is a deadline
+    miss; the plant then holds the newest valid U for at most ``--hold`` seconds (since it
+    arrived), then applies U = 0, and recovers when answers come back
+    (:class:`plant_sim.fallback.Fallback`; each transition is an event).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import queue
-import sys
+import threading
 import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
-# the scenario flags and their parsing are shared with ``pide simulate`` (re-exported for ``pide up``)
 from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.norms import l2_norm
+from plant_sim import make_plant
+from plant_sim.fallback import Fallback, FallbackMode
 from services import keys, runtime, schema
-from services.metrics import hist_stats, new_histogram
-from services.session import add_session_args, open_session, options_from_args
+from services.enums import LogLevel, NodeStatus, RunMode
+from services.node import Node, NodeResult, run_node
+from services.session import add_session_args
 
 NODE = "plant"
 
-
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the plant's options."""
-    add_scenario_args(parser)
-    parser.add_argument("--run", default="default", help="run id (key prefix pide/<run>/)")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    parser.add_argument("--rate", type=float, default=200.0, help="realtime: control periods per wall second [Hz]")
-    parser.add_argument("--timeout", type=float, default=5.0, help="lockstep: seconds to wait for each control")
-    parser.add_argument("--republish", type=float, default=1.0,
-                        help="lockstep: publish the awaited state again after this many seconds (0: never)")
-    parser.add_argument("--hold", type=float, default=0.25,
-                        help="realtime fallback: hold the newest valid U at most this long [s], then U = 0")
-    parser.add_argument("--wait-for", default="controller",
-                        help="comma-separated nodes to wait for before starting (liveliness), '' for none")
-    parser.add_argument("--wait-timeout", type=float, default=30.0, help="seconds to wait for --wait-for nodes")
-    parser.add_argument("--linger", type=float, default=0.2,
-                        help="seconds to keep the session after the end message (lets it drain)")
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    add_session_args(parser)
+#: defaults of the run settings (``pide plant`` and ``pide up`` take them from here)
+DEFAULT_RATE_HZ = 200.0
+DEFAULT_TIMEOUT_S = 5.0
+DEFAULT_HOLD_S = 0.25
+DEFAULT_REPUBLISH_S = 1.0
+DEFAULT_WAIT_TIMEOUT_S = 30.0
+DEFAULT_LINGER_S = 0.2
+#: applied controls kept in memory (newest first out); older ones are only counted
+APPLIED_KEEP = 100_000
+#: realtime: send times kept for controls that answer late, in seqs
+SEND_TIMES_KEEP = 256
 
 
-class PlantNode:
-    """The plant loop on a :class:`services.runtime.Bus`.
+@dataclass
+class PlantSettings:
+    """How the plant paces and guards a run (defaults above).
+
+    Attributes
+    ----------
+    mode : RunMode
+        ``LOCKSTEP`` or ``REALTIME``.
+    rate_hz : float
+        Realtime: control periods per wall second [Hz].
+    timeout_s : float
+        Lockstep: longest wait for the control answering a state [s]; also how long a vanished
+        controller may stay away.
+    hold_s : float
+        Realtime: longest hold of the newest valid U after it arrived [s], then U = 0.
+    republish_s : float
+        Lockstep: publish the awaited state again after this long without its control [s]
+        (0: never).
+    """
+
+    mode: RunMode = RunMode.LOCKSTEP
+    rate_hz: float = DEFAULT_RATE_HZ
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    hold_s: float = DEFAULT_HOLD_S
+    republish_s: float = DEFAULT_REPUBLISH_S
+
+    def validate(self) -> "PlantSettings":
+        """Raise ``ValueError`` naming the option that is wrong; return self."""
+        try:
+            self.mode = RunMode(self.mode)
+        except ValueError:
+            raise ValueError(f"plant mode must be lockstep or realtime, got {self.mode!r}") from None
+        if self.mode not in (RunMode.LOCKSTEP, RunMode.REALTIME):
+            raise ValueError(f"--mode must be lockstep or realtime, got {self.mode.value!r}")
+        if self.mode is RunMode.REALTIME and not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
+            raise ValueError(f"--rate must be a positive number of Hz, got {self.rate_hz}")
+        if not (self.timeout_s > 0 and math.isfinite(self.timeout_s)):
+            raise ValueError(f"--timeout must be > 0 s, got {self.timeout_s}")
+        if not (self.hold_s >= 0 and math.isfinite(self.hold_s)):
+            raise ValueError(f"--hold must be >= 0 s, got {self.hold_s}")
+        if not (self.republish_s >= 0 and math.isfinite(self.republish_s)):
+            raise ValueError(f"--republish must be >= 0 s, got {self.republish_s}")
+        return self
+
+
+def add_run_args(parser: argparse.ArgumentParser) -> None:
+    """The run-pacing options shared by ``pide plant`` and ``pide up``."""
+    parser.add_argument("--mode", choices=[m.value for m in (RunMode.LOCKSTEP, RunMode.REALTIME)],
+                        default=RunMode.LOCKSTEP.value,
+                        help="lockstep: each state waits for its control (deterministic, equals pide simulate); "
+                             "realtime: a fixed-rate clock with deadline misses and fallback (default: %(default)s)")
+    parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
+                        help="realtime: control periods per wall second [Hz] (default: %(default)s)")
+    parser.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
+                        help="lockstep: seconds to wait for each control, and for a vanished controller to come "
+                             "back (default: %(default)s)")
+    parser.add_argument("--hold", type=float, default=DEFAULT_HOLD_S,
+                        help="realtime fallback: hold the newest valid U at most this long [s], then U = 0 "
+                             "(default: %(default)s)")
+
+
+def settings_from_args(args: argparse.Namespace) -> PlantSettings:
+    """Validated :class:`PlantSettings` from parsed options."""
+    return PlantSettings(mode=RunMode(args.mode), rate_hz=args.rate, timeout_s=args.timeout, hold_s=args.hold,
+                         republish_s=getattr(args, "republish", DEFAULT_REPUBLISH_S)).validate()
+
+
+@dataclass
+class LockstepProgress:
+    """Where a lockstep run is, shared between the Zenoh callback and the main thread.
+
+    Attributes
+    ----------
+    k : int
+        Seq of the state awaiting its control.
+    t_send : int
+        Monotonic time of the latest publication of state k [ns].
+    t_first : int
+        Monotonic time of the first publication of state k [ns].
+    attempt : int
+        Publications of state k so far minus one.
+    obs : Observation
+        State k (republished as is).
+    u_prev : float
+        Control applied over the previous period (``State.u_applied``).
+    rtt_ns : int
+        Round trip of the previous step [ns] (-1 before the first).
+    status, reason :
+        Set when the run ends.
+    """
+
+    k: int
+    t_send: int
+    t_first: int
+    obs: object
+    u_prev: float
+    attempt: int = 0
+    rtt_ns: int = -1
+    status: NodeStatus | None = None
+    reason: str = ""
+
+
+@dataclass
+class RealtimeInbox:
+    """Controls received in realtime, shared between the Zenoh callback and the tick loop.
+
+    Attributes
+    ----------
+    published : int
+        Highest seq published so far (-1 before the first).
+    fresh : dict
+        seq -> U of a valid control answering that seq (only the awaited seq is kept).
+    newest : (recv_ns, seq, u) or None
+        The valid control with the highest seq so far (what the fallback holds).
+    send_times : dict
+        seq -> monotonic send time of the recent states [ns] (round trips of late answers too).
+    """
+
+    published: int = -1
+    fresh: dict[int, float] = field(default_factory=dict)
+    newest: tuple[int, int, float] | None = None
+    send_times: dict[int, int] = field(default_factory=dict)
+    last_rtt_ns: int = -1
+
+
+class PlantNode(Node):
+    """The plant loop on a Zenoh session.
 
     Parameters
     ----------
-    bus : services.runtime.Bus
+    session : zenoh.Session
     scenario : pide.scenario.Scenario
-    mode : {"lockstep", "realtime"}
-    rate : float
-        Realtime ticks per second [Hz].
-    timeout : float
-        Lockstep wait per control [s].
-    hold : float
-        Realtime: longest hold of the newest valid U [s] before U = 0.
-    republish : float
-        Lockstep: publish the awaited state again after this many seconds without its control
-        (0: never), so a controller (re)started after the state went out still answers it.
+    run : str
+        Run id.
+    settings : PlantSettings
+    clock : callable
+        Monotonic clock [ns].
+    sleep : callable
+        ``sleep(seconds)`` of the realtime ticker (injected with the clock in tests).
+    name : str
+        Node name (default ``plant``).
     """
 
-    MAX_EVENTS_PER_KIND = 20  # events of one kind published per run (all are counted)
-    LOG_EVERY_FALLBACK = 20   # fallback episodes logged even when they last one missed deadline
-
-    def __init__(self, bus, scenario, mode: str = "lockstep", rate: float = 200.0, timeout: float = 5.0,
-                 hold: float = 0.25, republish: float = 1.0):
-        from plant_sim import make_plant
-
-        if mode not in ("lockstep", "realtime"):
-            raise ValueError(f"plant mode must be 'lockstep' or 'realtime', got {mode!r}")
-        if mode == "realtime" and not (rate > 0 and math.isfinite(rate)):
-            raise ValueError(f"--rate must be a positive number of Hz, got {rate}")
-        if not timeout > 0:
-            raise ValueError(f"--timeout must be > 0 s, got {timeout}")
-        if not hold >= 0:
-            raise ValueError(f"--hold must be >= 0 s, got {hold}")
-        self.bus, self.sc, self.mode, self.rate, self.timeout, self.hold = bus, scenario, mode, rate, timeout, hold
-        self.republish = republish
-        self.republished = 0
+    def __init__(self, session, scenario, run: str, settings: PlantSettings | None = None, *,
+                 clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
+                 name: str = NODE, log=None):
+        super().__init__(session, name, log=log, clock=clock)
+        self.sc = scenario
+        self.run = keys.check_run(run)
+        self.settings = (settings or PlantSettings()).validate()
+        self.sleep = sleep
         self.plant = make_plant(scenario)
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.event_counts: dict[str, int] = {}
-        self.rtt = new_histogram()
+        self.applied: deque[float] = deque(maxlen=APPLIED_KEEP)
+        self.steps = 0
         self.rejected = 0
         self.stale = 0
-        self.deadline_misses = 0
-        self.overruns = 0
-        self.fallbacks = 0
         self.gain_solve_steps = 0
-        self.U_applied: list[float] = []
+        self.overruns = 0
+        self.republished = 0
+        self.fallback = Fallback(int(self.settings.hold_s * 1e9))
         self.last_state_payload = b""
-        import threading
-
-        self._ls_lock = threading.Lock()
-        self._ls = None  # lockstep progress, shared with the Zenoh callback
-        self._subs = []
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._ls: LockstepProgress | None = None
+        self._rt = RealtimeInbox()
+        self._controller_lost_at: int | None = None
+        self._controller_seen = False
+        self._episode_published = False       # whether the current fallback episode's events are on the bus
+        self._episode_hold: tuple | None = None   # (seq, U, held_seq) of a hold event the rate limit kept back
+        mode = self.settings.mode
         self.meta_payload = schema.encode_meta(
-            bus.run, scenario.to_dict(), n=scenario.n, control_period=scenario.control_period,
-            steps=scenario.steps, mode=mode, rate_hz=rate if mode == "realtime" else 0.0,
+            run, scenario.to_dict(), n=scenario.n, control_period=scenario.control_period,
+            steps=scenario.steps, mode=mode, rate_hz=self.settings.rate_hz if mode is RunMode.REALTIME else 0.0,
             versions=runtime.versions(), scheme=scenario.scheme, domain=scenario.domain)
+
+    @property
+    def U_applied(self) -> list[float]:
+        """The applied controls kept in memory (the last :data:`APPLIED_KEEP`), in order."""
+        return list(self.applied)
+
+    @property
+    def deadline_misses(self) -> int:
+        """Realtime ticks without the control answering the previous state."""
+        return self.fallback.total_misses
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> None:
-        """Declare the control subscriber and the meta queryable, then the liveliness token."""
-        import zenoh
+        """Declare the control subscriber, the meta queryable and the state publisher, then the liveliness token."""
+        run = self.run
+        self.subscribe(keys.control(run), self._on_control, "control subscriber")
+        self.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), self.meta_payload), "meta queryable")
+        self.watch_alive(run, self._on_alive)
+        self.publisher(keys.state(run))
+        self.declare_alive(run)
 
-        run = self.bus.run
+    def _on_alive(self, node: str, alive: bool, _key: str) -> None:
+        if node != "controller":
+            return
+        with self._cond:
+            if alive:
+                self._controller_seen = True
+                self._controller_lost_at = None
+            elif self._controller_seen and self._controller_lost_at is None:
+                self._controller_lost_at = self.clock()
+            self._cond.notify_all()
 
-        lockstep = self.mode == "lockstep"
+    def _reject(self, kind: str, reason: str, text: str, seq: int) -> None:
+        if kind == "stale_control":
+            self.stale += 1
+        else:
+            self.rejected += 1
+        self.note(self.run, LogLevel.WARNING, kind, text, reason=reason, seq=seq)
 
-        def on_control(smp):
-            t = time.monotonic_ns()
-            try:
-                item = (t, schema.decode_control(smp.payload.to_bytes(), run_id=run), None)
-            except schema.SchemaError as exc:
-                item = (t, None, str(exc))
-            if lockstep:
-                self._lockstep_on_control(*item)
-            else:
-                self.q.put(item)
-
-        def on_query(query):
-            query.reply(keys.meta(run), self.meta_payload)
-
-        s = self.bus.session
-        self._subs.append(s.declare_subscriber(keys.control(run), zenoh.handlers.Callback(on_control, indirect=False)))
-        self._subs.append(s.declare_queryable(keys.meta(run), zenoh.handlers.Callback(on_query, indirect=False)))
-        self.bus.publisher(keys.state(run))
-        self.bus.declare_alive()
-
-    #: event kinds that are always published (fallback transitions); others are capped per run
-    ALWAYS = ("fallback_hold", "fallback_zero", "recovered", "timeout", "republish")
-
-    def _event(self, level: str, kind: str, text: str, seq: int = 0, value: float = 0.0) -> None:
-        c = self.event_counts.get(kind, 0)
-        self.event_counts[kind] = c + 1
-        if c < self.MAX_EVENTS_PER_KIND or kind in self.ALWAYS:
-            self.bus.event(level, kind, text, seq=seq, value=value)
-        elif c == self.MAX_EVENTS_PER_KIND:
-            self.bus.event(level, kind, f"more '{kind}' events suppressed (all are counted in the summary)", seq=seq)
+    def _on_control(self, smp) -> None:
+        """Zenoh thread: validate a control, then hand it to the mode's logic (never applies anything invalid)."""
+        t = self.clock()
+        try:
+            ctrl = schema.decode_control(smp.payload.to_bytes(), run_id=self.run)
+        except schema.SchemaError as exc:
+            self._reject("rejected_control", exc.reason, f"control rejected, not applied: {exc}", -1)
+            return
+        if self.settings.mode is RunMode.LOCKSTEP:
+            self._lockstep_on_control(t, ctrl)
+        else:
+            self._realtime_on_control(t, ctrl)
 
     def _record_rtt(self, rtt_ns: int, ctrl) -> None:
-        # a step whose control re-solved gains (new tau) is timed apart, as a solve, not as latency
+        # a step whose control re-solved gains (new tau) is counted apart, as a solve, not as latency
         if ctrl.gain_solve_ns > 0:
             self.gain_solve_steps += 1
         else:
-            self.rtt.record_value(max(1, rtt_ns))
+            self.record("rtt", rtt_ns)
 
-    def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False) -> int:
-        t_send = time.monotonic_ns()
-        payload = schema.encode_state(self.bus.run, obs.k, obs.t, obs.tau, obs.x, obs.u, u_applied=u_prev,
-                                      last_rtt_ns=last_rtt, send_mono_ns=t_send, final=final)
-        self.bus.put(keys.state(self.bus.run), payload)
+    def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False, attempt: int = 0) -> int:
+        t_send = self.clock()
+        payload = schema.encode_state(self.run, obs.k, obs.t, obs.tau, obs.x, obs.u, u_applied=u_prev,
+                                      last_rtt_ns=last_rtt, send_mono_ns=t_send, final=final, attempt=attempt)
+        self.put(keys.state(self.run), payload)
         self.last_state_payload = payload
         return t_send
 
-    # ------------------------------------------------------------------ loops
-    def run(self, stop=None) -> dict:
-        """Run the scenario to T (or until ``stop`` is set / a lockstep timeout); return the summary dict."""
-        self.bus.put(keys.meta(self.bus.run), self.meta_payload)
+    def _apply(self, U: float) -> None:
+        self.plant.step(U)
+        self.applied.append(U)
+        self.steps += 1
+
+    # ------------------------------------------------------------------ run
+    def run_loop(self, stop: threading.Event | None = None) -> NodeResult:
+        """Run the scenario to T (or until ``stop`` / a timeout / a lost controller); publish the summary."""
+        self.put(keys.meta(self.run), self.meta_payload)
         t0 = time.perf_counter()
-        if self.mode == "lockstep":
-            status = self._lockstep(stop)
+        if self.settings.mode is RunMode.LOCKSTEP:
+            status, reason = self._lockstep(stop)
         else:
-            status = self._realtime(stop)
+            status, reason = self._realtime(stop)
         wall = time.perf_counter() - t0
         obs = self.plant.observe()
-        steps = len(self.U_applied)
-        stats = {
-            "mode": self.mode, "rate_hz": self.rate if self.mode == "realtime" else 0.0, "wall_s": wall,
-            "steps_per_s": steps / wall if wall > 0 else 0.0, "rtt_us": hist_stats(self.rtt),
-            "rejected_controls": self.rejected, "gain_solve_steps": self.gain_solve_steps,
-            "republished": self.republished, "stale_controls": self.stale, "overruns": self.overruns,
-            "events": dict(self.event_counts), "scenario": self.sc.name, "n": self.sc.n,
-            "scheme": self.sc.scheme, "domain": self.sc.domain, "t_final": obs.t, "steps_planned": self.sc.steps,
-        }
         final_norm = l2_norm(obs.x)
-        self.bus.end(status, steps=steps, deadline_misses=self.deadline_misses, fallbacks=self.fallbacks,
-                     final_x_norm=final_norm, stats=stats)
-        return {"status": status, "steps": steps, "deadline_misses": self.deadline_misses,
-                "fallbacks": self.fallbacks, "final_x_norm": final_norm, "published": dict(self.bus.published),
-                **stats}
+        s = self.settings
+        stats = {
+            "mode": s.mode.value, "rate_hz": s.rate_hz if s.mode is RunMode.REALTIME else 0.0, "wall_s": wall,
+            "steps_per_s": self.steps / wall if wall > 0 else 0.0, "rtt_us": self.histogram_stats("rtt"),
+            "rejected_controls": self.rejected, "stale_controls": self.stale,
+            "gain_solve_steps": self.gain_solve_steps, "republished": self.republished, "overruns": self.overruns,
+            "scenario": self.sc.name, "n": self.sc.n, "scheme": self.sc.scheme, "domain": self.sc.domain,
+            "t_final": obs.t, "steps_planned": self.sc.steps,
+        }
+        self.end(self.run, status, reason, steps=self.steps, deadline_misses=self.deadline_misses,
+                 fallbacks=self.fallback.episodes, final_x_norm=final_norm, stats=stats)
+        summary = {"steps": self.steps, "deadline_misses": self.deadline_misses, "fallbacks": self.fallback.episodes,
+                   "final_x_norm": final_norm, "published": dict(self.published), **stats,
+                   "events": self.events.summary()}
+        return NodeResult(status, reason, summary)
 
-    def _lockstep_on_control(self, t_recv: int, ctrl, err) -> None:
-        """Lockstep, on the Zenoh thread: apply the control answering the current seq and publish the next state.
+    # ------------------------------------------------------------------ lockstep
+    def _lockstep_on_control(self, t_recv: int, ctrl) -> None:
+        """Lockstep, on the Zenoh thread: apply the control answering the awaited seq and publish the next state.
 
         Stepping right in the subscriber callback saves a thread hand-off per step; the main
-        thread only watches for the end, a timeout or a stop signal.
+        thread only watches for the end, a timeout, a lost controller or a stop signal.
         """
-        with self._ls_lock:
+        with self._cond:
             ls = self._ls
-            if ls is None or ls["status"] is not None:
+            if ls is None or ls.status is not None:
                 return
-            k = ls["k"]
-            if err is not None:
-                self.rejected += 1
-                self._event("warning", "rejected_control", f"control rejected, not applied: {err}", seq=k)
-                return
+            k = ls.k
             if ctrl.seq != k:
-                self.stale += 1
-                self._event("warning", "stale_control",
-                            f"control answering seq {ctrl.seq} ignored while waiting for seq {k}", seq=k)
+                if ctrl.seq < k:
+                    self._reject("stale_control", "older seq",
+                                 f"control answering seq {ctrl.seq} ignored while waiting for seq {k}", k)
+                else:
+                    self._reject("rejected_control", "future seq",
+                                 f"control answers seq {ctrl.seq}, which was not published yet (waiting for {k})", k)
                 return
-            rtt = t_recv - ls["t_send"]
+            rtt = t_recv - ls.t_send
             self._record_rtt(rtt, ctrl)
-            self.plant.step(ctrl.u)  # finite: decode_control rejected anything else
-            self.U_applied.append(ctrl.u)
-            ls["k"] = k = k + 1
+            self._apply(ctrl.u)  # finite: decode_control rejected anything else
+            k += 1
             obs = self.plant.observe()
             final = k == self.sc.steps
-            ls["t_send"] = ls["t_first"] = self._publish_state(obs, ctrl.u, rtt, final=final)
-            ls["obs"], ls["u_prev"], ls["rtt"] = obs, ctrl.u, rtt
+            t = self._publish_state(obs, ctrl.u, rtt, final=final)
+            ls.k, ls.t_send, ls.t_first, ls.attempt, ls.obs, ls.u_prev, ls.rtt_ns = k, t, t, 0, obs, ctrl.u, rtt
             if final:
-                ls["status"] = "ok"
-                ls["done"].set()
+                ls.status = NodeStatus.OK
+                self._cond.notify_all()
 
-    def _lockstep(self, stop) -> str:
-        import threading
-
+    def _lockstep(self, stop) -> tuple[NodeStatus, str]:
+        s = self.settings
+        u0 = float(self.sc.problem.x0(np.array([0.0]))[0])
         if self.sc.steps == 0:
-            self._publish_state(self.plant.observe(), float(self.sc.problem.x0(np.array([0.0]))[0]), -1, final=True)
-            return "ok"
-        u_prev = float(self.sc.problem.x0(np.array([0.0]))[0])
-        timeout_ns = int(self.timeout * 1e9)
-        done = threading.Event()
-        republish_ns = int(self.republish * 1e9) if self.republish > 0 else None
-        with self._ls_lock:
+            self._publish_state(self.plant.observe(), u0, -1, final=True)
+            return NodeStatus.OK, ""
+        timeout_ns = int(s.timeout_s * 1e9)
+        republish_ns = int(s.republish_s * 1e9) if s.republish_s > 0 else None
+        with self._cond:
             obs = self.plant.observe()
-            t = self._publish_state(obs, u_prev, -1)
-            self._ls = {"k": 0, "t_send": t, "t_first": t, "status": None, "done": done, "obs": obs,
-                        "u_prev": u_prev, "rtt": -1}
-        while not done.wait(0.02):
-            with self._ls_lock:
-                ls = self._ls
-                if ls["status"] is not None:
-                    break
-                k = ls["k"]
-                now = time.monotonic_ns()
+            t = self._publish_state(obs, u0, -1)
+            self._ls = ls = LockstepProgress(k=0, t_send=t, t_first=t, obs=obs, u_prev=u0)
+            while ls.status is None:
+                now = self.clock()
+                k = ls.k
+                lost = self._controller_lost_at
                 if stop is not None and stop.is_set():
-                    ls["status"] = f"stopped at seq {k} (signal)"
-                elif now - ls["t_first"] > timeout_ns:
-                    ls["status"] = f"timeout: no valid control for seq {k} within {self.timeout} s"
-                    self._event("error", "timeout", f"no valid control for seq {k} within {self.timeout} s; "
-                                                    "run stopped", seq=k)
-                elif republish_ns is not None and now - ls["t_send"] > republish_ns:
+                    ls.status, ls.reason = NodeStatus.STOPPED, f"stopped at seq {k} (signal)"
+                elif lost is not None and now - lost > timeout_ns:
+                    ls.status = NodeStatus.PEER_LOST
+                    ls.reason = (f"the controller's liveliness token went {(now - lost) / 1e9:.2f} s ago (at seq {k}) "
+                                 f"and did not come back within {s.timeout_s} s")
+                    self.note(self.run, LogLevel.ERROR, "peer_lost", ls.reason, seq=k, always=True)
+                elif now - ls.t_first > timeout_ns:
+                    ls.status = NodeStatus.TIMEOUT
+                    ls.reason = f"no valid control for seq {k} within {s.timeout_s} s"
+                    self.note(self.run, LogLevel.ERROR, "timeout", ls.reason + "; run stopped", seq=k, always=True)
+                elif republish_ns is not None and now - ls.t_send > republish_ns:
                     # e.g. a controller restarted after the state went out: publish the same state again
                     self.republished += 1
-                    self._event("warning", "republish", f"no control for seq {k} after "
-                                f"{(now - ls['t_first']) / 1e9:.2f} s: publishing state {k} again", seq=k)
-                    ls["t_send"] = self._publish_state(ls["obs"], ls["u_prev"], ls["rtt"])
-        with self._ls_lock:
-            status = self._ls["status"]
+                    ls.attempt += 1
+                    self.note(self.run, LogLevel.WARNING, "republish",
+                              f"no control for seq {k} after {(now - ls.t_first) / 1e9:.2f} s: publishing state {k} "
+                              f"again (attempt {ls.attempt})", seq=k, always=True)
+                    ls.t_send = self._publish_state(ls.obs, ls.u_prev, ls.rtt_ns, attempt=ls.attempt)
+                else:
+                    deadlines = [ls.t_first + timeout_ns]
+                    if republish_ns is not None:
+                        deadlines.append(ls.t_send + republish_ns)
+                    if lost is not None:
+                        deadlines.append(lost + timeout_ns)
+                    # sleep until the next deadline; a control, a liveliness change or the end wakes it earlier.
+                    # The 0.25 s cap only bounds how late a stop signal (set in a signal handler) is seen.
+                    self._cond.wait(min(0.25, max(0.0, (min(deadlines) - now) / 1e9)))
             self._ls = None
-        return status
+            return ls.status, ls.reason
 
-    def _realtime(self, stop) -> str:
+    # ------------------------------------------------------------------ realtime
+    def _realtime_on_control(self, t_recv: int, ctrl) -> None:
+        """Realtime, on the Zenoh thread: keep the answer to the awaited seq and the newest valid control."""
+        with self._lock:
+            rt = self._rt
+            if ctrl.seq > rt.published:
+                self._reject("rejected_control", "future seq",
+                             f"control answers seq {ctrl.seq}, which was not published yet", rt.published)
+                return
+            sent = rt.send_times.pop(ctrl.seq, None)
+            if sent is None:
+                self._reject("stale_control", "older seq",
+                             f"control answering seq {ctrl.seq} arrived after {SEND_TIMES_KEEP} newer states "
+                             f"or twice; ignored", rt.published)
+                return
+            rtt = t_recv - sent
+            self._record_rtt(rtt, ctrl)
+            rt.last_rtt_ns = rtt
+            if rt.newest is None or ctrl.seq > rt.newest[1]:
+                rt.newest = (t_recv, ctrl.seq, ctrl.u)
+            if ctrl.seq == rt.published:
+                rt.fresh[ctrl.seq] = ctrl.u
+
+    def _publish_realtime(self, obs, u_prev: float, final: bool) -> None:
+        with self._lock:
+            rt = self._rt
+            t = self._publish_state(obs, u_prev, rt.last_rtt_ns, final=final)
+            rt.published = obs.k
+            rt.fresh.clear()
+            if not final:
+                rt.send_times[obs.k] = t
+                for old in [q for q in rt.send_times if q < obs.k - SEND_TIMES_KEEP]:
+                    del rt.send_times[old]
+
+    def _realtime(self, stop) -> tuple[NodeStatus, str]:
         K = self.sc.steps
-        plant = self.plant
-        period_ns = int(round(1e9 / self.rate))
-        hold_ns = int(self.hold * 1e9)
-        send_times: dict[int, int] = {}
-        newest = None           # (recv_ns, ControlData): valid control with the highest seq so far
-        in_fallback = None      # None | "hold" | "zero"
-        miss_streak = 0
-        logged = False          # whether the current fallback episode was logged
+        period_ns = int(round(1e9 / self.settings.rate_hz))
+        hold = self.settings.hold_s
         u_prev = float(self.sc.problem.x0(np.array([0.0]))[0])
-        last_rtt = -1
-        tick = time.monotonic_ns()
-        obs = plant.observe()
-        send_times[0] = self._publish_state(obs, u_prev, last_rtt)
+        tick = self.clock()
+        self._publish_realtime(self.plant.observe(), u_prev, final=K == 0)
         for k in range(1, K + 1):
             if stop is not None and stop.is_set():
-                return f"stopped at seq {k - 1} (signal)"
+                return NodeStatus.STOPPED, f"stopped at seq {k - 1} (signal)"
             tick += period_ns
-            now = time.monotonic_ns()
+            now = self.clock()
             if now < tick:
-                time.sleep((tick - now) / 1e9)
+                self.sleep((tick - now) / 1e9)
             elif now - tick > period_ns:
                 self.overruns += 1
                 tick = now  # re-phase; the schedule does not try to catch up
-            now = time.monotonic_ns()
-            # drain everything received before this deadline
-            fresh = None
-            while True:
-                try:
-                    t, ctrl, err = self.q.get_nowait()
-                except queue.Empty:
-                    break
-                if err is not None:
-                    self.rejected += 1
-                    self._event("warning", "rejected_control", f"control rejected, not applied: {err}", seq=k - 1)
-                    continue
-                if ctrl.seq > k - 1:
-                    self.rejected += 1
-                    self._event("warning", "rejected_control",
-                                f"control answers seq {ctrl.seq}, which was not published yet", seq=k - 1)
-                    continue
-                if ctrl.seq in send_times:
-                    rtt = t - send_times.pop(ctrl.seq)
-                    self._record_rtt(rtt, ctrl)
-                    last_rtt = rtt
-                if newest is None or ctrl.seq > newest[1].seq:
-                    newest = (t, ctrl)
-                if ctrl.seq == k - 1:
-                    fresh = ctrl
-            for old in [s for s in send_times if s < k - 64]:
-                del send_times[old]
-            if fresh is not None:
-                U = fresh.u
-                if in_fallback is not None:
-                    if logged:
-                        self._event("info", "recovered",
-                                    f"control back at seq {k - 1} after {miss_streak} missed deadline(s)",
-                                    seq=k - 1, value=miss_streak)
-                    in_fallback, miss_streak = None, 0
-            else:
-                self.deadline_misses += 1
-                miss_streak += 1
-                if newest is not None and now - newest[0] <= hold_ns:
-                    U = newest[1].u
-                    if in_fallback is None:
-                        self.fallbacks += 1
-                        in_fallback = "hold"
-                        # every episode is counted; after the first LOG_EVERY_FALLBACK ones, an episode of a
-                        # single missed deadline is not logged (at 1 kHz on a loaded machine there are thousands)
-                        logged = self.fallbacks <= self.LOG_EVERY_FALLBACK
-                    if not logged and miss_streak == 2:
-                        logged = True
-                    if logged and (miss_streak == 1 or (miss_streak == 2 and self.fallbacks > self.LOG_EVERY_FALLBACK)):
-                        self._event("warning", "fallback_hold",
-                                    f"no control for seq {k - miss_streak} by its deadline: holding U = {U:.6g} "
-                                    f"(answer to seq {newest[1].seq}) for at most {self.hold} s",
-                                    seq=k - miss_streak, value=self.hold)
-                else:
-                    U = 0.0
-                    if in_fallback != "zero":
-                        if in_fallback is None:
-                            self.fallbacks += 1
-                        logged = True
-                        self._event("warning", "fallback_zero",
-                                    f"no valid control for {self.hold} s (seq {k - 1}): applying U = 0", seq=k - 1)
-                        in_fallback = "zero"
-            plant.step(U)
+            now = self.clock()
+            with self._lock:
+                fresh = self._rt.fresh.pop(k - 1, None)
+                newest = self._rt.newest
+            U, tr = self.fallback.tick(now, fresh, newest)
+            if tr is not None:
+                self._note_transition(tr, k, U, hold)
+            self._apply(U)
             u_prev = U
-            self.U_applied.append(U)
-            obs = plant.observe()
-            send_times[k] = self._publish_state(obs, u_prev, last_rtt, final=(k == K))
-        return "ok"
+            self._publish_realtime(self.plant.observe(), u_prev, final=(k == K))
+        return NodeStatus.OK, ""
+
+    def _note_transition(self, tr, k: int, U: float, hold: float) -> None:
+        """Events of fallback transitions: a hold may be rate-limited (isolated misses under load are many), but
+        an episode that reaches U = 0 is always published whole (hold, zero, recovered), and a published episode
+        always gets its recovery."""
+        seq = k - 1
+        if tr.to is FallbackMode.HOLD:
+            self._episode_hold = (seq, U, tr.held_seq)
+            self._episode_published = self._note_hold(seq, U, tr.held_seq, hold, always=False)
+        elif tr.to is FallbackMode.ZERO:
+            if self._episode_hold is not None and not self._episode_published:
+                self._note_hold(*self._episode_hold, hold, always=True)
+            self._episode_hold = None
+            self._episode_published = True
+            self.note(self.run, LogLevel.WARNING, "fallback_zero",
+                      f"no valid control for {hold} s (seq {seq}): applying U = 0", seq=seq, always=True)
+        else:
+            self.note(self.run, LogLevel.INFO, "recovered",
+                      f"control back at seq {seq} after {tr.misses} missed deadline(s)", seq=seq, value=tr.misses,
+                      always=self._episode_published)
+            self._episode_hold, self._episode_published = None, False
+
+    def _note_hold(self, seq: int, U: float, held_seq: int, hold: float, always: bool) -> bool:
+        return self.note(self.run, LogLevel.WARNING, "fallback_hold",
+                         f"no control for seq {seq} by its deadline: holding U = {U:.6g} (answer to seq {held_seq}) "
+                         f"for at most {hold} s", seq=seq, value=hold, always=always)
+
+
+# ---------------------------------------------------------------------- command
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the plant's options."""
+    add_scenario_args(parser)
+    parser.add_argument("--run", default="default", help="run id: key prefix pide/<run>/ (default: %(default)s)")
+    add_run_args(parser)
+    parser.add_argument("--republish", type=float, default=DEFAULT_REPUBLISH_S,
+                        help="lockstep: publish the awaited state again after this many seconds, 0: never "
+                             "(default: %(default)s)")
+    parser.add_argument("--wait-for", default="controller",
+                        help="comma-separated nodes to wait for before starting (liveliness), '' for none "
+                             "(default: %(default)s)")
+    parser.add_argument("--wait-timeout", type=float, default=DEFAULT_WAIT_TIMEOUT_S,
+                        help="seconds to wait for the --wait-for nodes (default: %(default)s)")
+    parser.add_argument("--linger", type=float, default=DEFAULT_LINGER_S,
+                        help="seconds to keep the session after the end message, so it drains (default: %(default)s)")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
+    add_session_args(parser)
+
+
+def _prepare(args):
+    keys.check_run(args.run)
+    wait = [keys.check_chunk(w.strip(), "node name") for w in args.wait_for.split(",") if w.strip()]
+    if not (args.wait_timeout > 0 and args.linger >= 0):
+        raise ValueError(f"--wait-timeout must be > 0 and --linger >= 0 s, got {args.wait_timeout} and {args.linger}")
+    return scenario_from_args(args), settings_from_args(args), wait
+
+
+def _serve(session, args, prepared, stop) -> NodeResult:
+    sc, settings, wait = prepared
+    with PlantNode(session, sc, args.run, settings) as node:
+        node.start()
+        if wait:
+            missing = node.wait_for(args.run, wait, args.wait_timeout, stop)
+            if missing:
+                msg = f"node(s) {sorted(missing)} not alive on pide/{args.run}/alive/* after {args.wait_timeout} s"
+                if settings.mode is RunMode.LOCKSTEP:
+                    node.note(args.run, LogLevel.ERROR, "timeout", msg + "; not starting", always=True)
+                    node.end(args.run, NodeStatus.TIMEOUT, msg)
+                    return NodeResult(NodeStatus.TIMEOUT, msg)
+                node.log.warning(msg + "; starting anyway (realtime)")
+        node.log.info(f"run {args.run}: {sc.name} [{sc.domain}] n={sc.n} scheme={sc.scheme} steps={sc.steps} "
+                      f"mode={settings.mode.value}"
+                      + (f" rate={settings.rate_hz} Hz" if settings.mode is RunMode.REALTIME else ""))
+        result = node.run_loop(stop)
+        time.sleep(args.linger)
+    s = result.summary
+    node.log.info(f"run {args.run} {result.status.value}: {s['steps']} steps in {s['wall_s']:.3f} s "
+                  f"({s['steps_per_s']:.0f} steps/s), deadline misses {s['deadline_misses']}, "
+                  f"final ||x|| {s['final_x_norm']:.3e}, rtt p50 {s['rtt_us'].get('p50', float('nan')):.1f} us")
+    return result
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide plant``."""
-    from pide.scenario import ScenarioError
-
-    log = runtime.setup_logging(NODE)
-    try:
-        keys.check_chunk(args.run, "run id")
-        sc = scenario_from_args(args)
-        opts = options_from_args(args)
-    except (ScenarioError, ValueError) as exc:
-        print(f"pide plant: {exc}", file=sys.stderr)
-        return 2
-    stop = runtime.stop_event()
-    bus = runtime.Bus(open_session(opts), args.run, NODE, log)
-    try:
-        node = PlantNode(bus, sc, mode=args.mode, rate=args.rate, timeout=args.timeout, hold=args.hold,
-                         republish=args.republish)
-    except ValueError as exc:
-        bus.close()
-        print(f"pide plant: {exc}", file=sys.stderr)
-        return 2
-    try:
-        node.start()
-        wait = [w.strip() for w in args.wait_for.split(",") if w.strip()]
-        if wait:
-            missing = bus.wait_for(wait, args.wait_timeout, stop)
-            if missing:
-                msg = f"node(s) {sorted(missing)} not alive on pide/{args.run}/alive/* after {args.wait_timeout} s"
-                if args.mode == "lockstep":
-                    node._event("error", "timeout", msg + "; not starting")
-                    bus.end(f"error: {msg}")
-                    print(f"pide plant: {msg}", file=sys.stderr)
-                    return 1
-                log.warning(msg + "; starting anyway (realtime)")
-        log.info(f"run {args.run}: {sc.name} [{sc.domain}] n={sc.n} scheme={sc.scheme} steps={sc.steps} "
-                 f"mode={args.mode}" + (f" rate={args.rate} Hz" if args.mode == "realtime" else ""))
-        summary = node.run(stop)
-        time.sleep(args.linger)
-    finally:
-        bus.close()
-    log.info(f"run {args.run} {summary['status']}: {summary['steps']} steps in {summary['wall_s']:.3f} s "
-             f"({summary['steps_per_s']:.0f} steps/s), deadline misses {summary['deadline_misses']}, "
-             f"final ||x|| {summary['final_x_norm']:.3e}, rtt p50 {summary['rtt_us'].get('p50', float('nan')):.1f} us")
-    if args.json:
-        print(json.dumps(summary, sort_keys=True))
-    return 0 if summary["status"] == "ok" else 1
+    return run_node(NODE, args, _prepare, _serve, print_json=args.json)

@@ -28,6 +28,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from pide.errors import InputError, no_such_file
 from services import keys, schema
 
 
@@ -87,6 +88,19 @@ class McapLog:
         """Push bytes of chunks already closed by the writer to the OS (cheap if none)."""
         self._stream.flush()
 
+    def write_json(self, topic: str, schema_name: str, json_schema: dict, obj: dict, log_time: int) -> None:
+        """Append one JSON message on a channel with a JSON schema (registered on first use)."""
+        cid = self._channel_ids.get(topic)
+        if cid is None:
+            sid = self._writer.register_schema(name=schema_name, encoding="jsonschema",
+                                               data=json.dumps(json_schema).encode())
+            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid,
+                                                metadata={"pide": "rejected samples (not part of the run's data)"})
+            self._channel_ids[topic] = cid
+        self._writer.add_message(cid, log_time=int(log_time), data=json.dumps(obj).encode(),
+                                 publish_time=int(log_time), sequence=self.counts[topic] & 0xFFFFFFFF)
+        self.counts[topic] += 1
+
     def finish(self) -> None:
         """Write the summary section and close the file (idempotent)."""
         if not self.finished:
@@ -94,6 +108,31 @@ class McapLog:
             self._stream.flush()
             self._stream.close()
             self.finished = True
+
+
+REJECTED_SCHEMA = {
+    "title": "pide.Rejected",
+    "description": "A sample that failed validation; it is not part of the run's data",
+    "type": "object",
+    "properties": {"key": {"type": "string"}, "reason": {"type": "string"}, "error": {"type": "string"},
+                   "bytes": {"type": "integer"}, "head_b64": {"type": "string"}},
+}
+
+
+class RejectedChannel:
+    """The ``.../_rejected`` channel of a recording: samples that failed validation, as JSON."""
+
+    def __init__(self, log: McapLog, topic: str):
+        self.log, self.topic = log, topic
+
+    @property
+    def count(self) -> int:
+        """Rejected samples written."""
+        return self.log.counts.get(self.topic, 0)
+
+    def write(self, log_time: int, obj: dict) -> None:
+        """Append one rejected sample's description."""
+        self.log.write_json(self.topic, "pide.Rejected", REJECTED_SCHEMA, obj, log_time)
 
 
 @dataclass
@@ -119,10 +158,13 @@ class RunLog:
     metadata : dict of str -> dict
         Metadata records by name.
     complete : bool
-        False when the file ended before its footer (recorder killed); the records are those
-        of every complete chunk.
+        False when the file ended before its footer (recorder killed, file cut); the records
+        are those of every complete chunk.
     error : str
         Why reading stopped early ("" if complete).
+    bad : dict of str -> dict
+        Samples that did not decode, skipped by the accessors below: topic ->
+        ``{"count", "reasons": {reason: count}, "first": message}``.
     """
 
     path: str
@@ -130,6 +172,7 @@ class RunLog:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     complete: bool = True
     error: str = ""
+    bad: dict[str, dict] = field(default_factory=dict)
 
     def topics(self) -> dict[str, int]:
         """topic -> message count."""
@@ -150,14 +193,31 @@ class RunLog:
                 out.append(r)
         return out
 
+    def _decoded(self, records: list[Record], decode) -> list:
+        """Decode each record, skipping (and counting in :attr:`bad`) the ones that do not decode."""
+        out = []
+        for r in records:
+            try:
+                out.append(decode(r.data))
+            except schema.SchemaError as exc:
+                b = self.bad.setdefault(r.topic, {"count": 0, "reasons": {}, "first": str(exc)[:200]})
+                b["count"] += 1
+                b["reasons"][exc.reason] = b["reasons"].get(exc.reason, 0) + 1
+        return out
+
+    def bad_total(self) -> int:
+        """Samples skipped so far because they did not decode."""
+        return sum(b["count"] for b in self.bad.values())
+
     def states(self) -> list[schema.StateData]:
-        """Decoded states in seq order."""
-        return sorted((schema.decode_state(r.data) for r in self.of_kind("state")), key=lambda s: s.seq)
+        """Decoded states in seq order (bad samples skipped and counted)."""
+        return sorted(self._decoded(self.of_kind("state"), schema.decode_state), key=lambda s: s.seq)
 
     def controls(self, shadow_backend: str | None = None) -> list[schema.ControlData]:
         """Decoded applied controls (or those of one shadow backend) in seq order."""
         recs = self.of_kind("control") if shadow_backend is None else self.of_kind("shadow", shadow_backend)
-        return sorted((schema.decode_control(r.data, require_finite=False) for r in recs), key=lambda c: c.seq)
+        return sorted(self._decoded(recs, lambda d: schema.decode_control(d, require_finite=False)),
+                      key=lambda c: c.seq)
 
     def shadow_backends(self) -> list[str]:
         """Names of the shadow backends present."""
@@ -165,20 +225,23 @@ class RunLog:
 
     def summaries(self) -> dict[str, schema.SummaryData]:
         """node -> its end-of-run summary."""
-        return {keys.parse(r.topic)[2]: schema.decode_summary(r.data) for r in self.of_kind("end")}
+        return {s.node: s for s in self._decoded(self.of_kind("end"), schema.decode_summary)}
 
     def events(self) -> list[schema.EventData]:
         """All events in file order."""
-        return [schema.decode_event(r.data) for r in self.of_kind("event")]
+        return self._decoded(self.of_kind("event"), schema.decode_event)
 
     def meta(self) -> schema.MetaData | None:
-        """The run metadata message, if recorded."""
-        recs = self.of_kind("meta")
-        return schema.decode_meta(recs[0].data) if recs else None
+        """The run metadata message, if recorded (the first one that decodes)."""
+        recs = self._decoded(self.of_kind("meta"), schema.decode_meta)
+        return recs[0] if recs else None
+
+
+MAGIC = b"\x89MCAP0\r\n"
 
 
 def read_run(path: str | Path) -> RunLog:
-    """Read a pide MCAP file, tolerating a missing end (reads every complete chunk).
+    """Read a pide MCAP file, tolerating a damaged or missing end (reads every complete chunk).
 
     Parameters
     ----------
@@ -187,22 +250,28 @@ def read_run(path: str | Path) -> RunLog:
     Returns
     -------
     RunLog
+        ``complete`` is False and ``error`` says what is missing when the file is cut short
+        (also when only its last byte is missing) or damaged after the start.
 
     Raises
     ------
-    FileNotFoundError
-        No such file.
-    ValueError
-        Not an MCAP file at all.
+    pide.errors.InputError
+        No such file, a directory, an empty file, or not an MCAP file at all.
     """
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, not an MCAP file")
+    if not path.is_file():
+        raise no_such_file(path)
     log = RunLog(path=str(path))
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     with open(path, "rb") as f:
         head = f.read(8)
-        if head != b"\x89MCAP0\r\n":
-            raise ValueError(f"{path}: not an MCAP file (bad magic {head!r})")
+        if not head:
+            raise InputError(f"{path}: the file is empty, not an MCAP file")
+        if head != MAGIC:
+            raise InputError(f"{path}: not an MCAP file (its first bytes are {head!r}, not the MCAP magic)")
         f.seek(0)
         reader = StreamReader(f, validate_crcs=True)
         try:
@@ -218,15 +287,14 @@ def read_run(path: str | Path) -> RunLog:
                                               rec.sequence, bytes(rec.data)))
                 elif isinstance(rec, Metadata):
                     log.metadata[rec.name] = dict(rec.metadata)
-        except (McapError, EOFError, ValueError, KeyError) as exc:  # truncated or damaged tail
+        except Exception as exc:  # noqa: BLE001 - any damage after the magic: keep what was read, say why
             log.complete = False
-            log.error = f"{type(exc).__name__}: {exc}"
+            log.error = (f"the file ends early or is damaged after {len(log.records)} messages "
+                         f"({type(exc).__name__}: {str(exc)[:160]})")
     if log.complete and "pide.recorder" not in log.metadata:
         # a file whose writer finished normally always has it; keep complete=True but say so
         log.error = "no pide.recorder metadata (not written by pide recorder?)"
     return log
-
-
 def decode_metadata_json(log: RunLog, name: str, key: str):
     """``json.loads`` of one metadata value, or None if absent."""
     val = log.metadata.get(name, {}).get(key)

@@ -3,9 +3,19 @@
 One channel per key, schemas registered (protobuf FileDescriptorSet), log_time = receive
 time, publish_time = sender's send time, sequence = seq, zstd chunks flushed at least every
 ``--flush-interval`` seconds. Metadata records: ``pide.run`` (from the plant's RunMeta) and
-``pide.recorder`` (messages recorded / published / lost per key). The file is finished on
-SIGINT or SIGTERM, or with ``--exit-on-end`` when every node alive at the end of the run has
-sent its end-of-run summary (``pide/<run>/end/<node>``).
+``pide.recorder`` (messages recorded / published / lost per key, rejected per reason).
+
+Only what the consumers would accept is recorded on the run's channels: each sample is decoded
+and validated like its consumer does (the type its key carries, the run id of the key, a valid
+node name matching the key for events and summaries). Anything else is counted per reason and
+kept, rate-limited, on the separate channel ``pide/<run>/_rejected`` (JSON: key, reason, size and
+the first bytes, base64), so a flood of forged messages can neither enter the run's data nor
+grow the file without bound.
+
+The file is finished on SIGINT or SIGTERM, or with ``--exit-on-end`` when the run ends: the
+plant's valid ``end/plant`` summary plus the summaries of the other nodes still alive, or the
+plant's liveliness token gone without a summary (then within about a second, reason
+``plant lost``).
 
 Counting: each node's summary lists how many messages it published per key; the recorder
 compares them with what it recorded, so ``lost`` is exact.
@@ -14,6 +24,7 @@ compares them with what it recorded, so ``lost`` is exact.
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import os
 import queue
@@ -21,113 +32,149 @@ import sys
 import time
 from pathlib import Path
 
-from recorder.mcapfile import McapLog
+from recorder.mcapfile import McapLog, RejectedChannel
 from services import keys, runtime, schema
-from services.session import add_session_args, open_session, options_from_args
+from services.enums import LogLevel, NodeStatus
+from services.events import EventBook
+from services.node import Node, NodeResult, run_node
+from services.session import add_session_args
 
 NODE = "recorder"
-STOP_GRACE = 1.0  # s: after SIGINT/SIGTERM, wait this long at most for the live nodes' summaries
-
-
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the recorder's options."""
-    parser.add_argument("--out", default="runs/", help="output directory (file <run>.mcap) or a .mcap path")
-    parser.add_argument("--run", default="default", help="run id to record (default: default)")
-    parser.add_argument("--exit-on-end", action="store_true",
-                        help="finish the file when the run ends (plant's end plus the other nodes' summaries)")
-    parser.add_argument("--end-grace", type=float, default=3.0,
-                        help="seconds to wait after the plant's end for the other nodes' summaries")
-    parser.add_argument("--flush-interval", type=float, default=1.0,
-                        help="close the current chunk at least this often [s] (bounds loss on SIGKILL)")
-    parser.add_argument("--chunk-size", type=int, default=512 * 1024, help="uncompressed chunk size [bytes]")
-    parser.add_argument("--max-duration", type=float, default=0.0, help="stop after this many seconds (0: no limit)")
-    parser.add_argument("--nice", type=int, default=10,
-                        help="lower the recorder's CPU priority by this much (os.nice), so that on a small machine "
-                             "the plant-controller loop gets the CPU first; it queues and loses nothing (0: off)")
-    add_session_args(parser)
+STOP_GRACE_S = 1.0   # after SIGINT/SIGTERM, wait this long at most for the live nodes' summaries
+PEER_GRACE_S = 0.5   # a plant gone without its summary: wait this long for one in flight
+#: samples waiting to be written; beyond that they are dropped and counted (a flood, a stalled disk)
+QUEUE_LIMIT = 200_000
+#: rejected samples kept in the file: a burst, then per second (all are counted)
+REJECTED_BURST, REJECTED_PER_S = 200, 20.0
+REJECTED_BYTES_KEPT = 256
 
 
 def output_path(out: str, run: str) -> Path:
-    """``out`` itself if it ends in .mcap, else ``out/<run>.mcap``."""
+    """``out`` itself if it ends in .mcap, else ``out/<run>.mcap`` (``/`` in a run id becomes ``.``)."""
     p = Path(out)
-    return p if p.suffix == ".mcap" else p / f"{run}.mcap"
+    return p if p.suffix == ".mcap" else p / f"{run.replace('/', '.')}.mcap"
 
 
-class Recorder:
+class Recorder(Node):
     """Receives samples on a Zenoh callback and writes them from the calling thread.
 
     Parameters
     ----------
-    bus : services.runtime.Bus
+    session : zenoh.Session
+    run : str
+        Run id.
     path : Path
         Output MCAP file.
     chunk_size : int
+        Uncompressed bytes after which a chunk is closed.
     """
 
-    def __init__(self, bus: runtime.Bus, path: Path, chunk_size: int):
-        self.bus = bus
+    def __init__(self, session, run: str, path: Path, chunk_size: int = 512 * 1024, *, log=None,
+                 clock=time.monotonic_ns):
+        super().__init__(session, NODE, log=log, clock=clock)
+        self.run = keys.check_run(run)
         self.path = path
         self.mcap = McapLog(path, chunk_size=chunk_size)
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.rejected_channel = RejectedChannel(self.mcap, f"{keys.run_prefix(run)}/_rejected")
+        self._keep_rejected = EventBook(burst=REJECTED_BURST, rate_per_s=REJECTED_PER_S, clock=clock)
+        self.q: queue.Queue = queue.Queue(maxsize=QUEUE_LIMIT)
         self.summaries: dict[str, schema.SummaryData] = {}
         self.alive_seen: set[str] = set()
         self.alive_now: set[str] = set()
+        self.plant_lost_at: int | None = None
         self.rejected = 0
+        self.dropped = 0
         self.meta_written = False
-        self._subs = []
+        self.live = None   # optional live view: anything with ``publish(key, type_name, payload, log_time_ns)``
 
     def start(self) -> None:
-        """Declare the subscriptions (data and liveliness)."""
-        import zenoh
+        """Declare the subscriptions (data and liveliness), then the liveliness token."""
 
-        s = self.bus.session
-        self._subs.append(s.declare_subscriber(
-            keys.run_all(self.bus.run),
-            zenoh.handlers.Callback(lambda smp: self.q.put((str(smp.key_expr), smp.payload.to_bytes(), time.time_ns())),
-                                    indirect=False)))
-        self._subs.append(s.liveliness().declare_subscriber(
-            f"{keys.run_prefix(self.bus.run)}/alive/*",
-            zenoh.handlers.Callback(lambda smp: self.q.put(("@alive", str(smp.key_expr), smp.kind)), indirect=False),
-            history=True))
+        def on_sample(smp):
+            self._enqueue((str(smp.key_expr), smp.payload.to_bytes(), time.time_ns()))
 
+        self.subscribe(keys.run_all(self.run), on_sample, "recorder subscriber")
+        self.watch_alive(self.run, lambda node, alive, _key: self._enqueue(("@alive", node, alive)))
+        self.declare_alive(self.run)
+
+    def _enqueue(self, item) -> None:
+        try:
+            self.q.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1  # counted, reported as lost / dropped in the summary and the metadata
+
+    # ------------------------------------------------------------------ one sample
     def handle(self, item) -> None:
-        """Write one queued sample (or note a liveliness change)."""
+        """Write one queued sample (validated first) or note a liveliness change."""
         key, data, t = item
         if key == "@alive":
-            import zenoh
-
-            node = keys.parse(data)[2]
-            if t == zenoh.SampleKind.PUT:
+            node, alive = data, t
+            if alive:
                 self.alive_seen.add(node)
                 self.alive_now.add(node)
+                if node == "plant":
+                    self.plant_lost_at = None
             else:
                 self.alive_now.discard(node)
+                if node == "plant" and "plant" not in self.summaries:
+                    self.plant_lost_at = self.clock()
             return
         try:
+            run, kind, detail = keys.parse(key)
             type_name = keys.message_type(key)
-            seq, send_wall = schema.header_fields(type_name, data)
-        except ValueError as exc:
-            self.rejected += 1
-            self.bus.log.warning(f"not recorded: sample on {key!r}: {exc}")
+            msg = schema.decode_any(type_name, data)
+            if getattr(msg, "run_id", run) != run:
+                raise schema.SchemaError(f"{type_name}: run_id {msg.run_id[:60]!r} on a key of run {run!r}")
+            if kind in ("event", "end") and msg.node != detail:
+                raise schema.SchemaError(f"{type_name}: node {msg.node[:60]!r} on the key of node {detail!r}")
+        except ValueError as exc:   # SchemaError, or a key outside the layout
+            self._reject(key, data, t, exc)
             return
-        self.mcap.write(key, type_name, data, log_time=t, publish_time=send_wall or t, sequence=seq)
-        kind = keys.parse(key)[1]
+        seq = int(getattr(msg, "seq", 0))
+        send = int(getattr(msg, "send_wall_ns", 0) or getattr(msg, "start_wall_ns", 0))
+        self.mcap.write(key, type_name, data, log_time=t, publish_time=send or t, sequence=seq)
+        if self.live is not None:
+            self.live.publish(key, type_name, data, t)
         if kind == "meta" and not self.meta_written:
-            m = schema.decode_meta(data)
-            self.mcap.metadata("pide.run", {
-                "run_id": m.run_id, "scenario": json.dumps(m.scenario, sort_keys=True), "n": str(m.n),
-                "s": json.dumps(m.s.tolist()), "r": json.dumps(m.r.tolist()),
-                "control_period": repr(m.control_period), "steps": str(m.steps), "mode": m.mode,
-                "rate_hz": repr(m.rate_hz), "scheme": m.scheme, "domain": m.domain,
-                "versions": json.dumps(m.versions, sort_keys=True),
-            })
-            self.meta_written = True
+            self._write_run_metadata(msg)
         elif kind == "end":
-            self.summaries[keys.parse(key)[2]] = schema.decode_summary(data)
+            self.summaries[detail] = msg
 
+    def _reject(self, key: str, data: bytes, t: int, exc: Exception) -> None:
+        self.rejected += 1
+        reason = exc.reason if isinstance(exc, schema.SchemaError) else "not a pide key"
+        text = f"not recorded on its channel: sample on {key[:80]!r} ({len(data)} bytes): {exc}"
+        self.note(None, LogLevel.WARNING, "rejected_sample", text, reason=reason)
+        if self._keep_rejected.admit("rejected", reason, text):
+            self.rejected_channel.write(t, {"key": key[:200], "reason": reason, "error": str(exc)[:300],
+                                            "bytes": len(data),
+                                            "head_b64": base64.b64encode(data[:REJECTED_BYTES_KEPT]).decode()})
+
+    def _write_run_metadata(self, m: schema.MetaData) -> None:
+        self.mcap.metadata("pide.run", {
+            "run_id": m.run_id, "scenario": json.dumps(m.scenario, sort_keys=True), "n": str(m.n),
+            "s": json.dumps(m.s.tolist()), "r": json.dumps(m.r.tolist()),
+            "control_period": repr(m.control_period), "steps": str(m.steps), "mode": m.mode.value,
+            "rate_hz": repr(m.rate_hz), "scheme": m.scheme, "domain": m.domain,
+            "versions": json.dumps(m.versions, sort_keys=True),
+        })
+        self.meta_written = True
+
+    def drain(self) -> int:
+        """Write everything queued now; return how many items were handled."""
+        n = 0
+        while True:
+            try:
+                self.handle(self.q.get_nowait())
+            except queue.Empty:
+                return n
+            n += 1
+
+    # ------------------------------------------------------------------ end
     def counts(self) -> dict:
-        """Recorded / published / lost per key (published from the nodes' summaries)."""
+        """Recorded / published / lost per key (published from the nodes' summaries), rejected, dropped."""
         recorded = dict(self.mcap.counts)
+        recorded.pop(self.rejected_channel.topic, None)
         published: dict[str, int] = {}
         for s in self.summaries.values():
             for k, v in s.published.items():
@@ -139,7 +186,8 @@ class Recorder:
             "published_total": sum(published.values()),
             "lost_total": sum(lost.values()),
             "summaries_from": sorted(self.summaries),
-            "rejected": self.rejected,
+            "rejected": self.rejected, "rejected_kept": self.rejected_channel.count,
+            "dropped_queue_full": self.dropped,
         }
 
     def finish(self, reason: str) -> dict:
@@ -147,104 +195,115 @@ class Recorder:
         c = self.counts()
         self.mcap.metadata("pide.recorder", {
             "reason": reason, "counts": json.dumps(c, sort_keys=True),
+            "events": json.dumps(self.events.summary(), sort_keys=True),
             "versions": json.dumps(runtime.versions(), sort_keys=True),
         })
         self.mcap.finish()
-        try:
-            self.bus.end("ok", stats={"mcap": str(self.path), **c})
-        except Exception as exc:  # the session may already be gone on shutdown
-            self.bus.log.warning(f"could not publish the recorder summary: {exc}")
+        self.end(self.run, NodeStatus.OK, stats={"mcap": str(self.path), "reason": reason, **c})
         return c
 
+    def loop(self, stop, exit_on_end: bool, end_grace: float, flush_interval: float, max_duration: float) -> str:
+        """Record until a signal, the end of the run or ``max_duration``; return why it stopped."""
+        t_start = last_flush = time.monotonic()
+        end_at = stop_at = None
+        while True:
+            try:
+                self.handle(self.q.get(timeout=0.05))
+                self.drain()
+                self.mcap.sync_closed_chunks()
+            except queue.Empty:
+                pass
+            now = time.monotonic()
+            if now - last_flush >= flush_interval:
+                self.mcap.flush()
+                last_flush = now
+            if stop.is_set():
+                # nodes stopped by the same signal (Ctrl-C on a terminal reaches them all) send their summaries
+                # right away: take them, for at most STOP_GRACE_S, so the counts are complete
+                stop_at = stop_at or now
+                waiting = self.alive_now - {NODE} - set(self.summaries)
+                if not waiting or now - stop_at > STOP_GRACE_S:
+                    return "signal"
+            if max_duration and now - t_start > max_duration:
+                return "max-duration"
+            if not exit_on_end:
+                continue
+            if "plant" in self.summaries:
+                end_at = end_at or now
+                # nodes still alive that have not sent their summary (a dead one sends nothing more)
+                waiting = {n for n in self.alive_seen - {NODE} - set(self.summaries) if n in self.alive_now}
+                if not waiting:
+                    return "end-of-run"
+                if now - end_at > end_grace:
+                    return f"end-of-run (no summary from {sorted(waiting)} within {end_grace} s)"
+            elif self.plant_lost_at is not None and self.clock() - self.plant_lost_at > PEER_GRACE_S * 1e9:
+                return "plant lost (its liveliness token went without an end-of-run summary)"
 
-def run(args: argparse.Namespace) -> int:
-    """Entry point of ``pide recorder``."""
-    log = runtime.setup_logging(NODE)
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the recorder's options."""
+    parser.add_argument("--out", default="runs/",
+                        help="output directory (file <run>.mcap) or a .mcap path (default: %(default)s)")
+    parser.add_argument("--run", default="default", help="run id to record (default: %(default)s)")
+    parser.add_argument("--exit-on-end", action="store_true",
+                        help="finish the file when the run ends (the plant's end plus the other nodes' summaries, "
+                             "or the plant gone)")
+    parser.add_argument("--end-grace", type=float, default=3.0,
+                        help="seconds to wait after the plant's end for the other nodes' summaries (default: %(default)s)")
+    parser.add_argument("--flush-interval", type=float, default=1.0,
+                        help="close the current chunk at least this often [s]: bounds the loss on SIGKILL "
+                             "(default: %(default)s)")
+    parser.add_argument("--chunk-size", type=int, default=512 * 1024,
+                        help="uncompressed chunk size [bytes] (default: %(default)s)")
+    parser.add_argument("--max-duration", type=float, default=0.0,
+                        help="stop after this many seconds, 0: no limit (default: %(default)s)")
+    parser.add_argument("--nice", type=int, default=10,
+                        help="lower the recorder's CPU priority by this much (os.nice), so that on a small machine "
+                             "the plant-controller loop gets the CPU first; it queues and loses nothing, 0: off "
+                             "(default: %(default)s)")
+    add_session_args(parser)
+
+
+def _prepare(args):
+    keys.check_run(args.run)
+    if not args.flush_interval > 0 or args.chunk_size < 1024:
+        raise ValueError(f"--flush-interval must be > 0 s and --chunk-size >= 1024 bytes, "
+                         f"got {args.flush_interval} and {args.chunk_size}")
+    if args.end_grace < 0 or args.max_duration < 0:
+        raise ValueError(f"--end-grace and --max-duration must be >= 0 s, got {args.end_grace} and {args.max_duration}")
+    path = output_path(args.out, args.run)
     try:
-        keys.check_chunk(args.run, "run id")
-        opts = options_from_args(args)
-        if args.flush_interval <= 0 or args.chunk_size < 1024:
-            raise ValueError(f"--flush-interval must be > 0 s and --chunk-size >= 1024 bytes, "
-                             f"got {args.flush_interval} and {args.chunk_size}")
-        path = output_path(args.out, args.run)
         path.parent.mkdir(parents=True, exist_ok=True)
-        probe = open(path, "wb")  # fail now, with the path, rather than after the session is up
-        probe.close()
+        with open(path, "wb"):   # fail now, with the path, rather than after the session is up
+            pass
     except OSError as exc:
-        print(f"pide recorder: cannot write {output_path(args.out, args.run)}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
-        print(f"pide recorder: {exc}", file=sys.stderr)
-        return 2
-    stop = runtime.stop_event()
+        raise ValueError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def _serve(session, args, path, stop) -> NodeResult:
     if args.nice > 0:
         try:
             os.nice(args.nice)
         except OSError as exc:
-            log.warning(f"could not lower the priority (--nice {args.nice}): {exc}")
-    bus = runtime.Bus(open_session(opts), args.run, NODE, log)
-    rec = Recorder(bus, path, args.chunk_size)
-    rec.start()
-    bus.declare_alive()
-    log.info(f"recording {keys.run_all(args.run)} to {path}")
-    t_start = time.monotonic()
-    last_flush = time.monotonic()
-    end_at: float | None = None
-    stop_at: float | None = None
-    reason = "signal"
+            print(f"pide recorder: could not lower the priority (--nice {args.nice}): {exc}", file=sys.stderr)
+    rec = Recorder(session, args.run, path, args.chunk_size)
     try:
-        while True:
-            try:
-                item = rec.q.get(timeout=0.05)
-                rec.handle(item)
-                # drain what is there without blocking, then push closed chunks out
-                while True:
-                    try:
-                        rec.handle(rec.q.get_nowait())
-                    except queue.Empty:
-                        break
-                rec.mcap.sync_closed_chunks()
-            except queue.Empty:
-                pass
-            now = time.monotonic()
-            if now - last_flush >= args.flush_interval:
-                rec.mcap.flush()
-                last_flush = now
-            if stop.is_set():
-                # nodes stopped by the same signal (Ctrl-C on a terminal reaches them all) send their summaries
-                # right away: take them, for at most STOP_GRACE seconds, so the counts are complete
-                if stop_at is None:
-                    stop_at = now
-                waiting = {n for n in rec.alive_now - {NODE} - set(rec.summaries)}
-                if not waiting or now - stop_at > STOP_GRACE:
-                    reason = "signal"
-                    break
-            if args.max_duration and now - t_start > args.max_duration:
-                reason = "max-duration"
-                break
-            if args.exit_on_end and "plant" in rec.summaries:
-                if end_at is None:
-                    end_at = now
-                # nodes still alive that have not sent their summary (a dead one sends nothing more)
-                waiting = {n for n in rec.alive_seen - {NODE} - set(rec.summaries) if n in rec.alive_now}
-                if not waiting:
-                    reason = "end-of-run"
-                    break
-                if now - end_at > args.end_grace:
-                    reason = f"end-of-run (no summary from {sorted(waiting)} within {args.end_grace} s)"
-                    break
-        # take what already arrived
-        while True:
-            try:
-                rec.handle(rec.q.get_nowait())
-            except queue.Empty:
-                break
+        rec.start()
+        rec.log.info(f"recording {keys.run_all(args.run)} to {path}")
+        reason = rec.loop(stop, args.exit_on_end, args.end_grace, args.flush_interval, args.max_duration)
+        rec.drain()
         c = rec.finish(reason)
-        log.info(f"finished {path} ({reason}): recorded {c['recorded_total']} messages, "
-                 f"published {c['published_total']}, lost {c['lost_total']}")
-        print(json.dumps({"mcap": str(path), "reason": reason, **c}, sort_keys=True), file=sys.stdout, flush=True)
+        rec.log.info(f"finished {path} ({reason}): recorded {c['recorded_total']} messages, "
+                     f"published {c['published_total']}, lost {c['lost_total']}, rejected {c['rejected']}")
+        return NodeResult(NodeStatus.OK, "", {"mcap": str(path), "reason": reason, **c})
     finally:
         if not rec.mcap.finished:
             rec.mcap.finish()
-        bus.close()
-    return 0
+        rec.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``pide recorder``."""
+    return run_node(NODE, args, _prepare, _serve)
+

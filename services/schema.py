@@ -51,7 +51,27 @@ MESSAGE_CLASSES = {
 
 
 class SchemaError(PideError, ValueError):
-    """A payload that does not decode to a valid message of the expected type."""
+    """A payload that does not decode to a valid message of the expected type.
+
+    :attr:`reason` is a short stable category of the failure (for counting rejections per reason).
+    """
+
+    @property
+    def reason(self) -> str:
+        """``"not protobuf"``, ``"schema version"``, ``"other run"``, ``"grid size"``, ``"non-finite"``, ...."""
+        text = str(self)
+        for fragment, reason in _REASONS:
+            if fragment in text:
+                return reason
+        return "invalid field"
+
+
+#: message fragment -> reason, first match wins
+_REASONS = (("protobuf", "not protobuf"), ("schema_version", "schema version"), ("run_id", "other run"),
+            ("non-finite", "non-finite"), ("not finite", "non-finite"), ("this node expects n", "grid size"),
+            ("values, expected", "array size"), ("u_shape", "array size"), ("invalid run id", "invalid name"),
+            ("invalid node name", "invalid name"), ("not JSON", "invalid json"), ("status", "invalid status"),
+            ("level", "invalid level"), ("mode", "invalid mode"), ("published key", "invalid published key"))
 
 
 def mono_ns() -> int:

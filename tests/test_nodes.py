@@ -14,12 +14,14 @@ import pytest
 import zenoh
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
-from plant_sim.closed_loop import simulate
 from pide.scenario import load_scenario
-from plant_sim.node import PlantNode
+from plant_sim.closed_loop import simulate
+from plant_sim.node import PlantNode, PlantSettings
 from recorder.mcapfile import read_run
 from services import keys, runtime, schema
 from services import pide_pb2 as pb
+from services.enums import NodeStatus
+from services.node import Node
 
 
 class _Law:
@@ -39,11 +41,10 @@ def test_plant_applies_only_finite_controls_answering_its_seq():
     p_plant, = ports(1)
     sc = load_scenario("paper-d2", T=0.1)  # 20 steps
     K = sc.steps
-    bus = runtime.Bus(peer(listen=[ep(p_plant)]), run, "plant", runtime.setup_logging("plant"))
+    node = PlantNode(peer(listen=[ep(p_plant)]), sc, run, PlantSettings(timeout_s=5.0))
     resp = peer(connect=[ep(p_plant)])
     law = _Law()
     try:
-        node = PlantNode(bus, sc, mode="lockstep", timeout=5.0)
         node.start()
         pub = resp.declare_publisher(keys.control(run), congestion_control=zenoh.CongestionControl.BLOCK)
 
@@ -60,14 +61,16 @@ def test_plant_applies_only_finite_controls_answering_its_seq():
         sub = resp.declare_subscriber(keys.state(run), zenoh.handlers.Callback(answer, indirect=False))
         wait_until(lambda: pub.matching_status, 10, "the plant's control subscriber")
         time.sleep(0.2)
-        out = node.run()
+        res = node.run_loop()
+        out = res.summary
         sub.undeclare()
     finally:
         resp.close()
-        bus.close()
-    assert out["status"] == "ok" and out["steps"] == K
-    assert out["rejected_controls"] == 3 * K  # NaN, garbage, other run
-    assert out["stale_controls"] == K          # answer to the next seq
+        node.close()
+    assert res.status is NodeStatus.OK and out["steps"] == K
+    assert out["rejected_controls"] == 4 * K  # NaN, garbage, other run, and the answer to the next seq
+    reasons = {r: d["count"] for r, d in out["events"]["rejected_control"]["reasons"].items()}
+    assert reasons == {"non-finite": K, "not protobuf": K, "other run": K, "future seq": K}, reasons
     ref = simulate(sc, law)
     np.testing.assert_array_equal(np.array(node.U_applied), ref.U)
     np.testing.assert_array_equal(node.plant.observe().x, ref.x[-1])
@@ -77,30 +80,28 @@ def test_plant_lockstep_times_out_with_an_error_status():
     run = "pl-b"
     (port,) = ports(1)
     sc = load_scenario("paper-d2", T=0.05)
-    bus = runtime.Bus(peer(listen=[ep(port)]), run, "plant", runtime.setup_logging("plant"))
+    node = PlantNode(peer(listen=[ep(port)]), sc, run, PlantSettings(timeout_s=0.3))
     try:
-        node = PlantNode(bus, sc, mode="lockstep", timeout=0.3)
         node.start()
         t0 = time.monotonic()
-        out = node.run()
+        res = node.run_loop()
         assert 0.25 < time.monotonic() - t0 < 3.0
     finally:
-        bus.close()
-    assert out["status"].startswith("timeout: no valid control for seq 0 within 0.3 s")
-    assert out["steps"] == 0
+        node.close()
+    assert res.status is NodeStatus.TIMEOUT and res.reason.startswith("no valid control for seq 0 within 0.3 s")
+    assert res.summary["steps"] == 0
 
 
 def test_plant_rejects_bad_options():
-    sc = load_scenario("paper-d2", T=0.05)
     with pytest.raises(ValueError, match="plant mode must be"):
-        PlantNode(None, sc, mode="fast")
+        PlantSettings(mode="fast").validate()
     with pytest.raises(ValueError, match="--rate must be a positive"):
-        PlantNode(None, sc, mode="realtime", rate=0.0)
+        PlantSettings(mode="realtime", rate_hz=0.0).validate()
 
 
 def _state_pb(run, seq, n, **over):
     m = n + 1
-    d = dict(schema_version=1, run_id=run, seq=seq, t=seq * 0.005, n=n, tau=[0.5] * m, x=[1.0] * m,
+    d = dict(schema_version=2, run_id=run, seq=seq, t=seq * 0.005, n=n, tau=[0.5] * m, x=[1.0] * m,
              u=[0.0] * (m * m), u_shape=[m, m])
     d.update(over)
     return pb.State(**d).SerializeToString()
@@ -113,24 +114,22 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
     n = sc.n
     ctl = spawn(["controller", "--run", run, "--backend", "exact", "--exit-on-end", "--listen", ep(p_ctl)],
                 tmp_path / "ctl.log")
-    bus = runtime.Bus(peer(listen=[ep(p_me)], connect=[ep(p_ctl)]), run, "plant", runtime.setup_logging("plant"))
+    bus = Node(peer(listen=[ep(p_me)], connect=[ep(p_ctl)]), "plant", log=runtime.setup_logging("plant"))
     controls, events = queue.SimpleQueue(), queue.SimpleQueue()
     meta = schema.encode_meta(run, sc.to_dict(), n=n, control_period=sc.control_period, steps=sc.steps,
                               mode="lockstep")
     try:
-        s = bus.session
-        s.declare_queryable(keys.meta(run), zenoh.handlers.Callback(lambda q: q.reply(keys.meta(run), meta)))
-        s.declare_subscriber(keys.control(run), zenoh.handlers.Callback(
-            lambda smp: controls.put(schema.decode_control(smp.payload.to_bytes()))))
-        s.declare_subscriber(keys.event(run, "controller"), zenoh.handlers.Callback(
-            lambda smp: events.put(schema.decode_event(smp.payload.to_bytes()))))
-        bus.declare_alive()
-        assert not bus.wait_for(["controller"], 60), (tmp_path / "ctl.log").read_text()
+        bus.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), meta))
+        bus.subscribe(keys.control(run), lambda smp: controls.put(schema.decode_control(smp.payload.to_bytes())))
+        bus.subscribe(keys.event(run, "controller"),
+                      lambda smp: events.put(schema.decode_event(smp.payload.to_bytes())))
+        bus.declare_alive(run)
+        assert not bus.wait_for(run, ["controller"], 60), (tmp_path / "ctl.log").read_text()
         tau = sc.tau_samples()
         m = n + 1
         bad = [
             (b"\x00\x01garbage", "not a pide.v1.State protobuf"),
-            (_state_pb(run, 1, n, schema_version=2), "schema_version 2, expected 1"),
+            (_state_pb(run, 1, n, schema_version=1), "schema_version 1, expected 2"),
             (_state_pb(run, 2, 10), "n = 10, this node expects n = 20"),
             (_state_pb(run, 3, n, x=[1.0] * 20 + [float("nan")]), "x has 1 non-finite"),
             (_state_pb(run, 4, n, u=[0.0] * (m * m - 1)), "u has 440 values"),
@@ -153,7 +152,7 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
 
         assert c.seq == 7 and c.backend == "exact"
         assert c.u == make_backend("exact", **backend_options("exact", sc)).control(tau, x, u)
-        bus.end("ok")
+        bus.end(run, NodeStatus.OK)
         assert finish(ctl, 20) == 0
     finally:
         bus.close()
@@ -221,7 +220,8 @@ def test_realtime_fallback_then_recovery_when_the_controller_is_killed_and_resta
 
 @pytest.mark.parametrize("args, message", [
     (["plant", "--scenario", "nonesuch"], "neither a preset"),
-    (["plant", "--run", "a/b"], "invalid run id 'a/b'"),
+    (["plant", "--run", "a b"], "invalid run id 'a b'"),
+    (["plant", "--run", "a/state"], "'state' is a key kind"),
     (["plant", "--connect", "localhost:7447"], "invalid Zenoh endpoint 'localhost:7447'"),
     (["controller", "--backend", "nonesuch"], "unknown backend"),
     (["controller", "--backend", "exact", "--shadow", "exact"], "same backend"),

@@ -13,6 +13,8 @@ from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from recorder.mcapfile import read_run
 from services import keys, runtime, schema
+from services.enums import LogLevel, NodeStatus
+from services.node import Node
 
 
 def _start_recorder(tmp_path, run, port, *extra):
@@ -22,8 +24,10 @@ def _start_recorder(tmp_path, run, port, *extra):
 
 
 def _bus(run, port):
-    bus = runtime.Bus(peer(connect=[ep(port)]), run, "plant", runtime.setup_logging("test-plant"))
-    wait_until(lambda: "recorder" in bus.alive_nodes(), 30, "the recorder's liveliness token")
+    """A bare node named "plant" connected to the recorder, once the recorder is alive."""
+    bus = Node(peer(connect=[ep(port)]), "plant", log=runtime.setup_logging("test-plant"))
+    bus.run = run
+    assert not bus.wait_for(run, ["recorder"], 30), "the recorder's liveliness token"
     return bus
 
 
@@ -45,8 +49,8 @@ def test_recorder_counts_channels_times_and_metadata(tmp_path):
         t_before = time.time_ns()
         _publish_states(bus, 0, 50)
         for i in range(3):
-            bus.event("info", "test", f"event {i}", seq=i)
-        bus.end("ok", steps=50)
+            bus.note(run, LogLevel.INFO, "test", f"event {i}", seq=i)
+        bus.end(run, NodeStatus.OK, steps=50)
     finally:
         bus.close()
     assert finish(proc, 30) == 0, (tmp_path / "rec.log").read_text()
@@ -88,7 +92,7 @@ def test_recorder_reports_lost_messages(tmp_path):
     try:
         _publish_states(bus, 0, 10)
         bus.published[keys.state(run)] += 1  # as if one state had been dropped on the way
-        bus.end("ok", steps=10)
+        bus.end(run, NodeStatus.OK, steps=10)
     finally:
         bus.close()
     assert finish(proc, 30) == 0

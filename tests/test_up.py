@@ -73,8 +73,8 @@ def sim_norm(x):
 def test_up_rejects_bad_arguments_with_a_clear_error(tmp_path):
     r = _pide("up", "--backend", "nonesuch", "--out", str(tmp_path), timeout=60)
     assert r.returncode == 2 and "unknown backend 'nonesuch'" in r.stderr
-    r = _pide("up", "--run", "a/b", "--out", str(tmp_path), timeout=60)
-    assert r.returncode == 2 and "invalid run id 'a/b'" in r.stderr
+    r = _pide("up", "--run", "a b", "--out", str(tmp_path), timeout=60)
+    assert r.returncode == 2 and "invalid run id 'a b'" in r.stderr
 
 
 def test_up_shuts_everything_down_cleanly_on_sigterm(tmp_path):
@@ -92,6 +92,7 @@ def test_up_shuts_everything_down_cleanly_on_sigterm(tmp_path):
     out, err = p.communicate(timeout=60)
     assert p.returncode == 1, err  # a run stopped before T is not a clean run
     s = json.loads(out)
-    assert s["status"].startswith("stopped at seq") and s["exit_codes"] == {"plant": 1, "controller": 0, "recorder": 0}
+    assert s["status"] == "stopped" and s["reason"].startswith("stopped at seq")
+    assert s["exit_codes"] == {"plant": 1, "controller": 0, "recorder": 0}
     assert 0 < s["steps"] < 80000 and s["lost"] == 0 and s["states_recorded"] == s["steps"] + 1
     assert read_run(s["mcap"]).complete

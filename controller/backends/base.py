@@ -3,9 +3,38 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+
+@dataclass
+class BackendTelemetry:
+    """What a backend reports about its work.
+
+    Attributes
+    ----------
+    solves : int
+        Gain / kernel builds so far.
+    last_solve_s : float
+        Wall time of the last build [s].
+    steps_by_law : dict of str -> int
+        Guarded backends: control steps answered by each law.
+    """
+
+    solves: int = 0
+    last_solve_s: float = 0.0
+    steps_by_law: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class BackendEvent:
+    """Something a backend wants on the bus (e.g. a guard switching laws): kind, one-line text, a number."""
+
+    kind: str
+    text: str
+    value: float = 0.0
 
 
 @runtime_checkable
@@ -22,6 +51,37 @@ class Backend(Protocol):
 
     def control(self, tau: np.ndarray, x: np.ndarray, u: np.ndarray) -> float:  # pragma: no cover
         ...
+
+    def control_batch(self, tau: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:  # pragma: no cover
+        ...
+
+    def telemetry(self) -> BackendTelemetry:  # pragma: no cover
+        ...
+
+    def drain_events(self) -> list[BackendEvent]:  # pragma: no cover
+        ...
+
+
+class BackendBase:
+    """Defaults of the :class:`Backend` protocol: no telemetry, no events, a batch as a loop."""
+
+    name = "base"
+    n = 0
+
+    def control(self, tau, x, u) -> float:  # pragma: no cover - every backend defines it
+        raise NotImplementedError
+
+    def control_batch(self, tau, x, u) -> np.ndarray:
+        """``U`` for B states: ``tau, x`` of shape (B, n+1), ``u`` of shape (B, n+1, n+1); returns (B,)."""
+        return np.array([self.control(t, xx, uu) for t, xx, uu in zip(tau, x, u)], dtype=float)
+
+    def telemetry(self) -> BackendTelemetry:
+        """Nothing to report by default."""
+        return BackendTelemetry()
+
+    def drain_events(self) -> list[BackendEvent]:
+        """No events by default."""
+        return []
 
 
 def check_state(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -21,12 +21,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from controller.backends.base import check_state
+from controller.backends.base import BackendBase, check_state
 from controller.learned import build_from_checkpoint, check_compatible, load_checkpoint
 from controller.delay_rules import TAU_FLOOR, sanitize_tau
 
 
-class DeepONetBackend:
+class DeepONetBackend(BackendBase):
     """Learned control operator; see the module docstring.
 
     Parameters

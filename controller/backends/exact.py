@@ -8,12 +8,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from controller.backends.base import check_state
+from controller.backends.base import BackendBase, BackendTelemetry, check_state
 from controller.gains import Gains, build_gains
 from pide.delay import DelayProfile
 
 
-class ExactBackend:
+class ExactBackend(BackendBase):
     """The sampled exact law ``U = w_x @ x + <W_u, u>``, gains built once per tau.
 
     Parameters
@@ -69,6 +69,10 @@ class ExactBackend:
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
         return g
+
+    def telemetry(self) -> BackendTelemetry:
+        """Gain builds so far and the wall time of the last one."""
+        return BackendTelemetry(solves=self.solves, last_solve_s=self.last_solve_s)
 
     def control(self, tau, x, u) -> float:
         """U for one sampled state; see :class:`~controller.backends.base.Backend`."""

@@ -13,7 +13,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from controller.backends.base import check_state
+from controller.backends.base import BackendBase, check_state
 from controller.learned import build_from_checkpoint, check_compatible, load_checkpoint
 from controller.delay_rules import sanitize_tau
 from controller.nets import ROW_OFFSETS
@@ -26,7 +26,7 @@ def _gelu(z: np.ndarray) -> np.ndarray:
     return 0.5 * z * (1.0 + np.tanh(_GELU_C * (z + 0.044715 * z * z * z)))
 
 
-class GainOperatorBackend:
+class GainOperatorBackend(BackendBase):
     """Learned gain operator; see the module docstring.
 
     Parameters

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from controller.backends.base import check_state
+from controller.backends.base import BackendBase, check_state
 
 
-class ZeroBackend:
+class ZeroBackend(BackendBase):
     """``U = 0`` for every (validated) state."""
 
     name = "zero"
