@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("recorder.replay", "replay an MCAP run onto the bus or offline through a backend"),
     "report": ("recorder.report", "latency, state and control report of an MCAP run"),
     "bench": ("pide_cli.bench", "latency benchmarks"),
+    "certs": ("pide_cli.certs", "make a CA and per-role certificates for secure mode (--tls DIR)"),
     "dataset": ("training.dataset", "generate closed-loop training data under the exact law"),
     "train": ("training.train", "train a learned backend"),
     "evaluate": ("training.evaluate", "accuracy and closed-loop evaluation of a learned backend"),

@@ -14,9 +14,17 @@ Every node takes the same options (added by :func:`add_session_args`):
 ``--multicast-scouting``
     turn UDP multicast scouting on (it is off by default: nodes find each other only through
     the endpoints given, which keeps tests and CI hermetic).
+``--tls DIR``
+    secure mode (docs/SECURITY.md): mutual TLS with ``DIR/ca.pem`` and this node's role
+    certificate ``DIR/<role>.pem`` / ``DIR/<role>.key`` (made by ``pide certs DIR``), ``tls/``
+    endpoints only, and the access-control policy ``services/acl/pide.json5`` (or
+    ``--tls-acl FILE``) by certificate common name.
+``--tls-role NAME``
+    the role whose certificate is used (default: the node's name; ``pide replay`` is a ``plant``).
 
 Environment fallbacks (used by docker-compose): ``PIDE_ZENOH_MODE``, ``PIDE_CONNECT`` and
-``PIDE_LISTEN`` (comma-separated endpoints), ``PIDE_ZENOH_CONFIG``.
+``PIDE_LISTEN`` (comma-separated endpoints), ``PIDE_ZENOH_CONFIG``, ``PIDE_TLS``,
+``PIDE_TLS_ROLE``, ``PIDE_TLS_ACL``.
 """
 
 from __future__ import annotations
@@ -45,6 +53,12 @@ class SessionOptions:
         JSON5 config loaded before the options are applied.
     multicast_scouting : bool
         UDP multicast scouting (default off).
+    tls_dir : str or None
+        Secure mode: directory of ``ca.pem`` and the role's ``<role>.pem`` / ``<role>.key``.
+    tls_role : str or None
+        Role (certificate common name) of this session; required with ``tls_dir``.
+    tls_acl : str or None
+        Access-control policy file (default: the shipped ``services/acl/pide.json5``).
     """
 
     mode: str = "peer"
@@ -52,6 +66,9 @@ class SessionOptions:
     connect: list[str] = field(default_factory=list)
     config_file: str | None = None
     multicast_scouting: bool = False
+    tls_dir: str | None = None
+    tls_role: str | None = None
+    tls_acl: str | None = None
 
     def validate(self) -> "SessionOptions":
         """Raise ``ValueError`` naming the bad option; return self."""
@@ -68,6 +85,18 @@ class SessionOptions:
             raise ValueError("client mode needs --connect ENDPOINT of a Zenoh router (or --zenoh-config)")
         if self.config_file is not None and not Path(self.config_file).is_file():
             raise ValueError(f"--zenoh-config {self.config_file!r}: no such file")
+        if self.tls_dir is not None:
+            plain = [ep for ep in self.listen + self.connect if not ep.startswith("tls/")]
+            if plain:
+                raise ValueError(f"endpoint {plain[0]!r} is not allowed with --tls: use tls/ADDRESS:PORT endpoints")
+            if not self.tls_role:
+                raise ValueError("--tls needs the role of this node's certificate (--tls-role NAME)")
+            from services import security
+
+            security.role_files(self.tls_dir, self.tls_role)  # one clear line now rather than a TLS error later
+            security.load_policy(self.tls_acl)
+        elif self.tls_role or self.tls_acl:
+            raise ValueError("--tls-role and --tls-acl need --tls DIR")
         return self
 
     def to_args(self) -> list[str]:
@@ -81,6 +110,10 @@ class SessionOptions:
             out += ["--zenoh-config", self.config_file]
         if self.multicast_scouting:
             out.append("--multicast-scouting")
+        if self.tls_dir:
+            out += ["--tls", self.tls_dir, "--tls-role", str(self.tls_role)]
+        if self.tls_acl:
+            out += ["--tls-acl", self.tls_acl]
         return out
 
 
@@ -101,16 +134,33 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
                    help="Zenoh JSON5 config file, applied before the options above")
     g.add_argument("--multicast-scouting", action="store_true",
                    help="enable UDP multicast scouting (off by default)")
+    g.add_argument("--tls", default=os.environ.get("PIDE_TLS") or None, metavar="DIR",
+                   help="secure mode: mutual TLS with the certificates in DIR (pide certs DIR) and the "
+                        "access-control policy; tls/ endpoints only")
+    g.add_argument("--tls-role", default=os.environ.get("PIDE_TLS_ROLE") or None, metavar="NAME",
+                   help="role whose certificate DIR/NAME.pem this node uses (default: the node's name)")
+    g.add_argument("--tls-acl", default=os.environ.get("PIDE_TLS_ACL") or None, metavar="FILE",
+                   help="access-control policy (default: the shipped services/acl/pide.json5)")
+
+
+#: default certificate role of each command that opens a session (``pide replay`` acts as the plant)
+COMMAND_ROLES = {"plant": "plant", "controller": "controller", "recorder": "recorder", "replay": "plant"}
 
 
 def options_from_args(args: argparse.Namespace) -> SessionOptions:
     """Build validated :class:`SessionOptions` from parsed arguments (env fallbacks applied)."""
+    tls_dir, role = getattr(args, "tls", None), getattr(args, "tls_role", None)
+    if tls_dir and not role:
+        role = COMMAND_ROLES.get(getattr(args, "command", None) or "")
     return SessionOptions(
         mode=args.zenoh_mode,
         listen=list(args.listen) if args.listen else _env_list("PIDE_LISTEN"),
         connect=list(args.connect) if args.connect else _env_list("PIDE_CONNECT"),
         config_file=args.zenoh_config,
         multicast_scouting=bool(args.multicast_scouting),
+        tls_dir=tls_dir,
+        tls_role=role,
+        tls_acl=getattr(args, "tls_acl", None),
     ).validate()
 
 
@@ -121,11 +171,16 @@ def make_config(opts: SessionOptions):
     opts.validate()
     cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
     cfg.insert_json5("mode", json.dumps(opts.mode))
-    if opts.listen:
+    if opts.listen or opts.tls_dir is not None:
+        # (secure mode without --listen: listen nowhere, instead of Zenoh's default tcp/[::]:0)
         cfg.insert_json5("listen/endpoints", json.dumps(opts.listen))
     if opts.connect:
         cfg.insert_json5("connect/endpoints", json.dumps(opts.connect))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(opts.multicast_scouting)))
+    if opts.tls_dir is not None:
+        from services import security
+
+        security.apply(cfg, security.role_files(opts.tls_dir, opts.tls_role), security.load_policy(opts.tls_acl))
     return cfg
 
 

@@ -1,0 +1,312 @@
+"""Secure mode: certificates for the pide roles and the TLS / access-control parts of a Zenoh config.
+
+Zenoh does the security itself; this module only prepares its inputs:
+
+- :func:`generate` writes a certificate authority and one certificate + private key per role
+  (common name = role) with the ``cryptography`` library: ``DIR/ca.pem``, ``DIR/<role>.pem``,
+  ``DIR/<role>.key`` (keys mode 0600). The CA's private key is used once and never written,
+  so no file in ``DIR`` can mint a certificate for another role.
+- :func:`role_files` checks a role's files before a session uses them (readable, parseable,
+  common name = role, signed by the CA, in their validity period, key matching the
+  certificate), so that a wrong path or role is one clear line instead of a TLS failure later.
+- :func:`zenoh_settings` returns the config values a node's session needs: TLS links with
+  mutual authentication (``transport/link/tls/...``), the ``tls`` protocol only, and the
+  ``access_control`` policy of :data:`POLICY_FILE` (rules per certificate common name,
+  default deny; see docs/SECURITY.md).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import ipaddress
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+#: roles that always get a certificate (the three nodes of a run)
+NODE_ROLES: tuple[str, ...] = ("plant", "controller", "recorder")
+
+#: roles the shipped policy knows: the nodes, a read-only ``viewer`` and the compose ``router``
+POLICY_ROLES: tuple[str, ...] = (*NODE_ROLES, "viewer", "router")
+
+#: the access-control policy shipped with the package (a Zenoh config fragment, JSON5)
+POLICY_FILE = Path(__file__).resolve().parent / "acl" / "pide.json5"
+
+#: SANs every role certificate carries, so that name verification on connect works on
+#: loopback (``tls/127.0.0.1:PORT``, ``tls/localhost:PORT``) and in docker-compose
+#: (``tls/router:7447``, or a service named after the role)
+DEFAULT_SANS: tuple[str, ...] = ("IP:127.0.0.1", "DNS:localhost", "DNS:router")
+
+CA_CERT = "ca.pem"
+
+_ROLE = re.compile(r"^[a-z][a-z0-9_-]{0,62}$")
+_CLOCK_SKEW = _dt.timedelta(minutes=5)  # certificates are valid from a little before their creation
+
+
+class SecurityError(ValueError):
+    """Bad secure-mode input (missing or wrong certificate, bad role, bad SAN); the message names it."""
+
+
+@dataclass(frozen=True)
+class RoleFiles:
+    """The three files a role's session uses.
+
+    Attributes
+    ----------
+    role : str
+        The role, also the certificate's common name.
+    ca, cert, key : pathlib.Path
+        ``DIR/ca.pem``, ``DIR/<role>.pem``, ``DIR/<role>.key`` (absolute).
+    """
+
+    role: str
+    ca: Path
+    cert: Path
+    key: Path
+
+
+def check_role(role: str) -> str:
+    """Return ``role`` if it is a valid role name (lower-case letters, digits, ``_``, ``-``), else raise."""
+    if not isinstance(role, str) or not _ROLE.match(role):
+        raise SecurityError(f"invalid role {role!r}: use lower-case letters, digits, '_' or '-', starting with a letter")
+    return role
+
+
+def parse_san(text: str):
+    """A ``cryptography`` general name for ``DNS:name``, ``IP:address`` or a bare name/address."""
+    from cryptography import x509
+
+    kind, sep, value = text.partition(":")
+    if not sep or kind.upper() not in ("DNS", "IP"):
+        kind, value = "", text  # bare: an IP address if it parses as one, else a DNS name
+    value = value.strip()
+    if kind.upper() in ("IP", ""):
+        try:
+            return x509.IPAddress(ipaddress.ip_address(value))
+        except ValueError:
+            if kind.upper() == "IP":
+                raise SecurityError(f"--san {text!r}: not an IP address") from None
+    if not re.match(r"^(\*\.)?[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?$", value):
+        raise SecurityError(f"--san {text!r}: expected DNS:name, IP:address or a host name")
+    return x509.DNSName(value)
+
+
+def _write(path: Path, data: bytes, mode: int) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    try:
+        os.fchmod(fd, mode)  # O_CREAT's mode is masked by the umask and ignored for an existing file
+        os.write(fd, data)
+    finally:
+        os.close(fd)
+
+
+def generate(directory: str | os.PathLike, roles=(), *, days: int = 365, sans=(), force: bool = False,
+             now: _dt.datetime | None = None) -> list[Path]:
+    """Write a new CA and one certificate + key per role into ``directory``; return the files written.
+
+    Parameters
+    ----------
+    directory : path
+        Created (mode 0700) if missing.
+    roles : iterable of str
+        Extra roles; :data:`NODE_ROLES` are always included.
+    days : int
+        Validity of every certificate [days], 1 to 3650.
+    sans : iterable of str
+        Extra subject alternative names (``DNS:name`` / ``IP:address``) on every role certificate,
+        besides :data:`DEFAULT_SANS` and ``DNS:<role>``.
+    force : bool
+        Replace an existing CA and role files (every old certificate then stops being trusted).
+    now : datetime, optional
+        Issue time (UTC); tests inject it.
+
+    Raises
+    ------
+    SecurityError
+        On a bad role, SAN or ``days``, or existing files without ``force``.
+    """
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    all_roles = list(dict.fromkeys([*NODE_ROLES, *(check_role(r) for r in roles)]))
+    if not (isinstance(days, int) and 1 <= days <= 3650):
+        raise SecurityError(f"--days must be an integer from 1 to 3650, got {days!r}")
+    extra = [parse_san(s) for s in sans]
+    out = Path(directory)
+    if out.exists() and not out.is_dir():
+        raise SecurityError(f"{out} exists and is not a directory")
+    targets = [out / CA_CERT] + [out / f"{r}.{ext}" for r in all_roles for ext in ("pem", "key")]
+    if not force:
+        if (out / CA_CERT).exists():
+            raise SecurityError(f"{out / CA_CERT} exists: refusing to replace the CA (use --force to make a new one)")
+        existing = [str(p) for p in targets if p.exists()]
+        if existing:
+            raise SecurityError(f"{existing[0]} exists: refusing to overwrite (use --force)")
+    try:
+        out.mkdir(parents=True, exist_ok=True, mode=0o700)
+    except OSError as exc:
+        raise SecurityError(f"cannot create {out}: {exc.strerror or exc}") from None
+
+    now = (now or _dt.datetime.now(_dt.timezone.utc)).astimezone(_dt.timezone.utc)
+    start, end = now - _CLOCK_SKEW, now + _dt.timedelta(days=days)
+    curve = ec.SECP256R1()  # ECDSA P-256 with SHA-256: supported by rustls on both link ends
+    ca_key = ec.generate_private_key(curve)
+    ca_name = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "pide"),
+                         x509.NameAttribute(NameOID.COMMON_NAME, "pide CA")])
+    ca_ski = x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key())
+    ca_cert = (
+        x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
+        .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(start).not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
+                                     data_encipherment=False, key_agreement=False, key_cert_sign=True,
+                                     crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(ca_ski, critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    pem = serialization.Encoding.PEM
+    written = []
+    _write(out / CA_CERT, ca_cert.public_bytes(pem), 0o644)
+    written.append(out / CA_CERT)
+    default_sans = [parse_san(s) for s in DEFAULT_SANS]
+    for role in all_roles:
+        key = ec.generate_private_key(curve)
+        names = list(dict.fromkeys([*default_sans, x509.DNSName(role), *extra]))
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "pide"),
+                                     x509.NameAttribute(NameOID.COMMON_NAME, role)]))
+            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(start).not_valid_after(end)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=False, key_cert_sign=False,
+                                         crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
+            # every node both listens (server) and connects (client)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .add_extension(x509.SubjectAlternativeName(names), critical=False)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski), critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )
+        _write(out / f"{role}.key", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+                                                       serialization.NoEncryption()), 0o600)
+        _write(out / f"{role}.pem", cert.public_bytes(pem), 0o644)
+        written += [out / f"{role}.pem", out / f"{role}.key"]
+    return written
+
+
+def _read(path: Path, what: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise SecurityError(f"--tls: cannot read the {what} {path}: {exc.strerror or exc}") from None
+
+
+def common_name(cert) -> str | None:
+    """The common name of a ``cryptography`` certificate (None if it has none)."""
+    from cryptography.x509.oid import NameOID
+
+    attrs = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(attrs[0].value) if attrs else None
+
+
+def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | None = None) -> RoleFiles:
+    """Check and return the CA, certificate and key of ``role`` in ``directory``.
+
+    Raises
+    ------
+    SecurityError
+        Naming the file and what is wrong with it.
+    """
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    check_role(role)
+    d = Path(directory)
+    if not d.is_dir():
+        raise SecurityError(f"--tls {directory}: no such directory (create one with: pide certs {directory})")
+    files = RoleFiles(role, (d / CA_CERT).resolve(), (d / f"{role}.pem").resolve(), (d / f"{role}.key").resolve())
+    try:
+        ca = x509.load_pem_x509_certificate(_read(files.ca, "CA certificate"))
+    except ValueError:
+        raise SecurityError(f"--tls: {files.ca} is not a PEM certificate") from None
+    try:
+        cert = x509.load_pem_x509_certificate(_read(files.cert, f"certificate of role {role!r}"))
+    except ValueError:
+        raise SecurityError(f"--tls: {files.cert} is not a PEM certificate") from None
+    try:
+        key = serialization.load_pem_private_key(_read(files.key, f"private key of role {role!r}"), password=None)
+    except (ValueError, TypeError):
+        raise SecurityError(f"--tls: {files.key} is not an unencrypted PEM private key") from None
+    cn = common_name(cert)
+    if cn != role:
+        raise SecurityError(f"--tls: {files.cert} has common name {cn!r}, expected the role {role!r}")
+    try:
+        cert.verify_directly_issued_by(ca)
+    except Exception:
+        raise SecurityError(f"--tls: {files.cert} is not signed by the CA in {files.ca}") from None
+    now = (now or _dt.datetime.now(_dt.timezone.utc)).astimezone(_dt.timezone.utc)
+    for path, c in ((files.ca, ca), (files.cert, cert)):
+        if not c.not_valid_before_utc <= now <= c.not_valid_after_utc:
+            raise SecurityError(f"--tls: {path} is valid from {c.not_valid_before_utc:%Y-%m-%d %H:%M} to "
+                                f"{c.not_valid_after_utc:%Y-%m-%d %H:%M} UTC, not now")
+    pub = serialization.PublicFormat.SubjectPublicKeyInfo
+    if key.public_key().public_bytes(serialization.Encoding.DER, pub) != \
+            cert.public_key().public_bytes(serialization.Encoding.DER, pub):
+        raise SecurityError(f"--tls: {files.key} is not the private key of {files.cert}")
+    return files
+
+
+def load_policy(path: str | os.PathLike | None = None) -> dict:
+    """The ``access_control`` object of a policy file (default :data:`POLICY_FILE`), parsed by Zenoh's JSON5 reader.
+
+    The file is a Zenoh config fragment ``{ access_control: {...} }``, so the same file also
+    configures a ``zenohd`` router (``--config``).
+    """
+    import zenoh
+
+    p = Path(path) if path is not None else POLICY_FILE
+    if not p.is_file():
+        raise SecurityError(f"access-control policy {p}: no such file")
+    try:
+        acl = json.loads(str(zenoh.Config.from_file(str(p))))["access_control"]
+    except Exception as exc:
+        raise SecurityError(f"access-control policy {p}: not a valid Zenoh config: {str(exc).splitlines()[0]}") from None
+    if not acl.get("enabled") or acl.get("default_permission") != "deny":
+        raise SecurityError(f"access-control policy {p}: must be enabled with default_permission 'deny'")
+    return acl
+
+
+def tls_settings(files: RoleFiles) -> dict[str, object]:
+    """``transport/link/tls/*`` values for mutual TLS with ``files`` (both when listening and connecting)."""
+    return {
+        "root_ca_certificate": str(files.ca),
+        "listen_certificate": str(files.cert),
+        "listen_private_key": str(files.key),
+        "connect_certificate": str(files.cert),
+        "connect_private_key": str(files.key),
+        "enable_mtls": True,              # a peer must present a certificate signed by the CA
+        "verify_name_on_connect": True,   # the listener's certificate must name the host connected to
+        "close_link_on_expiration": True,  # drop a link when the other end's certificate expires
+    }
+
+
+def zenoh_settings(files: RoleFiles, policy: dict) -> dict[str, object]:
+    """Config path -> value (JSON-able) for a secure session of ``files.role`` under ``policy``."""
+    out: dict[str, object] = {f"transport/link/tls/{k}": v for k, v in tls_settings(files).items()}
+    out["transport/link/protocols"] = ["tls"]  # no other link is opened or accepted
+    out["access_control"] = policy
+    return out
+
+
+def apply(cfg, files: RoleFiles, policy: dict) -> None:
+    """Insert :func:`zenoh_settings` into a ``zenoh.Config``."""
+    for path, value in zenoh_settings(files, policy).items():
+        cfg.insert_json5(path, json.dumps(value))
