@@ -8,6 +8,10 @@ recorder, runs the scenario, publishes its end-of-run summary; controller and re
 exit on it; the MCAP file is then read back and summarised: steps, messages published /
 recorded / lost, round-trip latency percentiles, deadline misses, final ||x||,
 max |U - U_shadow| and the MCAP path (``--json``: one JSON object).
+
+``--secure``: the certificates of the run are made in ``<out>/<run>.certs/`` and every node
+runs with ``--tls`` on ``tls/127.0.0.1`` endpoints (mutual TLS, access control by role;
+docs/SECURITY.md).
 """
 
 from __future__ import annotations
@@ -46,13 +50,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ports", type=int, nargs=3, metavar=("REC", "CTL", "PLANT"),
                         help="loopback TCP ports of recorder, controller and plant (default: free ports)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument("--secure", action="store_true",
+                        help="make certificates in <out>/<run>.certs/ and run every node with mutual TLS and "
+                             "access control (--tls)")
 
 
-def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Path) -> dict[str, list[str]]:
-    """The three node command lines (``python -m pide_cli ...``) for this run."""
-    ep = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(NODES, ports)}
+def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Path,
+                  certs: Path | None = None) -> dict[str, list[str]]:
+    """The three node command lines (``python -m pide_cli ...``) for this run (``certs``: secure mode)."""
+    proto = "tls" if certs is not None else "tcp"
+    ep = {n: f"{proto}/127.0.0.1:{p}" for n, p in zip(NODES, ports)}
     base = [sys.executable, "-m", "pide_cli"]
-    common = ["--run", run, "--zenoh-mode", "peer"]
+    common = ["--run", run, "--zenoh-mode", "peer"] + (["--tls", str(certs)] if certs is not None else [])
     rec = base + ["recorder", *common, "--out", str(out / f"{run}.mcap"), "--exit-on-end",
                   "--listen", ep["recorder"]]
     ctl = base + ["controller", *common, "--backend", args.backend, "--exit-on-end",
@@ -140,6 +149,8 @@ def format_summary(s: dict) -> str:
     lines = [
         f"run {s.get('run', '')}: {s.get('scenario')} [{s.get('domain')}] n={s.get('n')} mode={s.get('mode')} "
         f"backend={s.get('backend')} status={s.get('status')}",
+        "  bus                " + (f"secure: mutual TLS + access control, certificates {s['certs']}" if s.get("secure")
+                                 else "plain TCP, unauthenticated (--secure for mutual TLS + access control)"),
         f"  steps              {s.get('steps')}  ({f(s.get('steps_per_s'), '{:.0f}')} steps/s, "
         f"wall {f(s.get('wall_s'), '{:.2f}')} s)",
         f"  messages           published {s['published']}, recorded {s['recorded']}, lost {s['lost']}"
@@ -182,7 +193,17 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ports = list(args.ports) if args.ports else free_ports(3)
-    cmds = node_commands(args, run_id, ports, out)
+    certs = None
+    if args.secure:
+        from services import security
+
+        certs = out / f"{run_id}.certs"
+        try:
+            security.generate(certs)
+        except security.SecurityError as exc:
+            print(f"pide up: {exc}", file=sys.stderr)
+            return 2
+    cmds = node_commands(args, run_id, ports, out, certs)
     env = single_threaded_env()
     procs: dict[str, subprocess.Popen] = {}
     logs = {n: out / f"{run_id}.{n}.log" for n in NODES}
@@ -235,7 +256,8 @@ def run(args: argparse.Namespace) -> int:
         return 1
     s = summarize(mcap)
     s.update({"run": run_id, "exit_codes": codes, "logs": str(out / f"{run_id}.*.log"),
-              "up_wall_s": time.monotonic() - t0})
+              "up_wall_s": time.monotonic() - t0, "secure": certs is not None,
+              "certs": str(certs) if certs is not None else None})
     if args.json:
         print(json.dumps(s, sort_keys=True, default=float))
     else:
