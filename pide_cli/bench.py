@@ -11,6 +11,12 @@ For each grid size n it measures, on loopback in peer mode:
 
 Both use HdrHistogram (3 significant digits); the table gives p50/p90/p99/p99.9/max in
 microseconds and the ratio loop/raw. ``pide bench pong`` is the echo half (internal).
+
+``--secure`` measures both again, right after the plain ones in the same invocation, with
+every session in secure mode (mutual TLS on ``tls/127.0.0.1`` endpoints and the access-control
+policy; certificates made in a temporary directory): the cost of ``--tls``.
+The raw floor uses the keys of a run (ping = ``state`` from the ``plant`` role, pong =
+``control`` from the ``controller`` role) so that the policy allows it unchanged.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import queue
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from services.local import free_ports
 from services.metrics import hist_stats, new_histogram
@@ -38,10 +45,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--scenario", default="paper-d2", help="scenario of the loop")
     lat.add_argument("--base-port", type=int, default=0, help="first loopback port (default: free ports)")
     lat.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    lat.add_argument("--secure", action="store_true",
+                     help="also measure both with mutual TLS and access control (--tls), back to back with the plain ones")
     pong = sub.add_parser("pong", help="(internal) raw Zenoh echo for the latency floor")
     pong.add_argument("--listen", required=True, help="endpoint to listen on")
     pong.add_argument("--reply-bytes", type=int, default=96, help="size of each reply [bytes]")
-    pong.add_argument("--key", default="pide/bench/ping", help="key to answer (replies on <key>/pong)")
+    pong.add_argument("--run", default="bench-raw", help="answers pide/<run>/state on pide/<run>/control")
+    pong.add_argument("--tls", default=None, metavar="DIR", help="secure mode with the controller certificate of DIR")
 
 
 def _ports(base: int, k: int) -> list[int]:
@@ -57,12 +67,15 @@ def run_pong(args) -> int:
     from services import runtime
     from services.session import SessionOptions, open_session
 
+    from services import keys
+
     stop = runtime.stop_event()
-    s = open_session(SessionOptions(listen=[args.listen]))
-    pub = s.declare_publisher(args.key + "/pong", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    s = open_session(SessionOptions(listen=[args.listen], tls_dir=args.tls,
+                                    tls_role="controller" if args.tls else None))
+    pub = s.declare_publisher(keys.control(args.run), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
     reply = bytes(args.reply_bytes)
-    sub = s.declare_subscriber(args.key, zenoh.handlers.Callback(lambda smp: pub.put(reply), indirect=False))
-    tok = s.liveliness().declare_token(args.key + "/alive")
+    sub = s.declare_subscriber(keys.state(args.run), zenoh.handlers.Callback(lambda smp: pub.put(reply), indirect=False))
+    tok = s.liveliness().declare_token(keys.alive(args.run, "controller"))
     while not stop.wait(0.2):
         pass
     tok.undeclare()
@@ -71,23 +84,36 @@ def run_pong(args) -> int:
     return 0
 
 
-def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, reply_bytes: int) -> dict:
-    """Raw Zenoh ping-pong round trip with State-sized pings and Control-sized replies."""
-    import zenoh
-    from services.session import SessionOptions, open_session
+def _session_opts(role: str, tls: str | None, listen=(), connect=()):
+    """Peer options on loopback: plain tcp, or secure mode as ``role`` with the certificates in ``tls``."""
+    from services.session import SessionOptions
 
-    key = f"pide/bench/ping{n}"
-    pong = subprocess.Popen([sys.executable, "-m", "pide_cli", "bench", "pong", "--listen", f"tcp/127.0.0.1:{port}",
-                             "--reply-bytes", str(reply_bytes), "--key", key])
-    s = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
+    proto = "tls" if tls else "tcp"
+    return SessionOptions(listen=[f"{proto}/127.0.0.1:{p}" for p in listen],
+                          connect=[f"{proto}/127.0.0.1:{p}" for p in connect],
+                          tls_dir=tls, tls_role=role if tls else None)
+
+
+def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, reply_bytes: int,
+              tls: str | None = None) -> dict:
+    """Raw Zenoh ping-pong round trip with State-sized pings and Control-sized replies (``tls``: secure mode)."""
+    import zenoh
+    from services import keys
+    from services.session import open_session
+
+    run = f"bench-raw-n{n}"
+    pong_opts = _session_opts("controller", tls, listen=[port])
+    pong = subprocess.Popen([sys.executable, "-m", "pide_cli", "bench", "pong", "--listen", pong_opts.listen[0],
+                             "--reply-bytes", str(reply_bytes), "--run", run] + (["--tls", tls] if tls else []))
+    s = open_session(_session_opts("plant", tls, connect=[port]))
     try:
         q: queue.SimpleQueue = queue.SimpleQueue()
-        sub = s.declare_subscriber(key + "/pong", zenoh.handlers.Callback(
+        sub = s.declare_subscriber(keys.control(run), zenoh.handlers.Callback(
             lambda smp: q.put(time.monotonic_ns()), indirect=False))
-        pub = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        pub = s.declare_publisher(keys.state(run), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
-            if any(r.ok is not None for r in s.liveliness().get(key + "/alive", timeout=0.5)):
+            if any(r.ok is not None for r in s.liveliness().get(keys.alive(run, "controller"), timeout=0.5)):
                 break
             time.sleep(0.05)
         else:
@@ -125,21 +151,22 @@ def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, repl
             pong.wait()
 
 
-def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str, scenario: str) -> dict:
-    """Round trip of the real plant node to a ``pide controller`` subprocess."""
+def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str, scenario: str,
+                 tls: str | None = None) -> dict:
+    """Round trip of the real plant node to a ``pide controller`` subprocess (``tls``: secure mode)."""
     from pide.scenario import load_scenario
     from plant_sim.node import PlantNode
     from services import runtime
-    from services.session import SessionOptions, open_session
+    from services.session import open_session
 
     base = load_scenario(scenario, n=n)
     sc = load_scenario(scenario, n=n, T=round(count * base.control_period, 12))
-    run = f"bench-n{n}-{int(time.time())}"
-    ctl_ep, plant_ep = (f"tcp/127.0.0.1:{p}" for p in ports)
+    run = f"bench-n{n}-{int(time.time())}" + ("-tls" if tls else "")
+    ctl_opts = _session_opts("controller", tls, listen=[ports[0]])
     ctl = subprocess.Popen([sys.executable, "-m", "pide_cli", "controller", "--run", run, "--backend", backend,
-                            "--exit-on-end", "--listen", ctl_ep], stdout=subprocess.DEVNULL)
+                            "--exit-on-end", *ctl_opts.to_args()], stdout=subprocess.DEVNULL)
     log = runtime.setup_logging("bench-plant", level="WARNING")
-    bus = runtime.Bus(open_session(SessionOptions(listen=[plant_ep], connect=[ctl_ep])), run, "plant", log)
+    bus = runtime.Bus(open_session(_session_opts("plant", tls, listen=[ports[1]], connect=[ports[0]])), run, "plant", log)
     try:
         node = PlantNode(bus, sc, mode="realtime" if rate > 0 else "lockstep", rate=rate or 1.0, timeout=10.0)
         node.start()
@@ -172,37 +199,62 @@ def run(args) -> int:
     if args.count < 10:
         print("pide bench latency: --count must be >= 10", file=sys.stderr)
         return 2
+    if any(n < 4 for n in args.n):
+        print(f"pide bench latency: --n {min(args.n)}: grid sizes must be >= 4", file=sys.stderr)
+        return 2
+    import tempfile
+
     results = []
     port_base = args.base_port
-    for i, n in enumerate(args.n):
-        if n < 4:
-            print(f"pide bench latency: --n {n}: grid sizes must be >= 4", file=sys.stderr)
-            return 2
-        ports = _ports(port_base + 3 * i if port_base else 0, 3)
-        loop = loop_latency(n, args.count, args.rate, ports[:2], args.backend, args.scenario)
-        reply = len(schema.encode_control("bench-run-id-0000000000", 123456, 1.0, args.backend, compute_ns=12345,
-                                          state_send_mono_ns=time.monotonic_ns(),
-                                          state_recv_mono_ns=time.monotonic_ns(), t=1.0))
-        state_bytes = loop["state_bytes"]
-        raw = raw_floor(n, args.count, args.rate, ports[2], state_bytes, reply)
-        row = {"n": n, "state_bytes": state_bytes, "control_bytes": reply, "loop_us": loop, "raw_us": raw,
-               "ratio_p50": loop["p50"] / raw["p50"], "ratio_p99": loop["p99"] / raw["p99"],
-               "lockstep_steps_per_s": loop["steps_per_s"] if args.rate <= 0 else None}
-        results.append(row)
-        if not args.json:
-            print(f"n={n}: loop p50 {loop['p50']:.0f} us, raw p50 {raw['p50']:.0f} us", file=sys.stderr)
-    out = {"count": args.count, "rate_hz": args.rate, "backend": args.backend, "results": results}
+    k = 6 if args.secure else 3  # ports per grid size
+    with tempfile.TemporaryDirectory(prefix="pide-bench-certs-") as tmp:
+        tls = None
+        if args.secure:
+            from services import security
+
+            tls = str(Path(tmp) / "certs")
+            security.generate(tls)
+        for i, n in enumerate(args.n):
+            ports = _ports(port_base + k * i if port_base else 0, k)
+            reply = len(schema.encode_control("bench-run-id-0000000000", 123456, 1.0, args.backend, compute_ns=12345,
+                                              state_send_mono_ns=time.monotonic_ns(),
+                                              state_recv_mono_ns=time.monotonic_ns(), t=1.0))
+            # plain and secure back to back: loop, loop (tls), raw, raw (tls)
+            loop = loop_latency(n, args.count, args.rate, ports[:2], args.backend, args.scenario)
+            loop_s = loop_latency(n, args.count, args.rate, ports[3:5], args.backend, args.scenario, tls) if tls else None
+            state_bytes = loop["state_bytes"]
+            raw = raw_floor(n, args.count, args.rate, ports[2], state_bytes, reply)
+            raw_s = raw_floor(n, args.count, args.rate, ports[5], state_bytes, reply, tls) if tls else None
+            row = _row(n, state_bytes, reply, loop, raw, args.rate)
+            if tls:
+                row["secure"] = _row(n, state_bytes, reply, loop_s, raw_s, args.rate)
+            results.append(row)
+            if not args.json:
+                print(f"n={n}: loop p50 {loop['p50']:.0f} us, raw p50 {raw['p50']:.0f} us"
+                      + (f"; secure: loop p50 {loop_s['p50']:.0f} us, raw p50 {raw_s['p50']:.0f} us" if tls else ""),
+                      file=sys.stderr)
+    out = {"count": args.count, "rate_hz": args.rate, "backend": args.backend, "secure": bool(args.secure),
+           "results": results}
     if args.json:
         print(json.dumps(out, sort_keys=True))
         return 0
     print(f"round trip plant -> controller -> plant vs raw Zenoh ping-pong, {args.count} round trips each, "
           + (f"paced at {args.rate} Hz" if args.rate > 0 else "back to back (lockstep)") + ", loopback peer mode")
-    hdr = f"{'n':>4} {'bytes':>6} | {'':4} {'p50':>7} {'p90':>7} {'p99':>7} {'p99.9':>7} {'max':>8} [us]"
+    hdr = f"{'n':>4} {'bytes':>6} | {'':8} {'p50':>7} {'p90':>7} {'p99':>7} {'p99.9':>7} {'max':>8} [us]"
     print(hdr)
     for r in results:
-        for label, d in (("loop", r["loop_us"]), ("raw", r["raw_us"])):
-            print(f"{r['n']:>4} {r['state_bytes']:>6} | {label:4} {d['p50']:7.0f} {d['p90']:7.0f} {d['p99']:7.0f} "
-                  f"{d['p99.9']:7.0f} {d['max']:8.0f}")
-        extra = f", lockstep {r['lockstep_steps_per_s']:.0f} steps/s" if r["lockstep_steps_per_s"] else ""
-        print(f"{'':>4} {'':>6} | ratio loop/raw: p50 {r['ratio_p50']:.2f}, p99 {r['ratio_p99']:.2f}{extra}")
+        variants = [("", r)] + ([("tls ", r["secure"])] if "secure" in r else [])
+        for tag, v in variants:
+            for label, d in ((tag + "loop", v["loop_us"]), (tag + "raw", v["raw_us"])):
+                print(f"{r['n']:>4} {r['state_bytes']:>6} | {label:8} {d['p50']:7.0f} {d['p90']:7.0f} {d['p99']:7.0f} "
+                      f"{d['p99.9']:7.0f} {d['max']:8.0f}")
+        for tag, v in variants:
+            extra = f", lockstep {v['lockstep_steps_per_s']:.0f} steps/s" if v["lockstep_steps_per_s"] else ""
+            print(f"{'':>4} {'':>6} | {tag}ratio loop/raw: p50 {v['ratio_p50']:.2f}, p99 {v['ratio_p99']:.2f}{extra}")
     return 0
+
+
+def _row(n: int, state_bytes: int, control_bytes: int, loop: dict, raw: dict, rate: float) -> dict:
+    return {"n": n, "state_bytes": state_bytes, "control_bytes": control_bytes, "loop_us": loop, "raw_us": raw,
+            "ratio_p50": loop["p50"] / raw["p50"], "ratio_p99": loop["p99"] / raw["p99"],
+            "lockstep_steps_per_s": loop["steps_per_s"] if rate <= 0 else None}
