@@ -233,16 +233,19 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
     if not d.is_dir():
         raise SecurityError(f"--tls {directory}: no such directory (create one with: pide certs {directory})")
     files = RoleFiles(role, (d / CA_CERT).resolve(), (d / f"{role}.pem").resolve(), (d / f"{role}.key").resolve())
+    ca_pem = _read(files.ca, "CA certificate")
+    cert_pem = _read(files.cert, f"certificate of role {role!r}")
+    key_pem = _read(files.key, f"private key of role {role!r}")
     try:
-        ca = x509.load_pem_x509_certificate(_read(files.ca, "CA certificate"))
+        ca = x509.load_pem_x509_certificate(ca_pem)
     except ValueError:
         raise SecurityError(f"--tls: {files.ca} is not a PEM certificate") from None
     try:
-        cert = x509.load_pem_x509_certificate(_read(files.cert, f"certificate of role {role!r}"))
+        cert = x509.load_pem_x509_certificate(cert_pem)
     except ValueError:
         raise SecurityError(f"--tls: {files.cert} is not a PEM certificate") from None
     try:
-        key = serialization.load_pem_private_key(_read(files.key, f"private key of role {role!r}"), password=None)
+        key = serialization.load_pem_private_key(key_pem, password=None)
     except (ValueError, TypeError):
         raise SecurityError(f"--tls: {files.key} is not an unencrypted PEM private key") from None
     cn = common_name(cert)

@@ -1,0 +1,300 @@
+"""Secure mode with real certificates and real Zenoh sessions on loopback: ``pide certs``, the checks of
+``--tls``, who can connect at all, and the access-control matrix (what each role's puts and liveliness
+tokens reach)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from cryptography import x509
+from cryptography.x509.oid import NameOID
+from svc_util import ports, wait_until
+
+from services import security
+from services.session import SessionOptions, open_session
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    """One CA with the node roles, ``viewer`` and ``mallory`` (signed by the CA, unknown to the policy)."""
+    d = tmp_path_factory.mktemp("certs") / "pki"
+    security.generate(d, ["viewer", "mallory"], days=2)
+    return d
+
+
+@pytest.fixture(scope="module")
+def other_ca(tmp_path_factory):
+    """A second, unrelated CA with certificates for the same role names."""
+    d = tmp_path_factory.mktemp("other") / "pki"
+    security.generate(d)
+    return d
+
+
+def tls(port: int) -> str:
+    return f"tls/127.0.0.1:{port}"
+
+
+def secure(certs, role: str, listen=(), connect=()):
+    return open_session(SessionOptions(listen=[tls(p) for p in listen], connect=[tls(p) for p in connect],
+                                       tls_dir=str(certs), tls_role=role))
+
+
+def pide(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "pide_cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+# ----------------------------------------------------------------------------------------- pide certs
+def test_pide_certs_writes_a_ca_and_one_owner_only_key_per_role(tmp_path):
+    d = tmp_path / "pki"
+    r = pide("certs", str(d), "--role", "viewer", "--days", "30", "--san", "DNS:pide.example", "--san", "10.1.2.3")
+    assert r.returncode == 0, r.stderr
+    roles = ["plant", "controller", "recorder", "viewer"]
+    assert sorted(p.name for p in d.iterdir()) == sorted(["ca.pem"] + [f"{x}.{e}" for x in roles for e in ("pem", "key")])
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    for role in roles:
+        assert stat.S_IMODE((d / f"{role}.key").stat().st_mode) == 0o600
+        cert = x509.load_pem_x509_certificate((d / f"{role}.pem").read_bytes())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == role
+        cert.verify_directly_issued_by(ca)
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "router", role, "pide.example"}
+        assert {str(a) for a in san.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.1.2.3"}
+        assert not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        life = cert.not_valid_after_utc - cert.not_valid_before_utc
+        assert dt.timedelta(days=30) < life <= dt.timedelta(days=30, minutes=6)
+        assert security.role_files(d, role).cert == (d / f"{role}.pem").resolve()
+    before = (d / "ca.pem").read_bytes()
+    r = pide("certs", str(d))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "refusing to replace the CA" in r.stderr
+    assert (d / "ca.pem").read_bytes() == before
+    assert pide("certs", str(d), "--force").returncode == 0
+    assert (d / "ca.pem").read_bytes() != before
+    with pytest.raises(security.SecurityError, match="not signed by the CA"):
+        security.role_files(d, "viewer")  # left over from the old CA: no longer trusted
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--role", "Plant"], "invalid role 'Plant'"),
+    (["--days", "0"], "--days must be an integer from 1 to 3650"),
+    (["--san", "IP:300.1.1.1"], "--san 'IP:300.1.1.1': not an IP address"),
+    (["--san", "DNS:bad name"], "expected DNS:name"),
+])
+def test_pide_certs_refuses_bad_input_with_one_line(tmp_path, args, message):
+    r = pide("certs", str(tmp_path / "pki"), *args)
+    assert r.returncode == 2 and message in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert not (tmp_path / "pki").exists()
+
+
+def test_role_files_name_what_is_wrong(tmp_path, certs, other_ca):
+    d = tmp_path / "mixed"
+    shutil.copytree(certs, d)
+    shutil.copy(d / "plant.pem", d / "impostor.pem")
+    shutil.copy(d / "plant.key", d / "impostor.key")
+    with pytest.raises(security.SecurityError, match="has common name 'plant', expected the role 'impostor'"):
+        security.role_files(d, "impostor")
+    shutil.copy(other_ca / "controller.pem", d / "controller.pem")
+    with pytest.raises(security.SecurityError, match="controller.pem is not signed by the CA"):
+        security.role_files(d, "controller")
+    shutil.copy(other_ca / "recorder.key", d / "recorder.key")
+    with pytest.raises(security.SecurityError, match="recorder.key is not the private key of"):
+        security.role_files(d, "recorder")
+    os.remove(d / "viewer.key")
+    with pytest.raises(security.SecurityError, match="cannot read the private key of role 'viewer'"):
+        security.role_files(d, "viewer")
+    (d / "plant.pem").write_text("garbage\n")
+    with pytest.raises(security.SecurityError, match="plant.pem is not a PEM certificate"):
+        security.role_files(d, "plant")
+    late = dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=3)  # the fixture's certificates last 2 days
+    with pytest.raises(security.SecurityError, match="not now"):
+        security.role_files(certs, "plant", now=late)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["plant", "--listen", "tcp/127.0.0.1:7451"], "endpoint 'tcp/127.0.0.1:7451' is not allowed with --tls"),
+    (["controller", "--connect", "tcp/127.0.0.1:7451"], "endpoint 'tcp/127.0.0.1:7451' is not allowed with --tls"),
+    (["recorder", "--tls-role", "nobody"], "cannot read the certificate of role 'nobody'"),
+])
+def test_nodes_refuse_plain_endpoints_and_missing_certificates_with_one_line(certs, tmp_path, args, message):
+    extra = ["--out", str(tmp_path / "x.mcap")] if args[0] == "recorder" else []
+    r = pide(*args, *extra, "--tls", str(certs))
+    assert r.returncode == 2 and message in r.stderr and r.stderr.count("\n") == 1, (r.returncode, r.stderr)
+
+
+def test_a_missing_certificate_directory_is_one_line(tmp_path):
+    r = pide("controller", "--tls", str(tmp_path / "nowhere"))
+    assert r.returncode == 2 and "no such directory" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_secure_config_carries_mtls_and_the_shipped_policy(certs):
+    cfg = json.loads(str(__import__("services.session", fromlist=["make_config"]).make_config(
+        SessionOptions(listen=[tls(7999)], tls_dir=str(certs), tls_role="plant"))))
+    t = cfg["transport"]["link"]["tls"]
+    assert t["enable_mtls"] is True and t["verify_name_on_connect"] is True
+    assert t["root_ca_certificate"] == str((certs / "ca.pem").resolve())
+    assert t["listen_certificate"] == t["connect_certificate"] == str((certs / "plant.pem").resolve())
+    assert t["listen_private_key"] == t["connect_private_key"] == str((certs / "plant.key").resolve())
+    assert cfg["transport"]["link"]["protocols"] == ["tls"]
+    acl = cfg["access_control"]
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert acl == security.load_policy()
+
+
+# ------------------------------------------------------------------------------ who can connect at all
+def _plain_config(endpoint: str):
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("listen/endpoints", "[]")
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    return c
+
+
+def test_only_a_certificate_of_the_ca_gets_a_link(certs, other_ca):
+    """tcp to the tls port, TLS without a client certificate, and a full config with another CA's certificates
+    (same role name) get no link at all: nothing they put arrives, nothing of the node reaches them. The same
+    attempt with this CA's certificate does get through (so the test can fail)."""
+    (port,) = ports(1)
+    node = secure(certs, "plant", listen=[port])
+    arrived: list[str] = []
+    node.declare_subscriber("pide/**/control", lambda smp: arrived.append(str(smp.key_expr)))
+    no_cert = _plain_config(tls(port))
+    no_cert.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs / "ca.pem")))
+    foreign = _plain_config(tls(port))
+    security.apply(foreign, security.role_files(other_ca, "controller"), security.load_policy())
+    ours = _plain_config(tls(port))
+    security.apply(ours, security.role_files(certs, "controller"), security.load_policy())
+    attempts = {"tcp": _plain_config(f"tcp/127.0.0.1:{port}"), "tls without certificate": no_cert,
+                "another CA": foreign, "this CA": ours}
+    results = {}
+    try:
+        for name, cfg in attempts.items():
+            arrived.clear()
+            s = zenoh.open(cfg)
+            got: list[str] = []
+            try:
+                s.declare_subscriber("pide/**", lambda smp: got.append(str(smp.key_expr)))
+                linked = False
+                deadline = time.monotonic() + (5.0 if name == "this CA" else 0.5)
+                while time.monotonic() < deadline and not linked:
+                    linked = bool(list(s.info.peers_zid()))
+                    time.sleep(0.05)
+                time.sleep(0.3)
+                s.put("pide/r1/control", b"spoof")
+                node.put("pide/r1/state", b"state")
+                time.sleep(0.3)
+                results[name] = (linked, "pide/r1/state" in got, list(arrived))
+            finally:
+                s.close()
+    finally:
+        node.close()
+    assert results["this CA"] == (True, True, ["pide/r1/control"]), results
+    for name in ("tcp", "tls without certificate", "another CA"):
+        assert results[name] == (False, False, []), (name, results[name])
+
+
+# --------------------------------------------------------------------------------- the access matrix
+RUNS = ("r1", "fleet/p003")  # run ids of one and of two key chunks
+KINDS = ("state", "meta", "control", "shadow/exact", "end/plant", "end/controller", "end/recorder", "end/viewer",
+         "event/plant", "event/controller", "event/recorder", "event/viewer")
+WRITES = {
+    "plant": {"state", "meta", "end/plant", "event/plant"},
+    "controller": {"control", "shadow/exact", "end/controller", "event/controller"},
+    "recorder": {"end/recorder", "event/recorder"},
+    "viewer": set(),
+}
+
+
+def test_each_role_reaches_exactly_its_own_keys_and_liveliness(certs):
+    """A receiver subscribed to pide/** gets, from a sender holding role R's certificate, the puts on R's keys
+    only (for run ids of one and two chunks), and sees R's liveliness token under R's name only. Each put is
+    made after the sender's publisher matched the receiver's subscription, so a missing sample was dropped by
+    the policy, not lost to timing."""
+    p_rx, = ports(1)
+    rx = secure(certs, "recorder", listen=[p_rx])
+    arrived: list[str] = []
+    rx.declare_subscriber("pide/**", lambda smp: arrived.append(str(smp.key_expr)))
+    seen, expected = {}, {}
+    try:
+        for role in ("plant", "controller", "recorder", "viewer"):
+            arrived.clear()
+            tx = secure(certs, role, connect=[p_rx])
+            try:
+                keys = [f"pide/{run}/{kind}" for run in RUNS for kind in KINDS] + ["pide/a/shadow/state"]
+                pubs = {k: tx.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys}
+                for k, pub in pubs.items():
+                    wait_until(lambda: pub.matching_status.matching, 10, f"{role}'s publisher on {k} to match")
+                tokens = [tx.liveliness().declare_token(f"pide/r1/alive/{name}") for name in (role, "impostor")]
+                if role != "plant":
+                    tokens.append(tx.liveliness().declare_token("pide/r1/alive/plant"))
+                for pub in pubs.values():
+                    pub.put(b"x")
+                time.sleep(0.5)
+                alive = {str(r.ok.key_expr) for r in rx.liveliness().get("pide/r1/alive/*", timeout=1.0)
+                         if r.ok is not None}
+                seen[role] = (sorted(arrived), alive)
+                expected[role] = (sorted(f"pide/{run}/{kind}" for run in RUNS for kind in WRITES[role]),
+                                  {f"pide/r1/alive/{role}"} if role != "viewer" else set())
+                for t in tokens:
+                    t.undeclare()
+            finally:
+                tx.close()
+    finally:
+        rx.close()
+    assert seen == expected
+
+
+def test_a_certificate_of_an_unknown_role_reads_and_writes_nothing(certs):
+    """``mallory`` is signed by the CA but named in no policy subject: default deny both ways, so it does not
+    even learn of the node's subscription (its publisher never matches) and receives none of the node's data."""
+    p_rx, = ports(1)
+    rx = secure(certs, "plant", listen=[p_rx])
+    arrived: list[str] = []
+    rx.declare_subscriber("pide/**/control", lambda smp: arrived.append(str(smp.key_expr)))
+    tx = secure(certs, "mallory", connect=[p_rx])
+    got: list[str] = []
+    try:
+        tx.declare_subscriber("pide/**/state", lambda smp: got.append(str(smp.key_expr)))
+        pub = tx.declare_publisher("pide/r1/control")
+        wait_until(lambda: list(tx.info.peers_zid()), 5, "mallory's link")  # the TLS link itself is up
+        time.sleep(0.5)
+        matched = pub.matching_status.matching
+        pub.put(b"spoof")
+        rx.put("pide/r1/state", b"state")
+        time.sleep(0.3)
+        replies = [r for r in tx.get("pide/r1/meta", timeout=0.5)]
+    finally:
+        tx.close()
+        rx.close()
+    assert (matched, arrived, got) == (False, [], [])
+    assert all(r.ok is None for r in replies)
+
+
+def test_only_the_plant_can_answer_a_meta_query(certs):
+    """A viewer's queryable on pide/<run>/meta is never declared to the controller: its get sees the plant's
+    RunMeta and nothing else."""
+    p_plant, p_viewer = ports(2)
+    plant = secure(certs, "plant", listen=[p_plant])
+    viewer = secure(certs, "viewer", listen=[p_viewer], connect=[p_plant])
+    ctl = secure(certs, "controller", connect=[p_plant, p_viewer])
+    try:
+        plant.declare_queryable("pide/r1/meta", lambda q: q.reply("pide/r1/meta", b"real"))
+        viewer.declare_queryable("pide/r1/meta", lambda q: q.reply("pide/r1/meta", b"fake"))
+        wait_until(lambda: len(list(ctl.info.peers_zid())) == 2, 5, "the controller's two links")
+        time.sleep(0.3)
+        answers = sorted(r.ok.payload.to_bytes() for r in ctl.get("pide/r1/meta", timeout=1.0) if r.ok is not None)
+    finally:
+        ctl.close()
+        viewer.close()
+        plant.close()
+    assert answers == [b"real"]
