@@ -298,3 +298,60 @@ def test_only_the_plant_can_answer_a_meta_query(certs):
         viewer.close()
         plant.close()
     assert answers == [b"real"]
+
+
+# ------------------------------------------------------------------------------- pide up / bench
+def test_pide_up_secure_runs_the_whole_system_and_equals_simulate(tmp_path):
+    from controller.backends import make_backend
+    from controller.options import backend_options
+    from pide.scenario import load_scenario
+    from plant_sim.closed_loop import simulate
+    from recorder.mcapfile import read_run
+
+    r = pide("up", "--scenario", "paper-d2", "--T", "0.25", "--out", str(tmp_path), "--run", "up-sec", "--secure",
+             "--json", timeout=180)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["secure"] is True and s["status"] == "ok" and s["lost"] == 0 and s["steps"] == 50
+    certs = tmp_path / "up-sec.certs"
+    assert s["certs"] == str(certs) and stat.S_IMODE((certs / "controller.key").stat().st_mode) == 0o600
+    sc = load_scenario("paper-d2", T=0.25)
+    ref = simulate(sc, make_backend("exact", **backend_options("exact", sc)))
+    log = read_run(tmp_path / "up-sec.mcap")
+    assert [c.u for c in log.controls()] == ref.U.tolist()  # lockstep over mTLS equals pide simulate bit for bit
+    from pide_cli.up import format_summary
+
+    assert f"bus                secure: mutual TLS + access control, certificates {certs}" in format_summary(s)
+
+
+def test_bench_latency_secure_measures_both_in_one_invocation():
+    count = 100
+    r = pide("bench", "latency", "--n", "8", "--count", str(count), "--secure", "--json", timeout=240)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["secure"] is True
+    (row,) = out["results"]
+    for v in (row, row["secure"]):
+        loop, raw = v["loop_us"], v["raw_us"]
+        assert loop["status"] == "ok" and loop["steps"] == count
+        assert loop["count"] + loop["gain_solve_steps"] == count and raw["count"] == count and raw["lost"] == 0
+        assert 0 < loop["p50"] <= loop["p99"] <= loop["max"] and 0 < raw["p50"] <= raw["p99"] <= raw["max"]
+        assert v["lockstep_steps_per_s"] > 0 and v["state_bytes"] == row["state_bytes"]
+
+
+def test_pide_up_secure_gives_every_node_tls_endpoints_and_the_certificates(tmp_path):
+    import argparse
+
+    from pide_cli import up
+
+    p = argparse.ArgumentParser()
+    up.configure(p)
+    args = p.parse_args(["--secure"])
+    cmds = up.node_commands(args, "r", [7001, 7002, 7003], tmp_path, tmp_path / "r.certs")
+    assert set(cmds) == {"plant", "controller", "recorder"}
+    for cmd in cmds.values():
+        assert cmd[cmd.index("--tls") + 1] == str(tmp_path / "r.certs")
+        endpoints = [cmd[i + 1] for i, a in enumerate(cmd) if a in ("--listen", "--connect")]
+        assert endpoints and all(e.startswith("tls/127.0.0.1:") for e in endpoints)
+    plain = up.node_commands(args, "r", [7001, 7002, 7003], tmp_path)
+    assert all("--tls" not in c for c in plain.values())
