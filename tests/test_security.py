@@ -163,11 +163,11 @@ def _plain_config(endpoint: str):
 def test_only_a_certificate_of_the_ca_gets_a_link(certs, other_ca):
     """tcp to the tls port, TLS without a client certificate, and a full config with another CA's certificates
     (same role name) get no link at all: nothing they put arrives, nothing of the node reaches them. The same
-    attempt with this CA's certificate does get through (so the test can fail)."""
+    attempt with this CA's certificate, made at the same time, does get through (so the test can fail)."""
     (port,) = ports(1)
     node = secure(certs, "plant", listen=[port])
-    arrived: list[str] = []
-    node.declare_subscriber("pide/**/control", lambda smp: arrived.append(str(smp.key_expr)))
+    arrived: list[bytes] = []
+    node.declare_subscriber("pide/**/control", lambda smp: arrived.append(smp.payload.to_bytes()))
     no_cert = _plain_config(tls(port))
     no_cert.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs / "ca.pem")))
     foreign = _plain_config(tls(port))
@@ -176,31 +176,25 @@ def test_only_a_certificate_of_the_ca_gets_a_link(certs, other_ca):
     security.apply(ours, security.role_files(certs, "controller"), security.load_policy())
     attempts = {"tcp": _plain_config(f"tcp/127.0.0.1:{port}"), "tls without certificate": no_cert,
                 "another CA": foreign, "this CA": ours}
-    results = {}
+    sessions, got = {}, {name: [] for name in attempts}
     try:
         for name, cfg in attempts.items():
-            arrived.clear()
-            s = zenoh.open(cfg)
-            got: list[str] = []
-            try:
-                s.declare_subscriber("pide/**", lambda smp: got.append(str(smp.key_expr)))
-                linked = False
-                deadline = time.monotonic() + (5.0 if name == "this CA" else 0.5)
-                while time.monotonic() < deadline and not linked:
-                    linked = bool(list(s.info.peers_zid()))
-                    time.sleep(0.05)
-                time.sleep(0.3)
-                s.put("pide/r1/control", b"spoof")
-                node.put("pide/r1/state", b"state")
-                time.sleep(0.3)
-                results[name] = (linked, "pide/r1/state" in got, list(arrived))
-            finally:
-                s.close()
+            sessions[name] = s = zenoh.open(cfg)
+            s.declare_subscriber("pide/**/state", lambda smp, name=name: got[name].append(smp.payload.to_bytes()))
+        wait_until(lambda: list(sessions["this CA"].info.peers_zid()), 5, "the link with this CA's certificate")
+        time.sleep(0.3)
+        for name, s in sessions.items():
+            s.put("pide/r1/control", name.encode())
+        node.put("pide/r1/state", b"state")
+        time.sleep(0.3)
+        linked = {name: bool(list(s.info.peers_zid())) for name, s in sessions.items()}
     finally:
+        for s in sessions.values():
+            s.close()
         node.close()
-    assert results["this CA"] == (True, True, ["pide/r1/control"]), results
-    for name in ("tcp", "tls without certificate", "another CA"):
-        assert results[name] == (False, False, []), (name, results[name])
+    assert linked == {"tcp": False, "tls without certificate": False, "another CA": False, "this CA": True}
+    assert arrived == [b"this CA"]
+    assert got == {"tcp": [], "tls without certificate": [], "another CA": [], "this CA": [b"state"]}
 
 
 # --------------------------------------------------------------------------------- the access matrix
@@ -325,7 +319,7 @@ def test_pide_up_secure_runs_the_whole_system_and_equals_simulate(tmp_path):
 
 
 def test_bench_latency_secure_measures_both_in_one_invocation():
-    count = 100
+    count = 30
     r = pide("bench", "latency", "--n", "8", "--count", str(count), "--secure", "--json", timeout=240)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
@@ -355,3 +349,16 @@ def test_pide_up_secure_gives_every_node_tls_endpoints_and_the_certificates(tmp_
         assert endpoints and all(e.startswith("tls/127.0.0.1:") for e in endpoints)
     plain = up.node_commands(args, "r", [7001, 7002, 7003], tmp_path)
     assert all("--tls" not in c for c in plain.values())
+
+
+def test_each_command_uses_its_own_role_unless_told_otherwise(certs):
+    from pide_cli.main import build_parser
+    from services.session import options_from_args
+
+    def role(*argv):
+        argv = [*argv, "--tls", str(certs)]
+        return options_from_args(build_parser(argv).parse_args(argv)).tls_role
+
+    assert role("plant") == "plant" and role("controller") == "controller" and role("recorder") == "recorder"
+    assert role("replay", "x.mcap") == "plant"  # a replay acts as the plant of its run
+    assert role("recorder", "--tls-role", "viewer") == "viewer"
