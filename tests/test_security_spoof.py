@@ -26,7 +26,7 @@ from controller.backends import make_backend  # noqa: E402
 from controller.options import backend_options  # noqa: E402
 from pide.scenario import load_scenario  # noqa: E402
 from plant_sim.closed_loop import simulate  # noqa: E402
-from plant_sim.node import PlantNode  # noqa: E402
+from plant_sim.node import PlantNode, PlantSettings  # noqa: E402
 from recorder.mcapfile import read_run  # noqa: E402
 from services import keys, runtime, schema, security  # noqa: E402
 from services.session import SessionOptions, open_session  # noqa: E402
@@ -90,22 +90,22 @@ def spoof_probe(tmp: Path, certs: Path | None, T: float = 0.5) -> dict:
                               tls_role=role if certs else None)
 
     sc = load_scenario("paper-d2", T=T)
-    bus = runtime.Bus(open_session(opts("plant", [ep["plant"]], [ep["rec"], ep["ctl"]])), run, "plant",
-                      runtime.setup_logging("plant", "WARNING"))
+    node = PlantNode(open_session(opts("plant", [ep["plant"]], [ep["rec"], ep["ctl"]])), sc, run,
+                     PlantSettings(timeout_s=10.0), log=runtime.setup_logging("plant", "WARNING"))
     spoofers = []
     try:
-        node = PlantNode(bus, sc, mode="lockstep", timeout=10.0)
         node.start()
         spoofers = [Spoofer(opts(role, connect=[ep["plant"], ep["ctl"], ep["rec"]]), run)
                     for role in ("viewer", "recorder")]
-        missing = bus.wait_for(["controller", "recorder"], 60)
+        missing = node.wait_for(run, ["controller", "recorder"], 60)
         assert not missing, (missing, (tmp / f"{run}.ctl.log").read_text(), (tmp / f"{run}.rec.log").read_text())
-        out = node.run()
+        res = node.run_loop()
+        out = {"status": res.status.value, **res.summary}
         time.sleep(0.3)
     finally:
         for s in spoofers:
             s.close()
-        bus.close()
+        node.close()
     codes = {"controller": finish(ctl, 20), "recorder": finish(rec, 30)}
     ctl_log = (tmp / f"{run}.ctl.log").read_text()
     ctl_summary = json.loads(ctl_log.strip().splitlines()[-1]) if codes["controller"] == 0 else {}
