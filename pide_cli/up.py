@@ -46,6 +46,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ports", type=int, nargs=3, metavar=("REC", "CTL", "PLANT"),
                         help="loopback TCP ports of recorder, controller and plant (default: free ports)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                        help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default when given: 8765; "
+                             "0: a free port) through the recorder (docs/FOXGLOVE.md)")
 
 
 def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Path) -> dict[str, list[str]]:
@@ -57,6 +60,8 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
                   "--listen", ep["recorder"]]
     ctl = base + ["controller", *common, "--backend", args.backend, "--exit-on-end",
                   "--listen", ep["controller"], "--connect", ep["recorder"]]
+    if getattr(args, "foxglove", None) is not None:
+        rec += ["--foxglove", str(args.foxglove)]
     if args.shadow:
         ctl += ["--shadow", args.shadow]
     if args.checkpoint:
@@ -176,12 +181,20 @@ def run(args: argparse.Namespace) -> int:
             if nm is not None and nm not in available():
                 raise ValueError(f"unknown backend {nm!r}; available: {', '.join(available())}")
         sc = scenario_from_args(args)
+        if args.foxglove is not None:
+            from recorder.foxglove.live import check_sdk
+
+            check_sdk()
     except ValueError as exc:
         print(f"pide up: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ports = list(args.ports) if args.ports else free_ports(3)
+    if args.foxglove is not None:
+        args.foxglove = args.foxglove or free_ports(1)[0]
+        print(f"pide up: live view on ws://127.0.0.1:{args.foxglove} (Foxglove: Open connection, Foxglove WebSocket; "
+              f"layout docs/foxglove/pide-layout.json)", file=sys.stderr, flush=True)
     cmds = node_commands(args, run_id, ports, out)
     env = single_threaded_env()
     procs: dict[str, subprocess.Popen] = {}

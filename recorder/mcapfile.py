@@ -10,7 +10,9 @@ Layout written by the recorder:
   message's ``seq`` (mod 2^32);
 - zstd-compressed chunks, flushed at least every ``flush_interval`` seconds, so a recorder
   killed with SIGKILL leaves a file readable up to its last complete chunk;
-- metadata records ``pide.run`` (scenario, grids, versions) and ``pide.recorder`` (counts).
+- metadata records ``pide.run`` (scenario, grids, versions) and ``pide.recorder`` (counts);
+- with ``--foxglove`` also the derived channels ``/pide/view/*`` (:mod:`recorder.foxglove.views`)
+  and a ``pide.view`` metadata record; the channels above are unchanged.
 
 :func:`read_run` reads such a file (also a truncated one) into a :class:`RunLog`.
 """
@@ -50,9 +52,10 @@ class McapLog:
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="pide-recorder")
         self._fds = schema.file_descriptor_set()
-        self._schema_ids: dict[str, int] = {}
+        self._schema_ids: dict[str | tuple[str, str], int] = {}
         self._channel_ids: dict[str, int] = {}
         self.counts: dict[str, int] = defaultdict(int)
+        self.view_counts: dict[str, int] = defaultdict(int)
         self.finished = False
 
     def channel(self, topic: str, type_name: str) -> int:
@@ -73,6 +76,24 @@ class McapLog:
         self._writer.add_message(self.channel(topic, type_name), log_time=int(log_time), data=data,
                                  publish_time=int(publish_time), sequence=int(sequence) & 0xFFFFFFFF)
         self.counts[topic] += 1
+
+    def write_view(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                   message_encoding: str, data: bytes, log_time: int) -> None:
+        """Append a derived message (``/pide/view/*``: not a Zenoh key) on its own channel and schema.
+
+        Counted in :attr:`view_counts`, never in :attr:`counts` (which the published/recorded check reads).
+        """
+        cid = self._channel_ids.get(topic)
+        if cid is None:
+            sid = self._schema_ids.get((schema_name, schema_encoding))
+            if sid is None:
+                sid = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
+                self._schema_ids[(schema_name, schema_encoding)] = sid
+            cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid,
+                                                metadata={"derived": "pide recorder --foxglove"})
+            self._channel_ids[topic] = cid
+        self._writer.add_message(cid, log_time=int(log_time), data=data, publish_time=int(log_time), sequence=0)
+        self.view_counts[topic] += 1
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         """Write a metadata record (values must be strings)."""

@@ -44,6 +44,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nice", type=int, default=10,
                         help="lower the recorder's CPU priority by this much (os.nice), so that on a small machine "
                              "the plant-controller loop gets the CPU first; it queues and loses nothing (0: off)")
+    parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                        help="serve the run live to Foxglove over WebSocket on PORT (default when given: 8765; "
+                             "0: any free port), with derived channels, also written to the MCAP (docs/FOXGLOVE.md)")
+    parser.add_argument("--foxglove-host", default="127.0.0.1", help="address the live view binds (default: 127.0.0.1)")
     add_session_args(parser)
 
 
@@ -74,6 +78,7 @@ class Recorder:
         self.alive_now: set[str] = set()
         self.rejected = 0
         self.meta_written = False
+        self.tap = None  # called with (key, payload, log_time) of every message written (the live view)
         self._subs = []
 
     def start(self) -> None:
@@ -111,6 +116,8 @@ class Recorder:
             self.bus.log.warning(f"not recorded: sample on {key!r}: {exc}")
             return
         self.mcap.write(key, type_name, data, log_time=t, publish_time=send_wall or t, sequence=seq)
+        if self.tap is not None:
+            self.tap(key, data, t)
         kind = keys.parse(key)[1]
         if kind == "meta" and not self.meta_written:
             m = schema.decode_meta(data)
@@ -170,6 +177,11 @@ def run(args: argparse.Namespace) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         probe = open(path, "wb")  # fail now, with the path, rather than after the session is up
         probe.close()
+        live = None
+        if args.foxglove is not None:
+            from recorder.foxglove.live import start_live_view
+
+            live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}")
     except OSError as exc:
         print(f"pide recorder: cannot write {output_path(args.out, args.run)}: {exc.strerror or exc}", file=sys.stderr)
         return 2
@@ -184,6 +196,9 @@ def run(args: argparse.Namespace) -> int:
             log.warning(f"could not lower the priority (--nice {args.nice}): {exc}")
     bus = runtime.Bus(open_session(opts), args.run, NODE, log)
     rec = Recorder(bus, path, args.chunk_size)
+    if live is not None:
+        rec.tap = live.offer
+        log.info(f"live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket; layout docs/foxglove/)")
     rec.start()
     bus.declare_alive()
     log.info(f"recording {keys.run_all(args.run)} to {path}")
@@ -203,6 +218,8 @@ def run(args: argparse.Namespace) -> int:
                         rec.handle(rec.q.get_nowait())
                     except queue.Empty:
                         break
+                if live is not None:
+                    live.write_pending(rec.mcap)
                 rec.mcap.sync_closed_chunks()
             except queue.Empty:
                 pass
@@ -239,11 +256,15 @@ def run(args: argparse.Namespace) -> int:
                 rec.handle(rec.q.get_nowait())
             except queue.Empty:
                 break
+        if live is not None:
+            log.info(f"live view: {live.close(rec.mcap)}")
         c = rec.finish(reason)
         log.info(f"finished {path} ({reason}): recorded {c['recorded_total']} messages, "
                  f"published {c['published_total']}, lost {c['lost_total']}")
         print(json.dumps({"mcap": str(path), "reason": reason, **c}, sort_keys=True), file=sys.stdout, flush=True)
     finally:
+        if live is not None:
+            live.close()
         if not rec.mcap.finished:
             rec.mcap.finish()
         bus.close()

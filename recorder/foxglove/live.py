@@ -1,0 +1,230 @@
+"""The live view: every channel of the run and the derived ones, served by the Foxglove SDK.
+
+The recorder's thread only *offers* each sample it has written (:meth:`LiveView.offer`:
+an append to a bounded buffer, O(1), never blocking). A bridge thread forwards the raw
+samples to a Foxglove WebSocket server (``foxglove.start_server``, protocol subprotocol
+``foxglove.sdk.v1``) on channels with exactly the MCAP file's topic, encoding and schema
+(protobuf ``pide.v1.*`` with the FileDescriptorSet of ``pide.proto``), feeds them to a
+:class:`~recorder.foxglove.views.RunView` and publishes the derived channels at display
+rate. When the bridge falls behind, the buffer drops its *oldest* samples (the newest win)
+and counts them; the recorder's writing never waits for it.
+
+The derived messages are also handed back (:meth:`LiveView.write_pending`, called from the
+recorder's thread) to be written into the MCAP file on their own channels, so that the
+shipped layout shows a recorded run as it showed the live one; the raw channels and their
+counts are untouched.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+
+from recorder.foxglove.views import RunView, ViewMessage
+from services import keys, schema
+
+#: raw samples buffered for the bridge thread (at 1 kHz x 3 keys: over a second)
+QUEUE_SIZE = 4096
+#: derived messages buffered for the MCAP file
+OUTBOX_SIZE = 1024
+#: how often the bridge thread looks for new samples [s]
+POLL_S = 0.005
+DEFAULT_PORT = 8765
+DEFAULT_HOST = "127.0.0.1"
+INSTALL_HINT = "pip install 'pide[foxglove]'"
+
+
+class LiveViewError(ValueError):
+    """The live view cannot start (SDK missing, port taken, bad host); the message says which."""
+
+
+def check_sdk() -> None:
+    """Raise :class:`LiveViewError` with the install line if the Foxglove SDK is not importable."""
+    try:
+        import foxglove  # noqa: F401
+        import foxglove.messages  # noqa: F401
+    except ImportError:
+        raise LiveViewError(f"--foxglove needs the Foxglove SDK (Python package foxglove-sdk): {INSTALL_HINT}") from None
+
+
+class LiveView:
+    """A Foxglove WebSocket server fed from the recorder.
+
+    Parameters
+    ----------
+    port : int
+        TCP port (0: any free port; :attr:`port` is the one bound).
+    host : str
+        Address to bind (default loopback only).
+    name : str
+        Server name shown by Foxglove.
+    view : RunView, optional
+        The derived-channel computer (default: a new one on the monotonic clock).
+    queue_size : int
+        Raw samples buffered for the bridge thread before the oldest are dropped.
+
+    Raises
+    ------
+    LiveViewError
+        SDK missing, or the address cannot be bound.
+    """
+
+    def __init__(self, port: int = DEFAULT_PORT, host: str = DEFAULT_HOST, *, name: str = "pide",
+                 view: RunView | None = None, queue_size: int = QUEUE_SIZE):
+        check_sdk()
+        import foxglove
+
+        if not (isinstance(port, int) and 0 <= port <= 65535):
+            raise LiveViewError(f"--foxglove PORT must be an integer in 0..65535, got {port!r}")
+        self._fg = foxglove
+        self._ctx = foxglove.Context()
+        self._meta_wanted = threading.Event()
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
+                                                server_listener=_Listener(self._meta_wanted))
+        except RuntimeError as exc:
+            raise LiveViewError(f"cannot serve the live view on {host}:{port}: {exc}") from None
+        self.host = host
+        self.port = int(self.server.port)
+        self.view = view or RunView()
+        self._channels: dict[str, object] = {}
+        self._fds = schema.file_descriptor_set()
+        self._lock = threading.Lock()
+        self._inbox: deque = deque()
+        self._queue_size = int(queue_size)
+        self._outbox: deque[ViewMessage] = deque()
+        self._meta: tuple[str, bytes, int] | None = None
+        self.offered = 0
+        self.dropped = 0            # raw samples dropped before the bridge thread saw them
+        self.forwarded = 0          # raw samples logged to the server
+        self.derived = 0            # derived messages logged to the server
+        self.outbox_dropped = 0     # derived messages not written to the MCAP (outbox full)
+        self.view_written = 0       # derived messages written to the MCAP
+        self._stop = threading.Event()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="foxglove-bridge", daemon=True)
+        self._thread.start()
+
+    @property
+    def url(self) -> str:
+        """``ws://HOST:PORT`` to open in Foxglove (Open connection, Foxglove WebSocket)."""
+        return f"ws://{self.host}:{self.port}"
+
+    # ------------------------------------------------------------------ recorder thread
+    def offer(self, key: str, data: bytes, log_time: int) -> None:
+        """Hand one written sample to the bridge (O(1); drops the oldest buffered one when full)."""
+        with self._lock:
+            if len(self._inbox) >= self._queue_size:
+                self._inbox.popleft()
+                self.dropped += 1
+            self._inbox.append((key, data, log_time))
+            self.offered += 1
+
+    def write_pending(self, mcap) -> int:
+        """Write the derived messages produced so far into ``mcap`` (a :class:`~recorder.mcapfile.McapLog`)."""
+        k = 0
+        while True:
+            try:
+                m = self._outbox.popleft()
+            except IndexError:
+                break
+            mcap.write_view(m.topic, m.schema_name, m.schema_encoding, m.schema_data, m.message_encoding, m.data,
+                            log_time=m.log_time)
+            k += 1
+        self.view_written += k
+        return k
+
+    def close(self, mcap=None) -> dict:
+        """Stop the bridge (after it has taken every offered sample), flush the derived channels, stop the server.
+
+        With ``mcap``, the last derived messages and a ``pide.view`` metadata record (these counts) are written.
+        Idempotent; returns :meth:`stats`.
+        """
+        if not self._closed:
+            self._closed = True
+            self._stop.set()
+            self._thread.join(timeout=10)
+            for m in self.view.flush():
+                self._publish(m)
+            if mcap is not None:
+                self.write_pending(mcap)
+                mcap.metadata("pide.view", {k: str(v) for k, v in self.stats().items()})
+            self.server.stop()
+        return self.stats()
+
+    def stats(self) -> dict:
+        """Counts of the bridge and of the derived view."""
+        return {"url": self.url, "offered": self.offered, "dropped": self.dropped, "forwarded": self.forwarded,
+                "derived": self.derived, "view_written": self.view_written, "outbox_dropped": self.outbox_dropped,
+                **self.view.stats()}
+
+    # ------------------------------------------------------------------ bridge thread
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                batch, self._inbox = self._inbox, deque()
+            for key, data, t in batch:
+                self._forward(key, data, t)
+                self.view.feed(key, data, t)
+            for m in self.view.due():
+                self._publish(m)
+            if self._meta_wanted.is_set() and self._meta is not None:
+                # a client subscribed to the run metadata, published once at the start: send it again
+                self._meta_wanted.clear()
+                self._forward(*self._meta, remember=False)
+            if not batch:
+                if self._stop.is_set():
+                    with self._lock:
+                        if not self._inbox:
+                            return
+                    continue
+                self._stop.wait(POLL_S)
+
+    def _channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                 message_encoding: str, metadata: dict | None = None):
+        ch = self._channels.get(topic)
+        if ch is None:
+            fg = self._fg
+            ch = fg.Channel(topic, schema=fg.Schema(name=schema_name, encoding=schema_encoding, data=schema_data),
+                            message_encoding=message_encoding, context=self._ctx, metadata=metadata)
+            self._channels[topic] = ch
+        return ch
+
+    def _forward(self, key: str, data: bytes, t: int, remember: bool = True) -> None:
+        try:
+            type_name = keys.message_type(key)
+        except ValueError:
+            return
+        ch = self._channel(key, type_name, "protobuf", self._fds, "protobuf", {"zenoh_key": key})
+        ch.log(data, log_time=int(t))
+        self.forwarded += 1
+        if remember and keys.parse(key)[1] == "meta":
+            self._meta = (key, data, t)
+
+    def _publish(self, m: ViewMessage) -> None:
+        ch = self._channel(m.topic, m.schema_name, m.schema_encoding, m.schema_data, m.message_encoding)
+        ch.log(m.data, log_time=m.log_time)
+        self.derived += 1
+        if len(self._outbox) >= OUTBOX_SIZE:
+            self.outbox_dropped += 1
+        else:
+            self._outbox.append(m)
+
+
+class _Listener:
+    """Server callbacks: a subscription to a ``meta`` channel asks for the run metadata again."""
+
+    def __init__(self, meta_wanted: threading.Event):
+        self._meta_wanted = meta_wanted
+
+    def on_subscribe(self, client, channel) -> None:
+        if channel.topic.endswith("/meta"):
+            self._meta_wanted.set()
+
+
+def start_live_view(port: int, host: str = DEFAULT_HOST, **kwargs) -> LiveView:
+    """A started :class:`LiveView` (raises :class:`LiveViewError` with a one-line reason)."""
+    return LiveView(port, host, **kwargs)
+
+
+__all__ = ["LiveView", "LiveViewError", "check_sdk", "start_live_view", "DEFAULT_PORT", "DEFAULT_HOST"]

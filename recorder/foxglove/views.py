@@ -1,0 +1,385 @@
+"""Derived channels of a run, computed in the recorder from the raw samples it receives.
+
+:class:`RunView` is fed every raw sample (key, payload, receive time) and, at most
+``display_hz`` times per second of its clock (``image_hz`` for the waterfall), emits the
+messages below. They are for display: the raw channels carry every sample.
+
+===========================  =====================  ==========================================================
+topic                        schema                 content
+===========================  =====================  ==========================================================
+``/pide/view/profile``       ``pide.view.Profile``  x(s) at the newest state: ``s`` and ``x`` arrays (n+1 each)
+``/pide/view/waterfall``     ``foxglove.RawImage``  x(s, t) over [0, T]: t to the right, s = 1 at the top
+``/pide/view/control``       ``pide.view.Control``  U(t) applied and of each shadow backend, plant time ``t``
+``/pide/view/norm``          ``pide.view.Norm``     ``||x||`` (L2 on [0, 1], :func:`pide.norms.l2_norm`)
+``/pide/view/timing``        ``pide.view.Timing``   round trip, controller compute time, deadline misses
+===========================  =====================  ==========================================================
+
+The four ``pide.view.*`` channels are JSON with a JSON Schema (:data:`VIEW_SCHEMAS`); the
+waterfall is protobuf ``foxglove.RawImage`` (``rgb8``), with the schema that the Foxglove SDK
+ships. Topics start with ``/`` and carry no run id, so that one Foxglove layout fits every
+run; they are not Zenoh keys (nothing is published on the bus).
+
+Deadline misses are inferred live: state k reports the U held over the previous period
+(``u_applied``); it is a miss when that differs from the control answering seq k-1, or when
+that control has not reached the recorder 64 seqs later. The plant's end-of-run summary has
+the exact count; ``deadline_misses_final`` carries it once it has arrived.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pide.norms import l2_norm
+from services import keys, schema
+
+PROFILE = "/pide/view/profile"
+WATERFALL = "/pide/view/waterfall"
+CONTROL = "/pide/view/control"
+NORM = "/pide/view/norm"
+TIMING = "/pide/view/timing"
+
+#: display rates (per second of the view's clock)
+DISPLAY_HZ = 50.0
+IMAGE_HZ = 5.0
+#: waterfall: columns over [0, T] (at most), pixel rows per published grid point
+WATERFALL_COLUMNS = 400
+WATERFALL_ROW_PX = 6
+#: a control not seen this many seqs after its state counts as a deadline miss
+MISS_HORIZON = 64
+
+_NUM = {"type": ["number", "null"]}
+_ARR = {"type": "array", "items": {"type": ["number", "null"]}}
+
+#: JSON Schemas of the pide.view.* channels (name -> schema)
+VIEW_SCHEMAS: dict[str, dict] = {
+    "pide.view.Profile": {
+        "title": "pide.view.Profile", "type": "object",
+        "description": "x(s) on the published grid at the newest state",
+        "properties": {"seq": {"type": "integer"}, "t": _NUM, "s": _ARR, "x": _ARR},
+    },
+    "pide.view.Control": {
+        "title": "pide.view.Control", "type": "object",
+        "description": "U of the applied backend and of the shadow backends at plant time t",
+        "properties": {
+            "seq": {"type": "integer"}, "t": _NUM, "U": _NUM, "backend": {"type": "string"},
+            "U_shadow": _NUM, "shadow_backend": {"type": "string"},
+            "U_minus_shadow": _NUM,
+            "shadows": {"type": "object", "additionalProperties": _NUM},
+        },
+    },
+    "pide.view.Norm": {
+        "title": "pide.view.Norm", "type": "object",
+        "description": "L2 norm of x on [0, 1] (trapezoid) at plant time t",
+        "properties": {"seq": {"type": "integer"}, "t": _NUM, "x_norm": _NUM, "log10_x_norm": _NUM},
+    },
+    "pide.view.Timing": {
+        "title": "pide.view.Timing", "type": "object",
+        "description": "loop timing: round trip of the previous step, controller compute time, deadline misses",
+        "properties": {
+            "seq": {"type": "integer"}, "t": _NUM, "rtt_us": _NUM, "compute_us": _NUM,
+            "deadline_misses": {"type": "integer"}, "deadline_misses_final": {"type": ["integer", "null"]},
+            "mode": {"type": "string"},
+        },
+    },
+}
+
+#: topic -> schema name of each derived channel
+VIEW_TOPICS: dict[str, str] = {PROFILE: "pide.view.Profile", WATERFALL: "foxglove.RawImage",
+                               CONTROL: "pide.view.Control", NORM: "pide.view.Norm", TIMING: "pide.view.Timing"}
+
+
+@dataclass(frozen=True)
+class ViewMessage:
+    """One derived message, ready for a Foxglove channel or an MCAP file.
+
+    Attributes
+    ----------
+    topic : str
+    schema_name : str
+    schema_encoding : str
+        ``"jsonschema"`` or ``"protobuf"``.
+    schema_data : bytes
+    message_encoding : str
+        ``"json"`` or ``"protobuf"``.
+    data : bytes
+    log_time : int
+        Recorder receive time of the newest raw sample it derives from [ns, Unix].
+    """
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+    data: bytes
+    log_time: int
+
+
+def _num(v) -> float | None:
+    """A JSON-safe number: None for non-finite values."""
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _json(topic: str, obj: dict, log_time: int) -> ViewMessage:
+    name = VIEW_TOPICS[topic]
+    return ViewMessage(topic, name, "jsonschema", json.dumps(VIEW_SCHEMAS[name]).encode(), "json",
+                       json.dumps(obj, allow_nan=False, separators=(",", ":")).encode(), int(log_time))
+
+
+def diverging_rgb(v: np.ndarray) -> np.ndarray:
+    """Blue (-1) - white (0) - red (+1) colours of ``v`` clipped to [-1, 1]; NaN is black.
+
+    Parameters
+    ----------
+    v : ndarray, any shape
+
+    Returns
+    -------
+    ndarray, shape v.shape + (3,), uint8
+    """
+    a = np.clip(np.nan_to_num(v, nan=0.0), -1.0, 1.0)
+    blue = np.array([33.0, 102.0, 172.0])
+    red = np.array([178.0, 24.0, 43.0])
+    white = np.array([247.0, 247.0, 247.0])
+    w = np.abs(a)[..., None]
+    end = np.where((a < 0)[..., None], blue, red)
+    rgb = np.rint((1.0 - w) * white + w * end).astype(np.uint8)
+    rgb[np.isnan(v)] = 0
+    return rgb
+
+
+@dataclass
+class _Waterfall:
+    """Columns of x over [0, T]: column c holds the newest state whose seq maps to it."""
+
+    n: int
+    steps: int
+    columns: int
+    x: np.ndarray = field(init=False)
+    filled: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        self.columns = max(1, min(self.columns, self.steps + 1))
+        self.x = np.full((self.columns, self.n + 1), np.nan)
+        self.filled = np.zeros(self.columns, dtype=bool)
+
+    def column(self, seq: int) -> int:
+        """Column of state ``seq`` (0 .. steps)."""
+        return min(self.columns - 1, seq * self.columns // (self.steps + 1))
+
+    def put(self, seq: int, x: np.ndarray) -> None:
+        c = self.column(seq)
+        self.x[c] = x
+        self.filled[c] = True
+
+    def image(self, row_px: int) -> tuple[np.ndarray, float]:
+        """RGB image, shape ((n+1) row_px, columns, 3), s = 1 in the top row; and the colour scale max |x|."""
+        vals = self.x[self.filled]
+        lim = float(np.max(np.abs(vals[np.isfinite(vals)]))) if np.isfinite(vals).any() else 1.0
+        lim = lim if lim > 0 else 1.0
+        rgb = diverging_rgb(self.x / lim)  # (columns, n+1, 3)
+        rgb[~self.filled] = 64  # not reached yet: dark grey
+        img = np.repeat(rgb.transpose(1, 0, 2)[::-1], row_px, axis=0)
+        return np.ascontiguousarray(img), lim
+
+
+class RunView:
+    """Derived channels of one run (see the module docstring).
+
+    Parameters
+    ----------
+    clock : callable
+        Seconds, monotonic (injected in tests); rate limits are measured on it.
+    display_hz, image_hz : float
+        Rates of the scalar/profile channels and of the waterfall image.
+    columns, row_px : int
+        Waterfall size: time columns over [0, T] and pixel rows per grid point.
+    """
+
+    def __init__(self, *, clock=time.monotonic, display_hz: float = DISPLAY_HZ, image_hz: float = IMAGE_HZ,
+                 columns: int = WATERFALL_COLUMNS, row_px: int = WATERFALL_ROW_PX):
+        if not (display_hz > 0 and image_hz > 0):
+            raise ValueError(f"display rates must be > 0 Hz, got {display_hz} and {image_hz}")
+        self.clock = clock
+        self.display_period = 1.0 / display_hz
+        self.image_period = 1.0 / image_hz
+        self.columns = int(columns)
+        self.row_px = int(row_px)
+        self.meta: schema.MetaData | None = None
+        self.state: schema.StateData | None = None
+        self.state_time = 0
+        self.control: schema.ControlData | None = None
+        self.control_time = 0
+        self.shadows: dict[str, schema.ControlData] = {}
+        self.waterfall: _Waterfall | None = None
+        self.deadline_misses = 0
+        self.deadline_misses_final: int | None = None
+        self.undecodable = 0
+        self._applied_by_seq: OrderedDict[int, float] = OrderedDict()
+        self._awaiting: OrderedDict[int, float] = OrderedDict()  # state seq -> its u_applied, control not seen yet
+        self._seen_seqs: set[int] = set()
+        self._dirty = {PROFILE: False, CONTROL: False, NORM: False, TIMING: False, WATERFALL: False}
+        self._last = {PROFILE: -math.inf, CONTROL: -math.inf, NORM: -math.inf, TIMING: -math.inf,
+                      WATERFALL: -math.inf}
+        self._image_schema = None
+
+    # ------------------------------------------------------------------ input
+    def feed(self, key: str, data: bytes, log_time: int) -> None:
+        """Take one raw sample (payload as on the bus, receive time in ns)."""
+        try:
+            _, kind, detail = keys.parse(key)
+        except ValueError:
+            return
+        try:
+            if kind == "state":
+                self._on_state(schema.decode_state(data), log_time)
+            elif kind == "control":
+                self._on_control(schema.decode_control(data, require_finite=False), log_time)
+            elif kind == "shadow":
+                self.shadows[detail] = schema.decode_control(data, require_finite=False)
+                self._dirty[CONTROL] = True
+            elif kind == "meta":
+                self._on_meta(schema.decode_meta(data))
+            elif kind == "end" and detail == "plant":
+                self.deadline_misses_final = int(schema.decode_summary(data).deadline_misses)
+                self._dirty[TIMING] = True
+        except schema.SchemaError:
+            self.undecodable += 1
+
+    def _on_meta(self, meta: schema.MetaData) -> None:
+        if self.meta is None:
+            self.meta = meta
+            self.waterfall = _Waterfall(meta.n, int(meta.steps), self.columns)
+            if self.state is not None:
+                self.waterfall.put(self.state.seq, self.state.x)
+
+    def _on_state(self, st: schema.StateData, log_time: int) -> None:
+        if st.seq in self._seen_seqs:  # a lockstep republication of the same state
+            return
+        self._seen_seqs.add(st.seq)
+        if len(self._seen_seqs) > 4 * MISS_HORIZON:
+            self._seen_seqs = {s for s in self._seen_seqs if s > st.seq - 2 * MISS_HORIZON}
+        if self.state is None or st.seq >= self.state.seq:
+            self.state, self.state_time = st, log_time
+        if self.waterfall is not None:
+            self.waterfall.put(st.seq, st.x)
+        if st.seq >= 1:
+            applied = self._applied_by_seq.get(st.seq - 1)
+            if applied is None:
+                self._awaiting[st.seq] = st.u_applied
+            elif applied != st.u_applied:
+                self.deadline_misses += 1
+        for seq in [s for s in self._awaiting if s < st.seq - MISS_HORIZON]:
+            del self._awaiting[seq]
+            self.deadline_misses += 1
+        for d in (PROFILE, NORM, TIMING, WATERFALL):
+            self._dirty[d] = True
+
+    def _on_control(self, c: schema.ControlData, log_time: int) -> None:
+        self._applied_by_seq[c.seq] = c.u
+        while len(self._applied_by_seq) > 2 * MISS_HORIZON:
+            self._applied_by_seq.popitem(last=False)
+        u_applied = self._awaiting.pop(c.seq + 1, None)
+        if u_applied is not None and u_applied != c.u:
+            self.deadline_misses += 1
+        if self.control is None or c.seq >= self.control.seq:
+            self.control, self.control_time = c, log_time
+        self._dirty[CONTROL] = True
+        self._dirty[TIMING] = True
+
+    # ------------------------------------------------------------------ output
+    def due(self) -> list[ViewMessage]:
+        """Messages of the channels with new data whose display period has elapsed."""
+        now = self.clock()
+        out = []
+        for topic in (PROFILE, NORM, CONTROL, TIMING, WATERFALL):
+            period = self.image_period if topic == WATERFALL else self.display_period
+            if self._dirty[topic] and now - self._last[topic] >= period:
+                msg = self._message(topic)
+                if msg is not None:
+                    out.append(msg)
+                    self._last[topic] = now
+                self._dirty[topic] = False
+        return out
+
+    def flush(self) -> list[ViewMessage]:
+        """Every channel with data not yet shown, regardless of the rate (end of the run)."""
+        out = []
+        for topic in (PROFILE, NORM, CONTROL, TIMING, WATERFALL):
+            if self._dirty[topic]:
+                msg = self._message(topic)
+                if msg is not None:
+                    out.append(msg)
+                self._dirty[topic] = False
+        return out
+
+    def _message(self, topic: str) -> ViewMessage | None:
+        st = self.state
+        if topic == CONTROL:
+            return self._control_message()
+        if st is None:
+            return None
+        if topic == PROFILE:
+            s = self.meta.s if self.meta is not None else np.arange(st.n + 1) / st.n
+            return _json(PROFILE, {"seq": st.seq, "t": _num(st.t), "s": [_num(v) for v in s],
+                                   "x": [_num(v) for v in st.x]}, self.state_time)
+        if topic == NORM:
+            xn = l2_norm(st.x)
+            return _json(NORM, {"seq": st.seq, "t": _num(st.t), "x_norm": _num(xn),
+                                "log10_x_norm": _num(math.log10(xn)) if xn > 0 else None}, self.state_time)
+        if topic == TIMING:
+            c = self.control
+            return _json(TIMING, {
+                "seq": st.seq, "t": _num(st.t),
+                "rtt_us": st.last_rtt_ns / 1e3 if st.last_rtt_ns >= 0 else None,
+                "compute_us": c.compute_ns / 1e3 if c is not None else None,
+                "deadline_misses": self.deadline_misses, "deadline_misses_final": self.deadline_misses_final,
+                "mode": self.meta.mode if self.meta is not None else "",
+            }, max(self.state_time, self.control_time))
+        if topic == WATERFALL:
+            return self._waterfall_message()
+        raise AssertionError(topic)  # pragma: no cover
+
+    def _control_message(self) -> ViewMessage | None:
+        c = self.control
+        if c is None and not self.shadows:
+            return None
+        ref = c if c is not None else max(self.shadows.values(), key=lambda d: d.seq)
+        shadows = {name: _num(d.u) for name, d in sorted(self.shadows.items())}
+        first = next(iter(sorted(self.shadows)), None)
+        U = _num(c.u) if c is not None else None
+        U_sh = shadows[first] if first is not None else None
+        # the difference only when both answer the same state
+        same = first is not None and c is not None and self.shadows[first].seq == c.seq
+        diff = _num(c.u - self.shadows[first].u) if same else None
+        return _json(CONTROL, {"seq": ref.seq, "t": _num(ref.t), "U": U, "backend": c.backend if c else "",
+                               "U_shadow": U_sh, "shadow_backend": first or "", "U_minus_shadow": diff,
+                               "shadows": shadows}, self.control_time)
+
+    def _waterfall_message(self) -> ViewMessage | None:
+        if self.waterfall is None:
+            return None
+        from foxglove.messages import RawImage, Timestamp
+
+        img, _ = self.waterfall.image(self.row_px)
+        h, w, _ = img.shape
+        sec, nsec = divmod(int(self.state_time), 1_000_000_000)
+        msg = RawImage(timestamp=Timestamp(sec=sec, nsec=nsec), frame_id="pide", width=w, height=h,
+                       encoding="rgb8", step=3 * w, data=img.tobytes())
+        if self._image_schema is None:
+            self._image_schema = RawImage.get_schema()
+        sch = self._image_schema
+        return ViewMessage(WATERFALL, sch.name, sch.encoding, bytes(sch.data), "protobuf", msg.encode(),
+                           int(self.state_time))
+
+    def stats(self) -> dict:
+        """Counts for the recorder's summary."""
+        return {"deadline_misses_inferred": self.deadline_misses, "deadline_misses_final": self.deadline_misses_final,
+                "undecodable": self.undecodable, "newest_state_seq": self.state.seq if self.state else None}

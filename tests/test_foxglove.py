@@ -1,0 +1,363 @@
+"""Foxglove live view: derived channels, the SDK server seen by a protocol client, the shipped layout."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("foxglove")
+websockets = pytest.importorskip("websockets")
+
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
+
+from pide.norms import l2_norm  # noqa: E402
+from recorder.foxglove import layout as fx_layout  # noqa: E402
+from recorder.foxglove import views  # noqa: E402
+from recorder.foxglove.live import LiveView  # noqa: E402
+from recorder.mcapfile import read_run  # noqa: E402
+from services import keys, schema  # noqa: E402
+from services.local import free_ports, single_threaded_env  # noqa: E402
+
+RUN = "fx"
+N = 20
+SUBPROTOCOL = "foxglove.sdk.v1"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class FakeClock:
+    """A monotonic clock the test advances by hand."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def protobuf_class(fds: bytes, name: str):
+    """The message class ``name`` built from a serialized FileDescriptorSet."""
+    pool = descriptor_pool.DescriptorPool()
+    for f in descriptor_pb2.FileDescriptorSet.FromString(fds).file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+def _state(seq, x, *, u_applied=0.0, rtt=-1):
+    m = N + 1
+    return schema.encode_state(RUN, seq, seq * 0.005, np.full(m, 0.5), np.asarray(x, float), np.zeros((m, m)),
+                               u_applied=u_applied, last_rtt_ns=rtt)
+
+
+def _meta(steps, mode="realtime"):
+    return schema.encode_meta(RUN, {"name": "t"}, n=N, control_period=0.005, steps=steps, mode=mode)
+
+
+def _decode_json(messages, topic):
+    return [json.loads(m.data) for m in messages if m.topic == topic]
+
+
+# ----------------------------------------------------------------------------- derived channels
+
+def test_views_follow_the_newest_state_and_control():
+    clock = FakeClock()
+    v = views.RunView(clock=clock)
+    s = np.linspace(0, 1, N + 1)
+    v.feed(keys.meta(RUN), _meta(100), 1)
+    out = []
+    for k in range(3):
+        clock.now += 0.1
+        x = np.cos(3 * s + k)
+        v.feed(keys.state(RUN), _state(k, x, u_applied=0.25 * k, rtt=1000 * k if k else -1), 10 + k)
+        v.feed(keys.control(RUN), schema.encode_control(RUN, k, 0.25 * (k + 1), "exact", compute_ns=7000, t=k * 0.005),
+               20 + k)
+        v.feed(keys.shadow(RUN, "zero"), schema.encode_control(RUN, k, 0.0, "zero", t=k * 0.005, shadow=True), 30 + k)
+        out += v.due()
+    prof = _decode_json(out, views.PROFILE)
+    assert [p["seq"] for p in prof] == [0, 1, 2]
+    assert prof[-1]["x"] == np.cos(3 * s + 2).tolist() and prof[-1]["s"] == (np.arange(N + 1) / N).tolist()
+    norm = _decode_json(out, views.NORM)[-1]
+    assert norm["x_norm"] == l2_norm(np.cos(3 * s + 2)) and norm["log10_x_norm"] == np.log10(norm["x_norm"])
+    ctl = _decode_json(out, views.CONTROL)[-1]
+    assert ctl == {"seq": 2, "t": 0.01, "U": 0.75, "backend": "exact", "U_shadow": 0.0, "shadow_backend": "zero",
+                   "U_minus_shadow": 0.75, "shadows": {"zero": 0.0}}
+    tim = _decode_json(out, views.TIMING)
+    assert tim[0]["rtt_us"] is None and tim[-1]["rtt_us"] == 2.0 and tim[-1]["compute_us"] == 7.0
+    assert tim[-1]["deadline_misses"] == 0 and tim[-1]["mode"] == "realtime"
+    # log times are the recorder's receive times of the samples they derive from
+    assert [m.log_time for m in out if m.topic == views.PROFILE] == [10, 11, 12]
+    for m in out:  # every JSON message validates against the properties of its advertised schema
+        if m.message_encoding == "json":
+            assert set(json.loads(m.data)) <= set(json.loads(m.schema_data)["properties"])
+
+
+def test_derived_channels_are_rate_limited_independently_of_the_loop_rate():
+    clock = FakeClock()
+    v = views.RunView(clock=clock)
+    K = 1000
+    v.feed(keys.meta(RUN), _meta(K), 0)
+    out = []
+    for k in range(K + 1):  # a 1 kHz loop for one second of the view's clock
+        v.feed(keys.state(RUN), _state(k, np.full(N + 1, 1.0 + k)), k)
+        out += v.due()
+        clock.now += 0.001
+    counts = {t: sum(m.topic == t for m in out) for t in views.VIEW_TOPICS}
+    assert 49 <= counts[views.PROFILE] <= 51 and 49 <= counts[views.NORM] <= 51
+    assert 5 <= counts[views.WATERFALL] <= 6
+    tail = v.flush()  # the end of the run shows the last state, whatever the rate
+    assert _decode_json(tail, views.PROFILE)[-1]["seq"] == K
+    assert v.flush() == []
+
+
+def test_deadline_misses_are_inferred_from_the_applied_U_and_taken_from_the_plant_summary():
+    v = views.RunView(clock=FakeClock())
+    v.feed(keys.meta(RUN), _meta(200), 0)
+    U = {k: 0.1 * (k + 1) for k in range(200)}
+    held = None
+    for k in range(120):
+        # state k holds U_{k-1} unless seq k-1 was missed (then the older U is held)
+        missed = k - 1 in (10, 11, 40)
+        applied = (held if missed else U.get(k - 1, 0.0)) if k else 0.0
+        held = applied
+        v.feed(keys.state(RUN), _state(k, np.zeros(N + 1), u_applied=applied), k)
+        if k in (40, 60):
+            v.feed(keys.state(RUN), _state(k, np.zeros(N + 1), u_applied=applied), k)  # a republication
+        late = k == 70  # the answer to seq 70 reaches the recorder after state 71: not a miss
+        if k == 90:  # never answered: a miss once 64 more states have gone by
+            continue
+        if not late:
+            v.feed(keys.control(RUN), schema.encode_control(RUN, k, U[k], "exact"), k)
+        if k == 71:
+            v.feed(keys.control(RUN), schema.encode_control(RUN, 70, U[70], "exact"), k)
+    assert v.deadline_misses == 3
+    for k in range(120, 160):  # 64 seqs after 91 the unanswered seq 90 counts
+        v.feed(keys.state(RUN), _state(k, np.zeros(N + 1), u_applied=U[k - 1]), k)
+        v.feed(keys.control(RUN), schema.encode_control(RUN, k, U[k], "exact"), k)
+    assert v.deadline_misses == 4
+    v.feed(keys.end(RUN, "plant"), schema.encode_summary(RUN, "plant", "ok", {}, deadline_misses=4), 0)
+    tim = _decode_json(v.flush(), views.TIMING)[-1]
+    assert tim["deadline_misses"] == 4 and tim["deadline_misses_final"] == 4
+
+
+def test_waterfall_is_a_raw_image_of_x_over_s_and_t():
+    v = views.RunView(clock=FakeClock(), columns=50, row_px=3)
+    K = 99  # 100 states onto 50 columns: two seqs per column
+    v.feed(keys.meta(RUN), _meta(K), 0)
+    s = np.linspace(0, 1, N + 1)
+    for k in range(60):
+        v.feed(keys.state(RUN), _state(k, (k + 1) * (2 * s - 1)), 123_000_000_000 + k)
+    (m,) = [x for x in v.flush() if x.topic == views.WATERFALL]
+    assert (m.schema_name, m.schema_encoding, m.message_encoding) == ("foxglove.RawImage", "protobuf", "protobuf")
+    img = protobuf_class(m.schema_data, "foxglove.RawImage").FromString(m.data)
+    assert (img.width, img.height, img.encoding, img.step) == (50, 21 * 3, "rgb8", 150)
+    assert (img.timestamp.seconds, img.timestamp.nanos) == (123, 59)
+    px = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width, 3)
+    lim = 60.0  # the largest |x| so far: seq 59 at s = 0 and s = 1
+    for col, seq in ((0, 1), (10, 21), (29, 59)):  # the newest seq of each column
+        x = (seq + 1) * (2 * s - 1)
+        expect = views.diverging_rgb(x / lim)[::-1]  # s = 1 in the top rows
+        assert np.array_equal(px[::3, col], expect) and np.array_equal(px[1::3, col], expect)
+    assert (px[:, 30:] == 64).all()  # columns not reached yet
+    assert tuple(px[0, 29]) == (178, 24, 43) and tuple(px[-1, 29]) == (33, 102, 172)  # +60 red at s = 1, -60 blue
+
+
+def test_bridge_drops_the_oldest_samples_when_it_falls_behind_and_never_blocks_the_recorder():
+    entered, release = threading.Event(), threading.Event()
+
+    class SlowView(views.RunView):
+        def feed(self, key, data, log_time):
+            if not entered.is_set():
+                entered.set()
+                release.wait(10)
+            super().feed(key, data, log_time)
+
+    live = LiveView(0, view=SlowView(), queue_size=8)
+    try:
+        live.offer(keys.state(RUN), _state(0, np.zeros(N + 1)), 0)
+        assert entered.wait(5)
+        t0 = time.perf_counter()
+        for k in range(1, 101):
+            live.offer(keys.state(RUN), _state(k, np.full(N + 1, float(k))), k)
+        offer_s = time.perf_counter() - t0
+        assert live.dropped == 92 and live.offered == 101
+        release.set()
+        stats = live.close()
+    finally:
+        release.set()
+        live.close()
+    assert stats["forwarded"] == 9 and stats["newest_state_seq"] == 100  # the newest 8 won
+    assert offer_s < 0.5
+
+
+# ----------------------------------------------------------------------------- the shipped layout
+
+def test_shipped_layout_is_the_generated_one_and_reads_only_derived_fields():
+    shipped = json.loads((ROOT / "docs/foxglove/pide-layout.json").read_text())
+    lay = fx_layout.layout()
+    assert shipped == lay
+    assert set(lay) == {"configById", "globalVariables", "userNodes", "playbackConfig", "layout"}
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(lay["layout"])) == sorted(lay["configById"])
+    props = {t: set(views.VIEW_SCHEMAS[n]["properties"]) for t, n in views.VIEW_TOPICS.items() if n in views.VIEW_SCHEMAS}
+    for pid, cfg in lay["configById"].items():
+        topic = fx_layout.PANEL_TOPICS[pid]
+        assert topic in views.VIEW_TOPICS
+        paths = [p["value"] for p in cfg.get("paths", [])] + [cfg[k]["value"] for k in ("xAxisPath",) if k in cfg]
+        paths += [cfg["path"]] if "path" in cfg else []
+        for path in paths:
+            assert path.startswith(topic + ".")
+            assert path[len(topic) + 1:].removesuffix("[:]") in props[topic]
+    assert lay["configById"]["Image!waterfall"]["imageMode"]["imageTopic"] == views.WATERFALL
+
+
+# ----------------------------------------------------------------------------- the live server of a pide up run
+
+async def _watch(port: int, deadline: float) -> dict:
+    """Connect (retrying until the server is up), subscribe to every advertised channel, collect until it closes."""
+    url = f"ws://127.0.0.1:{port}"
+    while True:
+        try:
+            ws = await websockets.connect(url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=2)
+            break
+        except (OSError, websockets.exceptions.InvalidHandshake, asyncio.TimeoutError):
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.05)
+    got = {"subprotocol": ws.subprotocol, "server": None, "channels": {}, "messages": {}}
+    subs: dict[int, int] = {}
+    try:
+        while time.monotonic() < deadline:
+            try:
+                frame = await asyncio.wait_for(ws.recv(), timeout=max(0.1, deadline - time.monotonic()))
+            except (websockets.exceptions.ConnectionClosed, asyncio.TimeoutError):
+                break
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg["op"] == "serverInfo":
+                    got["server"] = msg
+                elif msg["op"] == "advertise":
+                    new = []
+                    for ch in msg["channels"]:
+                        got["channels"][ch["id"]] = ch
+                        subs[len(subs) + 1] = ch["id"]
+                        new.append({"id": len(subs), "channelId": ch["id"]})
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                continue
+            op, sub_id, log_time = struct.unpack_from("<BIQ", frame)
+            assert op == 0x01  # message data
+            got["messages"].setdefault(subs[sub_id], []).append((log_time, frame[13:]))
+    finally:
+        await ws.close()
+    return got
+
+
+def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path):
+    port = free_ports(1)[0]
+    run = "live"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pide_cli", "up", "--scenario", "paper-d2", "--T", "2", "--mode", "realtime",
+         "--rate", "200", "--shadow", "zero", "--out", str(tmp_path), "--run", run, "--json", "--foxglove", str(port)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=single_threaded_env())
+    try:
+        got = asyncio.run(_watch(port, time.monotonic() + 90))
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out + err
+    assert f"ws://127.0.0.1:{port}" in err
+    assert got["subprotocol"] == SUBPROTOCOL and got["server"]["name"] == f"pide {run}"
+    by_topic = {ch["topic"]: ch for ch in got["channels"].values()}
+    raw = {keys.meta(run), keys.state(run), keys.control(run), keys.shadow(run, "zero")}
+    assert raw | set(views.VIEW_TOPICS) <= set(by_topic)
+    for topic, name in views.VIEW_TOPICS.items():
+        assert by_topic[topic]["schemaName"] == name
+
+    summary = json.loads(out)
+    assert summary["lost"] == 0 and summary["published"] == summary["recorded"]
+    log = read_run(summary["mcap"])
+    mcap_states = {schema.decode_state(r.data).seq: r.data for r in log.of_kind("state")}
+    assert log.topics()[keys.state(run)] == len(mcap_states) == summary["steps"] + 1
+
+    decoded: dict[str, list] = {}
+    for cid, msgs in got["messages"].items():
+        ch = got["channels"][cid]
+        if ch["encoding"] == "protobuf":
+            assert ch["schemaEncoding"] == "protobuf"
+            cls = protobuf_class(base64.b64decode(ch["schema"]), ch["schemaName"])
+            decoded[ch["topic"]] = [(t, cls.FromString(d), d) for t, d in msgs]
+        else:
+            assert (ch["encoding"], ch["schemaEncoding"]) == ("json", "jsonschema")
+            props = set(json.loads(ch["schema"])["properties"])
+            decoded[ch["topic"]] = [(t, json.loads(d), d) for t, d in msgs]
+            assert all(set(m) <= props for _, m, _ in decoded[ch["topic"]])
+    states = decoded[keys.state(run)]
+    assert len(states) > 50
+    for _, st, data in states:  # live bytes = the MCAP's bytes, decoded with the advertised schema
+        assert data == mcap_states[st.seq] and len(st.x) == 21 and list(st.u_shape) == [21, 21]
+    assert decoded[keys.meta(run)][0][1].n == 20  # sent again on subscription
+    assert {c.backend for _, c, _ in decoded[keys.shadow(run, "zero")]} == {"zero"}
+
+    xs = {seq: np.asarray(schema.decode_state(d).x) for seq, d in mcap_states.items()}
+    profiles = decoded[views.PROFILE]
+    assert profiles and all(np.array_equal(p["x"], xs[p["seq"]]) for _, p, _ in profiles)
+    assert all(n["x_norm"] == l2_norm(xs[n["seq"]]) for _, n, _ in decoded[views.NORM])
+    # display rate: at most 50 per second of the run's wall time (+ the final flush)
+    span = (profiles[-1][0] - profiles[0][0]) / 1e9
+    assert len(profiles) <= 50 * span + 2
+    ctl = [c for _, c, _ in decoded[views.CONTROL]]
+    assert all(c["backend"] == "exact" and c["shadow_backend"] == "zero" and c["U_shadow"] == 0.0 for c in ctl)
+    timing = [m for _, m, _ in decoded[views.TIMING]]
+    assert timing[-1]["deadline_misses_final"] == summary["deadline_misses"]
+    img = decoded[views.WATERFALL][-1][1]
+    assert img.encoding == "rgb8" and img.step == 3 * img.width and len(img.data) == img.step * img.height
+    assert img.width == 400 and img.height == 21 * views.WATERFALL_ROW_PX
+
+    # the derived channels are in the MCAP too, on their own channels; the raw ones are untouched
+    topics = log.topics()
+    view_meta = log.metadata["pide.view"]
+    n_view = sum(topics[t] for t in views.VIEW_TOPICS)
+    assert n_view == int(view_meta["view_written"]) > 0 and view_meta["dropped"] == "0"
+    assert summary["messages_in_file"] - summary["recorded"] - n_view == len(log.of_kind("end")) == 2
+
+
+def test_the_old_subprotocol_name_is_refused_by_the_sdk_server():
+    live = LiveView(0)
+    try:
+        async def _try():
+            with pytest.raises(websockets.exceptions.InvalidStatus):
+                await websockets.connect(live.url, subprotocols=["foxglove.websocket.v1"], open_timeout=5)
+            async with websockets.connect(live.url, subprotocols=["foxglove.websocket.v1", SUBPROTOCOL]) as ws:
+                return ws.subprotocol
+
+        assert asyncio.run(_try()) == SUBPROTOCOL
+    finally:
+        live.close()
+
+
+# ----------------------------------------------------------------------------- without the SDK
+
+@pytest.mark.parametrize("argv", [["recorder", "--foxglove"], ["up", "--foxglove", "--T", "0.1"]])
+def test_foxglove_without_the_sdk_exits_2_with_the_install_line(argv, tmp_path, monkeypatch, capsys):
+    from pide_cli.main import main
+
+    for mod in [m for m in sys.modules if m == "foxglove" or m.startswith("foxglove.")]:
+        monkeypatch.delitem(sys.modules, mod)
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # what an installation without foxglove-sdk sees
+    rc = main([*argv, "--out", str(tmp_path), "--run", "nosdk"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "pip install 'pide[foxglove]'" in err[0]
+    assert not (tmp_path / "nosdk.mcap").exists() or (tmp_path / "nosdk.mcap").stat().st_size == 0
