@@ -185,6 +185,8 @@ def run(args: argparse.Namespace) -> int:
             from recorder.foxglove.live import check_sdk
 
             check_sdk()
+            if not 0 <= args.foxglove <= 65535:
+                raise ValueError(f"--foxglove PORT must be in 0..65535, got {args.foxglove}")
     except ValueError as exc:
         print(f"pide up: {exc}", file=sys.stderr)
         return 2

@@ -120,7 +120,10 @@ class DelayPIDEEnv(gymnasium.Env):
             if not (math.isfinite(v) and v >= 0) or (name != "control_weight" and v == 0):
                 raise ValueError(f"{name} must be a finite number {'>= 0' if name == 'control_weight' else '> 0'}, "
                                  f"got {v!r}")
-        self.family = None if family is None else Family(family)
+        try:
+            self.family = None if family is None else Family(family)
+        except ValueError:
+            raise ValueError(f"family must be one of {[f.value for f in Family]} or None, got {family!r}") from None
         if isinstance(scenario, Scenario):
             base = scenario.with_overrides(n=n, T=T, scheme=scheme)
         else:

@@ -82,6 +82,20 @@ def test_reset_draws_the_papers_families_reproducibly():
     assert domains == {"D1", "D2"}
 
 
+def test_fixed_scenario_from_a_toml_file(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text('name = "mine"\n[functions]\nc = "20*(1-s)"\nf = "0"\ntau = "0.6*exp(-1.2*s)"\n'
+                    'x0 = "sin(pi*s)"\n[grid]\nn = 10\n[time]\nT = 0.05\ncontrol_period = 0.005\n')
+    env = gym_env.DelayPIDEEnv(str(path))
+    obs, info = env.reset(seed=123)
+    s = np.linspace(0.0, 1.0, 11)
+    assert info["scenario"]["name"] == "mine" and obs["u"].shape == (11, 11)
+    np.testing.assert_allclose(obs["tau"], 0.6 * np.exp(-1.2 * s), rtol=1e-15)
+    assert np.array_equal(env.reset(seed=0)[0]["x"], obs["x"])  # a fixed scenario ignores the seed
+    with pytest.raises(ValueError, match="family"):
+        gym_env.DelayPIDEEnv(family="D3")
+
+
 def test_zero_control_diverges_and_terminates_with_the_horizon_penalty():
     env = gym_env.DelayPIDEEnv("paper-d2")  # T = 16
     env.reset(seed=0)
