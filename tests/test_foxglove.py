@@ -210,7 +210,8 @@ def test_shipped_layout_is_the_generated_one_and_reads_only_derived_fields():
         return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
 
     assert sorted(leaves(lay["layout"])) == sorted(lay["configById"])
-    props = {t: set(views.VIEW_SCHEMAS[n]["properties"]) for t, n in views.VIEW_TOPICS.items() if n in views.VIEW_SCHEMAS}
+    props = {t: set(views.VIEW_SCHEMAS[name]["properties"])
+             for t, name in views.VIEW_TOPICS.items() if name in views.VIEW_SCHEMAS}
     for pid, cfg in lay["configById"].items():
         topic = fx_layout.PANEL_TOPICS[pid]
         assert topic in views.VIEW_TOPICS
@@ -231,7 +232,7 @@ async def _watch(port: int, deadline: float) -> dict:
         try:
             ws = await websockets.connect(url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=2)
             break
-        except (OSError, websockets.exceptions.InvalidHandshake, asyncio.TimeoutError):
+        except (OSError, websockets.exceptions.InvalidHandshake, TimeoutError):
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.05)
@@ -241,7 +242,7 @@ async def _watch(port: int, deadline: float) -> dict:
         while time.monotonic() < deadline:
             try:
                 frame = await asyncio.wait_for(ws.recv(), timeout=max(0.1, deadline - time.monotonic()))
-            except (websockets.exceptions.ConnectionClosed, asyncio.TimeoutError):
+            except (websockets.exceptions.ConnectionClosed, TimeoutError):
                 break
             if isinstance(frame, str):
                 msg = json.loads(frame)

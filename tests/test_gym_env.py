@@ -28,7 +28,7 @@ def _run_law(env, backend, seed=0):
     done = False
     while not done:
         U = backend.control(obs["tau"], obs["x"], obs["u"])
-        obs, r, terminated, truncated, info = env.step(np.array([U]))
+        obs, r, terminated, truncated, _ = env.step(np.array([U]))
         xs.append(obs["x"])
         Us.append(U)
         rewards.append(r)
@@ -103,7 +103,7 @@ def test_zero_control_diverges_and_terminates_with_the_horizon_penalty():
     total, k = 0.0, 0
     while True:
         t_k = env.k * env.scenario.control_period
-        obs, r, terminated, truncated, info = env.step(np.zeros(1))
+        _, r, terminated, truncated, info = env.step(np.zeros(1))
         total += r
         k += 1
         if terminated or truncated:
@@ -123,7 +123,7 @@ def test_actions_are_clipped_and_a_non_finite_action_is_never_applied():
     with pytest.raises(ValueError, match="one value"):
         env.step(np.zeros(2))
     assert env.k == 0 and np.array_equal(env.plant.observe().x, obs["x"])
-    obs, r, *_, info = env.step(np.array([1e6]))
+    obs, *_, info = env.step(np.array([1e6]))
     assert info["U"] == 3.0 and obs["x"][0] == 3.0  # x(0) holds the applied U
     steps = 1
     while not (_ := env.step(np.array([-1e6])))[3]:

@@ -1,4 +1,6 @@
-"""Foxglove live view of a run: derived channels (:mod:`.views`), the SDK server (:mod:`.live`), the layout (:mod:`.layout`).
+"""Foxglove live view of a run.
 
-Only :mod:`.live` and the waterfall encoder need the Foxglove SDK (``pip install 'pide[foxglove]'``).
+Derived channels (:mod:`.views`), the SDK server fed from the recorder (:mod:`.live`) and the
+shipped layout (:mod:`.layout`). Only :mod:`.live` and the waterfall encoder need the Foxglove SDK
+(``pip install 'pide[foxglove]'``).
 """

@@ -41,8 +41,7 @@ class LiveViewError(ValueError):
 def check_sdk() -> None:
     """Raise :class:`LiveViewError` with the install line if the Foxglove SDK is not importable."""
     try:
-        import foxglove  # noqa: F401
-        import foxglove.messages  # noqa: F401
+        import foxglove.messages  # noqa: F401  (the waterfall needs it; imports foxglove too)
     except ImportError:
         raise LiveViewError(f"--foxglove needs the Foxglove SDK (Python package foxglove-sdk): {INSTALL_HINT}") from None
 
@@ -227,4 +226,4 @@ def start_live_view(port: int, host: str = DEFAULT_HOST, **kwargs) -> LiveView:
     return LiveView(port, host, **kwargs)
 
 
-__all__ = ["LiveView", "LiveViewError", "check_sdk", "start_live_view", "DEFAULT_PORT", "DEFAULT_HOST"]
+__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "LiveView", "LiveViewError", "check_sdk", "start_live_view"]
