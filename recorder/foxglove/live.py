@@ -43,7 +43,7 @@ def check_sdk() -> None:
     try:
         import foxglove.messages  # noqa: F401  (the waterfall needs it; imports foxglove too)
     except ImportError:
-        raise LiveViewError(f"--foxglove needs the Foxglove SDK (Python package foxglove-sdk): {INSTALL_HINT}") from None
+        raise LiveViewError(f"--foxglove needs the Foxglove SDK (package foxglove-sdk): {INSTALL_HINT}") from None
 
 
 class LiveView:
