@@ -50,6 +50,8 @@ def build_report(log) -> dict:
     compute = [c.compute_ns / 1e3 for c in controls if c.gain_solve_ns == 0]
     to_rec: dict[str, list[float]] = {}
     for r in log.records:
+        if r.topic.startswith("/"):  # a derived view (recorder --foxglove): made by the recorder, no sender
+            continue
         to_rec.setdefault(r.topic, []).append((r.log_time - r.publish_time) / 1e3)
     rep = {
         "mcap": log.path, "file_complete": log.complete, "states": len(states), "controls": len(controls),
