@@ -60,6 +60,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--secure", action="store_true",
                         help="make certificates in <out>/<run>.certs/ and run every node with mutual TLS and "
                              "access control (--tls)")
+    parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                        help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default when given: 8765; "
+                             "0: a free port) through the recorder (docs/FOXGLOVE.md)")
 
 
 def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Path,
@@ -73,6 +76,8 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
                   "--listen", ep["recorder"]]
     ctl = base + ["controller", *common, "--backend", args.backend, "--exit-on-end",
                   "--listen", ep["controller"], "--connect", ep["recorder"]]
+    if getattr(args, "foxglove", None) is not None:
+        rec += ["--foxglove", str(args.foxglove)]
     if args.shadow:
         ctl += ["--shadow", args.shadow]
     if args.checkpoint:
@@ -200,6 +205,12 @@ def run(args: argparse.Namespace) -> int:
             make_backend(nm, **backend_options(nm, sc, ckpt))
         if args.shadow is not None and args.shadow == args.backend:
             raise ValueError(f"--shadow {args.shadow!r} is the same backend as --backend")
+        if args.foxglove is not None:
+            from recorder.foxglove.live import check_sdk   # only this option needs the SDK
+
+            check_sdk()
+            if not 0 <= args.foxglove <= 65535:
+                raise ValueError(f"--foxglove PORT must be in 0..65535, got {args.foxglove}")
     except (PideError, ValueError, OSError) as exc:
         print(f"pide up: {exc}", file=sys.stderr)
         return 2
@@ -216,6 +227,10 @@ def run(args: argparse.Namespace) -> int:
         except security.SecurityError as exc:
             print(f"pide up: {exc}", file=sys.stderr)
             return 2
+    if args.foxglove is not None:
+        args.foxglove = args.foxglove or free_ports(1)[0]
+        print(f"pide up: live view on ws://127.0.0.1:{args.foxglove} (Foxglove: Open connection, Foxglove WebSocket; "
+              f"layout docs/foxglove/pide-layout.json)", file=sys.stderr, flush=True)
     cmds = node_commands(args, run_id, ports, out, certs)
     env = single_threaded_env()
     procs: dict[str, subprocess.Popen] = {}

@@ -10,7 +10,9 @@ Layout written by the recorder:
   message's ``seq`` (mod 2^32);
 - zstd-compressed chunks, flushed at least every ``flush_interval`` seconds, so a recorder
   killed with SIGKILL leaves a file readable up to its last complete chunk;
-- metadata records ``pide.run`` (scenario, grids, versions) and ``pide.recorder`` (counts).
+- metadata records ``pide.run`` (scenario, grids, versions) and ``pide.recorder`` (counts);
+- with ``--foxglove`` also the derived channels ``/pide/view/*`` (:mod:`recorder.foxglove.views`)
+  and a ``pide.view`` metadata record; the channels above are unchanged.
 
 :func:`read_run` reads such a file (also a truncated one) into a :class:`RunLog`.
 """
@@ -51,9 +53,10 @@ class McapLog:
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="pide-recorder")
         self._fds = schema.file_descriptor_set()
-        self._schema_ids: dict[str, int] = {}
+        self._schema_ids: dict[str | tuple[str, str], int] = {}
         self._channel_ids: dict[str, int] = {}
         self.counts: dict[str, int] = defaultdict(int)
+        self.extra_counts: dict[str, int] = defaultdict(int)   # channels that are not Zenoh keys
         self.finished = False
 
     def channel(self, topic: str, type_name: str) -> int:
@@ -75,6 +78,24 @@ class McapLog:
                                  publish_time=int(publish_time), sequence=int(sequence) & 0xFFFFFFFF)
         self.counts[topic] += 1
 
+    def write_view(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                   message_encoding: str, data: bytes, log_time: int) -> None:
+        """Append a message on a channel that is not a Zenoh key (derived ``/pide/view/*``, ``.../_rejected``).
+
+        Counted in :attr:`extra_counts`, never in :attr:`counts` (which the published/recorded check reads).
+        """
+        cid = self._channel_ids.get(topic)
+        if cid is None:
+            sid = self._schema_ids.get((schema_name, schema_encoding))
+            if sid is None:
+                sid = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
+                self._schema_ids[(schema_name, schema_encoding)] = sid
+            cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid,
+                                                metadata={"not_on_the_bus": "derived or rejected samples"})
+            self._channel_ids[topic] = cid
+        self._writer.add_message(cid, log_time=int(log_time), data=data, publish_time=int(log_time), sequence=0)
+        self.extra_counts[topic] += 1
+
     def metadata(self, name: str, data: dict[str, str]) -> None:
         """Write a metadata record (values must be strings)."""
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
@@ -87,19 +108,6 @@ class McapLog:
     def sync_closed_chunks(self) -> None:
         """Push bytes of chunks already closed by the writer to the OS (cheap if none)."""
         self._stream.flush()
-
-    def write_json(self, topic: str, schema_name: str, json_schema: dict, obj: dict, log_time: int) -> None:
-        """Append one JSON message on a channel with a JSON schema (registered on first use)."""
-        cid = self._channel_ids.get(topic)
-        if cid is None:
-            sid = self._writer.register_schema(name=schema_name, encoding="jsonschema",
-                                               data=json.dumps(json_schema).encode())
-            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid,
-                                                metadata={"pide": "rejected samples (not part of the run's data)"})
-            self._channel_ids[topic] = cid
-        self._writer.add_message(cid, log_time=int(log_time), data=json.dumps(obj).encode(),
-                                 publish_time=int(log_time), sequence=self.counts[topic] & 0xFFFFFFFF)
-        self.counts[topic] += 1
 
     def finish(self) -> None:
         """Write the summary section and close the file (idempotent)."""
@@ -128,11 +136,12 @@ class RejectedChannel:
     @property
     def count(self) -> int:
         """Rejected samples written."""
-        return self.log.counts.get(self.topic, 0)
+        return self.log.extra_counts.get(self.topic, 0)
 
     def write(self, log_time: int, obj: dict) -> None:
         """Append one rejected sample's description."""
-        self.log.write_json(self.topic, "pide.Rejected", REJECTED_SCHEMA, obj, log_time)
+        self.log.write_view(self.topic, "pide.Rejected", "jsonschema", json.dumps(REJECTED_SCHEMA).encode(), "json",
+                            json.dumps(obj).encode(), log_time)
 
 
 @dataclass

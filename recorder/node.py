@@ -85,7 +85,7 @@ class Recorder(Node):
         self.rejected = 0
         self.dropped = 0
         self.meta_written = False
-        self.live = None   # optional live view: anything with ``publish(key, type_name, payload, log_time_ns)``
+        self.tap = None    # the live view's ``offer(key, payload, log_time_ns)``, called for every sample written
 
     def start(self) -> None:
         """Declare the subscriptions (data and liveliness), then the liveliness token."""
@@ -133,8 +133,8 @@ class Recorder(Node):
         seq = int(getattr(msg, "seq", 0))
         send = int(getattr(msg, "send_wall_ns", 0) or getattr(msg, "start_wall_ns", 0))
         self.mcap.write(key, type_name, data, log_time=t, publish_time=send or t, sequence=seq)
-        if self.live is not None:
-            self.live.publish(key, type_name, data, t)
+        if self.tap is not None:
+            self.tap(key, data, t)
         if kind == "meta" and not self.meta_written:
             self._write_run_metadata(msg)
         elif kind == "end":
@@ -174,7 +174,6 @@ class Recorder(Node):
     def counts(self) -> dict:
         """Recorded / published / lost per key (published from the nodes' summaries), rejected, dropped."""
         recorded = dict(self.mcap.counts)
-        recorded.pop(self.rejected_channel.topic, None)
         published: dict[str, int] = {}
         for s in self.summaries.values():
             for k, v in s.published.items():
@@ -202,14 +201,20 @@ class Recorder(Node):
         self.end(self.run, NodeStatus.OK, stats={"mcap": str(self.path), "reason": reason, **c})
         return c
 
-    def loop(self, stop, exit_on_end: bool, end_grace: float, flush_interval: float, max_duration: float) -> str:
-        """Record until a signal, the end of the run or ``max_duration``; return why it stopped."""
+    def loop(self, stop, exit_on_end: bool, end_grace: float, flush_interval: float, max_duration: float,
+             live=None) -> str:
+        """Record until a signal, the end of the run or ``max_duration``; return why it stopped.
+
+        ``live``: a :class:`recorder.foxglove.live.LiveView` whose derived messages are written here too.
+        """
         t_start = last_flush = time.monotonic()
         end_at = stop_at = None
         while True:
             try:
                 self.handle(self.q.get(timeout=0.05))
                 self.drain()
+                if live is not None:
+                    live.write_pending(self.mcap)
                 self.mcap.sync_closed_chunks()
             except queue.Empty:
                 pass
@@ -261,6 +266,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="lower the recorder's CPU priority by this much (os.nice), so that on a small machine "
                              "the plant-controller loop gets the CPU first; it queues and loses nothing, 0: off "
                              "(default: %(default)s)")
+    parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                        help="serve the run live to Foxglove over WebSocket on PORT (8765 when given without a port; "
+                             "0: any free port), with derived channels, also written to the MCAP (docs/FOXGLOVE.md; "
+                             "default: off)")
+    parser.add_argument("--foxglove-host", default="127.0.0.1",
+                        help="address the live view binds (default: %(default)s)")
     add_session_args(parser)
 
 
@@ -278,10 +289,16 @@ def _prepare(args):
             pass
     except OSError as exc:
         raise ValueError(f"cannot write {path}: {exc.strerror or exc}") from None
-    return path
+    live = None
+    if args.foxglove is not None:
+        from recorder.foxglove.live import start_live_view   # only this option needs the Foxglove SDK
+
+        live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}")
+    return path, live
 
 
-def _serve(session, args, path, stop) -> NodeResult:
+def _serve(session, args, prepared, stop) -> NodeResult:
+    path, live = prepared
     if args.nice > 0:
         try:
             os.nice(args.nice)
@@ -289,15 +306,23 @@ def _serve(session, args, path, stop) -> NodeResult:
             print(f"pide recorder: could not lower the priority (--nice {args.nice}): {exc}", file=sys.stderr)
     rec = Recorder(session, args.run, path, args.chunk_size)
     try:
+        if live is not None:
+            rec.tap = live.offer
+            rec.log.info(f"live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
+                         f"layout docs/foxglove/pide-layout.json)")
         rec.start()
         rec.log.info(f"recording {keys.run_all(args.run)} to {path}")
-        reason = rec.loop(stop, args.exit_on_end, args.end_grace, args.flush_interval, args.max_duration)
+        reason = rec.loop(stop, args.exit_on_end, args.end_grace, args.flush_interval, args.max_duration, live)
         rec.drain()
+        if live is not None:
+            rec.log.info(f"live view: {live.close(rec.mcap)}")
         c = rec.finish(reason)
         rec.log.info(f"finished {path} ({reason}): recorded {c['recorded_total']} messages, "
                      f"published {c['published_total']}, lost {c['lost_total']}, rejected {c['rejected']}")
         return NodeResult(NodeStatus.OK, "", {"mcap": str(path), "reason": reason, **c})
     finally:
+        if live is not None:
+            live.close()
         if not rec.mcap.finished:
             rec.mcap.finish()
         rec.close()
