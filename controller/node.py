@@ -212,8 +212,6 @@ class ControllerNode(Node):
     def _accept_meta(self, run: str, payload: bytes) -> None:
         """Validate a RunMeta (first valid one wins) and build the run's backends; never raises."""
         ctx = self._context(run)
-        if ctx.meta is not None:
-            return
         try:
             meta = schema.decode_meta(payload, run_id=run)
             sc = Scenario.from_dict(meta.scenario)
@@ -227,6 +225,11 @@ class ControllerNode(Node):
             return
         with self._lock:
             if ctx.meta is not None:
+                if (meta.scenario, meta.n, meta.steps, meta.mode) != (ctx.meta.scenario, ctx.meta.n, ctx.meta.steps,
+                                                                      ctx.meta.mode):
+                    self.rejected += 1
+                    self.note(run, LogLevel.WARNING, "rejected_meta", "run metadata that differs from the one in use "
+                              "ignored (the first valid one wins)", reason="conflicting")
                 return
             ctx.meta, ctx.scenario = meta, sc
             ctx.gate = SeqGate(meta.mode, meta.rate_hz, meta.steps)

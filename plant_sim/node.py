@@ -387,10 +387,11 @@ class PlantNode(Node):
                 lost = self._controller_lost_at
                 if stop is not None and stop.is_set():
                     ls.status, ls.reason = NodeStatus.STOPPED, f"stopped at seq {k} (signal)"
-                elif lost is not None and now - lost > timeout_ns:
+                elif lost is not None and (now - lost > timeout_ns or now - ls.t_first > timeout_ns):
+                    # no control because the controller is gone: say that, whichever deadline came first
                     ls.status = NodeStatus.PEER_LOST
                     ls.reason = (f"the controller's liveliness token went {(now - lost) / 1e9:.2f} s ago (at seq {k}) "
-                                 f"and did not come back within {s.timeout_s} s")
+                                 f"and did not come back; no valid control for seq {k} within {s.timeout_s} s")
                     self.note(self.run, LogLevel.ERROR, "peer_lost", ls.reason, seq=k, always=True)
                 elif now - ls.t_first > timeout_ns:
                     ls.status = NodeStatus.TIMEOUT

@@ -32,6 +32,7 @@ import sys
 import time
 from pathlib import Path
 
+from pide.scenario import Scenario
 from recorder.mcapfile import McapLog, RejectedChannel
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeStatus
@@ -127,6 +128,11 @@ class Recorder(Node):
                 raise schema.SchemaError(f"{type_name}: run_id {msg.run_id[:60]!r} on a key of run {run!r}")
             if kind in ("event", "end") and msg.node != detail:
                 raise schema.SchemaError(f"{type_name}: node {msg.node[:60]!r} on the key of node {detail!r}")
+            if kind == "meta":
+                try:   # what the controller checks before it uses a RunMeta
+                    Scenario.from_dict(msg.scenario).validate()
+                except ValueError as exc:
+                    raise schema.SchemaError(f"run metadata: invalid scenario: {str(exc)[:200]}") from None
         except ValueError as exc:   # SchemaError, or a key outside the layout
             self._reject(key, data, t, exc)
             return
@@ -289,21 +295,30 @@ def _prepare(args):
             pass
     except OSError as exc:
         raise ValueError(f"cannot write {path}: {exc.strerror or exc}") from None
-    live = None
     if args.foxglove is not None:
-        from recorder.foxglove.live import start_live_view   # only this option needs the Foxglove SDK
+        from recorder.foxglove.live import check_sdk   # only this option needs the Foxglove SDK
 
-        live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}")
-    return path, live
+        check_sdk()
+    return path
 
 
-def _serve(session, args, prepared, stop) -> NodeResult:
-    path, live = prepared
+def _serve(session, args, path, stop) -> NodeResult:
     if args.nice > 0:
+        # before any thread starts (the live view's): on Linux a thread inherits the niceness it starts with
         try:
             os.nice(args.nice)
         except OSError as exc:
             print(f"pide recorder: could not lower the priority (--nice {args.nice}): {exc}", file=sys.stderr)
+    live = None
+    if args.foxglove is not None:
+        from recorder.foxglove.live import LiveViewError, start_live_view
+
+        try:
+            live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}")
+        except LiveViewError as exc:
+            print(f"pide recorder: {exc}", file=sys.stderr)
+            session.close()
+            return NodeResult(NodeStatus.ERROR, str(exc))
     rec = Recorder(session, args.run, path, args.chunk_size)
     try:
         if live is not None:

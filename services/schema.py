@@ -67,11 +67,12 @@ class SchemaError(PideError, ValueError):
 
 
 #: message fragment -> reason, first match wins
-_REASONS = (("protobuf", "not protobuf"), ("schema_version", "schema version"), ("run_id", "other run"),
+_REASONS = (("invalid scenario", "invalid scenario"), ("protobuf", "not protobuf"), ("schema_version", "schema version"), ("run_id", "other run"),
             ("non-finite", "non-finite"), ("not finite", "non-finite"), ("this node expects n", "grid size"),
             ("values, expected", "array size"), ("u_shape", "array size"), ("invalid run id", "invalid name"),
             ("invalid node name", "invalid name"), ("not JSON", "invalid json"), ("status", "invalid status"),
-            ("level", "invalid level"), ("mode", "invalid mode"), ("published key", "invalid published key"))
+            ("level", "invalid level"), ("mode", "invalid mode"), ("published key", "invalid published key"),
+            ("invalid scenario", "invalid scenario"))
 
 
 def mono_ns() -> int:

@@ -254,7 +254,10 @@ async def _watch(port: int, deadline: float) -> dict:
                         got["channels"][ch["id"]] = ch
                         subs[len(subs) + 1] = ch["id"]
                         new.append({"id": len(subs), "channelId": ch["id"]})
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                    try:
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                    except websockets.exceptions.ConnectionClosed:
+                        break   # the run ended (its last summaries are advertised as the server stops)
                 continue
             op, sub_id, log_time = struct.unpack_from("<BIQ", frame)
             assert op == 0x01  # message data
@@ -268,7 +271,7 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
     port = free_ports(1)[0]
     run = "live"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "pide_cli", "up", "--scenario", "paper-d2", "--T", "2", "--mode", "realtime",
+        [sys.executable, "-m", "pide_cli", "up", "--scenario", "paper-d2", "--T", "5", "--mode", "realtime",
          "--rate", "200", "--shadow", "zero", "--out", str(tmp_path), "--run", run, "--json", "--foxglove", str(port)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=single_threaded_env())
     try:
@@ -305,6 +308,7 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
             props = set(json.loads(ch["schema"])["properties"])
             decoded[ch["topic"]] = [(t, json.loads(d), d) for t, d in msgs]
             assert all(set(m) <= props for _, m, _ in decoded[ch["topic"]])
+    assert keys.state(run) in decoded, {got["channels"][c]["topic"]: len(m) for c, m in got["messages"].items()}
     states = decoded[keys.state(run)]
     assert len(states) > 50
     for _, st, data in states:  # live bytes = the MCAP's bytes, decoded with the advertised schema
@@ -313,6 +317,8 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
     assert {c.backend for _, c, _ in decoded[keys.shadow(run, "zero")]} == {"zero"}
 
     xs = {seq: np.asarray(schema.decode_state(d).x) for seq, d in mcap_states.items()}
+    assert views.PROFILE in decoded, ({got["channels"][c]["topic"]: len(m) for c, m in got["messages"].items()},
+                                      sorted(ch["topic"] for ch in got["channels"].values()))
     profiles = decoded[views.PROFILE]
     assert profiles and all(np.array_equal(p["x"], xs[p["seq"]]) for _, p, _ in profiles)
     assert all(n["x_norm"] == l2_norm(xs[n["seq"]]) for _, n, _ in decoded[views.NORM])

@@ -29,6 +29,9 @@ QUEUE_SIZE = 4096
 OUTBOX_SIZE = 1024
 #: how often the bridge thread looks for new samples [s]
 POLL_S = 0.005
+#: messages the SDK buffers per viewer before it drops the oldest (its default, 1024, is 0.3 s of a 1 kHz run
+#: with a shadow; a viewer on a busy machine then loses whole channels of the small derived messages)
+MESSAGE_BACKLOG = 16384
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 INSTALL_HINT = "pip install 'pide[foxglove]'"
@@ -80,7 +83,8 @@ class LiveView:
         self._meta_wanted = threading.Event()
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
-                                                server_listener=_Listener(self._meta_wanted))
+                                                server_listener=_Listener(self._meta_wanted),
+                                                message_backlog_size=MESSAGE_BACKLOG)
         except RuntimeError as exc:
             raise LiveViewError(f"cannot serve the live view on {host}:{port}: {exc}") from None
         self.host = host
