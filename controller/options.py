@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+import importlib
+import inspect
+
+from controller.backends import REGISTRY
+from pide.errors import InputError
+
+#: the command-line flag behind each option a command passes on
+_FLAGS = {"checkpoint": "--checkpoint", "kernel_n": "--kernel-n"}
+
 
 def backend_options(backend: str, scenario, checkpoint: str | None = None, kernel_n: int | None = None) -> dict:
     """Options for :func:`controller.backends.make_backend` from a scenario and the command's flags.
@@ -24,14 +33,30 @@ def backend_options(backend: str, scenario, checkpoint: str | None = None, kerne
 
     Raises
     ------
-    ValueError
-        ``kernel_n`` given for a backend other than ``exact``.
+    pide.errors.InputError
+        A flag the backend does not take (``--checkpoint`` for the exact law, ``--kernel-n`` for a
+        learned backend), or an unknown backend.
     """
     opts: dict = {"n": scenario.n, "c": scenario.problem.c, "f": scenario.problem.f}
-    if checkpoint:
-        opts["checkpoint"] = checkpoint
-    if kernel_n:
-        if backend != "exact":
-            raise ValueError("--kernel-n applies to the exact backend only")
-        opts["kernel_n"] = kernel_n
+    given = {"checkpoint": checkpoint, "kernel_n": kernel_n}
+    takes = accepted_options(backend)
+    for name, value in given.items():
+        if value is None or value == "":
+            continue
+        if name not in takes:
+            usable = [_FLAGS[k] for k in sorted(takes) if k in _FLAGS]
+            raise InputError(f"{_FLAGS[name]} does not apply to the {backend} backend"
+                             + (f" (it takes {', '.join(usable)})" if usable else " (it takes no such option)"))
+        opts[name] = value
     return opts
+
+
+def accepted_options(backend: str) -> set[str]:
+    """Keyword options the backend's factory takes (from its signature; the registry names the factory)."""
+    try:
+        module, factory = REGISTRY[backend].split(":")
+    except KeyError:
+        raise InputError(f"unknown backend {backend!r}; available: {', '.join(sorted(REGISTRY))}") from None
+    fn = getattr(importlib.import_module(module), factory)
+    params = inspect.signature(fn).parameters.values()
+    return {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}

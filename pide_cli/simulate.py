@@ -9,42 +9,54 @@ import time
 
 import numpy as np
 
+from controller.backends import available, make_backend
+from controller.backstepping import solve_kernel
 from controller.options import backend_options
 from pide.cli_args import add_scenario_args, scenario_from_args
-from pide.scenario import ScenarioError
+from pide.delay import DelayProfile
+from pide.errors import InputError, PideError
+from pide.paths import output_file
+from plant_sim.closed_loop import simulate
+
+#: most values of x a simulate run keeps in memory, (T / control_period + 1) (n + 1): 400 MB of float64
+MAX_TRAJECTORY_VALUES = 50_000_000
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     """Add the flags of ``pide simulate``."""
     add_scenario_args(p)
-    p.add_argument("--backend", default="exact", help="controller backend (exact, zero, deeponet, gain-operator)")
-    p.add_argument("--checkpoint", help="checkpoint for a learned backend")
-    p.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default n)")
-    p.add_argument("--json", action="store_true", help="print one JSON object with the summary")
-    p.add_argument("--json-every", type=float, default=0.1, help="spacing of the times listed in --json output")
-    p.add_argument("--out", help="write the trajectory to this .npz file")
-    p.add_argument("--plot", help="write the paper's Fig. 4 layout (x(s,t), U(t), log ||x||) to this PNG")
+    p.add_argument("--backend", default="exact",
+                   help=f"controller backend: {', '.join(available())} (default: %(default)s)")
+    p.add_argument("--checkpoint", help="checkpoint of a learned backend (default: the shipped one)")
+    p.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default: n)")
+    p.add_argument("--json", action="store_true", help="print one JSON object with the summary on stdout")
+    p.add_argument("--json-every", type=float, default=0.1,
+                   help="spacing of the times listed in --json output (default: %(default)s)")
+    p.add_argument("--out", help="write the trajectory to this .npz file (a directory: a named file in it; "
+                                 "default: none)")
+    p.add_argument("--plot", help="write the paper's Fig. 4 layout (x(s,t), U(t), log ||x||) to this PNG "
+                                  "(a directory: a named file in it; default: none)")
     p.add_argument("--progress", action="store_true", help="show a progress bar (default: on a terminal for long runs)")
 
 
 def run(args) -> int:
     """Run ``pide simulate``; returns the exit status."""
-    from controller.backends import make_backend
-    from plant_sim.closed_loop import simulate
-
     try:
         sc = scenario_from_args(args)
-    except ScenarioError as exc:
-        print(f"pide simulate: {exc}", file=sys.stderr)
-        return 2
-    try:
+        values = (sc.steps + 1) * (sc.n + 1)
+        if values > MAX_TRAJECTORY_VALUES:
+            raise InputError(f"the trajectory would hold {values:,} values of x ({values * 8 / 1e9:.1f} GB) in memory; "
+                             f"the limit of pide simulate is {MAX_TRAJECTORY_VALUES:,}: shorten --T or use pide up")
+        if not args.json_every > 0:
+            raise InputError(f"--json-every must be > 0, got {args.json_every}")
         backend = make_backend(args.backend, **backend_options(args.backend, sc, args.checkpoint, args.kernel_n))
-    except (ValueError, FileNotFoundError) as exc:
+        stem = f"{sc.name}-{sc.scheme}-{args.backend}"
+        # checked (and their directories made) before the run, so no simulation time is lost on a bad path
+        out_path = output_file(args.out, stem + ".npz", "trajectory file") if args.out else None
+        plot_path = output_file(args.plot, stem + ".png", "plot") if args.plot else None
+    except (PideError, ValueError, OSError) as exc:
         print(f"pide simulate: {exc}", file=sys.stderr)
         return 2
-    from controller.backstepping import solve_kernel
-    from pide.delay import DelayProfile
-
     # the kernel solve and the backend's first call (gain build for the exact law) are timed on their own
     profile = DelayProfile.from_samples(sc.tau_samples())
     t0 = time.perf_counter()
@@ -84,13 +96,13 @@ def run(args) -> int:
         "control_step_us": float(np.median(traj.control_s) * 1e6) if traj.U.size else 0.0,
         "wall_s": traj.wall_s,
     }
-    if args.out:
-        np.savez_compressed(args.out, t=traj.t, x=traj.x, U=traj.U, s=sc.grid(), tau=sc.tau_samples(),
+    if out_path:
+        np.savez_compressed(out_path, t=traj.t, x=traj.x, U=traj.U, s=sc.grid(), tau=sc.tau_samples(),
                             scenario=json.dumps(sc.to_dict()), backend=backend.name)
-    if args.plot:
-        from pide_cli.plots import plot_closed_loop
+    if plot_path:
+        from pide_cli.plots import plot_closed_loop   # matplotlib only when a plot is asked for
 
-        plot_closed_loop(traj, sc, args.plot, title=f"{sc.name} ({sc.scheme}, n={sc.n}, backend {backend.name})")
+        plot_closed_loop(traj, sc, str(plot_path), title=f"{sc.name} ({sc.scheme}, n={sc.n}, backend {backend.name})")
     if args.json:
         print(json.dumps(summary))
     else:
@@ -103,8 +115,8 @@ def run(args) -> int:
             if k < xn.size:
                 print(f"  t = {t_int:4d}   ||x|| = {xn[k]:.3e}")
         print(f"  ||x(T)|| / ||x0|| = {summary['x_norm_ratio']:.3e},  max |U| = {summary['U_max_abs']:.3f}")
-        if args.out:
-            print(f"  trajectory: {args.out}")
-        if args.plot:
-            print(f"  plot: {args.plot}")
+        if out_path:
+            print(f"  trajectory: {out_path}")
+        if plot_path:
+            print(f"  plot: {plot_path}")
     return 0

@@ -21,12 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
+from pide.errors import PideError
+from pide.paths import output_dir
+from recorder.mcapfile import read_run
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``pide report``."""
     parser.add_argument("mcap", help="recorded run (.mcap)")
-    parser.add_argument("--plot", metavar="DIR", help="write latency.png, x_norm.png and U.png into DIR")
-    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    parser.add_argument("--plot", metavar="DIR", help="write latency.png, x_norm.png and U.png into DIR (default: none)")
+    parser.add_argument("--json", action="store_true", help="print the report as one JSON object on stdout")
 
 
 def _pct(a) -> dict:
@@ -66,8 +70,9 @@ def build_report(log) -> dict:
         "deadline_misses": plant.deadline_misses if plant else None,
         "fallbacks": plant.fallbacks if plant else None,
         "final_x_norm": plant.final_x_norm if plant else None,
-        "status": plant.status if plant else None,
-        "events": [{"node": e.node, "level": e.level, "kind": e.kind, "seq": e.seq, "text": e.text}
+        "status": plant.status.value if plant else None,
+        "reason": plant.reason if plant else "",
+        "events": [{"node": e.node, "level": e.level.value, "kind": e.kind, "seq": e.seq, "text": e.text}
                    for e in log.events()],
         "backends": {},
     }
@@ -75,6 +80,8 @@ def build_report(log) -> dict:
             [(f"shadow:{b}", log.controls(b)) for b in log.shadow_backends()]:
         u = np.array([c.u for c in cs])
         rep["backends"][name] = {"count": int(u.size), "U_max_abs": float(np.abs(u).max()) if u.size else None}
+    rep["file_error"] = log.error
+    rep["bad_samples"] = log.bad
     return rep
 
 
@@ -85,8 +92,7 @@ def plot(log, outdir: str | Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(outdir, "plot directory")
     states = log.states()
     controls = log.controls()
     paths = []
@@ -134,35 +140,73 @@ def plot(log, outdir: str | Path) -> list[str]:
     return paths
 
 
-def run(args: argparse.Namespace) -> int:
-    """Entry point of ``pide report``."""
-    from recorder.mcapfile import read_run
+def sig(v, digits: int = 4) -> str:
+    """A number to ``digits`` significant digits (``-`` for None, ``nan``)."""
+    if v is None:
+        return "-"
+    v = float(v)
+    if not np.isfinite(v):
+        return str(v)
+    return f"{v:.{digits}g}"
 
+
+def table(headers: list[str], rows: list[list[str]]) -> str:
+    """Text table whose columns fit their widest cell (first column left-aligned, the others right)."""
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)]
+
+    def line(cells):
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join([line(headers), "  ".join("-" * w for w in widths)] + [line(r) for r in rows])
+
+
+def format_report(rep: dict) -> str:
+    """The printed report: header, latency table, outcome, backends, events, skipped samples."""
+    out = [f"{rep['mcap']}: {rep['states']} states, {rep['controls']} controls, status {rep['status'] or '-'}"
+           + (f" ({rep['reason']})" if rep.get("reason") else "")]
+    if not rep["file_complete"]:
+        out.append(f"  file incomplete: {rep['file_error']}; the report covers what was readable")
+    rows = [[name, str(d["count"]), *(sig(d[k]) for k in ("p50", "p90", "p99", "p99.9", "max"))]
+            for name, d in rep["latency_us"].items() if d.get("count")]
+    if rows:
+        out.append(table(["latency [us]", "count", "p50", "p90", "p99", "p99.9", "max"], rows))
+    out.append(f"deadline misses {sig(rep['deadline_misses'])}, fallbacks {sig(rep['fallbacks'])}, "
+               f"final ||x|| {sig(rep['final_x_norm'])}")
+    brows = [[b, str(d["count"]), sig(d["U_max_abs"])] for b, d in rep["backends"].items() if d["count"]]
+    if brows:
+        out.append(table(["backend", "values", "max |U|"], brows))
+    for e in rep["events"][:30]:
+        out.append(f"event {e['node']} {e['level']} {e['kind']} seq {e['seq']}: {e['text']}")
+    if len(rep["events"]) > 30:
+        out.append(f"... {len(rep['events']) - 30} more events")
+    for topic, b in sorted(rep.get("bad_samples", {}).items()):
+        reasons = ", ".join(f"{r} x{c}" for r, c in sorted(b["reasons"].items()))
+        out.append(f"skipped {b['count']} sample(s) on {topic} that do not decode ({reasons}); first: {b['first']}")
+    for p in rep.get("plots", []):
+        out.append(f"plot: {p}")
+    return "\n".join(out)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``pide report``: exit 0 with a report, 2 when the file is unreadable or holds nothing."""
     try:
         log = read_run(args.mcap)
-    except (FileNotFoundError, ValueError) as exc:
+    except (PideError, OSError) as exc:
         print(f"pide report: {exc}", file=sys.stderr)
         return 2
     rep = build_report(log)
+    if not log.records:
+        why = log.error or "it holds no messages"
+        print(f"pide report: {args.mcap}: nothing could be read: {why}", file=sys.stderr)
+        return 2
     if args.plot:
-        rep["plots"] = plot(log, args.plot)
+        try:
+            rep["plots"] = plot(log, args.plot)
+        except PideError as exc:
+            print(f"pide report: {exc}", file=sys.stderr)
+            return 2
     if args.json:
         print(json.dumps(rep, sort_keys=True))
-        return 0
-    print(f"{rep['mcap']}: {rep['states']} states, {rep['controls']} controls, status {rep['status']}"
-          + ("" if rep["file_complete"] else " (file truncated: read up to its last complete chunk)"))
-    print(f"{'latency [us]':42} {'count':>6} {'p50':>8} {'p90':>8} {'p99':>8} {'p99.9':>8} {'max':>9}")
-    for name, d in rep["latency_us"].items():
-        if d.get("count"):
-            print(f"{name:42} {d['count']:>6} {d['p50']:8.1f} {d['p90']:8.1f} {d['p99']:8.1f} "
-                  f"{d['p99.9']:8.1f} {d['max']:9.1f}")
-    print(f"deadline misses {rep['deadline_misses']}, fallbacks {rep['fallbacks']}, final ||x|| {rep['final_x_norm']}")
-    for b, d in rep["backends"].items():
-        print(f"U {b}: {d['count']} values, max |U| {d['U_max_abs']}")
-    for e in rep["events"][:30]:
-        print(f"event {e['node']} {e['level']} {e['kind']} seq {e['seq']}: {e['text']}")
-    if len(rep["events"]) > 30:
-        print(f"... {len(rep['events']) - 30} more events")
-    for p in rep.get("plots", []):
-        print(f"plot: {p}")
+    else:
+        print(format_report(rep))
     return 0
