@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("plant_sim.node", "plant simulator node: publishes x and u on Zenoh"),
     "controller": ("controller.node", "controller node: answers each state with U(t)"),
     "recorder": ("recorder.node", "recorder node: logs every pide/** message to MCAP"),
+    "fleet": ("pide_cli.fleet", "N plants in one process, each its own realtime run, for one controller --runs"),
+    "router": ("pide_cli.router", "a Zenoh router (for a mesh of routers between hosts)"),
     "up": ("pide_cli.up", "start plant, controller and recorder locally and summarise the run"),
     "replay": ("recorder.replay", "replay an MCAP run onto the bus or offline through a backend"),
     "report": ("recorder.report", "latency, state and control report of an MCAP run"),
@@ -35,7 +37,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 #: commands bound by latency, not throughput: each step is one small matrix-vector product,
 #: where BLAS worker threads only add wake-up time (measured: controller compute p90 7 ms
 #: instead of 54 us at n = 100 on 2 cores). Training keeps its thread pools.
-SINGLE_THREADED = {"simulate", "plant", "controller", "recorder", "up", "replay", "report", "bench"}
+SINGLE_THREADED = {"simulate", "plant", "controller", "recorder", "up", "replay", "report", "bench", "fleet",
+                   "router"}
 
 
 def limit_math_threads(command: str | None) -> None:

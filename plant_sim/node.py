@@ -45,6 +45,7 @@ from plant_sim import make_plant
 from plant_sim.fallback import Fallback, FallbackMode
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeStatus, RunMode
+from services.events import EventBook
 from services.node import Node, NodeResult, run_node
 from services.session import add_session_args
 
@@ -188,28 +189,28 @@ class RealtimeInbox:
     last_rtt_ns: int = -1
 
 
-class PlantNode(Node):
-    """The plant loop on a Zenoh session.
+class PlantRun:
+    """One plant's run on a node's session: the plant node hosts one, a fleet many.
 
     Parameters
     ----------
-    session : zenoh.Session
+    node : services.node.Node
+        The node whose session, counters and histograms the run uses (its latency goes into the
+        node's ``rtt`` histogram).
     scenario : pide.scenario.Scenario
     run : str
         Run id.
     settings : PlantSettings
-    clock : callable
-        Monotonic clock [ns].
     sleep : callable
-        ``sleep(seconds)`` of the realtime ticker (injected with the clock in tests).
-    name : str
-        Node name (default ``plant``).
+        ``sleep(seconds)`` of the realtime ticker (injected with the node's clock in tests).
     """
 
-    def __init__(self, session, scenario, run: str, settings: PlantSettings | None = None, *,
-                 clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
-                 name: str = NODE, log=None):
-        super().__init__(session, name, log=log, clock=clock)
+    def __init__(self, node: Node, scenario, run: str, settings: PlantSettings | None = None, *,
+                 sleep: Callable[[float], None] = time.sleep):
+        self.node = node
+        self.book = EventBook(clock=node.clock)   # events of this run (a fleet node hosts many runs)
+        self.rtt_name = "rtt"                      # the node histogram the round trips go to
+        self.controls_received = 0                 # valid controls of this run, answering any seq
         self.sc = scenario
         self.run = keys.check_run(run)
         self.settings = (settings or PlantSettings()).validate()
@@ -238,6 +239,9 @@ class PlantNode(Node):
             steps=scenario.steps, mode=mode, rate_hz=self.settings.rate_hz if mode is RunMode.REALTIME else 0.0,
             versions=runtime.versions(), scheme=scenario.scheme, domain=scenario.domain)
 
+    def _note(self, level: LogLevel, kind: str, text: str, **kw) -> bool:
+        return self.node.note(self.run, level, kind, text, book=self.book, **kw)
+
     @property
     def U_applied(self) -> list[float]:
         """The applied controls kept in memory (the last :data:`APPLIED_KEEP`), in order."""
@@ -252,11 +256,11 @@ class PlantNode(Node):
     def start(self) -> None:
         """Declare the control subscriber, the meta queryable and the state publisher, then the liveliness token."""
         run = self.run
-        self.subscribe(keys.control(run), self._on_control, "control subscriber")
-        self.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), self.meta_payload), "meta queryable")
-        self.watch_alive(run, self._on_alive)
-        self.publisher(keys.state(run))
-        self.declare_alive(run)
+        self.node.subscribe(keys.control(run), self._on_control, "control subscriber")
+        self.node.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), self.meta_payload), "meta queryable")
+        self.node.watch_alive(run, self._on_alive)
+        self.node.publisher(keys.state(run))
+        self.node.declare_alive(run)
 
     def _on_alive(self, node: str, alive: bool, _key: str) -> None:
         if node != "controller":
@@ -266,7 +270,7 @@ class PlantNode(Node):
                 self._controller_seen = True
                 self._controller_lost_at = None
             elif self._controller_seen and self._controller_lost_at is None:
-                self._controller_lost_at = self.clock()
+                self._controller_lost_at = self.node.clock()
             self._cond.notify_all()
 
     def _reject(self, kind: str, reason: str, text: str, seq: int) -> None:
@@ -274,16 +278,17 @@ class PlantNode(Node):
             self.stale += 1
         else:
             self.rejected += 1
-        self.note(self.run, LogLevel.WARNING, kind, text, reason=reason, seq=seq)
+        self._note(LogLevel.WARNING, kind, text, reason=reason, seq=seq)
 
     def _on_control(self, smp) -> None:
         """Zenoh thread: validate a control, then hand it to the mode's logic (never applies anything invalid)."""
-        t = self.clock()
+        t = self.node.clock()
         try:
             ctrl = schema.decode_control(smp.payload.to_bytes(), run_id=self.run)
         except schema.SchemaError as exc:
             self._reject("rejected_control", exc.reason, f"control rejected, not applied: {exc}", -1)
             return
+        self.controls_received += 1
         if self.settings.mode is RunMode.LOCKSTEP:
             self._lockstep_on_control(t, ctrl)
         else:
@@ -294,13 +299,13 @@ class PlantNode(Node):
         if ctrl.gain_solve_ns > 0:
             self.gain_solve_steps += 1
         else:
-            self.record("rtt", rtt_ns)
+            self.node.record(self.rtt_name, rtt_ns)
 
     def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False, attempt: int = 0) -> int:
-        t_send = self.clock()
+        t_send = self.node.clock()
         payload = schema.encode_state(self.run, obs.k, obs.t, obs.tau, obs.x, obs.u, u_applied=u_prev,
                                       last_rtt_ns=last_rtt, send_mono_ns=t_send, final=final, attempt=attempt)
-        self.put(keys.state(self.run), payload)
+        self.node.put(keys.state(self.run), payload)
         self.last_state_payload = payload
         return t_send
 
@@ -312,29 +317,34 @@ class PlantNode(Node):
     # ------------------------------------------------------------------ run
     def run_loop(self, stop: threading.Event | None = None) -> NodeResult:
         """Run the scenario to T (or until ``stop`` / a timeout / a lost controller); publish the summary."""
-        self.put(keys.meta(self.run), self.meta_payload)
+        self.node.put(keys.meta(self.run), self.meta_payload)
         t0 = time.perf_counter()
         if self.settings.mode is RunMode.LOCKSTEP:
             status, reason = self._lockstep(stop)
         else:
             status, reason = self._realtime(stop)
-        wall = time.perf_counter() - t0
+        return self.finish(status, reason, time.perf_counter() - t0)
+
+    def finish(self, status: NodeStatus, reason: str, wall: float) -> NodeResult:
+        """Publish the run's end-of-run summary; return it as a :class:`NodeResult`."""
         obs = self.plant.observe()
         final_norm = l2_norm(obs.x)
         s = self.settings
         stats = {
             "mode": s.mode.value, "rate_hz": s.rate_hz if s.mode is RunMode.REALTIME else 0.0, "wall_s": wall,
-            "steps_per_s": self.steps / wall if wall > 0 else 0.0, "rtt_us": self.histogram_stats("rtt"),
+            "steps_per_s": self.steps / wall if wall > 0 else 0.0, "rtt_us": self.node.histogram_stats(self.rtt_name),
             "rejected_controls": self.rejected, "stale_controls": self.stale,
             "gain_solve_steps": self.gain_solve_steps, "republished": self.republished, "overruns": self.overruns,
+            "controls_received": self.controls_received,
             "scenario": self.sc.name, "n": self.sc.n, "scheme": self.sc.scheme, "domain": self.sc.domain,
             "t_final": obs.t, "steps_planned": self.sc.steps,
         }
-        self.end(self.run, status, reason, steps=self.steps, deadline_misses=self.deadline_misses,
-                 fallbacks=self.fallback.episodes, final_x_norm=final_norm, stats=stats)
+        self.node.end(self.run, status, reason, steps=self.steps, deadline_misses=self.deadline_misses,
+                      fallbacks=self.fallback.episodes, final_x_norm=final_norm,
+                      stats={**stats, "events": self.book.summary()})
         summary = {"steps": self.steps, "deadline_misses": self.deadline_misses, "fallbacks": self.fallback.episodes,
-                   "final_x_norm": final_norm, "published": dict(self.published), **stats,
-                   "events": self.events.summary()}
+                   "final_x_norm": final_norm, "published": self.node.published_in(self.run), **stats,
+                   "events": self.book.summary()}
         return NodeResult(status, reason, summary)
 
     # ------------------------------------------------------------------ lockstep
@@ -382,7 +392,7 @@ class PlantNode(Node):
             t = self._publish_state(obs, u0, -1)
             self._ls = ls = LockstepProgress(k=0, t_send=t, t_first=t, obs=obs, u_prev=u0)
             while ls.status is None:
-                now = self.clock()
+                now = self.node.clock()
                 k = ls.k
                 lost = self._controller_lost_at
                 if stop is not None and stop.is_set():
@@ -392,16 +402,16 @@ class PlantNode(Node):
                     ls.status = NodeStatus.PEER_LOST
                     ls.reason = (f"the controller's liveliness token went {(now - lost) / 1e9:.2f} s ago (at seq {k}) "
                                  f"and did not come back; no valid control for seq {k} within {s.timeout_s} s")
-                    self.note(self.run, LogLevel.ERROR, "peer_lost", ls.reason, seq=k, always=True)
+                    self._note(LogLevel.ERROR, "peer_lost", ls.reason, seq=k, always=True)
                 elif now - ls.t_first > timeout_ns:
                     ls.status = NodeStatus.TIMEOUT
                     ls.reason = f"no valid control for seq {k} within {s.timeout_s} s"
-                    self.note(self.run, LogLevel.ERROR, "timeout", ls.reason + "; run stopped", seq=k, always=True)
+                    self._note(LogLevel.ERROR, "timeout", ls.reason + "; run stopped", seq=k, always=True)
                 elif republish_ns is not None and now - ls.t_send > republish_ns:
                     # e.g. a controller restarted after the state went out: publish the same state again
                     self.republished += 1
                     ls.attempt += 1
-                    self.note(self.run, LogLevel.WARNING, "republish",
+                    self._note(LogLevel.WARNING, "republish",
                               f"no control for seq {k} after {(now - ls.t_first) / 1e9:.2f} s: publishing state {k} "
                               f"again (attempt {ls.attempt})", seq=k, always=True)
                     ls.t_send = self._publish_state(ls.obs, ls.u_prev, ls.rtt_ns, attempt=ls.attempt)
@@ -451,33 +461,41 @@ class PlantNode(Node):
                 for old in [q for q in rt.send_times if q < obs.k - SEND_TIMES_KEEP]:
                     del rt.send_times[old]
 
+    def realtime_begin(self) -> None:
+        """Realtime: publish the RunMeta and state 0 (the ticks that follow are :meth:`realtime_tick`)."""
+        self.node.put(keys.meta(self.run), self.meta_payload)
+        self._t0 = time.perf_counter()
+        u0 = float(self.sc.problem.x0(np.array([0.0]))[0])
+        self._publish_realtime(self.plant.observe(), u0, final=self.sc.steps == 0)
+
+    def realtime_tick(self, k: int) -> None:
+        """Realtime tick k (1..K): apply the control answering state k-1 (or the fallback's), publish state k."""
+        now = self.node.clock()
+        with self._lock:
+            fresh = self._rt.fresh.pop(k - 1, None)
+            newest = self._rt.newest
+        U, tr = self.fallback.tick(now, fresh, newest)
+        if tr is not None:
+            self._note_transition(tr, k, U, self.settings.hold_s)
+        self._apply(U)
+        self._publish_realtime(self.plant.observe(), U, final=(k == self.sc.steps))
+
     def _realtime(self, stop) -> tuple[NodeStatus, str]:
         K = self.sc.steps
         period_ns = int(round(1e9 / self.settings.rate_hz))
-        hold = self.settings.hold_s
-        u_prev = float(self.sc.problem.x0(np.array([0.0]))[0])
-        tick = self.clock()
-        self._publish_realtime(self.plant.observe(), u_prev, final=K == 0)
+        tick = self.node.clock()
+        self._publish_realtime(self.plant.observe(), float(self.sc.problem.x0(np.array([0.0]))[0]), final=K == 0)
         for k in range(1, K + 1):
             if stop is not None and stop.is_set():
                 return NodeStatus.STOPPED, f"stopped at seq {k - 1} (signal)"
             tick += period_ns
-            now = self.clock()
+            now = self.node.clock()
             if now < tick:
                 self.sleep((tick - now) / 1e9)
             elif now - tick > period_ns:
                 self.overruns += 1
                 tick = now  # re-phase; the schedule does not try to catch up
-            now = self.clock()
-            with self._lock:
-                fresh = self._rt.fresh.pop(k - 1, None)
-                newest = self._rt.newest
-            U, tr = self.fallback.tick(now, fresh, newest)
-            if tr is not None:
-                self._note_transition(tr, k, U, hold)
-            self._apply(U)
-            u_prev = U
-            self._publish_realtime(self.plant.observe(), u_prev, final=(k == K))
+            self.realtime_tick(k)
         return NodeStatus.OK, ""
 
     def _note_transition(self, tr, k: int, U: float, hold: float) -> None:
@@ -493,18 +511,72 @@ class PlantNode(Node):
                 self._note_hold(*self._episode_hold, hold, always=True)
             self._episode_hold = None
             self._episode_published = True
-            self.note(self.run, LogLevel.WARNING, "fallback_zero",
+            self._note(LogLevel.WARNING, "fallback_zero",
                       f"no valid control for {hold} s (seq {seq}): applying U = 0", seq=seq, always=True)
         else:
-            self.note(self.run, LogLevel.INFO, "recovered",
+            self._note(LogLevel.INFO, "recovered",
                       f"control back at seq {seq} after {tr.misses} missed deadline(s)", seq=seq, value=tr.misses,
                       always=self._episode_published)
             self._episode_hold, self._episode_published = None, False
 
     def _note_hold(self, seq: int, U: float, held_seq: int, hold: float, always: bool) -> bool:
-        return self.note(self.run, LogLevel.WARNING, "fallback_hold",
+        return self._note(LogLevel.WARNING, "fallback_hold",
                          f"no control for seq {seq} by its deadline: holding U = {U:.6g} (answer to seq {held_seq}) "
                          f"for at most {hold} s", seq=seq, value=hold, always=always)
+
+
+class PlantNode(Node):
+    """The plant node: one :class:`PlantRun` on its own Zenoh session.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    scenario : pide.scenario.Scenario
+    run : str
+        Run id.
+    settings : PlantSettings
+    clock : callable
+        Monotonic clock [ns].
+    sleep : callable
+        ``sleep(seconds)`` of the realtime ticker (injected with the clock in tests).
+    name : str
+        Node name (default ``plant``).
+    """
+
+    def __init__(self, session, scenario, run: str, settings: PlantSettings | None = None, *,
+                 clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
+                 name: str = NODE, log=None):
+        super().__init__(session, name, log=log, clock=clock)
+        self.run = keys.check_run(run)
+        self.plant_run = PlantRun(self, scenario, run, settings, sleep=sleep)
+
+    def start(self) -> None:
+        """Declare the run's subscriber, queryable, publisher and liveliness token."""
+        self.plant_run.start()
+
+    def run_loop(self, stop: threading.Event | None = None) -> NodeResult:
+        """Run the scenario to T (or until ``stop`` / a timeout / a lost controller); publish the summary."""
+        return self.plant_run.run_loop(stop)
+
+    @property
+    def plant(self):
+        """The plant simulator."""
+        return self.plant_run.plant
+
+    @property
+    def U_applied(self) -> list[float]:
+        """The applied controls kept in memory, in order."""
+        return self.plant_run.U_applied
+
+    @property
+    def steps(self) -> int:
+        """Controls applied so far."""
+        return self.plant_run.steps
+
+    @property
+    def last_state_payload(self) -> bytes:
+        """The latest State published."""
+        return self.plant_run.last_state_payload
 
 
 # ---------------------------------------------------------------------- command

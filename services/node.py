@@ -192,13 +192,15 @@ class Node:
 
     # ------------------------------------------------------------------ events, histograms, summary
     def note(self, run: str | None, level: LogLevel, kind: str, text: str, *, reason: str = "", seq: int = 0,
-             value: float = 0.0, always: bool = False) -> bool:
+             value: float = 0.0, always: bool = False, book: EventBook | None = None) -> bool:
         """Count an event; log and publish it on ``pide/<run>/event/<name>`` if the rate limit allows.
 
         ``reason`` is the event's stable category within ``kind`` (default: ``kind``); the summary
-        reports each reason's count with its first and latest text. Returns whether it was published.
+        reports each reason's count with its first and latest text. ``book``: count it there instead
+        of in the node's own :attr:`events` (a node hosting several runs keeps a book per run).
+        Returns whether it was published.
         """
-        if not self.events.admit(kind, reason or kind, text, always=always):
+        if not (book or self.events).admit(kind, reason or kind, text, always=always):
             return False
         getattr(self.log, LogLevel(level).value)(f"[{kind}] {text}")
         if run is not None and not self._closed:

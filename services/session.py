@@ -72,7 +72,7 @@ class SessionOptions:
 
     def validate(self) -> "SessionOptions":
         """Raise ``ValueError`` naming the bad option; return self."""
-        if self.mode not in ("peer", "client"):
+        if self.mode not in ("peer", "client", "router"):   # router: only `pide router` opens one
             raise ValueError(f"--zenoh-mode must be 'peer' or 'client', got {self.mode!r}")
         for ep in self.listen + self.connect:
             if not _ENDPOINT.match(ep):

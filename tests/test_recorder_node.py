@@ -11,10 +11,14 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
+from pide.scenario import load_scenario
 from recorder.mcapfile import read_run
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeStatus
 from services.node import Node
+
+
+SCENARIO = load_scenario("paper-d2", n=4, T=0.25).to_dict()
 
 
 def _start_recorder(tmp_path, run, port, *extra):
@@ -44,7 +48,7 @@ def test_recorder_counts_channels_times_and_metadata(tmp_path):
     proc, out = _start_recorder(tmp_path, run, port, "--exit-on-end")
     bus = _bus(run, port)
     try:
-        bus.put(keys.meta(run), schema.encode_meta(run, {"name": "t"}, n=4, control_period=0.005, steps=50,
+        bus.put(keys.meta(run), schema.encode_meta(run, SCENARIO, n=4, control_period=0.005, steps=50,
                                                    mode="lockstep", versions=runtime.versions()))
         t_before = time.time_ns()
         _publish_states(bus, 0, 50)
@@ -78,7 +82,7 @@ def test_recorder_counts_channels_times_and_metadata(tmp_path):
         assert [d.seq for d in decoded] == seqs and len(decoded[0].u) == 25
     log = read_run(out)
     assert log.complete and log.error == ""
-    assert json.loads(log.metadata["pide.run"]["scenario"]) == {"name": "t"}
+    assert json.loads(log.metadata["pide.run"]["scenario"]) == SCENARIO
     rc = json.loads(log.metadata["pide.recorder"]["counts"])
     assert rc["lost_total"] == 0 and rc["published"][keys.state(run)] == 50 and rc["recorded"][keys.state(run)] == 50
 
