@@ -32,6 +32,7 @@ from pathlib import Path
 import zenoh
 
 from pide.scenario import load_scenario
+from pide_cli import bench_fleet
 from plant_sim.node import PlantNode, PlantSettings
 from services import keys, runtime, schema
 from services.enums import RunMode
@@ -55,6 +56,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--json", action="store_true", help="print the results as one JSON object")
     lat.add_argument("--secure", action="store_true",
                      help="also measure both with mutual TLS and access control (--tls), back to back with the plain ones")
+    fl = sub.add_parser("fleet", help="N plants at a rate against a pide controller --runs process")
+    bench_fleet.add_fleet_args(fl, plants=100, rate=100.0, seconds=120.0)
+    fl.add_argument("--replicas", type=int, default=1,
+                    help="controller processes sharing the runs as replicas (default: %(default)s)")
+    fo = sub.add_parser("failover", help="two routers, two controller replicas, one killed halfway")
+    bench_fleet.add_fleet_args(fo, plants=20, rate=100.0, seconds=20.0)
     pong = sub.add_parser("pong", help="(internal) raw Zenoh echo for the latency floor")
     pong.add_argument("--listen", required=True, help="endpoint to listen on")
     pong.add_argument("--reply-bytes", type=int, default=96, help="size of each reply [bytes]")
@@ -186,6 +193,15 @@ def run(args) -> int:
     """Entry point of ``pide bench``."""
     if args.bench == "pong":
         return run_pong(args)
+    if args.bench in ("fleet", "failover"):
+        try:
+            bench_fleet.check(args)
+        except ValueError as exc:
+            print(f"pide bench {args.bench}: {exc}", file=sys.stderr)
+            return 2
+        out = bench_fleet.fleet(args) if args.bench == "fleet" else bench_fleet.failover(args)
+        print(json.dumps(out, sort_keys=True) if args.json else bench_fleet.format_result(out))
+        return 0
 
     if args.count < 10:
         print("pide bench latency: --count must be >= 10", file=sys.stderr)
