@@ -1,20 +1,27 @@
-# pide nodes (plant, controller, recorder) in one image; docker-compose.yml picks the command.
+# pide nodes (plant, controller, recorder, router) in one image; docker-compose.yml picks the command.
+# The runtime needs no torch: every backend's inference runs on NumPy or ONNX Runtime. For training inside a
+# container, build with --build-arg EXTRAS=train (torch's CPU build comes from PyTorch's CPU index below).
 FROM python:3.11-slim
 
-ENV PYTHONUNBUFFERED=1 OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+ARG EXTRAS=""
+ENV PYTHONUNBUFFERED=1 OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
 
-# the CPU build of torch (the learned backends); a bare "torch" would pull a multi-GB CUDA build
-RUN pip install --index-url https://download.pytorch.org/whl/cpu "torch==2.13.0"
-
-COPY pyproject.toml README.md* ./
+COPY pyproject.toml README.md ./
 COPY pide ./pide
+COPY services ./services
 COPY plant_sim ./plant_sim
 COPY controller ./controller
-COPY services ./services
 COPY recorder ./recorder
-# the shipped checkpoints (controller/checkpoints/*.pt) are package data
-RUN pip install .
+COPY training ./training
+COPY pide_cli ./pide_cli
+# the shipped checkpoints (controller/checkpoints/*) and the access-control policy are package data
+RUN if [ -n "$EXTRAS" ]; then \
+        pip install --extra-index-url https://download.pytorch.org/whl/cpu ".[$EXTRAS]"; \
+    else \
+        pip install .; \
+    fi
 
 RUN mkdir -p /app/runs
 CMD ["pide", "--help"]

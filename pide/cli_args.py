@@ -7,14 +7,17 @@ import argparse
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
     """``--scenario`` and its overrides, spelled the same in every command."""
-    p.add_argument("--scenario", default="paper-d2", help="preset name (paper-d1, paper-d2) or path to a TOML file")
+    p.add_argument("--scenario", default="paper-d2",
+                   help="preset name (paper-d1, paper-d2) or path to a TOML file (default: %(default)s)")
     p.add_argument("--scheme", choices=["upwind", "characteristics"], help="plant scheme (default: the scenario's)")
     p.add_argument("--n", type=int, help="published grid cells (default: the scenario's, 20 for the presets)")
     p.add_argument("--T", type=float, help="horizon (default: the scenario's)")
-    p.add_argument("--control-period", type=float, help="sample-and-hold period of U")
+    p.add_argument("--control-period", type=float, help="sample-and-hold period of U (default: the scenario's)")
     p.add_argument("--dt", type=float, help="upwind plant step (default: from CFL)")
-    p.add_argument("--plant-cells", type=int, help="characteristics plant grid M (multiple of n)")
-    p.add_argument("--sensor", choices=["point", "average"], help="characteristics plant: point samples or local averages")
+    p.add_argument("--plant-cells", type=int,
+                   help="characteristics plant grid M, a multiple of n (default: the scenario's, 200 for the presets)")
+    p.add_argument("--sensor", choices=["point", "average"],
+                   help="characteristics plant: point samples or local averages (default: the scenario's, point)")
 
 
 def scenario_from_args(args):

@@ -49,9 +49,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--n", type=int, nargs="+", default=[20, 40, 100], help="grid sizes (default 20 40 100)")
     lat.add_argument("--count", type=int, default=2000, help="round trips per measurement (default 2000)")
     lat.add_argument("--rate", type=float, default=0.0,
-                     help="pace both measurements at this rate [Hz] (realtime plant); 0: back to back (lockstep)")
-    lat.add_argument("--backend", default="exact", help="controller backend of the loop")
-    lat.add_argument("--scenario", default="paper-d2", help="scenario of the loop")
+                     help="pace both measurements at this rate [Hz] (realtime plant); 0: back to back, lockstep "
+                          "(default: %(default)s)")
+    lat.add_argument("--backend", default="exact", help="controller backend of the loop (default: %(default)s)")
+    lat.add_argument("--scenario", default="paper-d2", help="scenario of the loop (default: %(default)s)")
     lat.add_argument("--base-port", type=int, default=0, help="first loopback port (default: free ports)")
     lat.add_argument("--json", action="store_true", help="print the results as one JSON object")
     lat.add_argument("--secure", action="store_true",
@@ -63,10 +64,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     fo = sub.add_parser("failover", help="two routers, two controller replicas, one killed halfway")
     bench_fleet.add_fleet_args(fo, plants=20, rate=100.0, seconds=20.0)
     pong = sub.add_parser("pong", help="(internal) raw Zenoh echo for the latency floor")
-    pong.add_argument("--listen", required=True, help="endpoint to listen on")
-    pong.add_argument("--reply-bytes", type=int, default=96, help="size of each reply [bytes]")
-    pong.add_argument("--run", default="bench-raw", help="answers pide/<run>/state on pide/<run>/control")
-    pong.add_argument("--tls", default=None, metavar="DIR", help="secure mode with the controller certificate of DIR")
+    pong.add_argument("--listen", required=True, help="endpoint to listen on (required; no default)")
+    pong.add_argument("--reply-bytes", type=int, default=96, help="size of each reply [bytes] (default: %(default)s)")
+    pong.add_argument("--run", default="bench-raw",
+                      help="answers pide/<run>/state on pide/<run>/control (default: %(default)s)")
+    pong.add_argument("--tls", default=None, metavar="DIR",
+                      help="secure mode with the controller certificate of DIR (default: off)")
 
 
 def _ports(base: int, k: int) -> list[int]:

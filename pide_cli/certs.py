@@ -17,11 +17,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``pide certs``."""
     parser.add_argument("dir", metavar="DIR", help="directory to write ca.pem, <role>.pem and <role>.key into")
     parser.add_argument("--role", action="append", default=[], metavar="NAME",
-                        help="extra role besides plant, controller and recorder, e.g. viewer or router (repeatable)")
+                        help="extra role besides plant, controller and recorder, e.g. viewer or router; repeatable "
+                             "(default: none)")
     parser.add_argument("--days", type=int, default=365, help="validity of the certificates [days] (default 365)")
     parser.add_argument("--san", action="append", default=[], metavar="NAME",
                         help="extra subject alternative name on every role certificate: DNS:host or IP:address "
-                             "(repeatable; IP:127.0.0.1, DNS:localhost, DNS:router and DNS:<role> are always there)")
+                             "(repeatable; default: none besides IP:127.0.0.1, DNS:localhost, DNS:router and DNS:<role>, "
+                             "which are always there)")
     parser.add_argument("--force", action="store_true", help="replace an existing CA and certificates")
     parser.add_argument("--json", action="store_true", help="print the files written as one JSON object")
 

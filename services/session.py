@@ -125,22 +125,28 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
     """Add the Zenoh session options to a node's parser."""
     g = parser.add_argument_group("Zenoh session")
     g.add_argument("--zenoh-mode", choices=("peer", "client"), default=os.environ.get("PIDE_ZENOH_MODE", "peer"),
-                   help="peer (default) or client of a router")
+                   help="peer: talk to the other nodes directly; client: through a router "
+                        "(env PIDE_ZENOH_MODE; default: %(default)s)")
     g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7451 (repeatable)")
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7451; repeatable (env PIDE_LISTEN, "
+                        "comma-separated; default: none, so other nodes connect only to what they are told)")
     g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7451 (repeatable)")
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7451; repeatable (env PIDE_CONNECT, "
+                        "comma-separated; default: none)")
     g.add_argument("--zenoh-config", default=os.environ.get("PIDE_ZENOH_CONFIG") or None, metavar="FILE",
-                   help="Zenoh JSON5 config file, applied before the options above")
+                   help="Zenoh JSON5 config file, applied before the options above (env PIDE_ZENOH_CONFIG; "
+                        "default: none)")
     g.add_argument("--multicast-scouting", action="store_true",
-                   help="enable UDP multicast scouting (off by default)")
+                   help="enable UDP multicast scouting (default: off: nodes find each other only through the "
+                        "endpoints given)")
     g.add_argument("--tls", default=os.environ.get("PIDE_TLS") or None, metavar="DIR",
                    help="secure mode: mutual TLS with the certificates in DIR (pide certs DIR) and the "
-                        "access-control policy; tls/ endpoints only")
+                        "access-control policy; tls/ endpoints only (env PIDE_TLS; default: off, plain tcp)")
     g.add_argument("--tls-role", default=os.environ.get("PIDE_TLS_ROLE") or None, metavar="NAME",
-                   help="role whose certificate DIR/NAME.pem this node uses (default: the node's name)")
+                   help="role whose certificate DIR/NAME.pem this node uses (env PIDE_TLS_ROLE; default: the "
+                        "node's name)")
     g.add_argument("--tls-acl", default=os.environ.get("PIDE_TLS_ACL") or None, metavar="FILE",
-                   help="access-control policy (default: the shipped services/acl/pide.json5)")
+                   help="access-control policy (env PIDE_TLS_ACL; default: the shipped services/acl/pide.json5)")
 
 
 #: default certificate role of each command that opens a session (``pide replay`` acts as the plant)
