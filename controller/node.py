@@ -50,6 +50,7 @@ from pide.scenario import Scenario
 from services import keys, schema
 from services.enums import LogLevel, NodeStatus
 from services.node import Node, NodeResult, run_node
+from services.rt_knobs import add_rt_args
 from services.session import add_session_args
 
 NODE = "controller"
@@ -602,6 +603,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--meta-timeout", type=float, default=DEFAULT_META_TIMEOUT_S,
                         help="seconds a run metadata query may take (default: %(default)s)")
     add_session_args(parser)
+    add_rt_args(parser)
 
 
 def _prepare(args):

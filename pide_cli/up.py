@@ -37,6 +37,7 @@ from recorder.node import output_path
 from services import keys
 from services.enums import NodeStatus, RunMode
 from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
+from services.rt_knobs import RtKnobs
 
 NODES = ("recorder", "controller", "plant")
 
@@ -60,6 +61,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--secure", action="store_true",
                         help="make certificates in <out>/<run>.certs/ and run every node with mutual TLS and "
                              "access control (--tls)")
+    g = parser.add_argument_group("realtime knobs (Linux), applied to the plant and the controller")
+    g.add_argument("--pin", action="store_true",
+                   help="pin the plant to CPU 0 and the controller to CPU 1 (default: off)")
+    g.add_argument("--fifo", type=int, default=0, metavar="PRIO",
+                   help="plant and controller under SCHED_FIFO at this priority, needs CAP_SYS_NICE (default: 0, off)")
+    g.add_argument("--mlockall", action="store_true", help="plant and controller lock their memory (default: off)")
+    g.add_argument("--gc-freeze", action="store_true",
+                   help="plant and controller freeze their start-up objects out of the garbage collector (default: off)")
     parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                         help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default when given: 8765; "
                              "0: a free port) through the recorder (docs/FOXGLOVE.md)")
@@ -88,6 +97,9 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
                     "--rate", repr(args.rate), "--hold", repr(args.hold), "--timeout", repr(args.timeout),
                     "--wait-for", "controller,recorder", "--listen", ep["plant"],
                     "--connect", ep["recorder"], "--connect", ep["controller"]]
+    knobs = RtKnobs(cpus=[], fifo_priority=args.fifo, mlockall=args.mlockall, gc_freeze=args.gc_freeze).to_args()
+    ctl += knobs + (["--cpus", "1"] if args.pin and (os.cpu_count() or 1) > 1 else [])
+    plant += knobs + (["--cpus", "0"] if args.pin else [])
     for flag in ("scheme", "n", "T", "control_period", "dt", "plant_cells", "sensor"):
         v = getattr(args, flag, None)
         if v is not None:

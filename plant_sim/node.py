@@ -47,6 +47,7 @@ from services import keys, runtime, schema
 from services.enums import LogLevel, NodeStatus, RunMode
 from services.events import EventBook
 from services.node import Node, NodeResult, run_node
+from services.rt_knobs import add_rt_args
 from services.session import add_session_args
 
 NODE = "plant"
@@ -597,6 +598,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="seconds to keep the session after the end message, so it drains (default: %(default)s)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
     add_session_args(parser)
+    add_rt_args(parser)
 
 
 def _prepare(args):

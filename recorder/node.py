@@ -38,6 +38,7 @@ from services import keys, runtime, schema
 from services.enums import LogLevel, NodeStatus
 from services.events import EventBook
 from services.node import Node, NodeResult, run_node
+from services.rt_knobs import add_rt_args
 from services.session import add_session_args
 
 NODE = "recorder"
@@ -279,6 +280,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--foxglove-host", default="127.0.0.1",
                         help="address the live view binds (default: %(default)s)")
     add_session_args(parser)
+    add_rt_args(parser)
 
 
 def _prepare(args):

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from pide.errors import PideError
-from services import keys, metrics, runtime, schema
+from services import keys, metrics, rt_knobs, runtime, schema
 from services.enums import LogLevel, NodeStatus
 from services.events import EventBook
 from services.session import open_session, options_from_args
@@ -317,6 +317,7 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, serve: C
     try:
         prepared = prepare(args)
         opts = options_from_args(args)
+        knobs = rt_knobs.knobs_from_args(args) if hasattr(args, "fifo") else None
     except (PideError, ValueError, OSError) as exc:
         print(f"pide {command}: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -327,7 +328,10 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, serve: C
         print(f"pide {command}: cannot open the Zenoh session ({', '.join(opts.listen + opts.connect)}): {exc}",
               file=sys.stderr)
         return EXIT_USAGE
+    applied = rt_knobs.apply(knobs, log) if knobs is not None and knobs.any() else {}
     result: NodeResult = serve(session, args, prepared, stop)
+    if applied:
+        result.summary["rt_knobs"] = applied
     log.info(f"{command} {result.status.value}" + (f": {result.reason}" if result.reason else ""))
     if print_json:
         print(json.dumps({"status": result.status.value, "reason": result.reason, **result.summary},

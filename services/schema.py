@@ -39,6 +39,8 @@ from services import wire
 from services.enums import LogLevel, NodeStatus, RunMode
 
 SCHEMA_VERSION = 2
+#: States of at least this many bytes are decoded by the one-pass reader into views (no per-value copy)
+FAST_DECODE_BYTES = 64 * 1024
 
 #: full type name -> generated message class
 MESSAGE_CLASSES = {
@@ -239,16 +241,16 @@ def encode_state(
     if seq < 0:
         raise ValueError(f"seq must be >= 0, got {seq}")
     x_rms = math.sqrt(float(np.dot(x, x)) / m)
+    head, n_field, tag_tau, tag_x, tag_u, shape = _state_layout(run_id, m)
     return b"".join((
-        wire.f_varint(1, SCHEMA_VERSION),
-        wire.f_bytes(2, run_id.encode()),
+        head,
         wire.f_varint(3, int(seq)),
         wire.f_double(4, float(t)),
-        wire.f_varint(5, m - 1),
-        wire.f_packed_doubles(6, tau),
-        wire.f_packed_doubles(7, x),
-        wire.f_packed_doubles(8, u),
-        wire.f_packed_varints(9, (m, m)),
+        n_field,
+        tag_tau, tau.astype("<f8", copy=False).tobytes(),
+        tag_x, x.astype("<f8", copy=False).tobytes(),
+        tag_u, u.astype("<f8", copy=False).tobytes(),
+        shape,
         wire.f_varint(10, mono_ns() if send_mono_ns is None else int(send_mono_ns)),
         wire.f_varint(11, wall_ns() if send_wall_ns is None else int(send_wall_ns)),
         wire.f_double(12, float(u_applied)),
@@ -259,61 +261,44 @@ def encode_state(
     ))
 
 
-#: State fields: number -> (name, wire type, kind) as the fast path reads them
-_STATE_FIELDS = {
-    1: ("schema_version", wire.WIRE_VARINT, "u32"), 2: ("run_id", wire.WIRE_LEN, "str"),
-    3: ("seq", wire.WIRE_VARINT, "u64"), 4: ("t", wire.WIRE_FIXED64, "f64"), 5: ("n", wire.WIRE_VARINT, "u32"),
-    6: ("tau", wire.WIRE_LEN, "doubles"), 7: ("x", wire.WIRE_LEN, "doubles"), 8: ("u", wire.WIRE_LEN, "doubles"),
-    9: ("u_shape", wire.WIRE_LEN, "varints"), 10: ("send_mono_ns", wire.WIRE_VARINT, "i64"),
-    11: ("send_wall_ns", wire.WIRE_VARINT, "i64"), 12: ("u_applied", wire.WIRE_FIXED64, "f64"),
-    13: ("x_rms", wire.WIRE_FIXED64, "f64"), 14: ("last_rtt_ns", wire.WIRE_VARINT, "i64"),
-    15: ("final", wire.WIRE_VARINT, "bool"), 16: ("attempt", wire.WIRE_VARINT, "u32"),
-}
+_LAYOUTS: dict[tuple[str, int], tuple[bytes, ...]] = {}
+
+
+def _state_layout(run_id: str, m: int) -> tuple[bytes, ...]:
+    """The parts of a State's encoding that depend only on the run id and the grid (built once per pair)."""
+    lay = _LAYOUTS.get((run_id, m))
+    if lay is None:
+        if len(_LAYOUTS) > 4096:        # a fleet has one per plant; bound it all the same
+            _LAYOUTS.clear()
+        lay = _LAYOUTS[(run_id, m)] = (
+            wire.f_varint(1, SCHEMA_VERSION) + wire.f_bytes(2, run_id.encode()),
+            wire.f_varint(5, m - 1),
+            wire.key(6, wire.WIRE_LEN) + wire.varint(8 * m),
+            wire.key(7, wire.WIRE_LEN) + wire.varint(8 * m),
+            wire.key(8, wire.WIRE_LEN) + wire.varint(8 * m * m),
+            wire.f_packed_varints(9, (m, m)),
+        )
+    return lay
+
+
 _EMPTY = np.empty(0)
-_STATE_DEFAULTS = {"schema_version": 0, "run_id": "", "seq": 0, "t": 0.0, "n": 0, "tau": _EMPTY, "x": _EMPTY,
-                   "u": _EMPTY, "u_shape": [], "send_mono_ns": 0, "send_wall_ns": 0, "u_applied": 0.0,
-                   "x_rms": 0.0, "last_rtt_ns": 0, "final": False, "attempt": 0}
 
 
 def _fast_state_fields(payload: bytes) -> dict | None:
     """The State's fields with the arrays as views of ``payload``; None to use the generic parser."""
-    fields = wire.scan(payload)
-    if fields is None:
+    f = wire.read_state(payload)
+    if f is None:
         return None
-    out = dict(_STATE_DEFAULTS)
-    for no, (wt, val) in fields.items():
-        spec = _STATE_FIELDS.get(no)
-        if spec is None:
-            continue                    # unknown field: ignored, as protobuf does
-        name, want_wt, kind = spec
-        if wt != want_wt:
-            return None                 # e.g. an unpacked repeated double: leave it to protobuf
-        if kind == "u32":
-            out[name] = val & 0xFFFFFFFF
-        elif kind == "u64":
-            out[name] = val
-        elif kind == "i64":
-            out[name] = wire.as_int64(val)
-        elif kind == "bool":
-            out[name] = val != 0
-        elif kind == "f64":
-            out[name] = wire.as_double(val)
-        elif kind == "str":
-            off, ln = val
-            try:
-                out[name] = payload[off:off + ln].decode("utf-8")
-            except UnicodeDecodeError:
-                return None
-        elif kind == "doubles":
-            arr = wire.packed_doubles(payload, *val)
-            if arr is None:
-                return None
-            out[name] = arr
-        else:  # varints
-            ints = wire.packed_varints(payload, *val)
-            if ints is None:
-                return None
-            out[name] = [v & 0xFFFFFFFF for v in ints]
+    out = dict(zip(wire.STATE_FIELDS, f))
+    for name in ("send_mono_ns", "send_wall_ns", "last_rtt_ns"):
+        out[name] = wire.as_int64(out[name])
+    for name in ("tau", "x", "u"):
+        if out[name] is None:
+            out[name] = _EMPTY
+    if out["u_shape"] is None:
+        out["u_shape"] = []
+    else:
+        out["u_shape"] = [v & 0xFFFFFFFF for v in out["u_shape"]]
     return out
 
 
@@ -323,7 +308,7 @@ def _generic_state_fields(payload: bytes, what: str) -> dict:
         msg.ParseFromString(bytes(payload))
     except DecodeError as exc:
         raise SchemaError(f"{what}: payload ({len(payload)} bytes) is not a pide.v1.State protobuf: {exc}") from None
-    out = {name: getattr(msg, name) for name, _, _ in _STATE_FIELDS.values()}
+    out = {name: getattr(msg, name) for name in wire.STATE_FIELDS}
     for name in ("tau", "x", "u"):
         out[name] = np.asarray(out[name], dtype=np.float64)
     out["u_shape"] = list(out["u_shape"])
@@ -333,8 +318,9 @@ def _generic_state_fields(payload: bytes, what: str) -> dict:
 def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = None) -> StateData:
     """Parse and validate a ``pide.v1.State`` payload.
 
-    The arrays of the result are read-only views of ``payload`` when the payload uses the
-    standard packed encoding (the usual case; no copy), else fresh arrays.
+    Large states (:data:`FAST_DECODE_BYTES`) in the standard packed encoding are read in one
+    pass with the arrays as read-only views of ``payload`` (no copy); smaller ones, and any
+    other encoding, go through the generated parser into fresh arrays.
 
     Parameters
     ----------
@@ -354,7 +340,9 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
         Not a State, wrong version / run / size, or a non-finite t, tau, x or u.
     """
     payload = bytes(payload) if not isinstance(payload, bytes) else payload
-    f = _fast_state_fields(payload)
+    # the generated (C) parser is cheaper for small states; its per-element array conversion makes the
+    # one-pass view reader cheaper from about n = 90 (measured in instructions: docs/SERVICE.md)
+    f = _fast_state_fields(payload) if len(payload) >= FAST_DECODE_BYTES else None
     if f is None:
         f = _generic_state_fields(payload, "state")
     if f["schema_version"] != SCHEMA_VERSION:
@@ -377,9 +365,11 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
     if f["u_shape"] != [m, m]:
         raise SchemaError(f"{what}: u_shape {f['u_shape']}, expected [{m}, {m}]")
     u = u.reshape(m, m)
-    _finite("tau", tau, what)
-    _finite("x", x, what)
-    _finite("u", u, what)
+    # one sum of everything: finite unless some value is NaN/inf (or the sum overflows near 1e308)
+    if not math.isfinite(float(tau.sum() + x.sum() + u.sum())):
+        _finite("tau", tau, what)
+        _finite("x", x, what)
+        _finite("u", u, what)
     if not math.isfinite(f["t"]):
         raise SchemaError(f"{what}: t is not finite ({f['t']})")
     return StateData(

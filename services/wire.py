@@ -4,8 +4,8 @@ A State carries ``(n+1)^2 + 2(n+1)`` doubles as packed fields, i.e. the raw litt
 of the arrays. Writing those bytes directly and reading them back as NumPy views (no copy, no
 per-element Python objects) is what keeps a 101 x 101 state in tens of microseconds, where the
 generated message class needs milliseconds. Everything here is plain protobuf encoding: the bytes
-parse with any protobuf library, and :func:`scan` gives up (returns ``None``) on anything it was
-not written for, so the caller can fall back to the generic parser.
+parse with any protobuf library, and :func:`read_state` gives up (returns ``None``) on anything it
+was not written for, so the caller can fall back to the generic parser.
 """
 
 from __future__ import annotations
@@ -69,6 +69,7 @@ def f_packed_varints(field_no: int, values) -> bytes:
 
 
 def _read_varint(buf: bytes, pos: int, end: int) -> tuple[int, int] | None:
+    """``(value, next position)`` of the varint at ``pos``, or None if truncated or longer than 10 bytes."""
     result = shift = 0
     while pos < end:
         b = buf[pos]
@@ -82,69 +83,128 @@ def _read_varint(buf: bytes, pos: int, end: int) -> tuple[int, int] | None:
     return None
 
 
-def scan(buf: bytes) -> dict[int, tuple[int, object]] | None:
-    """Split a message into its fields: ``field number -> (wire type, value)``.
+#: the fields of ``pide.v1.State`` that :func:`read_state` returns, in this order
+STATE_FIELDS = ("schema_version", "run_id", "seq", "t", "n", "tau", "x", "u", "u_shape", "send_mono_ns",
+                "send_wall_ns", "u_applied", "x_rms", "last_rtt_ns", "final", "attempt")
+_UNPACK_D = _DBL.unpack_from
 
-    Varint fields give the (unsigned, 64-bit) integer, fixed64 fields the 8 raw bytes as an
-    unsigned integer, length-delimited fields a ``(offset, length)`` pair into ``buf``.
 
-    Returns
-    -------
-    dict or None
-        ``None`` when the message uses anything this fast path leaves to a full protobuf parser:
-        a field that occurs twice (merge semantics), groups, fixed32, field number 0, or a
-        truncated / overlong encoding.
+def read_state(buf: bytes) -> tuple | None:
+    """The fields of a ``pide.v1.State`` (order of :data:`STATE_FIELDS`), arrays as views of ``buf``.
+
+    One pass over the canonical encoding (every tag one of the State's; packed doubles); the
+    int64 fields are returned as unsigned 64-bit values (see :func:`as_int64`). Returns ``None``
+    for anything else (an unknown or repeated field, unpacked arrays, a truncated or overlong
+    varint, invalid UTF-8), so that the caller can hand the payload to a full protobuf parser.
     """
-    out: dict[int, tuple[int, object]] = {}
-    pos, end = 0, len(buf)
+    end = len(buf)
+    pos = 0
+    sv = seq = n = mono = wall = rtt = attempt = 0
+    final = False
+    t = u_applied = x_rms = 0.0
+    run = ""
+    tau = x = u = shape = None
+    seen = 0
     while pos < end:
-        r = _read_varint(buf, pos, end)
-        if r is None:
-            return None
-        tag, pos = r
-        field_no, wt = tag >> 3, tag & 7
-        if field_no == 0 or field_no in out:
-            return None
-        if wt == WIRE_VARINT:
-            r = _read_varint(buf, pos, end)
-            if r is None:
+        tag = buf[pos]
+        pos += 1
+        if tag == 0x80:                          # field 16 (attempt) has a two-byte tag: 0x80 0x01
+            if pos >= end or buf[pos] != 0x01:
                 return None
-            val, pos = r
-            out[field_no] = (wt, val & _U64)
-        elif wt == WIRE_FIXED64:
+            pos += 1
+            tag = 0x100
+        wt = tag & 7
+        bit = 1 << (tag >> 3)
+        if seen & bit:
+            return None                          # a repeated field: protobuf merge semantics, not ours
+        seen |= bit
+        if wt == 0:
+            if pos >= end:
+                return None
+            b = buf[pos]
+            pos += 1
+            v = b
+            if b >= 0x80:
+                v, shift = b & 0x7F, 7
+                while True:
+                    if pos >= end or shift >= 70:
+                        return None
+                    b = buf[pos]
+                    pos += 1
+                    v |= (b & 0x7F) << shift
+                    if b < 0x80:
+                        break
+                    shift += 7
+                v &= _U64
+            if tag == 0x08:
+                sv = v
+            elif tag == 0x18:
+                seq = v
+            elif tag == 0x28:
+                n = v
+            elif tag == 0x50:
+                mono = v
+            elif tag == 0x58:
+                wall = v
+            elif tag == 0x70:
+                rtt = v
+            elif tag == 0x78:
+                final = v != 0
+            elif tag == 0x100:
+                attempt = v
+            else:
+                return None
+        elif wt == 1:
             if pos + 8 > end:
                 return None
-            out[field_no] = (wt, int.from_bytes(buf[pos:pos + 8], "little"))
+            d = _UNPACK_D(buf, pos)[0]
             pos += 8
-        elif wt == WIRE_LEN:
+            if tag == 0x21:
+                t = d
+            elif tag == 0x61:
+                u_applied = d
+            elif tag == 0x69:
+                x_rms = d
+            else:
+                return None
+        elif wt == 2:
             r = _read_varint(buf, pos, end)
             if r is None:
                 return None
-            length, pos = r
-            if pos + length > end:
+            ln, pos = r
+            if pos + ln > end:
                 return None
-            out[field_no] = (wt, (pos, length))
-            pos += length
+            if tag == 0x12:
+                try:
+                    run = buf[pos:pos + ln].decode("utf-8")
+                except UnicodeDecodeError:
+                    return None
+            elif tag == 0x32 or tag == 0x3A or tag == 0x42:
+                if ln & 7:
+                    return None
+                a = np.frombuffer(buf, dtype="<f8", count=ln >> 3, offset=pos)
+                if tag == 0x32:
+                    tau = a
+                elif tag == 0x3A:
+                    x = a
+                else:
+                    u = a
+            elif tag == 0x4A:
+                shape = packed_varints(buf, pos, ln)
+                if shape is None:
+                    return None
+            else:
+                return None
+            pos += ln
         else:
             return None
-    return out
+    return (sv & 0xFFFFFFFF, run, seq, t, n & 0xFFFFFFFF, tau, x, u, shape, mono, wall, u_applied, x_rms, rtt,
+            final, attempt & 0xFFFFFFFF)
 
 
 def as_int64(v: int) -> int:
     """Two's complement reading of a 64-bit varint (int64 fields)."""
     return v - (1 << 64) if v >= 1 << 63 else v
-
-
-def as_double(bits: int) -> float:
-    """The float64 whose IEEE bits are the unsigned integer ``bits``."""
-    return _DBL.unpack(bits.to_bytes(8, "little"))[0]
-
-
-def packed_doubles(buf: bytes, offset: int, length: int) -> np.ndarray | None:
-    """A read-only float64 view of a packed field (no copy), or None if its length is not a multiple of 8."""
-    if length % 8:
-        return None
-    return np.frombuffer(buf, dtype="<f8", count=length // 8, offset=offset)
 
 
 def packed_varints(buf: bytes, offset: int, length: int) -> list[int] | None:

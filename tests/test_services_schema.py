@@ -128,7 +128,7 @@ def test_file_descriptor_set_decodes_like_a_third_party_client(rng):
     np.testing.assert_array_equal(np.array(msg.u).reshape(21, 21), u)
 
 
-def test_state_arrays_are_views_of_the_payload_not_copies(rng):
+def test_large_state_arrays_are_views_of_the_payload_not_copies(rng):
     tau, x, u = _arrays(100, rng)
     payload = schema.encode_state("r", 1, 0.0, tau, x, u)
     st = schema.decode_state(payload)
@@ -137,9 +137,19 @@ def test_state_arrays_are_views_of_the_payload_not_copies(rng):
         assert not arr.flags.owndata and not arr.flags.writeable and np.shares_memory(arr, np.frombuffer(payload, "u1"))
 
 
-def test_unusual_but_valid_encodings_fall_back_to_the_generic_parser(rng):
-    """Field order, unknown fields and unpacked repeated doubles are all valid protobuf: same result."""
-    tau, x, u = _arrays(4, rng)
+@pytest.mark.parametrize("n", [4, 100])
+def test_both_readers_agree_and_unusual_but_valid_encodings_fall_back(rng, n):
+    """Both readers give the same fields; unknown fields and unpacked repeated doubles are valid protobuf."""
+    tau, x, u = _arrays(n, rng)
+    p = schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=-5, send_wall_ns=2, attempt=3, final=True,
+                            last_rtt_ns=-1)
+    fast, generic = schema._fast_state_fields(p), schema._generic_state_fields(p, "state")
+    assert fast is not None and fast.keys() == generic.keys()
+    for k in fast:
+        if isinstance(fast[k], np.ndarray):
+            np.testing.assert_array_equal(fast[k], generic[k])
+        else:
+            assert fast[k] == generic[k], k
     fast = schema.decode_state(schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=2))
     msg = pb.State.FromString(schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=2))
     # unpacked encoding of "repeated double x = 7" (tag 7, wire type 1, one element at a time) + unknown field 99

@@ -1,0 +1,124 @@
+"""Linux knobs for a steady realtime loop: CPU affinity, SCHED_FIFO, mlockall, garbage-collector pauses.
+
+Each is an option of the node commands (and of ``pide up``, which passes them on), off by default;
+docs/SERVICE.md and the README give the figure each one was measured with. A knob the system does
+not allow (SCHED_FIFO without CAP_SYS_NICE, mlockall over RLIMIT_MEMLOCK) is reported in one
+warning line and the node runs without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import ctypes.util
+import gc
+import logging
+import os
+from dataclasses import dataclass
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+@dataclass
+class RtKnobs:
+    """Which knobs to apply.
+
+    Attributes
+    ----------
+    cpus : list of int
+        CPUs to pin the process to (empty: no pinning).
+    fifo_priority : int
+        SCHED_FIFO priority 1..99 (0: the normal scheduler).
+    mlockall : bool
+        Lock current and future pages in RAM (no page faults in the loop).
+    gc_freeze : bool
+        Move everything allocated at start-up out of the collector's reach (``gc.freeze``) and
+        collect the youngest generation less often, so that collections during the loop are short.
+    """
+
+    cpus: list[int]
+    fifo_priority: int = 0
+    mlockall: bool = False
+    gc_freeze: bool = False
+
+    def any(self) -> bool:
+        """True when some knob is on."""
+        return bool(self.cpus or self.fifo_priority or self.mlockall or self.gc_freeze)
+
+    def to_args(self) -> list[str]:
+        """The command-line options that reproduce these knobs."""
+        out = []
+        if self.cpus:
+            out += ["--cpus", ",".join(str(c) for c in self.cpus)]
+        if self.fifo_priority:
+            out += ["--fifo", str(self.fifo_priority)]
+        if self.mlockall:
+            out.append("--mlockall")
+        if self.gc_freeze:
+            out.append("--gc-freeze")
+        return out
+
+
+def add_rt_args(parser: argparse.ArgumentParser) -> None:
+    """The realtime knobs as options."""
+    g = parser.add_argument_group("realtime knobs (Linux)")
+    g.add_argument("--cpus", default="", metavar="LIST",
+                   help="pin the process to these CPUs, e.g. 1 or 0,1 (default: no pinning)")
+    g.add_argument("--fifo", type=int, default=0, metavar="PRIO",
+                   help="run under SCHED_FIFO at this priority 1..99, needs CAP_SYS_NICE (default: 0, the normal "
+                        "scheduler)")
+    g.add_argument("--mlockall", action="store_true",
+                   help="lock the process's memory in RAM: no page faults in the loop (default: off)")
+    g.add_argument("--gc-freeze", action="store_true",
+                   help="freeze the start-up objects out of the garbage collector and collect less often "
+                        "(default: off)")
+
+
+def knobs_from_args(args: argparse.Namespace) -> RtKnobs:
+    """Validated :class:`RtKnobs` from parsed options (``ValueError`` naming the bad option)."""
+    cpus = []
+    if args.cpus:
+        try:
+            cpus = sorted({int(c) for c in str(args.cpus).split(",") if c.strip()})
+        except ValueError:
+            raise ValueError(f"--cpus must be a comma-separated list of CPU numbers, got {args.cpus!r}") from None
+        n = os.cpu_count() or 1
+        bad = [c for c in cpus if not 0 <= c < n]
+        if bad:
+            raise ValueError(f"--cpus {args.cpus}: this machine has CPUs 0..{n - 1}")
+    if not 0 <= args.fifo <= 99:
+        raise ValueError(f"--fifo must be a priority 1..99 (0: off), got {args.fifo}")
+    return RtKnobs(cpus=cpus, fifo_priority=args.fifo, mlockall=args.mlockall, gc_freeze=args.gc_freeze)
+
+
+def apply(knobs: RtKnobs, log: logging.Logger) -> dict[str, str]:
+    """Apply the knobs to this process; return what each one did (``"on"`` or why not)."""
+    done: dict[str, str] = {}
+    if knobs.cpus:
+        try:
+            os.sched_setaffinity(0, knobs.cpus)
+            done["cpus"] = ",".join(map(str, knobs.cpus))
+        except OSError as exc:
+            done["cpus"] = f"not applied: {exc.strerror}"
+    if knobs.fifo_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(knobs.fifo_priority))
+            done["fifo"] = str(knobs.fifo_priority)
+        except (OSError, AttributeError) as exc:
+            done["fifo"] = f"not applied: {getattr(exc, 'strerror', None) or exc}"
+    if knobs.mlockall:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            done["mlockall"] = "on"
+        else:
+            done["mlockall"] = f"not applied: {os.strerror(ctypes.get_errno())}"
+    if knobs.gc_freeze:
+        gc.collect()
+        gc.freeze()
+        gen0, gen1, gen2 = gc.get_threshold()
+        gc.set_threshold(max(gen0, 50_000), gen1, gen2)
+        done["gc_freeze"] = "on"
+    for k, v in done.items():
+        if v.startswith("not applied"):
+            log.warning(f"realtime knob --{k.replace('_', '-')} {v}")
+    return done
