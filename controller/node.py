@@ -70,6 +70,7 @@ class RunContext:
     """What the controller knows about one run."""
 
     run: str
+    control_key: str = ""
     meta: schema.MetaData | None = None
     scenario: Scenario | None = None
     gate: SeqGate | None = None
@@ -176,7 +177,7 @@ class ControllerNode(Node):
         with self._lock:
             ctx = self.runs.get(run)
             if ctx is None:
-                ctx = self.runs[run] = RunContext(run)
+                ctx = self.runs[run] = RunContext(run, control_key=keys.control(run))
             return ctx
 
     def _on_alive(self, node: str, alive: bool, key: str) -> None:
@@ -404,41 +405,48 @@ class ControllerNode(Node):
 
     def _compute(self, items: list[tuple]) -> None:
         """Controls for a list of ``(ctx, state, recv_ns)``; applied ones first, then the shadows."""
-        self.record("batch_size", len(items))
+        if self.use_worker:
+            self.record("batch_size", len(items))
         with self._compute_lock:
             answered = self._compute_law(items, self.backend_name, shadow=False)
             if self.shadow_name:
                 self._compute_law(answered, self.shadow_name, shadow=True)
 
     def _compute_law(self, items: list[tuple], name: str, shadow: bool) -> list[tuple]:
+        if len(items) == 1:       # the one-run hot path: no grouping
+            ctx = items[0][0]
+            b = ctx.backends[name]
+            return self._publish(items, [self._one(b, name, *items[0])], name, shadow, b)
         groups: dict[int, list[tuple]] = {}
         for it in items:
             groups.setdefault(id(it[0].backends[name]), []).append(it)
         done = []
         for group in groups.values():
             b = group[0][0].backends[name]
-            if len(group) == 1:
-                results = [self._one(b, name, *group[0])]
+            results = [self._one(b, name, *group[0])] if len(group) == 1 else self._batch(b, name, group)
+            done += self._publish(group, results, name, shadow, b)
+        return done
+
+    def _publish(self, group: list[tuple], results: list[tuple], name: str, shadow: bool, b) -> list[tuple]:
+        """Publish the finite controls of a group (the others are rejected with the reason); return the answered."""
+        done = []
+        for (ctx, st, t_recv), (U, dt, gain_ns, err) in zip(group, results):
+            if err is not None or not math.isfinite(U):
+                why = err or f"backend {name} returned non-finite U = {U}"
+                self._reject(ctx.run, "backend refused" if err else "non-finite U",
+                             f"state seq {st.seq} rejected by {'shadow ' if shadow else ''}backend {name}: {why}"
+                             + ("" if err else "; not published"), seq=st.seq)
+                continue
+            self.put(keys.shadow(ctx.run, name) if shadow else ctx.control_key, schema.encode_control(
+                ctx.run, st.seq, U, name, compute_ns=dt, state_send_mono_ns=st.send_mono_ns,
+                state_recv_mono_ns=t_recv, t=st.t, shadow=shadow, gain_solve_ns=gain_ns))
+            if shadow:
+                ctx.shadowed += 1
             else:
-                results = self._batch(b, name, group)
-            for (ctx, st, t_recv), (U, dt, gain_ns, err) in zip(group, results):
-                if err is not None or not math.isfinite(U):
-                    why = err or f"backend {name} returned non-finite U = {U}"
-                    self._reject(ctx.run, "backend refused" if err else "non-finite U",
-                                 f"state seq {st.seq} rejected by {'shadow ' if shadow else ''}backend {name}: {why}"
-                                 + ("" if err else "; not published"), seq=st.seq)
-                    continue
-                key = keys.shadow(ctx.run, name) if shadow else keys.control(ctx.run)
-                self.put(key, schema.encode_control(
-                    ctx.run, st.seq, U, name, compute_ns=dt, state_send_mono_ns=st.send_mono_ns,
-                    state_recv_mono_ns=t_recv, t=st.t, shadow=shadow, gain_solve_ns=gain_ns))
-                if shadow:
-                    ctx.shadowed += 1
-                else:
-                    ctx.answered += 1
-                    done.append((ctx, st, t_recv))
-            for ev in b.drain_events():
-                self.note(group[0][0].run, LogLevel.WARNING, ev.kind, ev.text, value=ev.value, always=True)
+                ctx.answered += 1
+                done.append((ctx, st, t_recv))
+        for ev in b.drain_events():
+            self.note(group[0][0].run, LogLevel.WARNING, ev.kind, ev.text, value=ev.value, always=True)
         return done
 
     def _one(self, b, name: str, ctx: RunContext, st, t_recv: int) -> tuple[float, int, int, str | None]:

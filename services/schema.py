@@ -284,35 +284,31 @@ def _state_layout(run_id: str, m: int) -> tuple[bytes, ...]:
 _EMPTY = np.empty(0)
 
 
-def _fast_state_fields(payload: bytes) -> dict | None:
-    """The State's fields with the arrays as views of ``payload``; None to use the generic parser."""
+_PB_STATE = pb.State
+
+
+def _fast_state_fields(payload: bytes) -> tuple | None:
+    """The State's fields (order of :data:`services.wire.STATE_FIELDS`), arrays as views; None to use protobuf."""
     f = wire.read_state(payload)
     if f is None:
         return None
-    out = dict(zip(wire.STATE_FIELDS, f))
-    for name in ("send_mono_ns", "send_wall_ns", "last_rtt_ns"):
-        out[name] = wire.as_int64(out[name])
-    for name in ("tau", "x", "u"):
-        if out[name] is None:
-            out[name] = _EMPTY
-    if out["u_shape"] is None:
-        out["u_shape"] = []
-    else:
-        out["u_shape"] = [v & 0xFFFFFFFF for v in out["u_shape"]]
-    return out
+    (sv, run, seq, t, n, tau, x, u, shape, mono, wall, u_applied, x_rms, rtt, final, attempt) = f
+    return (sv, run, seq, t, n, _EMPTY if tau is None else tau, _EMPTY if x is None else x,
+            _EMPTY if u is None else u, [] if shape is None else [v & 0xFFFFFFFF for v in shape],
+            wire.as_int64(mono), wire.as_int64(wall), u_applied, x_rms, wire.as_int64(rtt), final, attempt)
 
 
-def _generic_state_fields(payload: bytes, what: str) -> dict:
-    msg = pb.State()
+def _generic_state_fields(payload: bytes, what: str) -> tuple:
+    """The same fields through the generated (C) protobuf parser, arrays copied into float64 arrays."""
+    msg = _PB_STATE()
     try:
-        msg.ParseFromString(bytes(payload))
+        msg.ParseFromString(payload)
     except DecodeError as exc:
         raise SchemaError(f"{what}: payload ({len(payload)} bytes) is not a pide.v1.State protobuf: {exc}") from None
-    out = {name: getattr(msg, name) for name in wire.STATE_FIELDS}
-    for name in ("tau", "x", "u"):
-        out[name] = np.asarray(out[name], dtype=np.float64)
-    out["u_shape"] = list(out["u_shape"])
-    return out
+    f64 = np.float64
+    return (msg.schema_version, msg.run_id, msg.seq, msg.t, msg.n, np.asarray(msg.tau, f64), np.asarray(msg.x, f64),
+            np.asarray(msg.u, f64), list(msg.u_shape), msg.send_mono_ns, msg.send_wall_ns, msg.u_applied,
+            msg.x_rms, msg.last_rtt_ns, msg.final, msg.attempt)
 
 
 def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = None) -> StateData:
@@ -339,44 +335,49 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
     SchemaError
         Not a State, wrong version / run / size, or a non-finite t, tau, x or u.
     """
-    payload = bytes(payload) if not isinstance(payload, bytes) else payload
+    if not isinstance(payload, bytes):
+        payload = bytes(payload)
     # the generated (C) parser is cheaper for small states; its per-element array conversion makes the
     # one-pass view reader cheaper from about n = 90 (measured in instructions: docs/SERVICE.md)
     f = _fast_state_fields(payload) if len(payload) >= FAST_DECODE_BYTES else None
     if f is None:
         f = _generic_state_fields(payload, "state")
-    if f["schema_version"] != SCHEMA_VERSION:
-        raise SchemaError(f"state: schema_version {f['schema_version']}, expected {SCHEMA_VERSION}"
-                          + (" (field missing or payload of another type?)" if f["schema_version"] == 0 else ""))
-    what = f"state seq {f['seq']}"
-    if run_id is not None and f["run_id"] != run_id:
-        raise SchemaError(f"{what}: run_id {f['run_id']!r}, expected {run_id!r}")
-    nn = f["n"]
+    (sv, run, seq, t, nn, tau, x, u, shape, mono, wall, u_applied, x_rms, rtt, final, attempt) = f
     m = nn + 1
+    if (sv != SCHEMA_VERSION or (run_id is not None and run != run_id) or nn < 1 or (n is not None and nn != n)
+            or tau.size != m or x.size != m or u.size != m * m or shape != [m, m]):
+        _state_error(f, run_id, n)                 # says which check failed (the rare path)
+    u = u.reshape(m, m)
+    # one sum of everything: finite unless some value is NaN/inf (or the sum overflows near 1e308)
+    if not math.isfinite(float(tau.sum() + x.sum() + u.sum())):
+        what = f"state seq {seq}"
+        _finite("tau", tau, what)
+        _finite("x", x, what)
+        _finite("u", u, what)
+    if not math.isfinite(t):
+        raise SchemaError(f"state seq {seq}: t is not finite ({t})")
+    return StateData(run, seq, t, nn, tau, x, u, mono, wall, u_applied, x_rms, rtt, final, attempt)
+
+
+def _state_error(f: tuple, run_id: str | None, n: int | None) -> None:
+    """Raise the SchemaError naming the first failed check of :func:`decode_state`."""
+    (sv, run, seq, _t, nn, tau, x, u, shape, *_rest) = f
+    m = nn + 1
+    if sv != SCHEMA_VERSION:
+        raise SchemaError(f"state: schema_version {sv}, expected {SCHEMA_VERSION}"
+                          + (" (field missing or payload of another type?)" if sv == 0 else ""))
+    what = f"state seq {seq}"
+    if run_id is not None and run != run_id:
+        raise SchemaError(f"{what}: run_id {run[:80]!r}, expected {run_id!r}")
     if nn < 1:
         raise SchemaError(f"{what}: n = {nn}, must be >= 1")
     if n is not None and nn != n:
         raise SchemaError(f"{what}: n = {nn}, this node expects n = {n}")
-    tau, x, u = f["tau"], f["x"], f["u"]
     if tau.size != m or x.size != m:
         raise SchemaError(f"{what}: tau has {tau.size} and x has {x.size} values, expected n+1 = {m}")
     if u.size != m * m:
         raise SchemaError(f"{what}: u has {u.size} values, expected (n+1)^2 = {m * m}")
-    if f["u_shape"] != [m, m]:
-        raise SchemaError(f"{what}: u_shape {f['u_shape']}, expected [{m}, {m}]")
-    u = u.reshape(m, m)
-    # one sum of everything: finite unless some value is NaN/inf (or the sum overflows near 1e308)
-    if not math.isfinite(float(tau.sum() + x.sum() + u.sum())):
-        _finite("tau", tau, what)
-        _finite("x", x, what)
-        _finite("u", u, what)
-    if not math.isfinite(f["t"]):
-        raise SchemaError(f"{what}: t is not finite ({f['t']})")
-    return StateData(
-        run_id=f["run_id"], seq=f["seq"], t=f["t"], n=nn, tau=tau, x=x, u=u,
-        send_mono_ns=f["send_mono_ns"], send_wall_ns=f["send_wall_ns"], u_applied=f["u_applied"],
-        x_rms=f["x_rms"], last_rtt_ns=f["last_rtt_ns"], final=f["final"], attempt=f["attempt"],
-    )
+    raise SchemaError(f"{what}: u_shape {shape[:8]}, expected [{m}, {m}]")
 
 
 # ----------------------------------------------------------------------------- Control

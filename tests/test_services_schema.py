@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-from services import keys, schema
+from services import keys, schema, wire
 from services import pide_pb2 as pb
 from services.session import SessionOptions, add_session_args, make_config, options_from_args
 
@@ -144,12 +144,12 @@ def test_both_readers_agree_and_unusual_but_valid_encodings_fall_back(rng, n):
     p = schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=-5, send_wall_ns=2, attempt=3, final=True,
                             last_rtt_ns=-1)
     fast, generic = schema._fast_state_fields(p), schema._generic_state_fields(p, "state")
-    assert fast is not None and fast.keys() == generic.keys()
-    for k in fast:
-        if isinstance(fast[k], np.ndarray):
-            np.testing.assert_array_equal(fast[k], generic[k])
+    assert fast is not None and len(fast) == len(generic)
+    for name, a, b in zip(wire.STATE_FIELDS, fast, generic):
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b)
         else:
-            assert fast[k] == generic[k], k
+            assert a == b, name
     fast = schema.decode_state(schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=2))
     msg = pb.State.FromString(schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=2))
     # unpacked encoding of "repeated double x = 7" (tag 7, wire type 1, one element at a time) + unknown field 99
