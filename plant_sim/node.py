@@ -259,7 +259,8 @@ class PlantRun:
         run = self.run
         self.node.subscribe(keys.control(run), self._on_control, "control subscriber")
         self.node.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), self.meta_payload), "meta queryable")
-        self.node.watch_alive(run, self._on_alive)
+        if self.settings.mode is RunMode.LOCKSTEP:   # realtime falls back on its own; lockstep must notice
+            self.node.watch_alive(run, self._on_alive)
         self.node.publisher(keys.state(run))
         self.node.declare_alive(run)
 
