@@ -1,7 +1,7 @@
 """The backstepping kernel K(s, q) on 0 <= s <= q <= 1, marched diagonal by diagonal.
 
 Integrating the kernel PDE ``K_s + K_q = f(s,q) - int_s^q K(s,r) f(r,q) dr`` along its
-characteristic from ``(sigma, 1)``, ``sigma = s + 1 - q``, gives (``shared/notes/math.md``)
+characteristic from ``(sigma, 1)``, ``sigma = s + 1 - q``, gives (docs/MATH.md)
 
     K(s,q) = B(sigma) - int_q^1 f(theta - d, theta) dtheta
              + int_s^sigma int_theta^{theta+d} K(theta, r) f(r, theta + d) dr dtheta,   d = q - s,

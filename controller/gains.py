@@ -1,6 +1,6 @@
 """Gain arrays of the exact backstepping law for one delay profile.
 
-For fixed tau the law is linear in the measured state (``shared/notes/math.md``):
+For fixed tau the law is linear in the measured state (docs/MATH.md):
 
     U = int_0^1 K(0,q) x(q) dq - int_0^{q*} c(q) u(q, q/tau(q)) dq
         + int_0^1 int_0^{min(tau(q), q)} c(q) K(p,q) u(q, p/tau(q)) dp dq        (D2; D1: q* = 1, min = q)

@@ -111,7 +111,8 @@ def failover(args) -> dict:
     routers = [subprocess.Popen([*NODE_COMMAND, "router", "--listen", ra], stderr=subprocess.DEVNULL, env=env),
                subprocess.Popen([*NODE_COMMAND, "router", "--listen", rb, "--connect", ra], stderr=subprocess.DEVNULL,
                                 env=env)]
-    time.sleep(1.0)   # the routers' sessions open before the clients connect to them
+    for port in (p_ra, p_rb):   # a Zenoh client fails at once without its router: wait until both listen
+        _wait_listening(port, 30.0)
     ctl = {nm: _controller(f"{prefix}/*", args.backend, "", [rb], mode="client", replica=nm) for nm in ("a", "b")}
     scenarios = _steps_scenarios(args, args.seconds)
     log = runtime.setup_logging("bench-failover", level="WARNING")
@@ -159,6 +160,20 @@ def failover(args) -> dict:
                          "failover_s_median": sorted(gaps)[len(gaps) // 2] if gaps else None,
                          "misses_during_failover": t.get("misses_after", 0) - t.get("misses_before", 0),
                          "topology": "fleet (client) -> router A <-> router B <- replicas a, b (client)"})
+
+
+def _wait_listening(port: int, timeout: float) -> None:
+    """Block until something accepts TCP connections on 127.0.0.1:port (RuntimeError after ``timeout`` s)."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            s.settimeout(0.5)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError(f"no router listening on 127.0.0.1:{port} after {timeout} s")
 
 
 def check(args) -> None:

@@ -86,6 +86,7 @@ class Recorder(Node):
         self.plant_lost_at: int | None = None
         self.rejected = 0
         self.dropped = 0
+        self.other_runs = 0   # samples of runs nested under this run id, not recorded
         self.meta_written = False
         self.tap = None    # the live view's ``offer(key, payload, log_time_ns)``, called for every sample written
 
@@ -123,6 +124,11 @@ class Recorder(Node):
             return
         try:
             run, kind, detail = keys.parse(key)
+            if run != self.run:
+                # pide/<run>/** also matches runs nested under this id (a fleet "fleet/p000" under "fleet"):
+                # they are other runs, recorded by their own recorders
+                self.other_runs += 1
+                return
             type_name = keys.message_type(key)
             msg = schema.decode_any(type_name, data)
             if getattr(msg, "run_id", run) != run:
@@ -193,7 +199,7 @@ class Recorder(Node):
             "lost_total": sum(lost.values()),
             "summaries_from": sorted(self.summaries),
             "rejected": self.rejected, "rejected_kept": self.rejected_channel.count,
-            "dropped_queue_full": self.dropped,
+            "dropped_queue_full": self.dropped, "other_runs_ignored": self.other_runs,
         }
 
     def finish(self, reason: str) -> dict:

@@ -29,7 +29,7 @@ def exact_kernel_f0(s, q, a, tau0):
 
 @pytest.mark.parametrize("tau0, min_order, tol", [
     (0.3, 1.8, 2e-4),    # kink line q - s = tau(1) on grid diagonals: second order
-    (0.237, 1.0, 1e-3),  # kink between diagonals: first order near it (math.md)
+    (0.237, 1.0, 1e-3),  # kink between diagonals: first order near it (docs/MATH.md)
 ])
 def test_matches_exact_solution(tau0, min_order, tol):
     a = 20.0
