@@ -1,4 +1,4 @@
-"""The exact law in closed loop: the paper's examples and finite-time convergence (math.md identity 1)."""
+"""The exact law in closed loop: the paper's examples and finite-time convergence (docs/MATH.md, the target system)."""
 
 import json
 import subprocess
@@ -65,7 +65,7 @@ def test_cli_reports_bad_input():
 
 
 def test_sampled_law_on_a_fine_plant_needs_anti_aliased_sensors():
-    """math.md: the sampled exact law diverges in D2 on an accurate plant with point samples.
+    """docs/MATH.md: the sampled exact law diverges in D2 on an accurate plant with point samples.
 
     The published grid (n = 20) aliases the plant's short waves (M = 200); the law's
     quadrature weights them fully, with |K(0,1)| ~ 15. Local averages remove that path."""
