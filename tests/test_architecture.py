@@ -21,8 +21,7 @@ def test_import_contracts_are_kept():
 
 
 @pytest.mark.parametrize("argv", [
-    ["simulate", "--T", "0.5", "--json"],
-    ["bench", "latency", "--n", "10", "--count", "50", "--json"],
+    ["simulate", "--T", "0.5", "--json"],      # (bench latency --json: tests/test_services_bench.py)
 ])
 def test_json_output_is_one_object_on_stdout_with_the_logs_on_stderr(argv):
     r = subprocess.run([sys.executable, "-m", "pide_cli", *argv], capture_output=True, text=True, timeout=180,

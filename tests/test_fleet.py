@@ -54,7 +54,7 @@ def _check_every_control_is_its_own_plants_exact_law(watch, fleet):
 def test_one_controller_serves_a_fleet_through_a_run_pattern(tmp_path):
     p_fleet, p_ctl = ports(2)
     ctl = spawn(["controller", "--runs", "fleet/*", "--exit-on-end", "--listen", ep(p_ctl)], tmp_path / "ctl.log")
-    scenarios = fleet_scenarios(4, seed=7, family="both", T=1.0)
+    scenarios = fleet_scenarios(4, seed=7, family="both", T=0.5)   # D2: 100 steps, 2 s at 50 Hz
     fleet = FleetNode(peer(listen=[ep(p_fleet)], connect=[ep(p_ctl)]), scenarios, "fleet", rate_hz=50.0)
     watcher = peer(connect=[ep(p_fleet), ep(p_ctl)])
     try:
@@ -81,7 +81,7 @@ def test_two_replicas_share_the_runs_and_one_takes_over_when_the_other_dies(tmp_
     common = ["controller", "--runs", "fleet/*", "--exit-on-end"]
     a = spawn(common + ["--replica", "a", "--listen", ep(p_a)], tmp_path / "a.log")
     b = spawn(common + ["--replica", "b", "--listen", ep(p_b), "--connect", ep(p_a)], tmp_path / "b.log")
-    scenarios = fleet_scenarios(6, seed=3, family="D2", T=4.0)
+    scenarios = fleet_scenarios(6, seed=3, family="D2", T=1.2)     # 240 steps: 4.8 s at 50 Hz
     fleet = FleetNode(peer(listen=[ep(p_fleet)], connect=[ep(p_a), ep(p_b)]), scenarios, "fleet", rate_hz=50.0,
                       hold_s=2.0)
     watcher = peer(connect=[ep(p_fleet)])

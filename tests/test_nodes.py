@@ -59,8 +59,9 @@ def test_plant_applies_only_finite_controls_answering_its_seq():
             pub.put(schema.encode_control(run, st.seq, law.control(st.tau, st.x, st.u), "law"))
 
         sub = resp.declare_subscriber(keys.state(run), zenoh.handlers.Callback(answer, indirect=False))
-        wait_until(lambda: pub.matching_status, 10, "the plant's control subscriber")
-        time.sleep(0.2)
+        wait_until(lambda: pub.matching_status.matching, 10, "the plant's control subscriber")
+        state_pub = node.publisher(keys.state(run))
+        wait_until(lambda: state_pub.matching_status.matching, 10, "the responder's state subscriber")
         res = node.run_loop()
         out = res.summary
         sub.undeclare()

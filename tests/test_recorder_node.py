@@ -107,11 +107,12 @@ def test_recorder_reports_lost_messages(tmp_path):
 def test_recorder_finishes_the_file_on_sigterm(tmp_path):
     run = "rec-c"
     (port,) = ports(1)
-    proc, out = _start_recorder(tmp_path, run, port)
+    proc, out = _start_recorder(tmp_path, run, port, "--flush-interval", "0.05")
     bus = _bus(run, port)
     try:
         _publish_states(bus, 0, 20)
-        time.sleep(0.5)
+        # the recorder flushes a chunk every 50 ms: once all 20 are in the file they were received
+        wait_until(lambda: len(read_run(out).states()) == 20, 20, "the 20 states in the file")
     finally:
         bus.close()
     proc.send_signal(signal.SIGTERM)
@@ -128,7 +129,7 @@ def test_sigkilled_recorder_leaves_a_file_readable_to_its_last_chunk(tmp_path):
     bus = _bus(run, port)
     try:
         _publish_states(bus, 0, 30)
-        time.sleep(1.0)  # several flush intervals: these 30 are in closed chunks
+        wait_until(lambda: len(read_run(out).states()) == 30, 20, "the first 30 states in closed chunks")
         _publish_states(bus, 30, 35)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
