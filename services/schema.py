@@ -521,7 +521,7 @@ def decode_meta(payload: bytes, *, run_id: str | None = None) -> MetaData:
     _check_name(msg.run_id, "run id", "run metadata")
     try:
         scenario = json.loads(msg.scenario_json)
-    except (json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:   # JSONDecodeError, or an integer beyond int()'s digit limit
         raise SchemaError(f"run metadata: scenario_json is not JSON: {exc}") from None
     if not isinstance(scenario, dict):
         raise SchemaError(f"run metadata: scenario_json is a JSON {type(scenario).__name__}, not an object")
@@ -663,7 +663,7 @@ def decode_summary(payload: bytes, *, run_id: str | None = None) -> SummaryData:
                           f"{', '.join(s.value for s in NodeStatus)}") from None
     try:
         stats = json.loads(msg.stats_json) if msg.stats_json else {}
-    except (json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:   # JSONDecodeError, or an integer beyond int()'s digit limit
         raise SchemaError(f"node summary: stats_json is not JSON: {exc}") from None
     if not isinstance(stats, dict):
         raise SchemaError(f"node summary: stats_json is a JSON {type(stats).__name__}, not an object")
