@@ -30,7 +30,8 @@ ALL = f"{PREFIX}/**"
 #: most chunks in a run id
 MAX_RUN_CHUNKS = 8
 
-_CHUNK = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+#: one key chunk, matched with fullmatch (a "$" anchor would let a trailing newline through)
+_CHUNK = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
 
 #: key kind -> protobuf message type name carried on it
 MESSAGE_TYPES: dict[str, str] = {
@@ -58,7 +59,7 @@ def check_chunk(value: str, what: str) -> str:
     what : str
         Its role, used in the error message (e.g. ``"node name"``).
     """
-    if not isinstance(value, str) or not _CHUNK.match(value):
+    if not isinstance(value, str) or not _CHUNK.fullmatch(value):
         shown = value[:60] if isinstance(value, str) else value
         raise ValueError(
             f"invalid {what} {shown!r}: use letters, digits, '_', '-' or '.' only, starting with a letter or digit "
@@ -75,7 +76,7 @@ def check_run(value: str, what: str = "run id") -> str:
     if len(chunks) > MAX_RUN_CHUNKS:
         raise ValueError(f"invalid {what} {value[:60]!r}: at most {MAX_RUN_CHUNKS} '/'-separated parts")
     for c in chunks:
-        if not _CHUNK.match(c):
+        if not _CHUNK.fullmatch(c):
             raise ValueError(f"invalid {what} {value[:60]!r}: each '/'-separated part uses letters, digits, "
                              f"'_', '-' or '.' only, starting with a letter or digit (no '*', spaces)")
         if c in KIND_WORDS:
@@ -178,7 +179,7 @@ def parse(key: str) -> tuple[str, str, str | None]:
         raise ValueError(f"not a pide key: {shown!r} (invalid run id)") from None
     if kind in _PLAIN_KINDS and not rest:
         return run, kind, None
-    if kind in _NAMED_KINDS and len(rest) == 1 and _CHUNK.match(rest[0]):
+    if kind in _NAMED_KINDS and len(rest) == 1 and _CHUNK.fullmatch(rest[0]):
         return run, kind, rest[0]
     raise ValueError(f"not a pide key: {shown!r} (unknown kind {kind!r} or wrong number of parts)")
 

@@ -41,7 +41,7 @@ DEFAULT_SANS: tuple[str, ...] = ("IP:127.0.0.1", "DNS:localhost", "DNS:router")
 
 CA_CERT = "ca.pem"
 
-_ROLE = re.compile(r"^[a-z][a-z0-9_-]{0,62}$")
+_ROLE = re.compile(r"[a-z][a-z0-9_-]{0,62}")   # fullmatch: "$" would let a trailing newline through
 _CLOCK_SKEW = _dt.timedelta(minutes=5)  # certificates are valid from a little before their creation
 
 
@@ -69,7 +69,7 @@ class RoleFiles:
 
 def check_role(role: str) -> str:
     """Return ``role`` if it is a valid role name (lower-case letters, digits, ``_``, ``-``), else raise."""
-    if not isinstance(role, str) or not _ROLE.match(role):
+    if not isinstance(role, str) or not _ROLE.fullmatch(role):
         raise SecurityError(f"invalid role {role!r}: use lower-case letters, digits, '_' or '-', starting with a letter")
     return role
 
@@ -88,7 +88,7 @@ def parse_san(text: str):
         except ValueError:
             if kind.upper() == "IP":
                 raise SecurityError(f"--san {text!r}: not an IP address") from None
-    if not re.match(r"^(\*\.)?[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?$", value):
+    if not re.fullmatch(r"(\*\.)?[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?", value):
         raise SecurityError(f"--san {text!r}: expected DNS:name, IP:address or a host name")
     return x509.DNSName(value)
 
