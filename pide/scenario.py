@@ -228,6 +228,12 @@ class Scenario:
     def from_dict(cls, d: dict, name: str | None = None) -> "Scenario":
         """Build from the structure of a scenario file (see the module docstring)."""
         known = {"name", "description", "functions", "grid", "time", "plant", "domain"}
+        if not isinstance(d, dict):
+            raise ScenarioError(f"scenario: expected a table of sections, got a {type(d).__name__}")
+        for section in ("functions", "grid", "time", "plant"):
+            # (a RunMeta from the bus carries any JSON here: a string or a list must be refused, not indexed)
+            if section in d and not isinstance(d[section], dict):
+                raise ScenarioError(f"scenario: [{section}] must be a table, got a {type(d[section]).__name__}")
         extra = set(d) - known
         if extra:
             raise ScenarioError(f"scenario: unknown top-level key(s) {sorted(extra)}; expected {sorted(known)}")
