@@ -29,7 +29,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pide.expr import MAX_DEPTH, MAX_LENGTH, Expression, ExpressionError
+from pide.expr import ARITY, FUNCTIONS, MAX_DEPTH, MAX_LENGTH, Expression, ExpressionError
 from pide.scenario import Scenario
 from services import keys, schema
 from services import pide_pb2 as pb
@@ -58,6 +58,7 @@ run_ids = st.lists(_chunk, min_size=1, max_size=3).map("/".join)
 _name_alphabet = st.sampled_from(list("aZ09_.-/*") + ["state", "end", "\n", " ", "\x00", "é", "**"])
 name_like = st.one_of(run_ids, st.lists(_name_alphabet, max_size=12).map("".join), st.text(max_size=20))
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
+_MOSTLY = st.integers(0, 3).map(bool)   # True 3 times in 4
 small_n = st.integers(min_value=0, max_value=5)
 
 
@@ -65,7 +66,7 @@ small_n = st.integers(min_value=0, max_value=5)
 def doubles(k: int) -> st.SearchStrategy[list[float]]:
     """``k`` float64 values: any bit pattern (NaN, inf, subnormal, -0.0 included), or one repeated value."""
     return st.one_of(st.binary(min_size=8 * k, max_size=8 * k).map(lambda b: np.frombuffer(b, "<f8").tolist()),
-                     floats.map(lambda v: [v] * k))
+                     floats.map(lambda v: [v] * k), st.floats(-1e3, 1e3).map(lambda v: [v + i for i in range(k)]))
 
 
 _VERSIONS = st.sampled_from([schema.SCHEMA_VERSION] * 3 + [0, 1, 7])
@@ -79,6 +80,8 @@ _STATUSES = st.one_of(st.sampled_from([s.value for s in NodeStatus]), _SHORT_TEX
 _PUBLISHED = st.lists(st.tuples(st.booleans(), run_ids, st.sampled_from(
     ["state", "meta", "control", "event/x", "end/plant", "event/a b", "alive/x", "nokind", "", "state/extra"])),
     max_size=3)
+_RUN_OR_NAME = st.one_of(run_ids, name_like)
+_POSITIVE = st.one_of(st.floats(1e-4, 1e3), floats)
 _VERSIONS_MAP = st.dictionaries(st.text(max_size=5), st.text(max_size=5), max_size=3)
 
 
@@ -90,10 +93,11 @@ def packed(fmt: str) -> st.SearchStrategy[tuple]:
 
 #: State.seq, send_mono_ns, send_wall_ns, u_applied, x_rms, last_rtt_ns, attempt
 _STATE_SCALARS = packed("<QqqddqI")
-_STATE_VERSIONS = st.sampled_from([schema.SCHEMA_VERSION] * 6 + [0, 1, 3, U32])
+_STATE_VERSIONS = st.sampled_from([schema.SCHEMA_VERSION] * 12 + [0, 1, 3, U32])
 _RUN_OR_TEXT = st.one_of(run_ids, st.text(max_size=12))
 _U32S = st.integers(0, U32)
 _SIZE_SLACK = st.integers(-3, 2)
+_TIMES = st.one_of(st.floats(0, 1e4), floats)
 _BAD_SHAPE = st.lists(_U32S, max_size=3)
 
 
@@ -102,15 +106,15 @@ def state_messages(draw) -> pb.State:
     """A ``pide.v1.State`` with random fields: mostly consistent sizes, sometimes not, any float."""
     n = draw(small_n)
     m = n + 1
-    consistent = draw(st.booleans())
+    consistent = draw(_MOSTLY)
 
     def arr(size):
         return draw(doubles(size if consistent else max(0, size + draw(_SIZE_SLACK))))
 
     seq, mono, wall, u_applied, x_rms, rtt, attempt = draw(_STATE_SCALARS)
     return pb.State(
-        schema_version=draw(_STATE_VERSIONS), run_id=draw(_RUN_OR_TEXT), seq=seq, t=draw(floats),
-        n=n if draw(st.booleans()) else draw(_U32S), tau=arr(m), x=arr(m), u=arr(m * m),
+        schema_version=draw(_STATE_VERSIONS), run_id=draw(_RUN_OR_TEXT), seq=seq, t=draw(_TIMES),
+        n=n if draw(_MOSTLY) else draw(_U32S), tau=arr(m), x=arr(m), u=arr(m * m),
         u_shape=[m, m] if consistent else draw(_BAD_SHAPE), send_mono_ns=mono, send_wall_ns=wall,
         u_applied=u_applied, x_rms=x_rms, last_rtt_ns=rtt, final=draw(st.booleans()), attempt=attempt,
     )
@@ -241,11 +245,29 @@ def _scenario_dicts() -> st.SearchStrategy[dict]:
         "scheme": st.one_of(st.sampled_from(["upwind", "characteristics"]), any_value),
         "cells": st.one_of(st.integers(0, 400), any_value), "dt": st.one_of(st.none(), any_value),
         "sensor": st.one_of(st.sampled_from(["point", "average"]), any_value)})
-    return st.fixed_dictionaries({}, optional={
+    anything = st.fixed_dictionaries({}, optional={
         "name": st.one_of(st.text(max_size=8), any_value), "description": any_value,
         "functions": st.one_of(functions, any_value), "grid": st.one_of(grid, any_value),
         "time": st.one_of(time_, any_value), "plant": st.one_of(plant, any_value), "domain": any_value,
         "other": any_value})
+    # a valid scenario (a short run of paper-d2) with up to two of its values replaced by anything
+    base = Scenario.from_dict({"functions": {"c": "20*(1-s)", "f": "5*cos(2*pi*s) + 5*sin(2*pi*q)",
+                                             "tau": "0.5*exp(-1.6*s)", "x0": "5*cos(4*arccos(s-0.2))"},
+                               "grid": {"n": 8}, "time": {"T": 0.05}}).to_dict()
+    leaves = [(sec, k) for sec, v in base.items() if isinstance(v, dict) for k in v] + [(k, None) for k in base]
+
+    def replace(changes):
+        d = json.loads(json.dumps(base))
+        for i, value in changes:
+            sec, k = leaves[i % len(leaves)]
+            if k is None:
+                d[sec] = value
+            else:
+                d[sec][k] = value
+        return d
+
+    edited = st.lists(st.tuples(st.integers(0, 1000), any_value), max_size=2).map(replace)
+    return st.one_of(edited, anything)
 
 
 JSON_TEXTS = _json_texts()
@@ -259,12 +281,12 @@ def meta_payloads(draw) -> list[bytes]:
     if draw(_ONE_IN_TEN) == 0:
         return [draw(_RANDOM_BYTES)]
     n = draw(small_n)
-    k = n + 1 if draw(st.booleans()) else draw(small_n)
+    k = n + 1 if draw(_MOSTLY) else draw(small_n)
     msg = pb.RunMeta(
-        schema_version=draw(_VERSIONS), run_id=draw(name_like),
+        schema_version=draw(_VERSIONS), run_id=draw(_RUN_OR_NAME),
         scenario_json=draw(st.one_of(SCENARIO_DICTS.map(json.dumps), JSON_TEXTS)), n=n,
-        s=draw(doubles(k)), r=draw(doubles(k)), control_period=draw(floats), steps=draw(_U64S), mode=draw(MODES),
-        rate_hz=draw(floats), versions=draw(_VERSIONS_MAP), scheme="upwind", domain="D2", start_wall_ns=draw(_I64S))
+        s=draw(doubles(k)), r=draw(doubles(k)), control_period=draw(_POSITIVE), steps=draw(_U64S), mode=draw(MODES),
+        rate_hz=draw(_POSITIVE), versions=draw(_VERSIONS_MAP), scheme="upwind", domain="D2", start_wall_ns=draw(_I64S))
     return with_mutations(draw, msg.SerializeToString())
 
 
@@ -275,7 +297,7 @@ def control_payloads(draw) -> list[bytes]:
         return [draw(_RANDOM_BYTES)]
     seq, compute, mono, gain = draw(_CONTROL_SCALARS)
     msg = pb.Control(
-        schema_version=draw(_VERSIONS), run_id=draw(name_like), seq=seq, u=draw(floats), backend=draw(_SHORT_TEXT),
+        schema_version=draw(_VERSIONS), run_id=draw(_RUN_OR_NAME), seq=seq, u=draw(floats), backend=draw(_SHORT_TEXT),
         compute_ns=compute, send_mono_ns=mono, t=draw(floats), shadow=draw(st.booleans()), gain_solve_ns=gain)
     return with_mutations(draw, msg.SerializeToString())
 
@@ -289,7 +311,7 @@ def event_payloads(draw) -> list[bytes]:
     if draw(_ONE_IN_TEN) == 0:
         return [draw(_RANDOM_BYTES)]
     msg = pb.Event(
-        schema_version=draw(_VERSIONS), run_id=draw(name_like), node=draw(name_like), level=draw(_LEVELS),
+        schema_version=draw(_VERSIONS), run_id=draw(_RUN_OR_NAME), node=draw(_RUN_OR_NAME), level=draw(_LEVELS),
         kind=draw(_SHORT_TEXT), text=draw(_SHORT_TEXT), seq=draw(_U64S), value=draw(floats),
         reason=draw(_SHORT_TEXT))
     return with_mutations(draw, msg.SerializeToString())
@@ -300,10 +322,10 @@ def summary_payloads(draw) -> list[bytes]:
     """A NodeSummary with random fields, published keys of its run or not (or its mutation, or random bytes)."""
     if draw(_ONE_IN_TEN) == 0:
         return [draw(_RANDOM_BYTES)]
-    run = draw(name_like)
+    run = draw(_RUN_OR_NAME)
     published = {f"pide/{run if own else other}/{rest}".rstrip("/"): 1 for own, other, rest in draw(_PUBLISHED)}
     msg = pb.NodeSummary(
-        schema_version=draw(_VERSIONS), run_id=run, node=draw(name_like), status=draw(_STATUSES),
+        schema_version=draw(_VERSIONS), run_id=run, node=draw(_RUN_OR_NAME), status=draw(_STATUSES),
         published=published, steps=draw(_U64S), final_x_norm=draw(floats), stats_json=draw(JSON_TEXTS),
         reason=draw(_SHORT_TEXT))
     return with_mutations(draw, msg.SerializeToString())
@@ -344,8 +366,26 @@ def _extend(children):
     )
 
 
-expression_trees = st.recursive(st.one_of(st.builds(ast.Name, _names, st.just(ast.Load())),
-                                          st.builds(ast.Constant, _constants)), _extend, max_leaves=24)
+def _extend_allowed(children):
+    """Only what the language allows, with the right number of arguments: these trees parse and evaluate."""
+    calls = st.sampled_from(sorted(ARITY)).flatmap(
+        lambda f: st.lists(children, min_size=ARITY[f][0], max_size=ARITY[f][1]).map(
+            lambda args: ast.Call(ast.Name(f, ast.Load()), args, [])))
+    return st.one_of(
+        st.builds(lambda a, op, b: ast.BinOp(a, op(), b), children,
+                  st.sampled_from([ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.Mod]), children),
+        st.builds(lambda op, a: ast.UnaryOp(op(), a), st.sampled_from([ast.UAdd, ast.USub]), children),
+        st.builds(lambda a, op, b: ast.Compare(a, [op()], [b]), children,
+                  st.sampled_from([ast.Lt, ast.LtE, ast.Gt, ast.GtE, ast.Eq, ast.NotEq]), children),
+        calls)
+
+
+_allowed_leaves = st.one_of(st.builds(ast.Name, st.sampled_from(["s", "q", "pi", "e"]), st.just(ast.Load())),
+                            st.builds(ast.Constant, st.one_of(st.integers(0, 10), st.floats(0, 1e3))))
+expression_trees = st.one_of(
+    st.recursive(_allowed_leaves, _extend_allowed, max_leaves=16),
+    st.recursive(st.one_of(st.builds(ast.Name, _names, st.just(ast.Load())), st.builds(ast.Constant, _constants)),
+                 _extend, max_leaves=24))
 _expr_tokens = st.sampled_from(["s", "q", "pi", "e", "1", "0", "2.5", "1e308", "1e999", "(", ")", "+", "-", "*",
                                 "/", "**", "%", "<", "==", "!=", ",", " ", "sin(", "exp(", "where(", "clip(", "max(",
                                 "arctan2(", "lambda:", "[", "]", ".", "__class__", "import", "if", "else", "j", "'",
@@ -589,9 +629,7 @@ def check_expression_tree(tree: ast.AST) -> str:
         # accepted text: every name and call in it is on the allow-list
         for node in ast.walk(ast.parse(text, mode="eval")):
             if isinstance(node, ast.Call):
-                assert isinstance(node.func, ast.Name) and node.func.id in {"sin", "cos", "exp", "log", "sqrt",
-                                                                            "abs", "arctan2", "where", "clip",
-                                                                            "min", "max", "heaviside", "minimum"}
+                assert isinstance(node.func, ast.Name) and node.func.id in FUNCTIONS, ast.dump(node)
             assert not isinstance(node, (ast.Attribute, ast.Subscript, ast.Lambda, ast.IfExp, ast.BoolOp))
     return outcome
 
