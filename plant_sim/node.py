@@ -33,7 +33,6 @@ import argparse
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -58,7 +57,7 @@ DEFAULT_HOLD_S = 0.25
 DEFAULT_REPUBLISH_S = 1.0
 DEFAULT_WAIT_TIMEOUT_S = 30.0
 DEFAULT_LINGER_S = 0.2
-#: applied controls kept in memory (newest first out); older ones are only counted
+#: applied controls kept in memory, in a ring buffer allocated once (800 kB); older ones are only counted
 APPLIED_KEEP = 100_000
 #: realtime: send times kept for controls that answer late, in seqs
 SEND_TIMES_KEEP = 256
@@ -216,7 +215,9 @@ class PlantRun:
         self.settings = (settings or PlantSettings()).validate()
         self.sleep = sleep
         self.plant = make_plant(scenario)
-        self.applied: deque[float] = deque(maxlen=APPLIED_KEEP)
+        # a fixed float64 ring (step k at k % APPLIED_KEEP), not a deque of Python floats: 8 bytes per step
+        # instead of 32, allocated at the start, so the plant's memory does not grow over a long run
+        self.applied = np.zeros(APPLIED_KEEP)
         self.steps = 0
         self.rejected = 0
         self.stale = 0
@@ -245,7 +246,11 @@ class PlantRun:
     @property
     def U_applied(self) -> list[float]:
         """The applied controls kept in memory (the last :data:`APPLIED_KEEP`), in order."""
-        return list(self.applied)
+        k = self.steps
+        if k <= APPLIED_KEEP:
+            return self.applied[:k].tolist()
+        i = k % APPLIED_KEEP
+        return np.concatenate((self.applied[i:], self.applied[:i])).tolist()
 
     @property
     def deadline_misses(self) -> int:
@@ -311,7 +316,7 @@ class PlantRun:
 
     def _apply(self, U: float) -> None:
         self.plant.step(U)
-        self.applied.append(U)
+        self.applied[self.steps % APPLIED_KEEP] = U
         self.steps += 1
 
     # ------------------------------------------------------------------ run
