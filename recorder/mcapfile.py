@@ -25,13 +25,57 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, ChunkIndex, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from pide.errors import InputError, no_such_file
 from services import keys, schema
+
+
+class PackedChunkIndexes:
+    """The MCAP writer's chunk indexes, kept as their serialized records in one bytearray.
+
+    The writer keeps one :class:`mcap.records.ChunkIndex` per closed chunk until it writes the
+    summary section at the end: about 750 bytes of Python objects each, the only structure of the
+    recorder that grows for the life of a run (measured: +4.5 MB of RSS over 10 minutes at 1 kHz,
+    about 4700 chunks). Packed, a chunk costs the ~120 bytes of its record, and the summary written
+    from them is byte for byte what the writer would write.
+    """
+
+    def __init__(self) -> None:
+        self._records = bytearray()
+        self._count = 0
+
+    def append(self, index: ChunkIndex) -> None:
+        """Serialize one chunk index (what the writer calls when it closes a chunk)."""
+        rb = RecordBuilder()
+        index.write(rb)
+        self._records += rb.end()
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self):
+        """One object whose ``write(stream)`` writes every record (the writer's summary loop calls it once)."""
+        if self._count:
+            yield self
+
+    def write(self, stream: RecordBuilder) -> None:
+        """Append all chunk index records to the summary being built."""
+        stream.write(bytes(self._records))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held."""
+        return len(self._records)
+
+
+#: where mcap 1.x's Writer keeps its chunk indexes (a private, name-mangled attribute; mcap is pinned < 2)
+_WRITER_CHUNK_INDEXES = "_Writer__chunk_indices"
 
 
 class McapLog:
@@ -51,6 +95,12 @@ class McapLog:
         # our own buffered stream, flushed after every chunk, so closed chunks reach the OS
         self._stream = io.BufferedWriter(io.FileIO(self.path, "w"))
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        if isinstance(getattr(self._writer, _WRITER_CHUNK_INDEXES, None), list):
+            # bounded memory per chunk (see PackedChunkIndexes); another mcap version keeps its own list
+            self.chunk_indexes = PackedChunkIndexes()
+            setattr(self._writer, _WRITER_CHUNK_INDEXES, self.chunk_indexes)
+        else:  # pragma: no cover - a future mcap without that attribute
+            self.chunk_indexes = None
         self._writer.start(profile="", library="pide-recorder")
         self._fds = schema.file_descriptor_set()
         self._schema_ids: dict[str | tuple[str, str], int] = {}
