@@ -183,12 +183,20 @@ class ControllerNode(Node):
             return
         run = keys.parse(key)[0]
         ctx = self._context(run)
+        revived = False
         with self._lock:
             if alive:
                 ctx.plant_seen, ctx.plant_lost_at = True, None
+                if ctx.ended and ctx.end_status is NodeStatus.PEER_LOST:
+                    # the plant is back (a router restart, a network blip): a run ended only by the loss of
+                    # its token is served again; one ended by the plant's summary stays ended
+                    ctx.ended, ctx.end_status, revived = False, None, True
             elif ctx.plant_seen and not ctx.ended:
                 ctx.plant_lost_at = self.clock()
             self._wake.notify_all()
+        if revived:
+            self.note(run, LogLevel.INFO, "peer_back", f"the plant of run {run} is back: serving it again",
+                      always=True)
         if alive and ctx.meta is None:
             self._ask_meta(ctx)
 
