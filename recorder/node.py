@@ -29,6 +29,7 @@ import json
 import os
 import queue
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -43,8 +44,11 @@ from services.session import add_session_args
 NODE = "recorder"
 STOP_GRACE_S = 1.0   # after SIGINT/SIGTERM, wait this long at most for the live nodes' summaries
 PEER_GRACE_S = 0.5   # a plant gone without its summary: wait this long for one in flight
-#: samples waiting to be written; beyond that they are dropped and counted (a flood, a stalled disk)
+#: samples waiting to be written, and their payload bytes; beyond either they are dropped and counted (a flood,
+#: a stalled disk). The byte bound is what bounds memory: freed payloads stay in the process's heap, so the
+#: largest backlog of a run sets the recorder's RSS (64 MiB: 16 s of states at 1 kHz with n = 20)
 QUEUE_LIMIT = 200_000
+QUEUE_LIMIT_BYTES = 64 * 2**20
 #: rejected samples kept in the file: a burst, then per second (all are counted)
 REJECTED_BURST, REJECTED_PER_S = 200, 20.0
 REJECTED_BYTES_KEPT = 256
@@ -79,6 +83,8 @@ class Recorder(Node):
         self.rejected_channel = RejectedChannel(self.mcap, f"{keys.run_prefix(run)}/_rejected")
         self._keep_rejected = EventBook(burst=REJECTED_BURST, rate_per_s=REJECTED_PER_S, clock=clock)
         self.q: queue.Queue = queue.Queue(maxsize=QUEUE_LIMIT)
+        self.queued_bytes = 0                  # payload bytes in self.q (under _queue_lock)
+        self._queue_lock = threading.Lock()
         self.summaries: dict[str, schema.SummaryData] = {}
         self.alive_seen: set[str] = set()
         self.alive_now: set[str] = set()
@@ -99,10 +105,24 @@ class Recorder(Node):
         self.declare_alive(self.run)
 
     def _enqueue(self, item) -> None:
+        size = len(item[1]) if isinstance(item[1], bytes) else 0
+        with self._queue_lock:
+            if self.queued_bytes + size > QUEUE_LIMIT_BYTES:
+                self.dropped += 1  # counted, reported as lost / dropped in the summary and the metadata
+                return
+            self.queued_bytes += size
         try:
             self.q.put_nowait(item)
         except queue.Full:
-            self.dropped += 1  # counted, reported as lost / dropped in the summary and the metadata
+            self._taken(item)
+            self.dropped += 1
+
+    def _taken(self, item):
+        """``item`` left the queue: its bytes no longer count against :data:`QUEUE_LIMIT_BYTES`."""
+        if isinstance(item[1], bytes):
+            with self._queue_lock:
+                self.queued_bytes -= len(item[1])
+        return item
 
     # ------------------------------------------------------------------ one sample
     def handle(self, item) -> None:
@@ -171,7 +191,7 @@ class Recorder(Node):
         n = 0
         while True:
             try:
-                self.handle(self.q.get_nowait())
+                self.handle(self._taken(self.q.get_nowait()))
             except queue.Empty:
                 return n
             n += 1
@@ -217,7 +237,7 @@ class Recorder(Node):
         end_at = stop_at = None
         while True:
             try:
-                self.handle(self.q.get(timeout=0.05))
+                self.handle(self._taken(self.q.get(timeout=0.05)))
                 self.drain()
                 if live is not None:
                     live.write_pending(self.mcap)

@@ -99,3 +99,29 @@ def test_the_recorder_keeps_about_a_hundred_bytes_per_chunk_and_writes_the_same_
         assert len(summary.chunk_indexes) == summary.statistics.chunk_count == 2000
         seqs = [m.sequence for _, _, m in reader.iter_messages()]   # seeks chunk by chunk through the index
     assert seqs == list(range(2000))
+
+
+def test_the_recorder_queue_is_bounded_in_bytes(tmp_path, monkeypatch):
+    """A backlog beyond QUEUE_LIMIT_BYTES is dropped and counted (memory bounded, loss visible); the bytes are
+    released as samples are written, so recording goes on."""
+    import recorder.node as rn
+
+    (port,) = ports(1)
+    run = "qbytes"
+    rec = Recorder(peer(listen=[ep(port)]), run, tmp_path / "q.mcap")
+    try:
+        payloads = [schema.encode_state(run, k, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)), send_mono_ns=1,
+                                        send_wall_ns=1) for k in range(1, 61)]     # all of one size
+        size = len(payloads[0])
+        assert {len(p) for p in payloads} == {size}
+        monkeypatch.setattr(rn, "QUEUE_LIMIT_BYTES", 10 * size + size // 2)   # room for 10
+        for k in range(30):
+            rec._enqueue((keys.state(run), payloads[k], k))
+        assert rec.q.qsize() == 10 and rec.dropped == 20 and rec.queued_bytes == 10 * size
+        assert rec.drain() == 10 and rec.queued_bytes == 0
+        for k in range(30, 40):
+            rec._enqueue((keys.state(run), payloads[k], k))
+        assert rec.dropped == 20 and rec.drain() == 10
+        assert rec.counts()["dropped_queue_full"] == 20 and rec.mcap.counts[keys.state(run)] == 20
+    finally:
+        rec.close()
