@@ -185,10 +185,13 @@ class Scenario:
             self.problem.validate()
         except ProblemError as exc:
             raise ScenarioError(f"{where}: {exc}") from None
+        if self.scheme == "upwind" and self.dt is not None and (
+                isinstance(self.dt, bool) or not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt)
+                                                  and self.dt > 0)):
+            # (checked before plant_dt() reads it: a list from a RunMeta on the bus made float() raise TypeError)
+            raise ScenarioError(f"{where}: plant.dt must be a positive number, got {self.dt!r}")
         dt = self.plant_dt()
         if self.scheme == "upwind":
-            if self.dt is not None and not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
-                raise ScenarioError(f"{where}: plant.dt must be a positive number, got {self.dt!r}")
             ds = 1.0 / n
             cx, cu = dt / ds, dt / (ds * self.problem.profile.tau_min)
             k = self.control_period / dt

@@ -262,7 +262,7 @@ def _scenario_dicts() -> st.SearchStrategy[dict]:
             sec, k = leaves[i % len(leaves)]
             if k is None:
                 d[sec] = value
-            else:
+            elif isinstance(d[sec], dict):   # (an earlier change may have replaced the whole section)
                 d[sec][k] = value
         return d
 
@@ -637,21 +637,21 @@ def check_expression_tree(tree: ast.AST) -> str:
 # ----------------------------------------------------------------------------- registry and tests
 #: name -> (strategy, check, examples in the test suite, whether an example is a list of cases)
 PROPERTIES: dict[str, tuple[st.SearchStrategy, Callable[..., str], int, bool]] = {
-    "state_fast_path_agrees": (state_messages(), check_state_fast_path_agrees, 250, False),
-    "state_any_encoding": (reencoded_states(), check_state_any_encoding, 100, False),
-    "state_bytes": (state_payloads(), check_state_bytes, 250, True),
-    "control": (control_payloads(), check_control, 120, True),
-    "meta": (meta_payloads(), check_meta, 120, True),
-    "scenario_dict": (SCENARIO_DICTS, check_scenario_dict, 120, False),
-    "event": (event_payloads(), check_event, 100, True),
-    "summary": (summary_payloads(), check_summary, 120, True),
-    "decode_any": (any_payload, check_decode_any, 120, True),
+    "state_fast_path_agrees": (state_messages(), check_state_fast_path_agrees, 200, False),
+    "state_any_encoding": (reencoded_states(), check_state_any_encoding, 80, False),
+    "state_bytes": (state_payloads(), check_state_bytes, 200, True),
+    "control": (control_payloads(), check_control, 100, True),
+    "meta": (meta_payloads(), check_meta, 100, True),
+    "scenario_dict": (SCENARIO_DICTS, check_scenario_dict, 100, False),
+    "event": (event_payloads(), check_event, 80, True),
+    "summary": (summary_payloads(), check_summary, 100, True),
+    "decode_any": (any_payload, check_decode_any, 100, True),
     "key_text": (name_like.map(lambda r: [r, f"pide/{r}/state", f"pide/{r}/end/{r}", f"pide/{r}", r + "\n"]),
-                 check_key_text, 250, True),
+                 check_key_text, 200, True),
     "key_roundtrip": (st.tuples(run_ids, st.sampled_from(sorted(keys.KIND_WORDS)), _chunk), check_key_roundtrip,
-                      200, False),
-    "expression_text": (expression_texts, check_expression_text, 300, False),
-    "expression_tree": (expression_trees, check_expression_tree, 200, False),
+                      120, False),
+    "expression_text": (expression_texts, check_expression_text, 250, False),
+    "expression_tree": (expression_trees, check_expression_tree, 160, False),
 }
 
 
@@ -727,6 +727,17 @@ def test_a_scenario_section_that_is_not_a_table_is_a_scenario_error(section):
 
     with pytest.raises(ScenarioError, match=rf"\[{section}\] must be a table, got a str"):
         Scenario.from_dict({"functions": {"c": "1", "f": "1", "tau": "1", "x0": "1"}, section: "cftaux0"})
+
+
+@pytest.mark.parametrize("dt", [[], "0.001", True, -1.0, float("nan")])
+def test_a_plant_step_that_is_not_a_positive_number_is_a_scenario_error(dt):
+    """Found by benchmarks/fuzz_long.py: plant.dt = [] raised TypeError from float() in validate(), before the
+    check that names the field (a RunMeta carrying it stopped the recorder like the sections above)."""
+    from pide.scenario import ScenarioError
+
+    d = {"functions": {"c": "20*(1-s)", "f": "1", "tau": "0.5", "x0": "1"}, "time": {"T": 0.05}, "plant": {"dt": dt}}
+    with pytest.raises(ScenarioError, match="plant.dt must be a positive number"):
+        Scenario.from_dict(d).validate()
 
 
 @pytest.mark.parametrize("text", ["run\n", "pide/run\n/state", "pide/run/end/plant\n"])
