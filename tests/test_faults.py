@@ -32,10 +32,12 @@ def _last_json(path: Path) -> dict:
 
 
 def _forged_extra(run: str) -> list[tuple[str, bytes]]:
-    """Two forgeries the fuzzing found: a scenario section that is not a table (it stopped the recorder with a
-    TypeError), and a 5000-digit integer in a summary's statistics."""
+    """Forgeries the fuzzing found: a scenario section that is not a table and a plant step that is a list (each
+    stopped the recorder with a TypeError), and a 5000-digit integer in a summary's statistics."""
+    scenario = {"functions": {"c": "20*(1-s)", "f": "1", "tau": "0.5", "x0": "1"}, "plant": {"dt": []}}
     return [(keys.meta(run), schema.encode_meta(run, {"functions": "cftaux0"}, n=20, control_period=0.005, steps=10,
                                                 mode="realtime")),
+            (keys.meta(run), schema.encode_meta(run, scenario, n=20, control_period=0.005, steps=10, mode="realtime")),
             (keys.end(run, "plant"), pb.NodeSummary(schema_version=schema.SCHEMA_VERSION, run_id=run, node="plant",
                                                     status="ok", stats_json='{"a": ' + "7" * 5000 + "}"
                                                     ).SerializeToString())]
@@ -226,7 +228,7 @@ def test_the_recorder_rejects_the_forgeries_the_fuzzing_found_and_keeps_recordin
             rec.handle((key, payload, 1_000 + i))
         good = schema.encode_state(run, 0, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)))
         rec.handle((keys.state(run), good, 2_000))
-        assert rec.rejected == 2 and rec.rejected_channel.count == 2 and rec.mcap.counts[keys.state(run)] == 1
+        assert rec.rejected == 3 and rec.rejected_channel.count == 3 and rec.mcap.counts[keys.state(run)] == 1
         reasons = rec.events.summary()["rejected_sample"]["reasons"]
         assert set(reasons) == {"invalid scenario", "invalid json"}
         rec.finish("test")
