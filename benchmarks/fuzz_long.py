@@ -49,7 +49,8 @@ def run(scale: float, derandomize: bool, only: list[str] | None) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scale", type=float, default=50.0, help="examples = scale x the test suite's (default: %(default)s)")
+    p.add_argument("--scale", type=float, default=50.0,
+                   help="examples = scale x the test suite's (default: %(default)s)")
     p.add_argument("--random", action="store_true", help="a new random seed (default: the tests' fixed one)")
     p.add_argument("--only", nargs="*", choices=sorted(test_fuzz.PROPERTIES), help="run only these properties")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
