@@ -50,8 +50,8 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
     the run's own states, seq 0..K."""
     run = "fault-a"
     p_rec, p_ctl, p_plant = ports(3)
-    T = 3.0
-    K = int(round(T / 0.005))   # 600 steps, 3 s of wall time
+    T = 4.0
+    K = int(round(T / 0.005))   # 800 steps, 4 s of wall time: the flood ends well before the run
     rec = spawn(["recorder", "--run", run, "--out", str(tmp_path / "a.mcap"), "--exit-on-end", "--listen", ep(p_rec)],
                 tmp_path / "rec.log")
     ctl = spawn(["controller", "--run", run, "--exit-on-end", "--listen", ep(p_ctl), "--connect", ep(p_rec)],
@@ -122,7 +122,7 @@ def test_router_restart_with_every_node_a_client_recovers(tmp_path):
     router_args = ["router", "--listen", ep(port)]
     r1 = spawn(router_args, tmp_path / "router1.log")
     client = ["--zenoh-mode", "client", "--connect", ep(port)]
-    T = 5.0
+    T = 6.0    # the clients reconnect about 2 s after the restart (Zenoh's connect retry); then 2.5 s of answers
     procs = []
     r2 = None
     try:
