@@ -550,7 +550,7 @@ def spoof(d: Path, args) -> dict:
 
 def stops(d: Path, args) -> dict:
     """Forged end/meta/summary/state messages against a realtime run, plain and secure: nodes still serving?"""
-    from services import keys, schema, security
+    from services import keys, security
     from services.node import Node
     from services.session import SessionOptions, open_session
     from test_robustness import _forgeries
