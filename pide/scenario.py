@@ -185,10 +185,13 @@ class Scenario:
             self.problem.validate()
         except ProblemError as exc:
             raise ScenarioError(f"{where}: {exc}") from None
+        if self.scheme == "upwind" and self.dt is not None and (
+                isinstance(self.dt, bool) or not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt)
+                                                  and self.dt > 0)):
+            # (checked before plant_dt() reads it: a list from a RunMeta on the bus made float() raise TypeError)
+            raise ScenarioError(f"{where}: plant.dt must be a positive number, got {self.dt!r}")
         dt = self.plant_dt()
         if self.scheme == "upwind":
-            if self.dt is not None and not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
-                raise ScenarioError(f"{where}: plant.dt must be a positive number, got {self.dt!r}")
             ds = 1.0 / n
             cx, cu = dt / ds, dt / (ds * self.problem.profile.tau_min)
             k = self.control_period / dt
@@ -228,6 +231,12 @@ class Scenario:
     def from_dict(cls, d: dict, name: str | None = None) -> "Scenario":
         """Build from the structure of a scenario file (see the module docstring)."""
         known = {"name", "description", "functions", "grid", "time", "plant", "domain"}
+        if not isinstance(d, dict):
+            raise ScenarioError(f"scenario: expected a table of sections, got a {type(d).__name__}")
+        for section in ("functions", "grid", "time", "plant"):
+            # (a RunMeta from the bus carries any JSON here: a string or a list must be refused, not indexed)
+            if section in d and not isinstance(d[section], dict):
+                raise ScenarioError(f"scenario: [{section}] must be a table, got a {type(d[section]).__name__}")
         extra = set(d) - known
         if extra:
             raise ScenarioError(f"scenario: unknown top-level key(s) {sorted(extra)}; expected {sorted(known)}")
