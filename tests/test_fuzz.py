@@ -424,9 +424,9 @@ def check_state_fast_path_agrees(msg: pb.State) -> str:
     fast = schema._fast_state_fields(payload)
     assert fast is not None, "the fast path gave up on the standard encoding"
     generic = schema._generic_state_fields(payload, "state")
-    for name in schema._STATE_DEFAULTS:
-        assert _same(fast[name], generic[name]), (name, fast[name], generic[name])
-        assert _same(fast[name], np.asarray(getattr(msg, name)) if name in ("tau", "x", "u") else
+    for i, name in enumerate(wire.STATE_FIELDS):
+        assert _same(fast[i], generic[i]), (name, fast[i], generic[i])
+        assert _same(fast[i], np.asarray(getattr(msg, name)) if name in ("tau", "x", "u") else
                      (list(getattr(msg, name)) if name == "u_shape" else getattr(msg, name))), name
     return _state_outcome(payload, msg)
 
@@ -455,8 +455,8 @@ def check_state_any_encoding(case: tuple[pb.State, bytes]) -> str:
     fast = schema._fast_state_fields(payload)
     generic = schema._generic_state_fields(payload, "state")
     if fast is not None:
-        for name in schema._STATE_DEFAULTS:
-            assert _same(fast[name], generic[name]), name
+        for name, a, b in zip(wire.STATE_FIELDS, fast, generic):
+            assert _same(a, b), name
     return ("fast " if fast is not None else "generic ") + _state_outcome(payload, msg)
 
 
@@ -469,8 +469,8 @@ def check_state_bytes(payload: bytes) -> str:
         except schema.SchemaError:
             generic = None   # e.g. a field number above protobuf's limit, which the fast path skips as unknown
         if generic is not None:
-            for name in schema._STATE_DEFAULTS:
-                assert _same(fast[name], generic[name]), name
+            for name, a, b in zip(wire.STATE_FIELDS, fast, generic):
+                assert _same(a, b), name
     try:
         s = schema.decode_state(payload, run_id=None)
     except schema.SchemaError as exc:
