@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import logging
+import re
 import struct
 import subprocess
 import sys
@@ -98,6 +100,13 @@ def test_views_follow_the_newest_state_and_control():
     for m in out:  # every JSON message validates against the properties of its advertised schema
         if m.message_encoding == "json":
             assert set(json.loads(m.data)) <= set(json.loads(m.schema_data)["properties"])
+    # the channels a live server creates before any data carry exactly the schema of the messages
+    specs = {c.topic: c for c in views.view_channels()}
+    assert list(specs) == list(views.VIEW_TOPICS) and {m.topic for m in out} == set(specs)
+    for m in out:
+        c = specs[m.topic]
+        assert (m.schema_name, m.schema_encoding, m.schema_data, m.message_encoding) == \
+            (c.schema_name, c.schema_encoding, c.schema_data, c.message_encoding)
 
 
 def test_derived_channels_are_rate_limited_independently_of_the_loop_rate():
@@ -225,8 +234,20 @@ def test_shipped_layout_is_the_generated_one_and_reads_only_derived_fields():
 
 # ----------------------------------------------------------------------------- the live server of a pide up run
 
+#: what the SDK answers to a subscription of a channel it has not registered for that viewer yet
+REFUSED = re.compile(r"Unknown channel ID: (\d+)")
+
+
 async def _watch(port: int, deadline: float) -> dict:
-    """Connect (retrying until the server is up), subscribe to every advertised channel, collect until it closes."""
+    """Connect (retrying until the server is up), subscribe to every advertised channel, collect until it closes.
+
+    The SDK queues a new channel's advertisement before it registers the channel for the
+    viewers already connected (recorder/foxglove/live.py): a subscription that reaches it in
+    between is refused with an error status naming the channel. Such a channel has been
+    advertised, so it is subscribed again (and noted in ``refused``) as the next frame arrives:
+    retrying at once would compete for the CPU with the server thread that has yet to register
+    it. Any other status is kept in ``status``.
+    """
     url = f"ws://127.0.0.1:{port}"
     while True:
         try:
@@ -236,28 +257,46 @@ async def _watch(port: int, deadline: float) -> dict:
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.05)
-    got = {"subprotocol": ws.subprotocol, "server": None, "channels": {}, "messages": {}}
+    got = {"subprotocol": ws.subprotocol, "server": None, "channels": {}, "messages": {}, "refused": [],
+           "status": []}
     subs: dict[int, int] = {}
+    retry: set[int] = set()
+
+    async def subscribe(channel_ids) -> bool:
+        new = []
+        for cid in channel_ids:
+            subs[len(subs) + 1] = cid
+            new.append({"id": len(subs), "channelId": cid})
+        try:
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+        except websockets.exceptions.ConnectionClosed:
+            return False  # the run ended (its last summaries are advertised as the server stops)
+        return True
+
     try:
         while time.monotonic() < deadline:
             try:
                 frame = await asyncio.wait_for(ws.recv(), timeout=max(0.1, deadline - time.monotonic()))
             except (websockets.exceptions.ConnectionClosed, TimeoutError):
                 break
+            if retry:
+                if not await subscribe(sorted(retry)):
+                    break
+                retry.clear()
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "serverInfo":
                     got["server"] = msg
                 elif msg["op"] == "advertise":
-                    new = []
-                    for ch in msg["channels"]:
-                        got["channels"][ch["id"]] = ch
-                        subs[len(subs) + 1] = ch["id"]
-                        new.append({"id": len(subs), "channelId": ch["id"]})
-                    try:
-                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
-                    except websockets.exceptions.ConnectionClosed:
-                        break   # the run ended (its last summaries are advertised as the server stops)
+                    got["channels"].update({ch["id"]: ch for ch in msg["channels"]})
+                    if not await subscribe([ch["id"] for ch in msg["channels"]]):
+                        break
+                elif msg["op"] == "status" and (m := REFUSED.fullmatch(msg["message"])) \
+                        and int(m[1]) in got["channels"] and len(got["refused"]) < 1000:
+                    got["refused"].append(int(m[1]))
+                    retry.add(int(m[1]))
+                else:
+                    got["status"].append(msg)
                 continue
             op, sub_id, log_time = struct.unpack_from("<BIQ", frame)
             assert op == 0x01  # message data
@@ -283,8 +322,12 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
             proc.communicate()
     assert proc.returncode == 0, out + err
     assert f"ws://127.0.0.1:{port}" in err
+    assert "Callback failed" not in (tmp_path / f"{run}.recorder.log").read_text()  # every SDK callback exists
     assert got["subprotocol"] == SUBPROTOCOL and got["server"]["name"] == f"pide {run}"
+    assert got["status"] == []
     by_topic = {ch["topic"]: ch for ch in got["channels"].values()}
+    # the derived channels exist before the server accepts a viewer: never refused (only raw ones, created late)
+    assert not {got["channels"][c]["topic"] for c in got["refused"]} & set(views.VIEW_TOPICS), got["refused"]
     raw = {keys.meta(run), keys.state(run), keys.control(run), keys.shadow(run, "zero")}
     assert raw | set(views.VIEW_TOPICS) <= set(by_topic)
     for topic, name in views.VIEW_TOPICS.items():
@@ -339,6 +382,86 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
     n_view = sum(topics[t] for t in views.VIEW_TOPICS)
     assert n_view == int(view_meta["view_written"]) > 0 and view_meta["dropped"] == "0"
     assert summary["messages_in_file"] - summary["recorded"] - n_view == len(log.of_kind("end")) == 2
+
+
+def test_a_viewer_is_advertised_every_derived_channel_as_it_connects_and_gets_the_run_metadata_resent(caplog):
+    from foxglove.websocket import ServerListener
+
+    from recorder.foxglove.listener import RunMetaListener
+
+    # the SDK calls every callback it knows by name: each one must exist (no-op defaults of the SDK's protocol)
+    callbacks = [n for n in vars(ServerListener) if n.startswith("on_")]
+    assert {"on_subscribe", "on_unsubscribe"} <= set(callbacks)
+    assert all(callable(getattr(RunMetaListener, n)) for n in callbacks)
+
+    live = LiveView(0)
+    specs = {c.topic: c for c in views.view_channels()}
+    try:
+        meta = _meta(1000)
+        live.offer(keys.meta(RUN), meta, 7)
+        deadline = time.monotonic() + 10
+        while live.forwarded < 1:  # the meta channel exists (and its one message has gone to nobody)
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+
+        async def _view():
+            async with websockets.connect(live.url, subprotocols=[SUBPROTOCOL], max_size=None) as ws:
+                assert json.loads(await ws.recv())["op"] == "serverInfo"
+                channels = {}
+                while not set(specs) | {keys.meta(RUN)} <= {c["topic"] for c in channels.values()}:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 5))
+                    assert msg["op"] == "advertise", msg  # before any state: the channels existing at connection
+                    channels.update({c["id"]: c for c in msg["channels"]})
+                subs = dict(enumerate(channels, start=1))
+                await ws.send(json.dumps({"op": "subscribe",
+                                          "subscriptions": [{"id": i, "channelId": c} for i, c in subs.items()]}))
+                got: dict[str, list] = {}
+                k = 0
+                while not set(specs) | {keys.meta(RUN)} <= set(got):
+                    assert k < 2000, {t: len(v) for t, v in got.items()}
+                    live.offer(keys.state(RUN), _state(k, np.full(N + 1, float(k))), 10 + k)
+                    live.offer(keys.control(RUN), schema.encode_control(RUN, k, 0.5, "exact"), 10 + k)
+                    k += 1
+                    try:
+                        frame = await asyncio.wait_for(ws.recv(), 0.01)
+                    except TimeoutError:
+                        continue
+                    if isinstance(frame, str):  # the raw state and control channels, created late: not subscribed
+                        assert json.loads(frame)["op"] == "advertise", frame  # no status: nothing was refused
+                        continue
+                    op, sub_id, log_time = struct.unpack_from("<BIQ", frame)
+                    got.setdefault(channels[subs[sub_id]]["topic"], []).append((log_time, frame[13:]))
+                # unsubscribe and subscribe again: the SDK handles one viewer's messages in order, so the
+                # metadata arriving on the new subscription means both callbacks have run
+                meta_sub = next(i for i, c in subs.items() if channels[c]["topic"] == keys.meta(RUN))
+                again = len(subs) + 1
+                await ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [meta_sub]}))
+                await ws.send(json.dumps({"op": "subscribe",
+                                          "subscriptions": [{"id": again, "channelId": subs[meta_sub]}]}))
+                while True:
+                    frame = await asyncio.wait_for(ws.recv(), 5)
+                    if isinstance(frame, bytes) and struct.unpack_from("<BIQ", frame)[1] == again:
+                        got["meta again"] = [(struct.unpack_from("<BIQ", frame)[2], frame[13:])]
+                        return channels, got
+                    assert isinstance(frame, bytes) or json.loads(frame)["op"] == "advertise", frame
+
+        channels, got = asyncio.run(_view())
+    finally:
+        stats = live.close()
+    by_topic = {c["topic"]: c for c in channels.values()}
+    for topic, c in specs.items():
+        adv = by_topic[topic]
+        assert (adv["schemaName"], adv["encoding"], adv["schemaEncoding"]) == \
+            (c.schema_name, c.message_encoding, c.schema_encoding)
+        assert (base64.b64decode(adv["schema"]) if adv["schemaEncoding"] == "protobuf"
+                else adv["schema"].encode()) == c.schema_data
+    (t, data), = got[keys.meta(RUN)]  # sent again on subscription, once, with its receive time
+    assert (t, data) == (7, meta) and schema.decode_meta(data).n == N
+    assert got["meta again"] == [(7, meta)]
+    assert stats["forwarded"] >= 2 and stats["dropped"] == 0
+    # the SDK logs a failed callback (e.g. a missing one) to the logger foxglove_py.websocket
+    assert [r.getMessage() for r in caplog.records if r.name.startswith("foxglove") and r.levelno >= logging.WARNING] \
+        == []
 
 
 def test_the_old_subprotocol_name_is_refused_by_the_sdk_server():

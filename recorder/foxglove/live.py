@@ -9,6 +9,16 @@ samples to a Foxglove WebSocket server (``foxglove.start_server``, protocol subp
 rate. When the bridge falls behind, the buffer drops its *oldest* samples (the newest win)
 and counts them; the recorder's writing never waits for it.
 
+Channels and the SDK's advertisement race: the SDK (foxglove-sdk 0.30.3) queues a channel's
+``advertise`` to each connected viewer *before* it registers the channel for that viewer's
+subscriptions, so a viewer's ``subscribe`` that arrives in between is refused (status
+``Unknown channel ID``) and that viewer never gets the channel's messages. Channels that
+exist when a viewer connects are advertised before the SDK reads anything from it, so they
+cannot race. The derived channels are therefore all created before the server starts; the
+raw channels can only be created when their first sample arrives (their topics carry the
+run id and node or backend names), so a viewer connected before that can be refused one of
+them, rarely (docs/FOXGLOVE.md).
+
 The derived messages are also handed back (:meth:`LiveView.write_pending`, called from the
 recorder's thread) to be written into the MCAP file on their own channels, so that the
 shipped layout shows a recorded run as it showed the live one; the raw channels and their
@@ -20,7 +30,7 @@ from __future__ import annotations
 import threading
 from collections import deque
 
-from recorder.foxglove.views import RunView, ViewMessage
+from recorder.foxglove.views import RunView, ViewMessage, view_channels
 from services import keys, schema
 
 #: raw samples buffered for the bridge thread (at 1 kHz x 3 keys: over a second)
@@ -76,22 +86,27 @@ class LiveView:
         check_sdk()
         import foxglove
 
+        from recorder.foxglove.listener import RunMetaListener
+
         if not (isinstance(port, int) and 0 <= port <= 65535):
             raise LiveViewError(f"--foxglove PORT must be an integer in 0..65535, got {port!r}")
         self._fg = foxglove
         self._ctx = foxglove.Context()
         self._meta_wanted = threading.Event()
+        self.view = view or RunView()
+        self._fds = schema.file_descriptor_set()
+        # before the server starts: a viewer is then advertised them as it connects, which cannot race (module doc)
+        self._view_channels = {c.topic: self._new_channel(c.topic, c.schema_name, c.schema_encoding, c.schema_data,
+                                                          c.message_encoding) for c in view_channels()}
+        self._raw_channels: dict[str, object] = {}   # created by the bridge thread only
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
-                                                server_listener=_Listener(self._meta_wanted),
+                                                server_listener=RunMetaListener(self._meta_wanted),
                                                 message_backlog_size=MESSAGE_BACKLOG)
         except RuntimeError as exc:
             raise LiveViewError(f"cannot serve the live view on {host}:{port}: {exc}") from None
         self.host = host
         self.port = int(self.server.port)
-        self.view = view or RunView()
-        self._channels: dict[str, object] = {}
-        self._fds = schema.file_descriptor_set()
         self._lock = threading.Lock()
         self._inbox: deque = deque()
         self._queue_size = int(queue_size)
@@ -183,46 +198,33 @@ class LiveView:
                     continue
                 self._stop.wait(POLL_S)
 
-    def _channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
-                 message_encoding: str, metadata: dict | None = None):
-        ch = self._channels.get(topic)
-        if ch is None:
-            fg = self._fg
-            ch = fg.Channel(topic, schema=fg.Schema(name=schema_name, encoding=schema_encoding, data=schema_data),
-                            message_encoding=message_encoding, context=self._ctx, metadata=metadata)
-            self._channels[topic] = ch
-        return ch
+    def _new_channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                     message_encoding: str, metadata: dict | None = None):
+        fg = self._fg
+        return fg.Channel(topic, schema=fg.Schema(name=schema_name, encoding=schema_encoding, data=schema_data),
+                          message_encoding=message_encoding, context=self._ctx, metadata=metadata)
 
     def _forward(self, key: str, data: bytes, t: int, remember: bool = True) -> None:
         try:
             type_name = keys.message_type(key)
         except ValueError:
             return
-        ch = self._channel(key, type_name, "protobuf", self._fds, "protobuf", {"zenoh_key": key})
+        ch = self._raw_channels.get(key)
+        if ch is None:  # its first sample: topics carry the run id and node names, unknown before (module doc)
+            ch = self._raw_channels[key] = self._new_channel(key, type_name, "protobuf", self._fds, "protobuf",
+                                                             {"zenoh_key": key})
         ch.log(data, log_time=int(t))
         self.forwarded += 1
         if remember and keys.parse(key)[1] == "meta":
             self._meta = (key, data, t)
 
     def _publish(self, m: ViewMessage) -> None:
-        ch = self._channel(m.topic, m.schema_name, m.schema_encoding, m.schema_data, m.message_encoding)
-        ch.log(m.data, log_time=m.log_time)
+        self._view_channels[m.topic].log(m.data, log_time=m.log_time)
         self.derived += 1
         if len(self._outbox) >= OUTBOX_SIZE:
             self.outbox_dropped += 1
         else:
             self._outbox.append(m)
-
-
-class _Listener:
-    """Server callbacks: a subscription to a ``meta`` channel asks for the run metadata again."""
-
-    def __init__(self, meta_wanted: threading.Event):
-        self._meta_wanted = meta_wanted
-
-    def on_subscribe(self, client, channel) -> None:
-        if channel.topic.endswith("/meta"):
-            self._meta_wanted.set()
 
 
 def start_live_view(port: int, host: str = DEFAULT_HOST, **kwargs) -> LiveView:

@@ -92,6 +92,45 @@ VIEW_SCHEMAS: dict[str, dict] = {
 #: topic -> schema name of each derived channel
 VIEW_TOPICS: dict[str, str] = {PROFILE: "pide.view.Profile", WATERFALL: "foxglove.RawImage",
                                CONTROL: "pide.view.Control", NORM: "pide.view.Norm", TIMING: "pide.view.Timing"}
+#: serialized JSON Schema of each pide.view.* schema name (the bytes every message and channel carries)
+_SCHEMA_JSON: dict[str, bytes] = {name: json.dumps(sch).encode() for name, sch in VIEW_SCHEMAS.items()}
+
+
+@dataclass(frozen=True)
+class ViewChannel:
+    """One derived channel as a server advertises it (the same for every run).
+
+    Attributes
+    ----------
+    topic : str
+    schema_name : str
+    schema_encoding : str
+        ``"jsonschema"`` or ``"protobuf"``.
+    schema_data : bytes
+    message_encoding : str
+        ``"json"`` or ``"protobuf"``.
+    """
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+
+
+def view_channels() -> list[ViewChannel]:
+    """Every derived channel, in :data:`VIEW_TOPICS` order, with the schema its messages carry.
+
+    Known before any sample arrives, so that a live server can create them all before it
+    accepts a viewer (see :class:`recorder.foxglove.live.LiveView`). Needs the Foxglove SDK
+    (the waterfall's ``foxglove.RawImage`` schema is the one it ships).
+    """
+    from foxglove.messages import RawImage
+
+    image = RawImage.get_schema()
+    return [ViewChannel(topic, image.name, image.encoding, bytes(image.data), "protobuf") if topic == WATERFALL
+            else ViewChannel(topic, name, "jsonschema", _SCHEMA_JSON[name], "json")
+            for topic, name in VIEW_TOPICS.items()]
 
 
 @dataclass(frozen=True)
@@ -129,7 +168,7 @@ def _num(v) -> float | None:
 
 def _json(topic: str, obj: dict, log_time: int) -> ViewMessage:
     name = VIEW_TOPICS[topic]
-    return ViewMessage(topic, name, "jsonschema", json.dumps(VIEW_SCHEMAS[name]).encode(), "json",
+    return ViewMessage(topic, name, "jsonschema", _SCHEMA_JSON[name], "json",
                        json.dumps(obj, allow_nan=False, separators=(",", ":")).encode(), int(log_time))
 
 
