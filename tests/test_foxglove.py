@@ -384,7 +384,7 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
     assert summary["messages_in_file"] - summary["recorded"] - n_view == len(log.of_kind("end")) == 2
 
 
-def test_a_viewer_is_advertised_every_derived_channel_as_it_connects_and_gets_the_run_metadata_resent(caplog):
+def test_a_viewer_gets_the_derived_channels_as_it_connects_the_metadata_again_and_the_final_flush(caplog):
     from foxglove.websocket import ServerListener
 
     from recorder.foxglove.listener import RunMetaListener
@@ -394,12 +394,13 @@ def test_a_viewer_is_advertised_every_derived_channel_as_it_connects_and_gets_th
     assert {"on_subscribe", "on_unsubscribe"} <= set(callbacks)
     assert all(callable(getattr(RunMetaListener, n)) for n in callbacks)
 
-    live = LiveView(0)
+    clock = FakeClock()  # derived messages are due only when the test advances it
+    live = LiveView(0, view=views.RunView(clock=clock))
     specs = {c.topic: c for c in views.view_channels()}
     try:
         meta = _meta(1000)
         live.offer(keys.meta(RUN), meta, 7)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30
         while live.forwarded < 1:  # the meta channel exists (and its one message has gone to nobody)
             assert time.monotonic() < deadline
             time.sleep(0.001)
@@ -419,6 +420,7 @@ def test_a_viewer_is_advertised_every_derived_channel_as_it_connects_and_gets_th
                 k = 0
                 while not set(specs) | {keys.meta(RUN)} <= set(got):
                     assert k < 2000, {t: len(v) for t, v in got.items()}
+                    clock.now += 1.0
                     live.offer(keys.state(RUN), _state(k, np.full(N + 1, float(k))), 10 + k)
                     live.offer(keys.control(RUN), schema.encode_control(RUN, k, 0.5, "exact"), 10 + k)
                     k += 1
@@ -438,12 +440,28 @@ def test_a_viewer_is_advertised_every_derived_channel_as_it_connects_and_gets_th
                 await ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [meta_sub]}))
                 await ws.send(json.dumps({"op": "subscribe",
                                           "subscriptions": [{"id": again, "channelId": subs[meta_sub]}]}))
-                while True:
+                while "meta again" not in got:
                     frame = await asyncio.wait_for(ws.recv(), 5)
                     if isinstance(frame, bytes) and struct.unpack_from("<BIQ", frame)[1] == again:
                         got["meta again"] = [(struct.unpack_from("<BIQ", frame)[2], frame[13:])]
-                        return channels, got
                     assert isinstance(frame, bytes) or json.loads(frame)["op"] == "advertise", frame
+                # the end of the run in a batch of its own, the clock standing still: the timing message with the
+                # plant's count is then only in close()'s flush, right before the server stops; it still arrives
+                while live.forwarded < live.offered:
+                    assert time.monotonic() < deadline
+                    time.sleep(0.001)
+                live.offer(keys.end(RUN, "plant"), schema.encode_summary(RUN, "plant", "ok", {}, deadline_misses=3), 99)
+                closing = asyncio.get_running_loop().run_in_executor(None, live.close)
+                try:
+                    while True:
+                        frame = await asyncio.wait_for(ws.recv(), 10)
+                        if isinstance(frame, bytes) and channels[subs[struct.unpack_from("<BIQ", frame)[1]]]["topic"] \
+                                == views.TIMING:
+                            got[views.TIMING].append((struct.unpack_from("<BIQ", frame)[2], frame[13:]))
+                except websockets.exceptions.ConnectionClosedOK:
+                    pass
+                await closing
+                return channels, got
 
         channels, got = asyncio.run(_view())
     finally:
@@ -458,6 +476,8 @@ def test_a_viewer_is_advertised_every_derived_channel_as_it_connects_and_gets_th
     (t, data), = got[keys.meta(RUN)]  # sent again on subscription, once, with its receive time
     assert (t, data) == (7, meta) and schema.decode_meta(data).n == N
     assert got["meta again"] == [(7, meta)]
+    timing = [json.loads(d) for _, d in got[views.TIMING]]
+    assert timing[-1]["deadline_misses_final"] == 3 and {t["deadline_misses_final"] for t in timing[:-1]} == {None}
     assert stats["forwarded"] >= 2 and stats["dropped"] == 0
     # the SDK logs a failed callback (e.g. a missing one) to the logger foxglove_py.websocket
     assert [r.getMessage() for r in caplog.records if r.name.startswith("foxglove") and r.levelno >= logging.WARNING] \

@@ -28,6 +28,7 @@ counts are untouched.
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 
 from recorder.foxglove.views import RunView, ViewMessage, view_channels
@@ -42,6 +43,9 @@ POLL_S = 0.005
 #: messages the SDK buffers per viewer before it drops the oldest (its default, 1024, is 0.3 s of a 1 kHz run
 #: with a shadow; a viewer on a busy machine then loses whole channels of the small derived messages)
 MESSAGE_BACKLOG = 16384
+#: how long :meth:`LiveView.close` keeps serving after the last messages when a viewer is subscribed [s]: the
+#: SDK's ``stop()`` drops what its per-viewer send queues still hold and has no call that waits for them
+DRAIN_S = 0.2
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 INSTALL_HINT = "pip install 'pide[foxglove]'"
@@ -156,7 +160,8 @@ class LiveView:
         """Stop the bridge (after it has taken every offered sample), flush the derived channels, stop the server.
 
         With ``mcap``, the last derived messages and a ``pide.view`` metadata record (these counts) are written.
-        Idempotent; returns :meth:`stats`.
+        While a viewer is subscribed the server goes on for :data:`DRAIN_S` after the flush, so that it gets the
+        end of the run (the final state, the plant's deadline-miss count). Idempotent; returns :meth:`stats`.
         """
         if not self._closed:
             self._closed = True
@@ -167,6 +172,8 @@ class LiveView:
             if mcap is not None:
                 self.write_pending(mcap)
                 mcap.metadata("pide.view", {k: str(v) for k, v in self.stats().items()})
+            if any(ch.has_sinks() for ch in (*self._view_channels.values(), *self._raw_channels.values())):
+                time.sleep(DRAIN_S)
             self.server.stop()
         return self.stats()
 
