@@ -369,7 +369,13 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
     span = (profiles[-1][0] - profiles[0][0]) / 1e9
     assert len(profiles) <= 50 * span + 2
     ctl = [c for _, c, _ in decoded[views.CONTROL]]
-    assert all(c["backend"] == "exact" and c["shadow_backend"] == "zero" and c["U_shadow"] == 0.0 for c in ctl)
+    # the applied U is there from the first control the view was fed, the shadow's from the first shadow sample (the
+    # controller publishes it after the applied U, so a first message can lack it): each is missing only in a prefix
+    applied, shadowed = [c["backend"] != "" for c in ctl], [c["shadows"] != {} for c in ctl]
+    assert applied == sorted(applied) and shadowed == sorted(shadowed) and applied[-1] and shadowed[-1]
+    assert all(c["backend"] == "exact" for c, a in zip(ctl, applied) if a)
+    assert all((c["shadow_backend"], c["U_shadow"], c["shadows"]) == ("zero", 0.0, {"zero": 0.0})
+               for c, sh in zip(ctl, shadowed) if sh)
     timing = [m for _, m, _ in decoded[views.TIMING]]
     assert timing[-1]["deadline_misses_final"] == summary["deadline_misses"]
     img = decoded[views.WATERFALL][-1][1]
