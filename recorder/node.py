@@ -342,7 +342,7 @@ def _serve(session, args, path, stop) -> NodeResult:
         from recorder.foxglove.live import LiveViewError, start_live_view
 
         try:
-            live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}")
+            live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}", run=args.run)
         except LiveViewError as exc:
             print(f"pide recorder: {exc}", file=sys.stderr)
             session.close()

@@ -86,7 +86,7 @@ class LiveView:
     """
 
     def __init__(self, port: int = DEFAULT_PORT, host: str = DEFAULT_HOST, *, name: str = "pide",
-                 view: RunView | None = None, queue_size: int = QUEUE_SIZE):
+                 view: RunView | None = None, queue_size: int = QUEUE_SIZE, run: str | None = None):
         check_sdk()
         import foxglove
 
@@ -102,7 +102,14 @@ class LiveView:
         # before the server starts: a viewer is then advertised them as it connects, which cannot race (module doc)
         self._view_channels = {c.topic: self._new_channel(c.topic, c.schema_name, c.schema_encoding, c.schema_data,
                                                           c.message_encoding) for c in view_channels()}
-        self._raw_channels: dict[str, object] = {}   # created by the bridge thread only
+        self._raw_channels: dict[str, object] = {}   # created by the bridge thread only (and below)
+        if run is not None:
+            # the run's main keys are known now: created before the server starts, a viewer that connects
+            # early is never refused them (module docstring: the SDK's advertise/subscribe race)
+            for key in (keys.meta(run), keys.state(run), keys.control(run), keys.end(run, "plant"),
+                        keys.event(run, "plant"), keys.event(run, "controller")):
+                self._raw_channels[key] = self._new_channel(key, keys.message_type(key), "protobuf", self._fds,
+                                                            "protobuf", {"zenoh_key": key})
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
                                                 server_listener=RunMetaListener(self._meta_wanted),
