@@ -111,12 +111,15 @@ def _node_of(proc: psutil.Process) -> str | None:
     return None
 
 
-def soak(out: Path, seconds: float, rate: float = 1000.0, sample_s: float = 5.0) -> dict:
-    """``pide up`` realtime at ``rate`` Hz for ``seconds`` of wall time; RSS of each node every ``sample_s``."""
+def soak(out: Path, seconds: float, rate: float = 1000.0, sample_s: float = 5.0, extra: tuple = ()) -> dict:
+    """``pide up`` realtime at ``rate`` Hz for ``seconds`` of wall time; RSS of each node every ``sample_s``.
+
+    ``extra``: more ``pide up`` options (the realtime knobs of benchmarks/bench_realtime.py).
+    """
     steps = int(round(seconds * rate))
     T = steps * 0.005                      # the preset's control period: steps = T / 0.005
     cmd = [*NODE_COMMAND, "up", "--mode", "realtime", "--rate", repr(rate), "--T", repr(T), "--out", str(out),
-           "--run", "soak", "--json"]
+           "--run", "soak", "--json", *extra]
     t0 = time.monotonic()
     up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=single_threaded_env(), text=True)
     samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NODES}

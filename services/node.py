@@ -322,13 +322,15 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, serve: C
         print(f"pide {command}: {exc}", file=sys.stderr)
         return EXIT_USAGE
     stop = stop_on_signals()
+    # before the session opens: on Linux affinity and scheduling policy are per thread, and Zenoh's runtime
+    # threads (where the callbacks, the hot path, run) inherit them only from the thread that creates them
+    applied = rt_knobs.apply(knobs, log) if knobs is not None and knobs.any() else {}
     try:
         session = open_session(opts)
     except Exception as exc:  # noqa: BLE001 - zenoh.ZError: e.g. the listen address is in use
         print(f"pide {command}: cannot open the Zenoh session ({', '.join(opts.listen + opts.connect)}): {exc}",
               file=sys.stderr)
         return EXIT_USAGE
-    applied = rt_knobs.apply(knobs, log) if knobs is not None and knobs.any() else {}
     result: NodeResult = serve(session, args, prepared, stop)
     if applied:
         result.summary["rt_knobs"] = applied
