@@ -7,13 +7,32 @@ On the published grid ``s_i = i/n`` (and ``r_j = j/n``), with step ``dt``:
 
 where A is the trapezoid integral operator. Both Courant numbers ``dt/ds`` and
 ``dt/(tau_min ds)`` must be at most 1 (checked by :meth:`pide.scenario.Scenario.validate`).
+
+Two stepping conventions (:class:`UpwindConvention`) discretise the same equations:
+
+- ``PAPER`` (default): ``u(., ., 0) = 0`` and ``x_0 <- U_k`` *before* each step, so ``U_k`` already
+  feeds ``x_1`` on the first step of its period.
+- ``CONSISTENT_LATE``: ``u(., 1, 0) = x0(1)`` (the last column consistent with
+  ``u(s, 1, t) = x(1, t)``, the rest 0) and ``x_0 <- U_k`` *after* each step, so the first step
+  of a period still transports the previous boundary value. A third-party plant of the same
+  PIDE; a controller that learned one plant's state distribution rather than the operator
+  behaves differently on it.
 """
 
 from __future__ import annotations
 
+from enum import Enum
+
 import numpy as np
 
 from plant_sim.base import Observation, check_control, integral_matrix
+
+
+class UpwindConvention(str, Enum):
+    """How the upwind plant starts the delay state and when ``U_k`` enters (module docstring)."""
+
+    PAPER = "paper"
+    CONSISTENT_LATE = "consistent-late"
 
 
 class UpwindPlant:
@@ -23,17 +42,25 @@ class UpwindPlant:
     ----------
     scenario : Scenario
         Validated scenario with ``scheme == "upwind"``.
+    convention : UpwindConvention or str
+        Stepping convention (module docstring); default ``PAPER``.
 
     Notes
     -----
     Sample and hold: :meth:`observe` at ``t_k`` shows ``x[0]`` = the boundary value of the
     previous period; :meth:`step` ``(U_k)`` sets ``x(0) = U_k`` and then advances
-    ``substeps`` upwind steps, so ``U_k`` first acts on the step that starts at ``t_k``.
+    ``substeps`` upwind steps, so ``U_k`` first acts on the step that starts at ``t_k``
+    (``CONSISTENT_LATE``: on the step after it).
     """
 
     scheme = "upwind"
 
-    def __init__(self, scenario):
+    def __init__(self, scenario, convention: UpwindConvention | str = UpwindConvention.PAPER):
+        try:
+            self.convention = UpwindConvention(convention)
+        except ValueError:
+            raise ValueError(f"upwind convention must be one of {[c.value for c in UpwindConvention]}, "
+                             f"got {convention!r}") from None
         sc = scenario if scenario._checked else scenario.validate()
         self.scenario = sc
         self.n = sc.n
@@ -59,12 +86,15 @@ class UpwindPlant:
     def reset(self) -> None:
         """Back to ``t = 0``: ``x = x0`` on the grid, ``u = u0 = 0`` as in the paper.
 
-        So ``u[:, n] = x[n]`` holds from the first step on, not at ``t = 0`` (where the
-        exact-transport plant has ``u[:, n] = x0(1)``).
+        ``PAPER``: ``u[:, n] = x[n]`` holds from the first step on, not at ``t = 0`` (where the
+        exact-transport plant has ``u[:, n] = x0(1)``). ``CONSISTENT_LATE``: ``u[:, n] = x0(1)``
+        at ``t = 0`` too.
         """
         self.k = 0
         self.x = np.asarray(self.scenario.problem.x0(self.s), dtype=float).copy()
         self.u = np.zeros((self.n + 1, self.n + 1))
+        if self.convention is UpwindConvention.CONSISTENT_LATE:
+            self.u[:, -1] = self.x[-1]
 
     @property
     def t(self) -> float:
@@ -86,8 +116,10 @@ class UpwindPlant:
         U = check_control(U)
         u, B, dtc, mu = self.u, self._B, self._dtc, self._mu
         x = self.x
+        before = self.convention is UpwindConvention.PAPER
         for _ in range(self.substeps):
-            x[0] = U
+            if before:
+                x[0] = U
             x = B @ x + dtc * u[:, 0]
             x[0] = U
             u[:, :-1] += mu * (u[:, 1:] - u[:, :-1])
