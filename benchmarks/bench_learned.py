@@ -2,12 +2,14 @@
 
     python benchmarks/bench_learned.py [--calls 2000] [--out docs/results/bench_learned]
 
-Rows: (a) exact law, gains cached; (b) exact law re-solving kernel and gains every step
-(what a noisy or changing tau forces); (c) the DeepONet, eager, folded + TorchScript and folded + ONNX Runtime;
-(d) the gain operator with cached gains and with a new tau every step. Each row is
-measured on the states of the exact closed loop of the paper's D1 and D2 examples, with
-their accuracy (from ``pide evaluate --out docs/results/learned_eval.json`` when present)
-and training time (from the checkpoints) beside it.
+Rows, in one run: (a) exact law, gains cached; (b) exact law re-solving kernel and gains every
+step (what a noisy or changing tau forces); (c) the DeepONet, folded + ONNX Runtime (default),
+and with torch (folded + TorchScript, eager) when torch is installed; (d) the FNO, ONNX Runtime
+(and eager); (e) the gain operator with cached gains and with a new tau every step; (f) the
+DeepONet and the FNO under the runtime-assurance guard (learned law in charge, monitors
+running). Each row is measured on the states of the exact closed loop of the paper's D1 and D2
+examples, with the training time and held-out accuracy of each learned backend beside it
+(from the checkpoints and ``pide evaluate --out docs/results/learned_eval.json`` when present).
 """
 
 from __future__ import annotations
@@ -22,7 +24,11 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
+
+try:
+    import torch  # noqa: E402  (only for the torch runtime rows)
+except ImportError:  # pragma: no cover
+    torch = None
 
 
 def _states(name: str, count: int):
@@ -55,7 +61,8 @@ def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
     """Measure every row; returns JSON-able results."""
     from controller.backends import make_backend
 
-    torch.set_num_threads(1)
+    if torch is not None:
+        torch.set_num_threads(1)
     rows = []
     for name in ("paper-d1", "paper-d2"):
         st = _states(name, 200)
@@ -66,29 +73,40 @@ def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
         cases = [("(a) exact, cached gains", exact.control, calls, None),
                  ("(b) exact, kernel + gains re-solved every step", make_backend("exact", n=20, cache_size=1).control,
                   resolve_calls, new_taus)]
-        try:
-            d_eager = make_backend("deeponet", runtime="eager")
-            d_ts = make_backend("deeponet", runtime="torchscript")
-            cases += [("(c) DeepONet, eager", d_eager.control, calls, None),
-                      ("(c) DeepONet, folded + TorchScript", d_ts.control, calls, None)]
-            d_ort = make_backend("deeponet", runtime="onnx")
-            cases += [("(c) DeepONet, folded + ONNX Runtime (default)", d_ort.control, calls, None)]
-        except Exception as exc:  # noqa: BLE001 - a missing checkpoint leaves its rows out
-            print(f"deeponet: {exc}")
+        sc_period = 0.025 if name == "paper-d1" else 0.005
+        for kind, label in (("deeponet", "(c) DeepONet"), ("fno", "(d) FNO")):
+            try:
+                cases.append((f"{label}, ONNX Runtime (default)", make_backend(kind, runtime="onnx").control, calls, None))
+                if torch is not None:
+                    if kind == "deeponet":
+                        cases.append((f"{label}, folded + TorchScript",
+                                      make_backend(kind, runtime="torchscript").control, calls, None))
+                    cases.append((f"{label}, eager (torch)", make_backend(kind, runtime="eager").control, calls, None))
+            except Exception as exc:  # noqa: BLE001 - a missing checkpoint leaves its rows out
+                print(f"{kind}: {exc}")
         try:
             g = make_backend("gain-operator")
             g2 = make_backend("gain-operator", cache_size=1)
-            cases += [("(d) gain operator, cached gains", g.control, calls, None),
-                      ("(d) gain operator, new tau every step", g2.control, calls, new_taus)]
+            cases += [("(e) gain operator, cached gains", g.control, calls, None),
+                      ("(e) gain operator, new tau every step", g2.control, calls, new_taus)]
         except Exception as exc:  # noqa: BLE001
             print(f"gain-operator: {exc}")
+        for kind, label in (("deeponet", "(f) DeepONet + guard"), ("fno", "(f) FNO + guard")):
+            try:
+                gb = make_backend(kind, guard="exact", control_period=sc_period)
+                cases.append((f"{label} (learned law in charge)", gb.control, calls, None))
+            except Exception as exc:  # noqa: BLE001
+                print(f"{kind} + guard: {exc}")
         for label, fn, n_calls, taus in cases:
             us = _time(fn, st, n_calls, taus)
             rows.append({"case": name, "backend": label, "calls": n_calls, "p50_us": float(np.median(us)),
                          "p99_us": float(np.percentile(us, 99)), "mean_us": float(us.mean())})
             print(f"{name:9s} {label:48s} p50 {rows[-1]['p50_us']:9.1f} us  p99 {rows[-1]['p99_us']:9.1f} us")
-    return {"rows": rows, "threads": torch.get_num_threads(), "torch": torch.__version__,
-            "machine": platform.machine(), "cpus": os.cpu_count(), "load_avg": os.getloadavg()}
+    import onnxruntime
+
+    return {"rows": rows, "threads": 1, "torch": getattr(torch, "__version__", None),
+            "onnxruntime": onnxruntime.__version__, "machine": platform.machine(), "cpus": os.cpu_count(),
+            "load_avg": os.getloadavg()}
 
 
 def _training_and_accuracy() -> dict:
@@ -97,38 +115,34 @@ def _training_and_accuracy() -> dict:
     out = {}
     ev_path = Path("docs/results/learned_eval.json")
     ev = json.loads(ev_path.read_text()) if ev_path.is_file() else None
-    for kind in ("deeponet", "gain-operator"):
+    for name, path in DEFAULT_CHECKPOINTS.items():
         try:
-            ck = load_checkpoint(DEFAULT_CHECKPOINTS[kind], kind)
+            ck = load_checkpoint(path, name)
         except Exception:  # noqa: BLE001
             continue
-        info = {"train_seconds": ck["metrics"]["train_seconds"], "parameters": ck["metrics"]["parameters"]}
-        if ev and kind in ev["models"]:
-            m = ev["models"][kind]
-            info.update({"U_err_active_median": m["held_out"]["active_median"],
-                         "U_err_active_p95": m["held_out"]["active_p95"],
-                         "held_out_stabilized": f"{m['summary']['clean']['stabilized_5pct']}/"
-                                                f"{m['summary']['clean']['held_out_pairs']}",
-                         "worst_ratio": m["summary"]["clean"]["worst_ratio"]})
-        out[kind] = info
+        info = {"train_seconds": ck.meta["metrics"]["train_seconds"], "parameters": ck.meta["metrics"]["parameters"]}
+        t = (ev or {}).get("targets", {}).get(name)
+        if t:
+            info["targets"] = {k: v["value"] for k, v in t["targets"].items()}
+        out[name] = info
     return out
 
 
 def format_markdown(res: dict) -> str:
-    lines = [f"Per-step latency, batch 1, {res['threads']} CPU thread (torch {res['torch']}, load average "
-             f"{res['load_avg'][0]:.2f} while measuring: the machine is shared).", "",
+    lines = [f"Per-step latency, batch 1, 1 CPU thread (onnxruntime {res['onnxruntime']}, torch {res['torch']}, "
+             f"load average {res['load_avg'][0]:.2f} while measuring: the machine is shared).", "",
              "| backend | case | p50 µs | p99 µs |", "| --- | --- | ---: | ---: |"]
     for r in res["rows"]:
         lines.append(f"| {r['backend']} | {r['case']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} |")
     if res.get("learned"):
-        lines += ["", "| learned backend | parameters | training time (s) | U error median / p95 (active samples) |"
-                      " held-out pairs stabilised | worst ‖x(T)‖/‖x0‖ |",
-                  "| --- | ---: | ---: | --- | --- | ---: |"]
+        lines += ["", "| learned backend | parameters | training time (s) | U error per trajectory median / p95 |",
+                  "| --- | ---: | ---: | --- |"]
         for kind, i in res["learned"].items():
-            acc = (f"{i['U_err_active_median']:.2%} / {i['U_err_active_p95']:.2%}" if "U_err_active_median" in i
-                   else "—")
-            lines.append(f"| {kind} | {i['parameters']} | {i['train_seconds']:.0f} | {acc} | "
-                         f"{i.get('held_out_stabilized', '—')} | {i.get('worst_ratio', float('nan')):.3g} |")
+            t = i.get("targets", {})
+            med = t.get("U error per trajectory median <= 1%")
+            p95 = t.get("U error per trajectory p95 <= 3%")
+            acc = f"{med:.2%} / {p95:.2%}" if med is not None and p95 is not None else "—"
+            lines.append(f"| {kind} | {i['parameters']} | {i['train_seconds']:.0f} | {acc} |")
     return "\n".join(lines)
 
 

@@ -71,6 +71,30 @@ def sanitize_tau(tau, floor: float = TAU_FLOOR, min_slope: float = 0.5) -> np.nd
     return tau
 
 
+def sanitize_tau_batch(tau, floor: float = TAU_FLOOR, min_slope: float = 0.5) -> np.ndarray:
+    """:func:`sanitize_tau` of every row of ``tau`` (shape (B, n+1)), vectorised; the same values row by row."""
+    tau = np.array(tau, dtype=np.float64, copy=True)
+    if tau.ndim != 2:
+        raise ValueError(f"tau: expected shape (B, n+1), got {tau.shape}")
+    tau[~np.isfinite(tau)] = floor
+    tau = np.maximum(tau, floor)
+    n = tau.shape[1] - 1
+    s = np.linspace(0.0, 1.0, n + 1)
+    g = s - tau
+    any_pos = g.max(axis=1) > 0
+    if not any_pos.any():
+        return tau
+    gp = np.maximum.accumulate(g, axis=1)
+    step = min_slope / n
+    i0 = np.argmax(gp > 0, axis=1)[:, None]
+    k = np.arange(n + 1)[None, :]
+    after = k >= i0
+    acc = np.maximum.accumulate(np.where(after, g - step * k, -np.inf), axis=1)
+    gp = np.where(after, step * k + acc, gp)
+    pos = (gp > 0) & (gp != g) & any_pos[:, None]
+    return np.where(pos, np.maximum(s - gp, floor), tau)
+
+
 def admissible_tau(tau, max_passes: int = 50) -> tuple[np.ndarray, str]:
     """Delay samples that the exact law accepts, for a (noisy) measurement.
 

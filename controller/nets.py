@@ -98,6 +98,27 @@ def trunk_grid(n: int) -> torch.Tensor:
     return torch.stack([s.reshape(-1), r.reshape(-1)], dim=1)
 
 
+def _check_readout(readout: str, odd_eps: float) -> None:
+    if readout not in ("direct", "odd"):
+        raise ValueError(f"readout must be 'direct' or 'odd', not {readout!r}")
+    if not 0 < float(odd_eps) <= 1:
+        raise ValueError(f"odd_eps must be in (0, 1], not {odd_eps!r}")
+
+
+def odd_readout(fn, z: torch.Tensor, eps: float) -> torch.Tensor:
+    """``(fn(z+) - fn(z-)) / (2 eps)`` where ``z+-`` are ``z`` with the state channels (0: u, 2: x) times ``+-eps``.
+
+    ``fn`` maps a batch (B, 3, n+1, n+1) to (B,); both signs go through one call of batch 2B.
+    The result is exactly odd in the state and, as ``eps -> 0``, the slope of ``fn`` at the zero
+    state in the direction ``z``.
+    """
+    w = torch.tensor([eps, 1.0, eps], dtype=z.dtype, device=z.device)[None, :, None, None]
+    wn = torch.tensor([-eps, 1.0, -eps], dtype=z.dtype, device=z.device)[None, :, None, None]
+    y = fn(torch.cat([z * w, z * wn], dim=0))
+    B = z.shape[0]
+    return (y[:B] - y[B:]) / (2.0 * eps)
+
+
 class DeepONet(nn.Module):
     """The paper's DeepONet ``(tau, x, u) -> U``; see the module docstring.
 
@@ -123,14 +144,25 @@ class DeepONet(nn.Module):
         the learned law positively homogeneous of degree 1 like the exact one
         (``U = 0`` at the zero state, equal relative accuracy at every amplitude).
         The layers are unchanged; only the normalisation differs.
+    readout : {"direct", "odd"}
+        ``"direct"``: the network's output. ``"odd"``: the odd small-signal readout
+        ``(N(tau, eps z) - N(tau, -eps z)) / (2 eps)`` of the scaled state ``z`` (see
+        :func:`odd_readout`): odd in the state like the exact law, and, for small ``eps``, the
+        network's slope in the state at the origin, so the learned law is close to linear in
+        the state whatever the state distribution. Two passes of the same layers.
+    odd_eps : float
+        ``eps`` of the odd readout (the state channels' amplitude inside the network).
     """
 
     def __init__(self, n: int = 20, channels=(64, 128), kernel: int = 5, stride: int = 2,
-                 p: int = 256, trunk_hidden: int = 128, head=(256, 128), state_scaling: str = "none"):
+                 p: int = 256, trunk_hidden: int = 128, head=(256, 128), state_scaling: str = "none",
+                 readout: str = "direct", odd_eps: float = 0.1):
         super().__init__()
         if state_scaling not in ("none", "rms"):
             raise ValueError(f"state_scaling must be 'none' or 'rms', not {state_scaling!r}")
         self.state_scaling = state_scaling
+        _check_readout(readout, odd_eps)
+        self.readout, self.odd_eps = readout, float(odd_eps)
         self.n = int(n)
         n1 = self.n + 1
         c1, c2 = channels
@@ -195,10 +227,16 @@ class DeepONet(nn.Module):
                 g = torch.relu(g)
         return g[:, 0]
 
+    def predict_normalized(self, z: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward_normalized` through the model's readout (``"odd"``: :func:`odd_readout`)."""
+        if self.readout == "odd":
+            return odd_readout(self.forward_normalized, z, self.odd_eps)
+        return self.forward_normalized(z)
+
     def forward(self, inp: torch.Tensor) -> torch.Tensor:
         """Control ``U`` in physical units, shape (B,), of physical inputs of shape (B, 3, n+1, n+1)."""
         z, m = self.scaled_input(inp)
-        return (self.forward_normalized(z) * self.out_std + self.out_mean) * m
+        return (self.predict_normalized(z) * self.out_std + self.out_mean) * m
 
     @torch.no_grad()
     def folded(self) -> nn.Module:
@@ -234,6 +272,8 @@ class _FoldedDeepONet(nn.Module):
             self.register_buffer("out_std", net.out_std.clone())
             self.register_buffer("out_mean", net.out_mean.clone())
             self.rms = net.state_scaling == "rms"
+            self.odd = net.readout == "odd"
+            self.odd_eps = net.odd_eps
 
     def forward(self, inp: torch.Tensor) -> torch.Tensor:
         if self.rms:
@@ -242,6 +282,13 @@ class _FoldedDeepONet(nn.Module):
             inp = inp * w
         else:
             m = torch.ones(inp.shape[0], dtype=inp.dtype, device=inp.device)
+        if self.odd:
+            y = odd_readout(self._normalized, inp, self.odd_eps)
+        else:
+            y = self._normalized(inp)
+        return (y * self.out_std + self.out_mean) * m
+
+    def _normalized(self, inp: torch.Tensor) -> torch.Tensor:
         z = inp * self.scale + self.shift
         z = torch.relu(self.conv1(z))
         z = torch.relu(self.conv2(z))
@@ -252,7 +299,7 @@ class _FoldedDeepONet(nn.Module):
             z = lin(z)
             if i < n - 1:
                 z = torch.relu(z)
-        return (z[:, 0] * self.out_std + self.out_mean) * m
+        return z[:, 0]
 
 
 def _copy(m: nn.Module) -> nn.Module:
@@ -262,30 +309,7 @@ def _copy(m: nn.Module) -> nn.Module:
 
 
 # --------------------------------------------------------------------------- gain operator
-#: offsets (in cells) of the points around s_i where the row features read rho = q / tau(q):
-#: s_i itself and the 2-point Gauss nodes of the half cells on both sides (where the exact
-#: law's quadrature reads u).
-_G = (0.25 - 0.25 / 3 ** 0.5, 0.25 + 0.25 / 3 ** 0.5, 0.75 - 0.25 / 3 ** 0.5, 0.75 + 0.25 / 3 ** 0.5)
-ROW_OFFSETS = tuple(sorted([-g for g in _G] + [0.0] + list(_G)))
-
-
-def spline_matrix(n: int, offsets=ROW_OFFSETS) -> np.ndarray:
-    """Linear map from delay samples to their not-a-knot cubic spline at ``q = s_i + o h``.
-
-    The exact law evaluates ``tau`` between the grid points through that spline
-    (:meth:`pide.delay.DelayProfile.from_samples`); it is linear in the samples.
-
-    Returns
-    -------
-    ndarray, shape (len(offsets), n+1, n+1)
-        ``P[k, i, m]``: weight of sample ``m`` in ``tau(clip(s_i + offsets[k] / n, 0, 1))``.
-    """
-    from scipy.interpolate import CubicSpline
-
-    s = np.linspace(0.0, 1.0, n + 1)
-    eye = np.eye(n + 1)
-    sp = CubicSpline(s, eye, axis=0)
-    return np.stack([sp(np.clip(s + o / n, 0.0, 1.0)) for o in offsets])
+from controller.gain_features import ROW_OFFSETS, spline_matrix  # noqa: E402  (NumPy, shared with the backend)
 
 
 def row_features(tau: torch.Tensor, spline: torch.Tensor | None = None) -> torch.Tensor:
@@ -432,22 +456,154 @@ class GainOperatorNet(nn.Module):
         return out[:n1].copy(), out[n1:].reshape(n1, n1).copy()
 
 
+# --------------------------------------------------------------------------- FNO
+def _dft_matrices(n1: int, modes: int, padded: int, onesided: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Truncated DFT of ``n1`` samples zero-padded to ``padded``, and its inverse (real and imaginary parts).
+
+    Returns
+    -------
+    forward : ndarray, shape (2, K, n1)
+        ``X[k] = sum_j v[j] exp(-2 pi i f_k j / padded)`` for the kept frequencies ``f_k``
+        (``0..modes-1``, and ``-(modes-1)..-1`` unless ``onesided``).
+    inverse : ndarray, shape (2, n1, K)
+        ``v[j] = Re sum_k c_k X[k] exp(2 pi i f_k j / padded) / padded`` restricted to the first
+        ``n1`` points, ``c_k = 2`` for ``f_k > 0`` when ``onesided`` (Hermitian symmetry), else 1.
+    """
+    f = np.arange(modes) if onesided else np.concatenate([np.arange(modes), np.arange(-(modes - 1), 0)])
+    j = np.arange(n1)
+    ang = 2 * np.pi * np.outer(f, j) / padded                       # (K, n1)
+    fwd = np.stack([np.cos(ang), -np.sin(ang)])
+    c = np.where(f > 0, 2.0, 1.0) if onesided else np.ones(f.size)
+    inv = np.stack([np.cos(ang).T * c, np.sin(ang).T * c]) / padded
+    return fwd.astype(np.float32), inv.astype(np.float32)
+
+
+class SpectralConv2d(nn.Module):
+    """Fourier layer of an FNO on the ``(n+1) x (n+1)`` grid, written as real matrix products.
+
+    ``v -> F^-1 (R . F v)``: a truncated 2-D DFT of the zero-padded field (``modes`` frequencies
+    of each sign along ``s``, ``modes`` non-negative ones along ``r``), a learned complex
+    channel mixing ``R[c_in, c_out, k_s, k_r]`` per kept mode, and the inverse transform back
+    to the grid. The same operation as the FFT form of Li et al.'s FNO, but as fixed DFT
+    matrices (21 points, at most 11 modes: cheaper than an FFT here, and exportable to ONNX).
+    """
+
+    def __init__(self, n1: int, channels: int, modes: int, padded: int):
+        super().__init__()
+        fs, gs = _dft_matrices(n1, modes, padded, onesided=False)      # (2, K1, n1), (2, n1, K1)
+        fr, gr = _dft_matrices(n1, modes, padded, onesided=True)       # (2, K2, n1), (2, n1, K2)
+        self.n1, self.k1, self.k2 = n1, fs.shape[1], fr.shape[1]
+        # every transform is one 2-D matrix product on a reshaped tensor (real | imaginary stacked)
+        self.register_buffer("fr_t", torch.as_tensor(np.concatenate([fr[0].T, fr[1].T], axis=1)))   # (n1, 2 K2)
+        self.register_buffer("fs_t", torch.as_tensor(np.concatenate([fs[0].T, fs[1].T], axis=1)))   # (n1, 2 K1)
+        self.register_buffer("gs_t", torch.as_tensor(np.concatenate([gs[0].T, gs[1].T], axis=1)))   # (K1, 2 n1)
+        self.register_buffer("gr_t", torch.as_tensor(np.concatenate([gr[0].T, -gr[1].T], axis=0)))  # (2 K2, n1)
+        scale = 1.0 / (channels * channels)
+        # one complex channel-mixing matrix per kept mode (k_r-major), for a batched product
+        self.wr = nn.Parameter(scale * torch.rand(self.k2 * self.k1, channels, channels))
+        self.wi = nn.Parameter(scale * torch.rand(self.k2 * self.k1, channels, channels))
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        """``v``: (B, C, n+1, n+1) -> (B, C, n+1, n+1)."""
+        B, C, n1 = v.shape[0], v.shape[1], self.n1
+        k1, k2 = self.k1, self.k2
+        a = (v.reshape(-1, n1) @ self.fr_t).reshape(B, C, n1, 2, k2)            # along r
+        a = a.permute(0, 1, 3, 4, 2).reshape(-1, n1) @ self.fs_t                # along s
+        a = a.reshape(B, C, 2, k2, 2, k1)
+        yr = (a[:, :, 0, :, 0] - a[:, :, 1, :, 1]).reshape(B, C, -1).permute(2, 0, 1)   # (K, B, C)
+        yi = (a[:, :, 0, :, 1] + a[:, :, 1, :, 0]).reshape(B, C, -1).permute(2, 0, 1)
+        zr = torch.bmm(yr, self.wr) - torch.bmm(yi, self.wi)
+        zi = torch.bmm(yr, self.wi) + torch.bmm(yi, self.wr)
+        z = torch.stack([zr, zi], dim=0).permute(2, 3, 0, 1).reshape(-1, k1)       # (B C 2 K2, K1)
+        q = (z @ self.gs_t).reshape(B, C, 2, k2, 2, n1)                            # inverse along s
+        qr = q[:, :, 0, :, 0] - q[:, :, 1, :, 1]                                   # (B, C, K2, n1)
+        qi = q[:, :, 0, :, 1] + q[:, :, 1, :, 0]
+        q = torch.stack([qr, qi], dim=2).permute(0, 1, 4, 2, 3).reshape(-1, 2 * k2)  # (B C n1, 2 K2)
+        return (q @ self.gr_t).reshape(B, C, n1, n1)                               # inverse along r
+
+
+class FNO(nn.Module):
+    """A Fourier neural operator ``(tau, x, u) -> U`` on the ``(s, r)`` grid (the paper's FN).
+
+    Input as the DeepONet's, ``[u, tau tiled, x tiled]`` of shape (B, 3, n+1, n+1), plus the
+    coordinates ``s`` and ``r`` as two more channels. A pointwise lift to ``width`` channels,
+    ``layers`` Fourier layers ``v <- GELU(K v + W v)`` (:class:`SpectralConv2d` plus a pointwise
+    linear map; no activation after the last), a pointwise projection ``width -> head -> 1``
+    giving a field ``P(s_i, r_j)``, and ``U = sum_ij q_ij P_ij + b`` with learned quadrature
+    weights ``q`` (the exact law is such a sum, ``<W_u, u> + <w_x, x>``).
+
+    Normalisation as :class:`DeepONet` (per-channel input standardisation, output scale,
+    and ``state_scaling="rms"`` for degree-1 homogeneity). The shipped models use
+    ``state_scaling="rms"``.
+    """
+
+    def __init__(self, n: int = 20, width: int = 32, modes: int = 6, layers: int = 4, head: int = 128,
+                 padding: int = 7, state_scaling: str = "rms", readout: str = "direct", odd_eps: float = 0.1):
+        super().__init__()
+        if state_scaling not in ("none", "rms"):
+            raise ValueError(f"state_scaling must be 'none' or 'rms', not {state_scaling!r}")
+        self.state_scaling = state_scaling
+        _check_readout(readout, odd_eps)
+        self.readout, self.odd_eps = readout, float(odd_eps)
+        self.n = int(n)
+        n1 = self.n + 1
+        self.lift = nn.Linear(5, width)
+        self.spectral = nn.ModuleList(SpectralConv2d(n1, width, modes, n1 + padding) for _ in range(layers))
+        self.pointwise = nn.ModuleList(nn.Linear(width, width) for _ in range(layers))
+        self.proj1 = nn.Linear(width, head)
+        self.proj2 = nn.Linear(head, 1)
+        self.quad = nn.Parameter(torch.full((n1, n1), 1.0 / (n1 * n1)))
+        self.bias = nn.Parameter(torch.zeros(()))
+        g = torch.linspace(0.0, 1.0, n1)
+        S, R = torch.meshgrid(g, g, indexing="ij")
+        self.register_buffer("coords", torch.stack([S, R])[None])          # (1, 2, n1, n1)
+        self.register_buffer("in_mean", torch.zeros(3))
+        self.register_buffer("in_std", torch.ones(3))
+        self.register_buffer("out_mean", torch.zeros(()))
+        self.register_buffer("out_std", torch.ones(()))
+
+    set_normalization = DeepONet.set_normalization
+    state_scale = DeepONet.state_scale
+    scaled_input = DeepONet.scaled_input
+    predict_normalized = DeepONet.predict_normalized
+
+    def forward_normalized(self, inp: torch.Tensor) -> torch.Tensor:
+        """Normalised prediction ``(U / m - out_mean) / out_std``, shape (B,), of a state-scaled input."""
+        z = (inp - self.in_mean[:, None, None]) / self.in_std[:, None, None]
+        z = torch.cat([z, self.coords.expand(z.shape[0], -1, -1, -1)], dim=1)      # (B, 5, n1, n1)
+        v = self.lift(z.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)                    # (B, W, n1, n1)
+        last = len(self.spectral) - 1
+        for i, (k, w) in enumerate(zip(self.spectral, self.pointwise)):
+            v = k(v) + w(v.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+            if i < last:
+                v = torch.nn.functional.gelu(v)
+        p = self.proj2(torch.nn.functional.gelu(self.proj1(v.permute(0, 2, 3, 1))))[..., 0]   # (B, n1, n1)
+        return (p * self.quad).sum(dim=(1, 2)) + self.bias
+
+    def forward(self, inp: torch.Tensor) -> torch.Tensor:
+        """Control ``U`` in physical units, shape (B,), of physical inputs of shape (B, 3, n+1, n+1)."""
+        z, m = self.scaled_input(inp)
+        return (self.predict_normalized(z) * self.out_std + self.out_mean) * m
+
+
 def count_parameters(model: nn.Module) -> int:
     """Number of trainable parameters of ``model``."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
 def build_model(kind: str, args: dict) -> nn.Module:
-    """Construct ``"deeponet"`` or ``"gain-operator"`` from its keyword arguments."""
+    """Construct ``"deeponet"``, ``"fno"`` or ``"gain-operator"`` from its keyword arguments."""
     if kind == "deeponet":
         return DeepONet(**args)
+    if kind == "fno":
+        return FNO(**args)
     if kind == "gain-operator":
         return GainOperatorNet(**args)
-    raise ValueError(f"unknown model kind {kind!r} (expected 'deeponet' or 'gain-operator')")
+    raise ValueError(f"unknown model kind {kind!r} (expected 'deeponet', 'fno' or 'gain-operator')")
 
 
 __all__ = [
     "tau_features", "branch_input", "trunk_grid",
-    "DeepONet", "GainOperatorNet", "count_parameters", "build_model",
+    "DeepONet", "FNO", "SpectralConv2d", "GainOperatorNet", "count_parameters", "build_model",
 ]
 

@@ -1,69 +1,69 @@
-"""Export a DeepONet checkpoint to ONNX, for the ``deeponet`` backend's ONNX Runtime path.
+"""Export a ``deeponet`` or ``fno`` checkpoint to ONNX, for the backends' ONNX Runtime path.
 
-    python -m controller.onnx_export controller/checkpoints/deeponet.pt     # writes deeponet.onnx beside it
+    python -m controller.onnx_export controller/checkpoints/deeponet.safetensors   # writes deeponet.onnx beside it
 
-The exported graph is the checkpoint's folded network (:meth:`controller.nets.DeepONet.folded`,
-input ``inp`` of shape (1, 3, n+1, n+1) float32, output ``U`` of shape (1,)). The sha256 of the
-checkpoint file is stored in the ONNX metadata (``pide_checkpoint_sha256``), so the backend uses
-the ONNX file only with the checkpoint it was made from. Needs the ``onnx`` package (extra
-``export``); running the result needs only ``onnxruntime``.
+The graph is the checkpoint's network — the DeepONet in its folded form
+(:meth:`controller.nets.DeepONet.folded`), the FNO as it is — with input ``inp`` of shape
+(B, 3, n+1, n+1) float32 (dynamic B) and output ``U`` of shape (B,). The checkpoint's verified
+weights sha256 is stored in the ONNX metadata (``pide_checkpoint_weights_sha256``), so a backend
+uses the export only with the checkpoint it was made from; the backend also checks the graph
+against the checkpoint's recorded probe outputs. Needs torch and the ``onnx`` package (extras
+``train`` and ``export``); running the result needs only ``onnxruntime``.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import io
 import sys
 import warnings
 from pathlib import Path
 
-METADATA_KEY = "pide_checkpoint_sha256"
-
-
-def file_sha256(path) -> str:
-    """Hex sha256 of a file's bytes."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def onnx_path_for(checkpoint) -> Path:
-    """Where the ONNX export of ``checkpoint`` lives: same folder and stem, suffix ``.onnx``."""
-    return Path(checkpoint).with_suffix(".onnx")
+from controller.backends.onnx_operator import ONNX_HASH_KEY, onnx_path_for
 
 
 def export(checkpoint, out=None) -> Path:
-    """Export the folded DeepONet of ``checkpoint`` to ``out`` (default :func:`onnx_path_for`); return the path."""
+    """Export the network of ``checkpoint`` to ``out`` (default :func:`onnx_path_for`); return the path."""
+    import numpy as np
     import onnx
     import torch
 
-    from controller.learned import build_from_checkpoint, load_checkpoint
+    from controller.learned import CheckpointError, load_checkpoint
+    from controller.nets import build_model
 
-    ck = load_checkpoint(checkpoint, "deeponet")
-    net = build_from_checkpoint(ck)
-    model = net.folded().eval()
-    n1 = net.n + 1
+    ck = load_checkpoint(checkpoint)
+    if ck.kind not in ("deeponet", "fno"):
+        raise CheckpointError(f"{ck.path}: a {ck.kind!r} model has no ONNX export (it runs in NumPy)")
+    net = build_model(ck.kind, ck.meta["model_args"])
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in ck.tensors.items()})
+    net.eval()
+    model = net.folded().eval() if ck.kind == "deeponet" else net
+    n1 = ck.n + 1
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(model, (torch.zeros((1, 3, n1, n1)),), buf, input_names=["inp"], output_names=["U"],
-                          dynamo=False, opset_version=17)
+        torch.onnx.export(model, (torch.zeros((2, 3, n1, n1)),), buf, input_names=["inp"], output_names=["U"],
+                          dynamic_axes={"inp": {0: "batch"}, "U": {0: "batch"}}, dynamo=False, opset_version=17)
     proto = onnx.load_from_string(buf.getvalue())
     entry = proto.metadata_props.add()
-    entry.key, entry.value = METADATA_KEY, file_sha256(checkpoint)
-    out = Path(out) if out is not None else onnx_path_for(checkpoint)
+    entry.key, entry.value = ONNX_HASH_KEY, ck.weights_sha256
+    out = Path(out) if out is not None else onnx_path_for(ck.path)
     onnx.save(proto, str(out))
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("checkpoint", help="a deeponet checkpoint (.pt)")
+    ap.add_argument("checkpoint", help="a deeponet or fno checkpoint (.safetensors)")
     ap.add_argument("--out", help="output .onnx (default: beside the checkpoint)")
     args = ap.parse_args(argv)
     try:
         path = export(args.checkpoint, args.out)
     except ImportError as exc:
-        print(f"onnx_export: {exc}; install the extra: pip install -e '.[export]'", file=sys.stderr)
+        print(f"onnx_export: {exc}; install the extras: pip install -e '.[train,export]'", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"onnx_export: {exc}", file=sys.stderr)
         return 2
     print(path)
     return 0

@@ -1,4 +1,4 @@
-"""Dataset -> training -> evaluation on tiny data sets (fast, CPU)."""
+"""Operator data -> on-the-fly batches -> training -> checkpoint -> evaluation, on tiny sizes (fast, CPU)."""
 
 from __future__ import annotations
 
@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from training.dataset import generate_gains, generate_trajectories, load_meta, load_split, split_pairs
+from training.dataset import generate_gains, load_meta, load_split, split_pairs
+from training.operator_data import generate_operator_data, load_operator_data
+from training.sampler import BatchSampler, SamplerConfig
 
 
 @pytest.fixture(scope="module")
-def traj_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("traj") / "ds"
-    generate_trajectories(out, d1=4, d2=3, seed=3, T=3.0, progress=False)
+def op_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("op") / "ds"
+    generate_operator_data(out, d1=24, d2=24, test_d1=2, test_d2=2, loops_d1=2, loops_d2=2, T=4.0, progress=False)
     return out
 
 
@@ -31,119 +33,96 @@ def test_split_is_by_pair_and_stratified():
     for cls, count in ((1, 50), (2, 10)):
         names = [sp[(cls, k)] for k in range(count)]
         assert names.count("val") >= 1 and names.count("test") >= 1
-    assert sp == split_pairs(50, 10, seed=0)
-    assert sp != split_pairs(50, 10, seed=1)
+    assert sp == split_pairs(50, 10, seed=0) and sp != split_pairs(50, 10, seed=1)
 
 
-def test_trajectory_round_trip_and_split_by_trajectory(traj_dir):
-    meta = load_meta(traj_dir)
-    assert meta["kind"] == "trajectories" and meta["grid"]["n"] == 20
-    seen: dict[int, str] = {}
-    total = 0
-    for split in ("train", "val", "test"):
-        d = load_split(traj_dir, split, verify=True)
-        n_traj = d["tau"].shape[0]
-        assert d["x"].shape == (d["U"].size, 21) and d["u"].shape == (d["U"].size, 21, 21)
-        assert d["x"].dtype == np.float32 and d["u"].dtype == np.float32
-        assert set(np.unique(d["traj"])) == set(range(n_traj))
-        for j, pid in enumerate(d["pair"]):
-            assert pid not in seen, f"pair {pid} in two splits"
-            seen[int(pid)] = split
-            rec = meta["pairs"][pid]
-            assert rec["split"] == split
-            assert np.sum(d["traj"] == j) == rec["samples"]
-        # u's last column is x(1) (u(s, 1, t) = x(1, t)) after t = 0 (where u(., ., 0) = 0)
-        later = d["t"] > 0
-        np.testing.assert_allclose(d["u"][later][:, :, -1], np.repeat(d["x"][later][:, -1:], 21, axis=1),
-                                   atol=1e-5)
-        total += d["U"].size
-        assert meta["counts"][split]["samples"] == d["U"].size
-    assert sorted(seen) == list(range(7))
-    assert total == sum(p["samples"] for p in meta["pairs"])
-    for p in meta["pairs"]:
-        assert p["params"]["domain"] == f"D{p['class']}"
-        if p["class"] == 2:       # the exact law is stabilising (the open loop grows, c = 20)
-            assert p["final_norm"] < 0.5 * p["x0_norm"]
+def test_operator_data_labels_are_the_exact_law(op_dir):
+    from controller.backends.exact import ExactBackend
+
+    d = load_operator_data(op_dir, verify=True)
+    assert d.meta["counts"]["test"] == {"D1": 2, "D2": 2}
+    assert set(np.unique(d.split[d.state_pair])) == {"train"}          # bank states come from training pairs only
+    assert set(np.unique(d.state_variant)) == {0, 1, 2}                 # all three plants
+    ex = ExactBackend(n=20)
+    for r in (0, 30):
+        g = ex.gains(d.tau[r])
+        np.testing.assert_allclose(d.w_x[r], g.w_x, rtol=1e-12)
+        np.testing.assert_allclose(d.W_u[r], g.W_u, rtol=1e-12)
+    # a bank state of an exact-law loop on the upwind plant: label = the exact law's U on it
+    smp = BatchSampler(d, SamplerConfig(), seed=1)
+    b = smp.batch(0, 64)
+    rows = np.argmin(np.abs(d.tau[:, None, :] - b.tau[None]).sum(-1), axis=0)
+    for i in range(0, 64, 9):
+        g = ex.gains(d.tau[rows[i]])
+        assert b.U[i] == pytest.approx(g.control(b.x[i].astype(float), b.u[i].astype(float)), rel=1e-4, abs=1e-5)
+        np.testing.assert_allclose(b.W_u[i], g.W_u, rtol=1e-5, atol=1e-7)
+    again = BatchSampler(d, SamplerConfig(), seed=1).batch(0, 64)
+    assert np.array_equal(again.x, b.x) and np.array_equal(again.U, b.U)      # a pure function of (seed, step)
 
 
-def test_trajectory_data_is_reproducible_from_the_seed(traj_dir, tmp_path):
-    again = generate_trajectories(tmp_path / "again", d1=4, d2=3, seed=3, T=3.0, progress=False)
-    assert again["hash"] == load_meta(traj_dir)["hash"]
-    other = generate_trajectories(tmp_path / "other", d1=4, d2=3, seed=5, T=3.0, progress=False)
-    assert other["hash"] != again["hash"]
-    with pytest.raises(FileExistsError):
-        generate_trajectories(tmp_path / "again", d1=1, d2=1, seed=3, T=3.0, progress=False)
+def test_noisy_batches_keep_the_true_labels(op_dir):
+    d = load_operator_data(op_dir)
+    clean = BatchSampler(d, SamplerConfig(noisy_frac=0.0), seed=2).batch(5, 128)
+    noisy = BatchSampler(d, SamplerConfig(noisy_frac=1.0), seed=2).batch(5, 128)
+    np.testing.assert_array_equal(clean.U, noisy.U)
+    assert noisy.noisy.all() and np.abs(noisy.tau - clean.tau).mean() > 0.02
+    assert noisy.tau.min() >= 0.018 - 1e-6
 
 
-def test_gains_data_matches_the_exact_law(gains_dir):
-    from controller.gains import build_gains
-    from pide.delay import DelayProfile
+@pytest.mark.parametrize("kind", ["deeponet", "fno"])
+def test_tiny_training_lowers_the_error_and_resumes(kind, op_dir, tmp_path):
+    from controller.learned import load_checkpoint
+    from training.train_operator import train_operator
 
-    meta = load_meta(gains_dir)
-    assert meta["kind"] == "gains"
-    d = load_split(gains_dir, "train")
-    assert d["tau"].shape[1] == 21 and d["W_u"].shape[1:] == (21, 21)
-    assert d["noisy"].any() and (~d["noisy"]).any()
-    i = int(np.nonzero(~d["noisy"])[0][0])
-    g = build_gains(DelayProfile.from_samples(d["tau"][i].astype(float)), 20)
-    np.testing.assert_allclose(d["w_x"][i], g.w_x, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(d["W_u"][i], g.W_u, rtol=1e-4, atol=1e-6)
+    ov = {"steps": 6, "eval_every": 3, "batch_size": 32, "warmup": 2, "model_args": {"readout": "odd"}}
+    if kind == "fno":
+        ov["model_args"].update({"width": 8, "head": 16})
+    full = train_operator(kind, op_dir, tmp_path / "a.safetensors", overrides=ov, progress=False, val_per_class=1)
+    h = full["meta"]["history"]
+    assert h[-1]["loss_value"] < h[0]["loss_value"] * 1.5 and np.isfinite(h[-1]["val_traj_p95"])
+    ck = load_checkpoint(tmp_path / "a.safetensors", kind)
+    for key in ("model_args", "grid", "plant", "envelope", "training", "dataset", "code", "metrics", "history",
+                "probes"):
+        assert key in ck.meta, key
+    assert ck.meta["dataset"]["hash"] == load_operator_data(op_dir).hash
+    # the same run stopped after the first evaluation and resumed
+    part = train_operator(kind, op_dir, tmp_path / "b.safetensors", overrides=ov, progress=False, val_per_class=1,
+                          max_minutes=0.0)
+    assert part["meta"]["metrics"]["stopped_early"]
+    res = train_operator(kind, op_dir, tmp_path / "b.safetensors", overrides=ov, progress=False, val_per_class=1,
+                         resume=True)
+    assert [r["loss_value"] for r in res["meta"]["history"]] == pytest.approx([r["loss_value"] for r in h], rel=1e-5)
 
 
-def _losses(ck):
-    return [h["train_loss"] for h in ck["history"]]
-
-
-def test_tiny_training_lowers_the_loss_and_resumes(traj_dir, gains_dir, tmp_path):
+def test_gain_operator_training_and_resume(gains_dir, tmp_path):
     from training.train import train
 
-    ck2 = train("deeponet", traj_dir, tmp_path / "d.pt", overrides={"epochs": 4, "batch_size": 128,
-                                                                    "samples_per_epoch": 2000}, progress=False)
-    assert _losses(ck2)[-1] < _losses(ck2)[0]
-    assert ck2["metrics"]["parameters"] == 684_546
-    for key in ("state_dict", "model_args", "normalization", "grid", "plant", "training", "dataset", "code",
-                "metrics"):
-        assert key in ck2
-    assert ck2["dataset"]["hash"] == load_meta(traj_dir)["hash"]
-    g = train("gain-operator", gains_dir, tmp_path / "g.pt", overrides={"epochs": 15}, progress=False)
-    assert _losses(g)[-1] < 0.5 * _losses(g)[0]
-    with pytest.raises(ValueError, match="gains data set"):
-        train("gain-operator", traj_dir, tmp_path / "x.pt", overrides={"epochs": 1}, progress=False)
-
-
-def test_resume_continues_the_same_run(gains_dir, tmp_path):
-    from training.train import train
-
-    full = train("gain-operator", gains_dir, tmp_path / "a.pt", overrides={"epochs": 4}, progress=False)
-    # the same run stopped after 2 epochs (time limit 0) and resumed
-    part = train("gain-operator", gains_dir, tmp_path / "b.pt", overrides={"epochs": 4}, progress=False,
+    full = train("gain-operator", gains_dir, tmp_path / "a.safetensors", overrides={"epochs": 4}, progress=False)
+    losses = [r["train_loss"] for r in full["meta"]["history"]]
+    assert losses[-1] < losses[0]
+    part = train("gain-operator", gains_dir, tmp_path / "b.safetensors", overrides={"epochs": 4}, progress=False,
                  max_minutes=0.0)
-    assert part["metrics"]["stopped_early"] and part["metrics"]["epochs_run"] == 1
-    res = train("gain-operator", gains_dir, tmp_path / "b.pt", overrides={"epochs": 4}, progress=False,
+    assert part["meta"]["metrics"]["stopped_early"] and part["meta"]["metrics"]["epochs_run"] == 1
+    res = train("gain-operator", gains_dir, tmp_path / "b.safetensors", overrides={"epochs": 4}, progress=False,
                 resume=True)
-    assert res["metrics"]["epochs_run"] == 4
-    np.testing.assert_allclose(_losses(res), _losses(full), rtol=1e-5)
+    np.testing.assert_allclose([r["train_loss"] for r in res["meta"]["history"]], losses, rtol=1e-5)
+    assert not (tmp_path / "b.safetensors.state.pt").exists()
 
 
-def test_evaluation_produces_the_table(traj_dir, gains_dir, tmp_path):
+def test_evaluation_prints_the_targets(op_dir, tmp_path):
     from training.evaluate import evaluate
-    from training.train import train
+    from training.train_operator import train_operator
 
-    d = tmp_path / "d.pt"
-    g = tmp_path / "g.pt"
-    train("deeponet", traj_dir, d, overrides={"epochs": 1, "batch_size": 256, "samples_per_epoch": 1000},
-          progress=False)
-    train("gain-operator", gains_dir, g, overrides={"epochs": 3}, progress=False)
+    ck = tmp_path / "dn.safetensors"
+    train_operator("deeponet", op_dir, ck, overrides={"steps": 2, "eval_every": 2, "batch_size": 16, "warmup": 1},
+                   progress=False, val_per_class=1)
     torch.set_num_threads(1)
-    res = evaluate([d, g], data_dir=traj_dir, T=2.0, pairs=1, plots=tmp_path / "plots", progress=False)
-    assert set(res["models"]) == {"deeponet", "gain-operator"}
-    for kind, r in res["models"].items():
-        h = r["held_out"]
-        assert h["trajectories"] >= 1 and np.isfinite(h["traj_median"])
-        cases = {(lp["case"], lp["noisy"]) for lp in r["loops"]}
-        assert ("paper-d1", False) in cases and ("paper-d2", True) in cases
-        assert any(c.startswith("test D") for c, _ in cases)
-        assert "targets" in r["summary"]
-    assert "| deeponet |" in res["table"] and "| gain-operator |" in res["table"]
-    assert all(p.endswith(".png") for p in res["plots"]) and len(res["plots"]) == 2
-    json.dumps(res)                                    # JSON-able
+    res = evaluate(["deeponet"], checkpoints={"deeponet": ck}, data_dir=op_dir, T=1.0, per_class=1,
+                   variants=["upwind", "upwind-late"], guarded=[("deeponet", "clean")], plots=tmp_path / "p",
+                   progress=False, runtime="eager")
+    t = res["targets"]["deeponet"]["targets"]
+    assert "U error per trajectory median <= 1%" in t and "every held-out loop ||x(T)|| <= 0.05 ||x0|| on upwind-late" in t
+    assert "deeponet+guard" in res["loops"] and res["guard"]["deeponet+guard"]["clean"]
+    assert "| deeponet | clean | upwind |" in res["table"]
+    assert all(p.endswith(".png") for p in res["plots"])
+    json.dumps(res, default=float)

@@ -477,6 +477,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--T", type=float, default=15.0, help="final time of each closed loop, s")
     parser.add_argument("--gains", action="store_true",
                         help="write (tau, w_x, W_u) pairs for the gain operator instead of trajectories")
+    parser.add_argument("--operator", action="store_true",
+                        help="write an operator data set (delays, exact gains, a bank of states from three plants) "
+                             "for the deeponet and fno trainers (training.operator_data)")
+    parser.add_argument("--loops-d1", type=int, default=160, help="--operator: bank loops per plant variant, D1")
+    parser.add_argument("--loops-d2", type=int, default=200, help="--operator: bank loops per plant variant, D2")
+    parser.add_argument("--test-d1", type=int, default=60, help="--operator: held-out test pairs, D1")
+    parser.add_argument("--test-d2", type=int, default=40, help="--operator: held-out test pairs, D2")
     parser.add_argument("--noisy-frac", type=float, default=0.0,
                         help="--gains: extra fraction of sanitized noisy delays")
     parser.add_argument("--noise-sigma", type=float, default=0.05, help="--gains: noise std, s")
@@ -485,6 +492,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Generate the data set; print a summary."""
+    if args.operator:
+        from training.operator_data import generate_operator_data
+
+        meta = generate_operator_data(args.out, d1=args.d1, d2=args.d2, seed=args.seed, n=args.n,
+                                      test_d1=args.test_d1, test_d2=args.test_d2, loops_d1=args.loops_d1,
+                                      loops_d2=args.loops_d2, T=args.T, progress=not args.quiet)
+        c = meta["counts"]
+        print(f"{args.out}: operator data set {meta['hash']} (train {c['train']}, val {c['val']}, "
+              f"test {c['test']} pairs; {meta['states']} bank states) in {meta['seconds']} s")
+        return 0
     if args.gains:
         meta = generate_gains(args.out, args.d1, args.d2, seed=args.seed, n=args.n,
                               noisy_frac=args.noisy_frac, noise_sigma=args.noise_sigma,

@@ -1,31 +1,35 @@
-"""``pide evaluate``: accuracy and closed-loop evaluation of the learned backends.
+"""``pide evaluate``: the learned backends against the exact law on held-out pairs, three plants, clean and noisy delays.
 
-``pide evaluate [CHECKPOINT ...] [--data DIR] [--json] [--plots DIR]``
-(default: both shipped checkpoints). For each checkpoint:
+``pide evaluate [--data data/op] [--models deeponet,fno,deeponet-noisy,fno-noisy,gain-operator] [--plots DIR]``
 
-1. **Held-out error of U** on the test trajectories of a trajectory data set
-   (pairs never seen in training), against the exact law's ``U`` stored there:
+Held-out cases: the *test* pairs of an operator data set (:mod:`training.operator_data`; split by
+pair, never trained on) and the paper's two examples (presets ``paper-d1``, ``paper-d2``), each on
+the three plant variants of :mod:`training.plants` (``upwind``, ``upwind-late``, ``characteristics``
+with ``M = 200`` and the averaged sensor), ``n = 20``, ``T = 15``. Two delay inputs: *clean* (the
+true samples) and *noisy* (Gaussian ``sigma = 0.05`` added once to the samples the controller sees,
+seeded per case; the learned backends get them through :func:`controller.delay_rules.sanitize_tau`,
+the exact law through :func:`controller.delay_rules.admissible_tau`).
 
-   - per active sample (the headline figure): ``|U_hat - U| / |U|`` over the
-     samples with ``|U| >= 0.1 rms_traj(U)``; the others (the state has
-     converged, or ``U`` crosses zero) would divide by ~0;
-   - per sample, all samples: ``|U_hat - U| / max(|U|, 0.1 rms_traj(U))``;
-   - per trajectory: ``||U_hat - U||_2 / ||U||_2`` over the time series.
+Figures (definitions):
 
-2. **Closed loops** against the exact law from the same ``(tau, x0)``: the two
-   paper examples (``paper-d1``, ``paper-d2``) and the held-out test pairs of
-   both classes, on ``t in [0, T]``: ``||x(T)|| / ||x0||`` (L2 on [0, 1]), the
-   paper's state error ``e(t) = (sum_i ds |x(s_i,t) - x_NO(s_i,t)|^2)^{1/2}`` (its
-   final and largest value), and whether the loop is stabilised.
-3. The same with a **noisy delay input**: Gaussian ``sigma = 0.05`` added once
-   to the tau samples the controller sees (fixed per case, seeded), for the
-   learned backend and for the exact law fed the same noisy samples (the
-   exact law gets them through :func:`controller.delay_rules.admissible_tau` when the
-   raw samples are not an admissible delay; the learned backends through
-   :func:`controller.delay_rules.sanitize_tau`).
+- **U error along exact loops, per trajectory**: ``||U_hat - U||_2 / ||U||_2`` over the time
+  series of the exact law's closed loop (true delay) on each plant, ``U_hat`` the learned law on
+  the same states, fed the clean (or the noisy) delay, ``U`` the exact law of the true delay;
+- **closed loops**: the learned law in charge, ``||x(T)|| / ||x0||`` (L2 on [0, 1]) beside the exact
+  law's on the same plant with the same delay input, and the paper's
+  ``e(t) = (sum_i ds |x_exact - x_learned|^2)^(1/2)``.
 
-Plots like the paper's Fig. 5 (control, ``||x||`` and ``e(t)`` for both examples)
-go to ``--plots``.
+Targets (issue 10, item 1), judged per model in its regime (clean models on clean delays,
+``-noisy`` models on noisy ones):
+
+1. per-trajectory U error over all held-out loops on all three plants: median <= 1 %, p95 <= 3 %;
+2. every held-out loop ``||x(T)|| <= 0.05 ||x0||`` on ``upwind`` and on ``upwind-late``;
+3. ``characteristics``: every held-out loop within 2x the exact law's ``||x(T)||`` or ``<= 0.05 ||x0||``;
+4. the paper examples: ``e(T) <= 0.02`` or ``||x(T)||`` within 2x of the exact law's, on every plant.
+
+With ``--guard`` the learned laws also run under the runtime-assurance guard
+(:mod:`controller.backends.guard`); its figures report the loops where the unguarded law misses
+target 2 / 3 and the share of steps on each law.
 """
 
 from __future__ import annotations
@@ -38,291 +42,281 @@ from pathlib import Path
 import numpy as np
 
 NOISE_SIGMA = 0.05
-
-
-# --------------------------------------------------------------------------- metrics
-def relative_errors(pred, y, traj) -> dict:
-    """Per-sample and per-trajectory relative errors of ``U`` (definitions in the module docstring).
-
-    Parameters
-    ----------
-    pred, y : ndarray, shape (N,)
-        Predicted and exact control.
-    traj : ndarray of int, shape (N,)
-        Trajectory of each sample.
-
-    Returns
-    -------
-    dict
-        ``sample_median``, ``sample_p95``, ``traj_median``, ``traj_p95``, ``traj_max``,
-        ``abs_rmse``.
-    """
-    pred, y, traj = np.asarray(pred, float), np.asarray(y, float), np.asarray(traj)
-    ids, inv = np.unique(traj, return_inverse=True)
-    sq = np.bincount(inv, weights=y * y)
-    cnt = np.bincount(inv)
-    err2 = np.bincount(inv, weights=(pred - y) ** 2)
-    rms = np.sqrt(sq / cnt)
-    per_sample = np.abs(pred - y) / np.maximum(np.abs(y), 0.1 * rms[inv] + 1e-300)
-    per_traj = np.sqrt(err2 / np.maximum(sq, 1e-300))
-    active = np.abs(y) >= 0.1 * rms[inv]
-    per_active = np.abs(pred - y)[active] / np.abs(y)[active]
-    return {"active_median": float(np.median(per_active)), "active_p95": float(np.percentile(per_active, 95)),
-            "active_fraction": float(active.mean()),
-            "sample_median": float(np.median(per_sample)), "sample_p95": float(np.percentile(per_sample, 95)),
-            "traj_median": float(np.median(per_traj)), "traj_p95": float(np.percentile(per_traj, 95)),
-            "traj_max": float(per_traj.max()), "abs_rmse": float(np.sqrt(np.mean((pred - y) ** 2))),
-            "samples": int(y.size), "trajectories": int(ids.size)}
+DEFAULT_MODELS = ("deeponet", "fno", "deeponet-noisy", "fno-noisy", "gain-operator")
+#: guarded runs: (model, delay input)
+DEFAULT_GUARDED = (("deeponet", "clean"), ("deeponet", "noisy"), ("fno", "clean"),
+                   ("deeponet-noisy", "noisy"), ("fno-noisy", "noisy"))
 
 
 def state_error(x_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """The paper's ``e(t)`` (eq. state_err): ``(sum_i ds |x_ref - x|^2)^{1/2}``, shape (K+1,)."""
-    n = x.shape[1] - 1
-    return np.sqrt(np.sum((x_ref - x) ** 2, axis=1) / n)
+    """The paper's ``e(t)`` (eq. state_err): ``(sum_i ds |x_ref - x|^2)^{1/2}``, shape (..., K+1)."""
+    n = x.shape[-1] - 1
+    return np.sqrt(np.sum((x_ref - x) ** 2, axis=-1) / n)
 
 
-def predict_dataset(backend_kind: str, model_or_backend, data: dict) -> np.ndarray:
-    """U of a learned model on every sample of a loaded split, shape (N,)."""
-    import torch
+def regime(model: str) -> str:
+    """The delay input a model is judged on: ``"noisy"`` for the ``-noisy`` models, else ``"clean"``."""
+    return "noisy" if model.endswith("-noisy") else "clean"
 
-    if backend_kind == "deeponet":
-        model = model_or_backend
-        from controller.delay_rules import sanitize_tau
 
-        tau = np.stack([sanitize_tau(t) for t in data["tau"]]).astype(np.float32)
-        out = np.empty(data["U"].shape[0])
-        with torch.inference_mode():
-            for i0 in range(0, out.size, 4096):
-                sl = slice(i0, i0 + 4096)
-                u = torch.from_numpy(data["u"][sl])
-                t = torch.from_numpy(tau[data["traj"][sl]])[:, :, None].expand(u.shape)
-                x = torch.from_numpy(data["x"][sl])[:, :, None].expand(u.shape)
-                out[sl] = model(torch.stack([u, t, x], dim=1)).double().numpy()
-        return out
-    backend = model_or_backend
-    out = np.empty(data["U"].shape[0])
-    for j in np.unique(data["traj"]):
-        sel = data["traj"] == j
-        w, Wu = backend.gains(data["tau"][j].astype(np.float64))
-        out[sel] = data["x"][sel].astype(np.float64) @ w + data["u"][sel].reshape(sel.sum(), -1) @ Wu.ravel()
+def _cases(data, per_class: int | None, T: float):
+    from pide.scenario import load_scenario
+    from training.dataset import scenario_for_pair
+
+    rows = data.pairs("test")
+    out = []
+    for name in ("paper-d1", "paper-d2"):
+        out.append({"case": name, "class": 1 if name.endswith("d1") else 2, "sc": load_scenario(name, T=T)})
+    for c in (1, 2):
+        sel = rows[data.cls[rows] == c]
+        if per_class is not None:
+            sel = sel[:per_class]
+        for r in sel:
+            p = data.meta["pairs"][int(r)]
+            out.append({"case": f"test D{c} #{p['k']}", "class": c,
+                        "sc": scenario_for_pair(data.meta["generation"]["seed"], c, p["k"], n=data.n, T=T)})
     return out
 
 
-# --------------------------------------------------------------------------- closed loops
-def closed_loop_case(sc, backend, exact, noise_seed: int | None = None) -> dict:
-    """One closed-loop comparison; with ``noise_seed`` both controllers see the same noisy tau.
-
-    Returns
-    -------
-    dict
-        ``ratio`` (``||x(T)||/||x0||`` of the learned loop), ``ratio_exact``, ``e_final``,
-        ``e_max``, plus the time series under ``"series"`` (t, U, U_exact, xnorm, xnorm_exact, e).
-    """
-    from controller.delay_rules import admissible_tau
-    from plant_sim.closed_loop import simulate
-
-    tau = sc.tau_samples()
-    obs_l = obs_e = None
-    how = "clean"
-    if noise_seed is not None:
-        rng = np.random.default_rng([noise_seed, 5])
-        noisy = tau + rng.normal(0.0, NOISE_SIGMA, tau.size)
-        obs_l = noisy
-        obs_e, how = admissible_tau(noisy)
-    rec = {"noise": how}
-    try:
-        tr_e = simulate(sc, exact, tau_observed=obs_e)
-    except ValueError as exc:
-        return {**rec, "error": f"exact: {exc}"}
-    try:
-        tr_l = simulate(sc, backend, tau_observed=obs_l)
-        diverged = False
-    except ValueError as exc:         # non-finite U: the loop blew up
-        rec["error"] = str(exc)
-        diverged = True
-    ne = tr_e.x_norm()
-    out = {**rec, "ratio_exact": float(ne[-1] / ne[0])}
-    if diverged:
-        return {**out, "ratio": float("inf"), "e_final": float("inf"), "e_max": float("inf")}
-    nl = tr_l.x_norm()
-    e = state_error(tr_e.x, tr_l.x)
-    out.update({"ratio": float(nl[-1] / nl[0]), "e_final": float(e[-1]), "e_max": float(e.max()),
-                "control_us_p50": float(np.median(tr_l.control_s) * 1e6),
-                "series": {"t": tr_e.t, "U": tr_l.U, "U_exact": tr_e.U, "xnorm": nl, "xnorm_exact": ne, "e": e}})
-    return out
-
-
-def evaluate(checkpoints, data_dir=None, T: float = 15.0, pairs: int | None = None, plots=None,
-             progress: bool = True) -> dict:
-    """Run the whole evaluation for each checkpoint; see the module docstring.
+def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="data/op", T: float = 15.0,
+             per_class: int | None = None, variants=None, guarded=DEFAULT_GUARDED, plots=None,
+             progress: bool = True, runtime: str = "onnx") -> dict:
+    """Run the evaluation (module docstring).
 
     Parameters
     ----------
-    checkpoints : list of str or Path or None
-        Checkpoint files (None: the shipped defaults of both kinds).
-    data_dir : str or Path, optional
-        Trajectory data set with the held-out test pairs (default: the DeepONet
-        checkpoint's own data set).
+    models : sequence of str
+        Backend names of the learned models.
+    checkpoints : dict, optional
+        ``model -> checkpoint path`` (default: the shipped ones).
+    data_dir : str or Path
+        Operator data set with the held-out test pairs.
     T : float
-        Horizon of the closed loops.
-    pairs : int, optional
-        Use at most this many held-out test pairs per class.
+        Horizon, seconds.
+    per_class : int, optional
+        Use at most this many test pairs of each class.
+    variants : sequence of str, optional
+        Plant variants (default all three).
+    guarded : sequence of (model, "clean" | "noisy")
+        Guarded runs to add.
     plots : str or Path, optional
-        Directory for the PNG figures.
+        Directory for the Fig. 5 reproduction.
+    runtime : str
+        Runtime of the deeponet / fno backends (``"onnx"``; ``"eager"`` for checkpoints without an export).
 
     Returns
     -------
     dict
-        JSON-able results (``models`` -> per-model figures, ``table`` -> markdown).
+        JSON-able results: ``cases``, per-model ``errors`` and ``loops``, ``targets``, ``table``.
     """
     from tqdm import tqdm
 
     from controller.backends import make_backend
-    from controller.learned import DEFAULT_CHECKPOINTS, build_from_checkpoint, load_checkpoint
-    from training.dataset import load_meta, load_split, scenario_for_pair
-    from pide.scenario import load_scenario
+    from controller.backends.exact import ExactBackend
+    from controller.delay_rules import admissible_tau
+    from training.fleet import run_fleet
+    from training.operator_data import load_operator_data
+    from training.plants import PlantVariant, make_variant_plant
 
-    if not checkpoints:
-        checkpoints = [DEFAULT_CHECKPOINTS["deeponet"], DEFAULT_CHECKPOINTS["gain-operator"]]
-    cks = [load_checkpoint(p) for p in checkpoints]
-    if data_dir is None:
-        traj_cks = [c for c in cks if c["model"] == "deeponet"]
-        if not traj_cks:
-            raise ValueError("--data is needed: give a trajectory data set (pide dataset) with test pairs")
-        data_dir = traj_cks[0]["dataset"]["path"]
-    meta = load_meta(data_dir)
-    if meta["kind"] != "trajectories":
-        raise ValueError(f"{data_dir}: evaluation needs a trajectory data set, not {meta['kind']!r}")
-    test = load_split(data_dir, "test")
-    gen = meta["generation"]
-    test_pairs = [p for p in meta["pairs"] if p["split"] == "test"]
-    if pairs is not None:
-        test_pairs = [p for p in test_pairs if p["class"] == 1][:pairs] + \
-                     [p for p in test_pairs if p["class"] == 2][:pairs]
-    cases = [("paper-d1", None), ("paper-d2", None)] + [(f"test D{p['class']} #{p['k']}", p) for p in test_pairs]
-    results: dict = {"data": str(data_dir), "data_hash": meta["hash"], "T": T, "noise_sigma": NOISE_SIGMA,
-                     "models": {}}
     t0 = time.perf_counter()
-    for ck in cks:
-        kind = ck["model"]
-        n = int(ck["grid"]["n"])
-        backend = make_backend(kind, checkpoint=ck["_path"], n=n)
-        model = build_from_checkpoint(ck) if kind == "deeponet" else backend
-        pred = predict_dataset(kind, model, test)
-        r: dict = {"checkpoint": ck["_path"], "held_out": relative_errors(pred, test["U"], test["traj"]),
-                   "training": ck["metrics"], "loops": [], "parameters": ck["metrics"].get("parameters")}
-        for d in (1, 2):
-            sel = np.isin(test["traj"], [j for j, pid in enumerate(test["pair"])
-                                         if meta["pairs"][pid]["class"] == d])
-            if sel.any():
-                r[f"held_out_D{d}"] = relative_errors(pred[sel], test["U"][sel], test["traj"][sel])
-        bar = tqdm(cases, desc=f"closed loops {kind}", unit="case", disable=not progress)
-        for ci, (label, p) in enumerate(bar):
-            if p is None:
-                sc = load_scenario(label, T=T, n=n, scheme=gen.get("scheme", "upwind"))
+    checkpoints = checkpoints or {}
+    data = load_operator_data(data_dir)
+    variants = [PlantVariant(v).value for v in (variants or [v.value for v in PlantVariant])]
+    cases = _cases(data, per_class, T)
+    n = data.n
+    def opts(m):
+        return {"runtime": runtime} if m.removesuffix("-noisy") in ("deeponet", "fno") and runtime != "onnx" else {}
+
+    learned = {m: make_backend(m, checkpoint=checkpoints.get(m), n=n, **opts(m)) for m in models}
+    guarded = [(m, reg) for m, reg in guarded if m in learned]
+    for ci, c in enumerate(cases):
+        tau = c["sc"].tau_samples()
+        rng = np.random.default_rng([1000 + ci, 5])
+        c["tau"] = tau
+        c["tau_noisy"] = tau + rng.normal(0.0, NOISE_SIGMA, tau.size)
+        c["tau_noisy_exact"], c["noise_rule"] = admissible_tau(c["tau_noisy"])
+    res = {"data": str(data_dir), "data_hash": data.hash, "T": T, "noise_sigma": NOISE_SIGMA, "variants": variants,
+           "models": list(models), "guarded": [list(g) for g in guarded],
+           "cases": [{"case": c["case"], "class": c["class"], "noise_rule": c["noise_rule"]} for c in cases],
+           "checkpoints": {m: str(b.checkpoint.path) for m, b in learned.items()},
+           "parameters": {m: b.checkpoint.meta.get("metrics", {}).get("parameters") for m, b in learned.items()},
+           "errors": {}, "loops": {}}
+    series: dict = {}
+    jobs = [(v, cls) for v in variants for cls in (1, 2)]
+    bar = tqdm(jobs, desc="evaluate", unit="group", disable=not progress)
+    for v, cls in bar:
+        idx = [i for i, c in enumerate(cases) if c["class"] == cls]
+        if not idx:
+            continue
+        group = [cases[i] for i in idx]
+        pairs = [make_variant_plant(c["sc"], v) for c in group]
+        plants = [p for _, p in pairs]
+        sc0 = pairs[0][0]
+        steps, period = sc0.steps, sc0.control_period
+        tau_c = np.stack([c["tau"] for c in group])
+        tau_n = np.stack([c["tau_noisy"] for c in group])
+        tau_ne = np.stack([c["tau_noisy_exact"] for c in group])
+        shadows = {}
+        for m, b in learned.items():
+            shadows[f"{m}|clean"] = (b, tau_c)
+            shadows[f"{m}|noisy"] = (b, tau_n)
+        bar.set_postfix(variant=v, cls=cls, run="exact")
+        exact_clean = run_fleet(plants, ExactBackend(n=n), tau_c, steps, period, shadows=shadows)
+        exact_noisy = run_fleet(plants, ExactBackend(n=n), tau_ne, steps, period)
+        ref = {"clean": exact_clean, "noisy": exact_noisy}
+        for key in shadows:
+            e = exact_clean.shadow_errors(key)
+            for j, i in enumerate(idx):
+                res["errors"].setdefault(key, {}).setdefault(v, {})[cases[i]["case"]] = float(e[j])
+        runs = [(m, reg, False) for m in learned for reg in ("clean", "noisy")] + [(m, reg, True) for m, reg in guarded]
+        for m, reg, with_guard in runs:
+            bar.set_postfix(variant=v, cls=cls, run=f"{m}{'+guard' if with_guard else ''} {reg}")
+            if with_guard:
+                backend = make_backend(m, guard="exact", checkpoint=checkpoints.get(m), n=n, control_period=period,
+                                       **opts(m))
             else:
-                sc = scenario_for_pair(gen["seed"], p["class"], p["k"], n=n, T=T, scheme=gen.get("scheme", "upwind"))
-            exact = make_backend("exact", n=n, c=sc.problem.c, f=sc.problem.f)
-            for noisy in (False, True):
-                res = closed_loop_case(sc, backend, exact, noise_seed=1000 + ci if noisy else None)
-                res.update({"case": label, "domain": sc.domain, "noisy": noisy})
-                r["loops"].append(res)
-        r["summary"] = _summarize(kind, r)
-        results["models"][kind] = r
-    results["seconds"] = round(time.perf_counter() - t0, 1)
+                backend = learned[m]
+            tin = tau_c if reg == "clean" else tau_n
+            run = run_fleet(plants, backend, tin, steps, period)
+            e = state_error(ref[reg].x, run.x)
+            ratio, ratio_ex = run.ratio(), ref[reg].ratio()
+            xn_ex = ref[reg].x_norm()[:, -1]
+            xn = np.where(run.diverged, np.inf, run.x_norm()[:, -1])
+            tel = backend.telemetry().steps_by_law if with_guard else {}
+            events = [ev.text for ev in backend.drain_events()] if with_guard else []
+            name = f"{m}+guard" if with_guard else m
+            for j, i in enumerate(idx):
+                rec = {"ratio": float(ratio[j]), "ratio_exact": float(ratio_ex[j]), "x_final": float(xn[j]),
+                       "x_final_exact": float(xn_ex[j]),
+                       "e_final": float(e[j, -1]) if np.isfinite(e[j, -1]) else float("inf"),
+                       "e_max": float(np.nanmax(e[j])) if np.isfinite(e[j]).any() else float("inf"),
+                       "diverged": bool(run.diverged[j])}
+                res["loops"].setdefault(name, {}).setdefault(reg, {}).setdefault(v, {})[cases[i]["case"]] = rec
+                if cases[i]["case"].startswith("paper"):
+                    series.setdefault((cases[i]["case"], v), {})[(name, reg)] = {
+                        "t": run.t, "x": run.x[j], "U": run.U[j], "e": e[j]}
+                    series[(cases[i]["case"], v)][("exact", reg)] = {"t": ref[reg].t, "x": ref[reg].x[j],
+                                                                   "U": ref[reg].U[j], "e": np.zeros(run.t.size)}
+            if with_guard:
+                res.setdefault("guard", {}).setdefault(name, {}).setdefault(reg, {})[f"{v} D{cls}"] = {
+                    "steps_by_law": tel, "switches": sum(1 for t in events if "-> exact" in t), "events": events[:20]}
+    res["targets"] = targets(res)
+    res["seconds"] = round(time.perf_counter() - t0, 1)
     if plots is not None:
-        results["plots"] = make_plots(results, Path(plots))
-    results["table"] = format_table(results)
-    for r in results["models"].values():
-        for loop in r["loops"]:
-            loop.pop("series", None)
-    return results
+        res["plots"] = make_plots(series, Path(plots), res)
+    res["table"] = format_tables(res)
+    return res
 
 
-def _summarize(kind: str, r: dict) -> dict:
+def _pooled_errors(res: dict, key: str, variants=None) -> np.ndarray:
+    d = res["errors"].get(key, {})
+    return np.array([e for v, per in d.items() if variants is None or v in variants
+                     for c, e in per.items() if c.startswith("test")])
+
+
+def targets(res: dict) -> dict:
+    """Met / not met of the four targets of the module docstring, per model in its regime."""
     out = {}
-    for noisy in (False, True):
-        key = "noisy" if noisy else "clean"
-        held = [lp for lp in r["loops"] if lp["noisy"] == noisy and lp["case"].startswith("test")]
-        paper = {lp["case"]: lp for lp in r["loops"] if lp["noisy"] == noisy and lp["case"].startswith("paper")}
-        ratios = np.array([lp.get("ratio", np.inf) for lp in held])
-        ex = np.array([lp.get("ratio_exact", np.nan) for lp in held])
-        s = {"held_out_pairs": len(held),
-             "stabilized_5pct": int(np.sum(ratios <= 0.05)),
-             "below_1pct": int(np.sum(ratios <= 0.01)),
-             "within_10x_exact": int(np.sum(ratios <= 10 * np.maximum(ex, 1e-300))),
-             # the same, counting a loop below 1e-6 ||x0|| as converged (10x of 1e-12 is round-off)
-             "within_10x_exact_or_1e-6": int(np.sum(ratios <= np.maximum(10 * ex, 1e-6))),
-             "below_1pct_or_exact": int(np.sum(ratios <= np.maximum(1e-2, ex))),
-             "worst_ratio": float(np.max(ratios)) if ratios.size else None,
-             "worst_ratio_exact": float(np.nanmax(ex)) if ex.size else None}
-        for name, lp in paper.items():
-            s[name] = {k: lp.get(k) for k in ("ratio", "ratio_exact", "e_final", "e_max", "noise")}
-        out[key] = s
-    h = r["held_out"]
-    if kind == "deeponet":
-        c = out["clean"]
-        out["targets"] = {
-            "U error median <= 2%": h["active_median"] <= 0.02, "U error p95 <= 5%": h["active_p95"] <= 0.05,
-            "every held-out pair ||x(T)|| <= 0.05 ||x0||": c["stabilized_5pct"] == c["held_out_pairs"],
-            "paper examples e(T) <= 0.02": all((c[p]["e_final"] or np.inf) <= 0.02 for p in ("paper-d1", "paper-d2")),
-        }
-    else:
-        c = out["clean"]
-        out["targets"] = {
-            "U error median <= 0.5%": h["active_median"] <= 0.005, "U error p95 <= 1%": h["active_p95"] <= 0.01,
-            "every held-out loop within 10x exact": c["within_10x_exact"] == c["held_out_pairs"],
-            "every held-out loop ||x(T)|| <= 1e-2 ||x0||": c["below_1pct"] == c["held_out_pairs"],
-        }
+    names = list(res["models"]) + [f"{m}+guard" for m, _ in res["guarded"]]
+    for name in names:
+        base = name.removesuffix("+guard")
+        reg = regime(base)
+        if name.endswith("+guard") and [base, reg] not in res["guarded"]:
+            continue
+        loops = res["loops"].get(name, {}).get(reg, {})
+        t: dict = {}
+        if not name.endswith("+guard"):
+            e = _pooled_errors(res, f"{base}|{reg}")
+            if e.size:
+                t["U error per trajectory median <= 1%"] = {"value": float(np.median(e)), "met": bool(np.median(e) <= 0.01)}
+                t["U error per trajectory p95 <= 3%"] = {"value": float(np.percentile(e, 95)),
+                                                          "met": bool(np.percentile(e, 95) <= 0.03)}
+        for v in ("upwind", "upwind-late"):
+            if v in loops:
+                r = np.array([rec["ratio"] for c, rec in loops[v].items() if c.startswith("test")])
+                t[f"every held-out loop ||x(T)|| <= 0.05 ||x0|| on {v}"] = {
+                    "value": f"{int(np.sum(r <= 0.05))}/{r.size}, worst {np.max(r):.3g}", "met": bool(np.all(r <= 0.05))}
+        if "characteristics" in loops:
+            recs = [rec for c, rec in loops["characteristics"].items() if c.startswith("test")]
+            ok = [rec["ratio"] <= 0.05 or rec["x_final"] <= 2 * rec["x_final_exact"] for rec in recs]
+            worst = max((rec["x_final"] / max(rec["x_final_exact"], 1e-300) for rec in recs if rec["ratio"] > 0.05),
+                        default=0.0)
+            t["characteristics: every held-out loop within 2x exact or <= 0.05 ||x0||"] = {
+                "value": f"{sum(ok)}/{len(ok)}, worst x(T)/x_exact(T) {worst:.3g}", "met": bool(all(ok))}
+        paper = [(v, c, rec) for v, per in loops.items() for c, rec in per.items() if c.startswith("paper")]
+        if paper:
+            ok = [rec["e_final"] <= 0.02 or rec["x_final"] <= 2 * rec["x_final_exact"] for _, _, rec in paper]
+            worst = max(rec["e_final"] for _, _, rec in paper)
+            t["paper examples e(T) <= 0.02 or within 2x exact, every plant"] = {
+                "value": f"{sum(ok)}/{len(ok)}, largest e(T) {worst:.3g}", "met": bool(all(ok))}
+        out[name] = {"regime": reg, "targets": t}
     return out
-
-
-def format_table(results: dict) -> str:
-    """Markdown tables of the held-out errors and the closed loops."""
-    lines = ["| model | params | class | U err, active samples: median | p95 | all samples (floored): median | p95 "
-             "| per trajectory: median | p95 | max |",
-             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for kind, r in results["models"].items():
-        for key, cls in (("held_out", "all"), ("held_out_D1", "D1"), ("held_out_D2", "D2")):
-            h = r.get(key)
-            if h is None:
-                continue
-            lines.append(f"| {kind} | {r.get('parameters') or ''} | {cls} | {h['active_median']:.2%} | "
-                         f"{h['active_p95']:.2%} | {h['sample_median']:.2%} | {h['sample_p95']:.2%} | "
-                         f"{h['traj_median']:.2%} | {h['traj_p95']:.2%} | {h['traj_max']:.2%} |")
-    lines += ["", "| model | delay input | case | ‖x(T)‖/‖x0‖ learned | exact (same τ input) | e(T) | max e |",
-              "| --- | --- | --- | ---: | ---: | ---: | ---: |"]
-    for kind, r in results["models"].items():
-        for noisy in (False, True):
-            for lp in r["loops"]:
-                if lp["noisy"] != noisy or not lp["case"].startswith("paper"):
-                    continue
-                lines.append(f"| {kind} | {'noisy σ=0.05' if noisy else 'clean'} | {lp['case']} | "
-                             f"{_g(lp.get('ratio'))} | {_g(lp.get('ratio_exact'))} | {_g(lp.get('e_final'))} | "
-                             f"{_g(lp.get('e_max'))} |")
-            s = r["summary"]["noisy" if noisy else "clean"]
-            lines.append(f"| {kind} | {'noisy σ=0.05' if noisy else 'clean'} | {s['held_out_pairs']} held-out pairs: "
-                         f"{s['stabilized_5pct']} ≤5%, {s['below_1pct']} ≤1% ({s['below_1pct_or_exact']} ≤ max(1%, exact)), "
-                         f"{s['within_10x_exact']} within 10× exact ({s['within_10x_exact_or_1e-6']} counting < 1e-6 as "
-                         f"converged) | "
-                         f"worst {_g(s['worst_ratio'])} | worst {_g(s['worst_ratio_exact'])} | | |")
-    lines += ["", "| model | target | met |", "| --- | --- | --- |"]
-    for kind, r in results["models"].items():
-        for name, ok in r["summary"]["targets"].items():
-            lines.append(f"| {kind} | {name} | {'yes' if ok else 'no'} |")
-    return "\n".join(lines)
 
 
 def _g(v) -> str:
     if v is None:
         return "—"
+    if isinstance(v, str):
+        return v
     if not np.isfinite(v):
         return "diverged"
     return f"{v:.3g}"
 
 
-def make_plots(results: dict, out: Path) -> list[str]:
-    """PNG figures like the paper's Fig. 5: U(t), ||x(t)|| and e(t) for both paper examples."""
+def format_tables(res: dict) -> str:
+    """Markdown: U errors by model, plant and input; closed loops; paper examples; guard; targets."""
+    lines = ["| model | delay input | plant | U err per trajectory: median | p95 | max |",
+             "| --- | --- | --- | ---: | ---: | ---: |"]
+    for m in res["models"]:
+        for reg in ("clean", "noisy"):
+            for v in res["variants"] + ["all"]:
+                e = _pooled_errors(res, f"{m}|{reg}", None if v == "all" else [v])
+                if e.size:
+                    lines.append(f"| {m} | {reg} | {v} | {np.median(e):.2%} | {np.percentile(e, 95):.2%} | {e.max():.2%} |")
+    lines += ["", "| model | delay input | plant | held-out loops ≤ 5% | worst ‖x(T)‖/‖x0‖ | exact law's worst |",
+              "| --- | --- | --- | ---: | ---: | ---: |"]
+    for name, per_reg in res["loops"].items():
+        for reg, per_v in per_reg.items():
+            for v, per in per_v.items():
+                recs = [rec for c, rec in per.items() if c.startswith("test")]
+                r = np.array([rec["ratio"] for rec in recs])
+                rx = np.array([rec["ratio_exact"] for rec in recs])
+                lines.append(f"| {name} | {reg} | {v} | {int(np.sum(r <= 0.05))}/{r.size} | {_g(float(r.max()))} | "
+                             f"{_g(float(rx.max()))} |")
+    lines += ["", "| model | delay input | plant | case | ‖x(T)‖/‖x0‖ | exact | e(T) | max e |",
+              "| --- | --- | --- | --- | ---: | ---: | ---: | ---: |"]
+    for name, per_reg in res["loops"].items():
+        for reg, per_v in per_reg.items():
+            for v, per in per_v.items():
+                for c, rec in per.items():
+                    if c.startswith("paper"):
+                        lines.append(f"| {name} | {reg} | {v} | {c} | {_g(rec['ratio'])} | {_g(rec['ratio_exact'])} | "
+                                     f"{_g(rec['e_final'])} | {_g(rec['e_max'])} |")
+    if res.get("guard"):
+        lines += ["", "| guarded model | delay input | plant, class | steps on the learned law | on exact | switches |",
+                  "| --- | --- | --- | ---: | ---: | ---: |"]
+        for name, per_reg in res["guard"].items():
+            for reg, per in per_reg.items():
+                for grp, g in per.items():
+                    st = g["steps_by_law"]
+                    tot = max(1, sum(st.values()))
+                    on_ex = st.get("exact", 0)
+                    lines.append(f"| {name} | {reg} | {grp} | {1 - on_ex / tot:.1%} | {on_ex / tot:.1%} | {g['switches']} |")
+    lines += ["", "| model | judged on | target | measured | met |", "| --- | --- | --- | --- | --- |"]
+    for name, t in res["targets"].items():
+        for tgt, val in t["targets"].items():
+            v = val["value"]
+            v = f"{v:.2%}" if isinstance(v, float) else v
+            lines.append(f"| {name} | {t['regime']} delays | {tgt} | {v} | {'met' if val['met'] else 'not met'} |")
+    return "\n".join(lines)
+
+
+def make_plots(series: dict, out: Path, res: dict) -> list[str]:
+    """The paper's Fig. 5 layout for paper-d1 and paper-d2 on the upwind plant: U(t), x(s,t), e(t).
+
+    DN and FN with the clean delay, DN_d and FN_d with the noisy one, each against the exact law
+    fed the same delay input.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -330,39 +324,46 @@ def make_plots(results: dict, out: Path) -> list[str]:
 
     out.mkdir(parents=True, exist_ok=True)
     files = []
-    for kind, r in results["models"].items():
-        fig, axes = plt.subplots(3, 2, figsize=(10, 8), sharex="col")
-        for col, case in enumerate(("paper-d1", "paper-d2")):
-            runs = {lp["noisy"]: lp for lp in r["loops"] if lp["case"] == case and "series" in lp}
-            if False not in runs:
-                continue
-            s0 = runs[False]["series"]
-            ax = axes[0, col]
-            ax.plot(s0["t"][:-1], s0["U_exact"], "k-", lw=1.2, label="exact")
-            ax.plot(s0["t"][:-1], s0["U"], "C0--", lw=1.0, label=kind)
-            if True in runs:
-                ax.plot(s0["t"][:-1], runs[True]["series"]["U"], "C3:", lw=1.0, label=f"{kind}, noisy τ")
-            ax.set_ylabel("U(t)")
-            ax.set_title(f"{case}")
-            ax.legend(fontsize=8)
-            ax = axes[1, col]
-            ax.semilogy(s0["t"], s0["xnorm_exact"], "k-", lw=1.2, label="exact")
-            ax.semilogy(s0["t"], s0["xnorm"], "C0--", lw=1.0, label=kind)
-            if True in runs:
-                ax.semilogy(s0["t"], runs[True]["series"]["xnorm"], "C3:", lw=1.0, label=f"{kind}, noisy τ")
-            ax.set_ylabel("‖x(t)‖")
-            ax = axes[2, col]
-            ax.semilogy(s0["t"], np.maximum(s0["e"], 1e-16), "C0-", lw=1.0, label="e(t)")
-            if True in runs:
-                ax.semilogy(s0["t"], np.maximum(runs[True]["series"]["e"], 1e-16), "C3:", lw=1.0,
-                            label="e(t), both noisy τ")
-            ax.set_ylabel("e(t)")
+    panels = [("deeponet", "clean", "DN"), ("fno", "clean", "FN"), ("deeponet-noisy", "noisy", "DN_d"),
+              ("fno-noisy", "noisy", "FN_d")]
+    for case in ("paper-d1", "paper-d2"):
+        ser = series.get((case, "upwind"))
+        if not ser:
+            continue
+        avail = [(m, reg, lab) for m, reg, lab in panels if (m, reg) in ser]
+        fig = plt.figure(figsize=(3.2 * (len(avail) + 1), 8.5))
+        gs = fig.add_gridspec(3, len(avail) + 1, height_ratios=[1, 1.2, 1])
+        axU = fig.add_subplot(gs[0, :])
+        ex = ser[("exact", "clean")]
+        axU.plot(ex["t"][:-1], ex["U"], "k-", lw=1.4, label="exact")
+        for ci, (m, reg, lab) in enumerate(avail):
+            s = ser[(m, reg)]
+            axU.plot(s["t"][:-1], s["U"], f"C{ci}--", lw=1.0, label=f"{lab} ({reg} τ)")
+        axU.set_ylabel("U(t)")
+        axU.set_xlabel("t")
+        axU.legend(fontsize=8, ncol=5)
+        axU.set_title(f"{case}, upwind plant, n = 20: the paper's Fig. 5 (DN, FN clean τ; DN_d, FN_d noisy τ, σ = 0.05)")
+        vmax = np.nanmax(np.abs(ex["x"]))
+        for ci, (lab, s) in enumerate([("exact", ex)] + [(lab, ser[(m, reg)]) for m, reg, lab in avail]):
+            ax = fig.add_subplot(gs[1, ci])
+            xs = np.nan_to_num(s["x"], nan=0.0)
+            ax.imshow(xs.T, origin="lower", aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax,
+                      extent=[s["t"][0], s["t"][-1], 0, 1])
+            ax.set_title(f"x(s,t): {lab}", fontsize=9)
             ax.set_xlabel("t")
-            ax.legend(fontsize=8)
-        fig.suptitle(f"{kind} vs exact law (plant: {results.get('scheme', 'upwind')}, n = 20)")
+            if ci == 0:
+                ax.set_ylabel("s")
+        axE = fig.add_subplot(gs[2, :])
+        for ci, (m, reg, lab) in enumerate(avail):
+            s = ser[(m, reg)]
+            axE.semilogy(s["t"], np.maximum(np.nan_to_num(s["e"], nan=1e6), 1e-16), f"C{ci}-", lw=1.0,
+                         label=f"{lab}: e(t) vs exact ({reg} τ)")
+        axE.set_ylabel("e(t)")
+        axE.set_xlabel("t")
+        axE.legend(fontsize=8)
         fig.tight_layout()
-        path = out / f"fig5_{kind}.png"
-        fig.savefig(path, dpi=110)
+        path = out / f"fig5_{case}.png"
+        fig.savefig(path, dpi=100)
         plt.close(fig)
         files.append(str(path))
     return files
@@ -371,23 +372,33 @@ def make_plots(results: dict, out: Path) -> list[str]:
 # --------------------------------------------------------------------------- CLI
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``pide evaluate``."""
-    parser.add_argument("checkpoints", nargs="*", type=Path,
-                        help="checkpoints to evaluate (default: both shipped ones)")
-    parser.add_argument("--data", type=Path, help="trajectory data set with held-out test pairs")
-    parser.add_argument("--T", type=float, default=15.0, help="closed-loop horizon")
+    parser.add_argument("--data", type=Path, default=Path("data/op"),
+                        help="operator data set with the held-out test pairs (pide dataset --operator)")
+    parser.add_argument("--models", default=",".join(DEFAULT_MODELS), help="comma-separated learned backends")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="MODEL=PATH",
+                        help="use this checkpoint for MODEL (repeatable; default: the shipped ones)")
+    parser.add_argument("--variants", help="comma-separated plant variants (default: upwind,upwind-late,characteristics)")
+    parser.add_argument("--no-guard", action="store_true", help="skip the guarded runs")
+    parser.add_argument("--T", type=float, default=15.0, help="closed-loop horizon, s")
     parser.add_argument("--pairs", type=int, help="at most this many held-out pairs per class")
-    parser.add_argument("--plots", type=Path, default=Path("runs/evaluate"), help="directory for PNG plots")
+    parser.add_argument("--plots", type=Path, help="directory for the Fig. 5 reproduction")
     parser.add_argument("--json", action="store_true", help="print JSON instead of the tables")
     parser.add_argument("--out", type=Path, help="also write the JSON results to this file")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print the tables (or JSON)."""
-    import torch
-
-    torch.set_num_threads(1)
-    res = evaluate(args.checkpoints, data_dir=args.data, T=args.T, pairs=args.pairs, plots=args.plots,
+    models = [m for m in args.models.split(",") if m]
+    cks = {}
+    for item in args.checkpoint:
+        if "=" not in item:
+            raise ValueError(f"--checkpoint {item!r}: expected MODEL=PATH")
+        k, v = item.split("=", 1)
+        cks[k] = v
+    res = evaluate(models, checkpoints=cks, data_dir=args.data, T=args.T, per_class=args.pairs,
+                   variants=args.variants.split(",") if args.variants else None,
+                   guarded=() if args.no_guard else DEFAULT_GUARDED, plots=args.plots,
                    progress=not args.quiet and not args.json)
     text = json.dumps(res, indent=1, default=float)
     if args.out:

@@ -1,19 +1,19 @@
-"""``pide train``: fit a learned backend and write a self-describing checkpoint.
+"""``pide train``: fit a learned backend and write a self-describing safetensors checkpoint.
 
-``pide train --model deeponet --data DIR --out models/deeponet.pt [--config cpu|paper]``
-    The paper's DeepONet on a trajectory data set (``pide dataset``): smooth L1
-    loss on the normalised control (the paper's loss), Adam, one-cycle schedule.
-``pide train --model gain-operator --data DIR --out models/gain_operator.pt``
+``pide train --model deeponet|fno --data DIR --out X.safetensors [--noisy] [--minutes M]``
+    The paper's DeepONet or the FNO on an operator data set (``pide dataset --operator``):
+    batches made on the fly with exact labels and gradients (:mod:`training.train_operator`).
+    ``--noisy`` trains with noisy delay inputs (the paper's DN_d / FN_d).
+``pide train --model gain-operator --data DIR --out X.safetensors``
     The gain operator on a gains data set (``pide dataset --gains``): mean squared
     error of the gains in physical units (scaled by one global constant), which
     is the error of ``U`` on a state of unit size, Adam, cosine schedule.
 
-Both print a progress bar with the train and validation loss, stop early on
-``--max-minutes``, save ``OUT.state.pt`` after every epoch (``--resume`` picks it
-up, bit for bit), and write OUT with the model's arguments, state_dict,
-normalisation, grid, plant, training configuration, data set hash, code version,
-final metrics and the loss history (:mod:`controller.learned`).  The best epoch
-by validation loss is the one written to OUT.
+Every run shows a progress bar, stops on ``--max-minutes``, keeps ``OUT.state.safetensors``
+(tensors + JSON, no pickle; ``--resume`` continues it) and writes OUT with the model's
+arguments, weights and their sha256, normalisation, grid, plant, training envelope,
+configuration, data set hash, code version, metrics and learning curve
+(:mod:`controller.learned`). The best model by validation metric is the one written.
 """
 
 from __future__ import annotations
@@ -27,18 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-#: named training configurations; command-line options override single fields.
+#: named configurations of the gain operator; command-line options override single fields.
 CONFIGS = {
-    "deeponet": {
-        # ~20-30 min on 2 shared CPU cores: 36 epochs of 150k random samples (5.4M sample passes)
-        "cpu": {"epochs": 36, "batch_size": 512, "lr": 2e-3, "weight_decay": 0.0, "threads": 2,
-                "beta": 1.0, "schedule": "onecycle", "samples_per_epoch": 150_000,
-                "model_args": {"state_scaling": "rms"}},
-        # all data (pide dataset --d1 1600 --d2 320: 1.92M samples), 250 full epochs; for a GPU (--device cuda)
-        "paper": {"epochs": 250, "batch_size": 256, "lr": 1e-3, "weight_decay": 0.0, "threads": 0,
-                  "beta": 1.0, "schedule": "onecycle", "samples_per_epoch": None,
-                  "model_args": {"state_scaling": "rms"}},
-    },
     "gain-operator": {
         # ~5 min on 2 shared CPU cores for 40000 (tau, gains) pairs (pide dataset --gains --d1 10000 --d2 30000)
         "cpu": {"epochs": 60, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 2,
@@ -50,68 +40,23 @@ CONFIGS = {
 
 
 # --------------------------------------------------------------------------- data
-class _Arrays:
-    """Training tensors of one split, with the model-specific input/target views."""
+class _Gains:
+    """Training tensors of one split of a gains data set: inputs ``tau``, targets ``[w_x, W_u.ravel()]``."""
 
-    def __init__(self, kind: str, data: dict):
+    def __init__(self, data: dict):
         import torch
 
-        self.kind = kind
-        if kind == "deeponet":
-            self.tau = torch.from_numpy(np.ascontiguousarray(data["tau"], np.float32))
-            self.traj = torch.from_numpy(data["traj"].astype(np.int64))
-            self.x = torch.from_numpy(np.ascontiguousarray(data["x"], np.float32))
-            self.u = torch.from_numpy(np.ascontiguousarray(data["u"], np.float32))
-            self.y = torch.from_numpy(np.ascontiguousarray(data["U"], np.float32))
-        else:
-            self.tau = torch.from_numpy(np.ascontiguousarray(data["tau"], np.float32))
-            n1 = self.tau.shape[1]
-            self.y = torch.from_numpy(np.concatenate(
-                [data["w_x"].reshape(-1, n1), data["W_u"].reshape(-1, n1 * n1)], axis=1).astype(np.float32))
+        self.tau = torch.from_numpy(np.ascontiguousarray(data["tau"], np.float32))
+        n1 = self.tau.shape[1]
+        self.y = torch.from_numpy(np.concatenate(
+            [data["w_x"].reshape(-1, n1), data["W_u"].reshape(-1, n1 * n1)], axis=1).astype(np.float32))
         self.size = int(self.y.shape[0])
-        # class index (0: D1, 1: D2) of each sample, for class-dependent loss weights
-        if kind == "deeponet":
-            self.cls = torch.zeros(self.size, dtype=torch.long)
-        else:
-            self.cls = torch.from_numpy(data["domain"].astype(np.int64) - 1)
-
-    def inputs(self, idx):
-        """Model input of the samples ``idx`` (a LongTensor)."""
-        import torch
-
-        if self.kind == "deeponet":
-            u = self.u[idx]
-            shape = u.shape
-            t = self.tau[self.traj[idx]][:, :, None].expand(shape)
-            x = self.x[idx][:, :, None].expand(shape)
-            return torch.stack([u, t, x], dim=1)
-        return self.tau[idx]
 
 
-def _normalization(kind: str, tr: _Arrays, model) -> dict:
-    """Normalisation constants from the training split (after the model's state scaling)."""
-    import torch
-
+def _normalization(tr: _Gains, model) -> dict:
+    """Feature standardisation and output scales from the training split."""
     from controller.nets import row_features, tau_features
 
-    if kind == "deeponet":
-        acc = torch.zeros(3, dtype=torch.float64)
-        acc2 = torch.zeros(3, dtype=torch.float64)
-        ys, cnt = [], 0
-        with torch.no_grad():
-            for i0 in range(0, tr.size, 8192):
-                idx = torch.arange(i0, min(i0 + 8192, tr.size))
-                z, m = model.scaled_input(tr.inputs(idx))
-                z = z.double()
-                acc += z.mean(dim=(2, 3)).sum(0)
-                acc2 += z.square().mean(dim=(2, 3)).sum(0)
-                ys.append((tr.y[idx] / m).double())
-                cnt += idx.numel()
-        mean = acc / cnt
-        std = torch.sqrt(torch.clamp(acc2 / cnt - mean.square(), min=1e-16))
-        y = torch.cat(ys)
-        return {"in_mean": mean.tolist(), "in_std": std.tolist(),
-                "out_mean": float(y.mean()), "out_std": float(y.std())}
     feats = tau_features(tr.tau.double())
     rows = row_features(tr.tau.double(), model.spline.double()).reshape(-1, model.n_row)
     y = tr.y.double()
@@ -125,43 +70,53 @@ def _normalization(kind: str, tr: _Arrays, model) -> dict:
 # --------------------------------------------------------------------------- training
 def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None = None,
           resume: bool = False, max_minutes: float | None = None, seed: int = 0,
-          device: str = "cpu", progress: bool = True) -> dict:
+          device: str = "cpu", progress: bool = True, noisy: bool = False) -> dict:
     """Train one model and write its checkpoint.
 
     Parameters
     ----------
-    kind : {"deeponet", "gain-operator"}
+    kind : {"deeponet", "fno", "gain-operator"}
     data_dir : str or Path
-        A ``pide dataset`` directory of the matching kind (trajectories / gains).
+        An operator data set (deeponet, fno) or a gains data set (gain-operator).
     out : str or Path
-        Checkpoint to write; ``OUT.state.pt`` holds the resumable state.
-    config : {"cpu", "paper"}
-        Named configuration (:data:`CONFIGS`).
+        Checkpoint to write (``.safetensors``); ``OUT.state.safetensors`` holds the resume state.
+    config : str
+        Named configuration.
     overrides : dict, optional
-        Fields of the configuration to replace (``epochs``, ``batch_size``, ``lr``, ...).
+        Fields of the configuration to replace.
     resume : bool
-        Continue from ``OUT.state.pt``.
+        Continue from the resume state.
     max_minutes : float, optional
-        Stop after the epoch during which this wall time is exceeded.
+        Stop after the epoch (step) during which this wall time is exceeded.
     seed : int
         Seed of initialisation and shuffling.
     device : str
-        Torch device.
+        Torch device (gain-operator).
+    noisy : bool
+        deeponet / fno: train with noisy delay inputs.
 
     Returns
     -------
     dict
-        The checkpoint written (without the state_dict printed).
+        ``{"path", "meta"}`` of the checkpoint written.
     """
+    if kind in ("deeponet", "fno"):
+        from training.train_operator import train_operator
+
+        return train_operator(kind, data_dir, out, config=config, overrides=overrides, noisy=noisy,
+                              resume=resume, max_minutes=max_minutes, seed=seed, progress=progress)
     import torch
     from tqdm import tqdm
 
-    from controller.learned import FORMAT
+    from controller.learned import Envelope
     from controller.nets import build_model, count_parameters
-    from training.dataset import _code_version, dataset_hash, load_meta, load_split
+    from training.dataset import _code_version, load_meta, load_split
+    from training.state_io import load_resume, save_resume, write_model_checkpoint
 
     if kind not in CONFIGS:
-        raise ValueError(f"unknown model {kind!r}; choose one of {sorted(CONFIGS)}")
+        raise ValueError(f"unknown model {kind!r}; choose one of deeponet, fno, {', '.join(sorted(CONFIGS))}")
+    if noisy:
+        raise ValueError("--noisy applies to deeponet and fno (the gain operator's data set holds noisy delays)")
     cfg = copy.deepcopy(CONFIGS[kind][config])
     cfg.update({k: v for k, v in (overrides or {}).items() if v is not None})
     cfg.update({"config": config, "seed": seed, "device": device})
@@ -169,66 +124,43 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
         torch.set_num_threads(int(cfg["threads"]))
     data_dir, out = Path(data_dir), Path(out)
     meta = load_meta(data_dir)
-    want = "trajectories" if kind == "deeponet" else "gains"
-    if meta["kind"] != want:
-        raise ValueError(f"{data_dir} is a {meta['kind']} data set; --model {kind} needs a {want} data set "
-                         f"(`pide dataset{' --gains' if want == 'gains' else ''}`)")
+    if meta["kind"] != "gains":
+        raise ValueError(f"{data_dir} is a {meta['kind']} data set; --model {kind} needs a gains data set "
+                         f"(`pide dataset --gains`)")
     n = int(meta["grid"]["n"])
-    tr = _Arrays(kind, load_split(data_dir, "train"))
-    va = _Arrays(kind, load_split(data_dir, "val"))
+    tr_raw = load_split(data_dir, "train")
+    tr = _Gains(tr_raw)
+    va = _Gains(load_split(data_dir, "val"))
     model_args = {"n": n, **cfg["model_args"]}
     torch.manual_seed(seed)
     model = build_model(kind, model_args)
-    norm = _normalization(kind, tr, model)
+    norm = _normalization(tr, model)
     model.set_normalization(**norm)
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
-    per_epoch = min(tr.size, int(cfg.get("samples_per_epoch") or tr.size))
-    steps_per_epoch = math.ceil(per_epoch / cfg["batch_size"])
+    steps_per_epoch = math.ceil(tr.size / cfg["batch_size"])
     total = cfg["epochs"] * steps_per_epoch
-    if cfg["schedule"] == "onecycle":
-        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg["lr"], total_steps=total, pct_start=0.15)
-    else:
-        sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda k: 0.5 * (1 + math.cos(math.pi * min(k, total) / total)))
-    gen = torch.Generator().manual_seed(seed)
-    state_path = out.with_name(out.name + ".state.pt")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    state_path = out.with_name(out.name + ".state.safetensors")
     history: list[dict] = []
     start_epoch, best, best_state, spent = 0, math.inf, None, 0.0
     if resume and state_path.is_file():
-        st = torch.load(state_path, map_location=device, weights_only=False)
-        if st["config"] != cfg or st["dataset_hash"] != meta["hash"]:
+        info, best_state = load_resume(state_path, model, opt)
+        if info["config"] != cfg or info["dataset_hash"] != meta["hash"]:
             raise ValueError(f"{state_path}: saved with another configuration or data set; "
                              "delete it or drop --resume")
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
-        sched.load_state_dict(st["scheduler"])
-        gen.set_state(st["generator"])
-        start_epoch, history, best, best_state, spent = (st["epoch"], st["history"], st["best"],
-                                                         st["best_state"], st["seconds"])
-    if kind == "deeponet":
-        def prepare(inp, y):
-            z, m = model.scaled_input(inp)
-            return z, y / m
+        start_epoch, history, best, spent = info["epoch"], info["history"], info["best"], info["seconds"]
 
-        def loss_fn(pred_norm, y, cls):
-            return torch.nn.functional.smooth_l1_loss(pred_norm, (y - model.out_mean) / model.out_std,
-                                                      beta=cfg["beta"])
-    else:
-        def prepare(inp, y):
-            return inp, y
+    def loss_fn(pred_norm, y):
+        return torch.mean((pred_norm - (y - model.out_mean) / model.out_std) ** 2)
 
-        def loss_fn(pred_norm, y, cls):
-            return torch.mean((pred_norm - (y - model.out_mean) / model.out_std) ** 2)
-
-    def evaluate_loss(arr: _Arrays) -> float:
+    def evaluate_loss(arr: _Gains) -> float:
         model.eval()
         tot, cnt = 0.0, 0
         with torch.no_grad():
             for i0 in range(0, arr.size, 4096):
                 idx = torch.arange(i0, min(i0 + 4096, arr.size))
-                z, y = prepare(arr.inputs(idx).to(device), arr.y[idx].to(device))
-                tot += float(loss_fn(model.forward_normalized(z), y, arr.cls[idx].to(device))) * idx.numel()
+                tot += float(loss_fn(model.forward_normalized(arr.tau[idx].to(device)), arr.y[idx].to(device))) * idx.numel()
                 cnt += idx.numel()
         return tot / cnt
 
@@ -238,22 +170,20 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
     stopped_early = False
     for epoch in bar:
         model.train()
-        perm = torch.randperm(tr.size, generator=gen)[:per_epoch]
+        # the permutation of an epoch is a function of (seed, epoch): a resumed run draws the same
+        perm = torch.randperm(tr.size, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
         run_loss, seen = 0.0, 0
-        inner = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}", unit="batch", leave=False,
-                     disable=not progress or kind != "deeponet")
-        for b in inner:
+        for b in range(steps_per_epoch):
+            k = epoch * steps_per_epoch + b
+            for gr in opt.param_groups:
+                gr["lr"] = cfg["lr"] * 0.5 * (1 + math.cos(math.pi * min(k, total) / total))
             idx = perm[b * cfg["batch_size"]:(b + 1) * cfg["batch_size"]]
-            z, y = prepare(tr.inputs(idx).to(device), tr.y[idx].to(device))
-            loss = loss_fn(model.forward_normalized(z), y, tr.cls[idx].to(device))
+            loss = loss_fn(model.forward_normalized(tr.tau[idx].to(device)), tr.y[idx].to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            sched.step()
             run_loss += float(loss.detach()) * idx.numel()
             seen += idx.numel()
-            if b % 20 == 0:
-                inner.set_postfix(loss=f"{run_loss / seen:.3e}")
         val = evaluate_loss(va)
         rec = {"epoch": epoch + 1, "train_loss": run_loss / seen, "val_loss": val,
                "lr": float(opt.param_groups[0]["lr"]), "seconds": round(time.perf_counter() - t_start, 1)}
@@ -261,10 +191,9 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
         if val < best:
             best, best_state = val, {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         bar.set_postfix(train=f"{rec['train_loss']:.3e}", val=f"{val:.3e}")
-        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                    "generator": gen.get_state(), "epoch": epoch + 1, "history": history, "best": best,
-                    "best_state": best_state, "seconds": time.perf_counter() - t_start, "config": cfg,
-                    "dataset_hash": meta["hash"]}, state_path)
+        save_resume(state_path, model, opt, best_state,
+                    {"epoch": epoch + 1, "history": history, "best": best, "seconds": time.perf_counter() - t_start,
+                     "config": cfg, "dataset_hash": meta["hash"]})
         if max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes and epoch + 1 < cfg["epochs"]:
             stopped_early = True
             break
@@ -275,36 +204,29 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
                "epochs_run": history[-1]["epoch"], "stopped_early": stopped_early,
                "train_seconds": round(seconds, 1), "parameters": count_parameters(model),
                "train_samples": tr.size, "val_samples": va.size}
-    metrics.update(_val_metrics(kind, model, va))
-    ck = {
-        "format": FORMAT, "model": kind, "model_args": model_args,
-        "state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
-        "normalization": norm, "grid": meta["grid"], "plant": meta["plant"],
-        "training": cfg, "dataset": {"path": str(data_dir), "hash": meta["hash"], "counts": meta["counts"],
-                                     "generation": meta["generation"]},
+    metrics.update(_val_metrics(model, va))
+    clean = ~tr_raw["noisy"] if "noisy" in tr_raw else np.ones(tr.size, bool)
+    env = Envelope.of_delays(tr_raw["tau"].astype(float), tr_raw["w_x"][clean], tr_raw["W_u"][clean],
+                             noise_sigma=float(meta["generation"].get("noise_sigma", 0.0))
+                             if meta["generation"].get("noisy_frac") else 0.0)
+    ck_meta = {
+        "model": kind, "model_args": model_args, "normalization": norm, "grid": meta["grid"], "plant": meta["plant"],
+        "envelope": env.to_dict(), "training": cfg,
+        "dataset": {"path": str(data_dir), "hash": meta["hash"], "counts": meta["counts"],
+                    "generation": meta["generation"]},
         "code": {**_code_version(), "torch": torch.__version__}, "metrics": metrics, "history": history,
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(ck, out)
-    return ck
+    write_model_checkpoint(out, model, ck_meta)
+    return {"path": str(out), "meta": ck_meta}
 
 
-def _val_metrics(kind: str, model, va: _Arrays) -> dict:
-    """Relative errors on the validation split (definitions as in ``pide evaluate``)."""
+def _val_metrics(model, va: _Gains) -> dict:
+    """Relative error of the gains on the validation split."""
     import torch
 
     with torch.no_grad():
-        preds = []
-        for i0 in range(0, va.size, 4096):
-            idx = torch.arange(i0, min(i0 + 4096, va.size))
-            preds.append(model(va.inputs(idx)))
-        pred = torch.cat(preds).double().numpy()
+        pred = torch.cat([model(va.tau[i0:i0 + 4096]) for i0 in range(0, va.size, 4096)]).double().numpy()
     y = va.y.double().numpy()
-    if kind == "deeponet":
-        from training.evaluate import relative_errors
-
-        r = relative_errors(pred, y, va.traj.numpy())
-        return {"val_" + k: v for k, v in r.items()}
     rel = np.linalg.norm(pred - y, axis=1) / np.linalg.norm(y, axis=1)
     return {"val_gain_rel_median": float(np.median(rel)), "val_gain_rel_p95": float(np.percentile(rel, 95))}
 
@@ -312,29 +234,39 @@ def _val_metrics(kind: str, model, va: _Arrays) -> dict:
 # --------------------------------------------------------------------------- CLI
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``pide train``."""
-    parser.add_argument("--model", required=True, choices=sorted(CONFIGS), help="which network")
-    parser.add_argument("--data", required=True, type=Path, help="data set directory (pide dataset)")
-    parser.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. models/deeponet.pt")
+    parser.add_argument("--model", required=True, choices=["deeponet", "fno", "gain-operator"], help="which network")
+    parser.add_argument("--data", required=True, type=Path,
+                        help="data set directory: pide dataset --operator (deeponet, fno) or --gains (gain-operator)")
+    parser.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. runs/dn/deeponet.safetensors")
     parser.add_argument("--config", default="cpu", choices=["cpu", "paper"], help="named configuration")
-    parser.add_argument("--epochs", type=int, help="override the number of epochs")
+    parser.add_argument("--noisy", action="store_true", help="deeponet / fno: train with noisy delays (DN_d, FN_d)")
+    parser.add_argument("--minutes", type=float, help="deeponet / fno: wall-time budget the schedule is fitted to")
+    parser.add_argument("--steps", type=int, help="deeponet / fno: fixed number of steps instead of --minutes")
+    parser.add_argument("--epochs", type=int, help="gain-operator: override the number of epochs")
     parser.add_argument("--batch-size", type=int, help="override the batch size")
     parser.add_argument("--lr", type=float, help="override the peak learning rate")
-    parser.add_argument("--samples-per-epoch", type=int,
-                        help="random training samples drawn per epoch (default: all, or the config's)")
     parser.add_argument("--threads", type=int, help="torch CPU threads (0: torch default)")
-    parser.add_argument("--device", default="cpu", help="torch device (cuda for --config paper)")
+    parser.add_argument("--device", default="cpu", help="torch device (gain-operator)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--resume", action="store_true", help="continue from OUT.state.pt")
-    parser.add_argument("--max-minutes", type=float, help="stop after the epoch that passes this wall time")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT.state.safetensors")
+    parser.add_argument("--max-minutes", type=float, help="hard stop after the epoch / step that passes this wall time")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     """Train and print the final metrics as JSON."""
-    ck = train(args.model, args.data, args.out, config=args.config,
-               overrides={"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
-                          "threads": args.threads, "samples_per_epoch": args.samples_per_epoch},
-               resume=args.resume, max_minutes=args.max_minutes, seed=args.seed, device=args.device,
-               progress=not args.quiet)
-    print(json.dumps({"checkpoint": str(args.out), **ck["metrics"]}, indent=1))
+    if args.model == "gain-operator":
+        ov = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "threads": args.threads}
+    else:
+        if args.config != "cpu":
+            raise ValueError(f"--config {args.config}: the {args.model} trainer has the 'cpu' configuration only")
+        ov = {"batch_size": args.batch_size, "lr": args.lr, "threads": args.threads}
+        if args.steps:
+            ov.update({"steps": args.steps, "minutes": None})
+        elif args.minutes:
+            ov["minutes"] = args.minutes
+    res = train(args.model, args.data, args.out, config=args.config, overrides=ov, resume=args.resume,
+                max_minutes=args.max_minutes, seed=args.seed, device=args.device, progress=not args.quiet,
+                noisy=args.noisy)
+    print(json.dumps({"checkpoint": res["path"], **res["meta"]["metrics"]}, indent=1))
     return 0

@@ -1,11 +1,50 @@
-"""What every backend shares: the interface and the input checks."""
+"""What every backend shares: the protocol the nodes consume, a base class with its defaults, input checks."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+
+@dataclass
+class BackendTelemetry:
+    """Counters a backend reports.
+
+    Attributes
+    ----------
+    solves : int
+        Gain / kernel builds so far.
+    last_solve_s : float
+        Wall time of the last build, seconds.
+    steps_by_law : dict of str to int
+        Guard: control steps answered by each law (backend name -> steps).
+    """
+
+    solves: int = 0
+    last_solve_s: float = 0.0
+    steps_by_law: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class BackendEvent:
+    """Something a backend wants logged (on the bus and in MCAP).
+
+    Attributes
+    ----------
+    kind : str
+        E.g. ``"guard_switch"``, ``"guard_return"``.
+    text : str
+        One line with the reason.
+    value : float
+        A number that goes with it (the guard: the time of the switch, seconds).
+    """
+
+    kind: str
+    text: str
+    value: float = 0.0
 
 
 @runtime_checkable
@@ -15,13 +54,64 @@ class Backend(Protocol):
     ``tau`` and ``x`` have shape (n+1,) on the grid ``s_i = i/n``; ``u`` has shape
     (n+1, n+1) with ``u[i, j] = u(s_i, r_j)``, ``r_j = j/n``. Returns U as a float.
     Raises ValueError (with the reason) for malformed or out-of-domain input.
+    ``control_batch`` does the same for B independent states (tau (B, n+1), x (B, n+1),
+    u (B, n+1, n+1)) and returns U of shape (B,).
     """
 
     name: str
     n: int
 
-    def control(self, tau: np.ndarray, x: np.ndarray, u: np.ndarray) -> float:  # pragma: no cover
+    def control(self, tau, x, u) -> float:  # pragma: no cover
         ...
+
+    def control_batch(self, tau, x, u) -> np.ndarray:  # pragma: no cover
+        ...
+
+    def telemetry(self) -> BackendTelemetry:  # pragma: no cover
+        ...
+
+    def drain_events(self) -> list[BackendEvent]:  # pragma: no cover
+        ...
+
+
+class BackendBase:
+    """Defaults of the protocol: empty telemetry, an event queue, ``control_batch`` as a loop.
+
+    Subclasses set ``name`` and ``n`` and implement ``control``; they call :meth:`emit` for events
+    and override :meth:`telemetry` when they have counters.
+    """
+
+    name: str = "backend"
+    n: int = 20
+
+    def _events_list(self) -> list[BackendEvent]:
+        ev = self.__dict__.get("_pending_events")
+        if ev is None:
+            ev = self.__dict__["_pending_events"] = []
+        return ev
+
+    def emit(self, kind: str, text: str, value: float = 0.0) -> None:
+        """Queue an event for the next :meth:`drain_events`."""
+        self._events_list().append(BackendEvent(kind=kind, text=text, value=float(value)))
+
+    def drain_events(self) -> list[BackendEvent]:
+        """Events since the last call (oldest first)."""
+        ev = self._events_list()
+        out = list(ev)
+        ev.clear()
+        return out
+
+    def telemetry(self) -> BackendTelemetry:
+        """Counters (none by default)."""
+        return BackendTelemetry()
+
+    def control(self, tau, x, u) -> float:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def control_batch(self, tau, x, u) -> np.ndarray:
+        """``control`` of every row; see :class:`Backend`."""
+        tau, x, u = check_batch(self.n, tau, x, u)
+        return np.array([self.control(tau[b], x[b], u[b]) for b in range(tau.shape[0])], dtype=float)
 
 
 def check_state(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -41,6 +131,30 @@ def check_state(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         for name, arr, shape in (("tau", tau, (n + 1,)), ("x", x, (n + 1,)), ("u", u, (n + 1, n + 1))):
             if arr.shape != shape:
                 raise ValueError(f"{name}: expected shape {shape} for n = {n}, got {arr.shape}")
+            if not np.isfinite(arr).all():
+                idx = tuple(int(v) for v in np.argwhere(~np.isfinite(arr))[0])
+                raise ValueError(f"{name}: non-finite value {arr[idx]} at index {idx}")
+    return tau, x, u
+
+
+def check_batch(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`check_state` for a batch: ``tau (B, n+1)``, ``x (B, n+1)``, ``u (B, n+1, n+1)``, float64.
+
+    Raises
+    ------
+    ValueError
+        Naming the array and what is wrong (shape, batch sizes, or the first non-finite entry).
+    """
+    tau = np.asarray(tau, dtype=float)
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    for name, arr, tail in (("tau", tau, (n + 1,)), ("x", x, (n + 1,)), ("u", u, (n + 1, n + 1))):
+        if arr.ndim != len(tail) + 1 or arr.shape[1:] != tail:
+            raise ValueError(f"{name}: expected shape (B, {', '.join(map(str, tail))}) for n = {n}, got {arr.shape}")
+    if not tau.shape[0] == x.shape[0] == u.shape[0]:
+        raise ValueError(f"batch sizes differ: tau {tau.shape[0]}, x {x.shape[0]}, u {u.shape[0]}")
+    if not math.isfinite(tau.sum() + x.sum() + u.sum()):
+        for name, arr in (("tau", tau), ("x", x), ("u", u)):
             if not np.isfinite(arr).all():
                 idx = tuple(int(v) for v in np.argwhere(~np.isfinite(arr))[0])
                 raise ValueError(f"{name}: non-finite value {arr[idx]} at index {idx}")

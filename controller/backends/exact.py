@@ -8,12 +8,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from controller.backends.base import check_state
+from controller.backends.base import BackendBase, BackendTelemetry, check_batch, check_state
 from controller.gains import Gains, build_gains
 from pide.delay import DelayProfile
 
 
-class ExactBackend:
+class ExactBackend(BackendBase):
     """The sampled exact law ``U = w_x @ x + <W_u, u>``, gains built once per tau.
 
     Parameters
@@ -74,6 +74,15 @@ class ExactBackend:
         """U for one sampled state; see :class:`~controller.backends.base.Backend`."""
         tau, x, u = check_state(self.n, tau, x, u)
         return self.gains(tau).control(x, u)
+
+    def control_batch(self, tau, x, u) -> np.ndarray:
+        """U for B states (rows), shape (B,); gains per row's delay from the cache."""
+        tau, x, u = check_batch(self.n, tau, x, u)
+        return np.array([self.gains(tau[b]).control(x[b], u[b]) for b in range(tau.shape[0])])
+
+    def telemetry(self) -> BackendTelemetry:
+        """Gain builds so far and the wall time of the last one."""
+        return BackendTelemetry(solves=self.solves, last_solve_s=self.last_solve_s)
 
 
 def make(n: int = 20, c=None, f=None, kernel_n: int | None = None, cache_size: int = 64) -> ExactBackend:

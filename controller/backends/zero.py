@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from controller.backends.base import check_state
+import numpy as np
+
+from controller.backends.base import BackendBase, check_batch, check_state
 
 
-class ZeroBackend:
+class ZeroBackend(BackendBase):
     """``U = 0`` for every (validated) state."""
 
     name = "zero"
@@ -17,6 +19,11 @@ class ZeroBackend:
         """Return 0.0 after checking shapes and finiteness."""
         check_state(self.n, tau, x, u)
         return 0.0
+
+    def control_batch(self, tau, x, u) -> np.ndarray:
+        """Zeros of shape (B,) after checking shapes and finiteness."""
+        tau, _, _ = check_batch(self.n, tau, x, u)
+        return np.zeros(tau.shape[0])
 
 
 def make(n: int = 20, c=None, f=None) -> ZeroBackend:

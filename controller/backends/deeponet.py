@@ -1,0 +1,11 @@
+"""The ``deeponet`` backend (and ``deeponet-noisy``, the paper's DN_d): the paper's DeepONet
+``(tau, x, u) -> U`` through ONNX Runtime (:mod:`controller.backends.onnx_operator`), no torch."""
+
+from __future__ import annotations
+
+from controller.backends.onnx_operator import make_factory
+
+#: ``make_backend("deeponet", checkpoint=None, n=None, c=None, f=None, runtime="onnx", threads=1)``
+make = make_factory("deeponet")
+#: the same with the shipped noisy-delay checkpoint as default
+make_noisy = make_factory("deeponet-noisy")

@@ -1,0 +1,154 @@
+"""The ``deeponet`` and ``fno`` backends (and their noisy-delay versions): a learned ``(tau, x, u) -> U``
+run through ONNX Runtime, without torch.
+
+The network is the checkpoint's, exported to ONNX beside it (``NAME.onnx`` for ``NAME.safetensors``,
+made by ``python -m controller.onnx_export CHECKPOINT``, extra ``export``): the DeepONet in its
+exactly equivalent folded form (:meth:`controller.nets.DeepONet.folded`), the FNO as it is, both
+with a dynamic batch axis. The export is used only if
+
+- the checkpoint's weights hash recorded in the ONNX metadata equals the verified hash of the
+  checkpoint (:mod:`controller.learned`), and
+- the ONNX graph reproduces the checkpoint's recorded outputs on its fixed probe inputs
+  (:func:`controller.learned.probe_inputs`) to 1e-4, so a graph whose weights were altered is refused too;
+
+otherwise the backend is refused with a :class:`~controller.learned.CheckpointError`. Torch
+runtimes of the same checkpoint (``runtime="eager"`` or ``"torchscript"``) live in
+:mod:`controller.backends.torch_runtime`, which this module reaches only by name, so the
+inference path never imports torch.
+
+Delay samples pass through :func:`controller.delay_rules.sanitize_tau` first (positive floor,
+class projection).
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import numpy as np
+
+from controller.backends.base import BackendBase, check_batch, check_state
+from controller.delay_rules import TAU_FLOOR, sanitize_tau, sanitize_tau_batch
+from controller.learned import CheckpointError, check_compatible, load_checkpoint, probe_inputs
+
+#: ONNX metadata key holding the checkpoint's weights sha256
+ONNX_HASH_KEY = "pide_checkpoint_weights_sha256"
+#: runtimes that need torch, by "module:factory" (never imported on the ONNX path)
+TORCH_RUNTIMES = {"eager": "controller.backends.torch_runtime:make_eager",
+                  "torchscript": "controller.backends.torch_runtime:make_torchscript"}
+
+
+def onnx_path_for(checkpoint) -> Path:
+    """Where the ONNX export of ``checkpoint`` lives: same folder and stem, suffix ``.onnx``."""
+    return Path(checkpoint).with_suffix(".onnx")
+
+
+def open_onnx(ck, path=None, threads: int = 1):
+    """An ONNX Runtime session of the export of checkpoint ``ck``, verified (module docstring).
+
+    Raises
+    ------
+    CheckpointError
+        Missing, unreadable or mismatched export, or onnxruntime not installed.
+    """
+    path = onnx_path_for(ck.path) if path is None else Path(path)
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise CheckpointError("onnxruntime is not installed (pip install onnxruntime)") from None
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no ONNX export of {ck.path} (python -m controller.onnx_export {ck.path})")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    opts.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # noqa: BLE001 - any load failure means an unusable file
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CheckpointError(f"{path}: unreadable ONNX export ({msg[:200]})") from None
+    recorded = sess.get_modelmeta().custom_metadata_map.get(ONNX_HASH_KEY)
+    if recorded != ck.weights_sha256:
+        raise CheckpointError(f"{path} was exported from other weights (recorded hash "
+                              f"{str(recorded)[:16]}…, checkpoint {ck.weights_sha256[:16]}…); export it again")
+    probes = ck.meta.get("probes")
+    if not probes:
+        raise CheckpointError(f"{ck.path}: no probe outputs recorded; cannot check the ONNX export")
+    inp = probe_inputs(ck.n, int(probes["count"]), int(probes["seed"]))
+    got = sess.run(None, {"inp": inp})[0].astype(float)
+    want = np.asarray(probes["U"], dtype=float)
+    err = np.abs(got - want).max()
+    if not np.isfinite(err) or err > 1e-4 * max(1.0, np.abs(want).max()):
+        raise CheckpointError(f"{path}: outputs differ from the checkpoint's recorded probes by {err:.3g} "
+                              f"(graph modified or exported from another model)")
+    return sess
+
+
+class OnnxOperatorBackend(BackendBase):
+    """A learned operator ``(tau, x, u) -> U`` through ONNX Runtime; see the module docstring.
+
+    Parameters
+    ----------
+    name : str
+        Backend name (``"deeponet"``, ``"fno"``, ``"deeponet-noisy"``, ``"fno-noisy"``); picks the
+        model kind and the shipped default checkpoint.
+    checkpoint : str or Path, optional
+        A checkpoint of that model kind; default the shipped one of ``name``.
+    n : int, optional
+        Grid intervals of the scenario; a checkpoint for another grid is refused.
+    c, f : callable, optional
+        The scenario's coefficients; a checkpoint trained for others is refused.
+    threads : int
+        ONNX Runtime intra-op threads (1: latency-bound single steps).
+    """
+
+    def __init__(self, name: str, checkpoint=None, n: int | None = None, c=None, f=None, threads: int = 1):
+        self.name = name
+        self.kind = name.removesuffix("-noisy")
+        self.checkpoint = load_checkpoint(checkpoint, name if checkpoint is None else self.kind)
+        check_compatible(self.checkpoint, n=n, c=c, f=f)
+        self.n = self.checkpoint.n
+        self.runtime = "onnx"
+        self._sess = open_onnx(self.checkpoint, threads=threads)
+        n1 = self.n + 1
+        self._buf = np.zeros((1, 3, n1, n1), dtype=np.float32)
+        self._feed = {"inp": self._buf}
+        self._tau_key: bytes | None = None
+
+    def _run(self, inp: np.ndarray) -> np.ndarray:
+        return self._sess.run(None, {"inp": inp})[0]
+
+    def control(self, tau, x, u) -> float:
+        """Boundary control ``U`` for one state (tau, x: (n+1,); u: (n+1, n+1))."""
+        tau, x, u = check_state(self.n, tau, x, u)
+        key = tau.tobytes()
+        if key != self._tau_key:
+            self._buf[0, 1] = sanitize_tau(tau, TAU_FLOOR)[:, None]
+            self._tau_key = key
+        self._buf[0, 0] = u
+        self._buf[0, 2] = x[:, None]
+        return float(self._sess.run(None, self._feed)[0][0])
+
+    def control_batch(self, tau, x, u) -> np.ndarray:
+        """U of B states in one ONNX Runtime call, shape (B,)."""
+        tau, x, u = check_batch(self.n, tau, x, u)
+        inp = np.empty((tau.shape[0], 3, self.n + 1, self.n + 1), dtype=np.float32)
+        inp[:, 0] = u
+        inp[:, 1] = sanitize_tau_batch(tau, TAU_FLOOR)[:, :, None]
+        inp[:, 2] = x[:, :, None]
+        return self._run(inp).astype(float)
+
+
+def make_factory(name: str):
+    """The registry factory of backend ``name``: ``make(checkpoint=None, n=None, c=None, f=None, runtime="onnx", threads=1)``."""
+
+    def make(checkpoint=None, n: int | None = None, c=None, f=None, runtime: str = "onnx", threads: int = 1):
+        if runtime == "onnx":
+            return OnnxOperatorBackend(name, checkpoint=checkpoint, n=n, c=c, f=f, threads=threads)
+        if runtime not in TORCH_RUNTIMES:
+            raise ValueError(f"{name}: runtime must be one of onnx, {', '.join(TORCH_RUNTIMES)}; got {runtime!r}")
+        module, factory = TORCH_RUNTIMES[runtime].split(":")
+        return getattr(importlib.import_module(module), factory)(name, checkpoint=checkpoint, n=n, c=c, f=f)
+
+    make.__doc__ = f"Registry factory of ``{name}`` (see :class:`OnnxOperatorBackend`)."
+    return make

@@ -1,0 +1,139 @@
+"""The runtime-assurance guard: clean runs never switch; a failing learned law is caught and the loop ends
+near the exact law's residual; switches are events with their reason; telemetry counts steps per law."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.backends import make_backend
+from controller.learned import DEFAULT_CHECKPOINTS, load_checkpoint, save_checkpoint
+from pide.scenario import load_scenario
+from plant_sim.closed_loop import simulate
+
+pytestmark = pytest.mark.skipif(not (DEFAULT_CHECKPOINTS["gain-operator"].is_file()
+                                     and DEFAULT_CHECKPOINTS["deeponet"].with_suffix(".onnx").is_file()),
+                                reason="shipped checkpoints missing")
+
+
+def _norm_ratio(tr):
+    n = tr.x_norm()
+    return n[-1] / n[0]
+
+
+@pytest.fixture(scope="module")
+def weakened_gain_operator(tmp_path_factory):
+    """The shipped gain operator with every predicted gain scaled by 1.6: a real checkpoint, deliberately wrong."""
+    ck = load_checkpoint(None, "gain-operator")
+    tensors = dict(ck.tensors)
+    tensors["out_std"] = (tensors["out_std"] * 1.6).astype(tensors["out_std"].dtype)
+    tensors["out_mean"] = (tensors["out_mean"] * 1.6).astype(tensors["out_mean"].dtype)
+    path = tmp_path_factory.mktemp("weak") / "weak_gain_operator.safetensors"
+    meta = {k: v for k, v in ck.meta.items() if k not in ("format", "weights_sha256")}
+    save_checkpoint(path, tensors, {**meta, "note": "test: gains scaled by 1.6"})
+    return path
+
+
+@pytest.mark.parametrize("name,learned", [("paper-d1", "deeponet"), ("paper-d2", "deeponet"),
+                                          ("paper-d2", "gain-operator")])
+def test_clean_run_never_switches(name, learned):
+    sc = load_scenario(name, T=15.0)
+    g = make_backend(learned, guard="exact", n=sc.n, control_period=sc.control_period)
+    tr = simulate(sc, g)
+    tel = g.telemetry()
+    assert g.drain_events() == []
+    assert tel.steps_by_law == {learned: sc.steps}
+    assert tel.solves == 0                              # the exact law was never needed
+    unguarded = simulate(sc, make_backend(learned, n=sc.n))
+    np.testing.assert_array_equal(tr.U, unguarded.U)    # the guard is transparent while the monitors hold
+
+
+def test_failing_learned_law_is_caught_within_2x_of_exact(weakened_gain_operator):
+    sc = load_scenario("paper-d2", T=15.0)
+    weak = make_backend("gain-operator", checkpoint=weakened_gain_operator, n=sc.n)
+    bad = _norm_ratio(simulate(sc, weak))
+    exact = _norm_ratio(simulate(sc, make_backend("exact", n=sc.n)))
+    assert bad > 0.05, f"the weakened law should fail this loop (ratio {bad:.3g})"
+    g = make_backend("gain-operator", guard="exact", checkpoint=weakened_gain_operator, n=sc.n,
+                     control_period=sc.control_period)
+    guarded = _norm_ratio(simulate(sc, g))
+    assert guarded <= max(2 * exact, 1e-9), (guarded, exact)
+    events = g.drain_events()
+    assert events and events[0].kind == "guard_switch" and "-> exact" in events[0].text
+    tel = g.telemetry()
+    assert sum(tel.steps_by_law.values()) == sc.steps and tel.steps_by_law.get("exact", 0) > 0
+    assert tel.solves == 1                              # one kernel solve at the switch, then cached
+
+
+def test_noisy_delay_leaves_the_clean_envelope():
+    sc = load_scenario("paper-d2", T=2.0)
+    rng = np.random.default_rng(4)
+    noisy = sc.tau_samples() + rng.normal(0, 0.05, sc.n + 1)
+    g = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period)
+    simulate(sc, g, tau_observed=noisy)
+    ev = g.drain_events()
+    assert ev[0].kind == "guard_switch" and "roughness" in ev[0].text and ev[0].value == 0.0
+    assert g.telemetry().steps_by_law == {"exact": sc.steps}
+
+
+def test_switch_back_after_dwell_with_hysteresis():
+    """A delay outside the envelope for t in [0.5, 1) s: the guard leaves the learned law, then returns to it."""
+    from plant_sim import make_plant
+
+    sc = load_scenario("paper-d2", T=6.0)
+    g = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period, dwell=1.0)
+    plant = make_plant(sc)
+    rng = np.random.default_rng(0)
+    noisy = sc.tau_samples() + rng.normal(0, 0.05, sc.n + 1)
+    laws = []
+    for k in range(sc.steps):
+        o = plant.observe()
+        tau = noisy if 0.5 <= o.t < 1.0 else o.tau
+        plant.step(g.control(tau, o.x, o.u))
+        laws.append(g.law())
+    kinds = [e.kind for e in g.drain_events()]
+    assert kinds == ["guard_switch", "guard_return"]
+    first_exact = laws.index("exact")
+    assert first_exact == int(round(0.5 / sc.control_period))
+    back = len(laws) - laws[::-1].index("exact")
+    assert back * sc.control_period >= 0.5 + 1.0        # not before the dwell time
+    assert laws[-1] == "deeponet"
+
+
+def test_non_finite_learned_output_switches():
+    from controller.backends.base import BackendBase
+    from controller.backends.guard import GuardConfig, GuardedBackend
+
+    real = make_backend("gain-operator", n=20)
+
+    class Broken(BackendBase):
+        """The real gain operator, whose output turns NaN after 10 steps (a failing runtime)."""
+
+        name, n, checkpoint = "gain-operator", 20, real.checkpoint
+
+        def __init__(self):
+            self.k = 0
+
+        def control(self, tau, x, u):
+            self.k += 1
+            return float("nan") if self.k > 10 else real.control(tau, x, u)
+
+    sc = load_scenario("paper-d2", T=1.0)
+    g = GuardedBackend(Broken(), GuardConfig(control_period=sc.control_period))
+    tr = simulate(sc, g)
+    assert np.isfinite(tr.U).all()
+    ev = g.drain_events()
+    assert "not finite" in ev[0].text and ev[0].value == pytest.approx(10 * sc.control_period)
+
+
+def test_batch_drives_independent_loops():
+    sc = load_scenario("paper-d2", T=0.5)
+    s = sc.grid()
+    taus = np.stack([sc.tau_samples(), sc.tau_samples() + np.random.default_rng(1).normal(0, 0.05, 21)])
+    g = make_backend("deeponet", guard="exact", n=20, control_period=sc.control_period)
+    x = np.stack([np.cos(3 * s), np.sin(2 * s)])
+    u = np.zeros((2, 21, 21))
+    U = g.control_batch(taus, x, u)
+    assert g.law(0) == "deeponet" and g.law(1) == "exact"
+    assert U[0] == pytest.approx(make_backend("deeponet", n=20).control(taus[0], x[0], u[0]), rel=1e-6)
+    assert g.telemetry().steps_by_law == {"deeponet": 1, "exact": 1}
