@@ -35,7 +35,8 @@ def export(checkpoint, out=None) -> Path:
     if ck.kind not in ("deeponet", "fno"):
         raise CheckpointError(f"{ck.path}: a {ck.kind!r} model has no ONNX export (it runs in NumPy)")
     net = build_model(ck.kind, ck.meta["model_args"])
-    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in ck.tensors.items()})
+    want = net.state_dict()
+    net.load_state_dict({k: torch.from_numpy(np.array(ck.tensors[k])).reshape(want[k].shape) for k in want})
     net.eval()
     model = net.folded().eval() if ck.kind == "deeponet" else net
     n1 = ck.n + 1

@@ -20,6 +20,7 @@ from controller.learned import (DEFAULT_CHECKPOINTS, FORMAT, CheckpointError, En
 
 SHIPPED = {k: p for k, p in DEFAULT_CHECKPOINTS.items() if p.is_file()}
 needs = pytest.mark.skipif(len(SHIPPED) < 5, reason="shipped checkpoints missing")
+needs_go = pytest.mark.skipif("gain-operator" not in SHIPPED, reason="shipped gain operator missing")
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -35,7 +36,7 @@ def _header_len(path) -> int:
     return struct.unpack("<Q", path.read_bytes()[:8])[0]
 
 
-@needs
+@needs_go
 def test_round_trip_and_metadata(tmp_path):
     ck = load_checkpoint(None, "gain-operator")
     assert ck.meta["format"] == FORMAT and ck.kind == "gain-operator" and ck.n == 20
@@ -50,7 +51,7 @@ def test_round_trip_and_metadata(tmp_path):
     assert all(np.array_equal(again.tensors[k], v) for k, v in ck.tensors.items())
 
 
-@needs
+@needs_go
 @pytest.mark.parametrize("damage", ["empty", "truncated", "random", "flip-weights", "flip-header",
                                     "tamper-hash", "pickle"])
 def test_bad_files_are_refused_with_one_line(ckpt, damage, tmp_path):
@@ -81,7 +82,7 @@ def test_bad_files_are_refused_with_one_line(ckpt, damage, tmp_path):
         assert "sha256" in msg
 
 
-@needs
+@needs_go
 def test_cli_refuses_a_bad_checkpoint_with_exit_2(tmp_path):
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"\x00" * 10)
@@ -181,7 +182,7 @@ def test_checkpoint_for_another_grid_or_plant_is_refused(kind):
     make_backend(kind, n=sc.n, c=sc.problem.c, f=sc.problem.f)
 
 
-@needs
+@needs_go
 def test_gain_operator_is_exactly_linear_in_the_state():
     b = make_backend("gain-operator")
     rng = np.random.default_rng(0)

@@ -85,3 +85,64 @@ def test_sanitize_tau_rule():
         pos = np.nonzero(g > 0)[0]
         if pos.size:                     # g increasing (tau' < 1) once positive
             assert np.all(np.diff(g[pos[0]:]) > 0)
+
+
+def test_spectral_layer_is_the_fft_form_of_li_et_al():
+    """The DFT-matrix Fourier layer equals pad -> rfft2 -> keep modes -> mix -> irfft2 -> crop."""
+    from controller.nets import SpectralConv2d
+
+    torch.manual_seed(0)
+    sc = SpectralConv2d(21, 3, 6, 28)
+    v = torch.randn(2, 3, 21, 21)
+    X = torch.fft.rfft2(torch.nn.functional.pad(v, (0, 7, 0, 7)))
+    k1 = torch.cat([torch.arange(6), torch.arange(28 - 5, 28)])
+    W = torch.complex(sc.wr, sc.wi).reshape(6, 11, 3, 3).permute(2, 3, 1, 0)       # (c, o, k_s, k_r)
+    Z = torch.einsum("bckl,cokl->bokl", X[:, :, k1, :6], W)
+    full = torch.zeros(2, 3, 28, 15, dtype=torch.complex64)
+    full[:, :, k1, :6] = Z
+    ref = torch.fft.irfft2(full, s=(28, 28))[:, :, :21, :21]
+    with torch.no_grad():
+        np.testing.assert_allclose(sc(v).numpy(), ref.numpy(), atol=1e-6 * float(ref.abs().max()))
+
+
+@pytest.mark.parametrize("kind", ["deeponet", "fno"])
+def test_odd_readout_is_odd_and_homogeneous(kind):
+    from controller.nets import FNO
+
+    torch.manual_seed(2)
+    m = DeepONet(n=20, state_scaling="rms", readout="odd") if kind == "deeponet" else \
+        FNO(n=20, width=8, head=16, readout="odd")
+    x = torch.randn(4, 3, 21, 21)
+    y = x.clone()
+    y[:, 0] *= -2.5
+    y[:, 2] *= -2.5
+    with torch.no_grad():
+        np.testing.assert_allclose(m(y).numpy(), -2.5 * m(x).numpy(), rtol=1e-4, atol=1e-6)
+        if kind == "deeponet":
+            np.testing.assert_allclose(m.folded()(x).numpy(), m(x).numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_numpy_gain_operator_equals_the_torch_model(tmp_path):
+    """The backend's batched NumPy forward reproduces GainOperatorNet on the weights of a checkpoint."""
+    from controller.backends import make_backend
+    from training.state_io import write_model_checkpoint
+
+    torch.manual_seed(3)
+    g = GainOperatorNet(n=20, hidden=32, latent=8, row_hidden=16)
+    with torch.no_grad():
+        for p in g.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    from controller.learned import Envelope
+
+    env = Envelope.of_delays(np.stack([0.5 * np.exp(-1.6 * S)]), np.ones((1, 21)), np.ones((1, 21, 21)))
+    s = np.linspace(0, 1, 21)
+    plant = {"c": "20*(1-s)", "f": "0", "c_samples": (20 * (1 - s)).tolist(), "f_samples": np.zeros((21, 21)).tolist()}
+    path = tmp_path / "g.safetensors"
+    write_model_checkpoint(path, g, {"model": "gain-operator", "model_args": {"n": 20, "hidden": 32, "latent": 8,
+                                                                              "row_hidden": 16},
+                                     "grid": {"n": 20}, "plant": plant, "envelope": env.to_dict()})
+    b = make_backend("gain-operator", checkpoint=path)
+    T = np.stack([0.5 * np.exp(-1.6 * S), 3 + 0.5 * np.cos(5 * np.arccos(S)), 0.4 * np.exp(-2.3 * S)])
+    with torch.no_grad():
+        want = g(torch.tensor(T, dtype=torch.float32)).double().numpy()
+    np.testing.assert_allclose(b.predict_flat_batch(T), want, rtol=2e-5, atol=2e-6 * np.abs(want).max())

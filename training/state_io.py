@@ -40,9 +40,19 @@ def model_from_checkpoint(ck):
     from controller.nets import build_model
 
     model = build_model(ck.kind, ck.meta["model_args"])
-    model.load_state_dict(from_numpy(ck.tensors))
+    load_numpy_state(model, ck.tensors)
     model.eval()
     return model
+
+
+def load_numpy_state(model, arrays: dict, prefix: str = "") -> None:
+    """Load NumPy arrays into ``model`` (0-d buffers come back from safetensors as shape (1,))."""
+    want = model.state_dict()
+    got = from_numpy(arrays, prefix)
+    missing = set(want) - set(got)
+    if missing:
+        raise ValueError(f"checkpoint lacks tensors {sorted(missing)[:5]}")
+    model.load_state_dict({k: got[k].reshape(want[k].shape) for k in want})
 
 
 def save_resume(path, model, optimizer, best_state: dict | None, info: dict) -> None:
@@ -81,7 +91,7 @@ def load_resume(path, model, optimizer) -> tuple[dict, dict | None]:
     if doc.get("format") != RESUME_FORMAT:
         raise ValueError(f"{path}: not a resume file (format {doc.get('format')!r})")
     arrays = load_file(str(path))
-    model.load_state_dict(from_numpy(arrays, "model/"))
+    load_numpy_state(model, arrays, "model/")
     best = from_numpy(arrays, "best/") or None
     for gi, group in enumerate(optimizer.param_groups):
         group["lr"] = doc["lr"][gi]

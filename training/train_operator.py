@@ -279,6 +279,7 @@ def train_operator(kind: str, data_dir, out, config: str = "cpu", overrides: dic
         run_v = run_g = 0.0
         seen = 0
     t_mark, step_mark = time.perf_counter(), step
+    eval_cost = 0.0
     stopped_early = False
     model.train()
     while step < total:
@@ -296,11 +297,16 @@ def train_operator(kind: str, data_dir, out, config: str = "cpu", overrides: dic
         seen += 1
         bar.update(1)
         elapsed = time.perf_counter() - t_start
-        if budget_s and step == 100 and total == 10 ** 9:
-            per = (time.perf_counter() - t_mark) / max(1, step - step_mark)
-            total = step + int(0.97 * (budget_s - elapsed) / (per * (1 + 0.02)))
+        if budget_s and step >= 50 and step % 50 == 0:
+            # refit the schedule to the wall-time budget from the recent speed (a shared machine's load varies)
+            now = time.perf_counter()
+            per = (now - t_mark) / max(1, step - step_mark)
+            t_mark, step_mark = now, step
+            left = budget_s - elapsed - eval_cost
+            total = max(step + 1, step + int(left / per)) if left > 0 else step
             bar.total = total
         if step % cfg["eval_every"] == 0 or step >= total:
+            t_eval = time.perf_counter()
             rec = {"step": step, "loss_value": run_v / seen, "loss_grad": run_g / seen,
                    "lr": opt.param_groups[0]["lr"], "seconds": round(elapsed, 1), **evaluate_val()}
             history.append(rec)
@@ -311,13 +317,9 @@ def train_operator(kind: str, data_dir, out, config: str = "cpu", overrides: dic
                 best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             bar.set_postfix(loss=f"{rec['loss_value']:.2e}", grad=f"{rec['loss_grad']:.2e}",
                             val_p95=f"{rec['val_traj_p95']:.2%}")
-            if budget_s and step >= 100:
-                now = time.perf_counter()
-                per = (now - t_mark) / max(1, step - step_mark)
-                t_mark, step_mark = now, step
-                left = budget_s - (now - t_start)
-                total = max(step + 1, min(total, step + int(0.97 * left / per))) if left > 0 else step
-                bar.total = total
+            eval_cost = time.perf_counter() - t_eval
+            t_mark = time.perf_counter()
+            step_mark = step
             save_resume(state_path, model, opt, best_state,
                         {"step": step, "history": history, "best": best, "seconds": elapsed, "total": total,
                          "config": cfg, "dataset_hash": data.hash, "running": [0.0, 0.0, 0]})

@@ -54,7 +54,7 @@ class GainOperatorBackend(BackendBase):
         n1 = self.n + 1
         f32 = np.float32
         self._out_mean, self._out_std = sd["out_mean"], sd["out_std"]
-        self._floor = float(sd["tau_floor"])
+        self._floor = float(np.ravel(sd["tau_floor"])[0])
 
         def layers(prefix):
             idx = sorted({int(k.split(".")[1]) for k in sd if k.startswith(prefix + ".") and k.endswith(".weight")})

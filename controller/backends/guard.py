@@ -50,6 +50,11 @@ from controller.learned import Envelope
 class GuardConfig:
     """Thresholds of the monitors (module docstring); times in seconds.
 
+    Defaults from the exact law's own closed loops (16 validation pairs on the three plants, measured):
+    ``|U| / S <= 0.44``, ``|U_k - U_{k-1}| / S <= 0.033``; over a settling window the state size falls
+    at least to 0.88 of its value while above 1 % of its peak (upwind plants; the discretised loop does
+    not settle exactly); it grows to at most 5.8x its start on the upwind plants.
+
     Attributes
     ----------
     control_period : float
@@ -74,11 +79,11 @@ class GuardConfig:
 
     control_period: float
     envelope_margin: float = 0.05
-    bound_factor: float = 1.5
-    jump_factor: float = 0.5
-    decay_factor: float = 0.5
+    bound_factor: float = 1.0
+    jump_factor: float = 0.2
+    decay_factor: float = 0.95
     settled_frac: float = 0.01
-    growth_bound: float = 10.0
+    growth_bound: float = 20.0
     dwell: float | None = None
     return_tol: float = 0.02
     return_window: float = 0.5

@@ -26,7 +26,9 @@ class TorchOperatorBackend(BackendBase):
         self.checkpoint = load_checkpoint(checkpoint, name if checkpoint is None else self.kind)
         check_compatible(self.checkpoint, n=n, c=c, f=f)
         model = build_model(self.kind, self.checkpoint.meta["model_args"])
-        model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in self.checkpoint.tensors.items()})
+        want = model.state_dict()
+        model.load_state_dict({k: torch.from_numpy(np.array(self.checkpoint.tensors[k])).reshape(want[k].shape)
+                               for k in want})
         model.eval()
         self.model = model
         self.n = self.checkpoint.n
