@@ -118,7 +118,8 @@ def test_evaluation_prints_the_targets(op_dir, tmp_path):
                    progress=False, val_per_class=1)
     torch.set_num_threads(1)
     res = evaluate(["deeponet"], checkpoints={"deeponet": ck}, data_dir=op_dir, T=1.0, per_class=1,
-                   variants=["upwind", "upwind-late"], guarded=[("deeponet", "clean")], plots=tmp_path / "p",
+                   variants=["upwind", "upwind-late"], runs=[("deeponet", "clean", False), ("deeponet", "clean", True)],
+                   plots=tmp_path / "p",
                    progress=False, runtime="eager")
     t = res["targets"]["deeponet"]["targets"]
     assert "U error per trajectory median <= 1%" in t and "every held-out loop ||x(T)|| <= 0.05 ||x0|| on upwind-late" in t

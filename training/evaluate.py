@@ -27,9 +27,9 @@ Targets (issue 10, item 1), judged per model in its regime (clean models on clea
 3. ``characteristics``: every held-out loop within 2x the exact law's ``||x(T)||`` or ``<= 0.05 ||x0||``;
 4. the paper examples: ``e(T) <= 0.02`` or ``||x(T)||`` within 2x of the exact law's, on every plant.
 
-With ``--guard`` the learned laws also run under the runtime-assurance guard
-(:mod:`controller.backends.guard`); its figures report the loops where the unguarded law misses
-target 2 / 3 and the share of steps on each law.
+The learned laws also run under the runtime-assurance guard (:mod:`controller.backends.guard`,
+``DEFAULT_RUNS``); its figures report the same targets and the share of steps on each law. The U
+error is computed on the exact loops' states every 2nd (D1) / 5th (D2) control step.
 """
 
 from __future__ import annotations
@@ -43,9 +43,16 @@ import numpy as np
 
 NOISE_SIGMA = 0.05
 DEFAULT_MODELS = ("deeponet", "fno", "deeponet-noisy", "fno-noisy", "gain-operator")
-#: guarded runs: (model, delay input)
-DEFAULT_GUARDED = (("deeponet", "clean"), ("deeponet", "noisy"), ("fno", "clean"),
-                   ("deeponet-noisy", "noisy"), ("fno-noisy", "noisy"))
+#: closed-loop runs: (model, delay input, guarded); each model in its regime, the clean DeepONet and the gain
+#: operator also with noisy delays, and the guard around the neural operators
+DEFAULT_RUNS = (("deeponet", "clean", False), ("deeponet", "noisy", False), ("fno", "clean", False),
+                ("deeponet-noisy", "noisy", False), ("deeponet-noisy", "clean", False), ("fno-noisy", "noisy", False),
+                ("gain-operator", "clean", False), ("gain-operator", "noisy", False),
+                ("deeponet", "clean", True), ("deeponet", "noisy", True), ("fno", "clean", True),
+                ("deeponet-noisy", "noisy", True), ("fno-noisy", "noisy", True))
+#: time strides of the exact loops' states on which the U error is computed (D1, D2): the error of a
+#: time series sampled every 2nd / 5th control step (periods 0.025 / 0.005 s)
+ERROR_STRIDES = (2, 5)
 
 
 def state_error(x_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -65,21 +72,22 @@ def _cases(data, per_class: int | None, T: float):
 
     rows = data.pairs("test")
     out = []
-    for name in ("paper-d1", "paper-d2"):
-        out.append({"case": name, "class": 1 if name.endswith("d1") else 2, "sc": load_scenario(name, T=T)})
+    for i, name in enumerate(("paper-d1", "paper-d2")):
+        out.append({"case": name, "class": 1 if name.endswith("d1") else 2, "sc": load_scenario(name, T=T),
+                    "seed": 10 ** 6 + i, "row": None})
     for c in (1, 2):
         sel = rows[data.cls[rows] == c]
         if per_class is not None:
             sel = sel[:per_class]
         for r in sel:
             p = data.meta["pairs"][int(r)]
-            out.append({"case": f"test D{c} #{p['k']}", "class": c,
+            out.append({"case": f"test D{c} #{p['k']}", "class": c, "seed": int(r), "row": int(r),
                         "sc": scenario_for_pair(data.meta["generation"]["seed"], c, p["k"], n=data.n, T=T)})
     return out
 
 
 def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="data/op", T: float = 15.0,
-             per_class: int | None = None, variants=None, guarded=DEFAULT_GUARDED, plots=None,
+             per_class: int | None = None, variants=None, runs=DEFAULT_RUNS, plots=None,
              progress: bool = True, runtime: str = "onnx") -> dict:
     """Run the evaluation (module docstring).
 
@@ -97,8 +105,8 @@ def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="d
         Use at most this many test pairs of each class.
     variants : sequence of str, optional
         Plant variants (default all three).
-    guarded : sequence of (model, "clean" | "noisy")
-        Guarded runs to add.
+    runs : sequence of (model, "clean" | "noisy", guarded)
+        Closed-loop runs (those of models not in ``models`` are skipped).
     plots : str or Path, optional
         Directory for the Fig. 5 reproduction.
     runtime : str
@@ -124,26 +132,54 @@ def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="d
     variants = [PlantVariant(v).value for v in (variants or [v.value for v in PlantVariant])]
     cases = _cases(data, per_class, T)
     n = data.n
+
     def opts(m):
         return {"runtime": runtime} if m.removesuffix("-noisy") in ("deeponet", "fno") and runtime != "onnx" else {}
 
     learned = {m: make_backend(m, checkpoint=checkpoints.get(m), n=n, **opts(m)) for m in models}
-    guarded = [(m, reg) for m, reg in guarded if m in learned]
-    for ci, c in enumerate(cases):
+    runs = [(m, reg, bool(g)) for m, reg, g in runs if m in learned]
+    for c in cases:
         tau = c["sc"].tau_samples()
-        rng = np.random.default_rng([1000 + ci, 5])
+        rng = np.random.default_rng([1000 + c["seed"], 5])
         c["tau"] = tau
         c["tau_noisy"] = tau + rng.normal(0.0, NOISE_SIGMA, tau.size)
         c["tau_noisy_exact"], c["noise_rule"] = admissible_tau(c["tau_noisy"])
     res = {"data": str(data_dir), "data_hash": data.hash, "T": T, "noise_sigma": NOISE_SIGMA, "variants": variants,
-           "models": list(models), "guarded": [list(g) for g in guarded],
+           "models": list(models), "runs": [list(r) for r in runs],
+           "guarded": sorted({(m, reg) for m, reg, g in runs if g}),
            "cases": [{"case": c["case"], "class": c["class"], "noise_rule": c["noise_rule"]} for c in cases],
            "checkpoints": {m: str(b.checkpoint.path) for m, b in learned.items()},
            "parameters": {m: b.checkpoint.meta.get("metrics", {}).get("parameters") for m, b in learned.items()},
            "errors": {}, "loops": {}}
+    res["guarded"] = [list(g) for g in res["guarded"]]
+
+    # 1. U error along the exact law's closed loops of every held-out pair on every plant
+    from training.train_operator import validation_loops
+
+    loops = validation_loops(data, "test", per_class=per_class, variants=variants, T=T, strides=ERROR_STRIDES,
+                             cache_dir=data_dir)
+    by_row = {c["row"]: c for c in cases if c["row"] is not None}
+    noisy_tau = np.stack([by_row[int(r)]["tau_noisy"] for r in loops["row"]])
+    ids = np.unique(loops["traj"])
+    for m, b in learned.items():
+        for reg, tin in (("clean", loops["tau"]), ("noisy", noisy_tau)):
+            pred = np.empty(len(loops["U"]))
+            for i0 in range(0, pred.size, 1024):
+                sl = slice(i0, i0 + 1024)
+                pred[sl] = b.control_batch(tin[sl], loops["x"][sl], loops["u"][sl])
+            err2 = np.bincount(loops["traj"], weights=(pred - loops["U"]) ** 2, minlength=ids.size)
+            ref2 = np.bincount(loops["traj"], weights=loops["U"] ** 2, minlength=ids.size)
+            e = np.sqrt(err2 / np.maximum(ref2, 1e-300))
+            for t in ids:
+                first = np.argmax(loops["traj"] == t)
+                v = variants[int(loops["variant"][first])]
+                res["errors"].setdefault(f"{m}|{reg}", {}).setdefault(v, {})[by_row[int(loops["row"][first])]["case"]] = \
+                    float(e[t])
+
+    # 2. closed loops, lockstep per plant variant and class
     series: dict = {}
     jobs = [(v, cls) for v in variants for cls in (1, 2)]
-    bar = tqdm(jobs, desc="evaluate", unit="group", disable=not progress)
+    bar = tqdm(jobs, desc="closed loops", unit="group", disable=not progress)
     for v, cls in bar:
         idx = [i for i, c in enumerate(cases) if c["class"] == cls]
         if not idx:
@@ -156,19 +192,9 @@ def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="d
         tau_c = np.stack([c["tau"] for c in group])
         tau_n = np.stack([c["tau_noisy"] for c in group])
         tau_ne = np.stack([c["tau_noisy_exact"] for c in group])
-        shadows = {}
-        for m, b in learned.items():
-            shadows[f"{m}|clean"] = (b, tau_c)
-            shadows[f"{m}|noisy"] = (b, tau_n)
         bar.set_postfix(variant=v, cls=cls, run="exact")
-        exact_clean = run_fleet(plants, ExactBackend(n=n), tau_c, steps, period, shadows=shadows)
-        exact_noisy = run_fleet(plants, ExactBackend(n=n), tau_ne, steps, period)
-        ref = {"clean": exact_clean, "noisy": exact_noisy}
-        for key in shadows:
-            e = exact_clean.shadow_errors(key)
-            for j, i in enumerate(idx):
-                res["errors"].setdefault(key, {}).setdefault(v, {})[cases[i]["case"]] = float(e[j])
-        runs = [(m, reg, False) for m in learned for reg in ("clean", "noisy")] + [(m, reg, True) for m, reg in guarded]
+        ref = {"clean": run_fleet(plants, ExactBackend(n=n), tau_c, steps, period),
+               "noisy": run_fleet(plants, ExactBackend(n=n), tau_ne, steps, period)}
         for m, reg, with_guard in runs:
             bar.set_postfix(variant=v, cls=cls, run=f"{m}{'+guard' if with_guard else ''} {reg}")
             if with_guard:
@@ -398,7 +424,7 @@ def run(args: argparse.Namespace) -> int:
         cks[k] = v
     res = evaluate(models, checkpoints=cks, data_dir=args.data, T=args.T, per_class=args.pairs,
                    variants=args.variants.split(",") if args.variants else None,
-                   guarded=() if args.no_guard else DEFAULT_GUARDED, plots=args.plots,
+                   runs=[r for r in DEFAULT_RUNS if not (args.no_guard and r[2])], plots=args.plots,
                    progress=not args.quiet and not args.json)
     text = json.dumps(res, indent=1, default=float)
     if args.out:

@@ -44,9 +44,11 @@ CONFIGS = {
                 "model_args": {"state_scaling": "rms"}, "sampler": {}},
     },
     "fno": {
-        "cpu": {"minutes": 40.0, "steps": None, "batch_size": 256, "lr": 2e-3, "warmup": 300,
-                "grad_weight": 1.0, "threads": 2, "eval_every": 500, "min_lr_frac": 0.02,
-                "model_args": {"width": 20, "modes": 6, "layers": 4, "head": 64, "state_scaling": "rms"},
+        # the Fourier layers are memory-bound on a CPU (about 10x the DeepONet's time per sample here), so
+        # the FNO trains without the gradient term (2.5x per step) on smaller batches to see more of them
+        "cpu": {"minutes": 30.0, "steps": None, "batch_size": 128, "lr": 2e-3, "warmup": 200,
+                "grad_weight": 0.0, "threads": 2, "eval_every": 500, "min_lr_frac": 0.02,
+                "model_args": {"width": 16, "modes": 6, "layers": 4, "head": 32, "state_scaling": "rms"},
                 "sampler": {}},
     },
 }
@@ -74,7 +76,8 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
     -------
     dict of ndarray
         ``tau (N, n+1)``, ``x (N, n+1)``, ``u (N, n+1, n+1)``, ``U (N,)``, ``traj (N,)`` (one id per
-        loop), ``variant (N,)`` (index into ``variants``). Cached as ``val_loops_*.npz`` in ``cache_dir``.
+        loop), ``variant (N,)`` (index into ``variants``), ``row (N,)`` (the pair). Cached as
+        ``{split}_loops_*.npz`` in ``cache_dir``. ``per_class=None``: every pair of the split.
     """
     from controller.backends.exact import ExactBackend
     from plant_sim.closed_loop import simulate
@@ -82,14 +85,14 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
     from training.plants import PlantVariant, make_variant_plant
 
     variants = [v.value for v in PlantVariant] if variants is None else list(variants)
-    key = f"val_loops_{split}_{per_class}_{'-'.join(variants)}_{T:g}_{strides[0]}-{strides[1]}.npz"
+    key = f"{split}_loops_{per_class}_{'-'.join(variants)}_{T:g}_{strides[0]}-{strides[1]}.npz"
     if cache_dir is not None and (Path(cache_dir) / key).is_file():
         with np.load(Path(cache_dir) / key) as z:
             return {k: z[k] for k in z.files}
     meta = data.meta
     rows = data.pairs(split)
     chosen = [r for c in (1, 2) for r in rows[data.cls[rows] == c][:per_class]]
-    out = {k: [] for k in ("tau", "x", "u", "U", "traj", "variant")}
+    out = {k: [] for k in ("tau", "x", "u", "U", "traj", "variant", "row")}
     tid = 0
     for row in chosen:
         p = meta["pairs"][row]
@@ -105,6 +108,7 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
             out["U"].append(tr.U[k])
             out["traj"].append(np.full(k.size, tid))
             out["variant"].append(np.full(k.size, vi))
+            out["row"].append(np.full(k.size, row))
             tid += 1
     res = {k: np.concatenate(v) for k, v in out.items()}
     for k in ("tau", "x", "u"):
