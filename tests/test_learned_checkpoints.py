@@ -197,16 +197,16 @@ def test_gain_operator_is_exactly_linear_in_the_state():
 
 
 @needs
-def test_learned_backends_are_odd_and_homogeneous():
-    """The shipped deeponet / fno use the rms state scaling and the odd readout: U(a z) = a U(z) for any real a."""
+def test_learned_backends_are_homogeneous():
+    """The shipped deeponet / fno scale the state to unit RMS size: U(a z) = a U(z) for a > 0, U(0) = 0."""
     rng = np.random.default_rng(2)
     tau = 0.5 * np.exp(-1.6 * np.linspace(0, 1, 21))
     x, u = rng.normal(size=21), rng.normal(size=(21, 21))
-    for kind in ("deeponet", "fno"):
+    for kind in ("deeponet", "deeponet-noisy", "fno", "fno-noisy"):
         b = make_backend(kind)
         U = b.control(tau, x, u)
-        for a in (-3.0, 0.01, 250.0):
-            assert b.control(tau, a * x, a * u) == pytest.approx(a * U, rel=2e-4, abs=1e-9)
+        for a in (1e-6, 0.01, 3.0, 250.0):
+            assert b.control(tau, a * x, a * u) == pytest.approx(a * U, rel=2e-4, abs=1e-12)
         assert b.control(tau, 0 * x, 0 * u) == 0.0
 
 

@@ -368,7 +368,9 @@ def make_plots(series: dict, out: Path, res: dict) -> list[str]:
         axU.set_ylabel("U(t)")
         axU.set_xlabel("t")
         axU.legend(fontsize=8, ncol=5)
-        axU.set_title(f"{case}, upwind plant, n = 20: the paper's Fig. 5 (DN, FN clean τ; DN_d, FN_d noisy τ, σ = 0.05)")
+        axU.set_title(f"{case}, upwind plant, n = 20 (paper's Fig. 5): DN, FN clean τ; DN_d, FN_d noisy τ (σ = 0.05)",
+                      fontsize=10)
+        t_show = 10.0 if case == "paper-d1" else 4.0
         vmax = np.nanmax(np.abs(ex["x"]))
         for ci, (lab, s) in enumerate([("exact", ex)] + [(lab, ser[(m, reg)]) for m, reg, lab in avail]):
             ax = fig.add_subplot(gs[1, ci])
@@ -376,6 +378,7 @@ def make_plots(series: dict, out: Path, res: dict) -> list[str]:
             ax.imshow(xs.T, origin="lower", aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax,
                       extent=[s["t"][0], s["t"][-1], 0, 1])
             ax.set_title(f"x(s,t): {lab}", fontsize=9)
+            ax.set_xlim(0.0, t_show)
             ax.set_xlabel("t")
             if ci == 0:
                 ax.set_ylabel("s")
