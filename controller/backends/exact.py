@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from controller.backends.base import BackendBase, BackendTelemetry, check_state
+from controller.backends.base import BackendBase, BackendTelemetry, check_batch, check_state
 from controller.gains import Gains, build_gains
 from pide.delay import DelayProfile
 
@@ -70,14 +70,19 @@ class ExactBackend(BackendBase):
             self._cache.popitem(last=False)
         return g
 
-    def telemetry(self) -> BackendTelemetry:
-        """Gain builds so far and the wall time of the last one."""
-        return BackendTelemetry(solves=self.solves, last_solve_s=self.last_solve_s)
-
     def control(self, tau, x, u) -> float:
         """U for one sampled state; see :class:`~controller.backends.base.Backend`."""
         tau, x, u = check_state(self.n, tau, x, u)
         return self.gains(tau).control(x, u)
+
+    def control_batch(self, tau, x, u) -> np.ndarray:
+        """U for B states (rows), shape (B,); gains per row's delay from the cache."""
+        tau, x, u = check_batch(self.n, tau, x, u)
+        return np.array([self.gains(tau[b]).control(x[b], u[b]) for b in range(tau.shape[0])])
+
+    def telemetry(self) -> BackendTelemetry:
+        """Gain builds so far and the wall time of the last one."""
+        return BackendTelemetry(solves=self.solves, last_solve_s=self.last_solve_s)
 
 
 def make(n: int = 20, c=None, f=None, kernel_n: int | None = None, cache_size: int = 64) -> ExactBackend:
