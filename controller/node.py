@@ -42,8 +42,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from controller.backends import available, make_backend
-from controller.options import backend_options
+from controller.backends import LEARNED, available, make_backend
+from controller.options import add_guard_arg, backend_options
 from controller.replicas import Membership, owner
 from controller.seq_gate import SeqGate, Verdict
 from pide.scenario import Scenario
@@ -116,7 +116,8 @@ class ControllerNode(Node):
     def __init__(self, session, runs: str, backend: str = "exact", shadow: str | None = None,
                  checkpoint: str | None = None, shadow_checkpoint: str | None = None, kernel_n: int | None = None,
                  meta_timeout: float = DEFAULT_META_TIMEOUT_S, *, replica: str | None = None, group: str = "default",
-                 worker: bool | None = None, clock: Callable[[], int] = time.monotonic_ns, log=None):
+                 worker: bool | None = None, guard: str | None = None, clock: Callable[[], int] = time.monotonic_ns,
+                 log=None):
         super().__init__(session, NODE, log=log, clock=clock)
         check_backends(backend, shadow)
         self.pattern = keys.check_run_pattern(runs) if keys.is_pattern(runs) else keys.check_run(runs)
@@ -128,6 +129,7 @@ class ControllerNode(Node):
         self.group = keys.check_chunk(group, "replica group")
         self.membership = Membership(self.replica, self._on_members) if self.replica else None
         self.use_worker = (not self.single) if worker is None else worker
+        self.guard = guard
         self.runs: dict[str, RunContext] = {}
         self.gain_solves: list[dict] = []
         self.gain_solve_count = 0
@@ -248,11 +250,13 @@ class ControllerNode(Node):
             self._tokens.add(ctx.run)
             self.declare_alive(ctx.run)   # "a controller serves this run": the plant waits for it
 
-    def _backend(self, name: str, sc: Scenario, ckpt: str | None, kernel_n: int | None):
-        opts = backend_options(name, sc, ckpt, kernel_n)
-        if name in ("exact", "gain-operator"):
+    def _backend(self, name: str, sc: Scenario, ckpt: str | None, kernel_n: int | None, run: str,
+                 guard: str | None = None):
+        opts = backend_options(name, sc, ckpt, kernel_n, guard)
+        if name in ("exact", "gain-operator") and not guard:
             opts["cache_size"] = CACHE_SIZE
-        key = (name, sc.n, sc.problem.c.text, sc.problem.f.text, ckpt, kernel_n)
+        # a guarded backend follows one closed loop (its decay monitor): one per run; the others are shared
+        key = (name, sc.n, sc.problem.c.text, sc.problem.f.text, ckpt, kernel_n) + ((run, guard) if guard else ())
         b = self._shared.get(key)
         if b is None:
             t0 = time.perf_counter()
@@ -267,8 +271,9 @@ class ControllerNode(Node):
             with self._compute_lock:
                 for name, ckpt in ((self.backend_name, self.checkpoint), (self.shadow_name, self.shadow_checkpoint)):
                     if name is not None:
-                        ctx.backends[name] = self._backend(name, sc, ckpt,
-                                                           self.kernel_n if name == self.backend_name else None)
+                        applied = name == self.backend_name
+                        ctx.backends[name] = self._backend(name, sc, ckpt, self.kernel_n if applied else None,
+                                                           ctx.run, self.guard if applied else None)
         except (ValueError, OSError) as exc:  # e.g. a checkpoint for another grid
             ctx.error = (f"cannot serve run {ctx.run} with backend {self.backend_name}"
                          + (f" / shadow {self.shadow_name}" if self.shadow_name else "") + f": {exc}")
@@ -277,6 +282,8 @@ class ControllerNode(Node):
         tau = sc.tau_samples()
         n1 = sc.n + 1
         for name, b in ctx.backends.items():
+            if self.guard and name == self.backend_name:
+                continue            # a guarded backend is not warmed with a made-up state: it keeps the loop's history
             t0 = time.perf_counter()
             try:
                 with self._compute_lock:
@@ -569,7 +576,8 @@ class ControllerNode(Node):
             "gain_solves": self.gain_solves, "gain_solve_count": self.gain_solve_count,
             "compute_us": {k.split("/", 1)[1]: self.histogram_stats(k) for k in list(self.histograms)
                            if k.startswith("compute/")},
-            "batch_size": self.histogram_stats("batch_size", scale=1.0),
+            "batch_size": self.histogram_stats("batch_size", scale=1.0), "guard": self.guard,
+            "steps_by_law": _steps_by_law(self.runs.values(), self.backend_name),
             "runs": per_run if len(per_run) <= 200 else {"count": len(per_run)},
         }
         for run, ctx in self.runs.items():
@@ -580,6 +588,20 @@ class ControllerNode(Node):
                          stats={**stats, "runs": {run: per_run[run]}})
         stats["events"] = self.events.summary()
         return NodeResult(status, reason, {"published": dict(self.published), **stats}, stopped_is_ok=True)
+
+
+def _steps_by_law(contexts, name: str) -> dict[str, int]:
+    """Control steps answered by each law of the applied backend, over every run (a guard reports them)."""
+    out: dict[str, int] = {}
+    seen = set()
+    for ctx in contexts:
+        b = ctx.backends.get(name)
+        if b is None or id(b) in seen:
+            continue
+        seen.add(id(b))
+        for law, k in b.telemetry().steps_by_law.items():
+            out[law] = out.get(law, 0) + k
+    return out
 
 
 def check_backends(backend: str, shadow: str | None) -> None:
@@ -605,6 +627,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shadow-checkpoint", help="checkpoint of a learned --shadow (default: the shipped one)")
     parser.add_argument("--kernel-n", type=int,
                         help="exact backend: grid on which the kernel is solved (default: the run's n)")
+    add_guard_arg(parser)
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--run", default=None, help="run id to serve: key prefix pide/<run>/ (default: default)")
     g.add_argument("--runs", default=None, metavar="PATTERN",
@@ -631,6 +654,8 @@ def _prepare(args):
     check_backends(args.backend, args.shadow)
     if args.kernel_n is not None and args.backend != "exact":
         raise ValueError("--kernel-n applies to the exact backend only")
+    if args.guard and args.backend not in LEARNED:
+        raise ValueError(f"--guard applies to a learned backend ({', '.join(LEARNED)}), not {args.backend!r}")
     if not args.meta_timeout > 0:
         raise ValueError(f"--meta-timeout must be > 0 s, got {args.meta_timeout}")
     return runs
@@ -638,7 +663,8 @@ def _prepare(args):
 
 def _serve(session, args, runs, stop) -> NodeResult:
     with ControllerNode(session, runs, args.backend, args.shadow, args.checkpoint, args.shadow_checkpoint,
-                        args.kernel_n, args.meta_timeout, replica=args.replica, group=args.replica_group) as node:
+                        args.kernel_n, args.meta_timeout, replica=args.replica, group=args.replica_group,
+                        guard=args.guard) as node:
         node.start()
         node.log.info(f"serving {keys.state(runs)} with backend {args.backend}"
                       + (f", shadow {args.shadow}" if args.shadow else "")

@@ -5,14 +5,15 @@ from __future__ import annotations
 import importlib
 import inspect
 
-from controller.backends import REGISTRY
+from controller.backends import GUARDS, LEARNED, REGISTRY
 from pide.errors import InputError
 
 #: the command-line flag behind each option a command passes on
 _FLAGS = {"checkpoint": "--checkpoint", "kernel_n": "--kernel-n"}
 
 
-def backend_options(backend: str, scenario, checkpoint: str | None = None, kernel_n: int | None = None) -> dict:
+def backend_options(backend: str, scenario, checkpoint: str | None = None, kernel_n: int | None = None,
+                    guard: str | None = None) -> dict:
     """Options for :func:`controller.backends.make_backend` from a scenario and the command's flags.
 
     Parameters
@@ -25,11 +26,14 @@ def backend_options(backend: str, scenario, checkpoint: str | None = None, kerne
         ``--checkpoint`` of a learned backend.
     kernel_n : int, optional
         ``--kernel-n``: the exact backend's kernel grid.
+    guard : {None, "exact"}
+        ``--guard``: wrap a learned backend in the runtime-assurance guard (it needs the scenario's
+        control period, added here).
 
     Returns
     -------
     dict
-        Keyword arguments of ``make_backend``.
+        Keyword arguments of ``make_backend`` (with ``guard``: also ``guard`` and ``control_period``).
 
     Raises
     ------
@@ -48,6 +52,11 @@ def backend_options(backend: str, scenario, checkpoint: str | None = None, kerne
             raise InputError(f"{_FLAGS[name]} does not apply to the {backend} backend"
                              + (f" (it takes {', '.join(usable)})" if usable else " (it takes no such option)"))
         opts[name] = value
+    if guard:
+        if backend not in LEARNED:
+            raise InputError(f"--guard applies to a learned backend ({', '.join(LEARNED)}), not {backend!r}")
+        opts["guard"] = guard
+        opts["control_period"] = scenario.control_period
     return opts
 
 
@@ -60,3 +69,11 @@ def accepted_options(backend: str) -> set[str]:
     fn = getattr(importlib.import_module(module), factory)
     params = inspect.signature(fn).parameters.values()
     return {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+
+
+def add_guard_arg(parser) -> None:
+    """``--guard LAW``: the runtime-assurance guard around a learned backend (same flag in every command)."""
+    parser.add_argument("--guard", choices=GUARDS, default=None,
+                        help="run a learned backend under the runtime-assurance guard: its U while the monitors hold "
+                             "(training envelope, bound and jump of U, decay of the state), this law when one fails, "
+                             "back with hysteresis (default: no guard)")

@@ -11,7 +11,7 @@ import numpy as np
 
 from controller.backends import available, make_backend
 from controller.backstepping import solve_kernel
-from controller.options import backend_options
+from controller.options import add_guard_arg, backend_options
 from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.delay import DelayProfile
 from pide.errors import InputError, PideError
@@ -29,6 +29,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help=f"controller backend: {', '.join(available())} (default: %(default)s)")
     p.add_argument("--checkpoint", help="checkpoint of a learned backend (default: the shipped one)")
     p.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default: n)")
+    add_guard_arg(p)
     p.add_argument("--json", action="store_true", help="print one JSON object with the summary on stdout")
     p.add_argument("--json-every", type=float, default=0.1,
                    help="spacing of the times listed in --json output (default: %(default)s)")
@@ -49,7 +50,8 @@ def run(args) -> int:
                              f"the limit of pide simulate is {MAX_TRAJECTORY_VALUES:,}: shorten --T or use pide up")
         if not args.json_every > 0:
             raise InputError(f"--json-every must be > 0, got {args.json_every}")
-        backend = make_backend(args.backend, **backend_options(args.backend, sc, args.checkpoint, args.kernel_n))
+        backend = make_backend(args.backend, **backend_options(args.backend, sc, args.checkpoint, args.kernel_n,
+                                                               args.guard))
         stem = f"{sc.name}-{sc.scheme}-{args.backend}"
         # checked (and their directories made) before the run, so no simulation time is lost on a bad path
         out_path = output_file(args.out, stem + ".npz", "trajectory file") if args.out else None
@@ -62,9 +64,11 @@ def run(args) -> int:
     t0 = time.perf_counter()
     solve_kernel(profile, args.kernel_n or sc.n, c=sc.problem.c, f=sc.problem.f)
     kernel_s = time.perf_counter() - t0
+    # timed on a twin of the backend: a guarded one keeps the history of the states it was given
+    twin = make_backend(args.backend, **backend_options(args.backend, sc, args.checkpoint, args.kernel_n))
     t0 = time.perf_counter()
     try:
-        backend.control(sc.tau_samples(), np.zeros(sc.n + 1), np.zeros((sc.n + 1, sc.n + 1)))
+        twin.control(sc.tau_samples(), np.zeros(sc.n + 1), np.zeros((sc.n + 1, sc.n + 1)))
     except ValueError as exc:
         print(f"pide simulate: {exc}", file=sys.stderr)
         return 2
@@ -96,6 +100,10 @@ def run(args) -> int:
         "control_step_us": float(np.median(traj.control_s) * 1e6) if traj.U.size else 0.0,
         "wall_s": traj.wall_s,
     }
+    tel = backend.telemetry()
+    if tel.steps_by_law:        # a guarded backend: the share of steps on each law and every switch
+        summary["steps_by_law"] = dict(tel.steps_by_law)
+        summary["guard_events"] = [{"kind": e.kind, "text": e.text, "t": e.value} for e in backend.drain_events()]
     if out_path:
         np.savez_compressed(out_path, t=traj.t, x=traj.x, U=traj.U, s=sc.grid(), tau=sc.tau_samples(),
                             scenario=json.dumps(sc.to_dict()), backend=backend.name)
@@ -115,6 +123,13 @@ def run(args) -> int:
             if k < xn.size:
                 print(f"  t = {t_int:4d}   ||x|| = {xn[k]:.3e}")
         print(f"  ||x(T)|| / ||x0|| = {summary['x_norm_ratio']:.3e},  max |U| = {summary['U_max_abs']:.3f}")
+        if "steps_by_law" in summary:
+            total = sum(summary["steps_by_law"].values()) or 1
+            print("  guard: " + ", ".join(f"{law} {100 * k / total:.1f} % of the steps"
+                                          for law, k in summary["steps_by_law"].items())
+                  + f", {len(summary['guard_events'])} switch(es)")
+            for e in summary["guard_events"][:10]:
+                print(f"    [{e['kind']}] {e['text']}")
         if out_path:
             print(f"  trajectory: {out_path}")
         if plot_path:

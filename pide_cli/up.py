@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.backends import available, make_backend
-from controller.options import backend_options
+from controller.options import add_guard_arg, backend_options
 from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.errors import PideError
 from plant_sim.node import add_run_args, settings_from_args
@@ -51,6 +51,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="shadow backend computed on the same inputs and compared, never applied (default: none)")
     parser.add_argument("--checkpoint", help="checkpoint of a learned --backend (default: the shipped one)")
     parser.add_argument("--shadow-checkpoint", help="checkpoint of a learned --shadow (default: the shipped one)")
+    add_guard_arg(parser)
     add_run_args(parser)
     parser.add_argument("--out", default="runs/",
                         help="directory for the MCAP file and the node logs (default: %(default)s)")
@@ -93,6 +94,8 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
         ctl += ["--checkpoint", args.checkpoint]
     if args.shadow_checkpoint:
         ctl += ["--shadow-checkpoint", args.shadow_checkpoint]
+    if args.guard:
+        ctl += ["--guard", args.guard]
     plant = base + ["plant", *common, "--scenario", str(args.scenario), "--mode", args.mode,
                     "--rate", repr(args.rate), "--hold", repr(args.hold), "--timeout", repr(args.timeout),
                     "--wait-for", "controller,recorder", "--listen", ep["plant"],
@@ -148,6 +151,7 @@ def summarize(mcap_path: str | Path) -> dict:
         out["controller_compute_us"] = ctl.stats.get("compute_us")
         out["controller_rejected"] = ctl.stats.get("rejected")
         out["controller_skipped"] = ctl.stats.get("skipped")
+        out["steps_by_law"] = ctl.stats.get("steps_by_law") or {}
     shadows = {}
     by_seq = {c.seq: c.u for c in controls}
     for b in log.shadow_backends():
@@ -193,6 +197,10 @@ def format_summary(s: dict) -> str:
                      f"{v['compared']} steps)")
     if not s.get("shadow"):
         lines.append("  max |U - U_shadow| - (no --shadow)")
+    if s.get("steps_by_law"):
+        total = sum(s["steps_by_law"].values()) or 1
+        lines.append("  guard              " + ", ".join(f"{law} {100 * k / total:.1f} %"
+                                                    for law, k in s["steps_by_law"].items()) + " of the steps")
     if s.get("events"):
         lines.append("  events             " + ", ".join(f"{k} x{v}" for k, v in sorted(s["events"].items())))
     lines.append(f"  MCAP               {s['mcap']}")
@@ -214,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
                 continue
             if nm not in available():
                 raise ValueError(f"unknown backend {nm!r}; available: {', '.join(available())}")
-            make_backend(nm, **backend_options(nm, sc, ckpt))
+            make_backend(nm, **backend_options(nm, sc, ckpt, guard=args.guard if nm == args.backend else None))
         if args.shadow is not None and args.shadow == args.backend:
             raise ValueError(f"--shadow {args.shadow!r} is the same backend as --backend")
         if args.foxglove is not None:
