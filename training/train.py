@@ -242,6 +242,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noisy", action="store_true", help="deeponet / fno: train with noisy delays (DN_d, FN_d)")
     parser.add_argument("--minutes", type=float, help="deeponet / fno: wall-time budget the schedule is fitted to")
     parser.add_argument("--steps", type=int, help="deeponet / fno: fixed number of steps instead of --minutes")
+    parser.add_argument("--grad-weight", type=float,
+                        help="deeponet / fno: weight of the input-gradient supervision (0: value loss only)")
     parser.add_argument("--epochs", type=int, help="gain-operator: override the number of epochs")
     parser.add_argument("--batch-size", type=int, help="override the batch size")
     parser.add_argument("--lr", type=float, help="override the peak learning rate")
@@ -260,7 +262,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.config != "cpu":
             raise ValueError(f"--config {args.config}: the {args.model} trainer has the 'cpu' configuration only")
-        ov = {"batch_size": args.batch_size, "lr": args.lr, "threads": args.threads}
+        ov = {"batch_size": args.batch_size, "lr": args.lr, "threads": args.threads, "grad_weight": args.grad_weight}
         if args.steps:
             ov.update({"steps": args.steps, "minutes": None})
         elif args.minutes:
