@@ -156,12 +156,12 @@ def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="d
     # 1. U error along the exact law's closed loops of every held-out pair on every plant
     from training.train_operator import validation_loops
 
-    loops = validation_loops(data, "test", per_class=per_class, variants=variants, T=T, strides=ERROR_STRIDES,
-                             cache_dir=data_dir)
     by_row = {c["row"]: c for c in cases if c["row"] is not None}
-    noisy_tau = np.stack([by_row[int(r)]["tau_noisy"] for r in loops["row"]])
-    ids = np.unique(loops["traj"])
-    for m, b in learned.items():
+    loops = None if not by_row else validation_loops(data, "test", per_class=per_class, variants=variants, T=T,
+                                                     strides=ERROR_STRIDES, cache_dir=data_dir)
+    noisy_tau = None if loops is None else np.stack([by_row[int(r)]["tau_noisy"] for r in loops["row"]])
+    ids = np.zeros(0, int) if loops is None else np.unique(loops["traj"])
+    for m, b in (learned.items() if loops is not None else ()):
         for reg, tin in (("clean", loops["tau"]), ("noisy", noisy_tau)):
             pred = np.empty(len(loops["U"]))
             for i0 in range(0, pred.size, 1024):
@@ -232,6 +232,23 @@ def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="d
         res["plots"] = make_plots(series, Path(plots), res)
     res["table"] = format_tables(res)
     return res
+
+
+def merge(results: list[dict]) -> dict:
+    """One result from several evaluations of different models on the same data, cases and plants."""
+    out = json.loads(json.dumps(results[0]))
+    for r in results[1:]:
+        if r["data_hash"] != out["data_hash"] or r["variants"] != out["variants"] or r["T"] != out["T"]:
+            raise ValueError("merge: results of different data sets, plants or horizons")
+        out["models"] += [m for m in r["models"] if m not in out["models"]]
+        out["runs"] += [x for x in r["runs"] if x not in out["runs"]]
+        out["guarded"] += [g for g in r["guarded"] if g not in out["guarded"]]
+        for key in ("checkpoints", "parameters", "errors", "loops", "guard"):
+            out.setdefault(key, {}).update(r.get(key, {}))
+        out["seconds"] = out.get("seconds", 0) + r.get("seconds", 0)
+    out["targets"] = targets(out)
+    out["table"] = format_tables(out)
+    return out
 
 
 def _pooled_errors(res: dict, key: str, variants=None) -> np.ndarray:
@@ -414,10 +431,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of the tables")
     parser.add_argument("--out", type=Path, help="also write the JSON results to this file")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--merge", nargs="+", type=Path, metavar="JSON",
+                        help="merge the --out files of evaluations of different models instead of evaluating")
 
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print the tables (or JSON)."""
+    if args.merge:
+        res = merge([json.loads(Path(p).read_text()) for p in args.merge])
+        if args.out:
+            args.out.write_text(json.dumps(res, indent=1, default=float))
+        print(json.dumps(res, indent=1, default=float) if args.json else res["table"])
+        return 0
     models = [m for m in args.models.split(",") if m]
     cks = {}
     for item in args.checkpoint:
