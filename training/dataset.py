@@ -468,25 +468,25 @@ def record_closed_loop(sc, backend) -> dict:
 # --------------------------------------------------------------------------- CLI
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``pide dataset``."""
-    parser.add_argument("--out", required=True, type=Path, help="output directory")
-    parser.add_argument("--d1", type=int, default=200, help="number of D1 pairs (paper: 1600)")
-    parser.add_argument("--d2", type=int, default=40, help="number of D2 pairs (paper: 320)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the draws and the split")
-    parser.add_argument("--scheme", default="upwind", help="plant scheme: upwind (paper) or characteristics")
-    parser.add_argument("--n", type=int, default=20, help="grid intervals (21 points)")
-    parser.add_argument("--T", type=float, default=15.0, help="final time of each closed loop, s")
+    parser.add_argument("--out", required=True, type=Path, help="output directory (required; no default)")
+    parser.add_argument("--d1", type=int, default=200, help="number of D1 pairs (paper: 1600; default: %(default)s)")
+    parser.add_argument("--d2", type=int, default=40, help="number of D2 pairs (paper: 320; default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the draws and the split (default: %(default)s)")
+    parser.add_argument("--scheme", default="upwind", help="plant scheme: upwind (paper) or characteristics (default: %(default)s)")
+    parser.add_argument("--n", type=int, default=20, help="grid intervals (default: %(default)s, i.e. 21 points)")
+    parser.add_argument("--T", type=float, default=15.0, help="final time of each closed loop, s (default: %(default)s)")
     parser.add_argument("--gains", action="store_true",
                         help="write (tau, w_x, W_u) pairs for the gain operator instead of trajectories")
     parser.add_argument("--operator", action="store_true",
                         help="write an operator data set (delays, exact gains, a bank of states from three plants) "
                              "for the deeponet and fno trainers (training.operator_data)")
-    parser.add_argument("--loops-d1", type=int, default=160, help="--operator: bank loops per plant variant, D1")
-    parser.add_argument("--loops-d2", type=int, default=200, help="--operator: bank loops per plant variant, D2")
-    parser.add_argument("--test-d1", type=int, default=60, help="--operator: held-out test pairs, D1")
-    parser.add_argument("--test-d2", type=int, default=40, help="--operator: held-out test pairs, D2")
+    parser.add_argument("--loops-d1", type=int, default=160, help="--operator: bank loops per plant variant, D1 (default: %(default)s)")
+    parser.add_argument("--loops-d2", type=int, default=200, help="--operator: bank loops per plant variant, D2 (default: %(default)s)")
+    parser.add_argument("--test-d1", type=int, default=60, help="--operator: held-out test pairs, D1 (default: %(default)s)")
+    parser.add_argument("--test-d2", type=int, default=40, help="--operator: held-out test pairs, D2 (default: %(default)s)")
     parser.add_argument("--noisy-frac", type=float, default=0.0,
-                        help="--gains: extra fraction of sanitized noisy delays")
-    parser.add_argument("--noise-sigma", type=float, default=0.05, help="--gains: noise std, s")
+                        help="--gains: extra fraction of sanitized noisy delays (default: %(default)s)")
+    parser.add_argument("--noise-sigma", type=float, default=0.05, help="--gains: noise std, s (default: %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

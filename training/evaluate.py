@@ -419,20 +419,20 @@ def make_plots(series: dict, out: Path, res: dict) -> list[str]:
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``pide evaluate``."""
     parser.add_argument("--data", type=Path, default=Path("data/op"),
-                        help="operator data set with the held-out test pairs (pide dataset --operator)")
-    parser.add_argument("--models", default=",".join(DEFAULT_MODELS), help="comma-separated learned backends")
+                        help="operator data set with the held-out test pairs (pide dataset --operator; default: %(default)s)")
+    parser.add_argument("--models", default=",".join(DEFAULT_MODELS), help="comma-separated learned backends (default: %(default)s)")
     parser.add_argument("--checkpoint", action="append", default=[], metavar="MODEL=PATH",
                         help="use this checkpoint for MODEL (repeatable; default: the shipped ones)")
     parser.add_argument("--variants", help="comma-separated plant variants (default: upwind,upwind-late,characteristics)")
     parser.add_argument("--no-guard", action="store_true", help="skip the guarded runs")
-    parser.add_argument("--T", type=float, default=15.0, help="closed-loop horizon, s")
-    parser.add_argument("--pairs", type=int, help="at most this many held-out pairs per class")
-    parser.add_argument("--plots", type=Path, help="directory for the Fig. 5 reproduction")
+    parser.add_argument("--T", type=float, default=15.0, help="closed-loop horizon, s (default: %(default)s)")
+    parser.add_argument("--pairs", type=int, help="at most this many held-out pairs per class (default: all)")
+    parser.add_argument("--plots", type=Path, help="directory for the Fig. 5 reproduction (default: no plots)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of the tables")
-    parser.add_argument("--out", type=Path, help="also write the JSON results to this file")
+    parser.add_argument("--out", type=Path, help="also write the JSON results to this file (default: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--merge", nargs="+", type=Path, metavar="JSON",
-                        help="merge the --out files of evaluations of different models instead of evaluating")
+                        help="merge the --out files of evaluations of different models instead of evaluating (default: evaluate)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -234,24 +234,24 @@ def _val_metrics(model, va: _Gains) -> dict:
 # --------------------------------------------------------------------------- CLI
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``pide train``."""
-    parser.add_argument("--model", required=True, choices=["deeponet", "fno", "gain-operator"], help="which network")
+    parser.add_argument("--model", required=True, choices=["deeponet", "fno", "gain-operator"], help="which network (required; no default)")
     parser.add_argument("--data", required=True, type=Path,
-                        help="data set directory: pide dataset --operator (deeponet, fno) or --gains (gain-operator)")
-    parser.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. runs/dn/deeponet.safetensors")
-    parser.add_argument("--config", default="cpu", choices=["cpu", "paper"], help="named configuration")
+                        help="data set directory: pide dataset --operator (deeponet, fno) or --gains (gain-operator); required, no default")
+    parser.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. runs/dn/deeponet.safetensors (required; no default)")
+    parser.add_argument("--config", default="cpu", choices=["cpu", "paper"], help="named configuration (default: %(default)s)")
     parser.add_argument("--noisy", action="store_true", help="deeponet / fno: train with noisy delays (DN_d, FN_d)")
-    parser.add_argument("--minutes", type=float, help="deeponet / fno: wall-time budget the schedule is fitted to")
-    parser.add_argument("--steps", type=int, help="deeponet / fno: fixed number of steps instead of --minutes")
+    parser.add_argument("--minutes", type=float, help="deeponet / fno: wall-time budget the schedule is fitted to, minutes (default: the configuration's)")
+    parser.add_argument("--steps", type=int, help="deeponet / fno: fixed number of steps instead of --minutes (default: none)")
     parser.add_argument("--grad-weight", type=float,
-                        help="deeponet / fno: weight of the input-gradient supervision (0: value loss only)")
-    parser.add_argument("--epochs", type=int, help="gain-operator: override the number of epochs")
-    parser.add_argument("--batch-size", type=int, help="override the batch size")
-    parser.add_argument("--lr", type=float, help="override the peak learning rate")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (0: torch default)")
-    parser.add_argument("--device", default="cpu", help="torch device (gain-operator)")
-    parser.add_argument("--seed", type=int, default=0)
+                        help="deeponet / fno: weight of the input-gradient supervision (0: value loss only; default: the configuration's)")
+    parser.add_argument("--epochs", type=int, help="gain-operator: override the number of epochs (default: the configuration's)")
+    parser.add_argument("--batch-size", type=int, help="override the batch size (default: the configuration's)")
+    parser.add_argument("--lr", type=float, help="override the peak learning rate (default: the configuration's)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (0: torch's own choice; default: the configuration's)")
+    parser.add_argument("--device", default="cpu", help="torch device (gain-operator; default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initialisation and the batches (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT.state.safetensors")
-    parser.add_argument("--max-minutes", type=float, help="hard stop after the epoch / step that passes this wall time")
+    parser.add_argument("--max-minutes", type=float, help="hard stop after the epoch / step that passes this wall time, minutes (default: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
