@@ -137,3 +137,19 @@ def test_batch_drives_independent_loops():
     assert g.law(0) == "deeponet" and g.law(1) == "exact"
     assert U[0] == pytest.approx(make_backend("deeponet", n=20).control(taus[0], x[0], u[0]), rel=1e-6)
     assert g.telemetry().steps_by_law == {"deeponet": 1, "exact": 1}
+
+
+def test_guard_rescues_the_shipped_deeponet_where_it_fails():
+    """paper-d1 on the accurate plant (exact transport, M = 200, averaged sensor): the shipped DeepONet ends
+    beyond 2x the exact law's residual on its own; guarded, within 2x."""
+    sc = load_scenario("paper-d1", T=15.0, scheme="characteristics", plant_cells=200, sensor="average")
+    final = lambda tr: tr.x_norm()[-1]                                          # noqa: E731
+    exact = final(simulate(sc, make_backend("exact", n=sc.n)))
+    alone = final(simulate(sc, make_backend("deeponet", n=sc.n)))
+    assert alone > 2 * exact, (alone, exact)
+    g = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period)
+    guarded = final(simulate(sc, g))
+    assert guarded <= 2 * exact, (guarded, exact)
+    tel = g.telemetry()
+    assert tel.steps_by_law.get("exact", 0) > 0 and sum(tel.steps_by_law.values()) == sc.steps
+    assert all(e.kind == "guard_switch" for e in g.drain_events())
