@@ -57,6 +57,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--json", action="store_true", help="print the results as one JSON object")
     lat.add_argument("--secure", action="store_true",
                      help="also measure both with mutual TLS and access control (--tls), back to back with the plain ones")
+    lat.add_argument("--compare-shm", action="store_true",
+                     help="also measure both with Zenoh shared memory switched off, back to back with the default "
+                          "(which moves messages >= 3 KB through shared memory between processes of one host)")
     fl = sub.add_parser("fleet", help="N plants at a rate against a pide controller --runs process")
     bench_fleet.add_fleet_args(fl, plants=100, rate=100.0, seconds=120.0)
     fl.add_argument("--replicas", type=int, default=1,
@@ -70,6 +73,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       help="answers pide/<run>/state on pide/<run>/control (default: %(default)s)")
     pong.add_argument("--tls", default=None, metavar="DIR",
                       help="secure mode with the controller certificate of DIR (default: off)")
+    pong.add_argument("--zenoh-config", default=None, metavar="FILE",
+                      help="Zenoh config file applied first (default: none)")
 
 
 def _ports(base: int, k: int) -> list[int]:
@@ -81,7 +86,7 @@ def _ports(base: int, k: int) -> list[int]:
 def run_pong(args) -> int:
     """Answer every sample on ``--key`` with ``--reply-bytes`` bytes on ``<key>/pong`` until SIGTERM/SIGINT."""
     stop = stop_on_signals()
-    s = open_session(SessionOptions(listen=[args.listen], tls_dir=args.tls,
+    s = open_session(SessionOptions(listen=[args.listen], tls_dir=args.tls, config_file=args.zenoh_config,
                                     tls_role="controller" if args.tls else None))
     pub = s.declare_publisher(keys.control(args.run), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
     reply = bytes(args.reply_bytes)
@@ -95,23 +100,30 @@ def run_pong(args) -> int:
     return 0
 
 
-def _session_opts(role: str, tls: str | None, listen=(), connect=()):
-    """Peer options on loopback: plain tcp, or secure mode as ``role`` with the certificates in ``tls``."""
+#: Zenoh config of the ``--compare-shm`` runs: shared memory (and with it Zenoh's implicit SHM transport of
+#: messages >= 3 KB between processes of one host, on by default) switched off
+NO_SHM_CONFIG = '{ transport: { shared_memory: { enabled: false } } }\n'
+
+
+def _session_opts(role: str, tls: str | None, listen=(), connect=(), config: str | None = None):
+    """Peer options on loopback: plain tcp, or secure mode as ``role`` with the certificates in ``tls``;
+    ``config``: a Zenoh config file applied first."""
     proto = "tls" if tls else "tcp"
     return SessionOptions(listen=[f"{proto}/127.0.0.1:{p}" for p in listen],
                           connect=[f"{proto}/127.0.0.1:{p}" for p in connect],
-                          tls_dir=tls, tls_role=role if tls else None)
+                          tls_dir=tls, tls_role=role if tls else None, config_file=config)
 
 
 def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, reply_bytes: int,
-              tls: str | None = None) -> dict:
-    """Raw Zenoh ping-pong round trip with State-sized pings and Control-sized replies (``tls``: secure mode)."""
+              tls: str | None = None, config: str | None = None) -> dict:
+    """Raw Zenoh ping-pong round trip with State-sized pings and Control-sized replies (``tls``: secure mode;
+    ``config``: a Zenoh config file for both ends)."""
     run = f"bench-raw-n{n}"
     pong_opts = _session_opts("controller", tls, listen=[port])
     pong = subprocess.Popen([*NODE_COMMAND, "bench", "pong", "--listen", pong_opts.listen[0],
-                             "--reply-bytes", str(reply_bytes), "--run", run] + (["--tls", tls] if tls else []),
-                            env=single_threaded_env())
-    s = open_session(_session_opts("plant", tls, connect=[port]))
+                             "--reply-bytes", str(reply_bytes), "--run", run] + (["--tls", tls] if tls else [])
+                            + (["--zenoh-config", config] if config else []), env=single_threaded_env())
+    s = open_session(_session_opts("plant", tls, connect=[port], config=config))
     try:
         q: queue.SimpleQueue = queue.SimpleQueue()
         sub = s.declare_subscriber(keys.control(run), zenoh.handlers.Callback(
@@ -158,19 +170,20 @@ def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, repl
 
 
 def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str, scenario: str,
-                 tls: str | None = None) -> dict:
-    """Round trip of the real plant node to a ``pide controller`` subprocess (``tls``: secure mode)."""
+                 tls: str | None = None, config: str | None = None) -> dict:
+    """Round trip of the real plant node to a ``pide controller`` subprocess (``tls``: secure mode; ``config``:
+    a Zenoh config file for both ends)."""
     base = load_scenario(scenario, n=n)
     sc = load_scenario(scenario, n=n, T=round(count * base.control_period, 12))
     run = f"bench-n{n}-{int(time.time())}" + ("-tls" if tls else "")
-    ctl_opts = _session_opts("controller", tls, listen=[ports[0]])
+    ctl_opts = _session_opts("controller", tls, listen=[ports[0]], config=config)
     ctl = subprocess.Popen([*NODE_COMMAND, "controller", "--run", run, "--backend", backend,
                             "--exit-on-end", *ctl_opts.to_args()], stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, env=single_threaded_env())
     log = runtime.setup_logging("bench-plant", level="WARNING")
     settings = PlantSettings(mode=RunMode.REALTIME if rate > 0 else RunMode.LOCKSTEP, rate_hz=rate or 1.0,
                              timeout_s=10.0)
-    plant_opts = _session_opts("plant", tls, listen=[ports[1]], connect=[ports[0]])
+    plant_opts = _session_opts("plant", tls, listen=[ports[1]], connect=[ports[0]], config=config)
     try:
         with PlantNode(open_session(plant_opts), sc, run, settings, log=log) as node:
             node.start()
@@ -216,7 +229,7 @@ def run(args) -> int:
 
     results = []
     port_base = args.base_port
-    k = 6 if args.secure else 3  # ports per grid size
+    k = 3 * (1 + bool(args.secure) + bool(args.compare_shm))  # ports per grid size
     with tempfile.TemporaryDirectory(prefix="pide-bench-certs-") as tmp:
         tls = None
         if args.secure:
@@ -224,6 +237,10 @@ def run(args) -> int:
 
             tls = str(Path(tmp) / "certs")
             security.generate(tls)
+        no_shm = None
+        if args.compare_shm:
+            no_shm = str(Path(tmp) / "no-shm.json5")
+            Path(no_shm).write_text(NO_SHM_CONFIG)
         for i, n in enumerate(args.n):
             ports = _ports(port_base + k * i if port_base else 0, k)
             reply = len(schema.encode_control("bench-run-id-0000000000", 123456, 1.0, args.backend, compute_ns=12345,
@@ -238,25 +255,32 @@ def run(args) -> int:
             row = _row(n, state_bytes, reply, loop, raw, args.rate)
             if tls:
                 row["secure"] = _row(n, state_bytes, reply, loop_s, raw_s, args.rate)
+            if no_shm:
+                j = 6 if tls else 3
+                loop_n = loop_latency(n, args.count, args.rate, ports[j:j + 2], args.backend, args.scenario,
+                                      config=no_shm)
+                raw_n = raw_floor(n, args.count, args.rate, ports[j + 2], state_bytes, reply, config=no_shm)
+                row["no_shm"] = _row(n, state_bytes, reply, loop_n, raw_n, args.rate)
             results.append(row)
             if not args.json:
                 print(f"n={n}: loop p50 {loop['p50']:.0f} us, raw p50 {raw['p50']:.0f} us"
                       + (f"; secure: loop p50 {loop_s['p50']:.0f} us, raw p50 {raw_s['p50']:.0f} us" if tls else ""),
                       file=sys.stderr)
     out = {"count": args.count, "rate_hz": args.rate, "backend": args.backend, "secure": bool(args.secure),
-           "results": results}
+           "compare_shm": bool(args.compare_shm), "results": results}
     if args.json:
         print(json.dumps(out, sort_keys=True))
         return 0
     print(f"round trip plant -> controller -> plant vs raw Zenoh ping-pong, {args.count} round trips each, "
           + (f"paced at {args.rate} Hz" if args.rate > 0 else "back to back (lockstep)") + ", loopback peer mode")
-    hdr = f"{'n':>4} {'bytes':>6} | {'':8} {'p50':>7} {'p90':>7} {'p99':>7} {'p99.9':>7} {'max':>8} [us]"
+    hdr = f"{'n':>4} {'bytes':>6} | {'':10} {'p50':>7} {'p90':>7} {'p99':>7} {'p99.9':>7} {'max':>8} [us]"
     print(hdr)
     for r in results:
-        variants = [("", r)] + ([("tls ", r["secure"])] if "secure" in r else [])
+        variants = ([("", r)] + ([("tls ", r["secure"])] if "secure" in r else [])
+                    + ([("noshm ", r["no_shm"])] if "no_shm" in r else []))
         for tag, v in variants:
             for label, d in ((tag + "loop", v["loop_us"]), (tag + "raw", v["raw_us"])):
-                print(f"{r['n']:>4} {r['state_bytes']:>6} | {label:8} {d['p50']:7.0f} {d['p90']:7.0f} {d['p99']:7.0f} "
+                print(f"{r['n']:>4} {r['state_bytes']:>6} | {label:10} {d['p50']:7.0f} {d['p90']:7.0f} {d['p99']:7.0f} "
                       f"{d['p99.9']:7.0f} {d['max']:8.0f}")
         for tag, v in variants:
             extra = f", lockstep {v['lockstep_steps_per_s']:.0f} steps/s" if v["lockstep_steps_per_s"] else ""

@@ -10,7 +10,7 @@ import sys
 def test_bench_latency_reports_loop_raw_and_ratio():
     count = 150
     r = subprocess.run([sys.executable, "-m", "pide_cli", "bench", "latency", "--n", "8", "--count", str(count),
-                        "--json"], capture_output=True, text=True, timeout=180)
+                        "--json", "--compare-shm"], capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     (row,) = out["results"]
@@ -23,6 +23,10 @@ def test_bench_latency_reports_loop_raw_and_ratio():
     assert 8 * 99 < row["state_bytes"] < 8 * 99 + 150
     assert abs(row["ratio_p50"] - loop["p50"] / raw["p50"]) < 1e-12
     assert row["lockstep_steps_per_s"] > 0
+    # the same two measurements with shared memory off, back to back
+    off = row["no_shm"]
+    assert off["loop_us"]["steps"] == count and off["raw_us"]["count"] == count and off["raw_us"]["lost"] == 0
+    assert off["state_bytes"] == row["state_bytes"] and out["compare_shm"] is True
 
 
 def test_bench_rejects_bad_sizes():
