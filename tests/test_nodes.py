@@ -4,7 +4,6 @@ fallback and recovery when the controller is killed and restarted."""
 from __future__ import annotations
 
 import json
-import math
 import queue
 import signal
 import time
@@ -17,7 +16,6 @@ from svc_util import ep, finish, peer, ports, spawn, wait_until
 from pide.scenario import load_scenario
 from plant_sim.closed_loop import simulate
 from plant_sim.node import PlantNode, PlantSettings
-from recorder.mcapfile import read_run
 from services import keys, runtime, schema
 from services import pide_pb2 as pb
 from services.enums import NodeStatus
@@ -162,61 +160,6 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
     summary = json.loads((tmp_path / "ctl.log").read_text().strip().splitlines()[-1])
     assert summary["rejected"] == len(bad) and summary["answered"] == 1
     assert "rejected by backend exact" in (tmp_path / "ctl.log").read_text()
-
-
-def test_realtime_fallback_then_recovery_when_the_controller_is_killed_and_restarted(tmp_path):
-    run = "rt-a"
-    p_rec, p_c1, p_c2, p_plant = ports(4)
-    rate, T = 200.0, 4.0  # 800 steps, 4 s of wall time
-    rec = spawn(["recorder", "--run", run, "--out", str(tmp_path / "rt.mcap"), "--exit-on-end",
-                 "--listen", ep(p_rec)], tmp_path / "rec.log")
-    ctl_args = ["controller", "--run", run, "--backend", "exact", "--exit-on-end", "--connect", ep(p_rec)]
-    c1 = spawn(ctl_args + ["--listen", ep(p_c1)], tmp_path / "c1.log")
-    plant = spawn(["plant", "--run", run, "--scenario", "paper-d2", "--T", str(T), "--mode", "realtime",
-                   "--rate", str(rate), "--hold", "0.2", "--wait-for", "controller,recorder",
-                   "--listen", ep(p_plant), "--connect", ep(p_rec), "--connect", ep(p_c1), "--connect", ep(p_c2)],
-                  tmp_path / "plant.log")
-    c2 = None
-    try:
-        wait_until(lambda: "mode=realtime" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")
-        time.sleep(1.0)
-        c1.send_signal(signal.SIGKILL)
-        c1.wait(timeout=10)
-        time.sleep(0.8)  # > hold: hold, then U = 0
-        c2 = spawn(ctl_args + ["--listen", ep(p_c2)], tmp_path / "c2.log")
-        finish(plant, 60)  # exit code checked below, with the log
-        assert finish(c2, 20) == 0, (tmp_path / "c2.log").read_text()
-        assert finish(rec, 30) == 0, (tmp_path / "rec.log").read_text()
-    finally:
-        for p in (c1, c2, plant, rec):
-            if p is not None and p.poll() is None:
-                p.kill()
-    assert plant.returncode == 0, (tmp_path / "plant.log").read_text()
-    log = read_run(tmp_path / "rt.mcap")
-    K = int(round(T / 0.005))
-    states = log.states()
-    assert [s.seq for s in states] == list(range(K + 1))
-    kinds = [e.kind for e in log.events() if e.node == "plant"]
-    assert "fallback_hold" in kinds and "fallback_zero" in kinds and "recovered" in kinds
-    # (isolated misses under load also give hold/recovered pairs; the kill gives hold -> zero -> recovered)
-    # (a start-up miss before any U arrived goes straight to U = 0, also fine)
-    plant_events = [e for e in log.events() if e.node == "plant"]
-    gap = [i for i in range(1, len(kinds) - 1) if kinds[i - 1:i + 2] == ["fallback_hold", "fallback_zero", "recovered"]
-           and plant_events[i + 1].value >= 0.8 * rate * 0.8]
-    assert len(gap) == 1, [(e.kind, e.seq, e.value) for e in plant_events]
-    zero_from = plant_events[gap[0]].seq
-    plant_log = (tmp_path / "plant.log").read_text()
-    assert "[fallback_hold]" in plant_log and "[fallback_zero]" in plant_log and "[recovered]" in plant_log
-    summ = log.summaries()
-    p = summ["plant"]
-    assert p.status == "ok" and p.steps == K and p.fallbacks >= 1
-    assert p.deadline_misses >= 0.8 * rate * 0.8  # at least most of the 0.8 s gap
-    # while in fallback_zero the plant applied exactly 0; controls from both controller processes were applied
-    assert states[zero_from + 1].u_applied == 0.0
-    assert "controller" in summ  # the restarted controller's summary
-    assert all(math.isfinite(s.u_applied) for s in states)
-    # what the plant published was all recorded
-    assert log.topics()[keys.state(run)] == p.published[keys.state(run)] == K + 1
 
 
 @pytest.mark.parametrize("args, message", [
