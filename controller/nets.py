@@ -105,6 +105,16 @@ def _check_readout(readout: str, odd_eps: float) -> None:
         raise ValueError(f"odd_eps must be in (0, 1], not {odd_eps!r}")
 
 
+def _state_weights(m: torch.Tensor) -> torch.Tensor:
+    """Channel weights ``(1/m, 1, 1/m)``, shape (B, 3, 1, 1), that scale the state channels to unit size.
+
+    ``m`` is floored only inside the division: the zero state stays zero, and the output, multiplied by the
+    unfloored ``m``, is exactly 0 there, as the exact law's.
+    """
+    r = 1.0 / m.clamp_min(1e-30)
+    return torch.stack([r, torch.ones_like(m), r], dim=1)[:, :, None, None]
+
+
 def odd_readout(fn, z: torch.Tensor, eps: float) -> torch.Tensor:
     """``(fn(z+) - fn(z-)) / (2 eps)`` where ``z+-`` are ``z`` with the state channels (0: u, 2: x) times ``+-eps``.
 
@@ -197,14 +207,14 @@ class DeepONet(nn.Module):
         """Per-sample state size ``m``, shape (B,): RMS of the ``u`` and ``x`` channels (1 without scaling)."""
         if self.state_scaling == "none":
             return torch.ones(inp.shape[0], dtype=inp.dtype, device=inp.device)
-        return torch.sqrt(inp[:, 0].square().mean(dim=(1, 2)) + inp[:, 2, :, 0].square().mean(dim=1)) + 1e-12
+        return torch.sqrt(inp[:, 0].square().mean(dim=(1, 2)) + inp[:, 2, :, 0].square().mean(dim=1))
 
     def scaled_input(self, inp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(input with u, x divided by m, m)``; the identity without scaling."""
         m = self.state_scale(inp)
         if self.state_scaling == "none":
             return inp, m
-        w = torch.stack([1.0 / m, torch.ones_like(m), 1.0 / m], dim=1)[:, :, None, None]
+        w = _state_weights(m)
         return inp * w, m
 
     def branch(self, inp: torch.Tensor) -> torch.Tensor:
@@ -277,8 +287,8 @@ class _FoldedDeepONet(nn.Module):
 
     def forward(self, inp: torch.Tensor) -> torch.Tensor:
         if self.rms:
-            m = torch.sqrt(inp[:, 0].square().mean(dim=(1, 2)) + inp[:, 2, :, 0].square().mean(dim=1)) + 1e-12
-            w = torch.stack([1.0 / m, torch.ones_like(m), 1.0 / m], dim=1)[:, :, None, None]
+            m = torch.sqrt(inp[:, 0].square().mean(dim=(1, 2)) + inp[:, 2, :, 0].square().mean(dim=1))
+            w = _state_weights(m)
             inp = inp * w
         else:
             m = torch.ones(inp.shape[0], dtype=inp.dtype, device=inp.device)

@@ -6,8 +6,9 @@ The graph is the checkpoint's network — the DeepONet in its folded form
 (:meth:`controller.nets.DeepONet.folded`), the FNO as it is — with input ``inp`` of shape
 (B, 3, n+1, n+1) float32 (dynamic B) and output ``U`` of shape (B,). The checkpoint's verified
 weights sha256 is stored in the ONNX metadata (``pide_checkpoint_weights_sha256``), so a backend
-uses the export only with the checkpoint it was made from; the backend also checks the graph
-against the checkpoint's recorded probe outputs. Needs torch and the ``onnx`` package (extras
+uses the export only with the checkpoint it was made from, and the file ends with one more metadata
+entry (``pide_onnx_sha256``) holding the sha256 of every byte before it, so any altered byte of the
+export is refused; the backend also checks the graph against the checkpoint's recorded probe outputs. Needs torch and the ``onnx`` package (extras
 ``train`` and ``export``); running the result needs only ``onnxruntime``.
 """
 
@@ -19,7 +20,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from controller.backends.onnx_operator import ONNX_HASH_KEY, onnx_path_for
+from controller.backends.onnx_operator import ONNX_HASH_KEY, file_hash_trailer, onnx_path_for
 
 
 def export(checkpoint, out=None) -> Path:
@@ -49,7 +50,9 @@ def export(checkpoint, out=None) -> Path:
     entry = proto.metadata_props.add()
     entry.key, entry.value = ONNX_HASH_KEY, ck.weights_sha256
     out = Path(out) if out is not None else onnx_path_for(ck.path)
-    onnx.save(proto, str(out))
+    body = proto.SerializeToString()
+    # the last field of the file: the sha256 of every byte before it (a repeated field may come last)
+    out.write_bytes(body + file_hash_trailer(body))
     return out
 
 

@@ -232,3 +232,21 @@ def test_onnx_matches_the_torch_model():
             x, u = rng.normal(scale=3, size=21), rng.normal(scale=3, size=(21, 21))
             a, b = fast.control(tau, x, u), eager.control(tau, x, u)
             assert abs(a - b) <= 1e-4 * max(1.0, abs(b)), (kind, a, b)
+
+
+@needs
+def test_any_altered_byte_of_an_onnx_export_is_refused(tmp_path):
+    """The export ends with the sha256 of all its other bytes: a flip anywhere (weights, graph, metadata) is refused."""
+    ck = DEFAULT_CHECKPOINTS["fno"]
+    shutil.copy(ck, tmp_path / ck.name)
+    good = ck.with_suffix(".onnx").read_bytes()
+    onnx_copy = (tmp_path / ck.name).with_suffix(".onnx")
+    onnx_copy.write_bytes(good)
+    make_backend("fno", checkpoint=tmp_path / ck.name)                     # the intact copy loads
+    rng = np.random.default_rng(5)
+    for pos in [*rng.integers(0, len(good), 6), 0, len(good) // 2, len(good) - 1]:
+        b = bytearray(good)
+        b[int(pos)] ^= 0x01                                                # the least significant bit
+        onnx_copy.write_bytes(bytes(b))
+        with pytest.raises(CheckpointError):
+            make_backend("fno", checkpoint=tmp_path / ck.name)

@@ -6,6 +6,7 @@ made by ``python -m controller.onnx_export CHECKPOINT``, extra ``export``): the 
 exactly equivalent folded form (:meth:`controller.nets.DeepONet.folded`), the FNO as it is, both
 with a dynamic batch axis. The export is used only if
 
+- the file's last metadata entry holds the sha256 of every byte before it (any altered byte is refused),
 - the checkpoint's weights hash recorded in the ONNX metadata equals the verified hash of the
   checkpoint (:mod:`controller.learned`), and
 - the ONNX graph reproduces the checkpoint's recorded outputs on its fixed probe inputs
@@ -22,6 +23,7 @@ class projection).
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 from pathlib import Path
 
@@ -33,6 +35,46 @@ from controller.learned import CheckpointError, check_compatible, load_checkpoin
 
 #: ONNX metadata key holding the checkpoint's weights sha256
 ONNX_HASH_KEY = "pide_checkpoint_weights_sha256"
+#: ONNX metadata key of the file's last field: the sha256 (hex) of every byte of the file before that field
+ONNX_FILE_HASH_KEY = "pide_onnx_sha256"
+#: ModelProto.metadata_props is field 14, length-delimited: tag (14 << 3) | 2
+_METADATA_TAG = bytes([14 << 3 | 2])
+
+
+def _varint(v: int) -> bytes:
+    out = bytearray()
+    while True:
+        b, v = v & 0x7F, v >> 7
+        out.append(b | (0x80 if v else 0))
+        if not v:
+            return bytes(out)
+
+
+def _string_field(number: int, text: str) -> bytes:
+    raw = text.encode()
+    return bytes([number << 3 | 2]) + _varint(len(raw)) + raw
+
+
+def file_hash_trailer(body: bytes) -> bytes:
+    """The serialized metadata entry ``pide_onnx_sha256 = sha256(body)`` to append to an ONNX file ``body``.
+
+    A ModelProto parser merges a repeated field's entries wherever they are, so the appended bytes are
+    one more ``metadata_props`` entry; its value covers every byte before it.
+    """
+    entry = _string_field(1, ONNX_FILE_HASH_KEY) + _string_field(2, hashlib.sha256(body).hexdigest())
+    return _METADATA_TAG + _varint(len(entry)) + entry
+
+
+def check_file_hash(path: Path, recorded: str | None) -> None:
+    """Raise :class:`CheckpointError` unless the file at ``path`` ends with the trailer of its own bytes."""
+    data = path.read_bytes()
+    if not recorded:
+        raise CheckpointError(f"{path}: no {ONNX_FILE_HASH_KEY} entry; export it again (python -m controller.onnx_export)")
+    size = len(file_hash_trailer(b""))            # fixed: the key and a 64-digit hex value
+    body = data[:-size]
+    if len(data) <= size or data[-size:] != file_hash_trailer(body) or hashlib.sha256(body).hexdigest() != recorded:
+        raise CheckpointError(f"{path}: sha256 of the file does not match its recorded {ONNX_FILE_HASH_KEY} "
+                              f"(file altered); export it again")
 #: runtimes that need torch, by "module:factory" (never imported on the ONNX path)
 TORCH_RUNTIMES = {"eager": "controller.backends.torch_runtime:make_eager",
                   "torchscript": "controller.backends.torch_runtime:make_torchscript"}
@@ -67,7 +109,9 @@ def open_onnx(ck, path=None, threads: int = 1):
     except Exception as exc:  # noqa: BLE001 - any load failure means an unusable file
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CheckpointError(f"{path}: unreadable ONNX export ({msg[:200]})") from None
-    recorded = sess.get_modelmeta().custom_metadata_map.get(ONNX_HASH_KEY)
+    meta = sess.get_modelmeta().custom_metadata_map
+    check_file_hash(path, meta.get(ONNX_FILE_HASH_KEY))
+    recorded = meta.get(ONNX_HASH_KEY)
     if recorded != ck.weights_sha256:
         raise CheckpointError(f"{path} was exported from other weights (recorded hash "
                               f"{str(recorded)[:16]}…, checkpoint {ck.weights_sha256[:16]}…); export it again")
