@@ -277,10 +277,12 @@ def targets(res: dict) -> dict:
         for v in ("upwind", "upwind-late"):
             if v in loops:
                 r = np.array([rec["ratio"] for c, rec in loops[v].items() if c.startswith("test")])
+                if not r.size:      # --pairs 0: the paper examples only
+                    continue
                 t[f"every held-out loop ||x(T)|| <= 0.05 ||x0|| on {v}"] = {
                     "value": f"{int(np.sum(r <= 0.05))}/{r.size}, worst {np.max(r):.3g}", "met": bool(np.all(r <= 0.05))}
-        if "characteristics" in loops:
-            recs = [rec for c, rec in loops["characteristics"].items() if c.startswith("test")]
+        recs = [rec for c, rec in loops.get("characteristics", {}).items() if c.startswith("test")]
+        if recs:
             ok = [rec["ratio"] <= 0.05 or rec["x_final"] <= 2 * rec["x_final_exact"] for rec in recs]
             worst = max((rec["x_final"] / max(rec["x_final_exact"], 1e-300) for rec in recs if rec["ratio"] > 0.05),
                         default=0.0)
@@ -322,6 +324,8 @@ def format_tables(res: dict) -> str:
         for reg, per_v in per_reg.items():
             for v, per in per_v.items():
                 recs = [rec for c, rec in per.items() if c.startswith("test")]
+                if not recs:        # --pairs 0: the paper examples only (next table)
+                    continue
                 r = np.array([rec["ratio"] for rec in recs])
                 rx = np.array([rec["ratio_exact"] for rec in recs])
                 lines.append(f"| {name} | {reg} | {v} | {int(np.sum(r <= 0.05))}/{r.size} | {_g(float(r.max()))} | "
