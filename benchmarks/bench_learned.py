@@ -6,8 +6,9 @@ Rows, in one run: (a) exact law, gains cached; (b) exact law re-solving kernel a
 step (what a noisy or changing tau forces); (c) the DeepONet, folded + ONNX Runtime (default),
 and with torch (folded + TorchScript, eager) when torch is installed; (d) the FNO, ONNX Runtime
 (and eager); (e) the gain operator with cached gains and with a new tau every step; (f) the
-DeepONet and the FNO under the runtime-assurance guard (learned law in charge, monitors
-running). Each row is measured on the states of the exact closed loop of the paper's D1 and D2
+DeepONet and the FNO under the runtime-assurance guard, timed in charge of the closed loop (its
+monitors expect the norm to keep falling; the share of steps left on the learned law is reported).
+The other rows are measured on the states of the exact closed loop of the paper's D1 and D2
 examples, with the training time and held-out accuracy of each learned backend beside it
 (from the checkpoints and ``pide evaluate --out docs/results/learned_eval.json`` when present).
 """
@@ -57,6 +58,30 @@ def _time(fn, states, calls: int, taus=None) -> np.ndarray:
     return out / 1e3                            # microseconds
 
 
+def _time_closed_loop(backend, name: str, calls: int) -> tuple[np.ndarray, float]:
+    """Per-call times [us] of ``backend`` in charge of the closed loop of preset ``name`` for ``calls`` control
+    steps (the first 20 left out as warm-up), and the share of the steps on its learned law."""
+    from pide.scenario import load_scenario
+    from plant_sim.closed_loop import simulate
+
+    base = load_scenario(name)
+    sc = load_scenario(name, T=round(calls * base.control_period, 9))
+    times = []
+    clock = time.perf_counter_ns
+
+    class Timed:
+        def control(self, tau, x, u):
+            t0 = clock()
+            U = backend.control(tau, x, u)
+            times.append(clock() - t0)
+            return U
+
+    simulate(sc, Timed())
+    by_law = backend.telemetry().steps_by_law
+    learned = sum(v for k, v in by_law.items() if k != "exact")
+    return np.array(times[20:]) / 1e3, learned / max(1, sum(by_law.values()))
+
+
 def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
     """Measure every row; returns JSON-able results."""
     from controller.backends import make_backend
@@ -91,17 +116,24 @@ def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
                       ("(e) gain operator, new tau every step", g2.control, calls, new_taus)]
         except Exception as exc:  # noqa: BLE001
             print(f"gain-operator: {exc}")
-        for kind, label in (("deeponet", "(f) DeepONet + guard"), ("fno", "(f) FNO + guard")):
-            try:
-                gb = make_backend(kind, guard="exact", control_period=sc_period)
-                cases.append((f"{label} (learned law in charge)", gb.control, calls, None))
-            except Exception as exc:  # noqa: BLE001
-                print(f"{kind} + guard: {exc}")
         for label, fn, n_calls, taus in cases:
             us = _time(fn, st, n_calls, taus)
             rows.append({"case": name, "backend": label, "calls": n_calls, "p50_us": float(np.median(us)),
                          "p99_us": float(np.percentile(us, 99)), "mean_us": float(us.mean())})
             print(f"{name:9s} {label:48s} p50 {rows[-1]['p50_us']:9.1f} us  p99 {rows[-1]['p99_us']:9.1f} us")
+        # the guard's monitors follow the loop (the norm must keep falling), so it is timed in a closed loop
+        for kind, label in (("deeponet", "(f) DeepONet + guard"), ("fno", "(f) FNO + guard")):
+            try:
+                gb = make_backend(kind, guard="exact", control_period=sc_period)
+            except Exception as exc:  # noqa: BLE001
+                print(f"{kind} + guard: {exc}")
+                continue
+            us, share = _time_closed_loop(gb, name, calls)
+            rows.append({"case": name, "backend": f"{label}, in the closed loop ({100 * share:.0f} % of steps on "
+                                                  f"the learned law)", "calls": int(us.size),
+                         "p50_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
+                         "mean_us": float(us.mean()), "learned_share": share})
+            print(f"{name:9s} {rows[-1]['backend']:48s} p50 {rows[-1]['p50_us']:9.1f} us  p99 {rows[-1]['p99_us']:9.1f} us")
     import onnxruntime
 
     return {"rows": rows, "threads": 1, "torch": getattr(torch, "__version__", None),

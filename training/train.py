@@ -30,7 +30,8 @@ import numpy as np
 #: named configurations of the gain operator; command-line options override single fields.
 CONFIGS = {
     "gain-operator": {
-        # ~5 min on 2 shared CPU cores for 40000 (tau, gains) pairs (pide dataset --gains --d1 10000 --d2 30000)
+        # the shipped checkpoint: 40 min on 1 CPU thread beside other training, for 40000 (tau, gains) pairs
+        # (pide dataset --gains --d1 10000 --d2 30000)
         "cpu": {"epochs": 60, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 2,
                 "schedule": "cosine", "model_args": {}},
         "paper": {"epochs": 1000, "batch_size": 128, "lr": 2e-3, "weight_decay": 0.0, "threads": 0,
