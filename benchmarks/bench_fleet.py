@@ -51,16 +51,23 @@ def main() -> int:
     out = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
            "seconds": args.seconds, "targets": {"rtt_p99_us": TARGET_P99_US, "miss_rate": TARGET_MISS, "lost": 0},
            "points": [], "largest": {}}
+    def keep(r: dict) -> None:
+        """Record a point: printed at once and the JSON file rewritten, so an interrupted sweep keeps what it has."""
+        out["points"].append(r)
+        print(json.dumps(r, sort_keys=True, default=float), flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=1, sort_keys=True, default=float))
+
     for b in args.backends:
         for pt in args.points:
             n, hz = pt.lower().split("x")
-            out["points"].append(point(b, int(n), float(hz), args.seconds, args.replicas))
+            keep(point(b, int(n), float(hz), args.seconds, args.replicas))
         if args.sweep:
             best = None
             for n, hz in [(10, 100), (25, 100), (50, 100), (100, 100), (100, 200), (200, 100), (100, 400),
                           (200, 200), (400, 100)]:
                 r = point(b, n, hz, min(args.seconds, 60.0), args.replicas)
-                out["points"].append(r)
+                keep(r)
                 if r["holds"] and (best is None or n * hz > best[0] * best[1]):
                     best = (n, hz)
                 elif not r["holds"] and n * hz > 10 * 100:

@@ -10,8 +10,10 @@ after publishing the applied U, and publishes it on ``pide/<run>/shadow/<B>`` (n
 Hot path: with one run the state is decoded, answered and its control published in the Zenoh
 callback itself (no thread hand-off). A one-slot mailbox per run keeps the newest state only:
 a state that arrives while the previous one is being computed replaces the waiting one, which is
-counted as skipped. With a run pattern a worker thread drains the mailboxes of all runs at once,
-so the learned backends evaluate the states that arrived together as one batch.
+counted as skipped. With a run pattern the Zenoh callback only keeps the newest raw state of each
+run (replacing, and counting, an older one not yet taken) and a worker thread decodes, admits and
+computes all that arrived together at once, so the learned backends evaluate them as one batch and
+an overloaded controller sheds old states instead of queueing them in Zenoh's delivery thread.
 
 A run's backends are built for the grid of its ``RunMeta`` (received on ``pide/<run>/meta`` or
 fetched from the plant's queryable), with the same options as ``pide simulate``; backends without
@@ -138,6 +140,8 @@ class ControllerNode(Node):
         self._lock = threading.RLock()            # runs, mailboxes, contexts
         self._compute_lock = threading.Lock()     # one computation at a time (backends are not thread-safe)
         self._mailbox: dict[str, tuple] = {}
+        # worker mode: the newest raw state per key, ``(payload, recv_ns, replaced)``, decoded by the worker
+        self._raw: dict[str, tuple[bytes, int, int]] = {}
         self._busy = False
         self._wake = threading.Condition(self._lock)
         self._stop_worker = False
@@ -339,9 +343,28 @@ class ControllerNode(Node):
     def _on_state(self, smp) -> None:
         t_recv = self.clock()
         payload = smp.payload.to_bytes()
-        run = self.pattern if self.single else keys.parse(str(smp.key_expr))[0]
+        if self.use_worker:
+            # only keep the newest state of each run here: the worker decodes, so a backlog never builds up in
+            # Zenoh's delivery thread when the worker falls behind; a replaced state is counted as skipped
+            key = str(smp.key_expr)
+            with self._lock:
+                prev = self._raw.get(key)
+                self._raw[key] = (payload, t_recv, 0 if prev is None else prev[2] + 1)
+                self._wake.notify_all()
+            return
+        item = self._admit(self.pattern if self.single else keys.parse(str(smp.key_expr))[0], payload, t_recv)
+        if item is not None:
+            self._submit(*item)
+
+    def _admit(self, run: str, payload: bytes, t_recv: int, replaced: int = 0):
+        """Decode and check one state of ``run``; return ``(ctx, state, recv_ns)`` if it is to be answered here.
+
+        ``replaced``: how many older states of the run this one replaced unseen (worker mode), counted as
+        received and skipped.
+        """
         ctx = self._context(run)
-        ctx.received += 1
+        ctx.received += 1 + replaced
+        ctx.skipped += replaced
         try:
             st = schema.decode_state(payload, run_id=run, n=ctx.meta.n if ctx.meta is not None else None)
         except schema.SchemaError as exc:
@@ -369,8 +392,8 @@ class ControllerNode(Node):
             return
         if not self.owns(run):
             ctx.pending_unowned = (st, t_recv)
-            return
-        self._submit(ctx, st, t_recv)
+            return None
+        return ctx, st, t_recv
 
     def _reject(self, run: str, reason: str, text: str, seq: int = 0, kind: str = "rejected_state") -> None:
         self.rejected += 1
@@ -406,14 +429,21 @@ class ControllerNode(Node):
         """Worker thread (run patterns): drain every mailbox at once and compute the states as one batch."""
         while True:
             with self._lock:
-                while not self._mailbox and not self._stop_worker:
+                while not self._mailbox and not self._raw and not self._stop_worker:
                     self._wake.wait(0.5)
                 if self._stop_worker:
                     return
-                items = list(self._mailbox.values())
+                queued = dict(self._mailbox)
                 self._mailbox.clear()
+                raw, self._raw = self._raw, {}
             try:
-                self._compute(items)
+                for key, (payload, t_recv, replaced) in raw.items():
+                    item = self._admit(keys.parse(key)[0], payload, t_recv, replaced)
+                    if item is not None:
+                        queued[item[0].run] = item      # newer than a state queued by a takeover
+                items = list(queued.values())
+                if items:
+                    self._compute(items)
             except Exception as exc:  # noqa: BLE001 - keep serving the other runs
                 self.note(None, LogLevel.ERROR, "callback_error", f"computing controls failed: {exc!r}",
                           reason=type(exc).__name__)
