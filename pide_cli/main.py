@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
 
@@ -65,10 +66,30 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     return parser
 
 
+#: seconds, see :func:`main` (env ``PIDE_SWITCH_INTERVAL`` overrides)
+SWITCH_INTERVAL_S = 0.0005
+
+
+def _switch_interval() -> float:
+    raw = os.environ.get("PIDE_SWITCH_INTERVAL", "")
+    try:
+        v = float(raw) if raw else SWITCH_INTERVAL_S
+    except ValueError:
+        v = -1.0
+    if not (v > 0 and math.isfinite(v)):
+        print(f"pide: PIDE_SWITCH_INTERVAL={raw!r} is not a positive number of seconds; using {SWITCH_INTERVAL_S}",
+              file=sys.stderr)
+        v = SWITCH_INTERVAL_S
+    return v
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``pide`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     limit_math_threads(next((a for a in argv if not a.startswith("-")), None))
+    # the nodes hand work between Zenoh's delivery threads and their own: a thread waiting for the GIL gets
+    # it after at most this interval (Python's default 5 ms doubled a fleet's round trip; measured in the README)
+    sys.setswitchinterval(_switch_interval())
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     if getattr(args, "_run", None) is None:
