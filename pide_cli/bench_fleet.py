@@ -76,7 +76,8 @@ def _result(res, extra: dict) -> dict:
             "rtt_us": {k: r.get(k) for k in ("p50", "p99", "p99.9", "max", "count")},
             "deadline_misses": s["deadline_misses"], "miss_rate": s["deadline_misses"] / max(1, s["steps"]),
             "lost": s["lost"], "overruns": s["overruns"], "controls_published": s["controls_published"],
-            "controls_received": s["controls_received"], **extra}
+            "controls_received": s["controls_received"],
+            "runs_with_controller_summary": s["runs_with_controller_summary"], **extra}
 
 
 def fleet(args) -> dict:
@@ -188,13 +189,17 @@ def check(args) -> None:
         raise ValueError(f"--replicas must be 1 to 4, got {args.replicas}")
 
 
+def _lost_text(lost) -> str:
+    return "unknown (controller summaries missing)" if lost is None else str(lost)
+
+
 def format_result(r: dict) -> str:
     """One paragraph of a fleet or failover result."""
     rt = r["rtt_us"]
     lines = [f"{r['plants']} plants x {r['rate_hz']:g} Hz, backend {r['backend']}: {r['states']} states in "
              f"{r['wall_s']:.1f} s ({r['states_per_s']:.0f}/s)",
              f"  round trip [us]  p50 {rt['p50']:.4g}  p99 {rt['p99']:.4g}  p99.9 {rt['p99.9']:.4g}  max {rt['max']:.4g}",
-             f"  deadline misses  {r['deadline_misses']} ({100 * r['miss_rate']:.3g} %), lost {r['lost']}, "
+             f"  deadline misses  {r['deadline_misses']} ({100 * r['miss_rate']:.3g} %), lost {_lost_text(r['lost'])}, "
              f"overruns {r['overruns']}"]
     if "failover_s" in r:
         lines.append(f"  failover         {r['runs_moved']} runs moved, {r['failover_s']:.3g} s to the last one's "

@@ -8,7 +8,8 @@ carries an even stream of states instead of N at once. Each plant is a full
 :class:`~plant_sim.node.PlantRun` (validation, fallback, events, end-of-run summary).
 
 At the end the fleet waits briefly for the controller's summaries of its runs and compares the
-controls the controller says it published with those the plants received: ``lost`` is exact.
+controls the controller says it published with those the plants received: ``lost`` is exact, and
+``None`` (unknown) when some run's controller summary did not arrive in time.
 """
 
 from __future__ import annotations
@@ -155,6 +156,8 @@ class FleetNode(Node):
             sent = sum(s.published.get(keys.control(r.run), 0) for (run, _), s in summaries.items() if run == r.run)
             published += sent
             lost += max(0, sent - r.controls_received)
+        if len({run for run, _ in summaries}) < N:
+            lost = None       # unknown: without every run's controller summary the count would be a guess
         return NodeResult(status, reason, {
             "plants": N, "rate_hz": self.settings.rate_hz, "wall_s": wall,
             "states": sum(r.steps + 1 for r in self.runs), "steps": sum(r.steps for r in self.runs),
