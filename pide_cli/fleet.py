@@ -66,5 +66,10 @@ def run(args: argparse.Namespace) -> int:
                       f"'{args.prefix}/*' --connect <this fleet's endpoint>", file=sys.stderr)
                 return 1
         result = node.serve(stop)
+    lost = result.summary["lost"]
+    if lost is None:
+        # controllers that keep serving (no --exit-on-end) or died send no summary: the count is unknown, not bad
+        print(f"pide fleet: lost controls unknown: controller summaries arrived for "
+              f"{result.summary['runs_with_controller_summary']} of {args.plants} runs", file=sys.stderr, flush=True)
     print(json.dumps({"status": result.status.value, "reason": result.reason, **result.summary}, sort_keys=True))
-    return 0 if result.status is NodeStatus.OK and result.summary["lost"] == 0 else 1
+    return 0 if result.status is NodeStatus.OK and not lost else 1
