@@ -6,6 +6,8 @@ multicast scouting off (the default of :mod:`services.session`).
 
 from __future__ import annotations
 
+import json
+import re
 import subprocess
 import sys
 import time
@@ -55,3 +57,39 @@ def wait_until(pred, timeout: float, what: str, step: float = 0.05):
             return v
         time.sleep(step)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+# ----------------------------------------------------------------- compose files
+def compose_services(path: Path) -> dict[str, dict]:
+    """service -> {"command": [...], "environment": {...}} of a compose file with one-line JSON commands."""
+    out: dict[str, dict] = {}
+    current, in_env = None, False
+    for line in path.read_text().splitlines():
+        m = re.match(r"^  ([a-z][a-z0-9_-]*):\s*$", line)
+        if m:
+            current, in_env = m.group(1), False
+            out[current] = {"command": None, "environment": {}}
+            continue
+        if current is None:
+            continue
+        m = re.match(r"^    command: (\[.*\])\s*$", line)
+        if m:
+            out[current]["command"] = json.loads(m.group(1))
+        in_env = line.startswith("    environment:") or (in_env and line.startswith("      "))
+        m = re.match(r"^      (PIDE_[A-Z_]+): \"?([^\"]*)\"?$", line)
+        if in_env and m:
+            out[current]["environment"][m.group(1)] = m.group(2)
+    return out
+
+
+def interpolate(word: str, env: dict[str, str]) -> str:
+    """Compose's ``${VAR:-default}`` and ``${VAR:?message}`` interpolation (a missing required one fails)."""
+
+    def sub(m):
+        name, op, arg = m.group(1), m.group(2), m.group(3)
+        if op == ":-":
+            return env.get(name) or arg
+        assert env.get(name), f"{name} is required: {arg}"
+        return env[name]
+
+    return re.sub(r"\$\{(\w+)(:-|:\?)([^}]*)\}", sub, word)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import signal
 import socket
@@ -21,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from svc_util import ep, finish, ports, wait_until
+from svc_util import compose_services, ep, finish, interpolate, ports, wait_until
 
 from controller.backends import make_backend
 from controller.options import backend_options
@@ -38,41 +37,6 @@ PLANTS = ROOT / "deploy" / "plants.yml"
 CONTROLLERS = ROOT / "deploy" / "controllers.yml"
 #: the address variables each file requires, with a value for the checks
 REQUIRED = {PLANTS: {"ROUTER_BIND": "10.0.0.5"}, CONTROLLERS: {"PLANTS_HOST": "10.0.0.5"}}
-
-
-def compose_services(path: Path) -> dict[str, dict]:
-    """service -> {"command": [...], "environment": {...}} of a compose file with one-line JSON commands."""
-    out: dict[str, dict] = {}
-    current, in_env = None, False
-    for line in path.read_text().splitlines():
-        m = re.match(r"^  ([a-z][a-z0-9_-]*):\s*$", line)
-        if m:
-            current, in_env = m.group(1), False
-            out[current] = {"command": None, "environment": {}}
-            continue
-        if current is None:
-            continue
-        m = re.match(r"^    command: (\[.*\])\s*$", line)
-        if m:
-            out[current]["command"] = json.loads(m.group(1))
-        in_env = line.startswith("    environment:") or (in_env and line.startswith("      "))
-        m = re.match(r"^      (PIDE_[A-Z_]+): \"?([^\"]*)\"?$", line)
-        if in_env and m:
-            out[current]["environment"][m.group(1)] = m.group(2)
-    return out
-
-
-def interpolate(word: str, env: dict[str, str]) -> str:
-    """Compose's ``${VAR:-default}`` and ``${VAR:?message}`` interpolation (a missing required one fails)."""
-
-    def sub(m):
-        name, op, arg = m.group(1), m.group(2), m.group(3)
-        if op == ":-":
-            return env.get(name) or arg
-        assert env.get(name), f"{name} is required: {arg}"
-        return env[name]
-
-    return re.sub(r"\$\{(\w+)(:-|:\?)([^}]*)\}", sub, word)
 
 
 def _compose(exe: str, path: Path, env: dict, *args: str) -> subprocess.CompletedProcess:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -13,41 +12,13 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from svc_util import ep, finish, ports
+from svc_util import compose_services, ep, finish, interpolate, ports
 
 from recorder.mcapfile import read_run
 from services import keys
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
-
-
-def compose_services() -> dict[str, dict]:
-    """service -> {"command": [...], "environment": {...}} read from docker-compose.yml (one-line JSON commands)."""
-    out: dict[str, dict] = {}
-    current = None
-    in_env = False
-    for line in COMPOSE.read_text().splitlines():
-        m = re.match(r"^  ([a-z][a-z0-9_-]*):\s*$", line)
-        if m:
-            current, in_env = m.group(1), False
-            out[current] = {"command": None, "environment": {}}
-            continue
-        if current is None:
-            continue
-        m = re.match(r"^    command: (\[.*\])\s*$", line)
-        if m:
-            out[current]["command"] = json.loads(m.group(1))
-        in_env = line.startswith("    environment:") or (in_env and line.startswith("      "))
-        m = re.match(r"^      (PIDE_[A-Z_]+): \"?([^\"]*)\"?$", line)
-        if in_env and m:
-            out[current]["environment"][m.group(1)] = m.group(2)
-    return out
-
-
-def interpolate(word: str, env: dict[str, str]) -> str:
-    """Compose's ``${VAR:-default}`` interpolation."""
-    return re.sub(r"\$\{(\w+):-([^}]*)\}", lambda m: env.get(m.group(1)) or m.group(2), word)
 
 
 def test_docker_compose_config_is_valid():
@@ -70,7 +41,7 @@ def test_compose_file_pins_the_router_to_the_binding_version():
 
 
 def test_compose_commands_run_as_local_processes_against_a_local_router(tmp_path):
-    svc = compose_services()
+    svc = compose_services(COMPOSE)
     assert {"router", "plant", "controller", "recorder"} <= set(svc)
     (port,) = ports(1)
     cfg = zenoh.Config()
