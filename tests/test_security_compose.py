@@ -14,9 +14,9 @@ import sys
 import numpy as np
 import pytest
 import zenoh
-from svc_util import finish, ports, wait_until
+from svc_util import compose_services, finish, interpolate, ports, wait_until
 from test_security_spoof import SPOOF_U, Spoofer
-from test_up_compose import COMPOSE, compose_services, interpolate
+from test_up_compose import COMPOSE
 
 from controller.backends import make_backend
 from controller.options import backend_options
@@ -52,7 +52,7 @@ def router_config(command: list[str], port: int, certs) -> zenoh.Config:
 def test_secure_profile_is_valid_and_binds_to_loopback():
     text = COMPOSE.read_text()
     assert re.findall(r'^      - "([^"]*:7447)"$', text, re.M) == ["127.0.0.1:7447:7447", "127.0.0.1:7448:7447"]
-    svc = compose_services()
+    svc = compose_services(COMPOSE)
     assert set(SECURE) <= set(svc)
     for name in SECURE[1:]:
         role = name.removesuffix("-secure")
@@ -71,7 +71,7 @@ def test_secure_profile_is_valid_and_binds_to_loopback():
 
 
 def test_secure_compose_commands_run_against_a_router_with_the_same_policy(tmp_path):
-    svc = compose_services()
+    svc = compose_services(COMPOSE)
     certs = tmp_path / "certs"
     security.generate(certs, ["router", "viewer"])
     (port,) = ports(1)
