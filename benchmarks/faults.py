@@ -34,6 +34,16 @@ flood
 soak
     ``pide up --mode realtime --rate 1000`` for ``--soak-seconds`` with the recorder; RSS of each node
     sampled every 5 s (psutil); published = recorded.
+damaged-chunk
+    a realtime ``pide up`` recording (10 s, a chunk closed every second), one byte flipped in the middle of each
+    chunk in turn: chunks and messages ``read_run`` still reads, the chunk it names, and what the mcap
+    library's stream reader (how ``read_run`` read before) gets from the same file.
+disk-full
+    (root: a small tmpfs) ``pide up`` recording onto a file system with 1 MiB free: what the recorder says, the
+    file left, what ``read_run`` reads of it; and ``McapLog`` alone filling it (the error's text, kept = read).
+second-writer
+    a second ``pide recorder`` on the file of a recording in progress (with and without ``--overwrite``) and on a
+    finished recording: refused in one line, the file byte for byte intact (sha256 before and after).
 
 The machine these figures come from is shared: the load average is recorded with each scenario.
 """
@@ -610,9 +620,9 @@ def extra_forgeries(run: str) -> list[tuple[str, bytes]]:
 
     scenario = {"functions": {"c": "20*(1-s)", "f": "1", "tau": "0.5", "x0": "1"}, "plant": {"dt": []}}
     return [(keys.meta(run), schema.encode_meta(run, {"functions": "cftaux0"}, n=20, control_period=0.005,
-                                                steps=10, mode="realtime")),
+                                                steps=10, mode="realtime", rate_hz=200.0, start_wall_ns=time.time_ns())),
             (keys.meta(run), schema.encode_meta(run, scenario, n=20, control_period=0.005, steps=10,
-                                                mode="realtime")),
+                                                mode="realtime", rate_hz=200.0, start_wall_ns=time.time_ns())),
             (keys.end(run, "plant"), pb.NodeSummary(schema_version=schema.SCHEMA_VERSION, run_id=run, node="plant",
                                                     status="ok", stats_json='{"a": ' + "7" * 5000 + "}"
                                                     ).SerializeToString())]
@@ -634,7 +644,8 @@ def _flood(session, run: str, kind: str, rate: float, seconds: float) -> dict:
         targets = [keys.state(run)]
         m = 21
         payloads = [schema.encode_state("other-run", int(k), 0.005 * int(k), np.full(m, 0.3), rng.normal(size=m),
-                                        rng.normal(size=(m, m))) for k in range(256)]
+                                        rng.normal(size=(m, m)), send_mono_ns=time.monotonic_ns(),
+                                        send_wall_ns=time.time_ns()) for k in range(256)]
     pubs = [session.declare_publisher(k) for k in targets]
     t0 = time.monotonic()
     sent = 0
@@ -698,8 +709,163 @@ def flood(d: Path, args) -> dict:
     return out
 
 
+# ----------------------------------------------------------------------------- files
+def _flip(data: bytes, at: int) -> bytes:
+    b = bytearray(data)
+    b[at] ^= 0x5A
+    return bytes(b)
+
+
+def _stream_reader_messages(path: Path) -> int:
+    """Messages the mcap library's StreamReader yields before it stops (how read_run read until the fix)."""
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    got = 0
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                got += isinstance(rec, Message)
+        except Exception:  # noqa: BLE001 - where it stops is the figure
+            pass
+    return got
+
+
+def damaged_chunk(d: Path, args) -> dict:
+    """One flipped byte in each chunk of a real recording in turn: what is read, what is lost, what is named."""
+    import io
+
+    from mcap.reader import make_reader
+
+    from recorder.mcapfile import read_run
+
+    run = "dc"
+    r = subprocess.run([*NODE_COMMAND, "up", "--T", "10", "--mode", "realtime", "--rate", "200", "--out", str(d),
+                        "--run", run, "--json"], capture_output=True, text=True, timeout=300,
+                       env=single_threaded_env())
+    if r.returncode != 0:
+        return {"error": f"pide up exited {r.returncode}: {r.stderr.strip()[-300:]}"}
+    data = (d / f"{run}.mcap").read_bytes()
+    whole = read_run(d / f"{run}.mcap")
+    total = len(whole.records)
+    cis = sorted(make_reader(io.BytesIO(data)).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    rows = []
+    for i, ci in enumerate(cis):
+        p = d / f"flip{i}.mcap"
+        p.write_bytes(_flip(data, ci.chunk_start_offset + ci.chunk_length // 2))
+        log = read_run(p)
+        dmg = log.damaged_chunks
+        rows.append({"chunk": i + 1, "offset": ci.chunk_start_offset, "messages_read": len(log.records),
+                     "messages_lost": total - len(log.records), "lost_pct": round(100 * (total - len(log.records))
+                                                                                  / total, 1),
+                     "chunks_read": len(cis) - len(dmg), "named": [x.index + 1 for x in dmg],
+                     "named_count_matches": bool(dmg) and dmg[0].messages == total - len(log.records),
+                     "stream_reader_messages": _stream_reader_messages(p)})
+        p.unlink()
+    return {"chunks": len(cis), "messages": total, "file_bytes": len(data), "per_chunk": rows,
+            "max_lost_pct": max(x["lost_pct"] for x in rows),
+            "all_named_exactly": all(x["named"] == [x["chunk"]] and x["named_count_matches"] for x in rows)}
+
+
+def disk_full(d: Path, args) -> dict:
+    """A recording onto a full file system (a 1 MiB tmpfs): what is said, what is kept, what is read."""
+    from pide.errors import RecordingError
+    from recorder.mcapfile import McapLog, read_run
+    from services import keys, schema
+
+    if os.geteuid() != 0:
+        return {"skipped": "needs root to mount a tmpfs"}
+    mnt = d / "small"
+    mnt.mkdir()
+    m = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True,
+                       timeout=30)
+    if m.returncode != 0:
+        return {"skipped": f"mount failed: {m.stderr.strip()[:200]}"}
+    out: dict = {}
+    try:
+        run = "df"
+        r = subprocess.run([*NODE_COMMAND, "up", "--T", "15", "--mode", "realtime", "--rate", "200", "--out", str(mnt),
+                            "--run", run, "--json"], capture_output=True, text=True, timeout=300,
+                           env=single_threaded_env())
+        f = mnt / f"{run}.mcap"
+        log = read_run(f) if f.is_file() and f.stat().st_size else None
+        rec_log = (mnt / f"{run}.recorder.log")
+        out["pide_up"] = {"exit": r.returncode, "stderr_last_lines": r.stderr.strip().splitlines()[-3:],
+                          "recorder_log_last_lines": (rec_log.read_text(errors="replace").strip().splitlines()[-3:]
+                                                      if rec_log.is_file() else None),
+                          "file_bytes": f.stat().st_size if f.is_file() else None,
+                          "states_readable": len(log.states()) if log else 0,
+                          "file_error": log.error[:200] if log else None}
+        for p in mnt.iterdir():
+            p.unlink()
+        rng = np.random.default_rng(0)
+        lg = McapLog(mnt / "direct.mcap", chunk_size=64 * 1024)
+        err = None
+        for k in range(1_000_000):
+            x = rng.normal(size=21)
+            data = schema.encode_state(run, k, k * 0.005, np.full(21, 0.5), x, np.zeros((21, 21)), send_mono_ns=k,
+                                       send_wall_ns=k)
+            try:
+                lg.write(keys.state(run), "pide.v1.State", data, log_time=k + 1, publish_time=k + 1, sequence=k)
+                if k % 200 == 0:
+                    lg.sync_closed_chunks()
+            except RecordingError as exc:
+                err = exc
+                break
+        lg.finish()
+        back = read_run(mnt / "direct.mcap")
+        kept = int(str(err).split(" complete chunk(s) with ")[1].split()[0]) if err else None
+        out["mcap_log"] = {"error": str(err), "errno": err.errno if err else None, "written": lg.messages_written,
+                           "kept_said": kept, "read_back": len(back.records),
+                           "kept_equals_read": kept == len(back.records)}
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=30)
+    return out
+
+
+def second_writer(d: Path, args) -> dict:
+    """A second recorder on a recording in progress and on a finished one: refused, the file intact."""
+    import hashlib
+
+    run = "sw"
+    target = d / f"{run}.mcap"
+    up = subprocess.Popen([*NODE_COMMAND, "up", "--T", "6", "--mode", "realtime", "--rate", "200", "--out", str(d),
+                           "--run", run, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          env=single_threaded_env())
+
+    def second(*extra):
+        r = subprocess.run([*NODE_COMMAND, "recorder", "--run", run, "--out", str(target), "--listen",
+                            "tcp/127.0.0.1:0", *extra], capture_output=True, text=True, timeout=60,
+                           env=single_threaded_env())
+        return {"exit": r.returncode, "stderr_lines": len(r.stderr.strip().splitlines()),
+                "stderr": r.stderr.strip()[:300]}
+
+    out = {}
+    try:
+        wait_until(lambda: target.is_file() and target.stat().st_size > 0, 90, "the first recording to start")
+        time.sleep(1.0)
+        out["during_run"] = second()
+        out["during_run_overwrite"] = second("--overwrite")
+        stdout, stderr = up.communicate(timeout=120)
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.communicate()
+    from recorder.mcapfile import read_run
+
+    out["first_run_exit"] = up.returncode
+    before = hashlib.sha256(target.read_bytes()).hexdigest()
+    out["after_run"] = second()
+    out["file_intact"] = hashlib.sha256(target.read_bytes()).hexdigest() == before
+    log = read_run(target)
+    out["first_recording"] = {"complete": log.complete, "states": len(log.states()), "bytes": target.stat().st_size,
+                              "summary_lost": json.loads(stdout).get("lost") if stdout.strip() else None}
+    return out
+
+
 SCENARIOS = {"controller-kill": controller_kill, "controller-stop": controller_stop, "recorder-kill": recorder_kill,
              "plant-kill": plant_kill, "router": router, "spoof": spoof, "stops": stops, "flood": flood,
+             "damaged-chunk": damaged_chunk, "disk-full": disk_full, "second-writer": second_writer,
              "soak": None}
 
 

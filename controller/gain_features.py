@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["ROW_OFFSETS", "spline_matrix"]
+
 #: offsets (in cells) of the points around s_i where the row features read rho = q / tau(q):
 #: s_i itself and the 2-point Gauss nodes of the half cells on both sides (where the exact
 #: law's quadrature reads u).

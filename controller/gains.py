@@ -57,8 +57,13 @@ class Gains:
         return self.w_x.size - 1
 
     def control(self, x: np.ndarray, u: np.ndarray) -> float:
-        """``U = w_x @ x + <W_u, u>`` for ``x`` shape (n+1,) and ``u`` shape (n+1, n+1)."""
-        return float(self.w_x @ x + self.W_u.ravel() @ u.ravel())
+        """``U = w_x @ x + <W_u, u>`` for ``x`` shape (n+1,) and ``u`` shape (n+1, n+1).
+
+        Summed as NumPy's pairwise sums of the products (not a BLAS dot, whose order depends on the
+        arrays' alignment), so that :meth:`controller.backends.exact.ExactBackend.control_batch`, which
+        sums the rows of stacked gains the same way, gives the very same bits for every row.
+        """
+        return float((self.w_x * x).sum() + (self.W_u.ravel() * u.ravel()).sum())
 
 
 def _composite_gauss(breaks: np.ndarray, max_width: float) -> tuple[np.ndarray, np.ndarray]:

@@ -35,6 +35,12 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.input_layout import DTYPE, input_shape, pack
+
+__all__ = ["FORMAT", "METADATA_KEY", "CHECKPOINT_DIR", "DEFAULT_CHECKPOINTS", "MODEL_KINDS", "PROBE_SEED",
+           "CheckpointError", "Checkpoint", "weights_sha256", "save_checkpoint", "read_header", "load_checkpoint",
+           "check_compatible", "probe_inputs", "ROUGHNESS_DEGREE", "roughness", "delay_class", "Envelope"]
+
 FORMAT = "pide-learned/2"
 METADATA_KEY = "pide"
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -286,18 +292,19 @@ PROBE_SEED = 20240611
 
 
 def probe_inputs(n: int = 20, count: int = 8, seed: int = PROBE_SEED) -> np.ndarray:
-    """Fixed random network inputs ``[u, tau tiled, x tiled]``, shape (count, 3, n+1, n+1), float32.
+    """Fixed random network inputs (:mod:`controller.input_layout`), shape (count, 3, n+1, n+1), float32.
 
+    Row ``i``: ``u`` and ``x`` standard normal, the delay a D1 (even ``i``) or a D2 (odd ``i``) profile.
     The checkpoint records its model's outputs on them (``probes``); an ONNX export must reproduce them.
     """
     rng = np.random.default_rng(seed)
     s = np.linspace(0.0, 1.0, n + 1)
     taus = [3 + 0.5 * np.cos(5 * np.arccos(s)), 0.5 * np.exp(-1.6 * s)]
-    out = np.empty((count, 3, n + 1, n + 1), np.float32)
+    out = np.empty(input_shape(n, count), DTYPE)
     for i in range(count):
-        out[i, 0] = rng.normal(size=(n + 1, n + 1))
-        out[i, 1] = taus[i % 2][:, None]
-        out[i, 2] = rng.normal(size=n + 1)[:, None]
+        u = rng.normal(size=(n + 1, n + 1))
+        x = rng.normal(size=n + 1)
+        pack(taus[i % 2], x, u, out=out[i])
     return out
 
 
@@ -402,7 +409,8 @@ class Envelope:
                     f"[{env['tau_min']:.3g}, {env['tau_max']:.3g}] s")
         lo1, hi1 = env["tau1_min"] * (1 - margin), env["tau1_max"] * (1 + margin)
         if not lo1 <= tau[-1] <= hi1:
-            return f"tau(1) = {tau[-1]:.3g} s leaves the {cls} training range [{env['tau1_min']:.3g}, {env['tau1_max']:.3g}] s"
+            return (f"tau(1) = {tau[-1]:.3g} s leaves the {cls} training range "
+                    f"[{env['tau1_min']:.3g}, {env['tau1_max']:.3g}] s")
         r = roughness(tau)
         r_max = max(env["roughness_max"] * (1 + 4 * margin), env["roughness_max"] + 2e-3)
         if not math.isfinite(r) or r > r_max:

@@ -6,7 +6,8 @@ grid ``s_i = i/n``, ``r_j = j/n`` (``n = 20`` in the paper):
 :class:`DeepONet`
     The paper's operator ``(tau, x, u) -> U`` (section "Numerical Results").
     Branch: two 5x5 stride-2 convolutions (3 -> 64 -> 128 channels, ReLU) on the
-    ``3 x 21 x 21`` input ``[u, tau tiled, x tiled]``, flattened (128*3*3 = 1152)
+    ``3 x 21 x 21`` input ``[u, tau tiled, x tiled]`` (:mod:`controller.input_layout`, the
+    one definition of that layout and of its state scaling), flattened (128*3*3 = 1152)
     and a fully connected layer 1152 -> 256 (ReLU).
     Trunk: fully connected layers on the 441 grid points ``(s, r)``:
     ``441 x 2 -> 441 x 128 -> 441 x 256`` (ReLU).
@@ -44,6 +45,11 @@ import torch
 from torch import nn
 
 from controller.delay_rules import TAU_FLOOR, sanitize_tau
+from controller.input_layout import N_CHANNELS, STATE_CHANNELS, Channel, pack
+
+#: channel indices of the network input (:mod:`controller.input_layout`) as plain ints, for tensor indexing
+_U, _X = int(Channel.U), int(Channel.X)
+
 
 def tau_features(tau: torch.Tensor) -> torch.Tensor:
     """Input features of the gain operator.
@@ -66,29 +72,8 @@ def tau_features(tau: torch.Tensor) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------- DeepONet
-def branch_input(tau, x, u) -> np.ndarray:
-    """Stack one state into the branch input ``[u, tau tiled, x tiled]``.
-
-    Parameters
-    ----------
-    tau, x : array_like, shape (..., n+1)
-        Delay (seconds) and state on the grid.
-    u : array_like, shape (..., n+1, n+1)
-        Delay state, ``u[..., i, j] = u(s_i, r_j)``.
-
-    Returns
-    -------
-    ndarray, shape (..., 3, n+1, n+1), float32
-        Channel 0 is ``u``; channels 1 and 2 hold ``tau(s_i)`` and ``x(s_i)`` on
-        row ``i`` (tiled along ``r``), so all three share the ``(s, r)`` layout.
-    """
-    u = np.asarray(u, dtype=np.float32)
-    tau = np.asarray(tau, dtype=np.float32)
-    x = np.asarray(x, dtype=np.float32)
-    shape = u.shape
-    t = np.broadcast_to(tau[..., :, None], shape)
-    xx = np.broadcast_to(x[..., :, None], shape)
-    return np.stack([u, t, xx], axis=-3)
+#: the branch input ``[u, tau tiled, x tiled]`` of one state or a batch: :func:`controller.input_layout.pack`
+branch_input = pack
 
 
 def trunk_grid(n: int) -> torch.Tensor:
@@ -105,6 +90,19 @@ def _check_readout(readout: str, odd_eps: float) -> None:
         raise ValueError(f"odd_eps must be in (0, 1], not {odd_eps!r}")
 
 
+def state_size(inp: torch.Tensor) -> torch.Tensor:
+    """The state's size ``m = (mean_ij u^2 + mean_i x^2)^(1/2)``, shape (B,), of inputs (B, 3, n+1, n+1).
+
+    The torch form of :func:`controller.input_layout.state_size` (the ``rms`` scaling convention).
+    """
+    return torch.sqrt(inp[:, _U].square().mean(dim=(1, 2)) + inp[:, _X, :, 0].square().mean(dim=1))
+
+
+def _channel_weights(state: float | torch.Tensor, other: float | torch.Tensor) -> list:
+    """Per channel of the input layout: ``state`` for the state channels (u, x), ``other`` for the delay."""
+    return [state if c in STATE_CHANNELS else other for c in Channel]
+
+
 def _state_weights(m: torch.Tensor) -> torch.Tensor:
     """Channel weights ``(1/m, 1, 1/m)``, shape (B, 3, 1, 1), that scale the state channels to unit size.
 
@@ -112,18 +110,18 @@ def _state_weights(m: torch.Tensor) -> torch.Tensor:
     unfloored ``m``, is exactly 0 there, as the exact law's.
     """
     r = 1.0 / m.clamp_min(1e-30)
-    return torch.stack([r, torch.ones_like(m), r], dim=1)[:, :, None, None]
+    return torch.stack(_channel_weights(r, torch.ones_like(m)), dim=1)[:, :, None, None]
 
 
 def odd_readout(fn, z: torch.Tensor, eps: float) -> torch.Tensor:
-    """``(fn(z+) - fn(z-)) / (2 eps)`` where ``z+-`` are ``z`` with the state channels (0: u, 2: x) times ``+-eps``.
+    """``(fn(z+) - fn(z-)) / (2 eps)`` where ``z+-`` are ``z`` with the state channels (u, x) times ``+-eps``.
 
     ``fn`` maps a batch (B, 3, n+1, n+1) to (B,); both signs go through one call of batch 2B.
     The result is exactly odd in the state and, as ``eps -> 0``, the slope of ``fn`` at the zero
     state in the direction ``z``.
     """
-    w = torch.tensor([eps, 1.0, eps], dtype=z.dtype, device=z.device)[None, :, None, None]
-    wn = torch.tensor([-eps, 1.0, -eps], dtype=z.dtype, device=z.device)[None, :, None, None]
+    w = torch.tensor(_channel_weights(eps, 1.0), dtype=z.dtype, device=z.device)[None, :, None, None]
+    wn = torch.tensor(_channel_weights(-eps, 1.0), dtype=z.dtype, device=z.device)[None, :, None, None]
     y = fn(torch.cat([z * w, z * wn], dim=0))
     B = z.shape[0]
     return (y[:B] - y[B:]) / (2.0 * eps)
@@ -176,7 +174,7 @@ class DeepONet(nn.Module):
         self.n = int(n)
         n1 = self.n + 1
         c1, c2 = channels
-        self.conv1 = nn.Conv2d(3, c1, kernel, stride=stride)
+        self.conv1 = nn.Conv2d(N_CHANNELS, c1, kernel, stride=stride)
         self.conv2 = nn.Conv2d(c1, c2, kernel, stride=stride)
         side = (n1 - kernel) // stride + 1
         side = (side - kernel) // stride + 1
@@ -191,13 +189,14 @@ class DeepONet(nn.Module):
         self.head = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
         self.register_buffer("grid", trunk_grid(self.n))
         # normalisation: per-channel input mean/std, output mean/std (physical units)
-        self.register_buffer("in_mean", torch.zeros(3))
-        self.register_buffer("in_std", torch.ones(3))
+        self.register_buffer("in_mean", torch.zeros(N_CHANNELS))
+        self.register_buffer("in_std", torch.ones(N_CHANNELS))
         self.register_buffer("out_mean", torch.zeros(()))
         self.register_buffer("out_std", torch.ones(()))
 
     def set_normalization(self, in_mean, in_std, out_mean, out_std) -> None:
-        """Store normalisation constants (channel order ``u, tau, x``; ``U``)."""
+        """Store normalisation constants: per input channel (:class:`controller.input_layout.Channel` order
+        ``u, tau, x``) mean and std of the state-scaled input, and the mean and std of ``U / m``."""
         self.in_mean.copy_(torch.as_tensor(in_mean, dtype=torch.float32))
         self.in_std.copy_(torch.as_tensor(in_std, dtype=torch.float32).clamp_min(1e-8))
         self.out_mean.copy_(torch.as_tensor(out_mean, dtype=torch.float32))
@@ -207,7 +206,7 @@ class DeepONet(nn.Module):
         """Per-sample state size ``m``, shape (B,): RMS of the ``u`` and ``x`` channels (1 without scaling)."""
         if self.state_scaling == "none":
             return torch.ones(inp.shape[0], dtype=inp.dtype, device=inp.device)
-        return torch.sqrt(inp[:, 0].square().mean(dim=(1, 2)) + inp[:, 2, :, 0].square().mean(dim=1))
+        return state_size(inp)
 
     def scaled_input(self, inp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(input with u, x divided by m, m)``; the identity without scaling."""
@@ -287,7 +286,7 @@ class _FoldedDeepONet(nn.Module):
 
     def forward(self, inp: torch.Tensor) -> torch.Tensor:
         if self.rms:
-            m = torch.sqrt(inp[:, 0].square().mean(dim=(1, 2)) + inp[:, 2, :, 0].square().mean(dim=1))
+            m = state_size(inp)
             w = _state_weights(m)
             inp = inp * w
         else:
@@ -557,7 +556,7 @@ class FNO(nn.Module):
         self.readout, self.odd_eps = readout, float(odd_eps)
         self.n = int(n)
         n1 = self.n + 1
-        self.lift = nn.Linear(5, width)
+        self.lift = nn.Linear(N_CHANNELS + 2, width)                      # the input's channels and (s, r)
         self.spectral = nn.ModuleList(SpectralConv2d(n1, width, modes, n1 + padding) for _ in range(layers))
         self.pointwise = nn.ModuleList(nn.Linear(width, width) for _ in range(layers))
         self.proj1 = nn.Linear(width, head)
@@ -567,8 +566,8 @@ class FNO(nn.Module):
         g = torch.linspace(0.0, 1.0, n1)
         S, R = torch.meshgrid(g, g, indexing="ij")
         self.register_buffer("coords", torch.stack([S, R])[None])          # (1, 2, n1, n1)
-        self.register_buffer("in_mean", torch.zeros(3))
-        self.register_buffer("in_std", torch.ones(3))
+        self.register_buffer("in_mean", torch.zeros(N_CHANNELS))
+        self.register_buffer("in_std", torch.ones(N_CHANNELS))
         self.register_buffer("out_mean", torch.zeros(()))
         self.register_buffer("out_std", torch.ones(()))
 
@@ -613,7 +612,7 @@ def build_model(kind: str, args: dict) -> nn.Module:
 
 
 __all__ = [
-    "tau_features", "branch_input", "trunk_grid",
+    "tau_features", "row_features", "branch_input", "trunk_grid", "state_size", "odd_readout",
     "DeepONet", "FNO", "SpectralConv2d", "GainOperatorNet", "count_parameters", "build_model",
 ]
 

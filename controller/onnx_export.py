@@ -4,12 +4,14 @@
 
 The graph is the checkpoint's network — the DeepONet in its folded form
 (:meth:`controller.nets.DeepONet.folded`), the FNO as it is — with input ``inp`` of shape
-(B, 3, n+1, n+1) float32 (dynamic B) and output ``U`` of shape (B,). The checkpoint's verified
+(B, 3, n+1, n+1) float32 (dynamic B; the layout of :mod:`controller.input_layout`) and output ``U``
+of shape (B,). The checkpoint's verified
 weights sha256 is stored in the ONNX metadata (``pide_checkpoint_weights_sha256``), so a backend
 uses the export only with the checkpoint it was made from, and the file ends with one more metadata
 entry (``pide_onnx_sha256``) holding the sha256 of every byte before it, so any altered byte of the
-export is refused; the backend also checks the graph against the checkpoint's recorded probe outputs. Needs torch and the ``onnx`` package (extras
-``train`` and ``export``); running the result needs only ``onnxruntime``.
+export is refused; the backend also checks the graph against the checkpoint's recorded probe outputs.
+Needs torch and the ``onnx`` package (extras ``train`` and ``export``); running the result needs only
+``onnxruntime``.
 """
 
 from __future__ import annotations
@@ -21,10 +23,31 @@ import warnings
 from pathlib import Path
 
 from controller.backends.onnx_operator import ONNX_HASH_KEY, file_hash_trailer, onnx_path_for
+from controller.input_layout import INPUT_NAME, OUTPUT_NAME, input_shape
+
+__all__ = ["export", "main"]
 
 
 def export(checkpoint, out=None) -> Path:
-    """Export the network of ``checkpoint`` to ``out`` (default :func:`onnx_path_for`); return the path."""
+    """Export the network of a ``deeponet`` / ``fno`` checkpoint to ONNX.
+
+    Parameters
+    ----------
+    checkpoint : str or Path
+        The ``.safetensors`` checkpoint (verified on load).
+    out : str or Path, optional
+        The ``.onnx`` file to write; default :func:`controller.backends.onnx_operator.onnx_path_for`.
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    controller.learned.CheckpointError
+        An unusable checkpoint, or a model kind without an ONNX export (the gain operator).
+    """
     import numpy as np
     import onnx
     import torch
@@ -40,12 +63,13 @@ def export(checkpoint, out=None) -> Path:
     net.load_state_dict({k: torch.from_numpy(np.array(ck.tensors[k])).reshape(want[k].shape) for k in want})
     net.eval()
     model = net.folded().eval() if ck.kind == "deeponet" else net
-    n1 = ck.n + 1
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(model, (torch.zeros((2, 3, n1, n1)),), buf, input_names=["inp"], output_names=["U"],
-                          dynamic_axes={"inp": {0: "batch"}, "U": {0: "batch"}}, dynamo=False, opset_version=17)
+        torch.onnx.export(model, (torch.zeros(input_shape(ck.n, 2)),), buf, input_names=[INPUT_NAME],
+                          output_names=[OUTPUT_NAME],
+                          dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
+                          dynamo=False, opset_version=17)
     proto = onnx.load_from_string(buf.getvalue())
     entry = proto.metadata_props.add()
     entry.key, entry.value = ONNX_HASH_KEY, ck.weights_sha256
@@ -57,6 +81,7 @@ def export(checkpoint, out=None) -> Path:
 
 
 def main(argv=None) -> int:
+    """``python -m controller.onnx_export CHECKPOINT [--out FILE]``; exit status 0, or 2 with one line on stderr."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", help="a deeponet or fno checkpoint (.safetensors)")
     ap.add_argument("--out", help="output .onnx (default: beside the checkpoint)")

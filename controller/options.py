@@ -1,19 +1,80 @@
-"""The options a backend is built with, the same for every command that builds one."""
+"""The options a backend is built with, and the one check of the backend flags, the same in every command."""
 
 from __future__ import annotations
 
 import importlib
 import inspect
 
-from controller.backends import GUARDS, LEARNED, REGISTRY
+from controller.backends import GUARDS, LEARNED, REGISTRY, available
 from pide.errors import InputError
+from services import keys
+
+__all__ = ["backend_options", "accepted_options", "check_backend_flags", "add_guard_arg"]
 
 #: the command-line flag behind each option a command passes on
 _FLAGS = {"checkpoint": "--checkpoint", "kernel_n": "--kernel-n"}
 
 
+def check_backend_flags(backend: str, shadow: str | None = None, *, checkpoint: str | None = None,
+                        kernel_n: int | None = None, guard: str | None = None, shadow_checkpoint: str | None = None,
+                        flags: frozenset[str] | None = None) -> None:
+    """Refuse backend flags that cannot work together, in one line naming the flag (every command calls this).
+
+    Parameters
+    ----------
+    backend, shadow : str
+        ``--backend`` and ``--shadow``.
+    checkpoint, kernel_n, guard, shadow_checkpoint :
+        The other backend flags (None: not given).
+    flags : frozenset of str, optional
+        The backend flags the calling command has (``--checkpoint``, ``--kernel-n``, ...): a hint
+        names only those. Default: all of them.
+
+    Raises
+    ------
+    pide.errors.InputError
+        An unknown backend, a shadow equal to the backend, a flag the backend does not take, a
+        guard around a backend that is not learned.
+    """
+    for name, flag in ((backend, "--backend"), (shadow, "--shadow")):
+        if name is None:
+            continue
+        if name not in REGISTRY:
+            raise InputError(f"unknown backend {name!r} for {flag}; available: {', '.join(available())}")
+        try:
+            keys.check_chunk(name, "backend name")
+        except ValueError as exc:
+            raise InputError(f"{flag}: {exc}") from None
+    if shadow is not None and shadow == backend:
+        raise InputError(f"--shadow {shadow!r} is the same backend as --backend")
+    _check_takes(backend, {"checkpoint": checkpoint, "kernel_n": kernel_n}, flags)
+    if shadow is not None:
+        _check_takes(shadow, {"checkpoint": shadow_checkpoint}, flags, prefix="--shadow-")
+    elif shadow_checkpoint:
+        raise InputError("--shadow-checkpoint needs --shadow")
+    if guard:
+        if guard not in GUARDS:
+            raise InputError(f"--guard {guard!r}: unknown guard; available: {', '.join(GUARDS)}")
+        if backend not in LEARNED:
+            raise InputError(f"--guard applies to a learned backend ({', '.join(LEARNED)}), not {backend!r}")
+
+
+def _check_takes(backend: str, given: dict, flags: frozenset[str] | None, prefix: str = "--") -> None:
+    takes = accepted_options(backend)
+    for name, value in given.items():
+        if value is None or value == "":
+            continue
+        if name not in takes:
+            flag = prefix + name.replace("_", "-")
+            usable = [prefix + k.replace("_", "-") for k in sorted(takes) if k in _FLAGS]
+            if flags is not None:
+                usable = [f for f in usable if f in flags]
+            raise InputError(f"{flag} does not apply to the {backend} backend"
+                             + (f" (it takes {', '.join(usable)})" if usable else ""))
+
+
 def backend_options(backend: str, scenario, checkpoint: str | None = None, kernel_n: int | None = None,
-                    guard: str | None = None) -> dict:
+                    guard: str | None = None, cache_size: int | None = None) -> dict:
     """Options for :func:`controller.backends.make_backend` from a scenario and the command's flags.
 
     Parameters
@@ -29,6 +90,8 @@ def backend_options(backend: str, scenario, checkpoint: str | None = None, kerne
     guard : {None, "exact"}
         ``--guard``: wrap a learned backend in the runtime-assurance guard (it needs the scenario's
         control period, added here).
+    cache_size : int, optional
+        Gains kept, passed only to a backend whose factory takes ``cache_size`` (it caches gains).
 
     Returns
     -------
@@ -38,23 +101,16 @@ def backend_options(backend: str, scenario, checkpoint: str | None = None, kerne
     Raises
     ------
     pide.errors.InputError
-        A flag the backend does not take (``--checkpoint`` for the exact law, ``--kernel-n`` for a
-        learned backend), or an unknown backend.
+        As :func:`check_backend_flags`.
     """
+    check_backend_flags(backend, checkpoint=checkpoint, kernel_n=kernel_n, guard=guard)
     opts: dict = {"n": scenario.n, "c": scenario.problem.c, "f": scenario.problem.f}
-    given = {"checkpoint": checkpoint, "kernel_n": kernel_n}
-    takes = accepted_options(backend)
-    for name, value in given.items():
-        if value is None or value == "":
-            continue
-        if name not in takes:
-            usable = [_FLAGS[k] for k in sorted(takes) if k in _FLAGS]
-            raise InputError(f"{_FLAGS[name]} does not apply to the {backend} backend"
-                             + (f" (it takes {', '.join(usable)})" if usable else " (it takes no such option)"))
-        opts[name] = value
+    for name, value in (("checkpoint", checkpoint), ("kernel_n", kernel_n)):
+        if value is not None and value != "":
+            opts[name] = value
+    if cache_size is not None and "cache_size" in accepted_options(backend):
+        opts["cache_size"] = int(cache_size)
     if guard:
-        if backend not in LEARNED:
-            raise InputError(f"--guard applies to a learned backend ({', '.join(LEARNED)}), not {backend!r}")
         opts["guard"] = guard
         opts["control_period"] = scenario.control_period
     return opts

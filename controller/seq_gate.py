@@ -1,5 +1,9 @@
 """Which states of a run a controller answers: the newest seq of the current plant, nothing else.
 
+The gate compares every state with the newest one *answered* (not merely admitted): a state
+that is admitted but then refused by the backend moves nothing, so a forged state the backend
+refuses cannot make the genuine next states look stale.
+
 Stale states (older than one already answered), duplicates (the same seq and attempt again) and
 states too far ahead of the plant's pace are dropped and counted, so injected states can neither
 make the controller answer out of order nor push the real ones out of its mailbox. A lockstep
@@ -26,6 +30,10 @@ RESYNC_MIN_REJECTS = 8
 #: realtime: seqs allowed ahead = rate * elapsed * PACE_SLACK + AHEAD_MARGIN
 PACE_SLACK = 1.5
 AHEAD_MARGIN = 8
+#: realtime: how far the plant's own send times may explain more seqs than the arrival times do [ns]: the
+#: backlog of a link that stalled (cut, then back) arrives as a burst whose send times still spread at the
+#: plant's pace
+BURST_SPAN_NS = 5_000_000_000
 
 
 class Verdict(Enum):
@@ -57,13 +65,15 @@ class SeqGate:
         self.last_seq: int | None = None
         self.last_attempt = 0
         self.last_ns = 0
+        self.last_send_ns = 0
         self.resyncs = 0
         self._reject_since: int | None = None
         self._rejects = 0
 
-    def check(self, seq: int, attempt: int, recv_ns: int) -> Verdict:
-        """The verdict for a state received at ``recv_ns`` (monotonic ns); updates the resync streak."""
-        v = self._verdict(seq, attempt, recv_ns)
+    def check(self, seq: int, attempt: int, recv_ns: int, send_ns: int = 0) -> Verdict:
+        """The verdict for a state received at ``recv_ns`` and sent at ``send_ns`` (the plant's monotonic clock,
+        0 if unknown) [ns]; updates the resync streak."""
+        v = self._verdict(seq, attempt, recv_ns, send_ns)
         if v is Verdict.ANSWER or v is Verdict.DUPLICATE:
             self._reject_since, self._rejects = None, 0
             return v
@@ -78,7 +88,7 @@ class SeqGate:
             return Verdict.ANSWER
         return v
 
-    def _verdict(self, seq: int, attempt: int, recv_ns: int) -> Verdict:
+    def _verdict(self, seq: int, attempt: int, recv_ns: int, send_ns: int = 0) -> Verdict:
         if seq > self.steps:
             return Verdict.FUTURE
         last = self.last_seq
@@ -91,11 +101,20 @@ class SeqGate:
         if self.mode is RunMode.LOCKSTEP:
             ahead = AHEAD_MARGIN
         elif self.mode is RunMode.REALTIME and self.rate_hz > 0:
-            ahead = math.ceil(max(0, recv_ns - self.last_ns) * 1e-9 * self.rate_hz * PACE_SLACK) + AHEAD_MARGIN
+            elapsed = max(0, recv_ns - self.last_ns)
+            if send_ns and self.last_send_ns:
+                # a burst after a stall: the plant's send times spread at its pace (bounded by BURST_SPAN_NS)
+                elapsed = max(elapsed, min(send_ns - self.last_send_ns, elapsed + BURST_SPAN_NS))
+            ahead = math.ceil(elapsed * 1e-9 * self.rate_hz * PACE_SLACK) + AHEAD_MARGIN
         else:
             return Verdict.ANSWER  # replay paces itself (original timing, max or a rate)
         return Verdict.ANSWER if seq - last <= ahead else Verdict.FUTURE
 
-    def answered(self, seq: int, attempt: int, recv_ns: int) -> None:
-        """Record that the state ``(seq, attempt)`` received at ``recv_ns`` was answered."""
+    def superseded(self, seq: int, attempt: int) -> bool:
+        """Whether ``(seq, attempt)`` was answered already, or an newer state was (admitted twice while waiting)."""
+        return self.last_seq is not None and (seq, attempt) <= (self.last_seq, self.last_attempt)
+
+    def answered(self, seq: int, attempt: int, recv_ns: int, send_ns: int = 0) -> None:
+        """Record that the state ``(seq, attempt)`` received at ``recv_ns`` (sent at ``send_ns``) was answered."""
         self.last_seq, self.last_attempt, self.last_ns = int(seq), int(attempt), int(recv_ns)
+        self.last_send_ns = int(send_ns)

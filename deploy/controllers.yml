@@ -9,22 +9,33 @@
 # published: its router connects out to the plants host, and the link carries both directions.
 # The same file on a second controllers host adds two more replicas to the group: give it another
 # REPLICA_PREFIX (replica names must differ across the group).
+# Stop it with `PLANTS_HOST=x docker compose -f deploy/controllers.yml down` (compose checks the variable
+# for every command).
 # Each service's command is a one-line JSON list (tests/test_deploy_compose.py runs them locally).
+
+x-node: &node
+  image: pide:latest
+  pull_policy: never        # built by the router service: never pulled from a registry
+  init: true                # signals reach the node (not PID 1)
+  user: "${PIDE_UID:-1000}:${PIDE_GID:-1000}"
 
 services:
   router:
     build: ..
     image: pide:latest
+    pull_policy: build
+    init: true
+    user: "${PIDE_UID:-1000}:${PIDE_GID:-1000}"
     command: ["pide", "router", "--listen", "tcp/0.0.0.0:7447", "--connect", "tcp/${PLANTS_HOST:?set PLANTS_HOST to the address of the plants host}:${PLANTS_PORT:-7447}"]
     restart: unless-stopped
-    healthcheck:  # healthy once the router accepts connections (a client node cannot start before that)
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1)"]
+    healthcheck:  # healthy once the router's port is in LISTEN state (read from /proc: no connection is opened)
+      test: ["CMD", "grep", "-qsE", ":1D17 [0-9A-F]+:0000 0A", "/proc/net/tcp", "/proc/net/tcp6"]
       interval: 1s
       timeout: 2s
-      retries: 60
+      retries: 120
 
   replica-a:
-    image: pide:latest
+    <<: *node
     depends_on:
       router:
         condition: service_healthy
@@ -35,7 +46,7 @@ services:
     restart: unless-stopped
 
   replica-b:
-    image: pide:latest
+    <<: *node
     depends_on:
       router:
         condition: service_healthy

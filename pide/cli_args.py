@@ -18,6 +18,10 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
                    help="characteristics plant grid M, a multiple of n (default: the scenario's, 200 for the presets)")
     p.add_argument("--sensor", choices=["point", "average"],
                    help="characteristics plant: point samples or local averages (default: the scenario's, point)")
+    p.add_argument("--delay-state", choices=["grid", "history"],
+                   help="what the plant gives the controller as the delay state: the (n+1)^2 grid u or the outlet "
+                        "history of y (default: the scenario's, else the plant's: history for characteristics, "
+                        "grid for upwind, which has no history)")
 
 
 def scenario_from_args(args):
@@ -31,4 +35,5 @@ def scenario_from_args(args):
     from pide.scenario import load_scenario
 
     return load_scenario(args.scenario, n=args.n, T=args.T, scheme=args.scheme, control_period=args.control_period,
-                         dt=args.dt, plant_cells=args.plant_cells, sensor=getattr(args, "sensor", None))
+                         dt=args.dt, plant_cells=args.plant_cells, sensor=getattr(args, "sensor", None),
+                         delay_state=getattr(args, "delay_state", None))

@@ -28,3 +28,21 @@ def l2_norm(x: np.ndarray) -> np.ndarray | float:
     x = np.asarray(x, dtype=float)
     out = np.sqrt((x**2) @ trapezoid_weights(x.shape[-1] - 1))
     return float(out) if out.ndim == 0 else out
+
+
+#: a loop diverged when ||x|| grows past this multiple of max(||x0||, 1) (or is not finite)
+DIVERGENCE_FACTOR = 1e3
+
+
+def divergence_bound(x0_norm: float) -> float:
+    """The ``||x||`` past which a run counts as diverged: ``DIVERGENCE_FACTOR * max(||x0||, 1)``.
+
+    A stabilising law keeps ``||x||`` within a modest multiple of its start (the paper's examples
+    peak below 3x); the open loop of the paper's plant grows past 1e3x within a few time units.
+    """
+    return DIVERGENCE_FACTOR * max(float(x0_norm), 1.0)
+
+
+def is_diverged(x_norm: float, bound: float) -> bool:
+    """Whether ``x_norm`` is not finite or beyond ``bound``."""
+    return not (x_norm <= bound)   # also True for NaN

@@ -18,6 +18,9 @@ A scenario is a TOML file (or a shipped preset, ``pide/presets/NAME.toml``)::
     # dt = 0.005           # upwind step (default: largest divisor of control_period meeting CFL)
     cells = 200            # characteristics: fine plant grid M (multiple of n)
     sensor = "point"       # characteristics: "point" samples or cell "average"s for the controller
+    # delay_state = "history"  # what the controller is given as the delay state: "grid" (the (n+1)^2 u)
+                               # or "history" (the outlet history of y); default: the plant's own
+                               # ("history" for characteristics, "grid" for upwind, which has no other)
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pide.delay_state import DelayStateKind
 from pide.errors import InputError, quote
 from pide.problem import Problem, ProblemError
 
@@ -43,6 +47,11 @@ DEFAULT_CONTROL_PERIOD = 0.005
 DEFAULT_SCHEME = "upwind"
 DEFAULT_PLANT_CELLS = 200
 DEFAULT_SENSOR = "point"
+#: the delay state each plant scheme publishes unless the scenario names one
+DEFAULT_DELAY_STATE = {"upwind": DelayStateKind.GRID, "characteristics": DelayStateKind.HISTORY}
+#: the delay states each plant scheme can publish (upwind transports its own u grid and has no outlet history)
+DELAY_STATES = {"upwind": (DelayStateKind.GRID,),
+                "characteristics": (DelayStateKind.GRID, DelayStateKind.HISTORY)}
 
 #: largest published grid accepted: the kernel solve is O(n^3) and a State carries (n+1)^2 doubles
 MAX_N = 1000
@@ -84,6 +93,11 @@ class Scenario:
         Characteristics plant grid M (its step is ``1/M`` in s and in t).
     sensor : str
         Characteristics plant: ``"point"`` samples or local ``"average"`` s on the published grid.
+    delay_state : str or None
+        What the plant publishes as the delay state (:class:`pide.delay_state.DelayStateKind` values):
+        ``"grid"`` (u on the published grid) or ``"history"`` (the outlet history of y, characteristics
+        only); None = the plant's default (:data:`DEFAULT_DELAY_STATE`), resolved by
+        :attr:`delay_state_kind`.
     """
 
     name: str
@@ -95,6 +109,7 @@ class Scenario:
     dt: float | None = None
     plant_cells: int = DEFAULT_PLANT_CELLS
     sensor: str = DEFAULT_SENSOR
+    delay_state: str | None = None
     description: str = ""
     _checked: bool = field(default=False, repr=False, compare=False)
 
@@ -108,6 +123,13 @@ class Scenario:
     def steps(self) -> int:
         """Number of control periods in [0, T]."""
         return int(round(self.T / self.control_period))
+
+    @property
+    def delay_state_kind(self) -> DelayStateKind:
+        """The delay state the plant publishes: :attr:`delay_state`, or the scheme's default when None."""
+        if self.delay_state is None:
+            return DEFAULT_DELAY_STATE.get(self.scheme, DelayStateKind.GRID)
+        return DelayStateKind(self.delay_state)
 
     def grid(self) -> np.ndarray:
         """``s_i = i/n``, shape (n+1,)."""
@@ -174,6 +196,13 @@ class Scenario:
         if self.sensor != "point" and self.scheme != "characteristics":
             raise ScenarioError(f"{where}: plant.sensor = {self.sensor!r} needs scheme 'characteristics' "
                                 f"(the upwind plant lives on the published grid)")
+        if self.delay_state is not None:
+            kinds = [k.value for k in DelayStateKind]
+            if not isinstance(self.delay_state, str) or self.delay_state not in kinds:
+                raise ScenarioError(f"{where}: plant.delay_state must be one of {kinds}, got {self.delay_state!r}")
+            if DelayStateKind(self.delay_state) not in DELAY_STATES[self.scheme]:
+                raise ScenarioError(f"{where}: plant.delay_state = {self.delay_state!r} needs scheme 'characteristics' "
+                                    f"(the upwind plant transports its own u grid and keeps no outlet history)")
         M = self.plant_cells
         if self.scheme == "characteristics":
             if isinstance(M, bool) or not isinstance(M, (int, np.integer)):
@@ -223,7 +252,8 @@ class Scenario:
             "functions": {"c": p.c.text, "f": p.f.text, "tau": p.tau.text, "x0": p.x0.text},
             "grid": {"n": int(self.n)},
             "time": {"T": float(self.T), "control_period": float(self.control_period)},
-            "plant": {"scheme": self.scheme, "dt": self.dt, "cells": int(self.plant_cells), "sensor": self.sensor},
+            "plant": {"scheme": self.scheme, "dt": self.dt, "cells": int(self.plant_cells), "sensor": self.sensor,
+                      "delay_state": self.delay_state_kind.value},
             "domain": self.domain,
         }
 
@@ -262,15 +292,25 @@ class Scenario:
             dt=plant.get("dt"),
             plant_cells=plant.get("cells", DEFAULT_PLANT_CELLS),
             sensor=str(plant.get("sensor", DEFAULT_SENSOR)),
+            delay_state=plant.get("delay_state"),
             description=str(d.get("description", "")),
         )
 
     def with_overrides(self, **overrides) -> "Scenario":
-        """A copy with some fields replaced (None values are ignored), re-validated."""
+        """A copy with some fields replaced (None values are ignored), re-validated.
+
+        A change of ``scheme`` without a ``delay_state`` also resets the delay state to the new plant's
+        default (a grid named for an upwind plant does not carry over to the characteristics plant).
+        """
         kw = {k: v for k, v in overrides.items() if v is not None}
-        unknown = set(kw) - {"n", "T", "control_period", "scheme", "dt", "plant_cells", "sensor", "name"}
+        unknown = set(kw) - {"n", "T", "control_period", "scheme", "dt", "plant_cells", "sensor", "delay_state",
+                             "name"}
         if unknown:
             raise ScenarioError(f"scenario: cannot override {sorted(unknown)}")
+        if isinstance(kw.get("delay_state"), DelayStateKind):
+            kw["delay_state"] = kw["delay_state"].value
+        if "scheme" in kw and kw["scheme"] != self.scheme and "delay_state" not in kw:
+            kw["delay_state"] = None
         return replace(self, **kw, _checked=False).validate()
 
 
@@ -281,7 +321,8 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
     ----------
     name_or_path : str or Path
     **overrides
-        ``n``, ``T``, ``control_period``, ``scheme``, ``dt``, ``plant_cells``, ``sensor`` (None = keep).
+        ``n``, ``T``, ``control_period``, ``scheme``, ``dt``, ``plant_cells``, ``sensor``, ``delay_state``
+        (None = keep).
     """
     text = None
     path = Path(str(name_or_path))

@@ -38,6 +38,7 @@ from services import keys, runtime, schema
 from services.enums import RunMode
 from services.local import NODE_COMMAND, free_ports, single_threaded_env
 from services.metrics import hist_stats, new_histogram
+from services.budget import PARTS_ENV, CpuBudget
 from services.node import stop_on_signals
 from services.session import SessionOptions, open_session
 
@@ -57,6 +58,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--json", action="store_true", help="print the results as one JSON object")
     lat.add_argument("--secure", action="store_true",
                      help="also measure both with mutual TLS and access control (--tls), back to back with the plain ones")
+    lat.add_argument("--cpu-parts", action="store_true",
+                     help="also run each loop once more with its hot paths' parts timed (decode, law, step, encode, "
+                          "put) and report the CPU split per state (default: off)")
+    lat.add_argument("--delay-state", choices=("grid", "history"), default="grid",
+                     help="grid: the scenario's plant with the u grid; history: the characteristics plant with the "
+                          "outlet history (default: %(default)s)")
     lat.add_argument("--compare-shm", action="store_true",
                      help="also measure both with Zenoh shared memory switched off, back to back with the default "
                           "(which moves messages >= 3 KB through shared memory between processes of one host)")
@@ -91,7 +98,7 @@ def run_pong(args) -> int:
     pub = s.declare_publisher(keys.control(args.run), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
     reply = bytes(args.reply_bytes)
     sub = s.declare_subscriber(keys.state(args.run), zenoh.handlers.Callback(lambda smp: pub.put(reply), indirect=False))
-    tok = s.liveliness().declare_token(keys.alive(args.run, "controller"))
+    tok = s.liveliness().declare_token(keys.alive(args.run, "controller", "bench-pong"))
     while not stop.wait(0.2):
         pass
     tok.undeclare()
@@ -170,22 +177,32 @@ def raw_floor(n: int, count: int, rate: float, port: int, state_bytes: int, repl
 
 
 def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str, scenario: str,
-                 tls: str | None = None, config: str | None = None) -> dict:
+                 tls: str | None = None, config: str | None = None, cpu_parts: bool = False,
+                 delay_state: str | None = None) -> dict:
     """Round trip of the real plant node to a ``pide controller`` subprocess (``tls``: secure mode; ``config``:
-    a Zenoh config file for both ends)."""
-    base = load_scenario(scenario, n=n)
-    sc = load_scenario(scenario, n=n, T=round(count * base.control_period, 12))
+    a Zenoh config file for both ends; ``cpu_parts``: time the parts of both hot paths; ``delay_state``: the
+    plant's delay state, on the characteristics plant for ``history``).
+
+    The result has each process's CPU per state (``cpu``: its own CPU clock over the loop, all threads)."""
+    over = {"scheme": "characteristics", "delay_state": "history"} if delay_state == "history" else {}
+    base = load_scenario(scenario, n=n, **over)
+    sc = load_scenario(scenario, n=n, T=round(count * base.control_period, 12), **over)
     run = f"bench-n{n}-{int(time.time())}" + ("-tls" if tls else "")
     ctl_opts = _session_opts("controller", tls, listen=[ports[0]], config=config)
+    env = single_threaded_env()
+    if cpu_parts:
+        env[PARTS_ENV] = "1"
     ctl = subprocess.Popen([*NODE_COMMAND, "controller", "--run", run, "--backend", backend,
-                            "--exit-on-end", *ctl_opts.to_args()], stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL, env=single_threaded_env())
+                            "--exit-on-end", *ctl_opts.to_args()], stdout=subprocess.PIPE,
+                           stderr=subprocess.DEVNULL, env=env, text=True)
     log = runtime.setup_logging("bench-plant", level="WARNING")
     settings = PlantSettings(mode=RunMode.REALTIME if rate > 0 else RunMode.LOCKSTEP, rate_hz=rate or 1.0,
                              timeout_s=10.0)
     plant_opts = _session_opts("plant", tls, listen=[ports[1]], connect=[ports[0]], config=config)
+    ctl_out = ""
     try:
         with PlantNode(open_session(plant_opts), sc, run, settings, log=log) as node:
+            node.plant_run.budget = CpuBudget(parts=cpu_parts)
             node.start()
             if node.wait_for(run, ["controller"], 120):
                 raise RuntimeError("controller did not come up within 120 s")
@@ -196,13 +213,30 @@ def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str
         out.update({"steps": summ["steps"], "steps_per_s": summ["steps_per_s"], "status": res.status.value,
                     "deadline_misses": summ["deadline_misses"], "gain_solve_steps": summ["gain_solve_steps"],
                     "state_bytes": len(node.last_state_payload)})
-        return out
-    finally:
         try:
-            ctl.wait(timeout=20)
+            ctl_out, _ = ctl.communicate(timeout=20)
         except subprocess.TimeoutExpired:
             ctl.kill()
+            ctl_out, _ = ctl.communicate()
+        ctl_cpu = _last_json(ctl_out).get("cpu", {})
+        out["cpu"] = {"plant": summ["cpu"], "controller": ctl_cpu}
+        return out
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
             ctl.wait()
+
+
+def _last_json(text: str) -> dict:
+    """The last line of ``text`` that is a JSON object ({} if none)."""
+    for line in reversed((text or "").strip().splitlines()):
+        try:
+            v = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(v, dict):
+            return v
+    return {}
 
 
 def run(args) -> int:
@@ -243,16 +277,22 @@ def run(args) -> int:
             Path(no_shm).write_text(NO_SHM_CONFIG)
         for i, n in enumerate(args.n):
             ports = _ports(port_base + k * i if port_base else 0, k)
+            now_mono, now_wall = time.monotonic_ns(), time.time_ns()
             reply = len(schema.encode_control("bench-run-id-0000000000", 123456, 1.0, args.backend, compute_ns=12345,
-                                              state_send_mono_ns=time.monotonic_ns(),
-                                              state_recv_mono_ns=time.monotonic_ns(), t=1.0))
+                                              state_send_mono_ns=now_mono, state_recv_mono_ns=now_mono, t=1.0,
+                                              send_mono_ns=now_mono, send_wall_ns=now_wall))
             # plain and secure back to back: loop, loop (tls), raw, raw (tls)
-            loop = loop_latency(n, args.count, args.rate, ports[:2], args.backend, args.scenario)
+            loop = loop_latency(n, args.count, args.rate, ports[:2], args.backend, args.scenario,
+                                delay_state=args.delay_state)
             loop_s = loop_latency(n, args.count, args.rate, ports[3:5], args.backend, args.scenario, tls) if tls else None
             state_bytes = loop["state_bytes"]
             raw = raw_floor(n, args.count, args.rate, ports[2], state_bytes, reply)
             raw_s = raw_floor(n, args.count, args.rate, ports[5], state_bytes, reply, tls) if tls else None
             row = _row(n, state_bytes, reply, loop, raw, args.rate)
+            if args.cpu_parts:
+                parts = loop_latency(n, args.count, args.rate, _ports(0, 2), args.backend, args.scenario,
+                                     cpu_parts=True, delay_state=args.delay_state)
+                row["cpu_parts"] = parts["cpu"]
             if tls:
                 row["secure"] = _row(n, state_bytes, reply, loop_s, raw_s, args.rate)
             if no_shm:
@@ -285,10 +325,19 @@ def run(args) -> int:
         for tag, v in variants:
             extra = f", lockstep {v['lockstep_steps_per_s']:.0f} steps/s" if v["lockstep_steps_per_s"] else ""
             print(f"{'':>4} {'':>6} | {tag}ratio loop/raw: p50 {v['ratio_p50']:.2f}, p99 {v['ratio_p99']:.2f}{extra}")
+            cpu = v.get("cpu_us_per_state") or {}
+            if cpu:
+                print(f"{'':>4} {'':>6} | {tag}CPU per state [us]: " + ", ".join(
+                    f"{node} {val:.1f}" if val is not None else f"{node} -" for node, val in cpu.items()))
+        for node, c in (r.get("cpu_parts") or {}).items():
+            parts = c.get("parts_us_per_state") or {}
+            print(f"{'':>4} {'':>6} | {node} CPU split [us/state]: " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))
     return 0
 
 
 def _row(n: int, state_bytes: int, control_bytes: int, loop: dict, raw: dict, rate: float) -> dict:
+    cpu = loop.pop("cpu", {})
     return {"n": n, "state_bytes": state_bytes, "control_bytes": control_bytes, "loop_us": loop, "raw_us": raw,
             "ratio_p50": loop["p50"] / raw["p50"], "ratio_p99": loop["p99"] / raw["p99"],
-            "lockstep_steps_per_s": loop["steps_per_s"] if rate <= 0 else None}
+            "lockstep_steps_per_s": loop["steps_per_s"] if rate <= 0 else None,
+            "cpu_us_per_state": {node: c.get("us_per_state") for node, c in cpu.items()}}

@@ -3,7 +3,9 @@
 Writes ``DIR/ca.pem`` and, for ``plant``, ``controller``, ``recorder`` and every ``--role``,
 ``DIR/<role>.pem`` (common name = role) and ``DIR/<role>.key`` (mode 0600). The CA's private
 key is not kept: to add a role later, make a new set with ``--force`` (the old certificates
-then stop being trusted). Nodes use the set with ``--tls DIR`` (docs/SECURITY.md).
+then stop being trusted). Nodes use the set with ``--tls DIR`` (docs/SECURITY.md). A directory
+that others can write into is said in one line: the nodes refuse such a set
+(:func:`services.security.key_exposure`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"pide certs: {exc}", file=sys.stderr)
         return 2
     roles = [p.stem for p in files if p.suffix == ".key"]
+    exposed = security.key_exposure(security.RoleFiles(roles[0], *(p.resolve() for p in (
+        files[0], files[0].parent / f"{roles[0]}.pem", files[0].parent / f"{roles[0]}.key"))))
+    if exposed:   # e.g. an existing directory of mode 0777: the nodes would refuse the set
+        print(f"pide certs: warning: {exposed}; nodes refuse such a set unless --tls-allow-loose-keys",
+              file=sys.stderr)
     if args.json:
         print(json.dumps({"dir": args.dir, "roles": roles, "files": [str(p) for p in files], "days": args.days}))
     else:

@@ -1,23 +1,28 @@
 """``pide fleet``: N plants in one process, each its own realtime run ``<prefix>/p<i>`` on the bus.
 
 Serve them with one controller: ``pide controller --runs 'fleet/*'`` (or several replicas:
-``--replica a``, ``--replica b``). Prints a JSON summary: round-trip percentiles over all plants,
-states, deadline misses, overruns and lost controls (from the controller's summaries).
+``--replica a``, ``--replica b``); started with no endpoint flags, both meet at the local meeting
+point. Prints a JSON summary: round-trip percentiles over all plants, states, deadline misses,
+overruns and lost controls (from the controller's summaries; ``null`` when they did not all
+arrive, which is said on stderr). Exit status 0 when every run ended ok and no control was lost.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 
-from pide.errors import PideError
+from pide.errors import InputError
 from plant_sim.fleet import FleetNode, fleet_scenarios
 from plant_sim.node import DEFAULT_HOLD_S, DEFAULT_WAIT_TIMEOUT_S
 from services import keys
-from services.enums import NodeStatus
-from services.node import EXIT_USAGE, stop_on_signals
-from services.session import add_session_args, open_session, options_from_args
+from services.enums import Role
+from services.node import run_node
+from services.session import add_session_args
+
+__all__ = ["configure", "run"]
+
+#: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
+ROLE = Role.PLANT
 
 DEFAULT_PLANTS = 10
 DEFAULT_FLEET_RATE_HZ = 100.0
@@ -42,34 +47,22 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_session_args(parser)
 
 
+def _prepare(args):
+    if not 1 <= args.plants <= 10_000:
+        raise InputError(f"--plants must be between 1 and 10000, got {args.plants}")
+    if not args.rate > 0:
+        raise InputError(f"--rate must be > 0 Hz, got {args.rate}")
+    if not args.wait_timeout >= 0:
+        raise InputError(f"--wait-timeout must be >= 0 s, got {args.wait_timeout}")
+    keys.check_run(args.prefix)
+    return fleet_scenarios(args.plants, args.seed, args.family, T=args.T)
+
+
+def _make(session, args, scenarios, bus) -> FleetNode:
+    return FleetNode(session, scenarios, args.prefix, args.rate, args.hold, wait_timeout_s=args.wait_timeout,
+                     bus=bus)
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide fleet``."""
-    try:
-        if not 1 <= args.plants <= 10_000:
-            raise ValueError(f"--plants must be between 1 and 10000, got {args.plants}")
-        if not args.rate > 0:
-            raise ValueError(f"--rate must be > 0 Hz, got {args.rate}")
-        keys.check_run(args.prefix)
-        scenarios = fleet_scenarios(args.plants, args.seed, args.family, T=args.T)
-        opts = options_from_args(args)
-    except (PideError, ValueError) as exc:
-        print(f"pide fleet: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    stop = stop_on_signals()
-    with FleetNode(open_session(opts), scenarios, args.prefix, args.rate, args.hold) as node:
-        node.start()
-        if args.wait_timeout > 0:
-            missing = node.wait_for_controllers(args.wait_timeout, stop)
-            if missing:
-                print(f"pide fleet: no controller serves {len(missing)} of {args.plants} runs after "
-                      f"{args.wait_timeout} s (e.g. {missing[0]}); start one with: pide controller --runs "
-                      f"'{args.prefix}/*' --connect <this fleet's endpoint>", file=sys.stderr)
-                return 1
-        result = node.serve(stop)
-    lost = result.summary["lost"]
-    if lost is None:
-        # controllers that keep serving (no --exit-on-end) or died send no summary: the count is unknown, not bad
-        print(f"pide fleet: lost controls unknown: controller summaries arrived for "
-              f"{result.summary['runs_with_controller_summary']} of {args.plants} runs", file=sys.stderr, flush=True)
-    print(json.dumps({"status": result.status.value, "reason": result.reason, **result.summary}, sort_keys=True))
-    return 0 if result.status is NodeStatus.OK and not lost else 1
+    return run_node("fleet", args, _prepare, _make, role=ROLE)

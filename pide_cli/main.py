@@ -8,6 +8,7 @@ A command module provides ``configure(parser)`` and ``run(args) -> int``.
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import math
 import os
@@ -53,17 +54,50 @@ def limit_math_threads(command: str | None) -> None:
 
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
-    """Return the top-level parser, configuring only the sub-command named in ``argv``."""
-    parser = argparse.ArgumentParser(prog="pide", description="Run, compare and benchmark backstepping and neural-operator controllers of the delayed PIDE.")
+    """Return the top-level parser, configuring only the sub-command named in ``argv``.
+
+    The configured sub-command's parser is ``parser.command_parser`` (None if ``argv`` names none).
+    """
+    parser = argparse.ArgumentParser(prog="pide", description="Run, compare and benchmark backstepping and "
+                                     "neural-operator controllers of the delayed PIDE.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = next((a for a in argv if not a.startswith("-")), None)
+    parser.command_parser = None
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         if name == wanted:
             mod = importlib.import_module(module)
             mod.configure(p)
             p.set_defaults(_run=mod.run)
+            parser.command_parser = p
     return parser
+
+
+def _options_of(parser: argparse.ArgumentParser) -> list[str]:
+    """Every option string of ``parser`` and its sub-parsers' chosen one."""
+    return [o for a in parser._actions for o in a.option_strings]
+
+
+def _parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """Parse ``argv``; an unknown option is reported by the sub-command's own parser (its usage, a suggestion)."""
+    wanted = next((a for a in argv if not a.startswith("-")), None)
+    if wanted is not None and parser.command_parser is None:
+        close = difflib.get_close_matches(wanted, COMMANDS, n=1)
+        parser.error(f"unknown command {wanted!r}" + (f"; did you mean {close[0]!r}?" if close else "")
+                     + f" (commands: {', '.join(COMMANDS)})")
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        target = parser.command_parser or parser
+        known = _options_of(target)
+        hints = []
+        for e in extra:
+            if e.startswith("-"):
+                close = difflib.get_close_matches(e.split("=", 1)[0], known, n=1)
+                if close:
+                    hints.append(f"{e} -> {close[0]}?")
+        target.error(f"unrecognized arguments: {' '.join(extra)}" + (f" (did you mean: {', '.join(hints)})"
+                                                                    if hints else ""))
+    return args
 
 
 #: seconds, see :func:`main` (env ``PIDE_SWITCH_INTERVAL`` overrides)
@@ -91,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     # it after at most this interval (Python's default 5 ms doubled a fleet's round trip; measured in the README)
     sys.setswitchinterval(_switch_interval())
     parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 2

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def plot_closed_loop(traj, scenario, path: str, title: str | None = None) -> None:
+def plot_closed_loop(traj, scenario, out, title: str | None = None) -> None:
     """Write x(s,t) as a heat map, U(t) and log10 ||x(t)|| to a PNG.
 
     Parameters
@@ -13,8 +13,8 @@ def plot_closed_loop(traj, scenario, path: str, title: str | None = None) -> Non
     traj : Trajectory
         From :func:`plant_sim.closed_loop.simulate`.
     scenario : Scenario
-    path : str
-        Output PNG file.
+    out : binary file object
+        The PNG file, open for writing (created exclusively by the caller).
     """
     import matplotlib
 
@@ -25,7 +25,9 @@ def plot_closed_loop(traj, scenario, path: str, title: str | None = None) -> Non
     fig = plt.figure(figsize=(11, 7.5), constrained_layout=True)
     gs = fig.add_gridspec(2, 2, height_ratios=[1.25, 1])
     ax = fig.add_subplot(gs[0, :])
-    lim = float(np.percentile(np.abs(traj.x), 99.5)) or 1.0
+    finite = np.isfinite(traj.x)
+    lim = float(np.percentile(np.abs(traj.x[finite]), 99.5)) if finite.any() else 1.0
+    lim = min(lim, 1e300) or 1.0
     mesh = ax.pcolormesh(traj.t, s, traj.x.T, shading="auto", cmap="RdBu_r", vmin=-lim, vmax=lim)
     fig.colorbar(mesh, ax=ax, label="x(s, t)")
     ax.set_xlabel("t")
@@ -38,9 +40,9 @@ def plot_closed_loop(traj, scenario, path: str, title: str | None = None) -> Non
     ax1.grid(alpha=0.3)
     ax2 = fig.add_subplot(gs[1, 1])
     xn = traj.x_norm()
-    ax2.semilogy(traj.t, np.maximum(xn, 1e-300), lw=1.2)
+    ax2.semilogy(traj.t, np.clip(xn, 1e-300, 1e300), lw=1.2)
     ax2.set_xlabel("t")
     ax2.set_ylabel("||x(t)||  (L2 on [0,1])")
     ax2.grid(alpha=0.3, which="both")
-    fig.savefig(path, dpi=110)
+    fig.savefig(out, format="png", dpi=110)
     plt.close(fig)

@@ -28,13 +28,15 @@ from pathlib import Path
 import numpy as np
 
 from controller.backends import available, make_backend
-from controller.options import add_guard_arg, backend_options
+from controller.options import add_guard_arg, backend_options, check_backend_flags
 from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.errors import PideError
+from pide.jsonable import dumps as json_dumps
+from pide_cli.warnings import settle_warnings
 from plant_sim.node import add_run_args, settings_from_args
 from recorder.mcapfile import read_run
 from recorder.node import output_path
-from services import keys
+from services import keys, schema
 from services.enums import NodeStatus, RunMode
 from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
 from services.rt_knobs import RtKnobs
@@ -110,10 +112,28 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
     return {"recorder": rec, "controller": ctl, "plant": plant}
 
 
-def summarize(mcap_path: str | Path) -> dict:
-    """The run summary computed from a recorded MCAP file (see the module docstring)."""
+def _own_summaries(log, instances: dict[str, str] | None) -> dict:
+    """node -> its end-of-run summary, only from the node instances this ``pide up`` started (when known)."""
+    out = {}
+    for rec in log.of_kind("end"):
+        try:
+            sm = schema.decode_summary(rec.data)
+        except schema.SchemaError:
+            continue
+        if instances is not None and sm.instance != instances.get(sm.node):
+            continue      # not one of our nodes: another process publishing on this run
+        out[sm.node] = sm
+    return out
+
+
+def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) -> dict:
+    """The run summary computed from a recorded MCAP file (see the module docstring).
+
+    ``instances``: node -> the instance id of the node this ``pide up`` started; summaries from any
+    other instance are not counted.
+    """
     log = read_run(mcap_path)
-    summ = log.summaries()
+    summ = _own_summaries(log, instances)
     plant = summ.get("plant")
     states = log.states()
     controls = log.controls()
@@ -208,32 +228,100 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+#: the backend flags ``pide up`` has (a hint names only these)
+UP_BACKEND_FLAGS = frozenset({"--checkpoint", "--shadow-checkpoint", "--guard"})
+
+
+def check_options(args: argparse.Namespace, run_id: str):
+    """Phase 1: everything that can be refused before a process starts; returns ``(scenario, settings)``.
+
+    The backends are built here once, so that one that cannot serve this scenario (a checkpoint of
+    another grid, an unknown option) is refused in one line before any process starts.
+    """
+    keys.check_run(run_id)
+    settings = settings_from_args(args)
+    sc = scenario_from_args(args)
+    check_backend_flags(args.backend, args.shadow, checkpoint=args.checkpoint, guard=args.guard,
+                        shadow_checkpoint=args.shadow_checkpoint, flags=UP_BACKEND_FLAGS)
+    for nm, ckpt in ((args.backend, args.checkpoint), (args.shadow, args.shadow_checkpoint)):
+        if nm is not None:
+            make_backend(nm, **backend_options(nm, sc, ckpt, guard=args.guard if nm == args.backend else None))
+    if args.foxglove is not None:
+        from recorder.foxglove.live import check_sdk   # only this option needs the SDK
+
+        check_sdk()
+        if not 0 <= args.foxglove <= 65535:
+            raise ValueError(f"--foxglove PORT must be in 0..65535, got {args.foxglove}")
+    mcap = output_path(str(args.out), run_id)
+    if mcap.exists():
+        raise ValueError(f"{mcap}: a recording of run {run_id} exists; not replaced (pick another --run)")
+    return sc, settings
+
+
+def start_nodes(cmds: dict[str, list[str]], logs: dict[str, Path], instances: dict[str, str]) -> dict:
+    """Phase 2: the three node processes, recorder first, plant last (each with its instance id)."""
+    procs: dict[str, subprocess.Popen] = {}
+    for name in NODES:
+        env = single_threaded_env()
+        env["PIDE_INSTANCE"] = instances[name]
+        with open(logs[name], "xb") as fh:
+            procs[name] = subprocess.Popen(cmds[name], stdout=fh, stderr=subprocess.STDOUT, env=env)
+    return procs
+
+
+def announce_live_view(log: Path, procs: dict, timeout_s: float = 20.0) -> None:
+    """Print the live view's URL once the recorder says it is bound (nothing if the recorder failed first)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and procs["recorder"].poll() is None:
+        text = log.read_text(errors="replace") if log.exists() else ""
+        for line in text.splitlines():
+            if "live view on " in line:
+                print(f"pide up: live view on {line.split('live view on ', 1)[1]}", file=sys.stderr, flush=True)
+                return
+        time.sleep(0.05)
+
+
+def wait_for_the_run(procs: dict, budget_s: float) -> tuple[dict[str, int], list[str]]:
+    """Phase 3: wait for the plant to end (a node that dies first stops the run); return exit codes, early deaths."""
+    codes: dict[str, int] = {}
+    failed_early: list[str] = []
+    deadline = time.monotonic() + budget_s
+    while procs["plant"].poll() is None and time.monotonic() < deadline:
+        # (exit code 0 is a node that saw the end of the run before the plant process exited)
+        dead = [n for n in ("controller", "recorder") if procs[n].poll() not in (None, 0)]
+        if dead:  # a node died before the run ended: stop now rather than wait for the plant's timeout
+            failed_early = dead
+            procs["plant"].send_signal(signal.SIGTERM)
+            break
+        time.sleep(0.05)
+    codes["plant"] = stop_process(procs["plant"], max(1.0, deadline - time.monotonic()))
+    codes["controller"] = stop_process(procs["controller"], 15)
+    codes["recorder"] = stop_process(procs["recorder"], 30)
+    return codes, failed_early
+
+
+def judge(s: dict, codes: dict[str, int]) -> dict[str, str]:
+    """Phase 4: what went wrong, per node (exit codes, statuses, missing summaries)."""
+    abnormal = {n: f"exit code {c}" for n, c in codes.items() if c != 0}
+    for n, st in s["node_status"].items():
+        if st["status"] != NodeStatus.OK.value:
+            abnormal[n] = f"status {st['status']}" + (f": {st['reason']}" if st["reason"] else "")
+    for n in ("plant", "controller"):   # the recorder's own summary follows its file: its exit code says it
+        if n not in s["node_status"] and n not in abnormal:
+            abnormal[n] = "no end-of-run summary recorded"
+    return abnormal
+
+
 def run(args: argparse.Namespace) -> int:
-    """Entry point of ``pide up``."""
+    """Entry point of ``pide up``: check, start, wait, read the recording back, judge, report."""
     run_id = args.run or time.strftime("up-%Y%m%d-%H%M%S-") + str(os.getpid())
     try:
-        keys.check_run(run_id)
-        settings = settings_from_args(args)
-        sc = scenario_from_args(args)
-        # build the backends here once, so that a backend that cannot serve this scenario (a checkpoint of
-        # another grid, an unknown option) is refused in one line before any process starts
-        for nm, ckpt in ((args.backend, args.checkpoint), (args.shadow, args.shadow_checkpoint)):
-            if nm is None:
-                continue
-            if nm not in available():
-                raise ValueError(f"unknown backend {nm!r}; available: {', '.join(available())}")
-            make_backend(nm, **backend_options(nm, sc, ckpt, guard=args.guard if nm == args.backend else None))
-        if args.shadow is not None and args.shadow == args.backend:
-            raise ValueError(f"--shadow {args.shadow!r} is the same backend as --backend")
-        if args.foxglove is not None:
-            from recorder.foxglove.live import check_sdk   # only this option needs the SDK
-
-            check_sdk()
-            if not 0 <= args.foxglove <= 65535:
-                raise ValueError(f"--foxglove PORT must be in 0..65535, got {args.foxglove}")
+        sc, settings = check_options(args, run_id)
     except (PideError, ValueError, OSError) as exc:
         print(f"pide up: {exc}", file=sys.stderr)
         return 2
+    for warning in settle_warnings(sc, args.backend):
+        print(f"pide up: warning: {warning}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ports = list(args.ports) if args.ports else free_ports(3)
@@ -249,45 +337,29 @@ def run(args: argparse.Namespace) -> int:
             return 2
     if args.foxglove is not None:
         args.foxglove = args.foxglove or free_ports(1)[0]
-        print(f"pide up: live view on ws://127.0.0.1:{args.foxglove} (Foxglove: Open connection, Foxglove WebSocket; "
-              f"layout docs/foxglove/pide-layout.json)", file=sys.stderr, flush=True)
     cmds = node_commands(args, run_id, ports, out, certs)
-    env = single_threaded_env()
-    procs: dict[str, subprocess.Popen] = {}
     stem = output_path(str(out), run_id).stem      # a run id of several parts: '/' becomes '.'
     logs = {n: out / f"{stem}.{n}.log" for n in NODES}
+    instances = {n: f"{n}-{os.getpid()}-{keys.new_instance().rsplit('-', 1)[1]}" for n in NODES}
     t0 = time.monotonic()
-    codes: dict[str, int] = {}
-    failed_early: list[str] = []
 
     def _on_term(signum, frame):  # SIGTERM: the same clean shutdown as Ctrl-C
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _on_term)
+    procs: dict[str, subprocess.Popen] = {}
+    failed_early: list[str] = []
     try:
-        for name in NODES:  # recorder first, plant last
-            fh = open(logs[name], "wb")
-            procs[name] = subprocess.Popen(cmds[name], stdout=fh, stderr=subprocess.STDOUT, env=env)
-            fh.close()
+        procs = start_nodes(cmds, logs, instances)
+        if args.foxglove is not None:
+            announce_live_view(logs["recorder"], procs)
         budget = 120 + sc.steps * (1.0 / settings.rate_hz if settings.mode is RunMode.REALTIME else 0.02)
-        deadline = time.monotonic() + budget
-        while procs["plant"].poll() is None and time.monotonic() < deadline:
-            # (exit code 0 is a node that saw the end of the run before the plant process exited)
-            dead = [n for n in ("controller", "recorder") if procs[n].poll() not in (None, 0)]
-            if dead:  # a node died before the run ended: stop now rather than wait for the plant's timeout
-                failed_early = dead
-                procs["plant"].send_signal(signal.SIGTERM)
-                break
-            time.sleep(0.05)
-        codes["plant"] = stop_process(procs["plant"], max(1.0, deadline - time.monotonic()))
-        codes["controller"] = stop_process(procs["controller"], 15)
-        codes["recorder"] = stop_process(procs["recorder"], 30)
+        codes, failed_early = wait_for_the_run(procs, budget)
     except KeyboardInterrupt:
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        for name, p in procs.items():
-            codes[name] = stop_process(p, 10)
+        codes = {name: stop_process(p, 10) for name, p in procs.items()}
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -304,23 +376,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"pide up: no MCAP file was written ({mcap}); see {logs['recorder']}", file=sys.stderr)
         return 1
     try:
-        s = summarize(mcap)
+        s = summarize(mcap, instances)
     except PideError as exc:
         print(f"pide up: cannot read the recording: {exc}; see {logs['recorder']}", file=sys.stderr)
         return 1
     s.update({"run": run_id, "exit_codes": codes, "logs": str(out / f"{stem}.*.log"),
               "up_wall_s": time.monotonic() - t0, "secure": certs is not None,
               "certs": str(certs) if certs is not None else None})
-    abnormal = {n: f"exit code {c}" for n, c in codes.items() if c != 0}
-    for n, st in s["node_status"].items():
-        if st["status"] != NodeStatus.OK.value:
-            abnormal[n] = f"status {st['status']}" + (f": {st['reason']}" if st["reason"] else "")
-    for n in ("plant", "controller"):   # the recorder's own summary follows its file: its exit code says it
-        if n not in s["node_status"] and n not in abnormal:
-            abnormal[n] = "no end-of-run summary recorded"
-    s["abnormal"] = abnormal
+    s["abnormal"] = abnormal = judge(s, codes)
     if args.json:
-        print(json.dumps(s, sort_keys=True, default=float))
+        print(json_dumps(s, sort_keys=True))
     else:
         print(format_summary(s))
     ok = not abnormal and s["lost"] == 0

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pide.delay_state import OutletHistory
+
 
 @dataclass(frozen=True)
 class Observation:
@@ -22,8 +24,13 @@ class Observation:
         Delay on the published grid.
     x : ndarray, shape (n+1,)
         ``x(s_i, t)``; ``x[0]`` is the boundary value held during the previous period.
-    u : ndarray, shape (n+1, n+1)
-        ``u(s_i, r_j, t) = x(1, t - tau(s_i) (1 - r_j))``.
+    u : ndarray, shape (n+1, n+1), or shape (0, 0)
+        ``u(s_i, r_j, t) = x(1, t - tau(s_i) (1 - r_j))`` with the ``grid`` delay state; an empty
+        (0, 0) array when the plant publishes the outlet history instead (``history`` set).
+    history : OutletHistory or None
+        With the ``history`` delay state: the last H samples of ``y(t) = x(1, t)`` at the plant's own
+        step (oldest first, ``y[-1] = y(t)``, zeros before ``t = 0``, ``history.t = t``); None with
+        ``grid``.
     """
 
     k: int
@@ -31,6 +38,12 @@ class Observation:
     tau: np.ndarray
     x: np.ndarray
     u: np.ndarray
+    history: OutletHistory | None = None
+
+    @property
+    def delay_state(self):
+        """What a controller is given as the delay state: the :attr:`history` if there is one, else :attr:`u`."""
+        return self.u if self.history is None else self.history
 
 
 def integral_matrix(f, s: np.ndarray) -> np.ndarray:

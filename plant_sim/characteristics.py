@@ -1,12 +1,20 @@
 """High-fidelity plant: exact transport along characteristics, with the history of y(t) = x(1, t).
 
 The plant has its own fine grid ``s_m = m/M`` and step ``dt = 1/M``, so the transport
-``x_t + x_s`` moves exactly one cell per step. The sources (the integral term and the
-delayed term) are integrated along each characteristic with Heun's method (second order):
+``x_t + x_s`` moves exactly one cell per step. The sources are integrated along each characteristic
+``(s_{m-1} + theta, t_k + theta)``, ``0 <= theta <= dt``:
 
-    x_m^{k+1} = x_{m-1}^k + dt/2 [ S_{m-1}(t_k) + S~_m(t_{k+1}) ],   S = A x + c(s) y(t - tau(s)),
+    x_m^{k+1} = x_{m-1}^k + dt/2 [ (A x^k)_{m-1} + (A x~)_m ] + D_m(t_k),
+    D_m(t_k) = int_0^dt c(s_{m-1} + theta) y(t_k + theta - tau(s_{m-1} + theta)) dtheta,
 
-with ``S~`` evaluated on the Euler predictor. The delay state is the history of
+the integral term ``A x`` by Heun's method (second order, ``x~`` the Euler predictor) and the delayed
+term ``D_m`` by quadrature against the history (:class:`DelayedSource`, the default
+``QUADRATURE``): composite 2-point Gauss in ``theta`` on sub-intervals over which the delayed time moves
+by at most half a step. Along a characteristic the delayed time ``t - tau(s)`` moves at the rate
+``1 - tau'(s)``, 65 steps per step near ``s = 1`` for the steepest delays of the paper's D1 family;
+Heun's two end points (``HEUN``, the plant before issue 17) miss that, and the sampled exact law then
+drifts to 10 % of ``||x0||`` on such a delay where the quadrature leaves ``1e-6`` (docs/results/sensitivity.md).
+The delay state is the history of
 ``y(t) = x(1, t)`` (``y = 0`` for ``t < 0``), read by linear interpolation in time; the
 2-D ``u(s, r, t) = y(t - tau(s) (1 - r))`` is *sampled* from it onto the published grid, and
 ``x`` is sampled by striding, for the controller.
@@ -21,13 +29,39 @@ Sensors (``scenario.sensor``):
   law's quadrature sees them at full weight: with ``|K(0, 1)| ~ 15`` in D2 that feedback
   path has gain above one and the loop diverges on a fine plant. Averaging removes it
   (README, "Sensitivity of the sampled law").
+
+Delay state (``scenario.delay_state_kind``):
+
+- ``"history"`` (the default for this plant): the observation carries the outlet history itself,
+  the last ``H = history_length(max tau, 1/M)`` samples of ``y`` at the plant's own step
+  (:class:`pide.delay_state.OutletHistory`, zeros before ``t = 0``), and ``u`` is an empty (0, 0)
+  array: the (n+1)^2 grid is not computed. The sensor setting applies to ``x`` only; the history
+  is ``y`` itself (a point value at the outlet, already at the plant's resolution).
+- ``"grid"``: ``u`` on the published grid as above, ``history`` None.
 """
 
 from __future__ import annotations
 
+import enum
+
 import numpy as np
 
+from pide.delay_state import DelayStateKind, OutletHistory, history_length, recent_samples
 from plant_sim.base import Observation, check_control, integral_matrix
+
+#: ``Observation.u`` when the plant publishes the outlet history instead of the grid
+_NO_GRID = np.zeros((0, 0))
+_NO_GRID.flags.writeable = False
+
+
+class DelayedSource(str, enum.Enum):
+    """How the plant integrates the delayed term ``c(s) y(t - tau(s))`` over one step along a characteristic."""
+
+    QUADRATURE = "quadrature"   #: composite Gauss against the history, the delayed time resolved to half a step
+    HEUN = "heun"               #: the trapezoid of the two end points (the plant before issue 17, bit for bit)
+
+
+_GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
 
 
 class _Lag:
@@ -93,6 +127,8 @@ class CharacteristicsPlant:
     scenario : Scenario
         Validated scenario with ``scheme == "characteristics"``; ``plant_cells`` = M, a
         multiple of the published ``n``.
+    delayed_source : DelayedSource or str
+        How the delayed term is integrated over a step (module docstring); default ``QUADRATURE``.
 
     Notes
     -----
@@ -102,7 +138,12 @@ class CharacteristicsPlant:
 
     scheme = "characteristics"
 
-    def __init__(self, scenario):
+    def __init__(self, scenario, delayed_source: DelayedSource | str = DelayedSource.QUADRATURE):
+        try:
+            self.delayed_source = DelayedSource(delayed_source)
+        except ValueError:
+            raise ValueError(f"delayed_source must be one of {[d.value for d in DelayedSource]}, "
+                             f"got {delayed_source!r}") from None
         sc = scenario if scenario._checked else scenario.validate()
         self.scenario = sc
         self.n = sc.n
@@ -118,13 +159,20 @@ class CharacteristicsPlant:
         self._c = np.asarray(sc.problem.c(self.s_plant), dtype=float)
         tau_plant = np.asarray(sc.problem.tau(self.s_plant), dtype=float)
         self._delay = _Lag(tau_plant, self.dt)
+        if self.delayed_source is DelayedSource.QUADRATURE:
+            self._source_nodes(sc)
         r = self.s
         self._u_lag = _Lag((self.tau[:, None] * (1.0 - r[None, :])).ravel(), self.dt)
         self._capacity = sc.steps * self.substeps + 2
         self.sensor = sc.sensor
+        self.delay_state = sc.delay_state_kind
+        #: history samples published with each state (H), 0 with the grid delay state
+        self.history_length = (history_length(sc.problem.profile.tau_max, self.dt)
+                               if self.delay_state is DelayStateKind.HISTORY else 0)
         if self.sensor == "average":
             self._Ax = _hat_average_matrix(self.n, self.M)
-            self._Hu, self._window = _lag_average_matrix(self.tau, r, self.n, self.dt)
+            if self.delay_state is DelayStateKind.GRID:
+                self._Hu, self._window = _lag_average_matrix(self.tau, r, self.n, self.dt)
         self.reset()
 
     def reset(self) -> None:
@@ -141,22 +189,49 @@ class CharacteristicsPlant:
         return self.k * self.control_period
 
     def observe(self) -> Observation:
-        """The state on the published grid, point-sampled or averaged per ``sensor`` (copies)."""
+        """The state on the published grid, point-sampled or averaged per ``sensor`` (copies).
+
+        With the ``history`` delay state the observation carries the outlet history (module docstring)
+        and an empty ``u``.
+        """
+        x = self._Ax @ self.xs if self.sensor == "average" else self.xs[:: self.stride].copy()
+        if self.delay_state is DelayStateKind.HISTORY:
+            H = self.history_length
+            hist = OutletHistory(recent_samples(self.y, self.j, H), self.dt, t=self.j * self.dt)
+            return Observation(self.k, self.t, self.tau.copy(), x, _NO_GRID, history=hist)
         if self.sensor == "average":
-            x = self._Ax @ self.xs
             j, W = self.j, self._window
             recent = self.y[max(0, j - W + 1): j + 1][::-1]  # y(t_j - c dt), c = 0, 1, ...
             u = (self._Hu[:, : recent.size] @ recent).reshape(self.n + 1, self.n + 1)
         else:
-            x = self.xs[:: self.stride].copy()
             u = self._u_lag(self.y, self.j).reshape(self.n + 1, self.n + 1)
         return Observation(self.k, self.t, self.tau.copy(), x, u)
+
+    def _source_nodes(self, sc) -> None:
+        """Nodes of ``D_m`` for m = 1..M: owner cell, weight (Gauss weight x c) and lag ``tau(s) - theta`` from t_k."""
+        dt, s = self.dt, self.s_plant
+        sweep = np.abs(np.diff(np.asarray(sc.problem.tau(s), dtype=float)) - dt)  # delayed-time move over a step
+        parts = np.maximum(1, np.ceil(2.0 * sweep / dt - 1e-9).astype(np.intp))   # at most dt/2 per part
+        cell = np.repeat(np.arange(1, self.M + 1), parts)
+        first = np.concatenate([[0], np.cumsum(parts)[:-1]])
+        local = np.arange(cell.size) - first[cell - 1]
+        width = dt / parts[cell - 1]
+        theta = ((local[:, None] + _GL_X[None, :]) * width[:, None]).ravel()
+        cell = np.repeat(cell, 2)
+        sq = s[cell - 1] + theta
+        self._d_cell = cell
+        self._d_weight = np.repeat(0.5 * width, 2) * np.asarray(sc.problem.c(sq), dtype=float)
+        self._d_lag = _Lag(np.asarray(sc.problem.tau(sq), dtype=float) - theta, dt)
 
     def _source(self, x: np.ndarray, j: int) -> np.ndarray:
         return self._A @ x + self._c * self._delay(self.y, j)
 
+    def _delayed_integral(self, j: int) -> np.ndarray:
+        """``D_m(t_j)`` for m = 0..M (0 at the inlet), shape (M+1,); needs ``y[j + 1]`` (its provisional value)."""
+        return np.bincount(self._d_cell, weights=self._d_weight * self._d_lag(self.y, j), minlength=self.M + 1)
+
     def step(self, U: float) -> None:
-        """Hold ``U`` on the boundary for one control period and advance (Heun along characteristics).
+        """Hold ``U`` on the boundary for one control period and advance along the characteristics.
 
         Raises
         ------
@@ -171,15 +246,19 @@ class CharacteristicsPlant:
                 self.y = np.concatenate([self.y, np.zeros(self.y.size)])
             x = self.xs
             x[0] = U
-            S0 = self._source(x, j)
+            Ax0 = self._A @ x
+            S0 = Ax0 + self._c * self._delay(self.y, j)
             pred = np.empty_like(x)
             pred[0] = U
             pred[1:] = x[:-1] + dt * S0[:-1]
             self.y[j + 1] = pred[-1]  # provisional, for lags shorter than dt
-            S1 = self._source(pred, j + 1)
             new = np.empty_like(x)
             new[0] = U
-            new[1:] = x[:-1] + 0.5 * dt * (S0[:-1] + S1[1:])
+            if self.delayed_source is DelayedSource.HEUN:
+                S1 = self._source(pred, j + 1)
+                new[1:] = x[:-1] + 0.5 * dt * (S0[:-1] + S1[1:])
+            else:
+                new[1:] = x[:-1] + 0.5 * dt * (Ax0[:-1] + (self._A @ pred)[1:]) + self._delayed_integral(j)[1:]
             self.xs = new
             self.y[j + 1] = new[-1]
             self.j = j + 1

@@ -1,4 +1,8 @@
-"""The closed loop in one process: plant, sampled state, controller, sample and hold."""
+"""The closed loop in one process: plant, sampled state, controller, sample and hold.
+
+The controller is given the plant's delay state (``Observation.delay_state``): the grid ``u``, or the
+outlet history when the plant publishes one (``scenario.delay_state_kind == "history"``).
+"""
 
 from __future__ import annotations
 
@@ -8,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pide.norms import l2_norm
+from pide.norms import is_diverged, l2_norm
 from plant_sim import make_plant
 
 
@@ -31,7 +35,10 @@ class Trajectory:
     wall_s : float
         Wall time of the whole loop.
     u : ndarray, shape (K+1, n+1, n+1) or None
-        The published u at each sample, when asked for.
+        The published u at each sample, when asked for and the plant publishes the grid.
+    history : ndarray, shape (K+1, H) or None
+        The published outlet history ``y`` at each sample (oldest first), when asked for and the plant
+        publishes one; its spacing is ``extra["history_dt"]``.
     """
 
     t: np.ndarray
@@ -43,6 +50,7 @@ class Trajectory:
     wall_s: float
     u: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    history: np.ndarray | None = None
 
     def x_norm(self) -> np.ndarray:
         """L2 norm of x on [0, 1] at each sample (trapezoid), shape (K+1,)."""
@@ -50,7 +58,7 @@ class Trajectory:
 
 
 def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: bool = False,
-             tau_observed=None) -> Trajectory:
+             tau_observed=None, stop_bound: float | None = None) -> Trajectory:
     """Run the closed loop of ``scenario`` under ``backend`` from t = 0 to T.
 
     Parameters
@@ -61,11 +69,16 @@ def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: b
     plant : optional
         A plant to use instead of ``make_plant(scenario)`` (it is reset first).
     keep_u : bool
-        Also keep u at every sample (memory ``(K+1) (n+1)^2`` floats).
+        Also keep the delay state at every sample: u (memory ``(K+1) (n+1)^2`` floats) with the grid
+        delay state, the history y (``(K+1) H`` floats) with the history one.
     progress : bool
         Show a tqdm progress bar.
     tau_observed : ndarray, shape (n+1,), optional
         The delay the controller is given instead of the true one (e.g. noisy samples).
+    stop_bound : float, optional
+        Stop when ``||x||`` (L2 on [0, 1]) exceeds it or is not finite: the loop diverged. The trajectory then
+        ends at that sample and ``extra["diverged_at"]`` is its time (a node's bound:
+        :func:`pide.norms.divergence_bound`).
 
     Returns
     -------
@@ -82,7 +95,9 @@ def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: b
     K = sc.steps
     n = sc.n
     xs = np.empty((K + 1, n + 1))
-    us = np.empty((K + 1, n + 1, n + 1)) if keep_u else None
+    H = int(getattr(plant, "history_length", 0))
+    us = np.empty((K + 1, n + 1, n + 1)) if keep_u and not H else None
+    hs = np.empty((K + 1, H)) if keep_u and H else None
     U = np.empty(K)
     ctl = np.empty(K)
     it = range(K)
@@ -96,26 +111,41 @@ def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: b
     for k in it:
         obs = plant.observe()
         xs[k] = obs.x
-        if keep_u:
+        if us is not None:
             us[k] = obs.u
+        if hs is not None:
+            hs[k] = obs.history.y
         tau = obs.tau if tau_observed is None else tau_observed
         t0 = clock()
-        Uk = backend.control(tau, obs.x, obs.u)
+        Uk = backend.control(tau, obs.x, obs.u if obs.history is None else obs.history)
         ctl[k] = clock() - t0
         if not math.isfinite(Uk):
             raise ValueError(f"backend {getattr(backend, 'name', backend)!r} returned non-finite U = {Uk} "
                              f"at t = {obs.t:.6g} (step {k}); it was not applied")
         plant.step(Uk)
         U[k] = Uk
+        if stop_bound is not None and is_diverged(l2_norm(plant.observe().x), stop_bound):
+            K = k + 1
+            break
         if bar is not None and (k % 50 == 0 or k == K - 1):
             bar.n = k + 1
             bar.refresh()
     obs = plant.observe()
     xs[K] = obs.x
-    if keep_u:
+    if us is not None:
         us[K] = obs.u
+    if hs is not None:
+        hs[K] = obs.history.y
     wall = clock() - t_start
     if bar is not None:
         bar.close()
     t = np.arange(K + 1) * sc.control_period
-    return Trajectory(t=t, x=xs, U=U, domain=sc.domain, scheme=sc.scheme, control_s=ctl, wall_s=wall, u=us)
+    extra = {"history_dt": plant.dt} if hs is not None else {}
+    if K < sc.steps:
+        extra["diverged_at"] = float(t[K])
+        xs, U, ctl = xs[:K + 1], U[:K], ctl[:K]
+        us = us[:K + 1] if us is not None else None
+        hs = hs[:K + 1] if hs is not None else None
+    return Trajectory(t=t, x=xs, U=U, domain=sc.domain, scheme=sc.scheme, control_s=ctl, wall_s=wall, u=us,
+                      history=hs, extra=extra)
+

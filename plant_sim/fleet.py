@@ -16,18 +16,62 @@ from __future__ import annotations
 
 import heapq
 import threading
-import time
-from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from pide.families import random_scenario
+from plant_sim.batch import BatchMember, UpwindBatch, batch_key
 from plant_sim.node import PlantRun, PlantSettings
 from services import keys, schema
-from services.enums import NodeStatus, RunMode
+from services.enums import NodeName, NodeStatus, RunMode
 from services.node import Node, NodeResult
 
-NODE = "plant"
+__all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "SUMMARY_GRACE_S", "GROUP_SIZE"]
+
+#: plants ticked together (one array operation, their states published back to back); groups are spread over
+#: the period, so the controller gets bursts of at most this many states
+GROUP_SIZE = 10
+
+
+@dataclass
+class TickGroup:
+    """Plants that tick at the same instant.
+
+    Attributes
+    ----------
+    runs : list of PlantRun
+    batch : UpwindBatch or None
+        Their plants as one batch (upwind plants of one :func:`~plant_sim.batch.batch_key`); None: stepped one
+        by one (e.g. characteristics plants).
+    active : list of bool
+        Which runs still tick (a run ends at its last step, or when it diverges).
+    """
+
+    runs: list
+    batch: UpwindBatch | None = None
+    active: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.active = [True] * len(self.runs)
+
+    def tick(self, k: int) -> bool:
+        """Tick k of every active run: choose the controls, step (as one batch), publish; False when all ended."""
+        if self.batch is None:
+            for i, r in enumerate(self.runs):
+                if self.active[i]:
+                    self.active[i] = r.realtime_tick(k)
+            return any(self.active)
+        U = np.zeros(len(self.runs))
+        for i, r in enumerate(self.runs):
+            if self.active[i]:
+                U[i] = r.realtime_choose(k)
+        with np.errstate(over="ignore", invalid="ignore"):   # a diverged member's row may overflow; it has ended
+            self.batch.step(U)
+        for i, r in enumerate(self.runs):
+            if self.active[i]:
+                self.active[i] = r.realtime_publish(k, float(U[i]), self.batch.observe(i))
+        return any(self.active)
 #: how long the fleet waits for the controller's summaries after its runs ended [s]
 SUMMARY_GRACE_S = 3.0
 
@@ -64,22 +108,46 @@ class FleetNode(Node):
         Ticks per second of every plant [Hz].
     hold_s : float
         Fallback hold of every plant [s].
+    wait_timeout_s : float
+        How long :meth:`serve` waits for a controller to serve every run first [s] (0: not at all).
+    clock, log, bus :
+        As for :class:`services.node.Node` (the clock's ``sleep`` paces the ticks).
     """
 
+    express = False    # many states per tick: let Zenoh batch them
+
     def __init__(self, session, scenarios, prefix: str = "fleet", rate_hz: float = 100.0, hold_s: float = 0.25, *,
-                 clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep, log=None):
-        super().__init__(session, NODE, log=log, clock=clock)
+                 wait_timeout_s: float = 0.0, group_size: int = GROUP_SIZE, clock=None, log=None, bus=None):
+        super().__init__(session, NodeName.PLANT, log=log, clock=clock, bus=bus)
         keys.check_run(prefix)
+        if group_size < 1:
+            raise ValueError(f"group size must be >= 1, got {group_size}")
         width = max(3, len(str(len(scenarios) - 1)))
         self.settings = PlantSettings(mode=RunMode.REALTIME, rate_hz=rate_hz, hold_s=hold_s).validate()
-        self.runs = [PlantRun(self, sc, f"{prefix}/p{i:0{width}d}", self.settings, sleep=sleep)
-                     for i, sc in enumerate(scenarios)]
+        self.groups = self._group(scenarios, prefix, width, group_size)
+        self.runs = sorted((r for g in self.groups for r in g.runs), key=lambda r: r.run)
         self.prefix = prefix
-        self.sleep = sleep
+        self.wait_timeout_s = wait_timeout_s
         self.overruns = 0
         # (run, replica name or "") -> the controller's summary of the run; replicas each send their own
         self.controller_summaries: dict[tuple[str, str], schema.SummaryData] = {}
         self._summaries_cond = threading.Condition()
+
+    def _group(self, scenarios, prefix: str, width: int, group_size: int) -> list[TickGroup]:
+        """Tick groups of at most ``group_size`` plants; upwind plants of one batch key share an array batch."""
+        by_key: dict[tuple, list[int]] = {}
+        for i, sc in enumerate(scenarios):
+            by_key.setdefault(batch_key(sc) if sc.scheme == "upwind" else ("single", i), []).append(i)
+        groups = []
+        for key, idx in by_key.items():
+            for start in range(0, len(idx), group_size):
+                chunk = idx[start:start + group_size]
+                batch = UpwindBatch([scenarios[i] for i in chunk]) if key[0] != "single" else None
+                runs = [PlantRun(self, scenarios[i], f"{prefix}/p{i:0{width}d}", self.settings,
+                                 plant=BatchMember(batch, j) if batch is not None else None)
+                        for j, i in enumerate(chunk)]
+                groups.append(TickGroup(runs, batch))
+        return groups
 
     def start(self) -> None:
         """Declare every run's entities and the subscriber of the controller's summaries."""
@@ -96,38 +164,41 @@ class FleetNode(Node):
                 self.controller_summaries[(run, str(s.stats.get("replica") or ""))] = s
                 self._summaries_cond.notify_all()
 
-        self.subscribe(keys.end(f"{self.prefix}/*", "controller"), on_summary, "controller summaries")
+        self.subscribe(keys.end(f"{self.prefix}/*", NodeName.CONTROLLER), on_summary, "controller summaries")
 
     def wait_for_controllers(self, timeout: float, stop: threading.Event | None = None) -> list[str]:
         """Block until a controller's liveliness token exists for every run; return the runs still without one."""
-        want = {r.run for r in self.runs}
-        served: set[str] = set()
-        cond = threading.Condition()
 
-        def on_change(node, alive, key):
-            if node != "controller":
-                return
-            with cond:
-                (served.add if alive else served.discard)(keys.parse(key)[0])
-                cond.notify_all()
+        def hint(missing) -> str:
+            where = self.bus.describe() if self.bus is not None else "its session"
+            return (f"no controller serves {len(missing)} of {len(self.runs)} runs yet; this fleet: {where}; start "
+                    f"pide controller --runs '{self.prefix}/*'" + (self.bus.join_hint() if self.bus is not None else ""))
 
-        self.watch_alive(f"{self.prefix}/*", on_change)
-        deadline = time.monotonic() + timeout
-        with cond:
-            while not want <= served and time.monotonic() < deadline and not (stop is not None and stop.is_set()):
-                cond.wait(min(0.25, max(0.0, deadline - time.monotonic())))
-            return sorted(want - served)
+        want = {(r.run, NodeName.CONTROLLER.value) for r in self.runs}
+        return sorted(run for run, _ in self.wait_alive(f"{self.prefix}/*", want, timeout, stop, hint))
 
     def serve(self, stop: threading.Event | None = None) -> NodeResult:
-        """Tick every plant to its T (phases spread over the period); publish each run's summary."""
+        """Wait for the controllers (``wait_timeout_s``), then tick every plant to its T; publish each run's summary."""
+        if self.wait_timeout_s > 0:
+            missing = self.wait_for_controllers(self.wait_timeout_s, stop)
+            if missing:
+                hint = self.bus.join_hint() if self.bus is not None else ""
+                return NodeResult(NodeStatus.TIMEOUT, f"no controller serves {len(missing)} of {len(self.runs)} runs "
+                                  f"after {self.wait_timeout_s} s (e.g. {missing[0]}); start one with: pide controller "
+                                  f"--runs '{self.prefix}/*'{hint}")
+        return self.tick_all(stop)
+
+    def tick_all(self, stop: threading.Event | None = None) -> NodeResult:
+        """Tick every group to its T (the groups' phases spread over the period); publish each run's summary."""
         period = int(round(1e9 / self.settings.rate_hz))
         N = len(self.runs)
+        G = len(self.groups)
         t0 = self.clock()
-        wall0 = time.perf_counter()
         heap = []
-        for i, r in enumerate(self.runs):
+        for r in self.runs:
             r.realtime_begin()
-            heap.append((t0 + period + (i * period) // N, i, 1))
+        for i in range(G):
+            heap.append((t0 + period + (i * period) // G, i, 1))
         heapq.heapify(heap)
         status, reason = NodeStatus.OK, ""
         while heap:
@@ -137,16 +208,19 @@ class FleetNode(Node):
             due, i, k = heapq.heappop(heap)
             now = self.clock()
             if now < due:
-                self.sleep((due - now) / 1e9)
+                self.clocks.sleep((due - now) / 1e9)
             elif now - due > period:
                 self.overruns += 1
                 due = now     # re-phase this plant; the schedule does not try to catch up
-            r = self.runs[i]
-            r.realtime_tick(k)
-            if k < r.sc.steps:
+            if self.groups[i].tick(k):
                 heapq.heappush(heap, (due + period, i, k + 1))
-        wall = time.perf_counter() - wall0
-        results = [r.finish(status if r.steps < r.sc.steps else NodeStatus.OK, reason, wall) for r in self.runs]
+        wall = (self.clock() - t0) / 1e9
+        results = [r.finish(status if r.steps < r.sc.steps and r.diverged_at is None else NodeStatus.OK, reason, wall)
+                   for r in self.runs]
+        diverged = [(r.run, res.reason) for r, res in zip(self.runs, results) if res.status is NodeStatus.DIVERGED]
+        if diverged and status is NodeStatus.OK:
+            status = NodeStatus.DIVERGED
+            reason = f"{len(diverged)} of {N} runs diverged (e.g. {diverged[0][0]}: {diverged[0][1]})"
         with self._summaries_cond:
             self._summaries_cond.wait_for(lambda: len({run for run, _ in self.controller_summaries}) >= N,
                                           timeout=SUMMARY_GRACE_S)
@@ -156,9 +230,15 @@ class FleetNode(Node):
             sent = sum(s.published.get(keys.control(r.run), 0) for (run, _), s in summaries.items() if run == r.run)
             published += sent
             lost += max(0, sent - r.controls_received)
+        problems = []
         if len({run for run, _ in summaries}) < N:
             lost = None       # unknown: without every run's controller summary the count would be a guess
-        return NodeResult(status, reason, {
+            # controllers that keep serving (no --exit-on-end) or died send no summary: unknown is said, not failed
+            self.log.warning(f"lost controls unknown: controller summaries arrived for "
+                             f"{len({run for run, _ in summaries})} of {N} runs")
+        elif lost:
+            problems.append(f"{lost} control(s) lost between the controller and the plants")
+        return NodeResult(status, reason, problems=problems, summary={
             "plants": N, "rate_hz": self.settings.rate_hz, "wall_s": wall,
             "states": sum(r.steps + 1 for r in self.runs), "steps": sum(r.steps for r in self.runs),
             "rtt_us": self.histogram_stats("rtt"), "deadline_misses": sum(r.deadline_misses for r in self.runs),
@@ -168,5 +248,6 @@ class FleetNode(Node):
             "controller_summaries": len(summaries),
             "runs_with_controller_summary": len({run for run, _ in summaries}), "rejected_controls": sum(r.rejected for r in self.runs),
             "runs_ok": sum(res.status is NodeStatus.OK for res in results),
+            "runs_diverged": sum(res.status is NodeStatus.DIVERGED for res in results),
             "final_x_norm_max": max(res.summary["final_x_norm"] for res in results) if results else None,
         })

@@ -18,7 +18,12 @@ observation : Dict
     ``s_i = i/n`` [time units]; ``"x"``: Box(-inf, inf, (n+1,), float64), ``x(s_i, t_k)``
     (``x[0]`` is the boundary value held over the previous period); ``"u"``:
     Box(-inf, inf, (n+1, n+1), float64), the delay state ``u(s_i, r_j, t_k) =
-    x(1, t_k - tau(s_i)(1 - r_j))``, ``r_j = j/n``. Dimensionless state units.
+    x(1, t_k - tau(s_i)(1 - r_j))``, ``r_j = j/n``, with the grid delay state; with the outlet history
+    (``delay_state="history"``, the default of the exact-transport plant) ``"history"`` instead:
+    Box(-inf, inf, (H,), float64), ``y(t_k - (H-1-j) dt)`` oldest first at the plant's step ``dt``
+    (:attr:`DelayPIDEEnv.history_dt`), H long enough for the longest delay the scenario (or the family)
+    can have, zeros before t = 0. :meth:`DelayPIDEEnv.delay_state` turns it into what a backend takes.
+    Dimensionless state units.
 action : Box(-U_max, U_max, (1,), float64)
     U, the boundary value ``x(0, t)`` over ``(t_k, t_{k+1}]``; ``U_max = action_bound``
     (default 200, above the largest |U| of the exact law on the paper's families, ~50).
@@ -63,6 +68,7 @@ try:
 except ImportError as exc:  # pragma: no cover - depends on the installation
     raise ImportError("plant_sim.gym_env needs gymnasium: pip install 'pide[gym]'") from exc
 
+from pide.delay_state import DelayStateKind, OutletHistory, history_length
 from pide.families import random_scenario
 from pide.norms import l2_norm
 from pide.scenario import Scenario, load_scenario
@@ -76,6 +82,8 @@ ACTION_BOUND = 200.0
 DIVERGENCE_BOUND = 100.0
 #: default weight rho of U^2 in the cost
 CONTROL_WEIGHT = 0.01
+#: the longest delay of each family (D1: 3 + A2 cos(...), |A2| <= 1; D2: A3 e^{-G3 s}, A3 <= 0.8) [time units]
+FAMILY_TAU_MAX = {"D1": 4.0, "D2": 0.8, "both": 4.0}
 
 
 class Family(str, Enum):
@@ -98,6 +106,8 @@ class DelayPIDEEnv(gymnasium.Env):
         Draw (tau, x0) from the paper's families at every reset; None: the fixed scenario.
     n, T, scheme : optional
         Overrides of the published grid cells, the horizon [time units] and the plant scheme.
+    delay_state : {"grid", "history"} or None
+        The delay state observed (default: the plant's own: history on the exact-transport plant).
     control_weight : float
         rho in the cost ``||x||^2 + rho U^2``.
     action_bound : float
@@ -111,6 +121,7 @@ class DelayPIDEEnv(gymnasium.Env):
 
     def __init__(self, scenario: str | Path | Scenario = "paper-d2", *, family: str | None = None,
                  n: int | None = None, T: float | None = None, scheme: str | None = None,
+                 delay_state: str | None = None,
                  control_weight: float = CONTROL_WEIGHT, action_bound: float = ACTION_BOUND,
                  divergence_bound: float = DIVERGENCE_BOUND, render_mode: str | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -125,10 +136,11 @@ class DelayPIDEEnv(gymnasium.Env):
         except ValueError:
             raise ValueError(f"family must be one of {[f.value for f in Family]} or None, got {family!r}") from None
         if isinstance(scenario, Scenario):
-            base = scenario.with_overrides(n=n, T=T, scheme=scheme)
+            base = scenario.with_overrides(n=n, T=T, scheme=scheme, delay_state=delay_state)
         else:
-            base = load_scenario(scenario, n=n, T=T, scheme=scheme)
+            base = load_scenario(scenario, n=n, T=T, scheme=scheme, delay_state=delay_state)
         self.base = base
+        self.delay_state_kind = base.delay_state_kind
         self.n = base.n
         self.T = base.T
         self.scheme = base.scheme
@@ -137,10 +149,17 @@ class DelayPIDEEnv(gymnasium.Env):
         self.divergence_bound = float(divergence_bound)
         self.render_mode = render_mode
         m = self.n + 1
+        delay_space = {"u": spaces.Box(-np.inf, np.inf, (m, m), np.float64)}
+        self.history_dt = self.history_len = 0
+        if self.delay_state_kind is DelayStateKind.HISTORY:
+            self.history_dt = base.plant_dt()
+            tau_max = (base.problem.profile.tau_max if self.family is None else FAMILY_TAU_MAX[self.family.value])
+            self.history_len = history_length(tau_max, self.history_dt)
+            delay_space = {"history": spaces.Box(-np.inf, np.inf, (self.history_len,), np.float64)}
         self.observation_space = spaces.Dict({
             "tau": spaces.Box(0.0, np.inf, (m,), np.float64),
             "x": spaces.Box(-np.inf, np.inf, (m,), np.float64),
-            "u": spaces.Box(-np.inf, np.inf, (m, m), np.float64),
+            **delay_space,
         })
         self.action_space = spaces.Box(-self.action_bound, self.action_bound, (1,), np.float64)
         self.scenario: Scenario | None = None
@@ -157,10 +176,25 @@ class DelayPIDEEnv(gymnasium.Env):
             domain = "D1" if self.np_random.random() < 0.5 else "D2"
         else:
             domain = self.family.value
-        return random_scenario(self.np_random, domain, T=self.T, n=self.n, scheme=self.scheme)
+        sc, params = random_scenario(self.np_random, domain, T=self.T, n=self.n, scheme=self.scheme)
+        if sc.delay_state_kind is not self.delay_state_kind:
+            sc = sc.with_overrides(delay_state=self.delay_state_kind.value)
+        return sc, params
 
     def _observation(self, obs) -> dict:
-        return {"tau": obs.tau, "x": obs.x, "u": obs.u}
+        if obs.history is None:
+            return {"tau": obs.tau, "x": obs.x, "u": obs.u}
+        y = obs.history.y
+        if y.size < self.history_len:        # a shorter delay than the longest one of the family: older samples 0
+            y = np.concatenate([np.zeros(self.history_len - y.size), y])
+        return {"tau": obs.tau, "x": obs.x, "history": y}
+
+    def delay_state(self, observation: dict, t: float):
+        """The delay state of an observation as a backend takes it: the grid ``u``, or the outlet history at time
+        ``t`` (``info["t"]`` of the same step)."""
+        if "u" in observation:
+            return observation["u"]
+        return OutletHistory(np.asarray(observation["history"]), self.history_dt, t=t)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode at t = 0 (a new draw of (tau, x0) when ``family`` is set).

@@ -33,23 +33,29 @@ import argparse
 import math
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from pide.cli_args import add_scenario_args, scenario_from_args
-from pide.norms import l2_norm
+from pide.delay_state import DelayStateKind
+from pide.norms import divergence_bound, is_diverged, l2_norm
 from plant_sim import make_plant
 from plant_sim.fallback import Fallback, FallbackMode
+from plant_sim.realtime_inbox import SEND_TIMES_KEEP, ControlRoute, RealtimeInbox
 from services import keys, runtime, schema
-from services.enums import LogLevel, NodeStatus, RunMode
+from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role, RunMode
+from services.budget import CpuBudget
 from services.events import EventBook
 from services.node import Node, NodeResult, run_node
 from services.rt_knobs import add_rt_args
 from services.session import add_session_args
 
-NODE = "plant"
+__all__ = ["PlantSettings", "PlantRun", "PlantNode", "LockstepProgress", "add_run_args", "settings_from_args",
+           "configure", "run"]
+
+#: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
+ROLE = Role.PLANT
 
 #: defaults of the run settings (``pide plant`` and ``pide up`` take them from here)
 DEFAULT_RATE_HZ = 200.0
@@ -60,8 +66,6 @@ DEFAULT_WAIT_TIMEOUT_S = 30.0
 DEFAULT_LINGER_S = 0.2
 #: applied controls kept in memory, in a ring buffer allocated once (800 kB); older ones are only counted
 APPLIED_KEEP = 100_000
-#: realtime: send times kept for controls that answer late, in seqs
-SEND_TIMES_KEEP = 256
 
 
 @dataclass
@@ -125,6 +129,14 @@ def add_run_args(parser: argparse.ArgumentParser) -> None:
                              "(default: %(default)s)")
 
 
+def expected_duration_s(scenario, settings: PlantSettings) -> float:
+    """How long a run is expected to take [s of wall time]: ``steps / rate`` in realtime; in lockstep an
+    estimate at 1 ms per step (the loop runs at 700-3000 steps/s on the project's machines)."""
+    if settings.mode is RunMode.REALTIME:
+        return scenario.steps / settings.rate_hz
+    return scenario.steps * 1e-3
+
+
 def settings_from_args(args: argparse.Namespace) -> PlantSettings:
     """Validated :class:`PlantSettings` from parsed options."""
     return PlantSettings(mode=RunMode(args.mode), rate_hz=args.rate, timeout_s=args.timeout, hold_s=args.hold,
@@ -166,47 +178,25 @@ class LockstepProgress:
     reason: str = ""
 
 
-@dataclass
-class RealtimeInbox:
-    """Controls received in realtime, shared between the Zenoh callback and the tick loop.
-
-    Attributes
-    ----------
-    published : int
-        Highest seq published so far (-1 before the first).
-    fresh : dict
-        seq -> U of a valid control answering that seq (only the awaited seq is kept).
-    newest : (recv_ns, seq, u) or None
-        The valid control with the highest seq so far (what the fallback holds).
-    send_times : dict
-        seq -> monotonic send time of the recent states [ns] (round trips of late answers too).
-    """
-
-    published: int = -1
-    fresh: dict[int, float] = field(default_factory=dict)
-    newest: tuple[int, int, float] | None = None
-    send_times: dict[int, int] = field(default_factory=dict)
-    last_rtt_ns: int = -1
-
-
 class PlantRun:
     """One plant's run on a node's session: the plant node hosts one, a fleet many.
 
     Parameters
     ----------
     node : services.node.Node
-        The node whose session, counters and histograms the run uses (its latency goes into the
-        node's ``rtt`` histogram).
+        The node whose session, clock, counters and histograms the run uses (its latency goes
+        into the node's ``rtt`` histogram).
     scenario : pide.scenario.Scenario
     run : str
         Run id.
     settings : PlantSettings
-    sleep : callable
-        ``sleep(seconds)`` of the realtime ticker (injected with the node's clock in tests).
+    plant : optional
+        The plant (default: :func:`plant_sim.make_plant` of the scenario); a fleet passes a member of its
+        :class:`~plant_sim.batch.UpwindBatch`, which it steps itself (:meth:`realtime_choose`,
+        :meth:`realtime_publish`).
     """
 
-    def __init__(self, node: Node, scenario, run: str, settings: PlantSettings | None = None, *,
-                 sleep: Callable[[float], None] = time.sleep):
+    def __init__(self, node: Node, scenario, run: str, settings: PlantSettings | None = None, *, plant=None):
         self.node = node
         self.book = EventBook(clock=node.clock)   # events of this run (a fleet node hosts many runs)
         self.rtt_name = "rtt"                      # the node histogram the round trips go to
@@ -214,8 +204,7 @@ class PlantRun:
         self.sc = scenario
         self.run = keys.check_run(run)
         self.settings = (settings or PlantSettings()).validate()
-        self.sleep = sleep
-        self.plant = make_plant(scenario)
+        self.plant = make_plant(scenario) if plant is None else plant
         # a fixed float64 ring (step k at k % APPLIED_KEEP), not a deque of Python floats: 8 bytes per step
         # instead of 32, allocated at the start, so the plant's memory does not grow over a long run
         self.applied = np.zeros(APPLIED_KEEP)
@@ -226,7 +215,13 @@ class PlantRun:
         self.overruns = 0
         self.republished = 0
         self.fallback = Fallback(int(self.settings.hold_s * 1e9))
+        self.budget = CpuBudget()
         self.last_state_payload = b""
+        obs0 = self.plant.observe()
+        self.x0_norm = l2_norm(obs0.x)
+        self.bound = divergence_bound(self.x0_norm)
+        self.last_norm = self.x0_norm              # the newest finite ||x|| (what the summary reports)
+        self.diverged_at: float | None = None      # plant time at which ||x|| left the bound
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._ls: LockstepProgress | None = None
@@ -236,10 +231,15 @@ class PlantRun:
         self._episode_published = False       # whether the current fallback episode's events are on the bus
         self._episode_hold: tuple | None = None   # (seq, U, held_seq) of a hold event the rate limit kept back
         mode = self.settings.mode
+        hist = getattr(obs0, "history", None)
+        self.delay_state = DelayStateKind.HISTORY if hist is not None else DelayStateKind.GRID
         self.meta_payload = schema.encode_meta(
             run, scenario.to_dict(), n=scenario.n, control_period=scenario.control_period,
             steps=scenario.steps, mode=mode, rate_hz=self.settings.rate_hz if mode is RunMode.REALTIME else 0.0,
-            versions=runtime.versions(), scheme=scenario.scheme, domain=scenario.domain)
+            versions=runtime.versions(), scheme=scenario.scheme, domain=scenario.domain,
+            start_wall_ns=node.wall_ns(), delay_state=self.delay_state,
+            history_len=hist.length if hist is not None else 0, history_dt=hist.dt if hist is not None else 0.0,
+            instance=node.instance)
 
     def _note(self, level: LogLevel, kind: str, text: str, **kw) -> bool:
         return self.node.note(self.run, level, kind, text, book=self.book, **kw)
@@ -270,7 +270,7 @@ class PlantRun:
         self.node.declare_alive(run)
 
     def _on_alive(self, node: str, alive: bool, _key: str) -> None:
-        if node != "controller":
+        if node != NodeName.CONTROLLER:
             return
         with self._cond:
             if alive:
@@ -280,7 +280,7 @@ class PlantRun:
                 self._controller_lost_at = self.node.clock()
             self._cond.notify_all()
 
-    def _reject(self, kind: str, reason: str, text: str, seq: int) -> None:
+    def _reject(self, kind: str, reason: Reason, text: str, seq: int) -> None:
         if kind == "stale_control":
             self.stale += 1
         else:
@@ -290,11 +290,13 @@ class PlantRun:
     def _on_control(self, smp) -> None:
         """Zenoh thread: validate a control, then hand it to the mode's logic (never applies anything invalid)."""
         t = self.node.clock()
+        mark = self.budget.mark()
         try:
             ctrl = schema.decode_control(smp.payload.to_bytes(), run_id=self.run)
         except schema.SchemaError as exc:
             self._reject("rejected_control", exc.reason, f"control rejected, not applied: {exc}", -1)
             return
+        self.budget.lap("decode+validate", mark)
         self.controls_received += 1
         if self.settings.mode is RunMode.LOCKSTEP:
             self._lockstep_on_control(t, ctrl)
@@ -309,48 +311,77 @@ class PlantRun:
             self.node.record(self.rtt_name, rtt_ns)
 
     def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False, attempt: int = 0) -> int:
+        mark = self.budget.mark()
         t_send = self.node.clock()
-        payload = schema.encode_state(self.run, obs.k, obs.t, obs.tau, obs.x, obs.u, u_applied=u_prev,
-                                      last_rtt_ns=last_rtt, send_mono_ns=t_send, final=final, attempt=attempt)
+        hist = getattr(obs, "history", None)
+        payload = schema.encode_state(self.run, obs.k, obs.t, obs.tau, obs.x, hist if hist is not None else obs.u,
+                                      u_applied=u_prev, last_rtt_ns=last_rtt, send_mono_ns=t_send,
+                                      send_wall_ns=self.node.wall_ns(), final=final, attempt=attempt)
+        mark = self.budget.lap("encode", mark)
         self.node.put(keys.state(self.run), payload)
+        self.budget.lap("put", mark)
+        self.budget.count()
         self.last_state_payload = payload
         return t_send
 
-    def _apply(self, U: float) -> None:
+    def _apply(self, U: float):
+        """Step the plant under ``U``; return the new observation (its ``||x||`` checked against the bound)."""
+        mark = self.budget.mark()
         self.plant.step(U)
+        obs = self.plant.observe()
+        self._record_step(U, obs)
+        self.budget.lap("step+observe", mark)
+        return obs
+
+    def _record_step(self, U: float, obs) -> None:
+        """A control period under ``U`` is done and ``obs`` is the new state: keep U, check ``||x||``."""
         self.applied[self.steps % APPLIED_KEEP] = U
         self.steps += 1
+        xn = l2_norm(obs.x)
+        if is_diverged(xn, self.bound):
+            if self.diverged_at is None:
+                self.diverged_at = obs.t
+        else:
+            self.last_norm = xn
+
+    def _diverged_reason(self) -> str:
+        return (f"the loop diverged: ||x|| left the bound {self.bound:.3g} (1e3 x max(||x0||, 1)) at t = "
+                f"{self.diverged_at:.6g} (last finite ||x|| {self.last_norm:.3e}); run stopped")
 
     # ------------------------------------------------------------------ run
     def run_loop(self, stop: threading.Event | None = None) -> NodeResult:
-        """Run the scenario to T (or until ``stop`` / a timeout / a lost controller); publish the summary."""
+        """Run the scenario to T (or until ``stop`` / a timeout / a lost controller / divergence); publish the summary."""
         self.node.put(keys.meta(self.run), self.meta_payload)
-        t0 = time.perf_counter()
+        t0 = self.node.clock()
+        self.budget.restart()
         if self.settings.mode is RunMode.LOCKSTEP:
             status, reason = self._lockstep(stop)
         else:
             status, reason = self._realtime(stop)
-        return self.finish(status, reason, time.perf_counter() - t0)
+        return self.finish(status, reason, (self.node.clock() - t0) / 1e9)
 
     def finish(self, status: NodeStatus, reason: str, wall: float) -> NodeResult:
         """Publish the run's end-of-run summary; return it as a :class:`NodeResult`."""
+        if self.diverged_at is not None and status is not NodeStatus.STOPPED:
+            status, reason = NodeStatus.DIVERGED, self._diverged_reason()
+        self.budget.stop()
         obs = self.plant.observe()
-        final_norm = l2_norm(obs.x)
         s = self.settings
         stats = {
             "mode": s.mode.value, "rate_hz": s.rate_hz if s.mode is RunMode.REALTIME else 0.0, "wall_s": wall,
             "steps_per_s": self.steps / wall if wall > 0 else 0.0, "rtt_us": self.node.histogram_stats(self.rtt_name),
             "rejected_controls": self.rejected, "stale_controls": self.stale,
             "gain_solve_steps": self.gain_solve_steps, "republished": self.republished, "overruns": self.overruns,
-            "controls_received": self.controls_received,
+            "controls_received": self.controls_received, "divergence_bound": self.bound,
+            "diverged_at": self.diverged_at, "delay_state": self.delay_state.value, "cpu": self.budget.report(),
             "scenario": self.sc.name, "n": self.sc.n, "scheme": self.sc.scheme, "domain": self.sc.domain,
             "t_final": obs.t, "steps_planned": self.sc.steps,
         }
         self.node.end(self.run, status, reason, steps=self.steps, deadline_misses=self.deadline_misses,
-                      fallbacks=self.fallback.episodes, final_x_norm=final_norm,
+                      fallbacks=self.fallback.episodes, final_x_norm=self.last_norm,
                       stats={**stats, "events": self.book.summary()})
         summary = {"steps": self.steps, "deadline_misses": self.deadline_misses, "fallbacks": self.fallback.episodes,
-                   "final_x_norm": final_norm, "published": self.node.published_in(self.run), **stats,
+                   "final_x_norm": self.last_norm, "published": self.node.published_in(self.run), **stats,
                    "events": self.book.summary()}
         return NodeResult(status, reason, summary)
 
@@ -368,18 +399,17 @@ class PlantRun:
             k = ls.k
             if ctrl.seq != k:
                 if ctrl.seq < k:
-                    self._reject("stale_control", "older seq",
+                    self._reject("stale_control", Reason.OLDER_SEQ,
                                  f"control answering seq {ctrl.seq} ignored while waiting for seq {k}", k)
                 else:
-                    self._reject("rejected_control", "future seq",
+                    self._reject("rejected_control", Reason.FUTURE_SEQ,
                                  f"control answers seq {ctrl.seq}, which was not published yet (waiting for {k})", k)
                 return
             rtt = t_recv - ls.t_send
             self._record_rtt(rtt, ctrl)
-            self._apply(ctrl.u)  # finite: decode_control rejected anything else
+            obs = self._apply(ctrl.u)  # finite: decode_control rejected anything else
             k += 1
-            obs = self.plant.observe()
-            final = k == self.sc.steps
+            final = k == self.sc.steps or self.diverged_at is not None
             t = self._publish_state(obs, ctrl.u, rtt, final=final)
             ls.k, ls.t_send, ls.t_first, ls.attempt, ls.obs, ls.u_prev, ls.rtt_ns = k, t, t, 0, obs, ctrl.u, rtt
             if final:
@@ -408,7 +438,8 @@ class PlantRun:
                     # no control because the controller is gone: say that, whichever deadline came first
                     ls.status = NodeStatus.PEER_LOST
                     ls.reason = (f"the controller's liveliness token went {(now - lost) / 1e9:.2f} s ago (at seq {k}) "
-                                 f"and did not come back; no valid control for seq {k} within {s.timeout_s} s")
+                                 f"and did not come back; no valid control for seq {k} within {s.timeout_s} s"
+                                 + self.node.expiry_cause())
                     self._note(LogLevel.ERROR, "peer_lost", ls.reason, seq=k, always=True)
                 elif now - ls.t_first > timeout_ns:
                     ls.status = NodeStatus.TIMEOUT
@@ -419,8 +450,8 @@ class PlantRun:
                     self.republished += 1
                     ls.attempt += 1
                     self._note(LogLevel.WARNING, "republish",
-                              f"no control for seq {k} after {(now - ls.t_first) / 1e9:.2f} s: publishing state {k} "
-                              f"again (attempt {ls.attempt})", seq=k, always=True)
+                               f"no control for seq {k} after {(now - ls.t_first) / 1e9:.2f} s: publishing state {k} "
+                               f"again (attempt {ls.attempt})", seq=k, always=True)
                     ls.t_send = self._publish_state(ls.obs, ls.u_prev, ls.rtt_ns, attempt=ls.attempt)
                 else:
                     deadlines = [ls.t_first + timeout_ns]
@@ -436,73 +467,82 @@ class PlantRun:
 
     # ------------------------------------------------------------------ realtime
     def _realtime_on_control(self, t_recv: int, ctrl) -> None:
-        """Realtime, on the Zenoh thread: keep the answer to the awaited seq and the newest valid control."""
+        """Realtime, on the Zenoh thread: route the control (:class:`~plant_sim.realtime_inbox.RealtimeInbox`)."""
         with self._lock:
-            rt = self._rt
-            if ctrl.seq > rt.published:
-                self._reject("rejected_control", "future seq",
-                             f"control answers seq {ctrl.seq}, which was not published yet", rt.published)
-                return
-            sent = rt.send_times.pop(ctrl.seq, None)
-            if sent is None:
-                self._reject("stale_control", "older seq",
-                             f"control answering seq {ctrl.seq} arrived after {SEND_TIMES_KEEP} newer states "
-                             f"or twice; ignored", rt.published)
-                return
-            rtt = t_recv - sent
+            route, rtt = self._rt.on_control(ctrl.seq, ctrl.u, t_recv)
+            published = self._rt.published
+        if route is ControlRoute.FUTURE:
+            self._reject("rejected_control", Reason.FUTURE_SEQ,
+                         f"control answers seq {ctrl.seq}, which was not published yet", published)
+        elif route is ControlRoute.STALE:
+            self._reject("stale_control", Reason.OLDER_SEQ,
+                         f"control answering seq {ctrl.seq} arrived after {SEND_TIMES_KEEP} newer states or twice; "
+                         f"ignored", published)
+        else:
             self._record_rtt(rtt, ctrl)
-            rt.last_rtt_ns = rtt
-            if rt.newest is None or ctrl.seq > rt.newest[1]:
-                rt.newest = (t_recv, ctrl.seq, ctrl.u)
-            if ctrl.seq == rt.published:
-                rt.fresh[ctrl.seq] = ctrl.u
 
     def _publish_realtime(self, obs, u_prev: float, final: bool) -> None:
         with self._lock:
-            rt = self._rt
-            t = self._publish_state(obs, u_prev, rt.last_rtt_ns, final=final)
-            rt.published = obs.k
-            rt.fresh.clear()
-            if not final:
-                rt.send_times[obs.k] = t
-                for old in [q for q in rt.send_times if q < obs.k - SEND_TIMES_KEEP]:
-                    del rt.send_times[old]
+            t = self._publish_state(obs, u_prev, self._rt.last_rtt_ns, final=final)
+            self._rt.on_published(obs.k, t, final)
 
     def realtime_begin(self) -> None:
         """Realtime: publish the RunMeta and state 0 (the ticks that follow are :meth:`realtime_tick`)."""
         self.node.put(keys.meta(self.run), self.meta_payload)
-        self._t0 = time.perf_counter()
         u0 = float(self.sc.problem.x0(np.array([0.0]))[0])
         self._publish_realtime(self.plant.observe(), u0, final=self.sc.steps == 0)
 
-    def realtime_tick(self, k: int) -> None:
-        """Realtime tick k (1..K): apply the control answering state k-1 (or the fallback's), publish state k."""
+    def realtime_choose(self, k: int) -> float:
+        """Realtime tick k (1..K), first half: the control answering state k-1, or the fallback's choice."""
         now = self.node.clock()
         with self._lock:
-            fresh = self._rt.fresh.pop(k - 1, None)
+            fresh = self._rt.take_fresh(k - 1)
             newest = self._rt.newest
         U, tr = self.fallback.tick(now, fresh, newest)
         if tr is not None:
             self._note_transition(tr, k, U, self.settings.hold_s)
-        self._apply(U)
-        self._publish_realtime(self.plant.observe(), U, final=(k == self.sc.steps))
+        return U
+
+    def realtime_publish(self, k: int, U: float, obs) -> bool:
+        """Realtime tick k, second half, after the plant stepped under ``U`` to ``obs``: bookkeeping, state k out.
+
+        Returns False when the run is over at this tick (its last step, or the loop diverged).
+        """
+        self._record_step(U, obs)
+        last = k == self.sc.steps or self.diverged_at is not None
+        self._publish_realtime(obs, U, final=last)
+        return not last
+
+    def realtime_tick(self, k: int) -> bool:
+        """Realtime tick k (1..K): apply the control answering state k-1 (or the fallback's), publish state k.
+
+        Returns False when the run is over at this tick (its last step, or the loop diverged).
+        """
+        U = self.realtime_choose(k)
+        mark = self.budget.mark()
+        self.plant.step(U)
+        obs = self.plant.observe()
+        self.budget.lap("step+observe", mark)
+        return self.realtime_publish(k, U, obs)
 
     def _realtime(self, stop) -> tuple[NodeStatus, str]:
         K = self.sc.steps
         period_ns = int(round(1e9 / self.settings.rate_hz))
-        tick = self.node.clock()
-        self._publish_realtime(self.plant.observe(), float(self.sc.problem.x0(np.array([0.0]))[0]), final=K == 0)
+        clock, sleep = self.node.clock, self.node.clocks.sleep
+        tick = clock()
+        self.realtime_begin()
         for k in range(1, K + 1):
             if stop is not None and stop.is_set():
                 return NodeStatus.STOPPED, f"stopped at seq {k - 1} (signal)"
             tick += period_ns
-            now = self.node.clock()
+            now = clock()
             if now < tick:
-                self.sleep((tick - now) / 1e9)
+                sleep((tick - now) / 1e9)
             elif now - tick > period_ns:
                 self.overruns += 1
                 tick = now  # re-phase; the schedule does not try to catch up
-            self.realtime_tick(k)
+            if not self.realtime_tick(k):
+                break
         return NodeStatus.OK, ""
 
     def _note_transition(self, tr, k: int, U: float, hold: float) -> None:
@@ -519,17 +559,17 @@ class PlantRun:
             self._episode_hold = None
             self._episode_published = True
             self._note(LogLevel.WARNING, "fallback_zero",
-                      f"no valid control for {hold} s (seq {seq}): applying U = 0", seq=seq, always=True)
+                       f"no valid control for {hold} s (seq {seq}): applying U = 0", seq=seq, always=True)
         else:
             self._note(LogLevel.INFO, "recovered",
-                      f"control back at seq {seq} after {tr.misses} missed deadline(s)", seq=seq, value=tr.misses,
-                      always=self._episode_published)
+                       f"control back at seq {seq} after {tr.misses} missed deadline(s)", seq=seq, value=tr.misses,
+                       always=self._episode_published)
             self._episode_hold, self._episode_published = None, False
 
     def _note_hold(self, seq: int, U: float, held_seq: int, hold: float, always: bool) -> bool:
         return self._note(LogLevel.WARNING, "fallback_hold",
-                         f"no control for seq {seq} by its deadline: holding U = {U:.6g} (answer to seq {held_seq}) "
-                         f"for at most {hold} s", seq=seq, value=hold, always=always)
+                          f"no control for seq {seq} by its deadline: holding U = {U:.6g} (answer to seq {held_seq}) "
+                          f"for at most {hold} s", seq=seq, value=hold, always=always)
 
 
 class PlantNode(Node):
@@ -542,20 +582,27 @@ class PlantNode(Node):
     run : str
         Run id.
     settings : PlantSettings
-    clock : callable
-        Monotonic clock [ns].
-    sleep : callable
-        ``sleep(seconds)`` of the realtime ticker (injected with the clock in tests).
+    clock : Clock or callable
+        The node's clocks (a bare callable: the monotonic clock [ns]); its ``sleep`` paces the realtime ticks.
+    wait : list of str
+        Nodes to wait for (liveliness) before the run starts.
+    wait_timeout_s : float
+        How long to wait for them [s].
+    linger_s : float
+        How long to keep the session after the end message, so it drains [s].
     name : str
         Node name (default ``plant``).
     """
 
     def __init__(self, session, scenario, run: str, settings: PlantSettings | None = None, *,
-                 clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
-                 name: str = NODE, log=None):
-        super().__init__(session, name, log=log, clock=clock)
+                 clock=None, name: str = NodeName.PLANT, log=None, bus=None, wait: list[str] | None = None,
+                 wait_timeout_s: float = DEFAULT_WAIT_TIMEOUT_S, linger_s: float = DEFAULT_LINGER_S):
+        super().__init__(session, name, log=log, clock=clock, bus=bus)
         self.run = keys.check_run(run)
-        self.plant_run = PlantRun(self, scenario, run, settings, sleep=sleep)
+        self.plant_run = PlantRun(self, scenario, run, settings)
+        self.wait = list(wait or [])
+        self.wait_timeout_s = wait_timeout_s
+        self.linger_s = linger_s
 
     def start(self) -> None:
         """Declare the run's subscriber, queryable, publisher and liveliness token."""
@@ -564,6 +611,49 @@ class PlantNode(Node):
     def run_loop(self, stop: threading.Event | None = None) -> NodeResult:
         """Run the scenario to T (or until ``stop`` / a timeout / a lost controller); publish the summary."""
         return self.plant_run.run_loop(stop)
+
+    def refuse_taken_run(self) -> NodeResult | None:
+        """A run id whose plant is already alive elsewhere is refused: two plants would publish one run."""
+        others = self.alive_elsewhere(self.run, NodeName.PLANT)
+        if not others:
+            return None
+        return NodeResult(NodeStatus.ERROR, f"run {self.run} already has a live plant (instance {others[0]}); "
+                          f"a second plant would publish the same run: stop it or pick another --run")
+
+    def serve(self, stop: threading.Event | None = None) -> NodeResult:
+        """Wait for the ``wait`` nodes, run the scenario, linger; return the run's result."""
+        taken = self.refuse_taken_run()
+        if taken is not None:
+            return taken
+        sc, settings = self.plant_run.sc, self.plant_run.settings
+        if self.wait:
+            missing = self.wait_for(self.run, self.wait, self.wait_timeout_s, stop)
+            if missing:
+                msg = (f"node(s) {sorted(missing)} not alive on {keys.alive_all(self.run)} after "
+                       f"{self.wait_timeout_s} s")
+                if stop is not None and stop.is_set():
+                    return NodeResult(NodeStatus.STOPPED, "stopped (signal) before the run started")
+                if settings.mode is RunMode.LOCKSTEP:
+                    self.note(self.run, LogLevel.ERROR, "timeout", msg + "; not starting", always=True)
+                    self.end(self.run, NodeStatus.TIMEOUT, msg, final_x_norm=self.plant_run.last_norm)
+                    return NodeResult(NodeStatus.TIMEOUT, msg)
+                self.log.warning(msg + "; starting anyway (realtime)")
+        self.warn_if_certificates_expire(self.run, expected_duration_s(sc, settings))
+        self.log.info(f"run {self.run}: {sc.name} [{sc.domain}] n={sc.n} scheme={sc.scheme} steps={sc.steps} "
+                      f"mode={settings.mode.value} delay state={self.plant_run.delay_state.value}"
+                      + (f" rate={settings.rate_hz} Hz" if settings.mode is RunMode.REALTIME else ""))
+        result = self.run_loop(stop)
+        time.sleep(self.linger_s)
+        s = result.summary
+        self.log.info(f"run {self.run} {result.status.value}: {s['steps']} steps in {s['wall_s']:.3f} s "
+                      f"({s['steps_per_s']:.0f} steps/s), deadline misses {s['deadline_misses']}, "
+                      f"final ||x|| {s['final_x_norm']:.3e}, rtt p50 {s['rtt_us'].get('p50', float('nan')):.1f} us"
+                      + (f": {result.reason}" if result.reason else ""))
+        return result
+
+    def summary(self) -> dict:
+        """The run's statistics (as in its end-of-run summary)."""
+        return {**self.base_stats(), "steps": self.steps}
 
     @property
     def plant(self):
@@ -615,31 +705,12 @@ def _prepare(args):
     return scenario_from_args(args), settings_from_args(args), wait
 
 
-def _serve(session, args, prepared, stop) -> NodeResult:
+def _make(session, args, prepared, bus) -> PlantNode:
     sc, settings, wait = prepared
-    with PlantNode(session, sc, args.run, settings) as node:
-        node.start()
-        if wait:
-            missing = node.wait_for(args.run, wait, args.wait_timeout, stop)
-            if missing:
-                msg = f"node(s) {sorted(missing)} not alive on pide/{args.run}/alive/* after {args.wait_timeout} s"
-                if settings.mode is RunMode.LOCKSTEP:
-                    node.note(args.run, LogLevel.ERROR, "timeout", msg + "; not starting", always=True)
-                    node.end(args.run, NodeStatus.TIMEOUT, msg)
-                    return NodeResult(NodeStatus.TIMEOUT, msg)
-                node.log.warning(msg + "; starting anyway (realtime)")
-        node.log.info(f"run {args.run}: {sc.name} [{sc.domain}] n={sc.n} scheme={sc.scheme} steps={sc.steps} "
-                      f"mode={settings.mode.value}"
-                      + (f" rate={settings.rate_hz} Hz" if settings.mode is RunMode.REALTIME else ""))
-        result = node.run_loop(stop)
-        time.sleep(args.linger)
-    s = result.summary
-    node.log.info(f"run {args.run} {result.status.value}: {s['steps']} steps in {s['wall_s']:.3f} s "
-                  f"({s['steps_per_s']:.0f} steps/s), deadline misses {s['deadline_misses']}, "
-                  f"final ||x|| {s['final_x_norm']:.3e}, rtt p50 {s['rtt_us'].get('p50', float('nan')):.1f} us")
-    return result
+    return PlantNode(session, sc, args.run, settings, bus=bus, wait=wait, wait_timeout_s=args.wait_timeout,
+                     linger_s=args.linger)
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide plant``."""
-    return run_node(NODE, args, _prepare, _serve, print_json=args.json)
+    return run_node(NodeName.PLANT, args, _prepare, _make, role=ROLE, print_json=args.json)

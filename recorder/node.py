@@ -5,20 +5,27 @@ time, publish_time = sender's send time, sequence = seq, zstd chunks flushed at 
 ``--flush-interval`` seconds. Metadata records: ``pide.run`` (from the plant's RunMeta) and
 ``pide.recorder`` (messages recorded / published / lost per key, rejected per reason).
 
-Only what the consumers would accept is recorded on the run's channels: each sample is decoded
-and validated like its consumer does (the type its key carries, the run id of the key, a valid
-node name matching the key for events and summaries). Anything else is counted per reason and
-kept, rate-limited, on the separate channel ``pide/<run>/_rejected`` (JSON: key, reason, size and
-the first bytes, base64), so a flood of forged messages can neither enter the run's data nor
-grow the file without bound.
+Only what the consumers accept is recorded on the run's channels: each sample is decoded and
+validated by the very functions its consumer uses (:mod:`services.schema`, with the run's
+accepted RunMeta for the states: grid size, form of the delay state), plus what the consumers
+check around them: the run id of the key, a node name matching the key for events and
+summaries, the plant instance of the RunMeta for the plant's summary, and one RunMeta per run
+(a later one that describes another run is refused). Anything else is counted per reason and
+kept, rate-limited, on the separate channel ``pide/<run>/_rejected`` (JSON: key, reason, size
+and the first bytes, base64), so a flood of forged messages can neither enter the run's data
+nor grow the file without bound. A value the file cannot hold is refused the same way, never
+a crash.
 
-The file is finished on SIGINT or SIGTERM, or with ``--exit-on-end`` when the run ends: the
-plant's valid ``end/plant`` summary plus the summaries of the other nodes still alive, or the
-plant's liveliness token gone without a summary (then within about a second, reason
-``plant lost``).
+The file is never replaced: ``--out FILE.mcap`` must not exist (``--overwrite`` replaces it);
+``--out DIR/`` writes ``DIR/<run>.mcap``, or ``<run>-2.mcap``, ... when that exists. A recording
+that got no message of its run is not kept. It is finished on SIGINT, SIGTERM or SIGHUP, or
+with ``--exit-on-end`` when the run ends: the plant's valid ``end/plant`` summary plus the
+summaries of the other nodes still alive, or the plant's liveliness token gone without a
+summary (then within about a second, reason ``plant lost``).
 
 Counting: each node's summary lists how many messages it published per key; the recorder
-compares them with what it recorded, so ``lost`` is exact.
+compares them with what it recorded, so ``lost`` is exact, and ``null`` (unknown) when a node
+that published on the run sent no summary.
 """
 
 from __future__ import annotations
@@ -30,20 +37,24 @@ import os
 import queue
 import sys
 import threading
-import time
 from pathlib import Path
 
-from pide.scenario import Scenario
+from pide.errors import InputError, PideError, RecordingError
+from pide.paths import create_exclusive, create_unique, output_dir
 from recorder.mcapfile import McapLog, RejectedChannel
 from services import keys, runtime, schema
-from services.enums import LogLevel, NodeStatus
+from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
 from services.events import EventBook
 from services.node import Node, NodeResult, run_node
 from services.rt_knobs import add_rt_args
 from services.session import add_session_args
 
-NODE = "recorder"
-STOP_GRACE_S = 1.0   # after SIGINT/SIGTERM, wait this long at most for the live nodes' summaries
+__all__ = ["Recorder", "RecorderSettings", "output_path", "configure", "run"]
+
+#: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
+ROLE = Role.RECORDER
+
+STOP_GRACE_S = 1.0   # after a stop signal, wait this long at most for the live nodes' summaries
 PEER_GRACE_S = 0.5   # a plant gone without its summary: wait this long for one in flight
 #: samples waiting to be written, and their payload bytes; beyond either they are dropped and counted (a flood,
 #: a stalled disk). The byte bound is what bounds memory: freed payloads stay in the process's heap, so the
@@ -53,6 +64,8 @@ QUEUE_LIMIT_BYTES = 64 * 2**20
 #: rejected samples kept in the file: a burst, then per second (all are counted)
 REJECTED_BURST, REJECTED_PER_S = 200, 20.0
 REJECTED_BYTES_KEPT = 256
+#: the nodes whose messages the recorder counts against their summaries
+_PRODUCERS = (NodeName.PLANT, NodeName.CONTROLLER)
 
 
 def output_path(out: str, run: str) -> Path:
@@ -61,8 +74,31 @@ def output_path(out: str, run: str) -> Path:
     return p if p.suffix == ".mcap" else p / f"{run.replace('/', '.')}.mcap"
 
 
+class RecorderSettings:
+    """How a recorder ends and flushes.
+
+    Parameters
+    ----------
+    exit_on_end : bool
+        Finish when the run ends.
+    end_grace_s : float
+        After the plant's end, how long to wait for the other nodes' summaries [s].
+    flush_interval_s : float
+        Close the current chunk at least this often [s] (bounds the loss on SIGKILL).
+    max_duration_s : float
+        Stop after this long, 0: no limit [s].
+    """
+
+    def __init__(self, exit_on_end: bool = False, end_grace_s: float = 3.0, flush_interval_s: float = 1.0,
+                 max_duration_s: float = 0.0):
+        self.exit_on_end = exit_on_end
+        self.end_grace_s = end_grace_s
+        self.flush_interval_s = flush_interval_s
+        self.max_duration_s = max_duration_s
+
+
 class Recorder(Node):
-    """Receives samples on a Zenoh callback and writes them from the calling thread.
+    """Receives samples on a Zenoh callback and writes them from the serving thread.
 
     Parameters
     ----------
@@ -70,22 +106,33 @@ class Recorder(Node):
     run : str
         Run id.
     path : Path
-        Output MCAP file.
+        Output MCAP file (created exclusively, or ``file`` already created for it).
     chunk_size : int
         Uncompressed bytes after which a chunk is closed.
+    settings : RecorderSettings
+    file : binary file object, optional
+        ``path`` already created by :func:`pide.paths.create_exclusive`.
+    join : bool
+        Record a run that another recorder already records (default: refuse).
+    live : LiveView, optional
+        The Foxglove live view fed with every sample written (and whose derived channels are written here).
     """
 
-    def __init__(self, session, run: str, path: Path, chunk_size: int = 512 * 1024, *, log=None,
-                 clock=time.monotonic_ns):
-        super().__init__(session, NODE, log=log, clock=clock)
+    def __init__(self, session, run: str, path: Path, chunk_size: int = 512 * 1024, *, log=None, clock=None,
+                 settings: RecorderSettings | None = None, file=None, overwrite: bool = False, join: bool = False,
+                 live=None, bus=None):
+        super().__init__(session, NodeName.RECORDER, log=log, clock=clock, bus=bus)
         self.run = keys.check_run(run)
-        self.path = path
-        self.mcap = McapLog(path, chunk_size=chunk_size)
+        self.path = Path(path)
+        self.settings = settings or RecorderSettings()
+        self.join = join
+        self.mcap = McapLog(self.path, chunk_size=chunk_size, overwrite=overwrite, file=file)
         self.rejected_channel = RejectedChannel(self.mcap, f"{keys.run_prefix(run)}/_rejected")
-        self._keep_rejected = EventBook(burst=REJECTED_BURST, rate_per_s=REJECTED_PER_S, clock=clock)
+        self._keep_rejected = EventBook(burst=REJECTED_BURST, rate_per_s=REJECTED_PER_S, clock=self.clock)
         self.q: queue.Queue = queue.Queue(maxsize=QUEUE_LIMIT)
         self.queued_bytes = 0                  # payload bytes in self.q (under _queue_lock)
         self._queue_lock = threading.Lock()
+        self.meta: schema.MetaData | None = None
         self.summaries: dict[str, schema.SummaryData] = {}
         self.alive_seen: set[str] = set()
         self.alive_now: set[str] = set()
@@ -93,14 +140,17 @@ class Recorder(Node):
         self.rejected = 0
         self.dropped = 0
         self.other_runs = 0   # samples of runs nested under this run id, not recorded
-        self.meta_written = False
-        self.tap = None    # the live view's ``offer(key, payload, log_time_ns)``, called for every sample written
+        self.live = live
+        self.tap = live.offer if live is not None else None   # called for every sample written
+        self.write_error: RecordingError | None = None
+        self.first_state_seq: int | None = None   # > 0: the recorder joined a run in progress
 
+    # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         """Declare the subscriptions (data and liveliness), then the liveliness token."""
 
         def on_sample(smp):
-            self._enqueue((str(smp.key_expr), smp.payload.to_bytes(), time.time_ns()))
+            self._enqueue((str(smp.key_expr), smp.payload.to_bytes(), self.wall_ns()))
 
         self.subscribe(keys.run_all(self.run), on_sample, "recorder subscriber")
         self.watch_alive(self.run, lambda node, alive, _key: self._enqueue(("@alive", node, alive)))
@@ -135,53 +185,87 @@ class Recorder(Node):
             if alive:
                 self.alive_seen.add(node)
                 self.alive_now.add(node)
-                if node == "plant":
+                if node == NodeName.PLANT:
                     self.plant_lost_at = None
             else:
                 self.alive_now.discard(node)
-                if node == "plant" and "plant" not in self.summaries:
+                if node == NodeName.PLANT and NodeName.PLANT not in self.summaries:
                     self.plant_lost_at = self.clock()
             return
         try:
             run, kind, detail = keys.parse(key)
-            if run != self.run:
-                # pide/<run>/** also matches runs nested under this id (a fleet "fleet/p000" under "fleet"):
-                # they are other runs, recorded by their own recorders
-                self.other_runs += 1
-                return
-            type_name = keys.message_type(key)
-            msg = schema.decode_any(type_name, data)
-            if getattr(msg, "run_id", run) != run:
-                raise schema.SchemaError(f"{type_name}: run_id {msg.run_id[:60]!r} on a key of run {run!r}")
-            if kind in ("event", "end") and msg.node != detail:
-                raise schema.SchemaError(f"{type_name}: node {msg.node[:60]!r} on the key of node {detail!r}")
-            if kind == "meta":
-                try:   # what the controller checks before it uses a RunMeta
-                    Scenario.from_dict(msg.scenario).validate()
-                except ValueError as exc:
-                    raise schema.SchemaError(f"run metadata: invalid scenario: {str(exc)[:200]}") from None
-        except ValueError as exc:   # SchemaError, or a key outside the layout
-            self._reject(key, data, t, exc)
+        except ValueError as exc:
+            self._reject(key, data, t, Reason.NOT_A_PIDE_KEY, exc)
             return
-        seq = int(getattr(msg, "seq", 0))
-        send = int(getattr(msg, "send_wall_ns", 0) or getattr(msg, "start_wall_ns", 0))
-        self.mcap.write(key, type_name, data, log_time=t, publish_time=send or t, sequence=seq)
+        if run != self.run:
+            # pide/<run>/** also matches runs nested under this id (a fleet "fleet/p000" under "fleet"):
+            # they are other runs, recorded by their own recorders
+            self.other_runs += 1
+            return
+        try:
+            type_name = keys.message_type(key)
+            msg = self._validate(kind, detail, type_name, data)
+        except schema.SchemaError as exc:
+            self._reject(key, data, t, exc.reason, exc)
+            return
+        except ValueError as exc:      # a key outside the layout
+            self._reject(key, data, t, Reason.NOT_A_PIDE_KEY, exc)
+            return
+        seq, send = schema.send_times(msg)
+        try:
+            self.mcap.write(key, type_name, data, log_time=t, publish_time=send or t, sequence=seq)
+        except RecordingError:
+            raise
+        except ValueError as exc:      # a value the file cannot hold (FieldRangeError): refused like a bad message
+            self._reject(key, data, t, Reason.OUT_OF_RANGE, exc)
+            return
         if self.tap is not None:
             self.tap(key, data, t)
-        if kind == "meta" and not self.meta_written:
+        if kind == "state" and self.first_state_seq is None:
+            self.first_state_seq = seq
+        if kind == "meta" and self.meta is None:
+            self.meta = msg
             self._write_run_metadata(msg)
         elif kind == "end":
             self.summaries[detail] = msg
 
-    def _reject(self, key: str, data: bytes, t: int, exc: Exception) -> None:
+    def _validate(self, kind: str, detail: str | None, type_name: str, data: bytes):
+        """Decode ``data`` as its consumer does; raise :class:`~services.schema.SchemaError` for what it refuses."""
+        msg = schema.decode_any(type_name, data, meta=self.meta)
+        if msg.run_id != self.run:
+            raise schema.SchemaError(f"{type_name}: run_id {msg.run_id[:60]!r} on a key of run {self.run!r}",
+                                     Reason.OTHER_RUN)
+        if kind in ("event", "end") and msg.node != detail:
+            raise schema.SchemaError(f"{type_name}: node {msg.node[:60]!r} on the key of node {detail!r}",
+                                     Reason.WRONG_NODE)
+        if kind == "meta" and self.meta is not None:
+            diff = self.meta.differences(msg)
+            if diff:
+                raise schema.SchemaError(f"run metadata that differs from the run's in {', '.join(diff)}",
+                                         Reason.CONFLICTING)
+        if kind in ("control", "shadow", "state") and self.meta is not None and msg.seq > self.meta.steps:
+            # past the run's last seq: no plant of this run publishes or applies it (a comparison with the newest
+            # recorded state would refuse genuine answers: states and controls arrive on different links)
+            raise schema.SchemaError(f"{kind} for seq {msg.seq}, beyond the run's last seq {self.meta.steps}",
+                                     Reason.FUTURE_SEQ)
+        if kind == "end" and detail == NodeName.PLANT and self.meta is not None and self.meta.instance \
+                and msg.instance != self.meta.instance:
+            raise schema.SchemaError(f"plant summary from instance {msg.instance!r}, but the run's plant is "
+                                     f"{self.meta.instance!r}", Reason.OTHER_INSTANCE)
+        return msg
+
+    def _reject(self, key: str, data: bytes, t: int, reason: Reason | str, exc: Exception) -> None:
         self.rejected += 1
-        reason = exc.reason if isinstance(exc, schema.SchemaError) else "not a pide key"
+        reason = str(reason)
         text = f"not recorded on its channel: sample on {key[:80]!r} ({len(data)} bytes): {exc}"
         self.note(None, LogLevel.WARNING, "rejected_sample", text, reason=reason)
         if self._keep_rejected.admit("rejected", reason, text):
-            self.rejected_channel.write(t, {"key": key[:200], "reason": reason, "error": str(exc)[:300],
-                                            "bytes": len(data),
-                                            "head_b64": base64.b64encode(data[:REJECTED_BYTES_KEPT]).decode()})
+            try:
+                self.rejected_channel.write(t, {"key": key[:200], "reason": reason, "error": str(exc)[:300],
+                                                "bytes": len(data),
+                                                "head_b64": base64.b64encode(data[:REJECTED_BYTES_KEPT]).decode()})
+            except ValueError:   # a time the file cannot hold: counted above, not kept
+                pass
 
     def _write_run_metadata(self, m: schema.MetaData) -> None:
         self.mcap.metadata("pide.run", {
@@ -189,9 +273,10 @@ class Recorder(Node):
             "s": json.dumps(m.s.tolist()), "r": json.dumps(m.r.tolist()),
             "control_period": repr(m.control_period), "steps": str(m.steps), "mode": m.mode.value,
             "rate_hz": repr(m.rate_hz), "scheme": m.scheme, "domain": m.domain,
+            "delay_state": m.delay_state.value, "history_len": str(m.history_len),
+            "history_dt": repr(m.history_dt), "plant_instance": m.instance,
             "versions": json.dumps(m.versions, sort_keys=True),
         })
-        self.meta_written = True
 
     def drain(self) -> int:
         """Write everything queued now; return how many items were handled."""
@@ -205,22 +290,45 @@ class Recorder(Node):
 
     # ------------------------------------------------------------------ end
     def counts(self) -> dict:
-        """Recorded / published / lost per key (published from the nodes' summaries), rejected, dropped."""
+        """Recorded / published / lost per key (published from the nodes' summaries), rejected, dropped.
+
+        ``lost_total`` is None (unknown) when a producer (plant or controller) was alive on the run or
+        published on it but sent no summary (without its count, a loss could not be seen), and when the
+        recorder joined a run in progress (its first state had seq > 0: what came before is not lost, only
+        not recorded here).
+        """
         recorded = dict(self.mcap.counts)
         published: dict[str, int] = {}
         for s in self.summaries.values():
             for k, v in s.published.items():
                 published[k] = published.get(k, 0) + v
         lost = {k: max(0, v - recorded.get(k, 0)) for k, v in published.items()}
+        producers_seen = {n for n in _PRODUCERS if n in self.alive_seen}
+        for k in recorded:
+            kind = keys.parse(k)[1]
+            producers_seen.add(NodeName.PLANT if kind in ("state", "meta") else
+                               NodeName.CONTROLLER if kind in ("control", "shadow") else None)
+        producers_seen.discard(None)
+        missing = sorted(str(n) for n in producers_seen if n not in self.summaries)
         return {
             "recorded": recorded, "published": published, "lost": lost,
             "recorded_total": sum(recorded.values()),
             "published_total": sum(published.values()),
-            "lost_total": sum(lost.values()),
-            "summaries_from": sorted(self.summaries),
+            "lost_total": None if missing or self.joined_late else sum(lost.values()),
+            "summaries_from": sorted(self.summaries), "summaries_missing": missing,
+            "joined_at_seq": self.first_state_seq if self.joined_late else None,
             "rejected": self.rejected, "rejected_kept": self.rejected_channel.count,
             "dropped_queue_full": self.dropped, "other_runs_ignored": self.other_runs,
         }
+
+    @property
+    def joined_late(self) -> bool:
+        """The first state recorded was not the run's first (the recorder started during the run)."""
+        return bool(self.first_state_seq)
+
+    def summary(self) -> dict:
+        """The recorder's statistics: the counts and the file."""
+        return {"mcap": str(self.path), **self.counts()}
 
     def finish(self, reason: str) -> dict:
         """Write the counts as ``pide.recorder`` metadata, finish the file, publish our summary."""
@@ -234,58 +342,126 @@ class Recorder(Node):
         self.end(self.run, NodeStatus.OK, stats={"mcap": str(self.path), "reason": reason, **c})
         return c
 
-    def loop(self, stop, exit_on_end: bool, end_grace: float, flush_interval: float, max_duration: float,
-             live=None) -> str:
-        """Record until a signal, the end of the run or ``max_duration``; return why it stopped.
-
-        ``live``: a :class:`recorder.foxglove.live.LiveView` whose derived messages are written here too.
-        """
-        t_start = last_flush = time.monotonic()
+    def loop(self, stop: threading.Event) -> str:
+        """Record until a signal, the end of the run or ``max_duration``; return why it stopped."""
+        st = self.settings
+        t_start = last_flush = self.clock()
         end_at = stop_at = None
         while True:
             try:
                 self.handle(self._taken(self.q.get(timeout=0.05)))
                 self.drain()
-                if live is not None:
-                    live.write_pending(self.mcap)
+                if self.live is not None:
+                    self.live.write_pending(self.mcap)
                 self.mcap.sync_closed_chunks()
             except queue.Empty:
                 pass
-            now = time.monotonic()
-            if now - last_flush >= flush_interval:
+            now = self.clock()
+            if now - last_flush >= st.flush_interval_s * 1e9:
                 self.mcap.flush()
                 last_flush = now
             if stop.is_set():
                 # nodes stopped by the same signal (Ctrl-C on a terminal reaches them all) send their summaries
                 # right away: take them, for at most STOP_GRACE_S, so the counts are complete
                 stop_at = stop_at or now
-                waiting = self.alive_now - {NODE} - set(self.summaries)
-                if not waiting or now - stop_at > STOP_GRACE_S:
+                waiting = self.alive_now - {NodeName.RECORDER} - set(self.summaries)
+                if not waiting or now - stop_at > STOP_GRACE_S * 1e9:
                     return "signal"
-            if max_duration and now - t_start > max_duration:
+            if st.max_duration_s and now - t_start > st.max_duration_s * 1e9:
                 return "max-duration"
-            if not exit_on_end:
+            if not st.exit_on_end:
                 continue
-            if "plant" in self.summaries:
+            if NodeName.PLANT in self.summaries:
                 end_at = end_at or now
                 # nodes still alive that have not sent their summary (a dead one sends nothing more)
-                waiting = {n for n in self.alive_seen - {NODE} - set(self.summaries) if n in self.alive_now}
+                waiting = {n for n in self.alive_seen - {NodeName.RECORDER} - set(self.summaries)
+                           if n in self.alive_now}
                 if not waiting:
                     return "end-of-run"
-                if now - end_at > end_grace:
-                    return f"end-of-run (no summary from {sorted(waiting)} within {end_grace} s)"
-            elif self.plant_lost_at is not None and self.clock() - self.plant_lost_at > PEER_GRACE_S * 1e9:
-                return "plant lost (its liveliness token went without an end-of-run summary)"
+                if now - end_at > st.end_grace_s * 1e9:
+                    return f"end-of-run (no summary from {sorted(waiting)} within {st.end_grace_s} s)"
+            elif self.plant_lost_at is not None and now - self.plant_lost_at > PEER_GRACE_S * 1e9:
+                return "plant lost (its liveliness token went without an end-of-run summary)" + self.expiry_cause()
+
+    def refuse_taken_run(self) -> NodeResult | None:
+        """A run that another recorder already records is refused unless ``join``."""
+        if self.join:
+            return None
+        others = self.alive_elsewhere(self.run, NodeName.RECORDER)
+        if not others:
+            return None
+        return NodeResult(NodeStatus.ERROR, f"run {self.run} is already recorded by recorder instance {others[0]}; "
+                          f"add --join to record it a second time (to another file)")
+
+    def serve(self, stop: threading.Event) -> NodeResult:
+        """Record the run (:meth:`loop`), finish the file; return the counts (or why the recording failed)."""
+        taken = self.refuse_taken_run()
+        if taken is not None:
+            self.mcap.discard_if_empty()
+            return taken
+        self.log.info(f"recording {keys.run_all(self.run)} to {self.path}")
+        try:
+            reason = self.loop(stop)
+            self.drain()
+            if self.live is not None:
+                self.log.info(f"live view: {self.live.close(self.mcap)}")
+            if not self.mcap.counts:
+                self.mcap.discard_if_empty() or self.mcap.finish()
+                msg = (f"nothing of run {self.run} was recorded ({reason}); no file kept"
+                       if not self.path.exists() else f"nothing of run {self.run} was recorded ({reason})")
+                self.log.warning(msg)
+                self.end(self.run, NodeStatus.OK, msg, stats=self.counts())
+                return NodeResult(NodeStatus.OK, msg, {"mcap": None, "reason": reason, **self.counts()},
+                                  stopped_is_ok=True)
+            c = self.finish(reason)
+        except RecordingError as exc:
+            self.mcap.finish()
+            # what reached the disk, not what was handed to the writer (a full disk keeps the complete chunks)
+            c = {**self.counts(), "messages_kept": self.mcap.kept_messages()}
+            self.end(self.run, NodeStatus.ERROR, str(exc), stats=c)
+            return NodeResult(NodeStatus.ERROR, str(exc), {"mcap": str(self.path), **c})
+        self.log.info(f"finished {self.path} ({reason}): recorded {c['recorded_total']} messages, published "
+                      f"{c['published_total']}, lost {_shown_lost(c)}, rejected {c['rejected']}")
+        problems = []
+        if c["lost_total"]:
+            problems.append(f"{c['lost_total']} message(s) lost (published by the nodes, not recorded)")
+        return NodeResult(NodeStatus.OK, "", {"mcap": str(self.path), "reason": reason, **c}, stopped_is_ok=True,
+                          problems=problems)
+
+    def close(self) -> None:
+        try:
+            if self.live is not None:
+                self.live.close()
+        finally:
+            if not self.mcap.finished:
+                try:
+                    self.mcap.finish()
+                except RecordingError as exc:
+                    self.log.error(str(exc))
+            super().close()
+
+
+def _shown_lost(c: dict) -> str:
+    if c["lost_total"] is None and c.get("joined_at_seq"):
+        return f"unknown (joined the run at state seq {c['joined_at_seq']})"
+    if c["lost_total"] is None:
+        return f"unknown (no summary from {', '.join(c['summaries_missing'])})"
+    return str(c["lost_total"])
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the recorder's options."""
     parser.add_argument("--out", default="runs/",
-                        help="output directory (file <run>.mcap) or a .mcap path (default: %(default)s)")
+                        help="output directory (file <run>.mcap, or <run>-2.mcap, ... if that exists) or a .mcap "
+                             "path that must not exist (default: %(default)s)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out FILE.mcap (default: refuse)")
     parser.add_argument("--run", default="default", help="run id to record (default: %(default)s)")
+    parser.add_argument("--join", action="store_true",
+                        help="record the run even if another recorder already does (default: refuse)")
     parser.add_argument("--exit-on-end", action="store_true",
                         help="finish the file when the run ends (the plant's end plus the other nodes' summaries, "
-                             "or the plant gone)")
+                             "or the plant gone) (default: record until stopped)")
     parser.add_argument("--end-grace", type=float, default=3.0,
                         help="seconds to wait after the plant's end for the other nodes' summaries (default: %(default)s)")
     parser.add_argument("--flush-interval", type=float, default=1.0,
@@ -309,28 +485,49 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_rt_args(parser)
 
 
-def _prepare(args):
+class _Prepared:
+    """The recorder's output, created before the session opens (so a bad path costs no bus), and its settings."""
+
+    def __init__(self, path: Path, file, settings: RecorderSettings):
+        self.path, self.file, self.settings = path, file, settings
+
+    def discard(self) -> None:
+        """Remove the (still empty) output when the recorder does not start."""
+        try:
+            self.file.close()
+            if self.path.exists() and self.path.stat().st_size == 0:
+                self.path.unlink()
+        except OSError:
+            pass
+
+
+def _prepare(args) -> _Prepared:
     keys.check_run(args.run)
     if not args.flush_interval > 0 or args.chunk_size < 1024:
-        raise ValueError(f"--flush-interval must be > 0 s and --chunk-size >= 1024 bytes, "
+        raise InputError(f"--flush-interval must be > 0 s and --chunk-size >= 1024 bytes, "
                          f"got {args.flush_interval} and {args.chunk_size}")
     if args.end_grace < 0 or args.max_duration < 0:
-        raise ValueError(f"--end-grace and --max-duration must be >= 0 s, got {args.end_grace} and {args.max_duration}")
-    path = output_path(args.out, args.run)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "wb"):   # fail now, with the path, rather than after the session is up
-            pass
-    except OSError as exc:
-        raise ValueError(f"cannot write {path}: {exc.strerror or exc}") from None
+        raise InputError(f"--end-grace and --max-duration must be >= 0 s, got {args.end_grace} and "
+                         f"{args.max_duration}")
     if args.foxglove is not None:
         from recorder.foxglove.live import check_sdk   # only this option needs the Foxglove SDK
 
         check_sdk()
-    return path
+        if not 0 <= args.foxglove <= 65535:
+            raise InputError(f"--foxglove PORT must be in 0..65535, got {args.foxglove}")
+    settings = RecorderSettings(args.exit_on_end, args.end_grace, args.flush_interval, args.max_duration)
+    target = output_path(args.out, args.run)
+    if Path(args.out).suffix == ".mcap":
+        return _Prepared(target, create_exclusive(target, overwrite=args.overwrite, what="recording",
+                                                  take_empty=True), settings)
+    if args.overwrite:
+        raise InputError("--overwrite applies to an --out FILE.mcap; a directory gets a new file name instead")
+    directory = output_dir(args.out, "output directory")
+    path, fh = create_unique(directory, target.stem, ".mcap", what="recording")
+    return _Prepared(path, fh, settings)
 
 
-def _serve(session, args, path, stop) -> NodeResult:
+def _make(session, args, prepared: _Prepared, bus):
     if args.nice > 0:
         # before any thread starts (the live view's): on Linux a thread inherits the niceness it starts with
         try:
@@ -338,40 +535,37 @@ def _serve(session, args, path, stop) -> NodeResult:
         except OSError as exc:
             print(f"pide recorder: could not lower the priority (--nice {args.nice}): {exc}", file=sys.stderr)
     live = None
-    if args.foxglove is not None:
-        from recorder.foxglove.live import LiveViewError, start_live_view
-
-        try:
-            live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}", run=args.run)
-        except LiveViewError as exc:
-            print(f"pide recorder: {exc}", file=sys.stderr)
-            session.close()
-            return NodeResult(NodeStatus.ERROR, str(exc))
-    rec = Recorder(session, args.run, path, args.chunk_size)
     try:
-        if live is not None:
-            rec.tap = live.offer
-            rec.log.info(f"live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
-                         f"layout docs/foxglove/pide-layout.json)")
-        rec.start()
-        rec.log.info(f"recording {keys.run_all(args.run)} to {path}")
-        reason = rec.loop(stop, args.exit_on_end, args.end_grace, args.flush_interval, args.max_duration, live)
-        rec.drain()
-        if live is not None:
-            rec.log.info(f"live view: {live.close(rec.mcap)}")
-        c = rec.finish(reason)
-        rec.log.info(f"finished {path} ({reason}): recorded {c['recorded_total']} messages, "
-                     f"published {c['published_total']}, lost {c['lost_total']}, rejected {c['rejected']}")
-        return NodeResult(NodeStatus.OK, "", {"mcap": str(path), "reason": reason, **c})
-    finally:
+        if args.foxglove is not None:
+            from recorder.foxglove.live import LiveViewError, start_live_view
+
+            try:
+                live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}", run=args.run)
+            except LiveViewError as exc:
+                raise InputError(str(exc)) from None
+        rec = Recorder(session, args.run, prepared.path, args.chunk_size, settings=prepared.settings,
+                       file=prepared.file, join=args.join, live=live, bus=bus)
+    except (PideError, ValueError, OSError):
+        prepared.discard()
         if live is not None:
             live.close()
-        if not rec.mcap.finished:
-            rec.mcap.finish()
-        rec.close()
+        raise
+    if live is not None:
+        rec.log.info(f"live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
+                     f"layout docs/foxglove/pide-layout.json)")
+    return rec
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide recorder``."""
-    return run_node(NODE, args, _prepare, _serve)
+    prepared: list[_Prepared] = []
 
+    def prepare(a):
+        p = _prepare(a)
+        prepared.append(p)
+        return p
+
+    code = run_node(NodeName.RECORDER, args, prepare, _make, role=ROLE)
+    if code == 2 and prepared:
+        prepared[0].discard()    # the session did not open: leave no empty file behind
+    return code

@@ -10,9 +10,14 @@ on the bus (default)
     recorded RunMeta (also served by a queryable) and then every recorded state (re-encoded
     with the new run id, same seq, t, tau, x, u; one per seq) with the original timing
     (``--rate original``, from the recorded publish times), as fast as possible (``--rate max``)
-    or at a fixed rate in Hz; count the live controller's answers and compare them with the
-    recorded U. The last state is flagged final and the replay ends with
-    ``pide/<run>/end/plant``, so a controller started with ``--exit-on-end`` exits.
+    or at a fixed rate in Hz; count the live controller's answers to *its own* states (a control
+    whose echoed send time is not the one of the state the replay sent is not counted) and
+    compare them with the recorded U. The last state is flagged final and the replay ends with
+    ``pide/<run>/end/plant``, so a controller started with ``--exit-on-end`` exits. A run id
+    whose plant is alive (a live run) is refused: the replay never takes over a run.
+
+Recordings of schema version 2 replay unchanged (their states parse with version 3; they carry
+the grid delay state); an outlet-history recording replays its histories.
 
 A truncated or damaged file is replayed as far as it could be read (the output says so);
 nothing readable is an error (exit status 2).
@@ -21,9 +26,9 @@ nothing readable is an error (exit status 2).
 from __future__ import annotations
 
 import argparse
-import json
 import queue
 import sys
+import threading
 import time
 
 import numpy as np
@@ -31,12 +36,17 @@ import numpy as np
 from controller.backends import available, make_backend
 from controller.options import backend_options
 from pide.errors import InputError, PideError
-from pide.scenario import Scenario
+from pide.jsonable import dumps as json_dumps
 from recorder.mcapfile import read_run
 from services import keys, runtime, schema
-from services.enums import LogLevel, NodeStatus, RunMode
-from services.node import Node
-from services.session import add_session_args, open_session, options_from_args
+from services.enums import LogLevel, NodeName, NodeStatus, Role, RunMode
+from services.node import Node, NodeResult, run_node
+from services.session import add_session_args
+
+__all__ = ["ReplayNode", "offline", "configure", "run"]
+
+#: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
+ROLE = Role.PLANT
 
 DEFAULT_WAIT_TIMEOUT_S = 30.0
 DEFAULT_ANSWER_TIMEOUT_S = 2.0
@@ -88,13 +98,13 @@ def offline(log, backend: str, checkpoint: str | None) -> dict:
     """Evaluate ``backend`` on every recorded state; compare with the recorded U and shadows."""
     states, meta = _readable(log)
     states = [s for s in states if not s.final]
-    b = make_backend(backend, **backend_options(backend, Scenario.from_dict(meta.scenario), checkpoint))
+    b = make_backend(backend, **backend_options(backend, meta.spec, checkpoint))
     ours: dict[int, float] = {}
     rejected: list[str] = []
     t0 = time.perf_counter()
     for s in states:
         try:
-            ours[s.seq] = float(b.control(s.tau, s.x, s.u))
+            ours[s.seq] = float(b.control(s.tau, s.x, s.delay))
         except ValueError as exc:
             rejected.append(f"seq {s.seq}: {exc}")
     wall = time.perf_counter() - t0
@@ -108,9 +118,146 @@ def offline(log, backend: str, checkpoint: str | None) -> dict:
     return out
 
 
-def on_bus(log, args) -> dict:
-    """Publish the recorded states as a plant would; collect and compare the answers."""
-    states, meta = _readable(log)
+class ReplayNode(Node):
+    """The plant side of a bus replay: recorded states onto a new run, the live controller's answers counted.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    log : RunLog
+        The recording.
+    run : str
+        Run id of the replay.
+    rate : str
+        ``"original"``, ``"max"`` or a rate in Hz.
+    wait : list of str
+        Nodes to wait for before publishing.
+    wait_timeout_s, answer_timeout_s : float
+        How long to wait for them, and for the last answers after the last state [s].
+    """
+
+    def __init__(self, session, log, run: str, rate: str, wait: list[str], wait_timeout_s: float,
+                 answer_timeout_s: float, *, clock=None, bus=None, human: bool = True):
+        super().__init__(session, NodeName.PLANT, log=runtime.setup_logging("replay"), clock=clock, bus=bus)
+        self.rec = log
+        self.states, self.meta = _readable(log)
+        self.run = keys.check_run(run)
+        self.rate = rate
+        self.wait = wait
+        self.wait_timeout_s = wait_timeout_s
+        self.answer_timeout_s = answer_timeout_s
+        self.human = human
+        m = self.meta
+        self.meta_payload = schema.encode_meta(
+            self.run, m.scenario, n=m.n, control_period=m.control_period, steps=m.steps, mode=RunMode.REPLAY,
+            rate_hz=m.rate_hz, versions=runtime.versions(), scheme=m.scheme, domain=m.domain,
+            start_wall_ns=self.wall_ns(), delay_state=m.delay_state, history_len=m.history_len,
+            history_dt=m.history_dt, instance=self.instance)
+        self.answers: queue.SimpleQueue = queue.SimpleQueue()
+
+    def start(self) -> None:
+        """The control subscriber, the meta queryable and the plant's liveliness token of the replay's run."""
+        run = self.run
+        self.subscribe(keys.control(run), lambda smp: self.answers.put(smp.payload.to_bytes()), "control subscriber")
+        self.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), self.meta_payload), "meta queryable")
+
+    def serve(self, stop: threading.Event) -> NodeResult:
+        """Refuse a live run id, wait for the controller, publish the states, collect the answers."""
+        run = self.run
+        others = self.alive_elsewhere(run, NodeName.PLANT)
+        if others:
+            return NodeResult(NodeStatus.ERROR, f"run {run} has a live plant (instance {others[0]}): a replay never "
+                              f"takes over a live run; pick another --run")
+        self.declare_alive(run)
+        states = self.states
+        if self.wait:
+            where = self.bus.describe() if self.bus is not None else "its session"
+            print(f"pide replay: {len(states)} states of {self.rec.path} as run {run}; waiting up to "
+                  f"{self.wait_timeout_s} s for {', '.join(self.wait)}. Attach one with: pide controller --run {run} "
+                  f"--exit-on-end" + (self.bus.join_hint() if self.bus is not None else "")
+                  + f" (this replay: {where})", file=sys.stderr, flush=True)
+            missing = self.wait_for(run, self.wait, self.wait_timeout_s, stop)
+            if missing:
+                return NodeResult(NodeStatus.TIMEOUT, f"node(s) {sorted(missing)} not alive on "
+                                  f"{keys.alive_all(run)} after {self.wait_timeout_s} s")
+        self.put(keys.meta(run), self.meta_payload)
+        rec_pub = {r.sequence: r.publish_time for r in self.rec.of_kind("state")}
+        sent: dict[int, int] = {}      # seq -> our send time (monotonic ns), which an answer to it echoes
+        t_start = self.clock()
+        first_pub = states[0].send_wall_ns or rec_pub.get(states[0].seq, 0)
+        for i, st in enumerate(states):
+            if stop.is_set():
+                break
+            if self.rate == "original":
+                target = t_start + ((st.send_wall_ns or rec_pub.get(st.seq, first_pub)) - first_pub)
+            elif self.rate == "max":
+                target = 0
+            else:
+                target = t_start + int(i / float(self.rate) * 1e9)
+            now = self.clock()
+            if target > now:
+                self.clocks.sleep((target - now) / 1e9)
+            t_send = self.clock()
+            sent[st.seq] = t_send
+            self.put(keys.state(run), schema.encode_state(
+                run, st.seq, st.t, st.tau, st.x, st.delay, u_applied=st.u_applied, last_rtt_ns=st.last_rtt_ns,
+                final=(i == len(states) - 1), send_mono_ns=t_send, send_wall_ns=self.wall_ns()))
+        wall = (self.clock() - t_start) / 1e9
+        expected = len(states) - 1  # the last one is flagged final and not answered
+        got: dict[int, float] = {}
+        bad = foreign = 0
+        deadline = self.clock() + int(self.answer_timeout_s * 1e9)
+        while self.clock() < deadline and len(got) < expected and not stop.is_set():
+            try:
+                payload = self.answers.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            try:
+                c = schema.decode_control(payload, run_id=run)
+            except schema.SchemaError as exc:
+                bad += 1
+                self.note(run, LogLevel.WARNING, "rejected_control", f"answer ignored: {exc}", reason=exc.reason)
+                continue
+            if sent.get(c.seq) != c.state_send_mono_ns:
+                foreign += 1        # not an answer to a state this replay sent
+                continue
+            got[c.seq] = c.u
+        self.end(run, NodeStatus.OK, steps=len(states) - 1, stats={"replay_of": self.rec.path, "rate": self.rate},
+                 final_x_norm=0.0)
+        time.sleep(0.1)
+        recorded = {c.seq: c.u for c in self.rec.controls()}
+        out = {"mcap": self.rec.path, "mode": "bus", "run": run, "rate": self.rate, "states_sent": len(sent),
+               "answers_expected": expected, "answered": len(got), "bad_answers": bad,
+               "answers_to_other_states": foreign, "send_wall_s": wall, "vs_recorded": _diff(got, recorded),
+               "file_complete": self.rec.complete, "file_error": self.rec.error}
+        if self.human:
+            _print_human(out, self.rec, offline_mode=False)
+        return NodeResult(NodeStatus.STOPPED if stop.is_set() else NodeStatus.OK, "", out)
+
+
+def _num(v, fmt: str = "{:.4g}") -> str:
+    return "-" if v is None else fmt.format(v)
+
+
+def _print_human(out: dict, log, offline_mode: bool) -> None:
+    if not out["file_complete"]:
+        print(f"pide replay: {log.path}: {out['file_error']}; replayed what was readable", file=sys.stderr)
+    v = out["vs_recorded"]
+    head = (f"offline {out['backend']} on {out['states']} states" if offline_mode
+            else f"bus replay as run {out['run']} ({out['rate']}): {out['answered']}/{out['answers_expected']} "
+                 f"answered")
+    if v["compared"]:
+        print(f"{head}; vs recorded U: {v['compared']} compared, max |dU| = {_num(v['max_abs_diff'])}, "
+              f"rms = {_num(v['rms_diff'])}")
+    else:
+        print(f"{head}; no recorded U to compare with")
+    for sb, d in out.get("vs_shadow", {}).items():
+        print(f"  vs recorded shadow {sb}: max |dU| = {_num(d['max_abs_diff'])}, rms = {_num(d['rms_diff'])}")
+
+
+def _prepare(args):
+    log = read_run(args.mcap)
+    _, meta = _readable(log)
     run = keys.check_run(args.run or f"{meta.run_id}-replay")
     if args.rate not in ("original", "max"):
         try:
@@ -119,91 +266,28 @@ def on_bus(log, args) -> dict:
             raise InputError(f"--rate must be 'original', 'max' or a number of Hz, got {args.rate!r}") from None
         if not rate > 0:
             raise InputError(f"--rate must be > 0 Hz, got {rate}")
-    rec_pub = {r.sequence: r.publish_time for r in log.of_kind("state")}
-    meta_payload = schema.encode_meta(run, meta.scenario, n=meta.n, control_period=meta.control_period,
-                                      steps=meta.steps, mode=RunMode.REPLAY, rate_hz=meta.rate_hz,
-                                      versions=runtime.versions(), scheme=meta.scheme, domain=meta.domain)
     wait = [keys.check_chunk(w.strip(), "node name") for w in args.wait_for.split(",") if w.strip()]
-    opts = options_from_args(args)
-    answers: queue.SimpleQueue = queue.SimpleQueue()
-    with Node(open_session(opts), "plant", log=runtime.setup_logging("replay")) as node:
-        node.subscribe(keys.control(run), lambda smp: answers.put(smp.payload.to_bytes()), "control subscriber")
-        node.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), meta_payload), "meta queryable")
-        node.declare_alive(run)
-        if wait:
-            eps = ", ".join(opts.listen + opts.connect) or "(no endpoint)"
-            print(f"pide replay: {len(states)} states of {log.path} as run {run}; waiting up to {args.wait_timeout} s "
-                  f"for {', '.join(wait)} on pide/{run}/alive/*. Attach one with: pide controller --run {run} "
-                  f"--exit-on-end --connect <an endpoint of this replay: {eps}>", file=sys.stderr, flush=True)
-            missing = node.wait_for(run, wait, args.wait_timeout)
-            if missing:
-                raise InputError(f"node(s) {sorted(missing)} not alive on pide/{run}/alive/* after "
-                                 f"{args.wait_timeout} s")
-        node.put(keys.meta(run), meta_payload)
-        t_start = time.monotonic()
-        first_pub = states[0].send_wall_ns or rec_pub.get(states[0].seq, 0)
-        for i, st in enumerate(states):
-            if args.rate == "original":
-                target = t_start + ((st.send_wall_ns or rec_pub.get(st.seq, first_pub)) - first_pub) / 1e9
-            elif args.rate == "max":
-                target = 0.0
-            else:
-                target = t_start + i / float(args.rate)
-            now = time.monotonic()
-            if target > now:
-                time.sleep(target - now)
-            node.put(keys.state(run), schema.encode_state(
-                run, st.seq, st.t, st.tau, st.x, st.u, u_applied=st.u_applied, last_rtt_ns=st.last_rtt_ns,
-                final=(i == len(states) - 1)))
-        wall = time.monotonic() - t_start
-        expected = len(states) - 1  # the last one is flagged final and not answered
-        got: dict[int, float] = {}
-        bad = 0
-        deadline = time.monotonic() + args.answer_timeout
-        while time.monotonic() < deadline and len(got) < expected:
-            try:
-                payload = answers.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            try:
-                c = schema.decode_control(payload, run_id=run)
-                got[c.seq] = c.u
-            except schema.SchemaError as exc:
-                bad += 1
-                node.note(run, LogLevel.WARNING, "rejected_control", f"answer ignored: {exc}", reason=exc.reason)
-        node.end(run, NodeStatus.OK, steps=len(states) - 1, stats={"replay_of": log.path, "rate": args.rate})
-        time.sleep(0.1)
-    recorded = {c.seq: c.u for c in log.controls()}
-    return {"mcap": log.path, "mode": "bus", "run": run, "rate": args.rate, "states_sent": len(states),
-            "answers_expected": expected, "answered": len(got), "bad_answers": bad, "send_wall_s": wall,
-            "vs_recorded": _diff(got, recorded), "file_complete": log.complete, "file_error": log.error}
+    return log, run, wait
 
 
-def _num(v, fmt: str = "{:.4g}") -> str:
-    return "-" if v is None else fmt.format(v)
+def _make(session, args, prepared, bus) -> ReplayNode:
+    log, run, wait = prepared
+    return ReplayNode(session, log, run, args.rate, wait, args.wait_timeout, args.answer_timeout, bus=bus,
+                      human=not args.json)
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide replay``."""
+    if not args.offline:
+        return run_node("replay", args, _prepare, _make, role=ROLE, print_json=args.json)
     try:
         log = read_run(args.mcap)
-        out = offline(log, args.backend, args.checkpoint) if args.offline else on_bus(log, args)
+        out = offline(log, args.backend, args.checkpoint)
     except (PideError, ValueError, OSError) as exc:
         print(f"pide replay: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(out, sort_keys=True))
-        return 0
-    if not out["file_complete"]:
-        print(f"pide replay: {log.path}: {out['file_error']}; replayed what was readable", file=sys.stderr)
-    v = out["vs_recorded"]
-    head = (f"offline {out['backend']} on {out['states']} states" if args.offline
-            else f"bus replay as run {out['run']} ({out['rate']}): {out['answered']}/{out['answers_expected']} answered")
-    if v["compared"]:
-        print(f"{head}; vs recorded U: {v['compared']} compared, max |dU| = {_num(v['max_abs_diff'])}, "
-              f"rms = {_num(v['rms_diff'])}")
+        print(json_dumps(out, sort_keys=True))
     else:
-        print(f"{head}; no recorded U to compare with")
-    for sb, d in out.get("vs_shadow", {}).items():
-        print(f"  vs recorded shadow {sb}: max |dU| = {_num(d['max_abs_diff'])}, rms = {_num(d['rms_diff'])}")
+        _print_human(out, log, offline_mode=True)
     return 0

@@ -8,8 +8,12 @@ Layout (``<run>`` is a run id, ``<node>`` a node name, ``<backend>`` a backend n
     pide/<run>/shadow/<backend>   Control      controller, a shadow backend's U (never applied)
     pide/<run>/event/<node>       Event        any node: fallback, recovery, rejection, gains
     pide/<run>/end/<node>         NodeSummary  any node's last word; end/plant ends the run
-    pide/<run>/alive/<node>       liveliness token of a running node (no payload)
+    pide/<run>/alive/<node>/<instance>  liveliness token of a running node (no payload)
     pide/_replica/<group>/<name>  liveliness token of a controller replica (no payload)
+
+The ``<instance>`` chunk of a token is the node's instance id (:func:`new_instance`), also
+carried in its ``NodeSummary`` (and the plant's in ``RunMeta``): two plants of one run id are two
+tokens, and a summary can be matched to the node that is alive.
 
 Node and backend names are single key chunks: letters, digits, ``_``, ``-``, ``.``, starting
 with a letter or digit. A run id is one to :data:`MAX_RUN_CHUNKS` such chunks joined by ``/``
@@ -20,7 +24,9 @@ key splits unambiguously at its first kind word. A run pattern (``--runs``) may 
 
 from __future__ import annotations
 
+import os
 import re
+import secrets
 
 PREFIX = "pide"
 
@@ -143,9 +149,35 @@ def end(run: str, node: str) -> str:
     return f"{run_prefix(run)}/end/{check_chunk(node, 'node name')}"
 
 
-def alive(run: str, node: str) -> str:
-    """``pide/<run>/alive/<node>`` (liveliness token)."""
-    return f"{run_prefix(run)}/alive/{check_chunk(node, 'node name')}"
+def alive(run: str, node: str, instance: str = "*") -> str:
+    """``pide/<run>/alive/<node>/<instance>`` (liveliness token; ``*``: any instance of the node)."""
+    inst = instance if instance == "*" else check_chunk(instance, "instance id")
+    return f"{run_prefix(run)}/alive/{check_chunk(node, 'node name')}/{inst}"
+
+
+def alive_all(run: str) -> str:
+    """``pide/<run>/alive/*/*``: the tokens of every node of ``run`` (a run id or pattern)."""
+    return f"{run_prefix(run)}/alive/*/*"
+
+
+def parse_alive(key: str) -> tuple[str, str, str]:
+    """``(run, node, instance)`` of a liveliness token key (raises ``ValueError`` for anything else)."""
+    parts = str(key).split("/")
+    if len(parts) < 5 or parts[-3] != "alive":
+        raise ValueError(f"not a pide liveliness token: {str(key)[:80]!r} (expected pide/<run>/alive/<node>/<instance>)")
+    run, kind, node = parse("/".join(parts[:-1]))
+    if kind != "alive" or not _CHUNK.fullmatch(parts[-1]):
+        raise ValueError(f"not a pide liveliness token: {str(key)[:80]!r}")
+    return run, node, parts[-1]
+
+
+def new_instance() -> str:
+    """The instance id of a new node: ``PIDE_INSTANCE`` if set (a launcher such as ``pide up`` names its nodes),
+    else the process id and 48 random bits, one key chunk (e.g. ``4711-9f2c01ab33de``)."""
+    given = os.environ.get("PIDE_INSTANCE")
+    if given:
+        return check_chunk(given, "instance id (PIDE_INSTANCE)")
+    return f"{os.getpid()}-{secrets.token_hex(6)}"
 
 
 def replica(group: str, name: str = "*") -> str:

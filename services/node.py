@@ -1,24 +1,34 @@
-"""One lifecycle for every pide node: session, declarations, counters, events, histograms, summary.
+"""One lifecycle for every pide node: the contract, the session, declarations, counters, events, summary.
 
-A node subclasses :class:`Node` and keeps only its own logic. The base class owns what every
-node repeats:
+The contract (:class:`Node`), as in a managed node of other robotics stacks: a node is built
+with everything it needs (its session, its clock, its settings), then
+
+1. :meth:`Node.start` declares what it listens to and announces itself (liveliness);
+2. :meth:`Node.serve` runs it until its work is done or ``stop`` is set, and returns a
+   :class:`NodeResult` (status, one-line reason, what it prints);
+3. :meth:`Node.summary` is its node-specific statistics (also in its end-of-run summary);
+4. :meth:`Node.close` undeclares everything in reverse order and closes the session.
+
+:func:`run_node` drives these steps for every node command (plant, fleet, controller, recorder,
+replay): logging, validation of the options before any session is opened, signal handling,
+one-line errors with exit status 2, and the exit status from the node's status.
+
+What the base class owns, so that no node repeats it:
 
 - the Zenoh session and every declaration made through it (publishers, subscribers,
-  queryables, liveliness tokens and subscribers), undeclared in reverse order by
-  :meth:`Node.close` (or on leaving a ``with`` block), then the session closed;
+  queryables, liveliness tokens and subscribers), undeclared by :meth:`close`;
+- one :class:`~services.clock.Clock` for every timestamp, deadline and wait;
+- its instance id (:func:`services.keys.new_instance`), in its liveliness tokens and summaries;
 - counted publication (``published``: key -> messages put, reported in the summary, so the
   recorder can say exactly how many were lost);
-- callbacks that never let an exception escape into Zenoh (it is counted as a
-  ``callback_error`` event with its type as the reason);
+- callbacks that never let an exception escape into Zenoh (counted as a ``callback_error`` event);
 - events through an :class:`~services.events.EventBook` (rate limit per kind, every reason
   counted with its first and latest text), logged locally when published;
 - named latency histograms (:func:`services.metrics.new_histogram`);
-- liveliness: :meth:`Node.declare_alive`, :meth:`Node.wait_for` (a liveliness subscriber and a
-  condition, no polling) and :meth:`Node.watch_alive` (called on arrival and departure);
-- the end-of-run :class:`NodeSummary` (:meth:`Node.end`) with status, reason and statistics.
-
-:func:`run_node` is the common entry point of the node commands: logging, signal handling,
-session options, one-line errors with exit status 2, and the exit status from the node's status.
+- liveliness: :meth:`declare_alive`, :meth:`watch_alive` (per node, over all its instances),
+  :meth:`wait_for` (wakes on arrival; says once, after :data:`NOBODY_HINT_S`, who it waits for
+  and what to start) and :meth:`alive_elsewhere` (a run id already taken);
+- the end-of-run ``NodeSummary`` (:meth:`end`) with status, reason, statistics and instance.
 """
 
 from __future__ import annotations
@@ -28,7 +38,6 @@ import logging
 import signal
 import sys
 import threading
-import time
 from collections import Counter
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -37,13 +46,20 @@ from dataclasses import dataclass, field
 import zenoh
 
 from pide.errors import PideError
+from pide.jsonable import dumps as json_dumps
 from services import keys, metrics, rt_knobs, runtime, schema
+from services.clock import Clock, as_clock
 from services.enums import LogLevel, NodeStatus
 from services.events import EventBook
-from services.session import open_session, options_from_args
+from services.session import SessionOptions, open_node_session, options_from_args
+
+__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "NodeResult", "run_node",
+           "stop_on_signals"]
 
 #: exit status of a node command: finished normally / the run failed / bad input before the run
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+#: a node waiting for peers says so (once, one line) after this long [s]
+NOBODY_HINT_S = 5.0
 
 
 @dataclass
@@ -55,38 +71,46 @@ class NodeResult:
     summary: dict = field(default_factory=dict)
     #: servers (controller, recorder) stopped by a signal ended normally; a plant stopped before T did not
     stopped_is_ok: bool = False
+    #: what went wrong although the node ended normally (e.g. messages lost): each makes the exit status 1
+    problems: list[str] = field(default_factory=list)
 
     @property
     def exit_code(self) -> int:
-        """0 for ``ok`` (and ``stopped`` when that is normal); 2 for ``error`` (the node could not serve what
-        it was given); 1 otherwise (the run failed: timeout, lost peer, stopped before its end)."""
+        """0 for ``ok`` (and ``stopped`` when that is normal) without problems; 2 for ``error`` (the node could
+        not serve what it was given); 1 otherwise (the run failed: timeout, lost peer, diverged, stopped before
+        its end, or a problem such as lost messages)."""
         if self.status is NodeStatus.OK or (self.status is NodeStatus.STOPPED and self.stopped_is_ok):
-            return EXIT_OK
+            return EXIT_FAILED if self.problems else EXIT_OK
         return EXIT_USAGE if self.status is NodeStatus.ERROR else EXIT_FAILED
 
 
 class Node:
-    """Base class of the plant, controller and recorder nodes.
+    """Base class of every node: the lifecycle contract and what all nodes share.
 
     Parameters
     ----------
     session : zenoh.Session
         An open session; the node owns it from now on (closed by :meth:`close`).
     name : str
-        Node name, a single key chunk (``plant``, ``controller``, ``recorder``, ...).
+        Node name, a single key chunk (a :class:`~services.enums.NodeName` value).
     log : logging.Logger, optional
         Default: :func:`services.runtime.setup_logging` of ``name``.
-    clock : callable
-        Monotonic clock in ns (injected in tests).
+    clock : Clock or callable
+        The node's clocks (a bare callable is the monotonic clock in ns; injected in tests).
+    bus : SessionOptions, optional
+        How the session was opened (for the hints of :meth:`wait_for`).
     """
 
     def __init__(self, session, name: str, *, log: logging.Logger | None = None,
-                 clock: Callable[[], int] = time.monotonic_ns):
+                 clock: Clock | Callable[[], int] | None = None, bus: SessionOptions | None = None):
         self.session = session
-        self.name = keys.check_chunk(name, "node name")
-        self.log = log or runtime.setup_logging(name)
-        self.clock = clock
-        self.events = EventBook(clock=clock)
+        self.name = keys.check_chunk(str(name), "node name")
+        self.log = log or runtime.setup_logging(self.name)
+        self.clocks = as_clock(clock)
+        self.clock = self.clocks.mono_ns          # the monotonic clock [ns], the one most code reads
+        self.bus = bus
+        self.instance = keys.new_instance()
+        self.events = EventBook(clock=self.clock)
         self.published: Counter[str] = Counter()
         self.histograms: dict[str, object] = {}
         self._hist_lock = threading.Lock()   # HdrHistogram is not safe to read while another thread records
@@ -94,6 +118,22 @@ class Node:
         self._pub_lock = threading.Lock()
         self._stack = ExitStack()
         self._closed = False
+
+    # ------------------------------------------------------------------ the lifecycle contract
+    def start(self) -> None:
+        """Declare subscriptions, queryables and liveliness tokens (nothing by default)."""
+
+    def serve(self, stop: threading.Event) -> NodeResult:  # pragma: no cover - every node implements it
+        """Run until the work is done or ``stop`` is set; publish the end-of-run summaries; return the result."""
+        raise NotImplementedError
+
+    def summary(self) -> dict:
+        """Node-specific statistics (JSON values); the base: events and histograms."""
+        return self.base_stats()
+
+    def wall_ns(self) -> int:
+        """The node's Unix time [ns]."""
+        return self.clocks.wall_ns()
 
     # ------------------------------------------------------------------ declarations
     def _own(self, entity):
@@ -113,25 +153,29 @@ class Node:
 
         return call
 
-    def subscribe(self, key_expr: str, fn: Callable, what: str | None = None):
+    def subscribe(self, key_expr: str, fn: Callable[[zenoh.Sample], None], what: str | None = None):
         """Declare a subscriber calling ``fn(sample)`` on Zenoh's thread (guarded)."""
         cb = zenoh.handlers.Callback(self.guarded(fn, what or f"subscriber {key_expr}"), indirect=False)
         return self._own(self.session.declare_subscriber(key_expr, cb))
 
-    def queryable(self, key_expr: str, fn: Callable, what: str | None = None):
+    def queryable(self, key_expr: str, fn: Callable[[zenoh.Query], None], what: str | None = None):
         """Declare a queryable calling ``fn(query)`` (guarded)."""
         cb = zenoh.handlers.Callback(self.guarded(fn, what or f"queryable {key_expr}"), indirect=False)
         return self._own(self.session.declare_queryable(key_expr, cb))
 
+    #: publishers send each message at once (lowest latency for one loop); a node that publishes many messages
+    #: per tick (a fleet, a controller of many runs) lets Zenoh batch them instead: ~5x less CPU per message
+    express: bool = True
+
     def publisher(self, key: str):
-        """The (cached) publisher of ``key``: reliable, blocking, express (no batching: lowest latency)."""
+        """The (cached) publisher of ``key``: reliable, blocking, and express unless :attr:`express` is off."""
         pub = self._pubs.get(key)
         if pub is None:
             with self._pub_lock:
                 pub = self._pubs.get(key)
                 if pub is None:
                     pub = self._own(self.session.declare_publisher(
-                        key, congestion_control=zenoh.CongestionControl.BLOCK, express=True,
+                        key, congestion_control=zenoh.CongestionControl.BLOCK, express=self.express,
                         reliability=zenoh.Reliability.RELIABLE))
                     self._pubs[key] = pub
         return pub
@@ -143,52 +187,142 @@ class Node:
 
     # ------------------------------------------------------------------ liveliness
     def declare_alive(self, run: str):
-        """Declare this node's liveliness token ``pide/<run>/alive/<name>``."""
-        return self._own(self.session.liveliness().declare_token(keys.alive(run, self.name)))
+        """Declare this node's liveliness token ``pide/<run>/alive/<name>/<instance>``."""
+        return self._own(self.session.liveliness().declare_token(keys.alive(run, self.name, self.instance)))
 
-    def watch_alive(self, run: str, on_change: Callable[[str, bool], None], history: bool = True):
-        """Call ``on_change(node, alive)`` whenever a node of ``run`` (a run id or pattern) appears or goes.
+    def watch_alive(self, run: str, on_change: Callable[[str, bool, str], None], history: bool = True):
+        """Call ``on_change(node, alive, key)`` when a node of ``run`` (a run id or pattern) appears or goes.
 
-        With ``history`` the nodes already alive are reported first.
+        A node is alive while any of its instances' tokens is; ``on_change`` is called when the
+        first instance of a node appears (``alive=True``) and when its last one goes
+        (``alive=False``), per run: ``key`` is the token's key (``keys.parse_alive`` gives
+        ``(run, node, instance)``). With ``history`` the nodes already alive are reported first.
         """
+        instances: dict[tuple[str, str], set[str]] = {}
+        lock = threading.Lock()
 
         def on_sample(smp):
+            key = str(smp.key_expr)
             try:
-                _, _, node = keys.parse(str(smp.key_expr))
+                r, node, inst = keys.parse_alive(key)
             except ValueError:
                 return
-            on_change(node, smp.kind == zenoh.SampleKind.PUT, str(smp.key_expr))
+            put = smp.kind == zenoh.SampleKind.PUT
+            with lock:
+                live = instances.setdefault((r, node), set())
+                before = bool(live)
+                (live.add if put else live.discard)(inst)
+                after = bool(live)
+            if before != after:
+                on_change(node, after, key)
 
         cb = zenoh.handlers.Callback(self.guarded(on_sample, f"liveliness {run}"), indirect=False)
-        return self._own(self.session.liveliness().declare_subscriber(
-            f"{keys.run_prefix(run)}/alive/*", cb, history=history))
+        return self._own(self.session.liveliness().declare_subscriber(keys.alive_all(run), cb, history=history))
+
+    def alive_elsewhere(self, run: str, node: str, timeout: float = 1.0) -> list[str]:
+        """Instance ids of ``node`` already alive on ``run`` other than this one (a liveliness query)."""
+        found = []
+        try:
+            replies = self.session.liveliness().get(keys.alive(run, node), timeout=timeout)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    _, _, inst = keys.parse_alive(str(reply.ok.key_expr))
+                except ValueError:
+                    continue
+                if inst != self.instance:
+                    found.append(inst)
+        except Exception as exc:  # noqa: BLE001 - a failed query is "nobody found", said in the log
+            self.log.debug(f"liveliness query on {keys.alive(run, node)} failed: {exc}")
+        return found
 
     def wait_for(self, run: str, nodes: list[str], timeout: float, stop: threading.Event | None = None) -> set[str]:
         """Block until every node in ``nodes`` of ``run`` is alive; return the missing ones (empty on success).
 
-        Uses a liveliness subscriber and a condition variable: it wakes on arrival, not on a poll.
+        Wakes on arrival (a liveliness subscriber and a condition, no polling). After
+        :data:`NOBODY_HINT_S` seconds without them it logs one line: who is missing, on which
+        key, where this node is reachable and what to start.
         """
-        want = set(nodes)
-        alive: set[str] = set()
+        missing = self.wait_alive(run, {(run, str(n)) for n in nodes}, timeout, stop,
+                                  hint=lambda left: self.nobody_hint(run, sorted({n for _, n in left})))
+        return {n for _, n in missing}
+
+    def wait_alive(self, pattern: str, want: set[tuple[str, str]], timeout: float,
+                   stop: threading.Event | None = None, hint: Callable[[set], str] | None = None) -> set[tuple[str, str]]:
+        """Block until every ``(run, node)`` of ``want`` is alive (runs matching ``pattern``); return the missing.
+
+        ``hint(missing)`` is logged once after :data:`NOBODY_HINT_S` seconds (or ``timeout`` if shorter).
+        """
+        alive: set[tuple[str, str]] = set()
         cond = threading.Condition()
 
-        def on_change(node, is_alive, _key):
+        def on_change(node, is_alive, key):
+            pair = (keys.parse_alive(key)[0], node)
             with cond:
-                (alive.add if is_alive else alive.discard)(node)
+                (alive.add if is_alive else alive.discard)(pair)
                 cond.notify_all()
 
-        sub = self.watch_alive(run, on_change)
-        deadline = time.monotonic() + timeout
+        sub = self.watch_alive(pattern, on_change)
+        t0 = self.clock()
+        hinted = False
         try:
             with cond:
                 while not want <= alive:
-                    left = deadline - time.monotonic()
-                    if left <= 0 or (stop is not None and stop.is_set()):
+                    waited = (self.clock() - t0) / 1e9
+                    if waited >= timeout or (stop is not None and stop.is_set()):
                         break
-                    cond.wait(min(left, 0.25))  # wakes early on arrival; the cap only bounds the stop check
+                    if hint is not None and not hinted and waited >= min(NOBODY_HINT_S, timeout):
+                        hinted = True
+                        self.log.warning(hint(want - alive))
+                    cond.wait(min(timeout - waited, 0.25))  # wakes early on arrival; the cap bounds the stop check
                 return want - alive
         finally:
             _undeclare(sub)
+
+    def nobody_hint(self, run: str, missing: list[str]) -> str:
+        """One line: which nodes of ``run`` are not there, where this node is, and what to start."""
+        where = self.bus.describe() if self.bus is not None else "its Zenoh session"
+        starts = " and ".join(f"pide {m} --run {run}" for m in missing)
+        return (f"waiting for {', '.join(missing)} of run {run} (none alive on {keys.alive_all(run)}); this node: "
+                f"{where}; start {starts}" + (self.bus.join_hint() if self.bus is not None else ""))
+
+    # ------------------------------------------------------------------ secure mode: certificate lifetimes
+    def _role_files(self):
+        bus = self.bus
+        if bus is None or bus.tls_dir is None:
+            return None
+        from services import security
+
+        try:
+            return security.role_files(bus.tls_dir, bus.tls_role, allow_loose_keys=True, warn=lambda _m: None)
+        except (ValueError, OSError):
+            return None
+
+    def warn_if_certificates_expire(self, run: str | None, seconds_ahead: float) -> str | None:
+        """Secure mode: say (an event, and the returned line) when a certificate expires within ``seconds_ahead``."""
+        files = self._role_files()
+        if files is None:
+            return None
+        import datetime as _dt
+
+        from services import security
+
+        until = _dt.datetime.now(_dt.timezone.utc) + _dt.timedelta(seconds=max(0.0, seconds_ahead))
+        line = security.expiry_warning(files, until)
+        if line:
+            self.note(run, LogLevel.WARNING, "certificate_expiry", line, always=True)
+        return line
+
+    def expiry_cause(self) -> str:
+        """Secure mode: ``"; <why>"`` when an expired certificate explains a dropped link, else ""."""
+        files = self._role_files()
+        if files is None:
+            return ""
+        from services import security
+
+        line = security.expired_now(files)
+        return f"; {line}" if line else ""
 
     # ------------------------------------------------------------------ events, histograms, summary
     def note(self, run: str | None, level: LogLevel, kind: str, text: str, *, reason: str = "", seq: int = 0,
@@ -200,14 +334,15 @@ class Node:
         of in the node's own :attr:`events` (a node hosting several runs keeps a book per run).
         Returns whether it was published.
         """
-        if not (book or self.events).admit(kind, reason or kind, text, always=always):
+        reason = str(reason or kind)
+        if not (book or self.events).admit(kind, reason, text, always=always):
             return False
         getattr(self.log, LogLevel(level).value)(f"[{kind}] {text}")
         if run is not None and not self._closed:
             try:
                 self.put(keys.event(run, self.name),
-                         schema.encode_event(run, self.name, level, kind, text, seq=seq, value=value,
-                                             reason=reason or kind))
+                         schema.encode_event(run, self.name, level, kind, text, seq=seq, value=value, reason=reason,
+                                             send_mono_ns=self.clock(), send_wall_ns=self.wall_ns()))
             except Exception as exc:  # noqa: BLE001 - e.g. the session is closing; the event is still counted
                 self.log.debug(f"event not published: {exc}")
         return True
@@ -227,11 +362,11 @@ class Node:
             return metrics.hist_stats(h, scale) if h is not None else {"count": 0}
 
     def base_stats(self) -> dict:
-        """Statistics every node reports: events by kind and reason, histograms (us)."""
+        """Statistics every node reports: events by kind and reason, histograms (us), its instance id."""
         with self._hist_lock:
             # durations in us; histograms of sizes (names ending in "_size") are reported by their node
             hists = {k: metrics.hist_stats(h) for k, h in sorted(self.histograms.items()) if not k.endswith("_size")}
-        return {"events": self.events.summary(), "histograms_us": hists}
+        return {"events": self.events.summary(), "histograms_us": hists, "instance": self.instance}
 
     def published_in(self, run: str) -> dict[str, int]:
         """Messages this node put per key of ``run``."""
@@ -240,9 +375,10 @@ class Node:
 
     def end(self, run: str, status: NodeStatus, reason: str = "", *, stats: dict | None = None, **fields) -> None:
         """Publish this node's NodeSummary on ``pide/<run>/end/<name>`` (not counted in itself)."""
-        payload = schema.encode_summary(run, self.name, status, self.published_in(run), reason=reason,
-                                        stats={**self.base_stats(), **(stats or {})}, **fields)
         try:
+            payload = schema.encode_summary(run, self.name, status, self.published_in(run), reason=reason,
+                                            stats={**self.base_stats(), **(stats or {})}, instance=self.instance,
+                                            send_mono_ns=self.clock(), send_wall_ns=self.wall_ns(), **fields)
             self.publisher(keys.end(run, self.name)).put(payload)
         except Exception as exc:  # noqa: BLE001 - the session may be gone on shutdown
             self.log.warning(f"could not publish the summary of run {run}: {exc}")
@@ -275,34 +411,43 @@ def _undeclare(entity) -> None:
         pass
 
 
+#: signals that end a node the way Ctrl-C does (SIGHUP: the terminal went; the node still finishes its files)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (installed in the main thread)."""
+    """An event set by SIGINT, SIGTERM or SIGHUP (installed in the main thread)."""
     ev = threading.Event()
 
     def _handler(signum, _frame):
         ev.set()
 
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, _handler)
     return ev
 
 
-def run_node(command: str, args: argparse.Namespace, prepare: Callable, serve: Callable, *,
-             print_json: bool = True) -> int:
-    """The entry point of a node command.
+def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_node: Callable, *,
+             role: str | None = None, print_json: bool = True) -> int:
+    """The entry point of a node command: prepare, open the session, then the node's lifecycle.
 
     Parameters
     ----------
     command : str
-        The verb (``plant``, ``controller``, ``recorder``): logger name and message prefix.
+        The verb (``plant``, ``controller``, ``recorder``, ...): logger name and message prefix.
     args : argparse.Namespace
         Parsed options, including the session options of :func:`services.session.add_session_args`.
     prepare : callable
         ``prepare(args) -> object``: validates the options and builds what does not need the bus
-        (scenario, backends). A :class:`~pide.errors.PideError` or ``ValueError`` here is bad input:
-        one line on stderr and exit status 2, before any session is opened.
-    serve : callable
-        ``serve(session, args, prepared, stop) -> NodeResult``: runs the node; it owns the session.
+        (scenario, backends, files). A :class:`~pide.errors.PideError`, ``ValueError`` or
+        ``OSError`` here is bad input: one line on stderr and exit status 2, before any session
+        is opened.
+    make_node : callable
+        ``make_node(session, args, prepared, bus) -> Node``: the node, which owns the session from
+        then on; :func:`run_node` then calls ``start()``, ``serve(stop)`` and ``close()``. It may
+        return a :class:`NodeResult` instead when it refuses to serve (its status gives the exit code).
+    role : str, optional
+        The certificate role of secure mode when ``--tls-role`` is not given (default: ``command``).
     print_json : bool
         Print the result's summary as one JSON line on stdout.
 
@@ -311,12 +456,10 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, serve: C
     int
         0 when the node's status is ``ok``, 1 when the run failed, 2 for bad input.
     """
-    import json
-
     log = runtime.setup_logging(command)
     try:
         prepared = prepare(args)
-        opts = options_from_args(args)
+        opts = options_from_args(args, default_role=role or command)
         knobs = rt_knobs.knobs_from_args(args) if hasattr(args, "fifo") else None
     except (PideError, ValueError, OSError) as exc:
         print(f"pide {command}: {exc}", file=sys.stderr)
@@ -326,27 +469,32 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, serve: C
     # threads (where the callbacks, the hot path, run) inherit them only from the thread that creates them
     applied = rt_knobs.apply(knobs, log) if knobs is not None and knobs.any() else {}
     try:
-        session = open_session(opts)
-    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: e.g. the listen address is in use
-        print(f"pide {command}: cannot open the Zenoh session ({', '.join(opts.listen + opts.connect)}): {exc}",
-              file=sys.stderr)
+        session, opts = open_node_session(opts)
+    except PideError as exc:
+        print(f"pide {command}: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    result: NodeResult = serve(session, args, prepared, stop)
+    log.info(f"Zenoh session {opts.describe()}")
+    try:
+        node = make_node(session, args, prepared, opts)
+    except (PideError, ValueError, OSError) as exc:
+        session.close()
+        print(f"pide {command}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if isinstance(node, NodeResult):
+        result = node
+        session.close()
+    else:
+        with node:
+            node.start()
+            result = node.serve(stop)
     if applied:
         result.summary["rt_knobs"] = applied
     log.info(f"{command} {result.status.value}" + (f": {result.reason}" if result.reason else ""))
+    if result.status is NodeStatus.ERROR and result.reason:
+        print(f"pide {command}: {result.reason}", file=sys.stderr)
+    for problem in result.problems:
+        print(f"pide {command}: {problem}", file=sys.stderr)
     if print_json:
-        print(json.dumps({"status": result.status.value, "reason": result.reason, **result.summary},
-                         sort_keys=True, default=_json_default), flush=True)
+        print(json_dumps({"status": result.status.value, "reason": result.reason, **result.summary},
+                         sort_keys=True), flush=True)
     return result.exit_code
-
-
-def _json_default(v):
-    try:
-        import numpy as np
-
-        if isinstance(v, np.generic):
-            return v.item()
-    except ImportError:  # pragma: no cover
-        pass
-    return str(v)

@@ -7,7 +7,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class State(_message.Message):
-    __slots__ = ("schema_version", "run_id", "seq", "t", "n", "tau", "x", "u", "u_shape", "send_mono_ns", "send_wall_ns", "u_applied", "x_rms", "last_rtt_ns", "final", "attempt")
+    __slots__ = ("schema_version", "run_id", "seq", "t", "n", "tau", "x", "u", "u_shape", "send_mono_ns", "send_wall_ns", "u_applied", "x_rms", "last_rtt_ns", "final", "attempt", "history", "history_dt", "history_t0")
     SCHEMA_VERSION_FIELD_NUMBER: _ClassVar[int]
     RUN_ID_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -24,14 +24,17 @@ class State(_message.Message):
     LAST_RTT_NS_FIELD_NUMBER: _ClassVar[int]
     FINAL_FIELD_NUMBER: _ClassVar[int]
     ATTEMPT_FIELD_NUMBER: _ClassVar[int]
+    HISTORY_FIELD_NUMBER: _ClassVar[int]
+    HISTORY_DT_FIELD_NUMBER: _ClassVar[int]
+    HISTORY_T0_FIELD_NUMBER: _ClassVar[int]
     schema_version: int
     run_id: str
     seq: int
     t: float
     n: int
-    tau: _containers.RepeatedScalarFieldContainer[float]
-    x: _containers.RepeatedScalarFieldContainer[float]
-    u: _containers.RepeatedScalarFieldContainer[float]
+    tau: bytes
+    x: bytes
+    u: bytes
     u_shape: _containers.RepeatedScalarFieldContainer[int]
     send_mono_ns: int
     send_wall_ns: int
@@ -40,7 +43,10 @@ class State(_message.Message):
     last_rtt_ns: int
     final: bool
     attempt: int
-    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., seq: _Optional[int] = ..., t: _Optional[float] = ..., n: _Optional[int] = ..., tau: _Optional[_Iterable[float]] = ..., x: _Optional[_Iterable[float]] = ..., u: _Optional[_Iterable[float]] = ..., u_shape: _Optional[_Iterable[int]] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., u_applied: _Optional[float] = ..., x_rms: _Optional[float] = ..., last_rtt_ns: _Optional[int] = ..., final: _Optional[bool] = ..., attempt: _Optional[int] = ...) -> None: ...
+    history: bytes
+    history_dt: float
+    history_t0: float
+    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., seq: _Optional[int] = ..., t: _Optional[float] = ..., n: _Optional[int] = ..., tau: _Optional[bytes] = ..., x: _Optional[bytes] = ..., u: _Optional[bytes] = ..., u_shape: _Optional[_Iterable[int]] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., u_applied: _Optional[float] = ..., x_rms: _Optional[float] = ..., last_rtt_ns: _Optional[int] = ..., final: _Optional[bool] = ..., attempt: _Optional[int] = ..., history: _Optional[bytes] = ..., history_dt: _Optional[float] = ..., history_t0: _Optional[float] = ...) -> None: ...
 
 class Control(_message.Message):
     __slots__ = ("schema_version", "run_id", "seq", "u", "backend", "compute_ns", "send_mono_ns", "send_wall_ns", "state_send_mono_ns", "t", "shadow", "gain_solve_ns", "state_recv_mono_ns", "state_latency_ns")
@@ -75,7 +81,7 @@ class Control(_message.Message):
     def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., seq: _Optional[int] = ..., u: _Optional[float] = ..., backend: _Optional[str] = ..., compute_ns: _Optional[int] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., state_send_mono_ns: _Optional[int] = ..., t: _Optional[float] = ..., shadow: _Optional[bool] = ..., gain_solve_ns: _Optional[int] = ..., state_recv_mono_ns: _Optional[int] = ..., state_latency_ns: _Optional[int] = ...) -> None: ...
 
 class RunMeta(_message.Message):
-    __slots__ = ("schema_version", "run_id", "scenario_json", "n", "s", "r", "control_period", "steps", "mode", "rate_hz", "versions", "scheme", "domain", "start_wall_ns")
+    __slots__ = ("schema_version", "run_id", "scenario_json", "n", "s", "r", "control_period", "steps", "mode", "rate_hz", "versions", "scheme", "domain", "start_wall_ns", "delay_state", "history_len", "history_dt", "instance")
     class VersionsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -97,6 +103,10 @@ class RunMeta(_message.Message):
     SCHEME_FIELD_NUMBER: _ClassVar[int]
     DOMAIN_FIELD_NUMBER: _ClassVar[int]
     START_WALL_NS_FIELD_NUMBER: _ClassVar[int]
+    DELAY_STATE_FIELD_NUMBER: _ClassVar[int]
+    HISTORY_LEN_FIELD_NUMBER: _ClassVar[int]
+    HISTORY_DT_FIELD_NUMBER: _ClassVar[int]
+    INSTANCE_FIELD_NUMBER: _ClassVar[int]
     schema_version: int
     run_id: str
     scenario_json: str
@@ -111,7 +121,11 @@ class RunMeta(_message.Message):
     scheme: str
     domain: str
     start_wall_ns: int
-    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., scenario_json: _Optional[str] = ..., n: _Optional[int] = ..., s: _Optional[_Iterable[float]] = ..., r: _Optional[_Iterable[float]] = ..., control_period: _Optional[float] = ..., steps: _Optional[int] = ..., mode: _Optional[str] = ..., rate_hz: _Optional[float] = ..., versions: _Optional[_Mapping[str, str]] = ..., scheme: _Optional[str] = ..., domain: _Optional[str] = ..., start_wall_ns: _Optional[int] = ...) -> None: ...
+    delay_state: str
+    history_len: int
+    history_dt: float
+    instance: str
+    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., scenario_json: _Optional[str] = ..., n: _Optional[int] = ..., s: _Optional[_Iterable[float]] = ..., r: _Optional[_Iterable[float]] = ..., control_period: _Optional[float] = ..., steps: _Optional[int] = ..., mode: _Optional[str] = ..., rate_hz: _Optional[float] = ..., versions: _Optional[_Mapping[str, str]] = ..., scheme: _Optional[str] = ..., domain: _Optional[str] = ..., start_wall_ns: _Optional[int] = ..., delay_state: _Optional[str] = ..., history_len: _Optional[int] = ..., history_dt: _Optional[float] = ..., instance: _Optional[str] = ...) -> None: ...
 
 class Event(_message.Message):
     __slots__ = ("schema_version", "run_id", "node", "level", "kind", "text", "seq", "send_mono_ns", "send_wall_ns", "value", "reason")
@@ -140,7 +154,7 @@ class Event(_message.Message):
     def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., node: _Optional[str] = ..., level: _Optional[str] = ..., kind: _Optional[str] = ..., text: _Optional[str] = ..., seq: _Optional[int] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., value: _Optional[float] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class NodeSummary(_message.Message):
-    __slots__ = ("schema_version", "run_id", "node", "status", "published", "steps", "deadline_misses", "fallbacks", "final_x_norm", "send_mono_ns", "send_wall_ns", "stats_json", "reason")
+    __slots__ = ("schema_version", "run_id", "node", "status", "published", "steps", "deadline_misses", "fallbacks", "final_x_norm", "send_mono_ns", "send_wall_ns", "stats_json", "reason", "instance")
     class PublishedEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -161,6 +175,7 @@ class NodeSummary(_message.Message):
     SEND_WALL_NS_FIELD_NUMBER: _ClassVar[int]
     STATS_JSON_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
+    INSTANCE_FIELD_NUMBER: _ClassVar[int]
     schema_version: int
     run_id: str
     node: str
@@ -174,4 +189,5 @@ class NodeSummary(_message.Message):
     send_wall_ns: int
     stats_json: str
     reason: str
-    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., node: _Optional[str] = ..., status: _Optional[str] = ..., published: _Optional[_Mapping[str, int]] = ..., steps: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., fallbacks: _Optional[int] = ..., final_x_norm: _Optional[float] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., stats_json: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
+    instance: str
+    def __init__(self, schema_version: _Optional[int] = ..., run_id: _Optional[str] = ..., node: _Optional[str] = ..., status: _Optional[str] = ..., published: _Optional[_Mapping[str, int]] = ..., steps: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., fallbacks: _Optional[int] = ..., final_x_norm: _Optional[float] = ..., send_mono_ns: _Optional[int] = ..., send_wall_ns: _Optional[int] = ..., stats_json: _Optional[str] = ..., reason: _Optional[str] = ..., instance: _Optional[str] = ...) -> None: ...

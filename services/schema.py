@@ -1,30 +1,33 @@
-"""The wire schema of the pide service (protobuf ``pide.v1``, schema version 2).
+"""The codec of the pide service: every message, both directions, in one module (protobuf ``pide.v1``, version 3).
 
-The messages are defined in ``services/pide.proto`` (generated code: ``pide_pb2.py``).
-This module is the only one that builds or parses payloads: every node calls the
-``encode_*`` / ``decode_*`` functions here, and the recorder stores the received bytes
-unchanged, so the wire and the log hold the same bytes.
+The messages are defined in ``services/pide.proto`` (generated code: ``pide_pb2.py``). Every node
+builds and parses payloads only through the ``encode_*`` / ``decode_*`` functions here, and the
+recorder stores the received bytes unchanged, so the wire and the log hold the same bytes.
 
-Decoding validates: a payload that is not the expected protobuf, has another schema version,
-another run id, arrays of the wrong length or non-finite numbers raises :class:`SchemaError`
-(a ``ValueError``) whose message says what was wrong.
+Encoding is the generated (upb, C) serializer: the arrays of a State are ``bytes`` fields
+holding float64 little-endian values, so encoding copies each array once and decoding gives
+NumPy views of the parsed bytes, with no per-element Python work. Every timestamp is given by
+the caller (the node's clock): no encoder reads a clock.
 
-``encode_state`` writes the protobuf wire format directly and ``decode_state`` reads it back
-with the arrays as NumPy views of the payload (:mod:`services.wire`), falling back to the
-generated parser for any encoding the fast path was not written for; the bytes parse with any
-protobuf library to the same ``pide.v1.State``.
+Decoding validates, vectorised, and raises :class:`SchemaError` (a ``ValueError``) whose
+message says what was wrong and whose :attr:`SchemaError.reason` is the
+:class:`~services.enums.Reason` set where the check failed: a payload that is not the expected
+protobuf, another schema version, another run id, arrays of the wrong size, a delay state of
+the wrong form, non-finite numbers, negative timestamps, invalid names. Consumers pass what
+they know of the run (its :class:`MetaData`) and get exactly the checks the plant, the
+controller and the recorder share, so they accept and refuse the same messages.
 
-Schema version 2 (from 1): ``State.x_norm`` was renamed ``x_rms`` (it always was the RMS of the
-grid samples, while ``NodeSummary.final_x_norm`` is the trapezoid L2 norm on [0, 1]);
-``State.attempt``, ``Event.reason`` and ``NodeSummary.reason`` are new; ``NodeSummary.status``,
-``Event.level`` and ``RunMeta.mode`` hold the values of :mod:`services.enums`.
+Versions: 3 is written. 2 is read too: its arrays were ``repeated double`` (packed), which is
+the same bytes on the wire as version 3's ``bytes`` fields; it has no outlet history, no
+``delay_state`` (read as ``grid``) and no ``instance`` fields. Version 3 added
+``State.history``, ``history_dt``, ``history_t0``, ``RunMeta.delay_state``, ``history_len``,
+``history_dt``, ``instance``, ``NodeSummary.instance`` and the status ``diverged``.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,59 +35,44 @@ import numpy as np
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 
+from pide.delay_state import DelayStateKind, OutletHistory, history_length
 from pide.errors import PideError
+from pide.jsonable import dumps as json_dumps
+from pide.jsonable import loads_strict
+from pide.scenario import Scenario
 from services import keys
 from services import pide_pb2 as pb
-from services import wire
-from services.enums import LogLevel, NodeStatus, RunMode
+from services.enums import LogLevel, NodeStatus, Reason, RunMode
 
-SCHEMA_VERSION = 2
-#: States of at least this many bytes are decoded by the one-pass reader into views (no per-value copy)
-FAST_DECODE_BYTES = 64 * 1024
+__all__ = [
+    "SCHEMA_VERSION", "READABLE_VERSIONS", "SchemaError", "StateData", "ControlData", "MetaData", "EventData",
+    "SummaryData", "encode_state", "decode_state", "encode_control", "decode_control", "encode_meta",
+    "decode_meta", "encode_event", "decode_event", "encode_summary", "decode_summary", "decode_any",
+    "DECODERS", "file_descriptor_set",
+]
 
-#: full type name -> generated message class
-MESSAGE_CLASSES = {
-    "pide.v1.State": pb.State,
-    "pide.v1.Control": pb.Control,
-    "pide.v1.RunMeta": pb.RunMeta,
-    "pide.v1.Event": pb.Event,
-    "pide.v1.NodeSummary": pb.NodeSummary,
-}
+SCHEMA_VERSION = 3
+#: schema versions a reader accepts (live and recorded): 2's payloads parse with version 3's schema
+READABLE_VERSIONS = frozenset({2, 3})
+#: longest text fields accepted in events and summaries [characters]
+MAX_TEXT = 4096
+MAX_REASON = 200
 
 
 class SchemaError(PideError, ValueError):
     """A payload that does not decode to a valid message of the expected type.
 
-    :attr:`reason` is a short stable category of the failure (for counting rejections per reason).
+    Parameters
+    ----------
+    text : str
+        What was wrong, in one line.
+    reason : Reason
+        The stable category of the failure (counted per reason), set where the check failed.
     """
 
-    @property
-    def reason(self) -> str:
-        """``"not protobuf"``, ``"schema version"``, ``"other run"``, ``"grid size"``, ``"non-finite"``, ...."""
-        text = str(self)
-        for fragment, reason in _REASONS:
-            if fragment in text:
-                return reason
-        return "invalid field"
-
-
-#: message fragment -> reason, first match wins
-_REASONS = (("invalid scenario", "invalid scenario"), ("protobuf", "not protobuf"), ("schema_version", "schema version"), ("run_id", "other run"),
-            ("non-finite", "non-finite"), ("not finite", "non-finite"), ("this node expects n", "grid size"),
-            ("values, expected", "array size"), ("u_shape", "array size"), ("invalid run id", "invalid name"),
-            ("invalid node name", "invalid name"), ("not JSON", "invalid json"), ("status", "invalid status"),
-            ("level", "invalid level"), ("mode", "invalid mode"), ("published key", "invalid published key"),
-            ("invalid scenario", "invalid scenario"))
-
-
-def mono_ns() -> int:
-    """Monotonic clock [ns] (CLOCK_MONOTONIC: comparable between processes on one host)."""
-    return time.monotonic_ns()
-
-
-def wall_ns() -> int:
-    """Unix time [ns]."""
-    return time.time_ns()
+    def __init__(self, text: str, reason: Reason = Reason.INVALID_FIELD):
+        super().__init__(text)
+        self.reason = Reason(reason)
 
 
 def file_descriptor_set() -> bytes:
@@ -94,40 +82,66 @@ def file_descriptor_set() -> bytes:
     return fds.SerializeToString()
 
 
-def _finite(name: str, arr: np.ndarray, what: str) -> None:
-    # a finite sum means no NaN or inf (fast path); otherwise look element by element
-    if math.isfinite(float(arr.sum())) or np.isfinite(arr).all():
-        return
-    bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
-    raise SchemaError(f"{what}: {name} has {bad} non-finite value(s)")
-
+# ----------------------------------------------------------------------------- shared checks
 
 def _parse(cls, payload: bytes, what: str):
     msg = cls()
     try:
-        msg.ParseFromString(bytes(payload))
-    except DecodeError as exc:
-        raise SchemaError(f"{what}: payload ({len(payload)} bytes) is not a {cls.DESCRIPTOR.full_name} protobuf: {exc}") from None
-    if msg.schema_version != SCHEMA_VERSION:
+        msg.ParseFromString(payload)
+    except (DecodeError, TypeError) as exc:
+        raise SchemaError(f"{what}: payload ({len(payload)} bytes) is not a {cls.DESCRIPTOR.full_name} protobuf: {exc}",
+                          Reason.NOT_PROTOBUF) from None
+    if msg.schema_version not in READABLE_VERSIONS:
         raise SchemaError(
             f"{what}: schema_version {msg.schema_version}, expected {SCHEMA_VERSION}"
-            + (" (field missing or payload of another type?)" if msg.schema_version == 0 else "")
-        )
+            + (" (field missing or payload of another type?)" if msg.schema_version == 0 else ""),
+            Reason.SCHEMA_VERSION)
     return msg
 
 
-def _check_run(msg, run_id: str | None, what: str) -> None:
-    if run_id is not None and msg.run_id != run_id:
-        raise SchemaError(f"{what}: run_id {msg.run_id[:80]!r}, expected {run_id!r}")
+def _check_run(got: str, run_id: str | None, what: str) -> None:
+    if run_id is not None and got != run_id:
+        raise SchemaError(f"{what}: run_id {got[:80]!r}, expected {run_id!r}", Reason.OTHER_RUN)
 
 
 def _check_name(value: str, kind: str, what: str) -> None:
-    """Run ids and node names must be what the key layout allows (they become key chunks)."""
+    """Run ids, node names and instance ids must be what the key layout allows (they become key chunks)."""
     check = keys.check_run if kind == "run id" else keys.check_chunk
     try:
         check(value, kind)
     except ValueError as exc:
-        raise SchemaError(f"{what}: {exc}") from None
+        raise SchemaError(f"{what}: {exc}", Reason.INVALID_NAME) from None
+
+
+def _check_instance(value: str, what: str) -> None:
+    if value:
+        _check_name(value, "instance id", what)
+
+
+def _check_times(what: str, **times: int) -> None:
+    """Timestamps and durations [ns] must be >= 0 (a recording's publish_time is unsigned)."""
+    for name, v in times.items():
+        if v < 0:
+            raise SchemaError(f"{what}: {name} = {v} is negative", Reason.OUT_OF_RANGE)
+
+
+def _check_finite(what: str, **values: float) -> None:
+    for name, v in values.items():
+        if not math.isfinite(v):
+            raise SchemaError(f"{what}: {name} is not finite ({v})", Reason.NON_FINITE)
+
+
+def _finite_array(name: str, arr: np.ndarray, what: str) -> None:
+    bad = int(arr.size - np.count_nonzero(np.isfinite(arr)))
+    if bad:
+        raise SchemaError(f"{what}: {name} has {bad} non-finite value(s)", Reason.NON_FINITE)
+
+
+_add_reduce = np.add.reduce
+
+
+def _as_bytes(payload) -> bytes:
+    return payload if isinstance(payload, bytes) else bytes(payload)
 
 
 # ----------------------------------------------------------------------------- State
@@ -142,17 +156,19 @@ class StateData:
     seq : int
         Control step k.
     t : float
-        Plant time t_k [s].
+        Plant time t_k [time units].
     n : int
-        Grid parameter; arrays have n+1 points.
+        Grid parameter; tau and x have n+1 points.
     tau : ndarray, shape (n+1,)
-        Delay samples tau(s_i) [s]. Read-only when decoded (a view of the payload).
+        Delay samples tau(s_i) [time units]. Read-only when decoded (a view of the payload).
     x : ndarray, shape (n+1,)
         State samples x(s_i, t_k). Read-only when decoded.
-    u : ndarray, shape (n+1, n+1)
-        Delay state u(s_i, r_j, t_k). Read-only when decoded.
+    u : ndarray, shape (n+1, n+1), or None
+        Grid delay state u(s_i, r_j, t_k); None when the state carries an outlet history.
+    history : OutletHistory or None
+        Outlet history ``y(t_k - (H-1-j) dt)``, shape (H,), when the run's delay state is ``history``.
     send_mono_ns, send_wall_ns : int
-        Plant monotonic / Unix clock at publication [ns].
+        Plant monotonic / Unix clock at publication [ns], >= 0.
     u_applied : float
         Boundary value held over the previous period.
     x_rms : float
@@ -163,6 +179,8 @@ class StateData:
         The last state of the run (t = T), not to be answered.
     attempt : int
         0 on the first publication of this seq; 1, 2, ... on lockstep republications.
+    schema_version : int
+        The version the payload was written with (2 or 3).
     """
 
     run_id: str
@@ -171,7 +189,7 @@ class StateData:
     n: int
     tau: np.ndarray
     x: np.ndarray
-    u: np.ndarray
+    u: np.ndarray | None
     send_mono_ns: int = 0
     send_wall_ns: int = 0
     u_applied: float = 0.0
@@ -179,23 +197,23 @@ class StateData:
     last_rtt_ns: int = -1
     final: bool = False
     attempt: int = 0
+    history: OutletHistory | None = None
+    schema_version: int = SCHEMA_VERSION
+
+    @property
+    def delay(self) -> np.ndarray | OutletHistory:
+        """The delay state a backend takes as its third argument: the grid ``u`` or the :class:`OutletHistory`."""
+        return self.history if self.history is not None else self.u
+
+    @property
+    def delay_kind(self) -> DelayStateKind:
+        """Which form the delay state has."""
+        return DelayStateKind.HISTORY if self.history is not None else DelayStateKind.GRID
 
 
-def encode_state(
-    run_id: str,
-    seq: int,
-    t: float,
-    tau: np.ndarray,
-    x: np.ndarray,
-    u: np.ndarray,
-    *,
-    u_applied: float = 0.0,
-    last_rtt_ns: int = -1,
-    send_mono_ns: int | None = None,
-    send_wall_ns: int | None = None,
-    final: bool = False,
-    attempt: int = 0,
-) -> bytes:
+def encode_state(run_id: str, seq: int, t: float, tau: np.ndarray, x: np.ndarray,
+                 u: np.ndarray | OutletHistory | None, *, send_mono_ns: int, send_wall_ns: int,
+                 u_applied: float = 0.0, last_rtt_ns: int = -1, final: bool = False, attempt: int = 0) -> bytes:
     """Serialize a ``pide.v1.State``.
 
     Parameters
@@ -204,15 +222,16 @@ def encode_state(
     seq : int
         Control step k >= 0.
     t : float
-        Plant time [s].
+        Plant time [time units].
     tau, x : array_like, shape (n+1,)
-    u : array_like, shape (n+1, n+1)
+    u : ndarray of shape (n+1, n+1), or OutletHistory
+        The delay state: the grid ``u``, or the outlet history (then ``u`` and ``u_shape`` are empty).
+    send_mono_ns, send_wall_ns : int
+        The sender's monotonic and Unix clocks at publication [ns], >= 0.
     u_applied : float
         Boundary value held over the previous period.
     last_rtt_ns : int
         Previous step's round trip [ns] or -1.
-    send_mono_ns, send_wall_ns : int, optional
-        Send times [ns]; default: now.
     final : bool
         The last state of the run (t = T), which no controller answers.
     attempt : int
@@ -221,102 +240,57 @@ def encode_state(
     Returns
     -------
     bytes
-        Standard protobuf encoding (fields in number order, proto3 defaults omitted).
+        Standard protobuf encoding.
 
     Raises
     ------
     ValueError
-        If the shapes are inconsistent.
+        If the shapes are inconsistent or a time is negative.
     """
-    tau = np.asarray(tau, dtype=np.float64)
-    x = np.asarray(x, dtype=np.float64)
-    u = np.asarray(u, dtype=np.float64)
+    tau = np.ascontiguousarray(tau, dtype="<f8")
+    x = np.ascontiguousarray(x, dtype="<f8")
     if x.ndim != 1 or x.size < 2:
         raise ValueError(f"state x must have shape (n+1,) with n >= 1, got {x.shape}")
     m = x.size
     if tau.shape != (m,):
         raise ValueError(f"state tau must have shape ({m},) like x, got {tau.shape}")
-    if u.shape != (m, m):
-        raise ValueError(f"state u must have shape ({m}, {m}), got {u.shape}")
-    if seq < 0:
-        raise ValueError(f"seq must be >= 0, got {seq}")
-    x_rms = math.sqrt(float(np.dot(x, x)) / m)
-    head, n_field, tag_tau, tag_x, tag_u, shape = _state_layout(run_id, m)
-    return b"".join((
-        head,
-        wire.f_varint(3, int(seq)),
-        wire.f_double(4, float(t)),
-        n_field,
-        tag_tau, tau.astype("<f8", copy=False).tobytes(),
-        tag_x, x.astype("<f8", copy=False).tobytes(),
-        tag_u, u.astype("<f8", copy=False).tobytes(),
-        shape,
-        wire.f_varint(10, mono_ns() if send_mono_ns is None else int(send_mono_ns)),
-        wire.f_varint(11, wall_ns() if send_wall_ns is None else int(send_wall_ns)),
-        wire.f_double(12, float(u_applied)),
-        wire.f_double(13, x_rms),
-        wire.f_varint(14, int(last_rtt_ns)),
-        wire.f_varint(15, 1 if final else 0),
-        wire.f_varint(16, int(attempt)),
-    ))
+    if seq < 0 or send_mono_ns < 0 or send_wall_ns < 0:
+        raise ValueError(f"seq and send times must be >= 0, got seq {seq}, mono {send_mono_ns}, wall {send_wall_ns}")
+    msg = pb.State(schema_version=SCHEMA_VERSION, run_id=run_id, seq=int(seq), t=float(t), n=m - 1,
+                   tau=tau.tobytes(), x=x.tobytes(), send_mono_ns=int(send_mono_ns), send_wall_ns=int(send_wall_ns),
+                   u_applied=float(u_applied), x_rms=_rms(x),
+                   last_rtt_ns=int(last_rtt_ns), final=bool(final), attempt=int(attempt))
+    if isinstance(u, OutletHistory):
+        y = np.ascontiguousarray(u.y, dtype="<f8")
+        if y.ndim != 1 or y.size < 2:
+            raise ValueError(f"state history must have shape (H,) with H >= 2, got {y.shape}")
+        msg.history = y.tobytes()
+        msg.history_dt = float(u.dt)
+        msg.history_t0 = float(t) - (y.size - 1) * float(u.dt)
+    else:
+        u = np.ascontiguousarray(u, dtype="<f8")
+        if u.shape != (m, m):
+            raise ValueError(f"state u must have shape ({m}, {m}), got {u.shape}")
+        msg.u = u.tobytes()
+        msg.u_shape.extend((m, m))
+    return msg.SerializeToString()
 
 
-_LAYOUTS: dict[tuple[str, int], tuple[bytes, ...]] = {}
+def _rms(x: np.ndarray) -> float:
+    """``sqrt(mean(x^2))`` without overflow for |x| up to the float64 limit (a diverging plant's state)."""
+    ss = float(np.dot(x, x))
+    if math.isfinite(ss):
+        return math.sqrt(ss / x.size)
+    scale = float(np.max(np.abs(x)))
+    if not math.isfinite(scale):
+        return math.inf
+    y = x / scale
+    return scale * math.sqrt(float(np.dot(y, y)) / x.size)
 
 
-def _state_layout(run_id: str, m: int) -> tuple[bytes, ...]:
-    """The parts of a State's encoding that depend only on the run id and the grid (built once per pair)."""
-    lay = _LAYOUTS.get((run_id, m))
-    if lay is None:
-        if len(_LAYOUTS) > 4096:        # a fleet has one per plant; bound it all the same
-            _LAYOUTS.clear()
-        lay = _LAYOUTS[(run_id, m)] = (
-            wire.f_varint(1, SCHEMA_VERSION) + wire.f_bytes(2, run_id.encode()),
-            wire.f_varint(5, m - 1),
-            wire.key(6, wire.WIRE_LEN) + wire.varint(8 * m),
-            wire.key(7, wire.WIRE_LEN) + wire.varint(8 * m),
-            wire.key(8, wire.WIRE_LEN) + wire.varint(8 * m * m),
-            wire.f_packed_varints(9, (m, m)),
-        )
-    return lay
-
-
-_EMPTY = np.empty(0)
-
-
-_PB_STATE = pb.State
-
-
-def _fast_state_fields(payload: bytes) -> tuple | None:
-    """The State's fields (order of :data:`services.wire.STATE_FIELDS`), arrays as views; None to use protobuf."""
-    f = wire.read_state(payload)
-    if f is None:
-        return None
-    (sv, run, seq, t, n, tau, x, u, shape, mono, wall, u_applied, x_rms, rtt, final, attempt) = f
-    return (sv, run, seq, t, n, _EMPTY if tau is None else tau, _EMPTY if x is None else x,
-            _EMPTY if u is None else u, [] if shape is None else [v & 0xFFFFFFFF for v in shape],
-            wire.as_int64(mono), wire.as_int64(wall), u_applied, x_rms, wire.as_int64(rtt), final, attempt)
-
-
-def _generic_state_fields(payload: bytes, what: str) -> tuple:
-    """The same fields through the generated (C) protobuf parser, arrays copied into float64 arrays."""
-    msg = _PB_STATE()
-    try:
-        msg.ParseFromString(payload)
-    except DecodeError as exc:
-        raise SchemaError(f"{what}: payload ({len(payload)} bytes) is not a pide.v1.State protobuf: {exc}") from None
-    f64 = np.float64
-    return (msg.schema_version, msg.run_id, msg.seq, msg.t, msg.n, np.asarray(msg.tau, f64), np.asarray(msg.x, f64),
-            np.asarray(msg.u, f64), list(msg.u_shape), msg.send_mono_ns, msg.send_wall_ns, msg.u_applied,
-            msg.x_rms, msg.last_rtt_ns, msg.final, msg.attempt)
-
-
-def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = None) -> StateData:
+def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = None,
+                 meta: "MetaData | None" = None) -> StateData:
     """Parse and validate a ``pide.v1.State`` payload.
-
-    Large states (:data:`FAST_DECODE_BYTES`) in the standard packed encoding are read in one
-    pass with the arrays as read-only views of ``payload`` (no copy); smaller ones, and any
-    other encoding, go through the generated parser into fresh arrays.
 
     Parameters
     ----------
@@ -325,59 +299,95 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
         Required run id.
     n : int, optional
         Required grid parameter.
+    meta : MetaData, optional
+        The run's metadata: then ``n``, the form of the delay state and (history) the number and
+        spacing of the samples must be the run's, exactly as the plant, the controller and the
+        recorder require.
 
     Returns
     -------
     StateData
+        Arrays are read-only views of the parsed payload.
 
     Raises
     ------
     SchemaError
-        Not a State, wrong version / run / size, or a non-finite t, tau, x or u.
+        Not a State, wrong version / run / size / delay form, a negative time, or a non-finite value.
     """
-    if not isinstance(payload, bytes):
-        payload = bytes(payload)
-    # the generated (C) parser is cheaper for small states; its per-element array conversion makes the
-    # one-pass view reader cheaper from about n = 90 (measured in instructions: docs/SERVICE.md)
-    f = _fast_state_fields(payload) if len(payload) >= FAST_DECODE_BYTES else None
-    if f is None:
-        f = _generic_state_fields(payload, "state")
-    (sv, run, seq, t, nn, tau, x, u, shape, mono, wall, u_applied, x_rms, rtt, final, attempt) = f
-    m = nn + 1
-    if (sv != SCHEMA_VERSION or (run_id is not None and run != run_id) or nn < 1 or (n is not None and nn != n)
-            or tau.size != m or x.size != m or u.size != m * m or shape != [m, m]):
-        _state_error(f, run_id, n)                 # says which check failed (the rare path)
-    u = u.reshape(m, m)
-    # one sum of everything: finite unless some value is NaN/inf (or the sum overflows near 1e308)
-    if not math.isfinite(float(tau.sum() + x.sum() + u.sum())):
-        what = f"state seq {seq}"
-        _finite("tau", tau, what)
-        _finite("x", x, what)
-        _finite("u", u, what)
-    if not math.isfinite(t):
-        raise SchemaError(f"state seq {seq}: t is not finite ({t})")
-    return StateData(run, seq, t, nn, tau, x, u, mono, wall, u_applied, x_rms, rtt, final, attempt)
-
-
-def _state_error(f: tuple, run_id: str | None, n: int | None) -> None:
-    """Raise the SchemaError naming the first failed check of :func:`decode_state`."""
-    (sv, run, seq, _t, nn, tau, x, u, shape, *_rest) = f
-    m = nn + 1
-    if sv != SCHEMA_VERSION:
-        raise SchemaError(f"state: schema_version {sv}, expected {SCHEMA_VERSION}"
-                          + (" (field missing or payload of another type?)" if sv == 0 else ""))
+    payload = _as_bytes(payload)
+    msg = _parse(pb.State, payload, "state")
+    seq = msg.seq
     what = f"state seq {seq}"
-    if run_id is not None and run != run_id:
-        raise SchemaError(f"{what}: run_id {run[:80]!r}, expected {run_id!r}")
+    _check_run(msg.run_id, run_id, what)
+    nn = msg.n
+    if meta is not None:
+        n = meta.n if n is None else n
     if nn < 1:
-        raise SchemaError(f"{what}: n = {nn}, must be >= 1")
+        raise SchemaError(f"{what}: n = {nn}, must be >= 1", Reason.GRID_SIZE)
     if n is not None and nn != n:
-        raise SchemaError(f"{what}: n = {nn}, this node expects n = {n}")
-    if tau.size != m or x.size != m:
-        raise SchemaError(f"{what}: tau has {tau.size} and x has {x.size} values, expected n+1 = {m}")
-    if u.size != m * m:
-        raise SchemaError(f"{what}: u has {u.size} values, expected (n+1)^2 = {m * m}")
-    raise SchemaError(f"{what}: u_shape {shape[:8]}, expected [{m}, {m}]")
+        raise SchemaError(f"{what}: n = {nn}, this node expects n = {n}", Reason.GRID_SIZE)
+    m = nn + 1
+    tau_b, x_b = msg.tau, msg.x
+    if len(tau_b) != 8 * m or len(x_b) != 8 * m:
+        raise SchemaError(f"{what}: tau has {len(tau_b) / 8:g} and x has {len(x_b) / 8:g} values, expected n+1 = {m}",
+                          Reason.ARRAY_SIZE)
+    hist_bytes = msg.history
+    history = None
+    if hist_bytes:
+        if msg.u or len(msg.u_shape):
+            raise SchemaError(f"{what}: carries both a grid u and an outlet history", Reason.DELAY_STATE)
+        delay_b = hist_bytes
+        dt = msg.history_dt
+        if len(delay_b) & 7 or len(delay_b) < 16 or not (math.isfinite(dt) and dt > 0):
+            raise SchemaError(f"{what}: outlet history of {len(delay_b)} bytes with spacing {dt}: needs >= 2 float64 "
+                              f"samples and a positive spacing", Reason.ARRAY_SIZE)
+    else:
+        delay_b = msg.u
+        if len(delay_b) != 8 * m * m:
+            if len(delay_b) & 7:
+                raise SchemaError(f"{what}: u has {len(delay_b)} bytes, not a whole number of float64 values",
+                                  Reason.ARRAY_SIZE)
+            raise SchemaError(f"{what}: u has {len(delay_b) // 8} values, expected (n+1)^2 = {m * m}",
+                              Reason.ARRAY_SIZE)
+        if list(msg.u_shape) != [m, m]:
+            raise SchemaError(f"{what}: u_shape {list(msg.u_shape)[:8]}, expected [{m}, {m}]", Reason.ARRAY_SIZE)
+    # one buffer, one read-only float64 view, one sum: finite unless some value is NaN/inf (or the sum overflows
+    # near 1e308); tau, x and the delay state are views into it
+    every = np.frombuffer(tau_b + x_b + delay_b, dtype="<f8")
+    tau, x, rest = every[:m], every[m:2 * m], every[2 * m:]
+    if history is None and hist_bytes:
+        history = OutletHistory(rest, dt, t=msg.t)     # the newest sample is at the state's time
+    u = None if hist_bytes else rest.reshape(m, m)
+    if meta is not None:
+        _check_state_form(meta, history, what)
+    if not math.isfinite(_add_reduce(every)):
+        _finite_array("tau", tau, what)
+        _finite_array("x", x, what)
+        _finite_array("history" if hist_bytes else "u", rest, what)
+    _check_finite(what, t=msg.t, u_applied=msg.u_applied, x_rms=msg.x_rms)
+    if history is not None:
+        _check_finite(what, history_t0=msg.history_t0)
+    _check_times(what, send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns)
+    if msg.last_rtt_ns < -1:
+        raise SchemaError(f"{what}: last_rtt_ns = {msg.last_rtt_ns}, must be -1 or >= 0", Reason.OUT_OF_RANGE)
+    return StateData(msg.run_id, seq, msg.t, nn, tau, x, u, msg.send_mono_ns, msg.send_wall_ns, msg.u_applied,
+                     msg.x_rms, msg.last_rtt_ns, msg.final, msg.attempt, history, msg.schema_version)
+
+
+def _check_state_form(meta: "MetaData", history: OutletHistory | None, what: str) -> None:
+    """The delay state must have the form, the length and the spacing the run's metadata announced."""
+    want = meta.delay_state
+    if history is None:
+        if want is not DelayStateKind.GRID:
+            raise SchemaError(f"{what}: carries a grid u, but the run's delay state is {want.value}",
+                              Reason.DELAY_STATE)
+        return
+    if want is not DelayStateKind.HISTORY:
+        raise SchemaError(f"{what}: carries an outlet history, but the run's delay state is {want.value}",
+                          Reason.DELAY_STATE)
+    if history.length != meta.history_len or history.dt != meta.history_dt:
+        raise SchemaError(f"{what}: outlet history of {history.length} samples every {history.dt:g}, the run "
+                          f"announced {meta.history_len} every {meta.history_dt:g}", Reason.ARRAY_SIZE)
 
 
 # ----------------------------------------------------------------------------- Control
@@ -401,31 +411,22 @@ class ControlData:
     state_latency_ns: int = 0
 
 
-def encode_control(
-    run_id: str,
-    seq: int,
-    u: float,
-    backend: str,
-    *,
-    compute_ns: int = 0,
-    state_send_mono_ns: int = 0,
-    state_recv_mono_ns: int = 0,
-    t: float = 0.0,
-    shadow: bool = False,
-    gain_solve_ns: int = 0,
-    send_mono_ns: int | None = None,
-    send_wall_ns: int | None = None,
-) -> bytes:
-    """Serialize a ``pide.v1.Control`` answering state ``seq`` with boundary value ``u``."""
-    msg = pb.Control(
+def encode_control(run_id: str, seq: int, u: float, backend: str, *, send_mono_ns: int, send_wall_ns: int,
+                   compute_ns: int = 0, state_send_mono_ns: int = 0, state_recv_mono_ns: int = 0, t: float = 0.0,
+                   shadow: bool = False, gain_solve_ns: int = 0) -> bytes:
+    """Serialize a ``pide.v1.Control`` answering state ``seq`` with boundary value ``u``.
+
+    ``send_mono_ns`` / ``send_wall_ns`` are the controller's clocks at publication [ns];
+    ``state_send_mono_ns`` echoes the state's send time, ``state_recv_mono_ns`` is when it arrived.
+    """
+    latency = state_recv_mono_ns - state_send_mono_ns if state_recv_mono_ns and state_send_mono_ns else 0
+    return pb.Control(
         schema_version=SCHEMA_VERSION, run_id=run_id, seq=int(seq), u=float(u), backend=backend,
-        compute_ns=int(compute_ns), send_mono_ns=mono_ns() if send_mono_ns is None else int(send_mono_ns),
-        send_wall_ns=wall_ns() if send_wall_ns is None else int(send_wall_ns),
+        compute_ns=int(compute_ns), send_mono_ns=int(send_mono_ns), send_wall_ns=int(send_wall_ns),
         state_send_mono_ns=int(state_send_mono_ns), t=float(t), shadow=bool(shadow),
         gain_solve_ns=int(gain_solve_ns), state_recv_mono_ns=int(state_recv_mono_ns),
-        state_latency_ns=int(state_recv_mono_ns - state_send_mono_ns) if state_recv_mono_ns and state_send_mono_ns else 0,
-    )
-    return msg.SerializeToString()
+        state_latency_ns=int(latency),
+    ).SerializeToString()
 
 
 def decode_control(payload: bytes, *, run_id: str | None = None, require_finite: bool = True) -> ControlData:
@@ -434,34 +435,64 @@ def decode_control(payload: bytes, *, run_id: str | None = None, require_finite:
     Raises
     ------
     SchemaError
-        Not a Control, wrong version or run, or (``require_finite``) U is NaN or infinite.
+        Not a Control, wrong version or run, an invalid backend name, a negative time, a
+        non-finite ``t`` or (``require_finite``, what the plant requires) a non-finite U.
     """
-    msg = _parse(pb.Control, payload, "control")
-    what = f"control for seq {msg.seq} from backend {msg.backend!r}"
-    _check_run(msg, run_id, what)
+    msg = _parse(pb.Control, _as_bytes(payload), "control")
+    what = f"control for seq {msg.seq} from backend {msg.backend[:40]!r}"
+    _check_run(msg.run_id, run_id, what)
     if require_finite and not math.isfinite(msg.u):
-        raise SchemaError(f"{what}: U is not finite ({msg.u})")
-    return ControlData(
-        run_id=msg.run_id, seq=msg.seq, u=msg.u, backend=msg.backend, compute_ns=msg.compute_ns,
-        send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns,
-        state_send_mono_ns=msg.state_send_mono_ns, t=msg.t, shadow=msg.shadow,
-        gain_solve_ns=msg.gain_solve_ns, state_recv_mono_ns=msg.state_recv_mono_ns,
-        state_latency_ns=msg.state_latency_ns,
-    )
+        raise SchemaError(f"{what}: U is not finite ({msg.u})", Reason.NON_FINITE)
+    _check_finite(what, t=msg.t)
+    _check_name(msg.backend, "backend name", what)
+    _check_times(what, send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns, compute_ns=msg.compute_ns,
+                 state_send_mono_ns=msg.state_send_mono_ns, state_recv_mono_ns=msg.state_recv_mono_ns,
+                 gain_solve_ns=msg.gain_solve_ns)
+    return ControlData(msg.run_id, msg.seq, msg.u, msg.backend, msg.compute_ns, msg.send_mono_ns, msg.send_wall_ns,
+                       msg.state_send_mono_ns, msg.t, msg.shadow, msg.gain_solve_ns, msg.state_recv_mono_ns,
+                       msg.state_latency_ns)
 
 
 # ----------------------------------------------------------------------------- RunMeta
 
 @dataclass
 class MetaData:
-    """A decoded ``pide.v1.RunMeta``; ``scenario`` is ``Scenario.to_dict()``.
+    """A decoded and validated ``pide.v1.RunMeta``: the one description of a run every consumer uses.
 
-    ``s`` and ``r`` are the grids ``i/n`` (shape (n+1,)); ``control_period`` is in seconds of
-    plant time; ``rate_hz`` is the realtime rate (0 in lockstep).
+    Attributes
+    ----------
+    run_id : str
+    scenario : dict
+        ``Scenario.to_dict()`` as sent.
+    spec : Scenario
+        The validated scenario built from ``scenario`` (consistent with every field below).
+    n : int
+        Published grid cells; ``s`` and ``r`` are the grids ``i/n``, shape (n+1,).
+    control_period : float
+        Sample-and-hold period [time units].
+    steps : int
+        Control periods in the run.
+    mode : RunMode
+    rate_hz : float
+        Realtime rate [Hz] (0 in lockstep).
+    versions : dict of str to str
+    scheme, domain : str
+    start_wall_ns : int
+        The plant's Unix time at the start [ns].
+    delay_state : DelayStateKind
+        The form of every State's delay state.
+    history_len : int
+        History: H, the samples of each State's outlet history (0 with a grid).
+    history_dt : float
+        History: their spacing [time units] (0 with a grid).
+    instance : str
+        The plant's instance id ("" from a version-2 plant).
+    schema_version : int
     """
 
     run_id: str
     scenario: dict
+    spec: Scenario
     n: int
     s: np.ndarray
     r: np.ndarray
@@ -473,65 +504,116 @@ class MetaData:
     scheme: str
     domain: str
     start_wall_ns: int
+    delay_state: DelayStateKind = DelayStateKind.GRID
+    history_len: int = 0
+    history_dt: float = 0.0
+    instance: str = ""
+    schema_version: int = SCHEMA_VERSION
+
+    def differences(self, other: "MetaData") -> list[str]:
+        """Names of the fields in which ``other`` describes another run than this one (empty if the same run)."""
+        fields_ = ("scenario", "n", "control_period", "steps", "mode", "rate_hz", "scheme", "domain",
+                   "delay_state", "history_len", "history_dt", "instance")
+        return [f for f in fields_ if getattr(self, f) != getattr(other, f)]
 
 
-def encode_meta(
-    run_id: str,
-    scenario: dict,
-    *,
-    n: int,
-    control_period: float,
-    steps: int,
-    mode: RunMode | str,
-    rate_hz: float = 0.0,
-    versions: dict[str, str] | None = None,
-    scheme: str = "",
-    domain: str = "",
-    start_wall_ns: int | None = None,
-) -> bytes:
-    """Serialize a ``pide.v1.RunMeta``; ``s`` and ``r`` are the grids ``i/n``, i = 0..n."""
+def encode_meta(run_id: str, scenario: dict, *, n: int, control_period: float, steps: int, mode: RunMode | str,
+                start_wall_ns: int, rate_hz: float = 0.0, versions: dict[str, str] | None = None, scheme: str = "",
+                domain: str = "", delay_state: DelayStateKind | str = DelayStateKind.GRID, history_len: int = 0,
+                history_dt: float = 0.0, instance: str = "") -> bytes:
+    """Serialize a ``pide.v1.RunMeta``; ``s`` and ``r`` are the grids ``i/n``, i = 0..n; ``start_wall_ns`` [ns]."""
     grid = np.arange(n + 1, dtype=np.float64) / n
-    msg = pb.RunMeta(
+    return pb.RunMeta(
         schema_version=SCHEMA_VERSION, run_id=run_id, scenario_json=json.dumps(scenario, sort_keys=True),
         n=int(n), s=grid.tolist(), r=grid.tolist(), control_period=float(control_period),
         steps=int(steps), mode=RunMode(mode).value, rate_hz=float(rate_hz), versions=dict(versions or {}),
-        scheme=scheme, domain=domain, start_wall_ns=wall_ns() if start_wall_ns is None else int(start_wall_ns),
-    )
-    return msg.SerializeToString()
+        scheme=scheme, domain=domain, start_wall_ns=int(start_wall_ns),
+        delay_state=DelayStateKind(delay_state).value, history_len=int(history_len), history_dt=float(history_dt),
+        instance=instance,
+    ).SerializeToString()
 
 
 def decode_meta(payload: bytes, *, run_id: str | None = None) -> MetaData:
-    """Parse and validate a ``pide.v1.RunMeta`` payload (raises :class:`SchemaError`).
+    """Parse and validate a ``pide.v1.RunMeta`` payload: the one RunMeta decoder of every consumer.
 
-    Checked: the run id (a valid key chunk sequence, and ``run_id`` if given), the scenario is a
-    JSON object, ``n >= 1`` with ``n+1`` grid values, a finite positive control period, a known
-    mode and a finite non-negative rate.
+    Checked: the run id (a valid key chunk sequence, and ``run_id`` if given); the scenario is a
+    JSON object that is a valid scenario (:meth:`pide.scenario.Scenario.validate`) whose grid,
+    control period, steps, scheme, domain and delay state are the ones the message states;
+    ``n >= 1`` with ``n+1`` grid values; a known mode and a finite rate (> 0 in realtime); a
+    non-negative start time; with a history, a length that covers the longest delay at the
+    stated spacing; a valid instance id.
+
+    Raises
+    ------
+    SchemaError
     """
-    msg = _parse(pb.RunMeta, payload, "run metadata")
-    _check_run(msg, run_id, "run metadata")
-    _check_name(msg.run_id, "run id", "run metadata")
+    msg = _parse(pb.RunMeta, _as_bytes(payload), "run metadata")
+    what = "run metadata"
+    _check_run(msg.run_id, run_id, what)
+    _check_name(msg.run_id, "run id", what)
+    _check_instance(msg.instance, what)
     try:
         scenario = json.loads(msg.scenario_json)
     except (ValueError, RecursionError) as exc:   # JSONDecodeError, or an integer beyond int()'s digit limit
-        raise SchemaError(f"run metadata: scenario_json is not JSON: {exc}") from None
+        raise SchemaError(f"{what}: scenario_json is not JSON: {exc}", Reason.INVALID_JSON) from None
     if not isinstance(scenario, dict):
-        raise SchemaError(f"run metadata: scenario_json is a JSON {type(scenario).__name__}, not an object")
+        raise SchemaError(f"{what}: scenario_json is a JSON {type(scenario).__name__}, not an object",
+                          Reason.INVALID_JSON)
     if msg.n < 1 or len(msg.s) != msg.n + 1 or len(msg.r) != msg.n + 1:
-        raise SchemaError(f"run metadata: n = {msg.n} with {len(msg.s)} s and {len(msg.r)} r samples")
+        raise SchemaError(f"{what}: n = {msg.n} with {len(msg.s)} s and {len(msg.r)} r samples", Reason.GRID_SIZE)
     if not (math.isfinite(msg.control_period) and msg.control_period > 0):
-        raise SchemaError(f"run metadata: control_period must be a positive number, got {msg.control_period}")
-    if not (math.isfinite(msg.rate_hz) and msg.rate_hz >= 0):
-        raise SchemaError(f"run metadata: rate_hz must be a finite number >= 0, got {msg.rate_hz}")
+        raise SchemaError(f"{what}: control_period must be a positive number, got {msg.control_period}",
+                          Reason.OUT_OF_RANGE)
     try:
         mode = RunMode(msg.mode)
     except ValueError:
-        raise SchemaError(f"run metadata: mode {msg.mode[:40]!r} is not one of "
-                          f"{', '.join(m.value for m in RunMode)}") from None
+        raise SchemaError(f"{what}: mode {msg.mode[:40]!r} is not one of {', '.join(m.value for m in RunMode)}",
+                          Reason.INVALID_MODE) from None
+    if not (math.isfinite(msg.rate_hz) and msg.rate_hz >= 0) or (mode is RunMode.REALTIME and msg.rate_hz <= 0):
+        raise SchemaError(f"{what}: rate_hz must be a finite number >= 0 (> 0 in realtime), got {msg.rate_hz}",
+                          Reason.OUT_OF_RANGE)
+    _check_times(what, start_wall_ns=msg.start_wall_ns)
+    try:
+        delay_state = DelayStateKind(msg.delay_state or DelayStateKind.GRID.value)
+    except ValueError:
+        raise SchemaError(f"{what}: delay_state {msg.delay_state[:40]!r} is not one of "
+                          f"{', '.join(k.value for k in DelayStateKind)}", Reason.DELAY_STATE) from None
+    try:
+        spec = Scenario.from_dict(scenario).validate()
+    except (ValueError, TypeError) as exc:
+        raise SchemaError(f"{what}: invalid scenario: {str(exc)[:300]}", Reason.INVALID_SCENARIO) from None
+    stated = {"n": msg.n, "control_period": msg.control_period, "steps": msg.steps, "scheme": msg.scheme,
+              "domain": msg.domain, "delay_state": delay_state}
+    own = {"n": spec.n, "control_period": spec.control_period, "steps": spec.steps, "scheme": spec.scheme,
+           "domain": spec.domain, "delay_state": _scenario_delay_state(spec)}
+    wrong = [k for k in stated if stated[k] != own[k]]
+    if wrong:
+        k = wrong[0]
+        raise SchemaError(f"{what}: {k} = {_shown(stated[k])} but its scenario has {_shown(own[k])}",
+                          Reason.INVALID_SCENARIO)
+    if delay_state is DelayStateKind.HISTORY:
+        need = history_length(spec.problem.profile.tau_max, msg.history_dt) if msg.history_dt > 0 else 0
+        if not (math.isfinite(msg.history_dt) and msg.history_dt > 0) or msg.history_len < max(2, need):
+            raise SchemaError(f"{what}: an outlet history of {msg.history_len} samples every {msg.history_dt} does "
+                              f"not cover the longest delay ({need} samples needed)", Reason.ARRAY_SIZE)
+    elif msg.history_len or msg.history_dt:
+        raise SchemaError(f"{what}: history_len / history_dt set with a grid delay state", Reason.DELAY_STATE)
     return MetaData(
-        run_id=msg.run_id, scenario=scenario, n=msg.n, s=np.asarray(msg.s), r=np.asarray(msg.r),
+        run_id=msg.run_id, scenario=scenario, spec=spec, n=msg.n, s=np.asarray(msg.s), r=np.asarray(msg.r),
         control_period=msg.control_period, steps=msg.steps, mode=mode, rate_hz=msg.rate_hz,
         versions=dict(msg.versions), scheme=msg.scheme, domain=msg.domain, start_wall_ns=msg.start_wall_ns,
+        delay_state=delay_state, history_len=msg.history_len, history_dt=msg.history_dt, instance=msg.instance,
+        schema_version=msg.schema_version,
     )
+
+
+def _scenario_delay_state(spec: Scenario) -> DelayStateKind:
+    """The delay state a scenario's plant publishes (its setting, or the plant's default)."""
+    return DelayStateKind(spec.delay_state_kind)
+
+
+def _shown(v) -> str:
+    return v.value if isinstance(v, DelayStateKind) else repr(v)
 
 
 # ----------------------------------------------------------------------------- Event
@@ -552,9 +634,9 @@ class EventData:
     reason: str = ""
 
 
-def encode_event(run_id: str, node: str, level: LogLevel | str, kind: str, text: str, *, seq: int = 0,
-                 value: float = 0.0, reason: str = "") -> bytes:
-    """Serialize a ``pide.v1.Event``.
+def encode_event(run_id: str, node: str, level: LogLevel | str, kind: str, text: str, *, send_mono_ns: int,
+                 send_wall_ns: int, seq: int = 0, value: float = 0.0, reason: str = "") -> bytes:
+    """Serialize a ``pide.v1.Event`` (``reason`` defaults to ``kind``; a non-finite ``value`` is sent as 0).
 
     Raises
     ------
@@ -566,22 +648,41 @@ def encode_event(run_id: str, node: str, level: LogLevel | str, kind: str, text:
     except ValueError:
         raise ValueError(f"event level must be info, warning or error, got {level!r}") from None
     return pb.Event(
-        schema_version=SCHEMA_VERSION, run_id=run_id, node=node, level=level.value, kind=kind, text=text,
-        seq=int(seq), value=float(value), send_mono_ns=mono_ns(), send_wall_ns=wall_ns(), reason=reason,
+        schema_version=SCHEMA_VERSION, run_id=run_id, node=node, level=level.value, kind=kind,
+        text=text[:MAX_TEXT], seq=int(seq), value=float(value) if math.isfinite(value) else 0.0,
+        send_mono_ns=int(send_mono_ns), send_wall_ns=int(send_wall_ns), reason=(reason or kind)[:MAX_REASON],
     ).SerializeToString()
 
 
 def decode_event(payload: bytes, *, run_id: str | None = None) -> EventData:
-    """Parse and validate a ``pide.v1.Event`` payload (raises :class:`SchemaError`)."""
-    msg = _parse(pb.Event, payload, "event")
-    _check_run(msg, run_id, "event")
-    _check_name(msg.node, "node name", "event")
+    """Parse and validate a ``pide.v1.Event`` payload (raises :class:`SchemaError`).
+
+    Checked: run id and node name, a known level, a kind that is a key-chunk-like word, a
+    non-empty reason and text of bounded length, a finite value and non-negative times.
+    """
+    msg = _parse(pb.Event, _as_bytes(payload), "event")
+    what = "event"
+    _check_run(msg.run_id, run_id, what)
+    _check_name(msg.run_id, "run id", what)
+    _check_name(msg.node, "node name", what)
     try:
         level = LogLevel(msg.level)
     except ValueError:
-        raise SchemaError(f"event: level {msg.level[:40]!r} is not one of info, warning, error") from None
-    return EventData(msg.run_id, msg.node, level, msg.kind, msg.text, msg.seq, msg.value,
-                     msg.send_mono_ns, msg.send_wall_ns, msg.reason)
+        raise SchemaError(f"{what}: level {msg.level[:40]!r} is not one of info, warning, error",
+                          Reason.INVALID_LEVEL) from None
+    try:
+        keys.check_chunk(msg.kind, "event kind")
+    except ValueError as exc:
+        raise SchemaError(f"{what}: {exc}", Reason.INVALID_KIND) from None
+    if not msg.reason or len(msg.reason) > MAX_REASON or not msg.reason.isprintable():
+        raise SchemaError(f"{what}: reason must be 1..{MAX_REASON} printable characters, got {msg.reason[:40]!r}",
+                          Reason.INVALID_FIELD)
+    if len(msg.text) > MAX_TEXT:
+        raise SchemaError(f"{what}: text of {len(msg.text)} characters, at most {MAX_TEXT}", Reason.INVALID_FIELD)
+    _check_finite(what, value=msg.value)
+    _check_times(what, send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns)
+    return EventData(msg.run_id, msg.node, level, msg.kind, msg.text, msg.seq, msg.value, msg.send_mono_ns,
+                     msg.send_wall_ns, msg.reason)
 
 
 # ----------------------------------------------------------------------------- NodeSummary
@@ -591,7 +692,8 @@ class SummaryData:
     """A decoded ``pide.v1.NodeSummary``; ``stats`` is the parsed ``stats_json`` (a dict).
 
     ``published`` maps each full Zenoh key the node published on (e.g. ``pide/r1/state``) to the
-    number of messages it put there, its own summary excluded.
+    number of messages it put there, its own summary excluded. ``instance`` is the node's
+    instance id ("" from a version-2 node).
     """
 
     run_id: str
@@ -606,6 +708,7 @@ class SummaryData:
     send_mono_ns: int = 0
     send_wall_ns: int = 0
     reason: str = ""
+    instance: str = ""
 
     @property
     def ok(self) -> bool:
@@ -613,104 +716,99 @@ class SummaryData:
         return self.status is NodeStatus.OK
 
 
-def encode_summary(
-    run_id: str,
-    node: str,
-    status: NodeStatus | str,
-    published: dict[str, int],
-    *,
-    reason: str = "",
-    steps: int = 0,
-    deadline_misses: int = 0,
-    fallbacks: int = 0,
-    final_x_norm: float = 0.0,
-    stats: dict[str, Any] | None = None,
-) -> bytes:
-    """Serialize a ``pide.v1.NodeSummary`` (``published``: key -> count, the summary itself excluded)."""
+def encode_summary(run_id: str, node: str, status: NodeStatus | str, published: dict[str, int], *,
+                   send_mono_ns: int, send_wall_ns: int, reason: str = "", steps: int = 0, deadline_misses: int = 0,
+                   fallbacks: int = 0, final_x_norm: float = 0.0, stats: dict[str, Any] | None = None,
+                   instance: str = "") -> bytes:
+    """Serialize a ``pide.v1.NodeSummary`` (``published``: key -> count, the summary itself excluded).
+
+    ``stats`` is written as strict JSON (non-finite numbers become ``null``, NumPy values plain numbers).
+
+    Raises
+    ------
+    ValueError
+        A non-finite ``final_x_norm`` (a node reports the last finite norm; ``status`` says it diverged).
+    """
+    if not math.isfinite(final_x_norm):
+        raise ValueError(f"final_x_norm must be finite, got {final_x_norm}")
     return pb.NodeSummary(
         schema_version=SCHEMA_VERSION, run_id=run_id, node=node, status=NodeStatus(status).value,
         published={k: int(v) for k, v in published.items()}, steps=int(steps),
         deadline_misses=int(deadline_misses), fallbacks=int(fallbacks), final_x_norm=float(final_x_norm),
-        send_mono_ns=mono_ns(), send_wall_ns=wall_ns(), stats_json=json.dumps(stats or {}, sort_keys=True,
-                                                                                default=_json_default),
-        reason=reason,
+        send_mono_ns=int(send_mono_ns), send_wall_ns=int(send_wall_ns),
+        stats_json=json_dumps(stats or {}, sort_keys=True), reason=reason[:MAX_TEXT], instance=instance,
     ).SerializeToString()
 
 
 def decode_summary(payload: bytes, *, run_id: str | None = None) -> SummaryData:
     """Parse and validate a ``pide.v1.NodeSummary`` payload (raises :class:`SchemaError`).
 
-    Checked: run id and node name, a known status, ``stats_json`` a JSON object, and the keys of
-    ``published`` concrete pide keys of this summary's run.
+    Checked: run id, node name and instance id, a known status, ``stats_json`` a strict JSON
+    object (no NaN / Infinity), the keys of ``published`` concrete pide keys of this summary's
+    run, a finite ``final_x_norm`` and non-negative times.
     """
-    msg = _parse(pb.NodeSummary, payload, "node summary")
-    _check_run(msg, run_id, "node summary")
-    _check_name(msg.run_id, "run id", "node summary")
-    _check_name(msg.node, "node name", "node summary")
+    msg = _parse(pb.NodeSummary, _as_bytes(payload), "node summary")
+    what = "node summary"
+    _check_run(msg.run_id, run_id, what)
+    _check_name(msg.run_id, "run id", what)
+    _check_name(msg.node, "node name", what)
+    _check_instance(msg.instance, what)
     try:
         status = NodeStatus(msg.status)
     except ValueError:
-        raise SchemaError(f"node summary: status {msg.status[:40]!r} is not one of "
-                          f"{', '.join(s.value for s in NodeStatus)}") from None
+        raise SchemaError(f"{what}: status {msg.status[:40]!r} is not one of {', '.join(s.value for s in NodeStatus)}",
+                          Reason.INVALID_STATUS) from None
     try:
-        stats = json.loads(msg.stats_json) if msg.stats_json else {}
-    except (ValueError, RecursionError) as exc:   # JSONDecodeError, or an integer beyond int()'s digit limit
-        raise SchemaError(f"node summary: stats_json is not JSON: {exc}") from None
+        stats = loads_strict(msg.stats_json) if msg.stats_json else {}
+    except (ValueError, RecursionError) as exc:   # JSONDecodeError, NaN, or an integer beyond int()'s digit limit
+        raise SchemaError(f"{what}: stats_json is not JSON: {exc}", Reason.INVALID_JSON) from None
     if not isinstance(stats, dict):
-        raise SchemaError(f"node summary: stats_json is a JSON {type(stats).__name__}, not an object")
+        raise SchemaError(f"{what}: stats_json is a JSON {type(stats).__name__}, not an object", Reason.INVALID_JSON)
     for k in msg.published:
         try:
             run, _, _ = keys.parse(k)
         except ValueError:
-            raise SchemaError(f"node summary: published key {k[:80]!r} is not a pide key") from None
+            raise SchemaError(f"{what}: published key {k[:80]!r} is not a pide key",
+                              Reason.INVALID_PUBLISHED_KEY) from None
         if run != msg.run_id:
-            raise SchemaError(f"node summary: published key {k[:80]!r} belongs to another run")
+            raise SchemaError(f"{what}: published key {k[:80]!r} belongs to another run", Reason.INVALID_PUBLISHED_KEY)
+    _check_finite(what, final_x_norm=msg.final_x_norm)
+    _check_times(what, send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns)
     return SummaryData(
-        run_id=msg.run_id, node=msg.node, status=status, published=dict(msg.published),
-        steps=msg.steps, deadline_misses=msg.deadline_misses, fallbacks=msg.fallbacks,
-        final_x_norm=msg.final_x_norm, stats=stats, send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns,
-        reason=msg.reason,
+        run_id=msg.run_id, node=msg.node, status=status, published=dict(msg.published), steps=msg.steps,
+        deadline_misses=msg.deadline_misses, fallbacks=msg.fallbacks, final_x_norm=msg.final_x_norm, stats=stats,
+        send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns, reason=msg.reason, instance=msg.instance,
     )
-
-
-def _json_default(v):
-    """numpy scalars and enums in ``stats`` as plain JSON values."""
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise TypeError(f"not JSON serializable: {type(v).__name__}")
 
 
 # ----------------------------------------------------------------------------- any message
 
-#: message type -> decoder that fully validates a payload of that type
+#: message type -> decoder that fully validates a payload of that type, as its consumers do
 DECODERS = {
     "pide.v1.State": decode_state,
-    "pide.v1.Control": lambda p: decode_control(p, require_finite=False),
+    "pide.v1.Control": decode_control,
     "pide.v1.RunMeta": decode_meta,
     "pide.v1.Event": decode_event,
     "pide.v1.NodeSummary": decode_summary,
 }
 
 
-def decode_any(type_name: str, payload: bytes):
-    """Decode and validate a payload of the named type (as the consumers of that key do).
+def decode_any(type_name: str, payload: bytes, *, meta: MetaData | None = None):
+    """Decode and validate a payload of the named type exactly as the consumers of that key do.
 
+    ``meta``: the run's metadata, for the checks of a State against its run (grid, delay state).
     Raises :class:`SchemaError` for an unknown type or an invalid payload.
     """
     dec = DECODERS.get(type_name)
     if dec is None:
-        raise SchemaError(f"unknown message type {type_name!r}")
+        raise SchemaError(f"unknown message type {type_name[:60]!r}", Reason.UNKNOWN_TYPE)
+    if type_name == "pide.v1.State":
+        return decode_state(payload, meta=meta)
     return dec(payload)
 
 
-def header_fields(type_name: str, payload: bytes) -> tuple[int, int]:
-    """``(seq, send_wall_ns)`` of any pide message, for MCAP sequence / publish_time.
-
-    Messages without a ``seq`` field give 0. Raises :class:`SchemaError` if unparsable.
-    """
-    msg = decode_any(type_name, payload)
-    seq = getattr(msg, "seq", 0)
-    send = getattr(msg, "send_wall_ns", 0) or getattr(msg, "start_wall_ns", 0)
-    return int(seq), int(send)
+def send_times(msg) -> tuple[int, int]:
+    """``(seq, send_wall_ns)`` of a decoded message (0 where it has none): MCAP sequence and publish_time."""
+    seq = int(getattr(msg, "seq", 0))
+    send = int(getattr(msg, "send_wall_ns", 0) or getattr(msg, "start_wall_ns", 0))
+    return seq, send

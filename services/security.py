@@ -9,6 +9,13 @@ Zenoh does the security itself; this module only prepares its inputs:
 - :func:`role_files` checks a role's files before a session uses them (readable, parseable,
   common name = role, signed by the CA, in their validity period, key matching the
   certificate), so that a wrong path or role is one clear line instead of a TLS failure later.
+- :func:`key_exposure` finds key files readable by group or others, files writable by them and a
+  directory others can write into (anyone could then replace a certificate or a key):
+  :func:`role_files` refuses such a set in one line unless told to accept it
+  (``allow_loose_keys=True`` or :data:`ALLOW_LOOSE_KEYS_ENV` ``=1``), and then warns in one line;
+- :func:`expiry_warning` says at start when a certificate of the set expires before the run's
+  expected end, and :func:`expired_now` names certificate expiry as the cause of a link that drops
+  after it (the links are closed at expiry: ``close_link_on_expiration``);
 - :func:`zenoh_settings` returns the config values a node's session needs: TLS links with
   mutual authentication (``transport/link/tls/...``), the ``tls`` protocol only, and the
   ``access_control`` policy of :data:`POLICY_FILE` (rules per certificate common name,
@@ -22,14 +29,18 @@ import ipaddress
 import json
 import os
 import re
+import stat
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.enums import Role
+
 #: roles that always get a certificate (the three nodes of a run)
-NODE_ROLES: tuple[str, ...] = ("plant", "controller", "recorder")
+NODE_ROLES: tuple[str, ...] = (Role.PLANT.value, Role.CONTROLLER.value, Role.RECORDER.value)
 
 #: roles the shipped policy knows: the nodes, a read-only ``viewer`` and the compose ``router``
-POLICY_ROLES: tuple[str, ...] = (*NODE_ROLES, "viewer", "router")
+POLICY_ROLES: tuple[str, ...] = (*NODE_ROLES, Role.VIEWER.value, Role.ROUTER.value)
 
 #: the access-control policy shipped with the package (a Zenoh config fragment, JSON5)
 POLICY_FILE = Path(__file__).resolve().parent / "acl" / "pide.json5"
@@ -43,6 +54,13 @@ CA_CERT = "ca.pem"
 
 _ROLE = re.compile(r"[a-z][a-z0-9_-]{0,62}")   # fullmatch: "$" would let a trailing newline through
 _CLOCK_SKEW = _dt.timedelta(minutes=5)  # certificates are valid from a little before their creation
+
+
+#: set to 1 to accept key files readable by others (a warning instead of a refusal); the ``--tls-allow-loose-keys``
+#: option of the node commands sets the same thing
+ALLOW_LOOSE_KEYS_ENV = "PIDE_TLS_ALLOW_LOOSE_KEYS"
+
+_warned: set[str] = set()   # each loose-key warning once per process (a session's options are checked twice)
 
 
 class SecurityError(ValueError):
@@ -94,7 +112,11 @@ def parse_san(text: str):
 
 
 def _write(path: Path, data: bytes, mode: int) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    # a new file, never through a link: a symbolic link planted where a key goes would otherwise get the key
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), mode)
+    except FileExistsError:
+        raise SecurityError(f"{path} appeared while the set was written: refusing to overwrite it") from None
     try:
         os.fchmod(fd, mode)  # O_CREAT's mode is masked by the umask and ignored for an existing file
         os.write(fd, data)
@@ -148,6 +170,9 @@ def generate(directory: str | os.PathLike, roles=(), *, days: int = 365, sans=()
             raise SecurityError(f"{existing[0]} exists: refusing to overwrite (use --force)")
     try:
         out.mkdir(parents=True, exist_ok=True, mode=0o700)
+        for p in targets:   # --force: the old set goes first (a node still holding it keeps its open files)
+            if os.path.lexists(p):
+                p.unlink()
     except OSError as exc:
         raise SecurityError(f"cannot create {out}: {exc.strerror or exc}") from None
 
@@ -217,8 +242,53 @@ def common_name(cert) -> str | None:
     return str(attrs[0].value) if attrs else None
 
 
-def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | None = None) -> RoleFiles:
+def key_exposure(files: RoleFiles) -> str | None:
+    """One line naming what in a role's set others can read or change, or None if nothing.
+
+    Checked: the private key readable or writable by group or others; the CA and the certificate
+    writable by them; the directory of the key writable by them (without the sticky bit: anyone
+    could replace a file in it). The permission bits are those of the files themselves (links followed).
+    """
+    problems = []
+    try:
+        kmode = stat.S_IMODE(os.stat(files.key).st_mode)
+        if kmode & 0o077:
+            problems.append(f"the private key {files.key} has mode {kmode:04o} (group/others can "
+                            f"{'read' if kmode & 0o044 else 'write'} it; chmod 600 it)")
+        for path in (files.ca, files.cert):
+            mode = stat.S_IMODE(os.stat(path).st_mode)
+            if mode & 0o022:
+                problems.append(f"{path} has mode {mode:04o} (group/others can replace it)")
+        dmode = os.stat(files.key.parent).st_mode
+        if stat.S_IMODE(dmode) & 0o022 and not dmode & stat.S_ISVTX:
+            problems.append(f"its directory {files.key.parent} has mode {stat.S_IMODE(dmode):04o} "
+                            f"(group/others can replace the files; chmod 700 it)")
+    except OSError as exc:   # unreadable: role_files says so with the file's name
+        return f"cannot check the permissions of {exc.filename}: {exc.strerror}"
+    return "; ".join(problems) or None
+
+
+def _loose_keys_allowed(allow: bool | None) -> bool:
+    if allow is not None:
+        return bool(allow)
+    return os.environ.get(ALLOW_LOOSE_KEYS_ENV, "").strip().lower() in ("1", "true", "yes")
+
+
+def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | None = None,
+               allow_loose_keys: bool | None = None, warn=None) -> RoleFiles:
     """Check and return the CA, certificate and key of ``role`` in ``directory``.
+
+    Parameters
+    ----------
+    directory : path
+    role : str
+    now : datetime, optional
+        The time the validity periods are checked at (UTC; tests inject it).
+    allow_loose_keys : bool, optional
+        Accept files others can read or change (:func:`key_exposure`) with a warning instead of refusing
+        them; None: as the environment variable :data:`ALLOW_LOOSE_KEYS_ENV` says (default: refuse).
+    warn : callable, optional
+        Gets the one-line warning (default: printed on stderr once per process).
 
     Raises
     ------
@@ -264,7 +334,77 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
     if key.public_key().public_bytes(serialization.Encoding.DER, pub) != \
             cert.public_key().public_bytes(serialization.Encoding.DER, pub):
         raise SecurityError(f"--tls: {files.key} is not the private key of {files.cert}")
+    exposed = key_exposure(files)
+    if exposed:
+        if not _loose_keys_allowed(allow_loose_keys):
+            raise SecurityError(f"--tls: {exposed}; refused (accept them anyway with --tls-allow-loose-keys or "
+                                f"{ALLOW_LOOSE_KEYS_ENV}=1)")
+        line = f"--tls: warning: {exposed}; accepted as told ({ALLOW_LOOSE_KEYS_ENV} / --tls-allow-loose-keys)"
+        if warn is not None:
+            warn(line)
+        elif line not in _warned:
+            _warned.add(line)
+            print(line, file=sys.stderr)
     return files
+
+
+def _certificates(files: RoleFiles) -> list[tuple[Path, object]]:
+    """The CA, the role's certificate and the other role certificates of the set (same directory, same CA)."""
+    from cryptography import x509
+
+    out = []
+    try:
+        ca = x509.load_pem_x509_certificate(files.ca.read_bytes())
+        out.append((files.ca, ca))
+        out.append((files.cert, x509.load_pem_x509_certificate(files.cert.read_bytes())))
+    except (OSError, ValueError):
+        return out
+    for path in sorted(files.cert.parent.glob("*.pem")):
+        if path.resolve() in (files.ca, files.cert):
+            continue
+        try:
+            cert = x509.load_pem_x509_certificate(path.read_bytes())
+            cert.verify_directly_issued_by(ca)
+        except Exception:  # noqa: BLE001 - not a certificate of this set
+            continue
+        out.append((path.resolve(), cert))
+    return out
+
+
+def _utc(t: _dt.datetime) -> _dt.datetime:
+    return t.replace(tzinfo=_dt.timezone.utc) if t.tzinfo is None else t.astimezone(_dt.timezone.utc)
+
+
+def expiry_warning(files: RoleFiles, until: _dt.datetime) -> str | None:
+    """One line when a certificate of the set expires before ``until`` (the run's expected end), else None.
+
+    The set is the CA, the role's certificate and the other role certificates signed by the same CA in
+    the same directory (the peers' ones, when the set was made by ``pide certs``): the link to a peer
+    closes when either end's certificate expires. A naive ``until`` is taken as UTC.
+    """
+    until = _utc(until)
+    soon = [(c.not_valid_after_utc, path) for path, c in _certificates(files) if c.not_valid_after_utc < until]
+    if not soon:
+        return None
+    end, path = min(soon)
+    others = f" (and {len(soon) - 1} more of the set)" if len(soon) > 1 else ""
+    return (f"--tls: {path} expires at {end:%Y-%m-%d %H:%M:%S} UTC{others}, before the run's expected end at "
+            f"{until:%Y-%m-%d %H:%M:%S} UTC: its links will close then (make a new set with: pide certs DIR --force)")
+
+
+def expired_now(files: RoleFiles, now: _dt.datetime | None = None) -> str | None:
+    """One line naming certificate expiry as the cause of a dropped link, if a certificate of the set has expired.
+
+    For a node that lost a peer: the links close when a certificate expires, which looks like a peer
+    gone. None when every certificate of the set is still valid at ``now`` (default: now).
+    """
+    now = _utc(now or _dt.datetime.now(_dt.timezone.utc))
+    gone = [(c.not_valid_after_utc, path) for path, c in _certificates(files) if c.not_valid_after_utc <= now]
+    if not gone:
+        return None
+    end, path = min(gone)
+    return (f"certificate {path} expired at {end:%Y-%m-%d %H:%M:%S} UTC: the TLS links closed at its expiry "
+            f"(not a failure of the peer); make a new set with: pide certs DIR --force")
 
 
 def load_policy(path: str | os.PathLike | None = None) -> dict:

@@ -2,6 +2,14 @@
 
 Every node takes the same options (added by :func:`add_session_args`):
 
+With none of ``--listen``, ``--connect``, ``--zenoh-config`` or ``--multicast-scouting``, a peer
+joins the **local meeting point** (:func:`open_node_session`): the first such node on the machine
+listens on ``tcp/127.0.0.1:7447`` (``PIDE_LOCAL_PORT``; ``tls/127.0.0.1:7448`` in secure mode),
+every later one listens on an ephemeral loopback port and connects to it, and Zenoh's gossip
+links them all directly, so nodes started by hand in any order find each other, on loopback
+only (no multicast, nothing reachable from the network). If the first node leaves, the others
+stay linked, and the next node to start takes the port over (the others reconnect to it).
+
 ``--zenoh-mode peer|client``
     ``peer`` (default) talks directly to the other nodes; ``client`` goes through a router
     (``--connect tcp/router:7447``).
@@ -22,9 +30,13 @@ Every node takes the same options (added by :func:`add_session_args`):
 ``--tls-role NAME``
     the role whose certificate is used (default: the node's name; ``pide replay`` is a ``plant``).
 
+``--connect-timeout S``
+    client mode: keep trying to reach the router for up to S seconds (a router that starts
+    after its nodes); 0: fail at once.
+
 Environment fallbacks (used by docker-compose): ``PIDE_ZENOH_MODE``, ``PIDE_CONNECT`` and
 ``PIDE_LISTEN`` (comma-separated endpoints), ``PIDE_ZENOH_CONFIG``, ``PIDE_TLS``,
-``PIDE_TLS_ROLE``, ``PIDE_TLS_ACL``.
+``PIDE_TLS_ROLE``, ``PIDE_TLS_ACL``, ``PIDE_CONNECT_TIMEOUT``, ``PIDE_LOCAL_PORT``.
 """
 
 from __future__ import annotations
@@ -33,10 +45,59 @@ import argparse
 import json
 import os
 import re
-from dataclasses import dataclass, field
+import socket
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
 from pathlib import Path
 
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
+from pide.errors import InputError
+
+__all__ = ["SessionOptions", "Discovery", "add_session_args", "options_from_args", "make_config", "open_session",
+           "open_node_session", "local_port", "DEFAULT_LOCAL_PORT", "DEFAULT_CONNECT_TIMEOUT_S"]
+
+#: the local meeting point of nodes started without endpoint flags (plain; secure mode uses the next port)
+DEFAULT_LOCAL_PORT = 7447
+#: client mode: how long a node keeps trying to reach its router [s]
+DEFAULT_CONNECT_TIMEOUT_S = 10.0
+
+#: ``proto/host:port`` (host a name, an IPv4 address or a bracketed IPv6 one), optional ``#metadata``
+_ENDPOINT = re.compile(r"^(?P<proto>tcp|udp|tls|quic|ws)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.\-]*)"
+                       r":(?P<port>[0-9]{1,5})(?:#.*)?$")
+_UNIXSOCK = re.compile(r"^unixsock-stream/.+$")
+
+
+class Discovery(StrEnum):
+    """How a session found its peers."""
+
+    EXPLICIT = "explicit"   # the endpoints given (or a config file, or multicast)
+    HUB = "hub"             # local meeting point: this node listens on the well-known port
+    MEMBER = "member"       # local meeting point: this node connects to the node that listens there
+
+
+def local_port(secure: bool = False) -> int:
+    """The local meeting point's port: ``PIDE_LOCAL_PORT`` (default 7447), +1 in secure mode."""
+    raw = os.environ.get("PIDE_LOCAL_PORT", "")
+    try:
+        port = int(raw) if raw else DEFAULT_LOCAL_PORT
+    except ValueError:
+        raise InputError(f"PIDE_LOCAL_PORT must be a port number, got {raw!r}") from None
+    if not 1 <= port <= 65534:
+        raise InputError(f"PIDE_LOCAL_PORT must be in 1..65534, got {port}")
+    return port + (1 if secure else 0)
+
+
+def check_endpoint(ep: str, *, listen: bool) -> str:
+    """Return ``ep`` if it is a Zenoh endpoint ``PROTO/HOST:PORT``, else raise ``ValueError`` naming what is wrong."""
+    if _UNIXSOCK.match(ep):
+        return ep
+    m = _ENDPOINT.match(ep)
+    if m is None:
+        raise ValueError(f"invalid Zenoh endpoint {ep!r}: expected PROTO/HOST:PORT such as tcp/127.0.0.1:7447 "
+                         f"(PROTO one of tcp, udp, tls, quic, ws)")
+    port = int(m["port"])
+    if not (0 if listen else 1) <= port <= 65535:
+        raise ValueError(f"invalid Zenoh endpoint {ep!r}: port {port} is not in {0 if listen else 1}..65535")
+    return ep
 
 
 @dataclass
@@ -46,7 +107,7 @@ class SessionOptions:
     Attributes
     ----------
     mode : str
-        ``"peer"`` or ``"client"``.
+        ``"peer"`` or ``"client"`` (``"router"``: only ``pide router`` opens one).
     listen, connect : list of str
         Zenoh endpoints (``proto/address``).
     config_file : str or None
@@ -59,6 +120,12 @@ class SessionOptions:
         Role (certificate common name) of this session; required with ``tls_dir``.
     tls_acl : str or None
         Access-control policy file (default: the shipped ``services/acl/pide.json5``).
+    connect_timeout_s : float
+        Client mode: how long to keep trying to reach the router [s] (0: fail at once).
+    tls_allow_loose_keys : bool
+        Secure mode: accept key files that others can read (with a warning) instead of refusing them.
+    discovery : Discovery
+        How the endpoints were chosen (set by :func:`open_node_session`).
     """
 
     mode: str = "peer"
@@ -69,22 +136,26 @@ class SessionOptions:
     tls_dir: str | None = None
     tls_role: str | None = None
     tls_acl: str | None = None
+    connect_timeout_s: float = 0.0
+    tls_allow_loose_keys: bool = False
+    discovery: Discovery = Discovery.EXPLICIT
 
     def validate(self) -> "SessionOptions":
         """Raise ``ValueError`` naming the bad option; return self."""
         if self.mode not in ("peer", "client", "router"):   # router: only `pide router` opens one
             raise ValueError(f"--zenoh-mode must be 'peer' or 'client', got {self.mode!r}")
-        for ep in self.listen + self.connect:
-            if not _ENDPOINT.match(ep):
-                raise ValueError(
-                    f"invalid Zenoh endpoint {ep!r}: expected PROTO/ADDRESS such as tcp/127.0.0.1:7447"
-                )
+        for ep in self.listen:
+            check_endpoint(ep, listen=True)
+        for ep in self.connect:
+            check_endpoint(ep, listen=False)
         if self.mode == "client" and self.listen:
             raise ValueError("--listen is not allowed in client mode (clients connect to a router)")
         if self.mode == "client" and not self.connect and not self.config_file and not self.multicast_scouting:
             raise ValueError("client mode needs --connect ENDPOINT of a Zenoh router (or --zenoh-config)")
         if self.config_file is not None and not Path(self.config_file).is_file():
             raise ValueError(f"--zenoh-config {self.config_file!r}: no such file")
+        if not (self.connect_timeout_s >= 0 and self.connect_timeout_s < 1e6):
+            raise ValueError(f"--connect-timeout must be a number of seconds >= 0, got {self.connect_timeout_s}")
         if self.tls_dir is not None:
             plain = [ep for ep in self.listen + self.connect if not ep.startswith("tls/")]
             if plain:
@@ -93,11 +164,46 @@ class SessionOptions:
                 raise ValueError("--tls needs the role of this node's certificate (--tls-role NAME)")
             from services import security
 
-            security.role_files(self.tls_dir, self.tls_role)  # one clear line now rather than a TLS error later
+            # one clear line now rather than a TLS error later
+            security.role_files(self.tls_dir, self.tls_role, allow_loose_keys=self.tls_allow_loose_keys or None)
             security.load_policy(self.tls_acl)
-        elif self.tls_role or self.tls_acl:
-            raise ValueError("--tls-role and --tls-acl need --tls DIR")
+        elif self.tls_role or self.tls_acl or self.tls_allow_loose_keys:
+            raise ValueError("--tls-role, --tls-acl and --tls-allow-loose-keys need --tls DIR")
         return self
+
+    @property
+    def local_discovery(self) -> bool:
+        """A peer given no endpoints, no config and no multicast: it joins the local meeting point."""
+        return (self.mode == "peer" and not self.listen and not self.connect and not self.config_file
+                and not self.multicast_scouting)
+
+    def describe(self) -> str:
+        """Where this session is, in words (for hints and logs)."""
+        if self.discovery is Discovery.HUB:
+            return f"at the local meeting point {self.listen[0]} (listening there)"
+        if self.discovery is Discovery.MEMBER:
+            return f"at the local meeting point {self.connect[0]}"
+        parts = []
+        if self.listen:
+            parts.append("listening on " + ", ".join(self.listen))
+        if self.connect:
+            parts.append("connected to " + ", ".join(self.connect))
+        if self.config_file:
+            parts.append(f"configured by {self.config_file}")
+        if self.multicast_scouting:
+            parts.append("multicast scouting")
+        return " and ".join(parts) or f"{self.mode} mode with no endpoints"
+
+    def join_hint(self) -> str:
+        """How another node reaches this one (empty at the local meeting point: nodes find it by themselves)."""
+        if self.discovery is not Discovery.EXPLICIT:
+            return " (with no endpoint flags: they find this node by themselves)"
+        reachable = [ep for ep in self.listen if not ep.endswith(":0")]
+        if reachable:
+            return f" with --connect {reachable[0]}"
+        if self.connect:
+            return f" with --connect {self.connect[0]} (where this node is connected)"
+        return ""
 
     def to_args(self) -> list[str]:
         """Command-line options that reproduce these settings (for spawning nodes)."""
@@ -114,11 +220,23 @@ class SessionOptions:
             out += ["--tls", self.tls_dir, "--tls-role", str(self.tls_role)]
         if self.tls_acl:
             out += ["--tls-acl", self.tls_acl]
+        if self.tls_allow_loose_keys:
+            out.append("--tls-allow-loose-keys")
+        if self.connect_timeout_s:
+            out += ["--connect-timeout", repr(self.connect_timeout_s)]
         return out
 
 
 def _env_list(name: str) -> list[str]:
     return [p.strip() for p in os.environ.get(name, "").split(",") if p.strip()]
+
+
+def _env_float(name: str, default: float) -> float:
+    raw = os.environ.get(name, "")
+    try:
+        return float(raw) if raw else default
+    except ValueError:
+        raise InputError(f"{name} must be a number of seconds, got {raw!r}") from None
 
 
 def add_session_args(parser: argparse.ArgumentParser) -> None:
@@ -129,16 +247,20 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
                         "(env PIDE_ZENOH_MODE; default: %(default)s)")
     g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7451; repeatable (env PIDE_LISTEN, "
-                        "comma-separated; default: none, so other nodes connect only to what they are told)")
+                        "comma-separated; default: none, and with no endpoint at all the node joins the local "
+                        "meeting point tcp/127.0.0.1:7447, loopback only)")
     g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/127.0.0.1:7451; repeatable (env PIDE_CONNECT, "
-                        "comma-separated; default: none)")
+                        "comma-separated; default: none, see --listen)")
     g.add_argument("--zenoh-config", default=os.environ.get("PIDE_ZENOH_CONFIG") or None, metavar="FILE",
                    help="Zenoh JSON5 config file, applied before the options above (env PIDE_ZENOH_CONFIG; "
                         "default: none)")
     g.add_argument("--multicast-scouting", action="store_true",
-                   help="enable UDP multicast scouting (default: off: nodes find each other only through the "
-                        "endpoints given)")
+                   help="enable UDP multicast scouting (default: off: nodes find each other through the "
+                        "endpoints given or the local meeting point, never over the LAN)")
+    g.add_argument("--connect-timeout", type=float, default=None, metavar="S",
+                   help="client mode: keep trying to reach the router for S seconds (env PIDE_CONNECT_TIMEOUT; "
+                        f"default: {DEFAULT_CONNECT_TIMEOUT_S:g})")
     g.add_argument("--tls", default=os.environ.get("PIDE_TLS") or None, metavar="DIR",
                    help="secure mode: mutual TLS with the certificates in DIR (pide certs DIR) and the "
                         "access-control policy; tls/ endpoints only (env PIDE_TLS; default: off, plain tcp)")
@@ -147,17 +269,22 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
                         "node's name)")
     g.add_argument("--tls-acl", default=os.environ.get("PIDE_TLS_ACL") or None, metavar="FILE",
                    help="access-control policy (env PIDE_TLS_ACL; default: the shipped services/acl/pide.json5)")
+    g.add_argument("--tls-allow-loose-keys", action="store_true",
+                   help="accept key files that group or others can read, with a warning (env "
+                        "PIDE_TLS_ALLOW_LOOSE_KEYS=1; default: refuse them)")
 
 
-#: default certificate role of each command that opens a session (``pide replay`` acts as the plant)
-COMMAND_ROLES = {"plant": "plant", "controller": "controller", "recorder": "recorder", "replay": "plant"}
+def options_from_args(args: argparse.Namespace, default_role: str | None = None) -> SessionOptions:
+    """Build validated :class:`SessionOptions` from parsed arguments (env fallbacks applied).
 
-
-def options_from_args(args: argparse.Namespace) -> SessionOptions:
-    """Build validated :class:`SessionOptions` from parsed arguments (env fallbacks applied)."""
+    ``default_role``: the certificate role when ``--tls`` is given without ``--tls-role`` (the node's own).
+    """
     tls_dir, role = getattr(args, "tls", None), getattr(args, "tls_role", None)
     if tls_dir and not role:
-        role = COMMAND_ROLES.get(getattr(args, "command", None) or "")
+        role = default_role
+    timeout = getattr(args, "connect_timeout", None)
+    if timeout is None:
+        timeout = _env_float("PIDE_CONNECT_TIMEOUT", DEFAULT_CONNECT_TIMEOUT_S)
     return SessionOptions(
         mode=args.zenoh_mode,
         listen=list(args.listen) if args.listen else _env_list("PIDE_LISTEN"),
@@ -167,6 +294,8 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
         tls_dir=tls_dir,
         tls_role=role,
         tls_acl=getattr(args, "tls_acl", None),
+        tls_allow_loose_keys=bool(getattr(args, "tls_allow_loose_keys", False)),
+        connect_timeout_s=float(timeout) if args.zenoh_mode == "client" else 0.0,
     ).validate()
 
 
@@ -182,16 +311,81 @@ def make_config(opts: SessionOptions):
         cfg.insert_json5("listen/endpoints", json.dumps(opts.listen))
     if opts.connect:
         cfg.insert_json5("connect/endpoints", json.dumps(opts.connect))
+    if opts.mode == "client" and opts.connect_timeout_s > 0:
+        cfg.insert_json5("connect/timeout_ms", json.dumps(int(opts.connect_timeout_s * 1000)))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(opts.multicast_scouting)))
     if opts.tls_dir is not None:
         from services import security
 
-        security.apply(cfg, security.role_files(opts.tls_dir, opts.tls_role), security.load_policy(opts.tls_acl))
+        files = security.role_files(opts.tls_dir, opts.tls_role, allow_loose_keys=opts.tls_allow_loose_keys or None)
+        security.apply(cfg, files, security.load_policy(opts.tls_acl))
     return cfg
 
 
 def open_session(opts: SessionOptions):
-    """Open and return a ``zenoh.Session`` configured by ``opts``."""
+    """Open and return a ``zenoh.Session`` configured by ``opts`` (as given: no local meeting point)."""
     import zenoh
 
     return zenoh.open(make_config(opts))
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    """The first clause of a Zenoh error, without its Rust source locations."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc)).strip()
+    text = re.sub(r"\s+", " ", text)
+    return text[:300]
+
+
+def _busy(ep: str) -> bool:
+    """Whether a tcp/tls listen endpoint's address and port are taken (False when it cannot tell)."""
+    m = _ENDPOINT.match(ep)
+    if m is None or m["proto"] not in ("tcp", "tls") or m["port"] == "0":
+        return False
+    host = m["host"].strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.bind((host, int(m["port"])))
+    except OSError as exc:
+        return exc.errno == 98   # EADDRINUSE (other errors, e.g. an address not on this host, are Zenoh's to say)
+    return False
+
+
+def open_node_session(opts: SessionOptions):
+    """Open a node's session; return ``(session, options in effect)``.
+
+    With :attr:`SessionOptions.local_discovery` the node joins the local meeting point (the
+    module docstring): it listens on the well-known loopback port if that is free, else connects
+    to whoever does. Otherwise the options are used as given.
+
+    Raises
+    ------
+    pide.errors.InputError
+        One line naming the endpoint and the reason (an address in use, a router that cannot be
+        reached, certificates Zenoh refuses).
+    """
+    import zenoh
+
+    if opts.local_discovery:
+        proto = "tls" if opts.tls_dir is not None else "tcp"
+        hub = f"{proto}/127.0.0.1:{local_port(opts.tls_dir is not None)}"
+        if not _busy(hub):
+            first = replace(opts, listen=[hub], discovery=Discovery.HUB)
+            try:
+                return zenoh.open(make_config(first)), first
+            except zenoh.ZError:
+                pass    # taken between the check and the bind: join the one who took it
+        member = replace(opts, listen=[f"{proto}/127.0.0.1:0"], connect=[hub], discovery=Discovery.MEMBER)
+        try:
+            return zenoh.open(make_config(member)), member
+        except zenoh.ZError as exc:
+            raise InputError(f"cannot join the local meeting point {hub}: {_zenoh_reason(exc)}") from None
+    for ep in opts.listen:
+        if _busy(ep):
+            raise InputError(f"cannot listen on {ep}: the address is already in use (another node or program "
+                             f"listens there; pick another --listen port)")
+    try:
+        return zenoh.open(make_config(opts)), opts
+    except zenoh.ZError as exc:
+        eps = ", ".join(opts.listen + opts.connect) or "no endpoints"
+        raise InputError(f"cannot open the Zenoh session ({eps}): {_zenoh_reason(exc)}") from None

@@ -28,3 +28,37 @@ def test_json_output_is_one_object_on_stdout_with_the_logs_on_stderr(argv):
                        cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     json.loads(r.stdout)
+
+
+PACKAGES = ("pide", "services", "plant_sim", "controller", "recorder", "training", "pide_cli")
+
+
+def _modules() -> set[str]:
+    """Every module file of the packages (generated protobuf code and docstring-only ``__init__`` files aside)."""
+    import ast
+
+    out = set()
+    for pkg in PACKAGES:
+        for f in (ROOT / pkg).rglob("*.py"):
+            rel = f.relative_to(ROOT).as_posix()
+            if rel.endswith("_pb2.py"):
+                continue
+            if f.name == "__init__.py":
+                body = ast.parse(f.read_text()).body
+                if all(isinstance(s, ast.Expr) and isinstance(getattr(s, "value", None), ast.Constant) or
+                       isinstance(s, ast.ImportFrom) and s.module == "__future__" for s in body):
+                    continue
+            out.add(rel)
+    return out
+
+
+def test_the_architecture_map_lists_every_module_and_nothing_that_is_gone():
+    """docs/ARCHITECTURE.md is checked: a module added without its line there, or a line for a module that is
+    gone, fails here."""
+    import re
+
+    text = (ROOT / "docs" / "ARCHITECTURE.md").read_text()
+    listed = set(re.findall(r"^\| `([a-z_/]+(?:/[a-z_]+)*\.py)` \|", text, flags=re.M))
+    modules = _modules()
+    assert not sorted(modules - listed), f"modules missing from docs/ARCHITECTURE.md: {sorted(modules - listed)}"
+    assert not sorted(listed - modules), f"docs/ARCHITECTURE.md lists modules that do not exist: {sorted(listed - modules)}"

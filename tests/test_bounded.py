@@ -13,6 +13,7 @@ from recorder.node import REJECTED_BURST, REJECTED_PER_S, Recorder
 from services import keys, schema
 from services.events import MAX_REASONS_PER_KIND
 from services.node import Node
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
 def test_the_plant_keeps_its_applied_controls_in_a_fixed_ring(monkeypatch):
@@ -44,7 +45,7 @@ def test_a_flood_of_bad_samples_keeps_the_recorder_file_and_counts_bounded(tmp_p
         for i in range(20_000):
             now[0] = i * 500_000          # 0.5 ms apart: 10 s in all
             rec.handle((keys.state(run), junk[i % 50], 1_000 + i))
-        good = schema.encode_state(run, 0, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)))
+        good = stamped.encode_state(run, 0, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)))
         rec.handle((keys.state(run), good, 30_000))
         kept = rec.rejected_channel.count
         assert rec.rejected == 20_000
@@ -66,7 +67,7 @@ def _write_many_chunks(path, chunks: int) -> float:
 
     from recorder.mcapfile import McapLog
 
-    st = schema.encode_state("r", 1, 0.0, np.zeros(21), np.zeros(21), np.zeros((21, 21)), send_mono_ns=1,
+    st = stamped.encode_state("r", 1, 0.0, np.zeros(21), np.zeros(21), np.zeros((21, 21)), send_mono_ns=1,
                              send_wall_ns=1)
     log = McapLog(path, chunk_size=1024)      # a 4 kB state closes a chunk every message
     tracemalloc.start()
@@ -110,7 +111,7 @@ def test_the_recorder_queue_is_bounded_in_bytes(tmp_path, monkeypatch):
     run = "qbytes"
     rec = Recorder(peer(listen=[ep(port)]), run, tmp_path / "q.mcap")
     try:
-        payloads = [schema.encode_state(run, k, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)), send_mono_ns=1,
+        payloads = [stamped.encode_state(run, k, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)), send_mono_ns=1,
                                         send_wall_ns=1) for k in range(1, 61)]     # all of one size
         size = len(payloads[0])
         assert {len(p) for p in payloads} == {size}

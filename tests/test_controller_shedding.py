@@ -7,11 +7,13 @@ import time
 from types import SimpleNamespace
 
 
+from controller.config import ControllerConfig
 from controller.node import ControllerNode
 from pide.scenario import load_scenario
 from plant_sim import make_plant
 from services import keys, schema
 from svc_util import peer
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
 def _sample(key: str, payload: bytes):
@@ -23,26 +25,26 @@ def test_a_busy_worker_keeps_only_the_newest_state_of_each_run():
     runs = ["fleet/p000", "fleet/p001"]
     plant = make_plant(sc)
     obs = plant.observe()
-    node = ControllerNode(peer(), "fleet/*", "exact")
+    node = ControllerNode(peer(), ControllerConfig(runs="fleet/*", backend="exact"))
     answered: list[tuple[str, int]] = []
     node.put = lambda key, payload: answered.append((key, schema.decode_control(payload).seq))  # no bus needed
     try:
         for run in runs:
-            node._accept_meta(run, schema.encode_meta(run, sc.to_dict(), n=sc.n, control_period=sc.control_period,
+            node._accept_meta(run, stamped.encode_meta(run, sc.to_dict(), n=sc.n, control_period=sc.control_period,
                                                       steps=sc.steps, mode="realtime", rate_hz=200.0))
         node.start()
         with node._compute_lock:                # the worker is busy computing: states pile up behind it
             for seq in range(6):
                 for run in runs:
-                    node._on_state(_sample(keys.state(run), schema.encode_state(
+                    node._on_state(_sample(keys.state(run), stamped.encode_state(
                         run, seq, seq * sc.control_period, obs.tau, obs.x, obs.u, u_applied=0.0, last_rtt_ns=-1,
                         send_mono_ns=time.monotonic_ns())))
                 time.sleep(0.01)
             # the first state of each run may have reached the worker before it blocked; the rest wait as one
             deadline = time.monotonic() + 5
-            while time.monotonic() < deadline and len(node._raw) < len(runs):
+            while time.monotonic() < deadline and len(node.mailbox._raw) < len(runs):
                 time.sleep(0.01)
-            assert set(node._raw) == {keys.state(r) for r in runs}
+            assert set(node.mailbox._raw) == {keys.state(r) for r in runs}
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and len([a for a in answered if a[1] == 5]) < len(runs):
             time.sleep(0.01)

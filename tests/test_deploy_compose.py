@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -21,6 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 from svc_util import compose_services, ep, finish, interpolate, ports, wait_until
+from test_up_compose import COMPOSE, _healthy, config_blocks, router_command
 
 from controller.backends import make_backend
 from controller.options import backend_options
@@ -36,7 +38,20 @@ ROOT = Path(__file__).resolve().parents[1]
 PLANTS = ROOT / "deploy" / "plants.yml"
 CONTROLLERS = ROOT / "deploy" / "controllers.yml"
 #: the address variables each file requires, with a value for the checks
-REQUIRED = {PLANTS: {"ROUTER_BIND": "10.0.0.5"}, CONTROLLERS: {"PLANTS_HOST": "10.0.0.5"}}
+#: the routers' healthcheck line, the same in every compose file
+HEALTH = re.search(r"^  test: \[.*\]$", COMPOSE.read_text(), re.M).group(0).strip()
+
+
+def _listening(port: int) -> bool:
+    """What the routers' compose healthcheck tests (the port in LISTEN state), or a connection where no /proc."""
+    healthy = _healthy(port)
+    if healthy is not None:
+        return healthy
+    try:
+        socket.create_connection(("127.0.0.1", port), 1).close()
+        return True
+    except OSError:
+        return False
 
 
 def _compose(exe: str, path: Path, env: dict, *args: str) -> subprocess.CompletedProcess:
@@ -48,9 +63,13 @@ def test_deploy_files_are_valid_compose_and_require_the_host_addresses():
     exe = shutil.which("docker-compose")
     if exe is None:
         pytest.skip("docker-compose (Debian package) not installed; .ci/run installs it")
-    for path, required in REQUIRED.items():
-        missing = _compose(exe, path, {}, "config", "-q")
-        assert missing.returncode != 0 and all(v in missing.stderr for v in required), (path.name, missing.stderr)
+    missing = _compose(exe, CONTROLLERS, {}, "config", "-q")
+    assert missing.returncode != 0 and "PLANTS_HOST" in missing.stderr, missing.stderr
+    # the plants host needs no address for `down` (or any command): without one the router is published on
+    # this host's loopback only, where no other host reaches it
+    alone = _compose(exe, PLANTS, {}, "config")
+    assert alone.returncode == 0, alone.stderr
+    assert "- 127.0.0.1:7447:7447/tcp" in alone.stdout
     plants = _compose(exe, PLANTS, {"ROUTER_BIND": "192.0.2.5"}, "--profile", "single", "config")
     assert plants.returncode == 0, plants.stderr
     assert "- 192.0.2.5:7447:7447/tcp" in plants.stdout   # the router is published on the given address only
@@ -59,20 +78,20 @@ def test_deploy_files_are_valid_compose_and_require_the_host_addresses():
     # the controllers' router connects to the plants host; nothing of the controllers host is published
     assert "- tcp/192.0.2.7:7447" in ctl.stdout and "ports:" not in ctl.stdout
     assert ctl.stdout.count("- gain-operator") == 2
-    # a client node fails at once without its router: every node waits for its router's healthcheck
     for path, text in ((PLANTS, plants.stdout), (CONTROLLERS, ctl.stdout)):
+        blocks = config_blocks(text)
         nodes = [s for s in compose_services(path) if s != "router"]
-        assert all(f"  {s}:" in text for s in nodes), path.name
-        assert text.count("condition: service_healthy") == len(nodes) and "healthcheck:" in text, path.name
-
-
-def _accepts_connections(port: int) -> bool:
-    """What the routers' compose healthcheck tests: the port accepts a TCP connection."""
-    try:
-        socket.create_connection(("127.0.0.1", port), 1).close()
-        return True
-    except OSError:
-        return False
+        assert set(blocks) == {"router", *nodes}, path.name
+        # only the router builds the image; nothing is pulled; every process gets an init; a client node fails at
+        # once without its router, so every node waits for its router's healthcheck
+        assert "build:" in blocks["router"] and "pull_policy: build" in blocks["router"], path.name
+        assert "healthcheck:" in blocks["router"] and "init: true" in blocks["router"], path.name
+        for n in nodes:
+            b = blocks[n]
+            assert "build:" not in b and "pull_policy: never" in b and "init: true" in b, (path.name, n)
+            assert re.search(r"      router:\n        condition: service_healthy", b), (path.name, n)
+        # the same healthcheck as docker-compose.yml's routers (tests/test_up_compose.py runs it)
+        assert HEALTH in path.read_text(), path.name
 
 
 def _replica_tokens(session, group: str) -> set[str]:
@@ -125,10 +144,10 @@ def test_deploy_commands_serve_runs_across_two_routers_and_a_replica_takes_over(
     lock = threading.Lock()
     watcher = None
     try:
-        start("router-plants", "plants", plants["router"])
+        start("router-plants", "plants", {**plants["router"], "command": router_command(plants["router"])})
         start("router-controllers", "controllers", controllers["router"])
         # compose starts the nodes once the routers' healthchecks pass
-        wait_until(lambda: _accepts_connections(p_a) and _accepts_connections(p_b), 60, "both routers listening")
+        wait_until(lambda: _listening(p_a) and _listening(p_b), 60, "both routers listening")
         start("replica-a", "controllers", controllers["replica-a"])
         start("replica-b", "controllers", controllers["replica-b"])
         watcher = open_session(SessionOptions(mode="client", connect=[ep(p_a)]))   # on the plants host
@@ -177,7 +196,8 @@ def test_deploy_commands_serve_runs_across_two_routers_and_a_replica_takes_over(
     assert sorted(answers) == list(range(K)) and all(len(v) == 1 for v in answers.values())
     assert K <= len(rec.controls()) <= K + 1
     counts = json.loads(rec.metadata["pide.recorder"]["counts"])
-    assert counts["lost_total"] == 0 and counts["published"][keys.state(single)] == K + 1
+    # (the replicas send no end summary, so the recorder can count losses of the plant's keys only)
+    assert counts["lost"][keys.state(single)] == 0 and counts["published"][keys.state(single)] == K + 1
     sc = load_scenario("paper-d2", T=1.0)
     ref = simulate(sc, make_backend("exact", **backend_options("exact", sc)))
     assert np.array_equal(np.array([answers[k].pop() for k in range(K)]), ref.U)

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from recorder.mcapfile import decode_metadata_json, read_run
@@ -17,6 +18,7 @@ from services import keys, schema, security
 from services import pide_pb2 as pb
 from services.node import Node
 from services.session import SessionOptions, open_session
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 RATE = 200.0
 
@@ -35,9 +37,10 @@ def _forged_extra(run: str) -> list[tuple[str, bytes]]:
     """Forgeries the fuzzing found: a scenario section that is not a table and a plant step that is a list (each
     stopped the recorder with a TypeError), and a 5000-digit integer in a summary's statistics."""
     scenario = {"functions": {"c": "20*(1-s)", "f": "1", "tau": "0.5", "x0": "1"}, "plant": {"dt": []}}
-    return [(keys.meta(run), schema.encode_meta(run, {"functions": "cftaux0"}, n=20, control_period=0.005, steps=10,
-                                                mode="realtime")),
-            (keys.meta(run), schema.encode_meta(run, scenario, n=20, control_period=0.005, steps=10, mode="realtime")),
+    return [(keys.meta(run), stamped.encode_meta(run, {"functions": "cftaux0"}, n=20, control_period=0.005, steps=10,
+                                                 mode="realtime", rate_hz=200.0)),
+            (keys.meta(run), stamped.encode_meta(run, scenario, n=20, control_period=0.005, steps=10, mode="realtime",
+                                                 rate_hz=200.0)),
             (keys.end(run, "plant"), pb.NodeSummary(schema_version=schema.SCHEMA_VERSION, run_id=run, node="plant",
                                                     status="ok", stats_json='{"a": ' + "7" * 5000 + "}"
                                                     ).SerializeToString())]
@@ -71,14 +74,18 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
         targets = [keys.state(run), keys.control(run), keys.meta(run), keys.end(run, "plant"),
                    keys.end(run, "controller"), keys.event(run, "plant")]
         junk = [rng.bytes(int(k)) for k in rng.integers(1, 400, size=64)]
-        foreign = [schema.encode_state("other", k, 0.005 * k, np.full(21, 0.3), rng.normal(size=21),
+        foreign = [stamped.encode_state("other", k, 0.005 * k, np.full(21, 0.3), rng.normal(size=21),
                                        rng.normal(size=(21, 21))) for k in range(64)]
+        # reliable, blocking publishers: every flood message is delivered (a DROP publisher loses some under load,
+        # and then the counts below would not be exact)
+        pubs = {k: flooder.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK,
+                                             reliability=zenoh.Reliability.RELIABLE) for k in targets}
         t0 = time.monotonic()
         for i in range(2000):          # 1 s at 2000 messages/s, in 10 ms batches of 20
             if i % 2:
-                flooder.put(targets[i % len(targets)], junk[i % 64])
+                pubs[targets[i % len(targets)]].put(junk[i % 64])
             else:
-                flooder.put(keys.state(run), foreign[i % 64])
+                pubs[keys.state(run)].put(foreign[i % 64])
             if i % 20 == 19:
                 time.sleep(max(0.0, t0 + (i + 1) / 2000 - time.monotonic()))
         assert finish(plant, 60) == 0, (tmp_path / "plant.log").read_text()[-2000:]
@@ -143,7 +150,9 @@ def test_router_restart_with_every_node_a_client_recovers(tmp_path):
         time.sleep(0.5)
         for p in (ctl, rec):
             p.send_signal(signal.SIGINT)
-        assert finish(ctl, 20) == 0 and finish(rec, 30) == 0
+        # the states published while the router was down never reached the recorder: it says so (exit 1)
+        assert finish(ctl, 20) == 0 and finish(rec, 30) == 1
+        assert "message(s) lost" in (tmp_path / "rec.log").read_text()
     finally:
         for p in (*procs, r1, r2):
             if p is not None and p.poll() is None:
@@ -226,7 +235,7 @@ def test_the_recorder_rejects_the_forgeries_the_fuzzing_found_and_keeps_recordin
     try:
         for i, (key, payload) in enumerate(_forged_extra(run)):
             rec.handle((key, payload, 1_000 + i))
-        good = schema.encode_state(run, 0, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)))
+        good = stamped.encode_state(run, 0, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)))
         rec.handle((keys.state(run), good, 2_000))
         assert rec.rejected == 3 and rec.rejected_channel.count == 3 and rec.mcap.counts[keys.state(run)] == 1
         reasons = rec.events.summary()["rejected_sample"]["reasons"]

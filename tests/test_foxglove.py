@@ -30,6 +30,8 @@ from recorder.mcapfile import read_run  # noqa: E402
 from services import keys, schema  # noqa: E402
 from services.local import free_ports, single_threaded_env  # noqa: E402
 
+import msg_util as msgs  # noqa: E402
+
 RUN = "fx"
 N = 20
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -54,14 +56,16 @@ def protobuf_class(fds: bytes, name: str):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
 
 
-def _state(seq, x, *, u_applied=0.0, rtt=-1):
-    m = N + 1
-    return schema.encode_state(RUN, seq, seq * 0.005, np.full(m, 0.5), np.asarray(x, float), np.zeros((m, m)),
-                               u_applied=u_applied, last_rtt_ns=rtt)
+def _state(seq, x, *, u_applied=0.0, rtt=-1, n=None):
+    return msgs.state(RUN, seq, x, u_applied=u_applied, rtt=rtt, n=n)
 
 
 def _meta(steps, mode="realtime"):
-    return schema.encode_meta(RUN, {"name": "t"}, n=N, control_period=0.005, steps=steps, mode=mode)
+    return msgs.meta(RUN, T=steps * 0.005, n=N, mode=mode)
+
+
+def _control(seq, u, backend="exact", **kw):
+    return msgs.control(RUN, seq, u, backend, **kw)
 
 
 def _decode_json(messages, topic):
@@ -80,9 +84,9 @@ def test_views_follow_the_newest_state_and_control():
         clock.now += 0.1
         x = np.cos(3 * s + k)
         v.feed(keys.state(RUN), _state(k, x, u_applied=0.25 * k, rtt=1000 * k if k else -1), 10 + k)
-        v.feed(keys.control(RUN), schema.encode_control(RUN, k, 0.25 * (k + 1), "exact", compute_ns=7000, t=k * 0.005),
+        v.feed(keys.control(RUN), _control(k, 0.25 * (k + 1), compute_ns=7000, t=k * 0.005),
                20 + k)
-        v.feed(keys.shadow(RUN, "zero"), schema.encode_control(RUN, k, 0.0, "zero", t=k * 0.005, shadow=True), 30 + k)
+        v.feed(keys.shadow(RUN, "zero"), _control(k, 0.0, "zero", t=k * 0.005, shadow=True), 30 + k)
         out += v.due()
     prof = _decode_json(out, views.PROFILE)
     assert [p["seq"] for p in prof] == [0, 1, 2]
@@ -144,15 +148,15 @@ def test_deadline_misses_are_inferred_from_the_applied_U_and_taken_from_the_plan
         if k == 90:  # never answered: a miss once 64 more states have gone by
             continue
         if not late:
-            v.feed(keys.control(RUN), schema.encode_control(RUN, k, U[k], "exact"), k)
+            v.feed(keys.control(RUN), _control(k, U[k]), k)
         if k == 71:
-            v.feed(keys.control(RUN), schema.encode_control(RUN, 70, U[70], "exact"), k)
+            v.feed(keys.control(RUN), _control(70, U[70]), k)
     assert v.deadline_misses == 3
     for k in range(120, 160):  # 64 seqs after 91 the unanswered seq 90 counts
         v.feed(keys.state(RUN), _state(k, np.zeros(N + 1), u_applied=U[k - 1]), k)
-        v.feed(keys.control(RUN), schema.encode_control(RUN, k, U[k], "exact"), k)
+        v.feed(keys.control(RUN), _control(k, U[k]), k)
     assert v.deadline_misses == 4
-    v.feed(keys.end(RUN, "plant"), schema.encode_summary(RUN, "plant", "ok", {}, deadline_misses=4), 0)
+    v.feed(keys.end(RUN, "plant"), msgs.summary(RUN, deadline_misses=4), 0)
     tim = _decode_json(v.flush(), views.TIMING)[-1]
     assert tim["deadline_misses"] == 4 and tim["deadline_misses_final"] == 4
 
@@ -187,7 +191,7 @@ def test_bridge_drops_the_oldest_samples_when_it_falls_behind_and_never_blocks_t
             if not entered.is_set():
                 entered.set()
                 release.wait(10)
-            super().feed(key, data, log_time)
+            return super().feed(key, data, log_time)
 
     live = LiveView(0, view=SlowView(), queue_size=8)
     try:
@@ -205,6 +209,94 @@ def test_bridge_drops_the_oldest_samples_when_it_falls_behind_and_never_blocks_t
         live.close()
     assert stats["forwarded"] == 9 and stats["newest_state_seq"] == 100  # the newest 8 won
     assert offer_s < 0.5
+
+
+# ----------------------------------------------------------------------------- any message, any port
+
+def _wait_taken(live, deadline_s=30.0):
+    """Until the bridge thread has handled every offered sample (forwarded or skipped)."""
+    deadline = time.monotonic() + deadline_s
+    while True:
+        st = live.stats()
+        if st["forwarded"] + sum(st["skipped"].values()) + sum(st["errors"].values()) >= live.offered:
+            return st
+        assert time.monotonic() < deadline, st
+        time.sleep(0.005)
+
+
+def test_the_bridge_survives_any_message_and_says_what_it_skipped():
+    """A State whose n differs from the RunMeta's stopped the bridge thread for good; now it is skipped and counted."""
+    live = LiveView(0, run=RUN)
+    try:
+        live.offer(keys.meta(RUN), _meta(100), 1)
+        live.offer(keys.state(RUN), _state(0, np.zeros(N + 1)), 2)
+        bad = [
+            (keys.state(RUN), _state(1, np.ones(6))),                              # n = 5 in a run of n = 20
+            (keys.control(RUN), _control(0, float("nan"))),                        # the plant refuses it
+            (keys.state(RUN), b"\x00\xff not protobuf"),
+            (keys.state("another"), msgs.state("another", 1, np.zeros(N + 1))),    # another run's key
+            (keys.meta(RUN), msgs.meta(RUN, T=1.0, n=N)),                          # a second, different RunMeta
+            ("not/a/pide/key", b""),
+        ]
+        for key, data in bad:
+            live.offer(key, data, 3)
+        for k in range(1, 11):
+            live.offer(keys.state(RUN), _state(k, np.full(N + 1, float(k))), 10 + k)
+            live.offer(keys.control(RUN), _control(k, 0.5 * k), 10 + k)
+        st = _wait_taken(live)
+        assert live._thread.is_alive()
+        assert st["skipped"] == {"grid size": 1, "non-finite": 1, "not protobuf": 1, "other run": 1, "conflicting": 1,
+                                 "not a pide key": 1}
+        assert st["errors"] == {} and st["newest_state_seq"] == 10
+        assert st["forwarded"] == 2 + 20   # the meta, state 0 and the 20 valid samples: nothing refused went out
+        summary = live.close()
+    finally:
+        live.close()
+    text = str(summary)
+    assert "\n" not in text and "skipped 6 invalid sample(s)" in text and "grid size x1" in text
+    assert summary["skipped"]["grid size"] == 1     # still the dict of the counts
+
+
+def test_an_error_in_the_bridge_thread_is_caught_counted_and_the_bridge_goes_on():
+    class Faulty(views.RunView):
+        def feed(self, key, data, log_time):
+            if log_time == 5:
+                raise RuntimeError("injected fault in the view")
+            return super().feed(key, data, log_time)
+
+    live = LiveView(0, view=Faulty(run=RUN))
+    try:
+        live.offer(keys.meta(RUN), _meta(100), 1)
+        for k in range(10):
+            live.offer(keys.state(RUN), _state(k, np.zeros(N + 1)), 5 if k == 3 else 10 + k)
+        st = _wait_taken(live)
+        assert live._thread.is_alive() and st["errors"] == {"RuntimeError": 1}
+        assert st["newest_state_seq"] == 9 and st["forwarded"] == 10
+    finally:
+        summary = live.close()
+    assert "1 error(s) caught (RuntimeError x1; first: RuntimeError: injected fault in the view)" in str(summary)
+
+
+def test_a_busy_port_is_refused_in_one_line_naming_it_and_nothing_is_served():
+    import socket
+
+    from recorder.foxglove.live import LiveViewError, probe_port
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        for attempt in (lambda: LiveView(port), lambda: probe_port(port)):
+            with pytest.raises(LiveViewError) as exc:
+                attempt()
+            text = str(exc.value)
+            assert text.startswith(f"--foxglove {port}: port {port} on 127.0.0.1 is already in use")
+            assert "\n" not in text
+    probe_port(0)
+    (free,) = free_ports(1)
+    probe_port(free)
+    with pytest.raises(LiveViewError, match="0..65535"):
+        probe_port(70000)
 
 
 # ----------------------------------------------------------------------------- the shipped layout
@@ -340,22 +432,23 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
     assert log.topics()[keys.state(run)] == len(mcap_states) == summary["steps"] + 1
 
     decoded: dict[str, list] = {}
-    for cid, msgs in got["messages"].items():
+    for cid, frames in got["messages"].items():
         ch = got["channels"][cid]
         if ch["encoding"] == "protobuf":
             assert ch["schemaEncoding"] == "protobuf"
             cls = protobuf_class(base64.b64decode(ch["schema"]), ch["schemaName"])
-            decoded[ch["topic"]] = [(t, cls.FromString(d), d) for t, d in msgs]
+            decoded[ch["topic"]] = [(t, cls.FromString(d), d) for t, d in frames]
         else:
             assert (ch["encoding"], ch["schemaEncoding"]) == ("json", "jsonschema")
             props = set(json.loads(ch["schema"])["properties"])
-            decoded[ch["topic"]] = [(t, json.loads(d), d) for t, d in msgs]
+            decoded[ch["topic"]] = [(t, json.loads(d), d) for t, d in frames]
             assert all(set(m) <= props for _, m, _ in decoded[ch["topic"]])
     assert keys.state(run) in decoded, {got["channels"][c]["topic"]: len(m) for c, m in got["messages"].items()}
     states = decoded[keys.state(run)]
     assert len(states) > 50
     for _, st, data in states:  # live bytes = the MCAP's bytes, decoded with the advertised schema
-        assert data == mcap_states[st.seq] and len(st.x) == 21 and list(st.u_shape) == [21, 21]
+        # schema 3: the arrays are packed float64 bytes
+        assert data == mcap_states[st.seq] and len(st.x) == 21 * 8 and list(st.u_shape) == [21, 21]
     assert decoded[keys.meta(run)][0][1].n == 20  # sent again on subscription
     assert {c.backend for _, c, _ in decoded[keys.shadow(run, "zero")]} == {"zero"}
 
@@ -428,7 +521,7 @@ def test_a_viewer_gets_the_derived_channels_as_it_connects_the_metadata_again_an
                     assert k < 2000, {t: len(v) for t, v in got.items()}
                     clock.now += 1.0
                     live.offer(keys.state(RUN), _state(k, np.full(N + 1, float(k))), 10 + k)
-                    live.offer(keys.control(RUN), schema.encode_control(RUN, k, 0.5, "exact"), 10 + k)
+                    live.offer(keys.control(RUN), _control(k, 0.5), 10 + k)
                     k += 1
                     try:
                         frame = await asyncio.wait_for(ws.recv(), 0.01)
@@ -456,7 +549,7 @@ def test_a_viewer_gets_the_derived_channels_as_it_connects_the_metadata_again_an
                 while live.forwarded < live.offered:
                     assert time.monotonic() < deadline
                     time.sleep(0.001)
-                live.offer(keys.end(RUN, "plant"), schema.encode_summary(RUN, "plant", "ok", {}, deadline_misses=3), 99)
+                live.offer(keys.end(RUN, "plant"), msgs.summary(RUN, deadline_misses=3), 99)
                 closing = asyncio.get_running_loop().run_in_executor(None, live.close)
                 try:
                     while True:

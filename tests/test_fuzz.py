@@ -33,8 +33,8 @@ from pide.expr import ARITY, FUNCTIONS, MAX_DEPTH, MAX_LENGTH, Expression, Expre
 from pide.scenario import Scenario
 from services import keys, schema
 from services import pide_pb2 as pb
-from services import wire
 from services.enums import LogLevel, NodeStatus, RunMode
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 #: longest random payload [bytes] and expression text [characters]: bounded, so nothing can hang
 MAX_PAYLOAD = 600
@@ -111,41 +111,46 @@ def state_messages(draw) -> pb.State:
     def arr(size):
         return draw(doubles(size if consistent else max(0, size + draw(_SIZE_SLACK))))
 
+    def raw(size):
+        return _f64(arr(size)) if draw(_MOSTLY) else draw(st.binary(max_size=8 * size + 9))
+
     seq, mono, wall, u_applied, x_rms, rtt, attempt = draw(_STATE_SCALARS)
-    return pb.State(
+    msg = pb.State(
         schema_version=draw(_STATE_VERSIONS), run_id=draw(_RUN_OR_TEXT), seq=seq, t=draw(_TIMES),
-        n=n if draw(_MOSTLY) else draw(_U32S), tau=arr(m), x=arr(m), u=arr(m * m),
-        u_shape=[m, m] if consistent else draw(_BAD_SHAPE), send_mono_ns=mono, send_wall_ns=wall,
+        n=n if draw(_MOSTLY) else draw(_U32S), tau=raw(m), x=raw(m), send_mono_ns=mono, send_wall_ns=wall,
         u_applied=u_applied, x_rms=x_rms, last_rtt_ns=rtt, final=draw(st.booleans()), attempt=attempt,
     )
+    form = draw(st.sampled_from(["grid", "grid", "history", "both"]))
+    if form in ("grid", "both"):
+        msg.u = raw(m * m)
+        msg.u_shape.extend([m, m] if consistent else draw(_BAD_SHAPE))
+    if form in ("history", "both"):
+        msg.history = raw(draw(st.integers(0, 12)))
+        msg.history_dt = draw(_POSITIVE)
+        msg.history_t0 = draw(_TIMES)
+    return msg
+
+
+def _f64(values) -> bytes:
+    return np.asarray(values, dtype="<f8").tobytes()
 
 
 def _field_bytes(msg, name: str) -> bytes:
     """The encoding of one field of ``msg`` alone (empty when it holds the default)."""
     one = type(msg)()
     value = getattr(msg, name)
-    if isinstance(value, (int, float, str, bool)):
+    if isinstance(value, (int, float, str, bool, bytes)):
         setattr(one, name, value)
     else:
         getattr(one, name).extend(value)
     return one.SerializeToString()
 
 
-def _unpacked_doubles(field_no: int, values) -> bytes:
-    """A ``repeated double`` in the legal unpacked form: one fixed64 field per element."""
-    return b"".join(wire.key(field_no, wire.WIRE_FIXED64) + struct.pack("<d", v) for v in values)
-
-
 @st.composite
 def reencoded_states(draw) -> tuple[pb.State, bytes]:
-    """A State and another legal encoding of it: fields in random order, arrays packed or unpacked."""
+    """A State and another legal encoding of it: its fields in random order."""
     msg = draw(state_messages())
-    parts = []
-    for fd in pb.State.DESCRIPTOR.fields:
-        if fd.name in ("tau", "x", "u") and len(getattr(msg, fd.name)) and draw(st.booleans()):
-            parts.append(_unpacked_doubles(fd.number, getattr(msg, fd.name)))
-        else:
-            parts.append(_field_bytes(msg, fd.name))
+    parts = [_field_bytes(msg, fd.name) for fd in pb.State.DESCRIPTOR.fields]
     return msg, b"".join(draw(st.permutations(parts)))
 
 
@@ -158,7 +163,7 @@ def _valid_state_payload(draw) -> bytes:
     """A valid State from the project's own encoder (n = 1..4)."""
     m = draw(_VALID_N) + 1
     a = np.array(draw(st.lists(_SMALL_VALUES, min_size=m * m + 2 * m, max_size=m * m + 2 * m)))
-    return schema.encode_state(draw(run_ids), draw(_SMALL_SEQ), abs(a[0]), a[:m], a[m:2 * m], a[2 * m:].reshape(m, m),
+    return stamped.encode_state(draw(run_ids), draw(_SMALL_SEQ), abs(a[0]), a[:m], a[m:2 * m], a[2 * m:].reshape(m, m),
                                final=draw(st.booleans()), attempt=draw(_SMALL_SEQ))
 
 
@@ -411,24 +416,22 @@ def _same(a, b) -> bool:
 
 def _check_valid_state(s: schema.StateData, run_id: str | None = None) -> None:
     m = s.n + 1
-    assert s.n >= 1 and s.tau.shape == (m,) and s.x.shape == (m,) and s.u.shape == (m, m)
-    assert np.isfinite(s.tau).all() and np.isfinite(s.x).all() and np.isfinite(s.u).all() and math.isfinite(s.t)
+    assert s.n >= 1 and s.tau.shape == (m,) and s.x.shape == (m,)
+    assert (s.u is None) != (s.history is None)           # exactly one delay state
+    delay = s.u if s.u is not None else s.history.y
+    assert s.u is None or s.u.shape == (m, m)
+    assert s.history is None or (s.history.length >= 2 and math.isfinite(s.history.dt) and s.history.dt > 0)
+    assert np.isfinite(s.tau).all() and np.isfinite(s.x).all() and np.isfinite(delay).all() and math.isfinite(s.t)
+    assert math.isfinite(s.u_applied) and math.isfinite(s.x_rms)
+    assert s.send_mono_ns >= 0 and s.send_wall_ns >= 0 and s.last_rtt_ns >= -1
     assert run_id is None or s.run_id == run_id
     assert 0 <= s.seq <= U64 and 0 <= s.attempt <= U32
 
 
-def check_state_fast_path_agrees(msg: pb.State) -> str:
-    """A State written by the generated encoder: the fast path reads it (no fallback) and agrees with the
-    generic parser on every field; decode_state accepts it exactly when its fields are valid."""
-    payload = msg.SerializeToString()
-    fast = schema._fast_state_fields(payload)
-    assert fast is not None, "the fast path gave up on the standard encoding"
-    generic = schema._generic_state_fields(payload, "state")
-    for i, name in enumerate(wire.STATE_FIELDS):
-        assert _same(fast[i], generic[i]), (name, fast[i], generic[i])
-        assert _same(fast[i], np.asarray(getattr(msg, name)) if name in ("tau", "x", "u") else
-                     (list(getattr(msg, name)) if name == "u_shape" else getattr(msg, name))), name
-    return _state_outcome(payload, msg)
+def check_state_decoder_agrees_with_protobuf(msg: pb.State) -> str:
+    """A State written by the generated encoder: decode_state accepts it exactly when its fields are valid, and
+    then every field is the message's (the arrays bit for bit)."""
+    return _state_outcome(msg.SerializeToString(), msg)
 
 
 def _state_outcome(payload: bytes, msg: pb.State) -> str:
@@ -438,39 +441,30 @@ def _state_outcome(payload: bytes, msg: pb.State) -> str:
         return f"SchemaError: {exc.reason}"
     _check_valid_state(s)
     assert (s.run_id, s.seq, s.n, s.attempt, s.final) == (msg.run_id, msg.seq, msg.n, msg.attempt, msg.final)
-    assert _same(s.u.ravel(), np.asarray(msg.u)) and _same(s.x, np.asarray(msg.x))
+    assert _same(s.x, np.frombuffer(msg.x, "<f8")) and _same(s.tau, np.frombuffer(msg.tau, "<f8"))
+    if s.u is not None:
+        assert _same(s.u.ravel(), np.frombuffer(msg.u, "<f8"))
+    else:
+        assert _same(s.history.y, np.frombuffer(msg.history, "<f8")) and s.history.dt == msg.history_dt
     # and the project's own encoder writes it back to a payload that decodes to the same state
-    again = schema.decode_state(schema.encode_state(s.run_id, s.seq, s.t, s.tau, s.x, s.u, u_applied=s.u_applied,
-                                                    last_rtt_ns=s.last_rtt_ns, send_mono_ns=s.send_mono_ns,
-                                                    send_wall_ns=s.send_wall_ns, final=s.final, attempt=s.attempt))
-    for name in ("run_id", "seq", "t", "n", "tau", "x", "u", "send_mono_ns", "send_wall_ns", "u_applied",
+    again = schema.decode_state(stamped.encode_state(s.run_id, s.seq, s.t, s.tau, s.x, s.delay, u_applied=s.u_applied,
+                                                     last_rtt_ns=s.last_rtt_ns, send_mono_ns=s.send_mono_ns,
+                                                     send_wall_ns=s.send_wall_ns, final=s.final, attempt=s.attempt))
+    for name in ("run_id", "seq", "t", "n", "tau", "x", "send_mono_ns", "send_wall_ns", "u_applied",
                  "last_rtt_ns", "final", "attempt"):
         assert _same(getattr(again, name), getattr(s, name)), name
+    assert _same(again.u if s.u is not None else again.history.y, s.u if s.u is not None else s.history.y)
     return "valid"
 
 
 def check_state_any_encoding(case: tuple[pb.State, bytes]) -> str:
     """Another legal encoding of the same State (field order, unpacked arrays) decodes to the same result."""
     msg, payload = case
-    fast = schema._fast_state_fields(payload)
-    generic = schema._generic_state_fields(payload, "state")
-    if fast is not None:
-        for name, a, b in zip(wire.STATE_FIELDS, fast, generic):
-            assert _same(a, b), name
-    return ("fast " if fast is not None else "generic ") + _state_outcome(payload, msg)
+    return _state_outcome(payload, msg)
 
 
 def check_state_bytes(payload: bytes) -> str:
-    """Random or mutated bytes: SchemaError or a valid state; where both parsers read it, they agree."""
-    fast = schema._fast_state_fields(payload)
-    if fast is not None:
-        try:
-            generic = schema._generic_state_fields(payload, "state")
-        except schema.SchemaError:
-            generic = None   # e.g. a field number above protobuf's limit, which the fast path skips as unknown
-        if generic is not None:
-            for name, a, b in zip(wire.STATE_FIELDS, fast, generic):
-                assert _same(a, b), name
+    """Random or mutated bytes: SchemaError or a valid state."""
     try:
         s = schema.decode_state(payload, run_id=None)
     except schema.SchemaError as exc:
@@ -550,10 +544,10 @@ def check_decode_any(case: tuple[str, bytes]) -> str:
     type_name, payload = case
     try:
         msg = schema.decode_any(type_name, payload)
-        seq, send = schema.header_fields(type_name, payload)
+        seq, send = schema.send_times(msg)
     except schema.SchemaError as exc:
         return f"SchemaError: {exc.reason}"
-    assert type_name in schema.DECODERS and isinstance(seq, int) and isinstance(send, int)
+    assert type_name in schema.DECODERS and isinstance(seq, int) and isinstance(send, int) and send >= 0
     assert getattr(msg, "run_id", None) is not None
     return f"valid {type_name}"
 
@@ -586,10 +580,14 @@ def check_key_roundtrip(case: tuple[str, str, str]) -> str:
     """Keys built from valid parts parse back to those parts."""
     run, kind, name = case
     build = {"meta": keys.meta, "state": keys.state, "control": keys.control}
+    if kind == "alive":
+        key = keys.alive(run, name, name)          # a node's token: its name and an instance id
+        assert keys.parse_alive(key) == (run, name, name), key
+        return kind
     if kind in build:
         key, want = build[kind](run), (run, kind, None)
     else:
-        key = {"shadow": keys.shadow, "event": keys.event, "end": keys.end, "alive": keys.alive}[kind](run, name)
+        key = {"shadow": keys.shadow, "event": keys.event, "end": keys.end}[kind](run, name)
         want = (run, kind, name)
     assert keys.parse(key) == want, (key, keys.parse(key), want)
     if kind != "alive":
@@ -637,7 +635,7 @@ def check_expression_tree(tree: ast.AST) -> str:
 # ----------------------------------------------------------------------------- registry and tests
 #: name -> (strategy, check, examples in the test suite, whether an example is a list of cases)
 PROPERTIES: dict[str, tuple[st.SearchStrategy, Callable[..., str], int, bool]] = {
-    "state_fast_path_agrees": (state_messages(), check_state_fast_path_agrees, 200, False),
+    "state_decoder_agrees": (state_messages(), check_state_decoder_agrees_with_protobuf, 200, False),
     "state_any_encoding": (reencoded_states(), check_state_any_encoding, 80, False),
     "state_bytes": (state_payloads(), check_state_bytes, 200, True),
     "control": (control_payloads(), check_control, 100, True),
@@ -676,7 +674,7 @@ def property_test(name: str, examples: int | None = None, derandomize: bool = Tr
     return run_settings(examples or default, derandomize)(given(strategy)(run_case))
 
 
-test_state_fast_path_agrees_with_protobuf_on_every_field = property_test("state_fast_path_agrees")
+test_state_decoder_agrees_with_protobuf_on_every_field = property_test("state_decoder_agrees")
 test_state_reencoded_in_any_legal_form_decodes_the_same = property_test("state_any_encoding")
 test_state_decoder_on_random_and_mutated_bytes = property_test("state_bytes")
 test_control_decoder = property_test("control")
@@ -684,7 +682,7 @@ test_meta_decoder_and_the_scenario_it_carries = property_test("meta")
 test_scenario_from_any_dict_raises_only_value_error = property_test("scenario_dict")
 test_event_decoder = property_test("event")
 test_summary_decoder = property_test("summary")
-test_decode_any_and_header_fields = property_test("decode_any")
+test_decode_any_and_send_times = property_test("decode_any")
 test_key_parser_and_run_ids_on_any_text = property_test("key_text")
 test_keys_built_from_valid_parts_parse_back = property_test("key_roundtrip")
 test_expression_parser_on_random_text = property_test("expression_text")

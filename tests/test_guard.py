@@ -142,7 +142,9 @@ def test_batch_drives_independent_loops():
 def test_guard_rescues_the_shipped_deeponet_where_it_fails():
     """paper-d1 on the accurate plant (exact transport, M = 200, averaged sensor): the shipped DeepONet ends
     beyond 2x the exact law's residual on its own; guarded, within 2x."""
-    sc = load_scenario("paper-d1", T=15.0, scheme="characteristics", plant_cells=200, sensor="average")
+    # the grid delay state the DeepONet was trained on (with the outlet history the exact law itself ends at 0.071)
+    sc = load_scenario("paper-d1", T=15.0, scheme="characteristics", plant_cells=200, sensor="average",
+                       delay_state="grid")
     final = lambda tr: tr.x_norm()[-1]                                          # noqa: E731
     exact = final(simulate(sc, make_backend("exact", n=sc.n)))
     alone = final(simulate(sc, make_backend("deeponet", n=sc.n)))
@@ -153,3 +155,85 @@ def test_guard_rescues_the_shipped_deeponet_where_it_fails():
     tel = g.telemetry()
     assert tel.steps_by_law.get("exact", 0) > 0 and sum(tel.steps_by_law.values()) == sc.steps
     assert all(e.kind == "guard_switch" for e in g.drain_events())
+
+
+def test_fallback_uses_the_history_law_and_the_learned_law_gets_the_history():
+    """On the exact-transport plant with the outlet history as the delay state: once the learned law fails, the
+    guard answers with the exact law on the history (not the grid law on history_to_grid of it)."""
+    from controller.backends.base import BackendBase
+    from controller.backends.guard import GuardConfig, GuardedBackend
+    from pide.delay_state import OutletHistory, history_to_grid
+
+    real = make_backend("gain-operator", n=20)
+    given = []
+
+    class Broken(BackendBase):
+        """The real gain operator, whose output turns NaN after 10 steps (a failing runtime)."""
+
+        name, n, checkpoint = "gain-operator", 20, real.checkpoint
+
+        def __init__(self):
+            self.k = 0
+
+        def control(self, tau, x, u):
+            given.append(type(u).__name__)
+            self.k += 1
+            return float("nan") if self.k > 10 else real.control(tau, x, u)
+
+    sc = load_scenario("paper-d2", T=0.5, scheme="characteristics", sensor="average")
+    g = GuardedBackend(Broken(), GuardConfig(control_period=sc.control_period))
+    tr = simulate(sc, g, keep_u=True)
+    assert set(given) == {"OutletHistory"}
+    assert g.drain_events()[0].value == pytest.approx(10 * sc.control_period)
+    exact = make_backend("exact", n=20)
+    tau = sc.tau_samples()
+    dt = tr.extra["history_dt"]
+    for k in range(11, sc.steps):
+        h = OutletHistory(tr.history[k], dt, t=tr.t[k])
+        assert tr.U[k] == exact.control(tau, tr.x[k], h)
+        assert tr.U[k] != exact.control(tau, tr.x[k], history_to_grid(h, tau, 20))
+
+
+def test_monitors_read_a_history_as_its_grid():
+    """The guard given the history and the guard given history_to_grid of it take the same decisions step by step
+    (the monitors read the same numbers); only the fallback's U differs (history law vs grid law)."""
+    from pide.delay_state import history_to_grid
+    from plant_sim import make_plant
+
+    sc = load_scenario("paper-d1", T=6.5, scheme="characteristics", plant_cells=200, sensor="average")
+    by_history = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period)
+    by_grid = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period)
+    plant = make_plant(sc)
+    laws = []
+    for _ in range(sc.steps):
+        o = plant.observe()
+        U = by_history.control(o.tau, o.x, o.history)
+        by_grid.control(o.tau, o.x, history_to_grid(o.history, o.tau, sc.n))
+        laws.append((by_history.law(), by_grid.law()))
+        plant.step(U)
+    assert all(a == b for a, b in laws)
+    assert ("exact", "exact") in laws and laws[0] == ("deeponet", "deeponet")   # it did switch
+    assert [e.kind for e in by_history.drain_events()] == [e.kind for e in by_grid.drain_events()]
+
+
+def test_batch_of_histories_drives_independent_loops():
+    """control_batch on a batch of histories answers each row as control does on its own guard (here one row is
+    in the envelope, one not: one learned answer, one exact answer on the history). The noisy delay reaches past
+    the plant's history (max 0.517 > 0.5): the guard still answers."""
+    from pide.delay_state import OutletHistory
+    from plant_sim import make_plant
+
+    sc = load_scenario("paper-d2", T=0.5, scheme="characteristics", sensor="average")
+    plant = make_plant(sc)
+    for _ in range(60):
+        plant.step(0.3)
+    o = plant.observe()
+    taus = np.stack([o.tau, o.tau + np.random.default_rng(1).normal(0, 0.05, 21)])
+    y = np.stack([o.history.y, 0.5 * o.history.y])
+    x = np.stack([o.x, 0.5 * o.x])
+    batch = make_backend("deeponet", guard="exact", n=20, control_period=sc.control_period)
+    U = batch.control_batch(taus, x, OutletHistory(y, o.history.dt, t=np.array([o.t, o.t])))
+    for b in range(2):
+        one = make_backend("deeponet", guard="exact", n=20, control_period=sc.control_period)
+        assert U[b] == pytest.approx(one.control(taus[b], x[b], OutletHistory(y[b], o.history.dt, t=o.t)), rel=1e-9)
+    assert batch.law(0) == "deeponet" and batch.law(1) == "exact"

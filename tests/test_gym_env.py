@@ -27,8 +27,8 @@ def _run_law(env, backend, seed=0):
     xs, Us, rewards = [obs["x"]], [], []
     done = False
     while not done:
-        U = backend.control(obs["tau"], obs["x"], obs["u"])
-        obs, r, terminated, truncated, _ = env.step(np.array([U]))
+        U = backend.control(obs["tau"], obs["x"], env.delay_state(obs, info["t"]))
+        obs, r, terminated, truncated, info = env.step(np.array([U]))
         xs.append(obs["x"])
         Us.append(U)
         rewards.append(r)
@@ -49,7 +49,9 @@ def test_registered_and_check_env_passes():
 
 
 @pytest.mark.parametrize("scenario, overrides", [("paper-d2", {"T": 0.5}),
-                                                 ("paper-d1", {"T": 0.5, "scheme": "characteristics"})])
+                                                 ("paper-d1", {"T": 0.5, "scheme": "characteristics"}),
+                                                 ("paper-d1", {"T": 0.5, "scheme": "characteristics",
+                                                               "delay_state": "grid"})])
 def test_exact_law_episode_equals_simulate_bit_for_bit(scenario, overrides):
     sc = load_scenario(scenario, **overrides)
     law = make_backend("exact", n=sc.n)
@@ -144,3 +146,15 @@ def test_render_gives_a_fig4_frame():
     assert not np.array_equal(first, frame)
     with pytest.warns(UserWarning, match="render_mode"):
         assert gym_env.DelayPIDEEnv("paper-d2", T=0.1).render() is None
+
+
+def test_the_exact_transport_plant_is_observed_through_its_outlet_history():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym_env.DelayPIDEEnv(family="D1", scheme="characteristics", T=0.2)
+    assert set(env.observation_space.spaces) == {"tau", "x", "history"}
+    H = env.observation_space["history"].shape[0]
+    assert H == 801 and env.history_dt == 1 / 200            # covers the family's longest delay, 4, at dt = 1/M
+    lengths = {env.reset(seed=k)[0]["history"].shape[0] for k in range(4)}
+    assert lengths == {H}                                    # one space whatever the draw's own delay
+    check_env(env, skip_render_check=True)

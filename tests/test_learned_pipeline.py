@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from training.dataset import generate_gains, load_meta, load_split, split_pairs
+from training.dataset import generate_gains, split_pairs
 from training.operator_data import generate_operator_data, load_operator_data
 from training.sampler import BatchSampler, SamplerConfig
 
@@ -122,8 +122,27 @@ def test_evaluation_prints_the_targets(op_dir, tmp_path):
                    plots=tmp_path / "p",
                    progress=False, runtime="eager")
     t = res["targets"]["deeponet"]["targets"]
-    assert "U error per trajectory median <= 1%" in t and "every held-out loop ||x(T)|| <= 0.05 ||x0|| on upwind-late" in t
+    assert ("U error per trajectory median <= 1%" in t
+            and "every held-out loop ||x(T)|| <= 0.05 ||x0|| on upwind-late" in t)
     assert "deeponet+guard" in res["loops"] and res["guard"]["deeponet+guard"]["clean"]
     assert "| deeponet | clean | upwind |" in res["table"]
     assert all(p.endswith(".png") for p in res["plots"])
     json.dumps(res, default=float)
+
+
+def test_both_trainers_follow_the_one_schedule(op_dir, gains_dir, tmp_path):
+    """The learning rate each trainer records is training.loop.lr of the step: cosine to 0 for the gain
+    operator (epochs of ceil(samples / batch) steps), warm-up then cosine to min_lr_frac for the operators."""
+    import math
+
+    from training.loop import lr
+    from training.train import train
+    from training.train_operator import CONFIGS, train_operator
+
+    g = train("gain-operator", gains_dir, tmp_path / "g.safetensors", overrides={"epochs": 3}, progress=False)
+    per_epoch = math.ceil(g["meta"]["metrics"]["train_samples"] / 128)
+    assert [r["lr"] for r in g["meta"]["history"]] == [lr(e * per_epoch - 1, 2e-3, 3 * per_epoch) for e in (1, 2, 3)]
+    ov = {"steps": 4, "eval_every": 2, "batch_size": 16, "warmup": 2}
+    d = train_operator("deeponet", op_dir, tmp_path / "d.safetensors", overrides=ov, progress=False, val_per_class=1)
+    cfg = CONFIGS["deeponet"]["cpu"]
+    assert [r["lr"] for r in d["meta"]["history"]] == [lr(s - 1, cfg["lr"], 4, 2, cfg["min_lr_frac"]) for s in (2, 4)]

@@ -1,4 +1,5 @@
-"""Inference needs no torch: every backend (and the guard) builds and answers in a process where `import torch` fails."""
+"""Inference needs no torch: every backend (and the guard) builds and answers in a process where `import torch`
+fails."""
 
 from __future__ import annotations
 

@@ -20,6 +20,7 @@ from services import keys, runtime, schema
 from services import pide_pb2 as pb
 from services.enums import NodeStatus
 from services.node import Node
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
 class _Law:
@@ -50,11 +51,11 @@ def test_plant_applies_only_finite_controls_answering_its_seq():
             st = schema.decode_state(smp.payload.to_bytes())
             if st.final:
                 return
-            pub.put(schema.encode_control(run, st.seq, float("nan"), "law"))
+            pub.put(stamped.encode_control(run, st.seq, float("nan"), "law"))
             pub.put(b"\x08\x01\x12garbage")
-            pub.put(schema.encode_control(run, st.seq + 1, 123.0, "law"))
-            pub.put(schema.encode_control("other-run", st.seq, 77.0, "law"))
-            pub.put(schema.encode_control(run, st.seq, law.control(st.tau, st.x, st.u), "law"))
+            pub.put(stamped.encode_control(run, st.seq + 1, 123.0, "law"))
+            pub.put(stamped.encode_control("other-run", st.seq, 77.0, "law"))
+            pub.put(stamped.encode_control(run, st.seq, law.control(st.tau, st.x, st.u), "law"))
 
         sub = resp.declare_subscriber(keys.state(run), zenoh.handlers.Callback(answer, indirect=False))
         wait_until(lambda: pub.matching_status.matching, 10, "the plant's control subscriber")
@@ -98,11 +99,17 @@ def test_plant_rejects_bad_options():
         PlantSettings(mode="realtime", rate_hz=0.0).validate()
 
 
+def _f64(values) -> bytes:
+    return np.asarray(values, dtype="<f8").tobytes()
+
+
 def _state_pb(run, seq, n, **over):
     m = n + 1
-    d = dict(schema_version=2, run_id=run, seq=seq, t=seq * 0.005, n=n, tau=[0.5] * m, x=[1.0] * m,
+    d = dict(schema_version=3, run_id=run, seq=seq, t=seq * 0.005, n=n, tau=[0.5] * m, x=[1.0] * m,
              u=[0.0] * (m * m), u_shape=[m, m])
     d.update(over)
+    for k in ("tau", "x", "u"):
+        d[k] = _f64(d[k])
     return pb.State(**d).SerializeToString()
 
 
@@ -115,8 +122,8 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
                 tmp_path / "ctl.log")
     bus = Node(peer(listen=[ep(p_me)], connect=[ep(p_ctl)]), "plant", log=runtime.setup_logging("plant"))
     controls, events = queue.SimpleQueue(), queue.SimpleQueue()
-    meta = schema.encode_meta(run, sc.to_dict(), n=n, control_period=sc.control_period, steps=sc.steps,
-                              mode="lockstep")
+    meta = stamped.encode_meta(run, sc.to_dict(), n=n, control_period=sc.control_period, steps=sc.steps,
+                               mode="lockstep", scheme=sc.scheme, domain=sc.domain)
     try:
         bus.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), meta))
         bus.subscribe(keys.control(run), lambda smp: controls.put(schema.decode_control(smp.payload.to_bytes())))
@@ -128,7 +135,7 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
         m = n + 1
         bad = [
             (b"\x00\x01garbage", "not a pide.v1.State protobuf"),
-            (_state_pb(run, 1, n, schema_version=1), "schema_version 1, expected 2"),
+            (_state_pb(run, 1, n, schema_version=1), "schema_version 1, expected 3"),
             (_state_pb(run, 2, 10), "n = 10, this node expects n = 20"),
             (_state_pb(run, 3, n, x=[1.0] * 20 + [float("nan")]), "x has 1 non-finite"),
             (_state_pb(run, 4, n, u=[0.0] * (m * m - 1)), "u has 440 values"),
@@ -144,7 +151,7 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
         assert controls.empty()
         rng = np.random.default_rng(3)
         x, u = rng.normal(size=m), rng.normal(size=(m, m))
-        bus.put(keys.state(run), schema.encode_state(run, 7, 0.035, tau, x, u))
+        bus.put(keys.state(run), stamped.encode_state(run, 7, 0.035, tau, x, u))
         c = controls.get(timeout=10)
         from controller.backends import make_backend
         from controller.options import backend_options
@@ -170,7 +177,7 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
     (["controller", "--backend", "nonesuch"], "unknown backend"),
     (["controller", "--backend", "exact", "--shadow", "exact"], "same backend"),
     (["recorder", "--run", "x y"], "invalid run id 'x y'"),
-    (["recorder", "--out", "/proc/no/such/dir/x.mcap"], "cannot write /proc/no/such/dir/x.mcap"),
+    (["recorder", "--out", "/proc/no/such/dir/x.mcap"], "cannot create the directory of the recording /proc/no/such/dir/x.mcap"),
     (["plant", "--mode", "realtime", "--rate", "-5", "--wait-for", ""], "--rate must be a positive"),
 ])
 def test_nodes_refuse_bad_options_with_a_clear_message(args, message):

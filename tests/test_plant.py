@@ -15,7 +15,7 @@ SMOOTH_X0 = "sin(pi*s)**2"  # compatible with U = 0 and with x(1, t<0) = 0
 
 @pytest.mark.parametrize("scheme", ["upwind", "characteristics"])
 def test_sample_and_hold_and_non_finite_control(scheme):
-    sc = load_scenario("paper-d2", scheme=scheme, T=0.05)
+    sc = load_scenario("paper-d2", scheme=scheme, T=0.05, delay_state="grid")
     plant = make_plant(sc)
     o0 = plant.observe()
     assert (o0.k, o0.t) == (0, 0.0)

@@ -16,6 +16,7 @@ from recorder.mcapfile import read_run
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeStatus
 from services.node import Node
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
 SCENARIO = load_scenario("paper-d2", n=4, T=0.25).to_dict()
@@ -38,7 +39,7 @@ def _bus(run, port):
 def _publish_states(bus, k0, k1, n=4):
     rng = np.random.default_rng(k0)
     for k in range(k0, k1):
-        bus.put(keys.state(bus.run), schema.encode_state(bus.run, k, k * 0.005, np.full(n + 1, 0.5),
+        bus.put(keys.state(bus.run), stamped.encode_state(bus.run, k, k * 0.005, np.full(n + 1, 0.5),
                                                          rng.normal(size=n + 1), rng.normal(size=(n + 1, n + 1))))
 
 
@@ -48,7 +49,7 @@ def test_recorder_counts_channels_times_and_metadata(tmp_path):
     proc, out = _start_recorder(tmp_path, run, port, "--exit-on-end")
     bus = _bus(run, port)
     try:
-        bus.put(keys.meta(run), schema.encode_meta(run, SCENARIO, n=4, control_period=0.005, steps=50,
+        bus.put(keys.meta(run), stamped.encode_meta(run, SCENARIO, n=4, control_period=0.005, steps=50,
                                                    mode="lockstep", versions=runtime.versions()))
         t_before = time.time_ns()
         _publish_states(bus, 0, 50)
@@ -79,7 +80,7 @@ def test_recorder_counts_channels_times_and_metadata(tmp_path):
             assert msg.publish_time == dec.send_wall_ns >= t_before
             assert msg.log_time >= msg.publish_time  # receive time, after the send time (same host clock)
         assert seqs == list(range(50))  # no drop, no duplicate, no off-by-one
-        assert [d.seq for d in decoded] == seqs and len(decoded[0].u) == 25
+        assert [d.seq for d in decoded] == seqs and np.frombuffer(decoded[0].u, '<f8').size == 25
     log = read_run(out)
     assert log.complete and log.error == ""
     assert json.loads(log.metadata["pide.run"]["scenario"]) == SCENARIO
@@ -99,7 +100,8 @@ def test_recorder_reports_lost_messages(tmp_path):
         bus.end(run, NodeStatus.OK, steps=10)
     finally:
         bus.close()
-    assert finish(proc, 30) == 0
+    assert finish(proc, 30) == 1          # a recording that misses a message is not a success
+    assert "1 message(s) lost" in (tmp_path / "rec.log").read_text()
     rc = json.loads(read_run(out).metadata["pide.recorder"]["counts"])
     assert rc["lost"][keys.state(run)] == 1 and rc["lost_total"] == 1 and rc["recorded"][keys.state(run)] == 10
 

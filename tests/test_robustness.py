@@ -17,6 +17,7 @@ from services import keys, schema
 from services import pide_pb2 as pb
 from services.enums import NodeStatus
 from services.node import Node
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
 def _forgeries(run: str) -> list[tuple[str, bytes]]:
@@ -26,10 +27,10 @@ def _forgeries(run: str) -> list[tuple[str, bytes]]:
     return [
         (keys.end(run, "plant"), b"\x00garbage"),                                     # not a NodeSummary
         (keys.end(run, "plant"), bad_stats),                                          # stats_json = "{"
-        (keys.end(run, "plant"), schema.encode_summary("other-run", "plant", "ok", {})),  # another run
-        (keys.end(run, "plant"), schema.encode_summary(run, "viewer", "ok", {})),     # not from the plant
+        (keys.end(run, "plant"), stamped.encode_summary("other-run", "plant", "ok", {})),  # another run
+        (keys.end(run, "plant"), stamped.encode_summary(run, "viewer", "ok", {})),     # not from the plant
         (keys.end(run, "controller"), bad_stats),
-        (keys.meta(run), schema.encode_meta(run, {"not": "a scenario"}, n=20, control_period=0.005, steps=10,
+        (keys.meta(run), stamped.encode_meta(run, {"not": "a scenario"}, n=20, control_period=0.005, steps=10,
                                             mode="lockstep")),
         (keys.meta(run), pb.RunMeta(schema_version=schema.SCHEMA_VERSION, run_id=run, scenario_json="{",
                                     n=20).SerializeToString()),

@@ -228,17 +228,17 @@ def test_each_role_reaches_exactly_its_own_keys_and_liveliness(certs):
                 pubs = {k: tx.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys}
                 for k, pub in pubs.items():
                     wait_until(lambda: pub.matching_status.matching, 10, f"{role}'s publisher on {k} to match")
-                tokens = [tx.liveliness().declare_token(f"pide/r1/alive/{name}") for name in (role, "impostor")]
+                tokens = [tx.liveliness().declare_token(f"pide/r1/alive/{name}/i1") for name in (role, "impostor")]
                 if role != "plant":
-                    tokens.append(tx.liveliness().declare_token("pide/r1/alive/plant"))
+                    tokens.append(tx.liveliness().declare_token("pide/r1/alive/plant/i1"))
                 for pub in pubs.values():
                     pub.put(b"x")
                 time.sleep(0.5)
-                alive = {str(r.ok.key_expr) for r in rx.liveliness().get("pide/r1/alive/*", timeout=1.0)
+                alive = {str(r.ok.key_expr) for r in rx.liveliness().get("pide/r1/alive/*/*", timeout=1.0)
                          if r.ok is not None}
                 seen[role] = (sorted(arrived), alive)
                 expected[role] = (sorted(f"pide/{run}/{kind}" for run in RUNS for kind in WRITES[role]),
-                                  {f"pide/r1/alive/{role}"} if role != "viewer" else set())
+                                  {f"pide/r1/alive/{role}/i1"} if role != "viewer" else set())
                 for t in tokens:
                     t.undeclare()
             finally:
@@ -352,13 +352,113 @@ def test_pide_up_secure_gives_every_node_tls_endpoints_and_the_certificates(tmp_
 
 
 def test_each_command_uses_its_own_role_unless_told_otherwise(certs):
-    from pide_cli.main import build_parser
+    import importlib
+
+    from pide_cli.main import COMMANDS, build_parser
     from services.session import options_from_args
 
     def role(*argv):
         argv = [*argv, "--tls", str(certs)]
-        return options_from_args(build_parser(argv).parse_args(argv)).tls_role
+        own = importlib.import_module(COMMANDS[argv[0]][0]).ROLE      # the role each node command declares
+        return options_from_args(build_parser(argv).parse_args(argv), default_role=own).tls_role
 
     assert role("plant") == "plant" and role("controller") == "controller" and role("recorder") == "recorder"
     assert role("replay", "x.mcap") == "plant"  # a replay acts as the plant of its run
     assert role("recorder", "--tls-role", "viewer") == "viewer"
+
+
+# --------------------------------------------------------------------------------- hygiene: permissions and expiry
+def test_key_files_others_can_read_are_refused_in_one_line_unless_allowed(tmp_path, certs, monkeypatch, capsys):
+    monkeypatch.delenv(security.ALLOW_LOOSE_KEYS_ENV, raising=False)
+    d = tmp_path / "loose"
+    shutil.copytree(certs, d)
+    assert security.key_exposure(security.role_files(d, "plant")) is None
+    os.chmod(d / "plant.key", 0o644)
+    with pytest.raises(security.SecurityError) as exc:
+        security.role_files(d, "plant")
+    text = str(exc.value)
+    assert "plant.key has mode 0644" in text and "--tls-allow-loose-keys" in text and "\n" not in text
+    with pytest.raises(ValueError, match="plant.key has mode 0644"):   # what every node checks before its session
+        SessionOptions(listen=["tls/127.0.0.1:0"], tls_dir=str(d), tls_role="plant").validate()
+    warned = []
+    assert security.role_files(d, "plant", allow_loose_keys=True, warn=warned.append).role == "plant"
+    assert len(warned) == 1 and "warning" in warned[0] and "plant.key has mode 0644" in warned[0]
+    monkeypatch.setenv(security.ALLOW_LOOSE_KEYS_ENV, "1")
+    security.role_files(d, "plant")
+    security.role_files(d, "plant")
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "plant.key has mode 0644" in err[0]   # one line, once per process
+    monkeypatch.delenv(security.ALLOW_LOOSE_KEYS_ENV)
+    # a directory anyone can write into: any file of the set can be replaced
+    os.chmod(d / "plant.key", 0o600)
+    os.chmod(d, 0o777)
+    with pytest.raises(security.SecurityError, match="directory .* has mode 0777"):
+        security.role_files(d, "controller")
+    os.chmod(d, 0o1777)   # sticky, as /tmp: only the owner can replace the files
+    assert security.role_files(d, "controller").role == "controller"
+    os.chmod(d, 0o700)
+    os.chmod(d / "ca.pem", 0o666)
+    with pytest.raises(security.SecurityError, match="ca.pem has mode 0666 .group/others can replace it"):
+        security.role_files(d, "recorder")
+
+
+def test_expiry_before_the_run_ends_is_said_at_start_and_named_after(tmp_path):
+    d = tmp_path / "pki"
+    r = pide("certs", str(d), "--days", "1")
+    assert r.returncode == 0, r.stderr
+    files = security.role_files(d, "controller")
+    now = dt.datetime.now(dt.timezone.utc)
+    assert security.expiry_warning(files, now + dt.timedelta(hours=23)) is None
+    line = security.expiry_warning(files, now + dt.timedelta(days=2))
+    assert line is not None and "\n" not in line and "expires at" in line and "before the run's expected end" in line
+    assert str(d.resolve()) in line
+    assert security.expired_now(files, now) is None
+    later = security.expired_now(files, now + dt.timedelta(days=1, minutes=6))
+    assert later is not None and "expired at" in later and "not a failure of the peer" in later
+
+
+def test_a_peer_certificate_of_the_set_expiring_first_is_the_one_named(tmp_path):
+    """The set is the directory's certificates of one CA: the soonest expiry among them, a peer's included."""
+    d = tmp_path / "pki"
+    start = dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=1) + dt.timedelta(minutes=30)
+    security.generate(d, days=1, now=start)   # every certificate of this set expires in 30 minutes
+    files = security.role_files(d, "plant")
+    soon = dt.datetime.now(dt.timezone.utc) + dt.timedelta(hours=1)
+    line = security.expiry_warning(files, soon)
+    assert line is not None and "(and " in line and "more of the set" in line
+    assert security.expired_now(files, soon) is not None
+
+
+def test_a_link_closed_by_certificate_expiry_is_named_as_such(tmp_path):
+    """Real sessions with certificates that expire a few seconds after the link is up: the link closes at the
+    expiry (close_link_on_expiration), and expired_now names the expiry, not a lost peer."""
+    d = tmp_path / "pki"
+    life = dt.timedelta(seconds=8)
+    security.generate(d, days=1, now=dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=1) + life)
+    expires = dt.datetime.now(dt.timezone.utc) + life
+    plant_files = security.role_files(d, "plant")
+    (port,) = ports(1)
+    node = secure(d, "plant", listen=[port])
+    peer_ = secure(d, "controller", connect=[port])
+    try:
+        wait_until(lambda: list(peer_.info.peers_zid()), 5, "the secure link")
+        assert security.expired_now(plant_files) is None
+        t0 = time.monotonic()
+        wait_until(lambda: not list(peer_.info.peers_zid()), life.total_seconds() + 20, "the link to close at expiry")
+        closed_at = dt.datetime.now(dt.timezone.utc)
+        assert closed_at >= expires - dt.timedelta(seconds=1), (closed_at, expires, time.monotonic() - t0)
+        line = security.expired_now(plant_files)
+        assert line is not None and "expired at" in line
+    finally:
+        peer_.close()
+        node.close()
+
+
+def test_pide_certs_into_a_directory_others_can_write_says_so(tmp_path):
+    d = tmp_path / "shared"
+    d.mkdir()
+    os.chmod(d, 0o777)
+    r = pide("certs", str(d))
+    assert r.returncode == 0 and r.stderr.count("\n") == 1 and "has mode 0777" in r.stderr, r.stderr
+    with pytest.raises(security.SecurityError, match="has mode 0777"):
+        security.role_files(d, "plant")

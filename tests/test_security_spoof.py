@@ -30,6 +30,7 @@ from plant_sim.node import PlantNode, PlantSettings  # noqa: E402
 from recorder.mcapfile import read_run  # noqa: E402
 from services import keys, runtime, schema, security  # noqa: E402
 from services.session import SessionOptions, open_session  # noqa: E402
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 SPOOF_U = 1.0e3  # a spoofed control that is applied shows at once in U and in ||x||
 SPOOF_T0 = 1.0e6  # spoofed states carry t >= this
@@ -56,10 +57,10 @@ class Spoofer:
         if st.t >= SPOOF_T0:
             return  # another spoofer's state (plain run): answering it would chain without end
         run, s = self.run, self.session
-        s.put(keys.control(run), schema.encode_control(run, st.seq, SPOOF_U, "exact"))
-        s.put(keys.state(run), schema.encode_state(run, st.seq + 1, SPOOF_T0 + st.t, st.tau, st.x + 1.0, st.u))
-        s.put(keys.end(run, "plant"), schema.encode_summary(run, "plant", "ok", {}))
-        s.put(keys.end(run, "controller"), schema.encode_summary(run, "controller", "ok", {}))
+        s.put(keys.control(run), stamped.encode_control(run, st.seq, SPOOF_U, "exact"))
+        s.put(keys.state(run), stamped.encode_state(run, st.seq + 1, SPOOF_T0 + st.t, st.tau, st.x + 1.0, st.u))
+        s.put(keys.end(run, "plant"), stamped.encode_summary(run, "plant", "ok", {}))
+        s.put(keys.end(run, "controller"), stamped.encode_summary(run, "controller", "ok", {}))
         with self._lock:
             self.states_seen += 1
             self.sent += 4

@@ -58,3 +58,25 @@ def test_replay_accepts_any_increasing_seq():
     g = SeqGate(RunMode.REPLAY, 0.0, steps=10**6)
     _feed(g, 0)
     assert _feed(g, 50_000, t=1) is Verdict.ANSWER and _feed(g, 49_999, t=2) is Verdict.STALE
+
+
+def test_a_backlog_after_a_stalled_link_is_answered_at_once_not_after_a_resync():
+    """A link cut for 2 s at 200 Hz, then back: its 400 queued states arrive within a few ms. Their send times
+    (the plant's clock) still spread at the plant's pace, so the newest of them is admitted at once."""
+    g = SeqGate(RunMode.REALTIME, 200.0, steps=10**6)
+    _feed(g, 100, t=0)
+    g.answered(100, 0, 0, send_ns=1_000 * MS)
+    burst_arrival = 2_010 * MS                       # everything sent during the cut arrives now
+    newest_sent = 1_000 * MS + 400 * 5 * MS          # seq 500, sent 2 s after seq 100
+    assert g.check(500, 0, burst_arrival, send_ns=newest_sent) is Verdict.ANSWER
+    # without the send time (a plant that does not stamp it) the arrival times alone decide, as before
+    g2 = SeqGate(RunMode.REALTIME, 200.0, steps=10**6)
+    _feed(g2, 100, t=0)
+    assert g2.check(500, 0, 10 * MS) is Verdict.FUTURE
+    # a forged send time cannot stretch the window beyond BURST_SPAN_NS past the arrival times
+    from controller.seq_gate import BURST_SPAN_NS
+    g3 = SeqGate(RunMode.REALTIME, 200.0, steps=10**9)
+    _feed(g3, 100, t=0)
+    g3.answered(100, 0, 0, send_ns=1)
+    limit = 100 + int((BURST_SPAN_NS + 10 * MS) * 1e-9 * 200 * 1.5) + AHEAD_MARGIN + 1
+    assert g3.check(limit + 10, 0, 10 * MS, send_ns=10**18) is Verdict.FUTURE

@@ -11,86 +11,180 @@ import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-from services import keys, schema, wire
+from pide.delay_state import DelayStateKind, OutletHistory
+from pide.scenario import load_scenario
+from services import keys, schema
 from services import pide_pb2 as pb
+from services.enums import Reason
 from services.session import SessionOptions, add_session_args, make_config, options_from_args
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
 def _arrays(n, rng):
     return rng.normal(size=n + 1), rng.normal(size=n + 1), rng.normal(size=(n + 1, n + 1))
 
 
+def _f64(a) -> bytes:
+    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+def _v2_state_class():
+    """pide.v1.State as schema version 2 declared it (arrays as packed ``repeated double``), built like a
+    third-party client would from that .proto: the bytes of both versions must be the same on the wire."""
+    fdp = descriptor_pb2.FileDescriptorProto()
+    pb.DESCRIPTOR.CopyToProto(fdp)
+    fdp.name, fdp.package = "pide_v2_test.proto", "pide.v2test"
+    del fdp.message_type[1:]
+    state = fdp.message_type[0]
+    for f in state.field:
+        if f.name in ("tau", "x", "u"):
+            f.type, f.label = descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE, descriptor_pb2.FieldDescriptorProto.LABEL_REPEATED
+            f.options.packed = True
+    keep = [f for f in state.field if f.number <= 16]
+    del state.field[:]
+    state.field.extend(keep)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName("pide.v2test.State"))
+
+
 @pytest.mark.parametrize("n", [4, 20, 100])
-def test_fast_state_encoder_is_byte_identical_to_protobuf(n, rng):
+def test_state_round_trip_and_the_arrays_are_raw_little_endian_bytes(n, rng):
     tau, x, u = _arrays(n, rng)
-    fast = schema.encode_state("run-1", 7, 0.035, tau, x, u, u_applied=-1.5, last_rtt_ns=-1,
-                               send_mono_ns=123, send_wall_ns=456, final=True)
-    ref = pb.State(schema_version=2, run_id="run-1", seq=7, t=0.035, n=n, tau=tau.tolist(), x=x.tolist(),
-                   u=u.ravel().tolist(), u_shape=[n + 1, n + 1], send_mono_ns=123, send_wall_ns=456,
-                   u_applied=-1.5, x_rms=math.sqrt(float(np.dot(x, x)) / (n + 1)), last_rtt_ns=-1, final=True)
-    assert fast == ref.SerializeToString()
-    st = schema.decode_state(fast, run_id="run-1", n=n)
+    p = stamped.encode_state("run-1", 7, 0.035, tau, x, u, u_applied=-1.5, last_rtt_ns=-1,
+                             send_mono_ns=123, send_wall_ns=456, final=True)
+    msg = pb.State.FromString(p)
+    assert msg.schema_version == schema.SCHEMA_VERSION == 3
+    assert (msg.tau, msg.x, msg.u) == (_f64(tau), _f64(x), _f64(u)) and list(msg.u_shape) == [n + 1, n + 1]
+    assert msg.x_rms == math.sqrt(float(np.dot(x, x)) / (n + 1)) and not msg.history
+    st = schema.decode_state(p, run_id="run-1", n=n)
     assert (st.seq, st.t, st.n, st.last_rtt_ns, st.final, st.send_wall_ns) == (7, 0.035, n, -1, True, 456)
     np.testing.assert_array_equal(st.tau, tau)
     np.testing.assert_array_equal(st.x, x)
     np.testing.assert_array_equal(st.u, u)
-    assert st.u.shape == (n + 1, n + 1)
+    assert st.u.shape == (n + 1, n + 1) and st.history is None and st.delay is st.u
+
+
+def test_a_version_2_state_payload_decodes_unchanged(rng):
+    """Recordings of schema 2 (packed repeated doubles) are read by version 3: the same bytes on the wire."""
+    tau, x, u = _arrays(20, rng)
+    V2 = _v2_state_class()
+    old = V2(schema_version=2, run_id="r", seq=3, t=0.015, n=20, tau=tau.tolist(), x=x.tolist(),
+             u=u.ravel().tolist(), u_shape=[21, 21], send_mono_ns=5, send_wall_ns=6).SerializeToString()
+    st = schema.decode_state(old, run_id="r", n=20)
+    assert st.schema_version == 2 and st.seq == 3 and st.history is None
+    np.testing.assert_array_equal(st.u, u)
+    np.testing.assert_array_equal(st.tau, tau)
+    # and the other way: a version-3 payload is a valid version-2 message for a client built from the old .proto
+    back = V2.FromString(stamped.encode_state("r", 3, 0.015, tau, x, u))
+    np.testing.assert_array_equal(np.array(back.u).reshape(21, 21), u)
+
+
+def test_state_with_an_outlet_history_round_trips(rng):
+    tau, x, _ = _arrays(20, rng)
+    y = rng.normal(size=141)
+    p = stamped.encode_state("r", 9, 0.7, tau, x, OutletHistory(y, 0.005))
+    msg = pb.State.FromString(p)
+    assert not msg.u and not msg.u_shape and msg.history == _f64(y) and msg.history_dt == 0.005
+    assert msg.history_t0 == pytest.approx(0.7 - 140 * 0.005)
+    st = schema.decode_state(p)
+    assert st.u is None and st.delay_kind is DelayStateKind.HISTORY and st.delay is st.history
+    np.testing.assert_array_equal(st.history.y, y)
+    assert st.history.dt == 0.005 and len(p) < 8 * (2 * 21 + 141) + 120     # O(n + H) bytes, no (n+1)^2 grid
 
 
 def test_state_defaults_and_negative_zero_survive(rng):
     tau, x, u = _arrays(4, rng)
-    b = schema.encode_state("r", 0, 0.0, tau, x, u, u_applied=-0.0, send_mono_ns=0, send_wall_ns=0)
+    b = stamped.encode_state("r", 0, 0.0, tau, x, u, u_applied=-0.0, send_mono_ns=0, send_wall_ns=0)
     st = schema.decode_state(b)
     assert st.seq == 0 and st.t == 0.0 and math.copysign(1.0, st.u_applied) == -1.0 and not st.final
 
 
-def test_state_encoder_rejects_inconsistent_shapes(rng):
+def test_state_encoder_rejects_inconsistent_shapes_and_negative_times(rng):
     tau, x, u = _arrays(4, rng)
     with pytest.raises(ValueError, match=r"u must have shape \(5, 5\)"):
-        schema.encode_state("r", 0, 0.0, tau, x, u[:, :4])
+        stamped.encode_state("r", 0, 0.0, tau, x, u[:, :4])
     with pytest.raises(ValueError, match="tau must have shape"):
-        schema.encode_state("r", 0, 0.0, tau[:3], x, u)
+        stamped.encode_state("r", 0, 0.0, tau[:3], x, u)
+    with pytest.raises(ValueError, match="send times must be >= 0"):
+        schema.encode_state("r", 0, 0.0, tau, x, u, send_mono_ns=-1, send_wall_ns=0)
 
 
 def _state_pb(n=4, **over):
     m = n + 1
-    d = dict(schema_version=2, run_id="r", seq=3, t=0.1, n=n, tau=[0.5] * m, x=[1.0] * m, u=[0.0] * (m * m),
-             u_shape=[m, m])
+    d = dict(schema_version=3, run_id="r", seq=3, t=0.1, n=n, tau=_f64([0.5] * m), x=_f64([1.0] * m),
+             u=_f64([0.0] * (m * m)), u_shape=[m, m], send_mono_ns=1, send_wall_ns=2)
     d.update(over)
     return pb.State(**d).SerializeToString()
 
 
-@pytest.mark.parametrize("payload, kw, message", [
-    (b"\xff\xff\xff\xff garbage", {}, "is not a pide.v1.State protobuf"),
-    (_state_pb(schema_version=1), {}, "schema_version 1, expected 2"),
-    (_state_pb(schema_version=0), {}, "schema_version 0"),
-    (_state_pb(), {"run_id": "other"}, "run_id 'r', expected 'other'"),
-    (_state_pb(), {"n": 20}, "n = 4, this node expects n = 20"),
-    (_state_pb(u=[0.0] * 24), {}, "u has 24 values, expected"),
-    (_state_pb(x=[1.0] * 4), {}, "tau has 5 and x has 4 values"),
-    (_state_pb(u_shape=[25, 1]), {}, r"u_shape \[25, 1\]"),
-    (_state_pb(x=[1.0, float("nan"), 1.0, 1.0, 1.0]), {}, "x has 1 non-finite"),
-    (_state_pb(tau=[0.5, 0.5, float("inf"), 0.5, 0.5]), {}, "tau has 1 non-finite"),
-    (_state_pb(n=0, tau=[1.0], x=[1.0], u=[1.0], u_shape=[1, 1]), {}, "n = 0, must be >= 1"),
+@pytest.mark.parametrize("payload, kw, message, reason", [
+    (b"\xff\xff\xff\xff garbage", {}, "is not a pide.v1.State protobuf", Reason.NOT_PROTOBUF),
+    (_state_pb(schema_version=1), {}, "schema_version 1, expected 3", Reason.SCHEMA_VERSION),
+    (_state_pb(schema_version=0), {}, "schema_version 0", Reason.SCHEMA_VERSION),
+    (_state_pb(), {"run_id": "other"}, "run_id 'r', expected 'other'", Reason.OTHER_RUN),
+    (_state_pb(), {"n": 20}, "n = 4, this node expects n = 20", Reason.GRID_SIZE),
+    (_state_pb(u=_f64([0.0] * 24)), {}, "u has 24 values, expected", Reason.ARRAY_SIZE),
+    (_state_pb(u=b"\x00" * 7), {}, "u has 7 bytes, not a whole number", Reason.ARRAY_SIZE),
+    (_state_pb(x=_f64([1.0] * 4)), {}, "tau has 5 and x has 4 values", Reason.ARRAY_SIZE),
+    (_state_pb(u_shape=[25, 1]), {}, r"u_shape \[25, 1\]", Reason.ARRAY_SIZE),
+    (_state_pb(x=_f64([1.0, float("nan"), 1.0, 1.0, 1.0])), {}, "x has 1 non-finite", Reason.NON_FINITE),
+    (_state_pb(tau=_f64([0.5, 0.5, float("inf"), 0.5, 0.5])), {}, "tau has 1 non-finite", Reason.NON_FINITE),
+    (_state_pb(u_applied=float("nan")), {}, "u_applied is not finite", Reason.NON_FINITE),
+    (_state_pb(n=0, tau=_f64([1.0]), x=_f64([1.0]), u=_f64([1.0]), u_shape=[1, 1]), {}, "n = 0, must be >= 1",
+     Reason.GRID_SIZE),
+    (_state_pb(send_wall_ns=-5), {}, "send_wall_ns = -5 is negative", Reason.OUT_OF_RANGE),
+    (_state_pb(send_mono_ns=-1), {}, "send_mono_ns = -1 is negative", Reason.OUT_OF_RANGE),
+    (_state_pb(last_rtt_ns=-7), {}, "last_rtt_ns = -7", Reason.OUT_OF_RANGE),
+    (_state_pb(history=_f64([0.0] * 3), history_dt=0.01), {}, "both a grid u and an outlet history",
+     Reason.DELAY_STATE),
+    (_state_pb(u=b"", u_shape=[], history=_f64([0.0] * 3), history_dt=0.0), {}, "needs >= 2 float64 samples and a positive",
+     Reason.ARRAY_SIZE),
 ])
-def test_decode_state_rejects_with_reason(payload, kw, message):
-    with pytest.raises(schema.SchemaError, match=message):
+def test_decode_state_rejects_with_reason(payload, kw, message, reason):
+    with pytest.raises(schema.SchemaError, match=message) as exc:
         schema.decode_state(payload, **kw)
+    assert exc.value.reason is reason      # set where the check failed, never parsed from the text
+
+
+def test_a_reason_is_never_guessed_from_text_the_sender_chose():
+    """A non-finite U from a backend named like a reason word is counted as non-finite, not "not protobuf"."""
+    p = stamped.encode_control("r", 1, float("nan"), "protobuf-schema_version-run_id")
+    with pytest.raises(schema.SchemaError) as exc:
+        schema.decode_control(p)
+    assert exc.value.reason is Reason.NON_FINITE
+
+
+def test_a_state_is_checked_against_the_run_metadata(rng):
+    """What the plant announced in its RunMeta: grid size, form of the delay state, history length and spacing."""
+    sc = load_scenario("paper-d2")
+    grid_meta = schema.decode_meta(stamped.encode_meta("r", sc.to_dict(), n=20, control_period=sc.control_period,
+                                                       steps=sc.steps, mode="lockstep", scheme="upwind",
+                                                       domain="D2"))
+    tau, x, u = _arrays(20, rng)
+    assert schema.decode_state(stamped.encode_state("r", 1, 0.0, tau, x, u), meta=grid_meta).seq == 1
+    with pytest.raises(schema.SchemaError, match="the run's delay state is grid") as exc:
+        schema.decode_state(stamped.encode_state("r", 1, 0.0, tau, x, OutletHistory(np.zeros(101), 0.005)),
+                            meta=grid_meta)
+    assert exc.value.reason is Reason.DELAY_STATE
+    tau4, x4, u4 = _arrays(4, rng)
+    with pytest.raises(schema.SchemaError, match="this node expects n = 20"):
+        schema.decode_state(stamped.encode_state("r", 1, 0.0, tau4, x4, u4), meta=grid_meta)
 
 
 def test_a_control_payload_is_not_a_state():
-    c = schema.encode_control("r", 1, 0.5, "exact")
+    c = stamped.encode_control("r", 1, 0.5, "exact")
     with pytest.raises(schema.SchemaError):
         schema.decode_state(c)
 
 
 def test_control_roundtrip_and_non_finite_rejected():
-    b = schema.encode_control("r", 41, -2.5, "exact", compute_ns=9, state_send_mono_ns=5, state_recv_mono_ns=6,
+    b = stamped.encode_control("r", 41, -2.5, "exact", compute_ns=9, state_send_mono_ns=5, state_recv_mono_ns=6,
                               t=0.205, gain_solve_ns=0)
     c = schema.decode_control(b, run_id="r")
     assert (c.seq, c.u, c.backend, c.compute_ns, c.state_send_mono_ns, c.t) == (41, -2.5, "exact", 9, 5, 0.205)
     for bad in (float("nan"), float("inf")):
-        p = schema.encode_control("r", 1, bad, "exact")
+        p = stamped.encode_control("r", 1, bad, "exact")
         with pytest.raises(schema.SchemaError, match="U is not finite"):
             schema.decode_control(p)
         assert not math.isfinite(schema.decode_control(p, require_finite=False).u)
@@ -98,19 +192,69 @@ def test_control_roundtrip_and_non_finite_rejected():
         schema.decode_control(b, run_id="q")
 
 
+def _meta(**over):
+    sc = load_scenario("paper-d2")
+    kw = dict(n=20, control_period=sc.control_period, steps=sc.steps, mode="lockstep", versions={"pide": "0.1.0"},
+              scheme="upwind", domain="D2")
+    kw.update(over)
+    return stamped.encode_meta("r", over.pop("scenario", sc.to_dict()), **{k: v for k, v in kw.items()
+                                                                          if k != "scenario"})
+
+
 def test_meta_event_summary_roundtrip():
-    sc = {"name": "x", "functions": {"c": "20*(1-s)"}}
-    m = schema.decode_meta(schema.encode_meta("r", sc, n=20, control_period=0.005, steps=3200, mode="lockstep",
-                                              versions={"pide": "0.1.0"}, scheme="upwind", domain="D2"))
-    assert m.scenario == sc and m.n == 20 and m.steps == 3200 and m.versions == {"pide": "0.1.0"}
+    sc = load_scenario("paper-d2")
+    m = schema.decode_meta(_meta())
+    assert m.scenario == sc.to_dict() and m.n == 20 and m.steps == 3200 and m.versions == {"pide": "0.1.0"}
+    assert m.spec.domain == "D2" and m.delay_state is DelayStateKind.GRID
     np.testing.assert_array_equal(m.s, np.arange(21) / 20)
-    e = schema.decode_event(schema.encode_event("r", "plant", "warning", "fallback_hold", "holding", seq=9, value=0.2))
+    e = schema.decode_event(stamped.encode_event("r", "plant", "warning", "fallback_hold", "holding", seq=9, value=0.2))
     assert (e.node, e.level, e.kind, e.seq, e.value) == ("plant", "warning", "fallback_hold", 9, 0.2)
     with pytest.raises(ValueError, match="event level"):
-        schema.encode_event("r", "plant", "loud", "k", "t")
-    s = schema.decode_summary(schema.encode_summary("r", "plant", "ok", {"pide/r/state": 101}, steps=100,
+        stamped.encode_event("r", "plant", "loud", "k", "t")
+    s = schema.decode_summary(stamped.encode_summary("r", "plant", "ok", {"pide/r/state": 101}, steps=100,
                                                     stats={"rtt_us": {"p50": 1.0}}))
     assert s.published == {"pide/r/state": 101} and s.steps == 100 and s.stats["rtt_us"]["p50"] == 1.0
+
+
+@pytest.mark.parametrize("over, message", [
+    ({"n": 40}, "n = 40 but its scenario has 20"),
+    ({"control_period": 0.01}, "control_period = 0.01 but its scenario has 0.005"),
+    ({"steps": 10}, "steps = 10 but its scenario has 3200"),
+    ({"scheme": "characteristics"}, "scheme = 'characteristics' but its scenario has 'upwind'"),
+    ({"domain": "D1"}, "domain = 'D1' but its scenario has 'D2'"),
+    ({"mode": "realtime", "rate_hz": 0.0}, "rate_hz must be"),
+    ({"start_wall_ns": -1}, "start_wall_ns = -1 is negative"),
+    ({"delay_state": "history", "history_len": 3, "history_dt": 0.005}, "delay_state"),
+    ({"scenario": {"name": "x", "functions": {"c": "20*(1-s)"}}}, "invalid scenario"),
+])
+def test_one_run_metadata_decoder_checks_the_message_against_its_scenario(over, message):
+    """Every consumer decodes RunMeta with this one function: what one refuses, all refuse."""
+    with pytest.raises(schema.SchemaError, match=message):
+        schema.decode_meta(_meta(**over))
+
+
+def test_a_later_run_metadata_that_describes_another_run_is_told_apart():
+    a = schema.decode_meta(_meta())
+    b = schema.decode_meta(_meta(mode="realtime", rate_hz=100.0))
+    assert a.differences(schema.decode_meta(_meta())) == [] and a.differences(b) == ["mode", "rate_hz"]
+
+
+def test_summaries_and_events_are_strict():
+    ok = stamped.encode_summary("r", "plant", "ok", {}, stats={"x": float("nan"), "y": np.float64(2.0)})
+    assert schema.decode_summary(ok).stats == {"x": None, "y": 2.0}      # strict JSON: null, never NaN
+    with pytest.raises(ValueError, match="final_x_norm must be finite"):
+        stamped.encode_summary("r", "plant", "diverged", {}, final_x_norm=float("inf"))
+    raw = pb.NodeSummary(schema_version=3, run_id="r", node="plant", status="ok", stats_json='{"a": NaN}')
+    with pytest.raises(schema.SchemaError, match="not JSON") as exc:
+        schema.decode_summary(raw.SerializeToString())
+    assert exc.value.reason is Reason.INVALID_JSON
+    for bad, why in ((dict(kind=""), Reason.INVALID_KIND), (dict(reason=""), Reason.INVALID_FIELD),
+                     (dict(value=float("nan")), Reason.NON_FINITE), (dict(send_wall_ns=-3), Reason.OUT_OF_RANGE)):
+        d = dict(schema_version=3, run_id="r", node="plant", level="info", kind="k", text="t", reason="why")
+        d.update(bad)
+        with pytest.raises(schema.SchemaError) as exc:
+            schema.decode_event(pb.Event(**d).SerializeToString())
+        assert exc.value.reason is why
 
 
 def test_file_descriptor_set_decodes_like_a_third_party_client(rng):
@@ -123,45 +267,16 @@ def test_file_descriptor_set_decodes_like_a_third_party_client(rng):
     assert {"State", "Control", "RunMeta", "Event", "NodeSummary"} <= names
     State = message_factory.GetMessageClass(pool.FindMessageTypeByName("pide.v1.State"))
     tau, x, u = _arrays(20, rng)
-    msg = State.FromString(schema.encode_state("r", 5, 0.025, tau, x, u))
+    msg = State.FromString(stamped.encode_state("r", 5, 0.025, tau, x, u))
     assert msg.seq == 5 and list(msg.u_shape) == [21, 21]
-    np.testing.assert_array_equal(np.array(msg.u).reshape(21, 21), u)
+    np.testing.assert_array_equal(np.frombuffer(msg.u, "<f8").reshape(21, 21), u)
 
 
-def test_large_state_arrays_are_views_of_the_payload_not_copies(rng):
+def test_decoded_arrays_are_read_only_views_without_per_element_work(rng):
     tau, x, u = _arrays(100, rng)
-    payload = schema.encode_state("r", 1, 0.0, tau, x, u)
-    st = schema.decode_state(payload)
-    assert len(payload) > 8 * 101 * 103 and len(payload) < 8 * 101 * 103 + 200   # packed doubles
+    st = schema.decode_state(stamped.encode_state("r", 1, 0.0, tau, x, u))
     for arr in (st.tau, st.x, st.u):
-        assert not arr.flags.owndata and not arr.flags.writeable and np.shares_memory(arr, np.frombuffer(payload, "u1"))
-
-
-@pytest.mark.parametrize("n", [4, 100])
-def test_both_readers_agree_and_unusual_but_valid_encodings_fall_back(rng, n):
-    """Both readers give the same fields; unknown fields and unpacked repeated doubles are valid protobuf."""
-    tau, x, u = _arrays(n, rng)
-    p = schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=-5, send_wall_ns=2, attempt=3, final=True,
-                            last_rtt_ns=-1)
-    fast, generic = schema._fast_state_fields(p), schema._generic_state_fields(p, "state")
-    assert fast is not None and len(fast) == len(generic)
-    for name, a, b in zip(wire.STATE_FIELDS, fast, generic):
-        if isinstance(a, np.ndarray):
-            np.testing.assert_array_equal(a, b)
-        else:
-            assert a == b, name
-    fast = schema.decode_state(schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=2))
-    msg = pb.State.FromString(schema.encode_state("r", 3, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=2))
-    # unpacked encoding of "repeated double x = 7" (tag 7, wire type 1, one element at a time) + unknown field 99
-    head = msg.SerializeToString()
-    msg.ClearField("x")
-    unpacked = msg.SerializeToString() + b"".join(b"\x39" + struct.pack("<d", v) for v in x) + b"\x98\x06\x01"
-    slow = schema.decode_state(unpacked)
-    for name in ("seq", "t", "n", "send_mono_ns", "send_wall_ns", "final"):
-        assert getattr(slow, name) == getattr(fast, name)
-    np.testing.assert_array_equal(slow.x, x)
-    np.testing.assert_array_equal(slow.u, fast.u)
-    assert schema.decode_state(head).seq == 3
+        assert not arr.flags.owndata and not arr.flags.writeable and arr.dtype == np.dtype("<f8")
 
 
 def test_keys_layout_and_parse():

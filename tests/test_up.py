@@ -55,7 +55,7 @@ def test_up_lockstep_equals_simulate_and_loses_nothing(tmp_path):
     # human-readable report and offline replay of the same file
     rep = _pide("report", s["mcap"], "--plot", str(tmp_path / "plots"))
     assert rep.returncode == 0, rep.stderr
-    assert "round_trip" in rep.stdout and (tmp_path / "plots" / "latency.png").stat().st_size > 1000
+    assert "round_trip" in rep.stdout and (tmp_path / "plots" / f"{s['run']}.latency.png").stat().st_size > 1000
     off = _pide("replay", s["mcap"], "--offline", "--backend", "exact", "--json")
     assert off.returncode == 0, off.stderr
     o = json.loads(off.stdout)

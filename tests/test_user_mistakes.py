@@ -167,6 +167,8 @@ def test_replay_on_the_bus_says_at_once_what_it_waits_for(tmp_path, recording):
     p = subprocess.Popen([sys.executable, "-m", "pide_cli", "replay", str(f), "--wait-timeout", "1",
                           "--listen", "tcp/127.0.0.1:0"], stderr=subprocess.PIPE, text=True)
     first = p.stderr.readline()
+    if "Zenoh session" in first:          # the node's one log line of where it is comes first
+        first = p.stderr.readline()
     rest = p.communicate(timeout=60)[1]
     assert "waiting up to 1.0 s for controller" in first and "pide controller --run m-replay" in first
-    assert p.returncode == 2 and "not alive" in rest and "Traceback" not in rest
+    assert p.returncode == 1 and "not alive" in rest and "Traceback" not in rest   # the run failed: timeout

@@ -29,8 +29,8 @@ Trajectory shards hold ``tau (P, n+1)``, ``pair (P,)`` (global pair index),
 ``pair (P,)``, ``w_x (P, n+1)``, ``W_u (P, n+1, n+1)``, ``domain (P,)`` (1 or 2).
 
 Pair ``k`` of class ``Dc`` is drawn from ``numpy.random.default_rng([seed, c, k])``,
-so a pair does not depend on how many others are drawn.  Every delay drawn is
-checked to lie in its class (``pide.delay.DelayProfile``) before use.
+so a pair does not depend on how many others are drawn (:mod:`training.pairs`).  Every delay
+drawn is checked to lie in its class (``pide.delay.DelayProfile``) before use.
 """
 
 from __future__ import annotations
@@ -38,50 +38,24 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from training.pairs import draw_pair, scenario_for_pair, split_pairs
+from training.provenance import code_version, plant_meta
+
+__all__ = ["SPLITS", "FORMAT", "split_pairs", "draw_pair", "scenario_for_pair", "write_shard", "load_meta",
+           "dataset_hash", "load_split", "generate_trajectories", "generate_gains", "record_closed_loop",
+           "configure", "run"]
+
 SPLITS = ("train", "val", "test")
 FORMAT = "pide-dataset/1"
 
 
 # --------------------------------------------------------------------------- split and storage
-def split_pairs(n_d1: int, n_d2: int, seed: int, fractions=(0.8, 0.1, 0.1)) -> dict[tuple[int, int], str]:
-    """Assign every pair to one split, stratified by class.
-
-    Parameters
-    ----------
-    n_d1, n_d2 : int
-        Number of D1 and D2 pairs.
-    seed : int
-        Split seed (the data set seed).
-    fractions : tuple of float
-        Train / validation / test fractions.
-
-    Returns
-    -------
-    dict
-        ``(class, k) -> split`` for class 1 or 2 and ``k`` the pair index within its class.
-        With at least 3 pairs in a class, validation and test get at least one each.
-    """
-    out: dict[tuple[int, int], str] = {}
-    for cls, count in ((1, n_d1), (2, n_d2)):
-        perm = np.random.default_rng([seed, 99, cls]).permutation(count)
-        n_val = int(round(fractions[1] * count))
-        n_test = int(round(fractions[2] * count))
-        if count >= 3:
-            n_val, n_test = max(n_val, 1), max(n_test, 1)
-        n_train = count - n_val - n_test
-        for pos, k in enumerate(perm):
-            out[(cls, int(k))] = "train" if pos < n_train else ("val" if pos < n_train + n_val else "test")
-    return out
-
-
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -157,55 +131,6 @@ def load_split(root, split: str, verify: bool = False) -> dict[str, np.ndarray]:
     if not parts:
         raise ValueError(f"{root}: split {split!r} is empty")
     return {k: np.concatenate(v) for k, v in parts.items()}
-
-
-# --------------------------------------------------------------------------- drawing pairs
-def draw_pair(seed: int, cls: int, k: int) -> tuple[str, str, dict]:
-    """Draw pair ``k`` of class ``D{cls}`` from the paper's families (:mod:`pide.families`).
-
-    Returns
-    -------
-    x0, tau : str
-        Expressions of ``s`` (:mod:`pide.expr`).
-    params : dict
-        The drawn coefficients, the expressions and the class.
-
-    Raises
-    ------
-    ValueError
-        If the drawn delay is not in its class (checked again here with
-        :class:`pide.delay.DelayProfile`, on top of the check in ``pide.families``).
-    """
-    from pide import families
-    from pide.delay import DelayProfile
-    from pide.expr import Expression
-
-    rng = np.random.default_rng([seed, cls, k])
-    tau = families.random_tau(rng, f"D{cls}")
-    x0 = families.random_x0(rng)
-    prof = DelayProfile.from_callable(Expression(tau.text, ("s",), "tau"), name=f"D{cls} pair {k}: tau = {tau.text}")
-    if prof.domain != f"D{cls}":
-        raise ValueError(f"D{cls} pair {k}: drawn tau = {tau.text} is in {prof.domain}, not D{cls}")
-    return x0.text, tau.text, {"x0": x0.text, "tau": tau.text, **x0.params, **tau.params, "domain": f"D{cls}"}
-
-
-def _code_version() -> dict:
-    import pide
-
-    version = getattr(pide, "__version__", None)
-    if version is None:
-        try:
-            from importlib.metadata import version as _v
-
-            version = _v("pide")
-        except Exception:  # noqa: BLE001
-            version = "unknown"
-    try:
-        git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip() or None
-    except Exception:  # noqa: BLE001 - version info is best effort
-        git = None
-    return {"pide": version, "git": git, "numpy": np.__version__, "python": platform.python_version()}
 
 
 # --------------------------------------------------------------------------- generation
@@ -292,10 +217,10 @@ def generate_trajectories(out, d1: int, d2: int, seed: int = 0, scheme: str = "u
                        "law": "exact", "command": " ".join(["pide", "dataset", *sys.argv[2:]])
                        if sys.argv and sys.argv[0].endswith("pide") else None},
         "grid": {"n": n, "s": np.linspace(0, 1, n + 1).tolist()},
-        "plant": _plant_meta(sc, n),
+        "plant": plant_meta(sc, n),
         "scenarios": scen_meta,
         "counts": counts, "pairs": pairs, "shards": shards,
-        "versions": _code_version(), "seconds": round(time.perf_counter() - t0, 1),
+        "versions": code_version(), "seconds": round(time.perf_counter() - t0, 1),
     }
     meta["hash"] = dataset_hash(meta)
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
@@ -332,9 +257,8 @@ def generate_gains(out, d1: int, d2: int, seed: int = 0, n: int = 20, noisy_frac
     """
     from tqdm import tqdm
 
+    from controller.delay_rules import admissible_tau, sanitize_tau
     from controller.gains import build_gains
-    from controller.delay_rules import admissible_tau
-    from controller.delay_rules import sanitize_tau
     from pide.delay import DelayProfile
     from pide.expr import Expression
     from pide.scenario import load_scenario
@@ -396,9 +320,9 @@ def generate_gains(out, d1: int, d2: int, seed: int = 0, n: int = 20, noisy_frac
         "generation": {"d1": d1, "d2": d2, "seed": seed, "n": n, "noisy_frac": noisy_frac,
                        "noise_sigma": noise_sigma, "preset": preset, "law": "exact"},
         "grid": {"n": n, "s": s.tolist()},
-        "plant": _plant_meta(base, n),
+        "plant": plant_meta(base, n),
         "counts": counts, "rejected_noisy": rejected, "shards": shards,
-        "versions": _code_version(), "seconds": round(time.perf_counter() - t0, 1),
+        "versions": code_version(), "seconds": round(time.perf_counter() - t0, 1),
     }
     meta["hash"] = dataset_hash(meta)
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
@@ -411,40 +335,11 @@ def _prepare(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def _plant_meta(sc, n: int) -> dict:
-    s = np.linspace(0.0, 1.0, n + 1)
-    S, Q = np.meshgrid(s, s, indexing="ij")
-    c, f = sc.problem.c, sc.problem.f
-    return {"c": getattr(c, "text", str(c)), "f": getattr(f, "text", str(f)),
-            "c_samples": np.broadcast_to(np.asarray(c(s), float), s.shape).tolist(),
-            "f_samples": np.broadcast_to(np.asarray(f(S, Q), float), S.shape).tolist()}
-
-
 def _scenario_summary(sc) -> dict:
     d = sc.to_dict()
     d["functions"].update({"tau": "drawn per pair (see pairs)", "x0": "drawn per pair (see pairs)"})
     d.pop("name", None)
     return d
-
-
-def scenario_for_pair(seed: int, cls: int, k: int, n: int = 20, T: float = 15.0, scheme: str = "upwind"):
-    """The scenario of pair ``k`` of class ``D{cls}``: preset ``paper-d{cls}`` (its c, f, control
-    period) with the drawn ``x0`` and ``tau``, horizon ``T``, grid ``n`` and plant ``scheme``.
-
-    The draw is attached as ``sc._pide_params`` (a dict).
-    """
-    from pide.scenario import Scenario, load_scenario
-
-    x0, tau, params = draw_pair(seed, cls, k)
-    d = load_scenario(f"paper-d{cls}").to_dict()
-    d["functions"].update({"x0": x0, "tau": tau})
-    d["grid"]["n"] = int(n)
-    d["time"]["T"] = float(T)
-    d["plant"]["scheme"] = scheme
-    d.pop("domain", None)
-    sc = Scenario.from_dict(d, name=f"D{cls}-pair-{k}").validate()
-    sc._pide_params = params
-    return sc
 
 
 def record_closed_loop(sc, backend) -> dict:
@@ -472,18 +367,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--d1", type=int, default=200, help="number of D1 pairs (paper: 1600; default: %(default)s)")
     parser.add_argument("--d2", type=int, default=40, help="number of D2 pairs (paper: 320; default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the draws and the split (default: %(default)s)")
-    parser.add_argument("--scheme", default="upwind", help="plant scheme: upwind (paper) or characteristics (default: %(default)s)")
+    parser.add_argument("--scheme", default="upwind",
+                        help="plant scheme: upwind (paper) or characteristics (default: %(default)s)")
     parser.add_argument("--n", type=int, default=20, help="grid intervals (default: %(default)s, i.e. 21 points)")
-    parser.add_argument("--T", type=float, default=15.0, help="final time of each closed loop, s (default: %(default)s)")
+    parser.add_argument("--T", type=float, default=15.0,
+                        help="final time of each closed loop, s (default: %(default)s)")
     parser.add_argument("--gains", action="store_true",
                         help="write (tau, w_x, W_u) pairs for the gain operator instead of trajectories")
     parser.add_argument("--operator", action="store_true",
                         help="write an operator data set (delays, exact gains, a bank of states from three plants) "
                              "for the deeponet and fno trainers (training.operator_data)")
-    parser.add_argument("--loops-d1", type=int, default=160, help="--operator: bank loops per plant variant, D1 (default: %(default)s)")
-    parser.add_argument("--loops-d2", type=int, default=200, help="--operator: bank loops per plant variant, D2 (default: %(default)s)")
-    parser.add_argument("--test-d1", type=int, default=60, help="--operator: held-out test pairs, D1 (default: %(default)s)")
-    parser.add_argument("--test-d2", type=int, default=40, help="--operator: held-out test pairs, D2 (default: %(default)s)")
+    parser.add_argument("--loops-d1", type=int, default=160,
+                        help="--operator: bank loops per plant variant, D1 (default: %(default)s)")
+    parser.add_argument("--loops-d2", type=int, default=200,
+                        help="--operator: bank loops per plant variant, D2 (default: %(default)s)")
+    parser.add_argument("--test-d1", type=int, default=60,
+                        help="--operator: held-out test pairs, D1 (default: %(default)s)")
+    parser.add_argument("--test-d2", type=int, default=40,
+                        help="--operator: held-out test pairs, D2 (default: %(default)s)")
     parser.add_argument("--noisy-frac", type=float, default=0.0,
                         help="--gains: extra fraction of sanitized noisy delays (default: %(default)s)")
     parser.add_argument("--noise-sigma", type=float, default=0.05, help="--gains: noise std, s (default: %(default)s)")

@@ -1,4 +1,5 @@
-"""``pide evaluate``: the learned backends against the exact law on held-out pairs, three plants, clean and noisy delays.
+"""``pide evaluate``: the learned backends against the exact law on held-out pairs, three plants, clean and noisy
+delays.
 
 ``pide evaluate [--data data/op] [--models deeponet,fno,deeponet-noisy,fno-noisy,gain-operator] [--plots DIR]``
 
@@ -30,6 +31,11 @@ Targets (issue 10, item 1), judged per model in its regime (clean models on clea
 The learned laws also run under the runtime-assurance guard (:mod:`controller.backends.guard`,
 ``DEFAULT_RUNS``); its figures report the same targets and the share of steps on each law. The U
 error is computed on the exact loops' states every 2nd (D1) / 5th (D2) control step.
+
+:func:`evaluate` runs the phases in order: :func:`load` (data set, cases, delays, backends),
+:func:`describe` (the results' header), :func:`score_u_along_exact_loops`, :func:`run_closed_loops`,
+:func:`targets`, :func:`make_plots`, :func:`format_tables`; ``--merge`` joins earlier results
+(:func:`merge`).
 """
 
 from __future__ import annotations
@@ -37,9 +43,14 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+__all__ = ["NOISE_SIGMA", "DEFAULT_MODELS", "DEFAULT_RUNS", "ERROR_STRIDES", "state_error", "regime", "Evaluation",
+           "load", "describe", "score_u_along_exact_loops", "run_closed_loops", "evaluate", "merge", "targets",
+           "format_tables", "make_plots", "checkpoint_args", "write_results", "configure", "run"]
 
 NOISE_SIGMA = 0.05
 DEFAULT_MODELS = ("deeponet", "fno", "deeponet-noisy", "fno-noisy", "gain-operator")
@@ -66,9 +77,59 @@ def regime(model: str) -> str:
     return "noisy" if model.endswith("-noisy") else "clean"
 
 
+@dataclass
+class Evaluation:
+    """What the phases of :func:`evaluate` share (made by :func:`load`).
+
+    Attributes
+    ----------
+    data : training.operator_data.OperatorData
+        The data set holding the held-out test pairs.
+    data_dir : str or Path
+        Where it was read from (also the cache of the exact loops' states).
+    T : float
+        Horizon [s].
+    per_class : int or None
+        At most this many test pairs per class.
+    variants : list of str
+        Plant variants (:class:`training.plants.PlantVariant` values).
+    cases : list of dict
+        The held-out cases: ``case`` (name), ``class``, ``seed``, ``row`` (test pair row or None for a
+        paper example), ``sc`` (scenario), ``tau`` (n+1,), ``tau_noisy`` (n+1,) the samples seen with
+        noise, ``tau_noisy_exact`` and ``noise_rule`` what the exact law is fed instead.
+    learned : dict of str to Backend
+        The unguarded learned backends by model name.
+    runs : list of (str, str, bool)
+        Closed-loop runs ``(model, "clean" | "noisy", guarded)`` of the models in ``learned``.
+    checkpoints : dict
+        ``model -> checkpoint path`` given by the caller (default: the shipped ones).
+    runtime : str
+        Runtime of the deeponet / fno backends.
+    models : list of str
+        The models asked for, in the caller's order.
+    """
+
+    data: object
+    data_dir: object
+    T: float
+    per_class: int | None
+    variants: list
+    cases: list
+    learned: dict
+    runs: list
+    checkpoints: dict
+    runtime: str
+    models: list
+
+    def backend_options(self, model: str) -> dict:
+        """The ``runtime`` option of a deeponet / fno model when it is not the default ONNX Runtime."""
+        neural = model.removesuffix("-noisy") in ("deeponet", "fno")
+        return {"runtime": self.runtime} if neural and self.runtime != "onnx" else {}
+
+
 def _cases(data, per_class: int | None, T: float):
     from pide.scenario import load_scenario
-    from training.dataset import scenario_for_pair
+    from training.pairs import scenario_for_pair
 
     rows = data.pairs("test")
     out = []
@@ -86,10 +147,162 @@ def _cases(data, per_class: int | None, T: float):
     return out
 
 
+def load(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="data/op", T: float = 15.0,
+         per_class: int | None = None, variants=None, runs=DEFAULT_RUNS, runtime: str = "onnx") -> Evaluation:
+    """Phase 1: the data set, the held-out cases with their clean and noisy delays, and the learned backends.
+
+    Parameters as :func:`evaluate`.
+    """
+    from controller.backends import make_backend
+    from controller.delay_rules import admissible_tau
+    from training.operator_data import load_operator_data
+    from training.plants import PlantVariant
+
+    checkpoints = checkpoints or {}
+    data = load_operator_data(data_dir)
+    variants = [PlantVariant(v).value for v in (variants or [v.value for v in PlantVariant])]
+    cases = _cases(data, per_class, T)
+    ev = Evaluation(data=data, data_dir=data_dir, T=T, per_class=per_class, variants=variants, cases=cases,
+                    learned={}, runs=[], checkpoints=checkpoints, runtime=runtime, models=list(models))
+    ev.learned = {m: make_backend(m, checkpoint=checkpoints.get(m), n=data.n, **ev.backend_options(m)) for m in models}
+    ev.runs = [(m, reg, bool(g)) for m, reg, g in runs if m in ev.learned]
+    for c in cases:
+        tau = c["sc"].tau_samples()
+        rng = np.random.default_rng([1000 + c["seed"], 5])
+        c["tau"] = tau
+        c["tau_noisy"] = tau + rng.normal(0.0, NOISE_SIGMA, tau.size)
+        c["tau_noisy_exact"], c["noise_rule"] = admissible_tau(c["tau_noisy"])
+    return ev
+
+
+def describe(ev: Evaluation) -> dict:
+    """The header of the results: data, horizon, noise, plants, models, runs, cases and checkpoints."""
+    guarded = sorted({(m, reg) for m, reg, g in ev.runs if g})
+    return {"data": str(ev.data_dir), "data_hash": ev.data.hash, "T": ev.T, "noise_sigma": NOISE_SIGMA,
+            "variants": ev.variants, "models": list(ev.models), "runs": [list(r) for r in ev.runs],
+            "guarded": [list(g) for g in guarded],
+            "cases": [{"case": c["case"], "class": c["class"], "noise_rule": c["noise_rule"]} for c in ev.cases],
+            "checkpoints": {m: str(b.checkpoint.path) for m, b in ev.learned.items()},
+            "parameters": {m: b.checkpoint.meta.get("metrics", {}).get("parameters") for m, b in ev.learned.items()}}
+
+
+def score_u_along_exact_loops(ev: Evaluation) -> dict:
+    """Phase 2: the U error of every learned model along the exact law's closed loops of the held-out pairs.
+
+    Returns
+    -------
+    dict
+        ``"{model}|{clean|noisy}" -> variant -> case -> ||U_hat - U||_2 / ||U||_2`` over the loop's
+        states every :data:`ERROR_STRIDES` control steps; empty without test pairs.
+    """
+    from training.train_operator import validation_loops
+
+    errors: dict = {}
+    by_row = {c["row"]: c for c in ev.cases if c["row"] is not None}
+    if not by_row:
+        return errors
+    loops = validation_loops(ev.data, "test", per_class=ev.per_class, variants=ev.variants, T=ev.T,
+                             strides=ERROR_STRIDES, cache_dir=ev.data_dir)
+    noisy_tau = np.stack([by_row[int(r)]["tau_noisy"] for r in loops["row"]])
+    ids = np.unique(loops["traj"])
+    for m, b in ev.learned.items():
+        for reg, tin in (("clean", loops["tau"]), ("noisy", noisy_tau)):
+            pred = np.empty(len(loops["U"]))
+            for i0 in range(0, pred.size, 1024):
+                sl = slice(i0, i0 + 1024)
+                pred[sl] = b.control_batch(tin[sl], loops["x"][sl], loops["u"][sl])
+            err2 = np.bincount(loops["traj"], weights=(pred - loops["U"]) ** 2, minlength=ids.size)
+            ref2 = np.bincount(loops["traj"], weights=loops["U"] ** 2, minlength=ids.size)
+            e = np.sqrt(err2 / np.maximum(ref2, 1e-300))
+            for t in ids:
+                first = np.argmax(loops["traj"] == t)
+                v = ev.variants[int(loops["variant"][first])]
+                errors.setdefault(f"{m}|{reg}", {}).setdefault(v, {})[by_row[int(loops["row"][first])]["case"]] = \
+                    float(e[t])
+    return errors
+
+
+def run_closed_loops(ev: Evaluation, progress: bool = True) -> tuple[dict, dict, dict]:
+    """Phase 3: every run with the learned law in charge, beside the exact law, lockstep per plant and class.
+
+    Returns
+    -------
+    loops : dict
+        ``name -> "clean" | "noisy" -> variant -> case -> record`` (``ratio`` ``||x(T)|| / ||x0||``,
+        ``ratio_exact``, ``x_final``, ``x_final_exact``, ``e_final``, ``e_max``, ``diverged``); ``name`` is
+        the model, ``+guard`` for a guarded run.
+    guard : dict
+        ``name -> delay input -> "variant Dc" -> {steps_by_law, switches, events}`` of the guarded runs.
+    series : dict
+        ``(paper case, variant) -> (name, delay input) -> {t, x, U, e}``: the time series for the figures.
+    """
+    from tqdm import tqdm
+
+    from controller.backends import make_backend
+    from controller.backends.exact import ExactBackend
+    from training.fleet import run_fleet
+    from training.plants import make_variant_plant
+
+    loops: dict = {}
+    guard: dict = {}
+    series: dict = {}
+    n, cases = ev.data.n, ev.cases
+    jobs = [(v, cls) for v in ev.variants for cls in (1, 2)]
+    bar = tqdm(jobs, desc="closed loops", unit="group", disable=not progress)
+    for v, cls in bar:
+        idx = [i for i, c in enumerate(cases) if c["class"] == cls]
+        if not idx:
+            continue
+        group = [cases[i] for i in idx]
+        pairs = [make_variant_plant(c["sc"], v) for c in group]
+        plants = [p for _, p in pairs]
+        sc0 = pairs[0][0]
+        steps, period = sc0.steps, sc0.control_period
+        tau_c = np.stack([c["tau"] for c in group])
+        tau_n = np.stack([c["tau_noisy"] for c in group])
+        tau_ne = np.stack([c["tau_noisy_exact"] for c in group])
+        bar.set_postfix(variant=v, cls=cls, run="exact")
+        ref = {"clean": run_fleet(plants, ExactBackend(n=n), tau_c, steps, period),
+               "noisy": run_fleet(plants, ExactBackend(n=n), tau_ne, steps, period)}
+        for m, reg, with_guard in ev.runs:
+            bar.set_postfix(variant=v, cls=cls, run=f"{m}{'+guard' if with_guard else ''} {reg}")
+            if with_guard:
+                backend = make_backend(m, guard="exact", checkpoint=ev.checkpoints.get(m), n=n, control_period=period,
+                                       **ev.backend_options(m))
+            else:
+                backend = ev.learned[m]
+            tin = tau_c if reg == "clean" else tau_n
+            run = run_fleet(plants, backend, tin, steps, period)
+            e = state_error(ref[reg].x, run.x)
+            ratio, ratio_ex = run.ratio(), ref[reg].ratio()
+            xn_ex = ref[reg].x_norm()[:, -1]
+            xn = np.where(run.diverged, np.inf, run.x_norm()[:, -1])
+            tel = backend.telemetry().steps_by_law if with_guard else {}
+            events = [e_.text for e_ in backend.drain_events()] if with_guard else []
+            name = f"{m}+guard" if with_guard else m
+            for j, i in enumerate(idx):
+                rec = {"ratio": float(ratio[j]), "ratio_exact": float(ratio_ex[j]), "x_final": float(xn[j]),
+                       "x_final_exact": float(xn_ex[j]),
+                       "e_final": float(e[j, -1]) if np.isfinite(e[j, -1]) else float("inf"),
+                       "e_max": float(np.nanmax(e[j])) if np.isfinite(e[j]).any() else float("inf"),
+                       "diverged": bool(run.diverged[j])}
+                loops.setdefault(name, {}).setdefault(reg, {}).setdefault(v, {})[cases[i]["case"]] = rec
+                if cases[i]["case"].startswith("paper"):
+                    series.setdefault((cases[i]["case"], v), {})[(name, reg)] = {
+                        "t": run.t, "x": run.x[j], "U": run.U[j], "e": e[j]}
+                    series[(cases[i]["case"], v)][("exact", reg)] = {"t": ref[reg].t, "x": ref[reg].x[j],
+                                                                   "U": ref[reg].U[j], "e": np.zeros(run.t.size)}
+            if with_guard:
+                guard.setdefault(name, {}).setdefault(reg, {})[f"{v} D{cls}"] = {
+                    "steps_by_law": tel, "switches": sum(1 for t in events if "-> exact" in t), "events": events[:20]}
+    return loops, guard, series
+
+
 def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="data/op", T: float = 15.0,
              per_class: int | None = None, variants=None, runs=DEFAULT_RUNS, plots=None,
              progress: bool = True, runtime: str = "onnx") -> dict:
-    """Run the evaluation (module docstring).
+    """Run the evaluation (module docstring): load, score U along exact loops, run the closed loops,
+    judge the targets, draw the figures, write the tables.
 
     Parameters
     ----------
@@ -117,115 +330,14 @@ def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="d
     dict
         JSON-able results: ``cases``, per-model ``errors`` and ``loops``, ``targets``, ``table``.
     """
-    from tqdm import tqdm
-
-    from controller.backends import make_backend
-    from controller.backends.exact import ExactBackend
-    from controller.delay_rules import admissible_tau
-    from training.fleet import run_fleet
-    from training.operator_data import load_operator_data
-    from training.plants import PlantVariant, make_variant_plant
-
     t0 = time.perf_counter()
-    checkpoints = checkpoints or {}
-    data = load_operator_data(data_dir)
-    variants = [PlantVariant(v).value for v in (variants or [v.value for v in PlantVariant])]
-    cases = _cases(data, per_class, T)
-    n = data.n
-
-    def opts(m):
-        return {"runtime": runtime} if m.removesuffix("-noisy") in ("deeponet", "fno") and runtime != "onnx" else {}
-
-    learned = {m: make_backend(m, checkpoint=checkpoints.get(m), n=n, **opts(m)) for m in models}
-    runs = [(m, reg, bool(g)) for m, reg, g in runs if m in learned]
-    for c in cases:
-        tau = c["sc"].tau_samples()
-        rng = np.random.default_rng([1000 + c["seed"], 5])
-        c["tau"] = tau
-        c["tau_noisy"] = tau + rng.normal(0.0, NOISE_SIGMA, tau.size)
-        c["tau_noisy_exact"], c["noise_rule"] = admissible_tau(c["tau_noisy"])
-    res = {"data": str(data_dir), "data_hash": data.hash, "T": T, "noise_sigma": NOISE_SIGMA, "variants": variants,
-           "models": list(models), "runs": [list(r) for r in runs],
-           "guarded": sorted({(m, reg) for m, reg, g in runs if g}),
-           "cases": [{"case": c["case"], "class": c["class"], "noise_rule": c["noise_rule"]} for c in cases],
-           "checkpoints": {m: str(b.checkpoint.path) for m, b in learned.items()},
-           "parameters": {m: b.checkpoint.meta.get("metrics", {}).get("parameters") for m, b in learned.items()},
-           "errors": {}, "loops": {}}
-    res["guarded"] = [list(g) for g in res["guarded"]]
-
-    # 1. U error along the exact law's closed loops of every held-out pair on every plant
-    from training.train_operator import validation_loops
-
-    by_row = {c["row"]: c for c in cases if c["row"] is not None}
-    loops = None if not by_row else validation_loops(data, "test", per_class=per_class, variants=variants, T=T,
-                                                     strides=ERROR_STRIDES, cache_dir=data_dir)
-    noisy_tau = None if loops is None else np.stack([by_row[int(r)]["tau_noisy"] for r in loops["row"]])
-    ids = np.zeros(0, int) if loops is None else np.unique(loops["traj"])
-    for m, b in (learned.items() if loops is not None else ()):
-        for reg, tin in (("clean", loops["tau"]), ("noisy", noisy_tau)):
-            pred = np.empty(len(loops["U"]))
-            for i0 in range(0, pred.size, 1024):
-                sl = slice(i0, i0 + 1024)
-                pred[sl] = b.control_batch(tin[sl], loops["x"][sl], loops["u"][sl])
-            err2 = np.bincount(loops["traj"], weights=(pred - loops["U"]) ** 2, minlength=ids.size)
-            ref2 = np.bincount(loops["traj"], weights=loops["U"] ** 2, minlength=ids.size)
-            e = np.sqrt(err2 / np.maximum(ref2, 1e-300))
-            for t in ids:
-                first = np.argmax(loops["traj"] == t)
-                v = variants[int(loops["variant"][first])]
-                res["errors"].setdefault(f"{m}|{reg}", {}).setdefault(v, {})[by_row[int(loops["row"][first])]["case"]] = \
-                    float(e[t])
-
-    # 2. closed loops, lockstep per plant variant and class
-    series: dict = {}
-    jobs = [(v, cls) for v in variants for cls in (1, 2)]
-    bar = tqdm(jobs, desc="closed loops", unit="group", disable=not progress)
-    for v, cls in bar:
-        idx = [i for i, c in enumerate(cases) if c["class"] == cls]
-        if not idx:
-            continue
-        group = [cases[i] for i in idx]
-        pairs = [make_variant_plant(c["sc"], v) for c in group]
-        plants = [p for _, p in pairs]
-        sc0 = pairs[0][0]
-        steps, period = sc0.steps, sc0.control_period
-        tau_c = np.stack([c["tau"] for c in group])
-        tau_n = np.stack([c["tau_noisy"] for c in group])
-        tau_ne = np.stack([c["tau_noisy_exact"] for c in group])
-        bar.set_postfix(variant=v, cls=cls, run="exact")
-        ref = {"clean": run_fleet(plants, ExactBackend(n=n), tau_c, steps, period),
-               "noisy": run_fleet(plants, ExactBackend(n=n), tau_ne, steps, period)}
-        for m, reg, with_guard in runs:
-            bar.set_postfix(variant=v, cls=cls, run=f"{m}{'+guard' if with_guard else ''} {reg}")
-            if with_guard:
-                backend = make_backend(m, guard="exact", checkpoint=checkpoints.get(m), n=n, control_period=period,
-                                       **opts(m))
-            else:
-                backend = learned[m]
-            tin = tau_c if reg == "clean" else tau_n
-            run = run_fleet(plants, backend, tin, steps, period)
-            e = state_error(ref[reg].x, run.x)
-            ratio, ratio_ex = run.ratio(), ref[reg].ratio()
-            xn_ex = ref[reg].x_norm()[:, -1]
-            xn = np.where(run.diverged, np.inf, run.x_norm()[:, -1])
-            tel = backend.telemetry().steps_by_law if with_guard else {}
-            events = [ev.text for ev in backend.drain_events()] if with_guard else []
-            name = f"{m}+guard" if with_guard else m
-            for j, i in enumerate(idx):
-                rec = {"ratio": float(ratio[j]), "ratio_exact": float(ratio_ex[j]), "x_final": float(xn[j]),
-                       "x_final_exact": float(xn_ex[j]),
-                       "e_final": float(e[j, -1]) if np.isfinite(e[j, -1]) else float("inf"),
-                       "e_max": float(np.nanmax(e[j])) if np.isfinite(e[j]).any() else float("inf"),
-                       "diverged": bool(run.diverged[j])}
-                res["loops"].setdefault(name, {}).setdefault(reg, {}).setdefault(v, {})[cases[i]["case"]] = rec
-                if cases[i]["case"].startswith("paper"):
-                    series.setdefault((cases[i]["case"], v), {})[(name, reg)] = {
-                        "t": run.t, "x": run.x[j], "U": run.U[j], "e": e[j]}
-                    series[(cases[i]["case"], v)][("exact", reg)] = {"t": ref[reg].t, "x": ref[reg].x[j],
-                                                                   "U": ref[reg].U[j], "e": np.zeros(run.t.size)}
-            if with_guard:
-                res.setdefault("guard", {}).setdefault(name, {}).setdefault(reg, {})[f"{v} D{cls}"] = {
-                    "steps_by_law": tel, "switches": sum(1 for t in events if "-> exact" in t), "events": events[:20]}
+    ev = load(models, checkpoints=checkpoints, data_dir=data_dir, T=T, per_class=per_class, variants=variants,
+              runs=runs, runtime=runtime)
+    res = describe(ev)
+    res["errors"] = score_u_along_exact_loops(ev)
+    res["loops"], guard, series = run_closed_loops(ev, progress=progress)
+    if guard:
+        res["guard"] = guard
     res["targets"] = targets(res)
     res["seconds"] = round(time.perf_counter() - t0, 1)
     if plots is not None:
@@ -271,7 +383,8 @@ def targets(res: dict) -> dict:
         if not name.endswith("+guard"):
             e = _pooled_errors(res, f"{base}|{reg}")
             if e.size:
-                t["U error per trajectory median <= 1%"] = {"value": float(np.median(e)), "met": bool(np.median(e) <= 0.01)}
+                t["U error per trajectory median <= "
+                  "1%"] = {"value": float(np.median(e)), "met": bool(np.median(e) <= 0.01)}
                 t["U error per trajectory p95 <= 3%"] = {"value": float(np.percentile(e, 95)),
                                                           "met": bool(np.percentile(e, 95) <= 0.03)}
         for v in ("upwind", "upwind-late"):
@@ -280,7 +393,8 @@ def targets(res: dict) -> dict:
                 if not r.size:      # --pairs 0: the paper examples only
                     continue
                 t[f"every held-out loop ||x(T)|| <= 0.05 ||x0|| on {v}"] = {
-                    "value": f"{int(np.sum(r <= 0.05))}/{r.size}, worst {np.max(r):.3g}", "met": bool(np.all(r <= 0.05))}
+                    "value": f"{int(np.sum(r <= 0.05))}/{r.size}, worst {np.max(r):.3g}",
+                    "met": bool(np.all(r <= 0.05))}
         recs = [rec for c, rec in loops.get("characteristics", {}).items() if c.startswith("test")]
         if recs:
             ok = [rec["ratio"] <= 0.05 or rec["x_final"] <= 2 * rec["x_final_exact"] for rec in recs]
@@ -317,7 +431,8 @@ def format_tables(res: dict) -> str:
             for v in res["variants"] + ["all"]:
                 e = _pooled_errors(res, f"{m}|{reg}", None if v == "all" else [v])
                 if e.size:
-                    lines.append(f"| {m} | {reg} | {v} | {np.median(e):.2%} | {np.percentile(e, 95):.2%} | {e.max():.2%} |")
+                    lines.append(f"| {m} | {reg} | {v} | {np.median(e):.2%} | {np.percentile(e, 95):.2%} | "
+                                 f"{e.max():.2%} |")
     lines += ["", "| model | delay input | plant | held-out loops ≤ 5% | worst ‖x(T)‖/‖x0‖ | exact law's worst |",
               "| --- | --- | --- | ---: | ---: | ---: |"]
     for name, per_reg in res["loops"].items():
@@ -348,7 +463,8 @@ def format_tables(res: dict) -> str:
                     st = g["steps_by_law"]
                     tot = max(1, sum(st.values()))
                     on_ex = st.get("exact", 0)
-                    lines.append(f"| {name} | {reg} | {grp} | {1 - on_ex / tot:.1%} | {on_ex / tot:.1%} | {g['switches']} |")
+                    lines.append(f"| {name} | {reg} | {grp} | {1 - on_ex / tot:.1%} | {on_ex / tot:.1%} | "
+                                 f"{g['switches']} |")
     lines += ["", "| model | judged on | target | measured | met |", "| --- | --- | --- | --- | --- |"]
     for name, t in res["targets"].items():
         for tgt, val in t["targets"].items():
@@ -423,11 +539,14 @@ def make_plots(series: dict, out: Path, res: dict) -> list[str]:
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``pide evaluate``."""
     parser.add_argument("--data", type=Path, default=Path("data/op"),
-                        help="operator data set with the held-out test pairs (pide dataset --operator; default: %(default)s)")
-    parser.add_argument("--models", default=",".join(DEFAULT_MODELS), help="comma-separated learned backends (default: %(default)s)")
+                        help="operator data set with the held-out test pairs (pide dataset --operator; "
+                             "default: %(default)s)")
+    parser.add_argument("--models", default=",".join(DEFAULT_MODELS),
+                        help="comma-separated learned backends (default: %(default)s)")
     parser.add_argument("--checkpoint", action="append", default=[], metavar="MODEL=PATH",
                         help="use this checkpoint for MODEL (repeatable; default: the shipped ones)")
-    parser.add_argument("--variants", help="comma-separated plant variants (default: upwind,upwind-late,characteristics)")
+    parser.add_argument("--variants",
+                        help="comma-separated plant variants (default: upwind,upwind-late,characteristics)")
     parser.add_argument("--no-guard", action="store_true", help="skip the guarded runs")
     parser.add_argument("--T", type=float, default=15.0, help="closed-loop horizon, s (default: %(default)s)")
     parser.add_argument("--pairs", type=int, help="at most this many held-out pairs per class (default: all)")
@@ -436,31 +555,39 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, help="also write the JSON results to this file (default: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--merge", nargs="+", type=Path, metavar="JSON",
-                        help="merge the --out files of evaluations of different models instead of evaluating (default: evaluate)")
+                        help="merge the --out files of evaluations of different models instead of evaluating "
+                             "(default: evaluate)")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Evaluate and print the tables (or JSON)."""
-    if args.merge:
-        res = merge([json.loads(Path(p).read_text()) for p in args.merge])
-        if args.out:
-            args.out.write_text(json.dumps(res, indent=1, default=float))
-        print(json.dumps(res, indent=1, default=float) if args.json else res["table"])
-        return 0
-    models = [m for m in args.models.split(",") if m]
+def checkpoint_args(items: list[str]) -> dict:
+    """``--checkpoint MODEL=PATH`` options as ``{model: path}``; ValueError naming a malformed one."""
     cks = {}
-    for item in args.checkpoint:
+    for item in items:
         if "=" not in item:
             raise ValueError(f"--checkpoint {item!r}: expected MODEL=PATH")
         k, v = item.split("=", 1)
         cks[k] = v
-    res = evaluate(models, checkpoints=cks, data_dir=args.data, T=args.T, per_class=args.pairs,
-                   variants=args.variants.split(",") if args.variants else None,
-                   runs=[r for r in DEFAULT_RUNS if not (args.no_guard and r[2])], plots=args.plots,
-                   progress=not args.quiet and not args.json)
+    return cks
+
+
+def write_results(res: dict, out: Path | None, as_json: bool) -> None:
+    """Write the JSON results to ``out`` (if given) and print them, or the tables."""
     text = json.dumps(res, indent=1, default=float)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
-    print(text if args.json else res["table"])
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+    print(text if as_json else res["table"])
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate (or merge earlier results) and print the tables (or JSON)."""
+    if args.merge:
+        res = merge([json.loads(Path(p).read_text()) for p in args.merge])
+    else:
+        res = evaluate([m for m in args.models.split(",") if m], checkpoints=checkpoint_args(args.checkpoint),
+                       data_dir=args.data, T=args.T, per_class=args.pairs,
+                       variants=args.variants.split(",") if args.variants else None,
+                       runs=[r for r in DEFAULT_RUNS if not (args.no_guard and r[2])], plots=args.plots,
+                       progress=not args.quiet and not args.json)
+    write_results(res, args.out, args.json)
     return 0

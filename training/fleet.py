@@ -12,7 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pide.delay_state import as_grid
 from pide.norms import l2_norm
+
+__all__ = ["FleetRun", "run_fleet"]
 
 
 @dataclass
@@ -65,7 +68,9 @@ def run_fleet(plants, backend, tau_seen: np.ndarray, steps: int, period: float, 
     plants : list
         Plants (reset here), all with the same control period.
     backend : Backend
-        Drives every loop through ``control_batch(tau_seen, x, u)``.
+        Drives every loop through ``control_batch(tau_seen, x, u)``; a plant that publishes an outlet
+        history gives ``u`` by :func:`pide.delay_state.as_grid` with the delay its controller sees, the
+        rule every learned backend applies.
     tau_seen : ndarray, shape (B, n+1)
         The delay each loop's controller is given (e.g. noisy samples).
     steps : int
@@ -95,7 +100,7 @@ def run_fleet(plants, backend, tau_seen: np.ndarray, steps: int, period: float, 
     for k in range(steps + 1):
         for b, o in enumerate(obs):
             if not diverged[b]:
-                X[b], Uu[b] = o.x, o.u
+                X[b], Uu[b] = o.x, as_grid(o.delay_state, tau_seen[b], n1 - 1)
                 xs[b, k] = o.x
         if k == steps:
             break

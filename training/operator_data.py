@@ -7,7 +7,7 @@ gradient of ``U`` with respect to the state. A network therefore does not need s
 from two things this module writes once:
 
 delays (``taus.npz``)
-    Pairs ``(tau, x0)`` of the paper's families (:func:`training.dataset.draw_pair`), split
+    Pairs ``(tau, x0)`` of the paper's families (:func:`training.pairs.draw_pair`), split
     **by pair** into train / validation / test (stratified by class), with the exact gains of
     every delay (one kernel solve each, 3-5 ms).
 states (``states.npz``)
@@ -33,6 +33,11 @@ from enum import Enum
 from pathlib import Path
 
 import numpy as np
+
+from pide.delay_state import as_grid
+
+__all__ = ["FORMAT", "SPLITS", "StateLaw", "OperatorData", "generate_operator_data", "operator_data_hash",
+           "load_operator_data"]
 
 FORMAT = "pide-operator-data/1"
 SPLITS = ("train", "val", "test")
@@ -150,15 +155,16 @@ def _loop_states(sc, variant, law, window: float, dense: int, sparse: int):
     keep = _keep_mask(np.arange(sc_v.steps) * period, window, dense, sparse)
     for k in range(sc_v.steps):
         obs = plant.observe()
-        m = float(np.sqrt(np.mean(obs.x ** 2) + np.mean(obs.u ** 2)))
+        u = as_grid(obs.delay_state, obs.tau, sc_v.n)     # the grid of a history by the one rule
+        m = float(np.sqrt(np.mean(obs.x ** 2) + np.mean(u ** 2)))
         x0n = m if x0n is None else x0n
         if not np.isfinite(m) or m > 1e4 * x0n:
             break
         if keep[k]:
             xs.append(obs.x.copy())
-            us.append(obs.u.copy())
+            us.append(u.copy())
             ts.append(obs.t)
-        U = law.control(obs.tau, obs.x, obs.u)
+        U = law.control(obs.tau, obs.x, u)
         if not np.isfinite(U):
             break
         plant.step(U)
@@ -197,8 +203,9 @@ def generate_operator_data(out, d1: int = 1500, d2: int = 2000, seed: int = 11, 
     from tqdm import tqdm
 
     from controller.backends.exact import ExactBackend
-    from training.dataset import _code_version, _plant_meta, draw_pair, scenario_for_pair, split_pairs
+    from training.pairs import draw_pair, scenario_for_pair, split_pairs
     from training.plants import PlantVariant
+    from training.provenance import code_version, plant_meta
 
     out = Path(out)
     if (out / "meta.json").exists():
@@ -271,11 +278,11 @@ def generate_operator_data(out, d1: int = 1500, d2: int = 2000, seed: int = 11, 
                        "loops_d1": loops_d1, "loops_d2": loops_d2, "perturbed_frac": perturbed_frac, "T": T,
                        "law": "exact"},
         "grid": {"n": n, "s": s.tolist()},
-        "plant": _plant_meta(load_scenario("paper-d2", n=n), n),
+        "plant": plant_meta(load_scenario("paper-d2", n=n), n),
         "variants": variants, "laws": laws, "counts": counts,
         "states": int(sum(len(v) for v in bank["t"])), "loops": loops_meta, "pairs": pairs,
         "files": {name: _sha256(out / name) for name in ("taus.npz", "states.npz")},
-        "versions": _code_version(), "seconds": round(time.perf_counter() - t0, 1),
+        "versions": code_version(), "seconds": round(time.perf_counter() - t0, 1),
     }
     meta["hash"] = operator_data_hash(meta)
     (out / "meta.json").write_text(json.dumps(meta, indent=1))

@@ -31,6 +31,8 @@ import numpy as np
 
 from controller.delay_rules import sanitize_tau_batch
 
+__all__ = ["SamplerConfig", "Batch", "chebyshev_matrix", "random_series", "synthetic_states", "BatchSampler"]
+
 
 @dataclass(frozen=True)
 class SamplerConfig:

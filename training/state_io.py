@@ -13,7 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-RESUME_FORMAT = "pide-resume/1"
+#: version 2: the one training loop's state (:func:`training.loop.run_loop`: step, total, running means)
+RESUME_FORMAT = "pide-resume/2"
+
+__all__ = ["RESUME_FORMAT", "to_numpy", "from_numpy", "write_model_checkpoint", "model_from_checkpoint",
+           "load_numpy_state", "save_resume", "load_resume"]
 
 
 def to_numpy(state_dict) -> dict:
@@ -89,7 +93,11 @@ def load_resume(path, model, optimizer) -> tuple[dict, dict | None]:
     with safe_open(str(path), framework="numpy") as fh:
         doc = json.loads(fh.metadata()["pide"])
     if doc.get("format") != RESUME_FORMAT:
-        raise ValueError(f"{path}: not a resume file (format {doc.get('format')!r})")
+        fmt = doc.get("format")
+        if isinstance(fmt, str) and fmt.startswith("pide-resume/"):
+            raise ValueError(f"{path}: resume file of another version of pide train (format {fmt!r}, expected "
+                             f"{RESUME_FORMAT!r}); delete it or drop --resume")
+        raise ValueError(f"{path}: not a resume file (format {fmt!r})")
     arrays = load_file(str(path))
     load_numpy_state(model, arrays, "model/")
     best = from_numpy(arrays, "best/") or None

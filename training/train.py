@@ -9,6 +9,10 @@
     error of the gains in physical units (scaled by one global constant), which
     is the error of ``U`` on a state of unit size, Adam, cosine schedule.
 
+Both trainers run the one training loop, :func:`training.loop.run_loop`, with its one schedule
+:func:`training.loop.lr`; what differs (batches, loss, evaluation, epochs or a wall-time budget)
+is a :class:`training.loop.Objective` and a :class:`training.loop.LoopConfig`.
+
 Every run shows a progress bar, stops on ``--max-minutes``, keeps ``OUT.state.safetensors``
 (tensors + JSON, no pickle; ``--resume`` continues it) and writes OUT with the model's
 arguments, weights and their sha256, normalisation, grid, plant, training envelope,
@@ -22,10 +26,11 @@ import argparse
 import copy
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
+
+__all__ = ["CONFIGS", "train", "train_gain_operator", "configure", "run"]
 
 #: named configurations of the gain operator; command-line options override single fields.
 CONFIGS = {
@@ -68,6 +73,61 @@ def _normalization(tr: _Gains, model) -> dict:
             "out_mean": y.mean(0).tolist(), "out_std": [s_w] * n1 + [s_W] * (n1 * n1)}
 
 
+class _GainsObjective:
+    """The gain operator's part of the loop: epochs of shuffled delays, MSE of the scaled gains, validation loss.
+
+    Step ``k`` is batch ``k mod E`` of epoch ``k div E`` (``E`` steps per epoch); the permutation of an epoch
+    is a function of ``(seed, epoch)``, so a resumed run draws the same batches.
+    """
+
+    score_key = "val_loss"
+
+    def __init__(self, model, tr: _Gains, va: _Gains, batch_size: int, steps_per_epoch: int, seed: int, device: str):
+        self.model, self.tr, self.va = model, tr, va
+        self.batch_size, self.steps_per_epoch, self.seed, self.device = int(batch_size), steps_per_epoch, seed, device
+        self._perm: tuple[int, object] | None = None
+
+    def batch(self, step: int):
+        import torch
+
+        epoch, b = divmod(step, self.steps_per_epoch)
+        if self._perm is None or self._perm[0] != epoch:
+            gen = torch.Generator().manual_seed(self.seed * 100003 + epoch)
+            self._perm = (epoch, torch.randperm(self.tr.size, generator=gen))
+        return self._perm[1][b * self.batch_size:(b + 1) * self.batch_size]
+
+    def _loss(self, tau, y):
+        """MSE of the normalised prediction against the normalised target gains."""
+        import torch
+
+        m = self.model
+        return torch.mean((m.forward_normalized(tau) - (y - m.out_mean) / m.out_std) ** 2)
+
+    def loss(self, idx):
+        loss = self._loss(self.tr.tau[idx].to(self.device), self.tr.y[idx].to(self.device))
+        return loss, {"train_loss": float(loss.detach()) * idx.numel()}, idx.numel()
+
+    def validate(self) -> float:
+        """Mean loss over the validation split (chunks of 4096)."""
+        import torch
+
+        self.model.eval()
+        arr, tot, cnt = self.va, 0.0, 0
+        with torch.no_grad():
+            for i0 in range(0, arr.size, 4096):
+                idx = torch.arange(i0, min(i0 + 4096, arr.size))
+                tot += float(self._loss(arr.tau[idx].to(self.device), arr.y[idx].to(self.device))) * idx.numel()
+                cnt += idx.numel()
+        return tot / cnt
+
+    def record(self, step: int, means: dict, lr: float, seconds: float) -> dict:
+        return {"epoch": step // self.steps_per_epoch, "train_loss": means["train_loss"], "val_loss": self.validate(),
+                "lr": float(lr), "seconds": seconds}
+
+    def describe(self, rec: dict) -> dict:
+        return {"train": f"{rec['train_loss']:.3e}", "val": f"{rec['val_loss']:.3e}"}
+
+
 # --------------------------------------------------------------------------- training
 def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None = None,
           resume: bool = False, max_minutes: float | None = None, seed: int = 0,
@@ -106,18 +166,36 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
 
         return train_operator(kind, data_dir, out, config=config, overrides=overrides, noisy=noisy,
                               resume=resume, max_minutes=max_minutes, seed=seed, progress=progress)
-    import torch
-    from tqdm import tqdm
-
-    from controller.learned import Envelope
-    from controller.nets import build_model, count_parameters
-    from training.dataset import _code_version, load_meta, load_split
-    from training.state_io import load_resume, save_resume, write_model_checkpoint
-
     if kind not in CONFIGS:
         raise ValueError(f"unknown model {kind!r}; choose one of deeponet, fno, {', '.join(sorted(CONFIGS))}")
     if noisy:
         raise ValueError("--noisy applies to deeponet and fno (the gain operator's data set holds noisy delays)")
+    return train_gain_operator(data_dir, out, config=config, overrides=overrides, resume=resume,
+                               max_minutes=max_minutes, seed=seed, device=device, progress=progress)
+
+
+def train_gain_operator(data_dir, out, config: str = "cpu", overrides: dict | None = None, resume: bool = False,
+                        max_minutes: float | None = None, seed: int = 0, device: str = "cpu",
+                        progress: bool = True) -> dict:
+    """Train the gain operator on a gains data set and write its checkpoint (module docstring).
+
+    Parameters as :func:`train`; ``max_minutes`` stops after the epoch that passes it.
+
+    Returns
+    -------
+    dict
+        ``{"path", "meta"}`` of the checkpoint written.
+    """
+    import torch
+
+    from controller.learned import Envelope
+    from controller.nets import build_model, count_parameters
+    from training.dataset import load_meta, load_split
+    from training.loop import LoopConfig, StopPoint, lr, run_loop
+    from training.provenance import code_version
+    from training.state_io import write_model_checkpoint
+
+    kind = "gain-operator"
     cfg = copy.deepcopy(CONFIGS[kind][config])
     cfg.update({k: v for k, v in (overrides or {}).items() if v is not None})
     cfg.update({"config": config, "seed": seed, "device": device})
@@ -140,67 +218,18 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
     steps_per_epoch = math.ceil(tr.size / cfg["batch_size"])
-    total = cfg["epochs"] * steps_per_epoch
     out.parent.mkdir(parents=True, exist_ok=True)
-    state_path = out.with_name(out.name + ".state.safetensors")
-    history: list[dict] = []
-    start_epoch, best, best_state, spent = 0, math.inf, None, 0.0
-    if resume and state_path.is_file():
-        info, best_state = load_resume(state_path, model, opt)
-        if info["config"] != cfg or info["dataset_hash"] != meta["hash"]:
-            raise ValueError(f"{state_path}: saved with another configuration or data set; "
-                             "delete it or drop --resume")
-        start_epoch, history, best, spent = info["epoch"], info["history"], info["best"], info["seconds"]
-
-    def loss_fn(pred_norm, y):
-        return torch.mean((pred_norm - (y - model.out_mean) / model.out_std) ** 2)
-
-    def evaluate_loss(arr: _Gains) -> float:
-        model.eval()
-        tot, cnt = 0.0, 0
-        with torch.no_grad():
-            for i0 in range(0, arr.size, 4096):
-                idx = torch.arange(i0, min(i0 + 4096, arr.size))
-                tot += float(loss_fn(model.forward_normalized(arr.tau[idx].to(device)), arr.y[idx].to(device))) * idx.numel()
-                cnt += idx.numel()
-        return tot / cnt
-
-    t_start = time.perf_counter() - spent
-    bar = tqdm(range(start_epoch, cfg["epochs"]), desc=f"train {kind}", unit="epoch", disable=not progress,
-               initial=start_epoch, total=cfg["epochs"])
-    stopped_early = False
-    for epoch in bar:
-        model.train()
-        # the permutation of an epoch is a function of (seed, epoch): a resumed run draws the same
-        perm = torch.randperm(tr.size, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
-        run_loss, seen = 0.0, 0
-        for b in range(steps_per_epoch):
-            k = epoch * steps_per_epoch + b
-            for gr in opt.param_groups:
-                gr["lr"] = cfg["lr"] * 0.5 * (1 + math.cos(math.pi * min(k, total) / total))
-            idx = perm[b * cfg["batch_size"]:(b + 1) * cfg["batch_size"]]
-            loss = loss_fn(model.forward_normalized(tr.tau[idx].to(device)), tr.y[idx].to(device))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            run_loss += float(loss.detach()) * idx.numel()
-            seen += idx.numel()
-        val = evaluate_loss(va)
-        rec = {"epoch": epoch + 1, "train_loss": run_loss / seen, "val_loss": val,
-               "lr": float(opt.param_groups[0]["lr"]), "seconds": round(time.perf_counter() - t_start, 1)}
-        history.append(rec)
-        if val < best:
-            best, best_state = val, {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-        bar.set_postfix(train=f"{rec['train_loss']:.3e}", val=f"{val:.3e}")
-        save_resume(state_path, model, opt, best_state,
-                    {"epoch": epoch + 1, "history": history, "best": best, "seconds": time.perf_counter() - t_start,
-                     "config": cfg, "dataset_hash": meta["hash"]})
-        if max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes and epoch + 1 < cfg["epochs"]:
-            stopped_early = True
-            break
-    model.load_state_dict(best_state)
+    loop = LoopConfig(
+        total=cfg["epochs"] * steps_per_epoch, eval_every=steps_per_epoch,
+        schedule=lambda step, planned: lr(step, cfg["lr"], planned),
+        state_path=out.with_name(out.name + ".state.safetensors"),
+        identity={"config": cfg, "dataset_hash": meta["hash"]}, resume=resume, max_minutes=max_minutes,
+        stop_at=StopPoint.EVALUATION, desc=f"train {kind}", unit="epoch", steps_per_tick=steps_per_epoch,
+        progress=progress)
+    result = run_loop(model, opt, _GainsObjective(model, tr, va, cfg["batch_size"], steps_per_epoch, seed, device),
+                      loop)
+    history, best, stopped_early, seconds = result.history, result.best, result.stopped_early, result.seconds
     model.cpu().eval()
-    seconds = time.perf_counter() - t_start
     metrics = {"best_val_loss": best, "final_train_loss": history[-1]["train_loss"],
                "epochs_run": history[-1]["epoch"], "stopped_early": stopped_early,
                "train_seconds": round(seconds, 1), "parameters": count_parameters(model),
@@ -215,7 +244,7 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
         "envelope": env.to_dict(), "training": cfg,
         "dataset": {"path": str(data_dir), "hash": meta["hash"], "counts": meta["counts"],
                     "generation": meta["generation"]},
-        "code": {**_code_version(), "torch": torch.__version__}, "metrics": metrics, "history": history,
+        "code": {**code_version(), "torch": torch.__version__}, "metrics": metrics, "history": history,
     }
     write_model_checkpoint(out, model, ck_meta)
     return {"path": str(out), "meta": ck_meta}
@@ -235,24 +264,36 @@ def _val_metrics(model, va: _Gains) -> dict:
 # --------------------------------------------------------------------------- CLI
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``pide train``."""
-    parser.add_argument("--model", required=True, choices=["deeponet", "fno", "gain-operator"], help="which network (required; no default)")
+    parser.add_argument("--model", required=True, choices=["deeponet", "fno", "gain-operator"],
+                        help="which network (required; no default)")
     parser.add_argument("--data", required=True, type=Path,
-                        help="data set directory: pide dataset --operator (deeponet, fno) or --gains (gain-operator); required, no default")
-    parser.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. runs/dn/deeponet.safetensors (required; no default)")
-    parser.add_argument("--config", default="cpu", choices=["cpu", "paper"], help="named configuration (default: %(default)s)")
+                        help="data set directory: pide dataset --operator (deeponet, fno) or --gains (gain-operator); "
+                             "required, no default")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="checkpoint to write, e.g. runs/dn/deeponet.safetensors (required; no default)")
+    parser.add_argument("--config", default="cpu", choices=["cpu", "paper"],
+                        help="named configuration (default: %(default)s)")
     parser.add_argument("--noisy", action="store_true", help="deeponet / fno: train with noisy delays (DN_d, FN_d)")
-    parser.add_argument("--minutes", type=float, help="deeponet / fno: wall-time budget the schedule is fitted to, minutes (default: the configuration's)")
-    parser.add_argument("--steps", type=int, help="deeponet / fno: fixed number of steps instead of --minutes (default: none)")
+    parser.add_argument("--minutes", type=float,
+                        help="deeponet / fno: wall-time budget the schedule is fitted to, minutes "
+                             "(default: the configuration's)")
+    parser.add_argument("--steps", type=int,
+                        help="deeponet / fno: fixed number of steps instead of --minutes (default: none)")
     parser.add_argument("--grad-weight", type=float,
-                        help="deeponet / fno: weight of the input-gradient supervision (0: value loss only; default: the configuration's)")
-    parser.add_argument("--epochs", type=int, help="gain-operator: override the number of epochs (default: the configuration's)")
+                        help="deeponet / fno: weight of the input-gradient supervision (0: value loss only; "
+                             "default: the configuration's)")
+    parser.add_argument("--epochs", type=int,
+                        help="gain-operator: override the number of epochs (default: the configuration's)")
     parser.add_argument("--batch-size", type=int, help="override the batch size (default: the configuration's)")
     parser.add_argument("--lr", type=float, help="override the peak learning rate (default: the configuration's)")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (0: torch's own choice; default: the configuration's)")
+    parser.add_argument("--threads", type=int,
+                        help="torch CPU threads (0: torch's own choice; default: the configuration's)")
     parser.add_argument("--device", default="cpu", help="torch device (gain-operator; default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the initialisation and the batches (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the initialisation and the batches (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT.state.safetensors")
-    parser.add_argument("--max-minutes", type=float, help="hard stop after the epoch / step that passes this wall time, minutes (default: none)")
+    parser.add_argument("--max-minutes", type=float,
+                        help="hard stop after the epoch / step that passes this wall time, minutes (default: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

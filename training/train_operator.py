@@ -15,9 +15,10 @@ What the network learns from (each switchable in the configuration, for the abla
 
 Loss: ``mean (N - U/m)^2 / s^2 + grad_weight mean sum (dN - g)^2 / s^2`` with ``N`` the
 network's control of the scaled state, ``m`` the state's RMS size, ``s`` the output scale and
-``g`` the gains. Adam with linear warm-up and cosine decay. With ``minutes`` in the
+``g`` the gains. Adam with linear warm-up and cosine decay (:func:`training.loop.lr`), in the one
+training loop (:func:`training.loop.run_loop`). With ``minutes`` in the
 configuration the number of steps is set from the measured speed so that the run fits that
-wall time (re-estimated at every evaluation, so a busy machine shortens the run instead of
+wall time (re-estimated every 50 steps, so a busy machine shortens the run instead of
 overrunning it); with ``steps`` it is fixed (and a resumed run is the same run). Every
 ``eval_every`` steps: the per-trajectory relative error of ``U`` along exact closed loops of
 validation pairs on the three plant variants (the selection metric is its 95th percentile);
@@ -27,14 +28,15 @@ the best model is the one written.
 from __future__ import annotations
 
 import copy
-import math
-import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from controller.input_layout import Channel, pack
 from training.sampler import BatchSampler, SamplerConfig
+
+__all__ = ["CONFIGS", "NOISY_SAMPLER", "stack_input", "validation_loops", "predict", "trajectory_errors",
+           "train_operator"]
 
 #: named configurations of the operator trainer; command-line options override single fields
 CONFIGS = {
@@ -58,13 +60,14 @@ NOISY_SAMPLER = {"noisy_frac": 0.75, "noise_sigma": 0.05}
 
 # --------------------------------------------------------------------------- inputs
 def stack_input(tau, x, u):
-    """Network input ``[u, tau tiled, x tiled]`` (torch, shape (B, 3, n+1, n+1)) from float32 arrays."""
+    """The network input of B states as a torch tensor, shape (B, 3, n+1, n+1), float32.
+
+    :func:`controller.input_layout.pack` (the layout every runtime uses) of ``tau`` [s], ``x`` (B, n+1)
+    and ``u`` (B, n+1, n+1).
+    """
     import torch
 
-    u = torch.from_numpy(np.ascontiguousarray(u, np.float32))
-    t = torch.from_numpy(np.ascontiguousarray(tau, np.float32))[:, :, None].expand(u.shape)
-    xx = torch.from_numpy(np.ascontiguousarray(x, np.float32))[:, :, None].expand(u.shape)
-    return torch.stack([u, t, xx], dim=1)
+    return torch.from_numpy(pack(tau, x, u))
 
 
 # --------------------------------------------------------------------------- validation loops
@@ -81,7 +84,7 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
     """
     from controller.backends.exact import ExactBackend
     from plant_sim.closed_loop import simulate
-    from training.dataset import scenario_for_pair
+    from training.pairs import scenario_for_pair
     from training.plants import PlantVariant, make_variant_plant
 
     variants = [v.value for v in PlantVariant] if variants is None else list(variants)
@@ -156,12 +159,53 @@ def _normalization(model, sampler: BatchSampler, batches: int = 16, size: int = 
             "out_mean": 0.0, "out_std": float(y.std())}
 
 
-def _lr(cfg: dict, step: int, total: int) -> float:
-    if step < cfg["warmup"]:
-        return cfg["lr"] * (step + 1) / cfg["warmup"]
-    p = min(1.0, (step - cfg["warmup"]) / max(1, total - cfg["warmup"]))
-    lo = cfg["min_lr_frac"]
-    return cfg["lr"] * (lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * p)))
+class _OperatorObjective:
+    """The operator trainer's part of the loop: sampled batches, value (+ gradient) loss, validation loops."""
+
+    score_key = "val_traj_p95"
+
+    def __init__(self, model, sampler: BatchSampler, val: dict, batch_size: int, grad_weight: float):
+        self.model, self.sampler, self.val = model, sampler, val
+        self.batch_size, self.gw = int(batch_size), float(grad_weight)
+        self.out_std = float(model.out_std)
+
+    def batch(self, step: int):
+        return self.sampler.batch(step, self.batch_size)
+
+    def loss(self, bt):
+        """Module docstring: value loss of the scaled state, plus ``grad_weight`` times the gradient loss."""
+        import torch
+
+        model, gw, out_std = self.model, self.gw, self.out_std
+        z, m = model.scaled_input(stack_input(bt.tau, bt.x, bt.u))
+        z = z.detach().requires_grad_(gw > 0)
+        pred = model.predict_normalized(z)
+        target = (torch.from_numpy(bt.U) / m - model.out_mean) / out_std
+        loss_v = torch.mean((pred - target) ** 2)
+        if gw <= 0:
+            return loss_v, {"loss_value": float(loss_v.detach()), "loss_grad": 0.0}, 1
+        (g,) = torch.autograd.grad(pred.sum(), z, create_graph=True)
+        gu = g[:, int(Channel.U)] * out_std
+        gx = g[:, int(Channel.X)].sum(dim=2) * out_std              # x is tiled along r: its gradient is the row sum
+        err = ((gu - torch.from_numpy(bt.W_u)) ** 2).sum(dim=(1, 2)) + ((gx - torch.from_numpy(bt.w_x)) ** 2).sum(dim=1)
+        loss_g = err.mean() / out_std ** 2
+        return loss_v + gw * loss_g, {"loss_value": float(loss_v.detach()), "loss_grad": float(loss_g.detach())}, 1
+
+    def validate(self) -> dict:
+        """Per-trajectory U error along the validation loops: median, p95, max."""
+        self.model.eval()
+        pred = predict(self.model, self.val["tau"], self.val["x"], self.val["u"])
+        e = trajectory_errors(pred, self.val["U"], self.val["traj"])
+        return {"val_traj_median": float(np.median(e)), "val_traj_p95": float(np.percentile(e, 95)),
+                "val_traj_max": float(e.max())}
+
+    def record(self, step: int, means: dict, lr: float, seconds: float) -> dict:
+        return {"step": step, "loss_value": means["loss_value"], "loss_grad": means["loss_grad"], "lr": lr,
+                "seconds": seconds, **self.validate()}
+
+    def describe(self, rec: dict) -> dict:
+        return {"loss": f"{rec['loss_value']:.2e}", "grad": f"{rec['loss_grad']:.2e}",
+                "val_p95": f"{rec['val_traj_p95']:.2%}"}
 
 
 def train_operator(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None = None,
@@ -197,13 +241,13 @@ def train_operator(kind: str, data_dir, out, config: str = "cpu", overrides: dic
         ``{"path", "meta"}`` of the checkpoint written.
     """
     import torch
-    from tqdm import tqdm
 
     from controller.learned import PROBE_SEED, Envelope, probe_inputs
     from controller.nets import build_model, count_parameters
-    from training.dataset import _code_version
+    from training.loop import LoopConfig, StopPoint, lr, run_loop
     from training.operator_data import load_operator_data
-    from training.state_io import load_resume, save_resume, write_model_checkpoint
+    from training.provenance import code_version
+    from training.state_io import write_model_checkpoint
 
     if kind not in CONFIGS:
         raise ValueError(f"unknown operator model {kind!r}; choose one of {sorted(CONFIGS)}")
@@ -233,114 +277,20 @@ def train_operator(kind: str, data_dir, out, config: str = "cpu", overrides: dic
     model.set_normalization(**norm)
     opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
     out.parent.mkdir(parents=True, exist_ok=True)
-    state_path = out.with_name(out.name + ".state.safetensors")
-    history: list[dict] = []
-    step, best, best_state, spent = 0, math.inf, None, 0.0
-    total = int(cfg["steps"]) if cfg.get("steps") else None
-    if resume and state_path.is_file():
-        info, best_state = load_resume(state_path, model, opt)
-        if info["config"] != cfg or info["dataset_hash"] != data.hash:
-            raise ValueError(f"{state_path}: saved with another configuration or data set; delete it or drop --resume")
-        step, history, best, spent, total = info["step"], info["history"], info["best"], info["seconds"], info["total"]
-        run_v, run_g, seen = info["running"]
-    gw = float(cfg["grad_weight"])
-    out_std = float(model.out_std)
-    B = int(cfg["batch_size"])
-
-    def loss_on(bt):
-        inp = stack_input(bt.tau, bt.x, bt.u)
-        z, m = model.scaled_input(inp)
-        z = z.detach().requires_grad_(gw > 0)
-        pred = model.predict_normalized(z)
-        target = (torch.from_numpy(bt.U) / m - model.out_mean) / out_std
-        loss_v = torch.mean((pred - target) ** 2)
-        if gw <= 0:
-            return loss_v, loss_v.detach(), torch.zeros(())
-        (g,) = torch.autograd.grad(pred.sum(), z, create_graph=True)
-        gu = g[:, 0] * out_std
-        gx = g[:, 2].sum(dim=2) * out_std
-        err = ((gu - torch.from_numpy(bt.W_u)) ** 2).sum(dim=(1, 2)) + ((gx - torch.from_numpy(bt.w_x)) ** 2).sum(dim=1)
-        loss_g = err.mean() / out_std ** 2
-        return loss_v + gw * loss_g, loss_v.detach(), loss_g.detach()
-
-    def evaluate_val() -> dict:
-        model.eval()
-        pred = predict(model, val["tau"], val["x"], val["u"])
-        model.train()
-        e = trajectory_errors(pred, val["U"], val["traj"])
-        return {"val_traj_median": float(np.median(e)), "val_traj_p95": float(np.percentile(e, 95)),
-                "val_traj_max": float(e.max())}
-
-    pool = ThreadPoolExecutor(1)
-    t_start = time.perf_counter() - spent
     budget_s = 60.0 * float(cfg["minutes"]) if cfg.get("minutes") and not cfg.get("steps") else None
-    if total is None:
-        total = 10 ** 9 if budget_s else 1000
-    bar = tqdm(total=total, initial=step, desc=f"train {kind}{' (noisy)' if noisy else ''}", unit="step",
-               disable=not progress)
-    nxt = pool.submit(sampler.batch, step, B)
-    if not (resume and state_path.is_file()):
-        run_v = run_g = 0.0
-        seen = 0
-    t_mark, step_mark = time.perf_counter(), step
-    eval_cost = 0.0
-    stopped_early = False
-    model.train()
-    while step < total:
-        bt = nxt.result()
-        nxt = pool.submit(sampler.batch, step + 1, B)
-        for gr in opt.param_groups:
-            gr["lr"] = _lr(cfg, step, total)
-        loss, lv, lg = loss_on(bt)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        step += 1
-        run_v += float(lv)
-        run_g += float(lg)
-        seen += 1
-        bar.update(1)
-        elapsed = time.perf_counter() - t_start
-        if budget_s and step >= 50 and step % 50 == 0:
-            # refit the schedule to the wall-time budget from the recent speed (a shared machine's load varies)
-            now = time.perf_counter()
-            per = (now - t_mark) / max(1, step - step_mark)
-            t_mark, step_mark = now, step
-            left = budget_s - elapsed - eval_cost
-            total = max(step + 1, step + int(left / per)) if left > 0 else step
-            bar.total = total
-        if step % cfg["eval_every"] == 0 or step >= total:
-            t_eval = time.perf_counter()
-            rec = {"step": step, "loss_value": run_v / seen, "loss_grad": run_g / seen,
-                   "lr": opt.param_groups[0]["lr"], "seconds": round(elapsed, 1), **evaluate_val()}
-            history.append(rec)
-            run_v = run_g = 0.0
-            seen = 0
-            if np.isfinite(rec["val_traj_p95"]) and rec["val_traj_p95"] < best:
-                best = rec["val_traj_p95"]
-                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            bar.set_postfix(loss=f"{rec['loss_value']:.2e}", grad=f"{rec['loss_grad']:.2e}",
-                            val_p95=f"{rec['val_traj_p95']:.2%}")
-            eval_cost = time.perf_counter() - t_eval
-            t_mark = time.perf_counter()
-            step_mark = step
-            save_resume(state_path, model, opt, best_state,
-                        {"step": step, "history": history, "best": best, "seconds": elapsed, "total": total,
-                         "config": cfg, "dataset_hash": data.hash, "running": [0.0, 0.0, 0]})
-        if max_minutes is not None and elapsed > 60 * max_minutes and step < total:
-            stopped_early = True
-            save_resume(state_path, model, opt, best_state,
-                        {"step": step, "history": history, "best": best, "seconds": elapsed, "total": total,
-                         "config": cfg, "dataset_hash": data.hash, "running": [run_v, run_g, seen]})
-            break
-    bar.close()
-    pool.shutdown(wait=True)
-    if best_state is None:
-        best_state = model.state_dict()
-    model.load_state_dict(best_state)
-    model.eval()
-    seconds = time.perf_counter() - t_start
-    final = evaluate_val()
+    total = int(cfg["steps"]) if cfg.get("steps") else (10 ** 9 if budget_s else 1000)
+    loop = LoopConfig(
+        total=total, eval_every=int(cfg["eval_every"]),
+        schedule=lambda step, planned: lr(step, cfg["lr"], planned, warmup=cfg["warmup"], min_frac=cfg["min_lr_frac"]),
+        state_path=out.with_name(out.name + ".state.safetensors"),
+        identity={"config": cfg, "dataset_hash": data.hash}, resume=resume, budget_s=budget_s,
+        max_minutes=max_minutes, stop_at=StopPoint.STEP, prefetch=True,
+        desc=f"train {kind}{' (noisy)' if noisy else ''}", unit="step", progress=progress)
+    objective = _OperatorObjective(model, sampler, val, cfg["batch_size"], cfg["grad_weight"])
+    result = run_loop(model, opt, objective, loop)
+    step, history, best, stopped_early, seconds = (result.step, result.history, result.best, result.stopped_early,
+                                                   result.seconds)
+    final = objective.validate()
     train_rows = data.pairs("train")
     taus_seen = data.tau[train_rows]
     if noisy:
@@ -362,7 +312,7 @@ def train_operator(kind: str, data_dir, out, config: str = "cpu", overrides: dic
         "plant": data.meta["plant"], "envelope": env.to_dict(), "training": cfg,
         "dataset": {"path": str(data_dir), "hash": data.hash, "counts": data.meta["counts"],
                     "generation": data.meta["generation"], "states": data.meta["states"]},
-        "code": {**_code_version(), "torch": torch.__version__}, "metrics": metrics, "history": history,
+        "code": {**code_version(), "torch": torch.__version__}, "metrics": metrics, "history": history,
         "probes": {"seed": PROBE_SEED, "count": len(probes), "U": probe_U},
         "noisy_delay": bool(noisy),
     }

@@ -29,6 +29,31 @@ class BackendTelemetry:
 
 
 @dataclass(frozen=True)
+class BackendCapabilities:
+    """What a backend declares about itself, so that a node asks instead of guessing.
+
+    Attributes
+    ----------
+    caches_gains : bool
+        It keeps per-delay gains in a cache (its factory takes ``cache_size``).
+    per_run_state : bool
+        It follows one closed loop (e.g. the guard's decay monitor): one instance per run, never shared.
+    warm_up : bool
+        It may be called once with a made-up zero state before the run (to build its gains early).
+    batched : bool
+        ``control_batch`` evaluates the rows together (one call is cheaper than a loop of ``control``).
+    reports_solves : bool
+        ``telemetry().solves`` counts every gain solve: a step solved gains exactly when it grew.
+    """
+
+    caches_gains: bool = False
+    per_run_state: bool = False
+    warm_up: bool = True
+    batched: bool = False
+    reports_solves: bool = False
+
+
+@dataclass(frozen=True)
 class BackendEvent:
     """Something a backend wants logged (on the bus and in MCAP).
 
@@ -51,8 +76,9 @@ class BackendEvent:
 class Backend(Protocol):
     """A controller: ``U = control(tau, x, u)``.
 
-    ``tau`` and ``x`` have shape (n+1,) on the grid ``s_i = i/n``; ``u`` has shape
-    (n+1, n+1) with ``u[i, j] = u(s_i, r_j)``, ``r_j = j/n``. Returns U as a float.
+    ``tau`` and ``x`` have shape (n+1,) on the grid ``s_i = i/n``; ``u`` is the delay state: the
+    grid of shape (n+1, n+1) with ``u[i, j] = u(s_i, r_j)``, ``r_j = j/n``, or a
+    :class:`pide.delay_state.OutletHistory` (every backend takes either). Returns U as a float.
     Raises ValueError (with the reason) for malformed or out-of-domain input.
     ``control_batch`` does the same for B independent states (tau (B, n+1), x (B, n+1),
     u (B, n+1, n+1)) and returns U of shape (B,).
@@ -60,6 +86,7 @@ class Backend(Protocol):
 
     name: str
     n: int
+    capabilities: BackendCapabilities
 
     def control(self, tau, x, u) -> float:  # pragma: no cover
         ...
@@ -77,12 +104,13 @@ class Backend(Protocol):
 class BackendBase:
     """Defaults of the protocol: empty telemetry, an event queue, ``control_batch`` as a loop.
 
-    Subclasses set ``name`` and ``n`` and implement ``control``; they call :meth:`emit` for events
-    and override :meth:`telemetry` when they have counters.
+    Subclasses set ``name``, ``n`` and ``capabilities`` and implement ``control``; they call
+    :meth:`emit` for events and override :meth:`telemetry` when they have counters.
     """
 
     name: str = "backend"
     n: int = 20
+    capabilities: BackendCapabilities = BackendCapabilities()
 
     def _events_list(self) -> list[BackendEvent]:
         ev = self.__dict__.get("_pending_events")

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from controller.backends.onnx_operator import make_factory
 
+__all__ = ["make", "make_noisy"]
+
 #: ``make_backend("deeponet", checkpoint=None, n=None, c=None, f=None, runtime="onnx", threads=1)``
 make = make_factory("deeponet")
 #: the same with the shipped noisy-delay checkpoint as default

@@ -1,20 +1,29 @@
-"""The exact backstepping law, with gain arrays cached per delay profile."""
+"""The exact backstepping law, with gain arrays cached per delay profile.
+
+The delay state is either the grid ``u`` (shape (n+1, n+1)), answered with the grid gains
+``U = w_x @ x + <W_u, u>`` (:mod:`controller.gains`), or an outlet history
+(:class:`pide.delay_state.OutletHistory`), answered with the history weights ``U = w_x @ x + w_h @ y``
+(:mod:`controller.history_gains`), cached per (tau, dt, H).
+"""
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable
 
 import numpy as np
 
-from controller.backends.base import BackendBase, BackendTelemetry, check_batch, check_state
+from controller.backends.base import BackendBase, BackendCapabilities, BackendTelemetry, check_batch, check_state
 from controller.gains import Gains, build_gains
+from controller.history_gains import HistoryGains, build_history_gains
 from pide.delay import DelayProfile
+from pide.delay_state import OutletHistory
 
 
 class ExactBackend(BackendBase):
-    """The sampled exact law ``U = w_x @ x + <W_u, u>``, gains built once per tau.
+    """The sampled exact law, gains built once per tau (and per history spacing and length).
 
     Parameters
     ----------
@@ -25,17 +34,20 @@ class ExactBackend(BackendBase):
     kernel_n : int, optional
         Grid on which the kernel is solved (default ``n``).
     cache_size : int
-        Number of delay profiles whose gains are kept (least recently used dropped).
+        Number of delay profiles whose gains are kept (least recently used dropped), for each of the
+        two forms of the delay state.
 
     Attributes
     ----------
     solves : int
-        Number of gain builds so far.
+        Number of gain builds so far (grid gains and history weights).
     last_solve_s : float
         Wall time of the last gain build (kernel + gains), seconds.
     """
 
     name = "exact"
+    capabilities = BackendCapabilities(caches_gains=True, per_run_state=False, warm_up=True, batched=True,
+                                       reports_solves=True)
 
     def __init__(self, n: int = 20, c: Callable | None = None, f: Callable | None = None,
                  kernel_n: int | None = None, cache_size: int = 64):
@@ -44,8 +56,20 @@ class ExactBackend(BackendBase):
         self.kernel_n = kernel_n
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[bytes, Gains] = OrderedDict()
+        self._history_cache: OrderedDict[bytes, HistoryGains] = OrderedDict()
+        self._no_grid = np.zeros((self.n + 1, self.n + 1))
         self.solves = 0
         self.last_solve_s = 0.0
+        # the grid gains of the delays seen in batches, stacked: row i holds one delay's w_x and W_u (flattened)
+        self._slot: dict[bytes, int] = {}
+        self._stack_x = np.empty((0, self.n + 1))
+        self._stack_u = np.empty((0, (self.n + 1) ** 2))
+
+    def _remember(self, cache: OrderedDict, key: bytes, value):
+        cache[key] = value
+        if len(cache) > self.cache_size:
+            cache.popitem(last=False)
+        return value
 
     def gains(self, tau: np.ndarray) -> Gains:
         """Gains for the delay samples ``tau`` (shape (n+1,)), from the cache or freshly built.
@@ -65,20 +89,131 @@ class ExactBackend(BackendBase):
         g = build_gains(prof, self.n, c=self.c, f=self.f, kernel_n=self.kernel_n)
         self.last_solve_s = time.perf_counter() - t0
         self.solves += 1
-        self._cache[key] = g
-        if len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
-        return g
+        return self._remember(self._cache, key, g)
+
+    def history_gains(self, tau: np.ndarray, dt: float, length: int) -> HistoryGains:
+        """History weights for the delay samples ``tau`` (shape (n+1,)) and a history of ``length`` samples
+        every ``dt``, from the cache or freshly built (the kernel reused from the grid gains when cached).
+
+        Raises
+        ------
+        ValueError
+            If tau is not in D (the message names the condition and where).
+        """
+        tau_key = np.ascontiguousarray(tau, dtype=float).tobytes()
+        key = (tau_key, float(dt), int(length))
+        g = self._history_cache.get(key)
+        if g is not None:
+            self._history_cache.move_to_end(key)
+            return g
+        return self._build_history_gains(tau, tau_key, key, dt, length)
+
+    def _build_history_gains(self, tau, tau_key: bytes, key: tuple, dt: float, length: int) -> HistoryGains:
+        t0 = time.perf_counter()
+        grid = self._cache.get(tau_key)
+        if grid is not None:
+            g = build_history_gains(None, self.n, dt, length, c=self.c, f=self.f, kernel=grid.kernel)
+        else:
+            g = build_history_gains(DelayProfile.from_samples(tau), self.n, dt, length, c=self.c, f=self.f,
+                                    kernel_n=self.kernel_n)
+        self.last_solve_s = time.perf_counter() - t0
+        self.solves += 1
+        return self._remember(self._history_cache, key, g)
+
+    def _check_history(self, tau, x, history: OutletHistory) -> tuple[np.ndarray, np.ndarray]:
+        """``tau`` and ``x`` checked as :func:`check_state` does, the history against the longest delay."""
+        tau, x, _ = check_state(self.n, tau, x, self._no_grid)
+        history.validate(min_span=float(tau.max()))
+        if history.y.ndim != 1:
+            raise ValueError(f"outlet history: expected y of shape (H,) for one state, got {history.y.shape}")
+        return tau, x
+
+    def _history_control(self, tau, x, history: OutletHistory) -> float:
+        """U from a history: the checks of :meth:`_check_history`, with the per-delay ones (spacing, span) done
+        once when the weights are built and only shapes and finiteness on every step."""
+        tau = np.asarray(tau, dtype=float)
+        x = np.asarray(x, dtype=float)
+        y = history.y
+        n1 = self.n + 1
+        if (tau.shape != (n1,) or x.shape != (n1,) or not isinstance(y, np.ndarray) or y.ndim != 1
+                or not math.isfinite(tau.sum() + x.sum() + y.sum())):
+            tau, x = self._check_history(tau, x, history)  # raises, naming what is wrong
+        key = (tau.tobytes(), history.dt, y.shape[0])
+        g = self._history_cache.get(key)
+        if g is None:
+            tau, x = self._check_history(tau, x, history)
+            g = self._build_history_gains(tau, key[0], key, float(history.dt), y.shape[0])
+        else:
+            self._history_cache.move_to_end(key)
+        return g.control(x, y, history.t)
 
     def control(self, tau, x, u) -> float:
-        """U for one sampled state; see :class:`~controller.backends.base.Backend`."""
+        """U for one sampled state; ``u`` the grid or an :class:`~pide.delay_state.OutletHistory` of shape (H,).
+
+        See :class:`~controller.backends.base.Backend`.
+        """
+        if isinstance(u, OutletHistory):
+            return self._history_control(tau, x, u)
         tau, x, u = check_state(self.n, tau, x, u)
         return self.gains(tau).control(x, u)
 
     def control_batch(self, tau, x, u) -> np.ndarray:
-        """U for B states (rows), shape (B,); gains per row's delay from the cache."""
+        """U for B states (rows), shape (B,); gains per row's delay from the cache.
+
+        ``u`` is the grid (B, n+1, n+1) or an :class:`~pide.delay_state.OutletHistory` with ``y`` of shape (B, H).
+        """
+        if isinstance(u, OutletHistory):
+            tau = np.asarray(tau, dtype=float)
+            x = np.asarray(x, dtype=float)
+            y = u.y
+            if tau.ndim != 2 or x.ndim != 2 or y.ndim != 2 or not tau.shape[0] == x.shape[0] == y.shape[0]:
+                raise ValueError(f"batch: expected tau (B, {self.n + 1}), x (B, {self.n + 1}) and a history y (B, H), "
+                                 f"got {tau.shape}, {x.shape}, {y.shape}")
+            ts = [None] * tau.shape[0] if u.t is None else np.broadcast_to(np.asarray(u.t, dtype=float), tau.shape[:1])
+            return np.array([self._history_control(tau[b], x[b], OutletHistory(y[b], u.dt, t=ts[b]))
+                             for b in range(tau.shape[0])])
         tau, x, u = check_batch(self.n, tau, x, u)
-        return np.array([self.gains(tau[b]).control(x[b], u[b]) for b in range(tau.shape[0])])
+        rows = self._rows(tau)
+        B = tau.shape[0]
+        if rows is None:     # more distinct delays in one batch than the stack holds: one by one
+            return np.array([self.gains(tau[b]).control(x[b], u[b]) for b in range(B)])
+        # one gather of the stacked gains and two row-wise sums of products for the whole batch, summed exactly as
+        # Gains.control sums one state (bit for bit the same U per row)
+        return (self._stack_x[rows] * x).sum(axis=1) + (self._stack_u[rows] * u.reshape(B, -1)).sum(axis=1)
+
+    def _rows(self, tau: np.ndarray) -> np.ndarray | None:
+        """The stack rows of the delays ``tau`` (B, n+1), building and stacking the gains of new ones.
+
+        None when the batch has more distinct delays than the stack may hold (``cache_size``).
+        """
+        keys_ = [row.tobytes() for row in tau]
+        new = {k for k in keys_ if k not in self._slot}
+        if new:
+            if len(set(keys_)) > self.cache_size:
+                return None
+            if len(self._slot) + len(new) > self.cache_size:
+                self._slot.clear()          # start the stack afresh (never in the middle of a batch)
+                new = set(keys_)
+        rows = np.empty(len(keys_), dtype=np.intp)
+        for b, key in enumerate(keys_):
+            i = self._slot.get(key)
+            if i is None:
+                i = self._stack(key, self.gains(tau[b]))
+            rows[b] = i
+        return rows
+
+    def _stack(self, key: bytes, g: Gains) -> int:
+        """Put ``g`` into the next row of the stack (grown by doubling up to ``cache_size`` rows)."""
+        i = len(self._slot)
+        if i >= self._stack_x.shape[0]:
+            grow = min(self.cache_size, max(8, 2 * self._stack_x.shape[0]))
+            self._stack_x = np.concatenate([self._stack_x, np.empty((grow - self._stack_x.shape[0], self.n + 1))])
+            self._stack_u = np.concatenate([self._stack_u, np.empty((grow - self._stack_u.shape[0],
+                                                                     (self.n + 1) ** 2))])
+        self._stack_x[i] = g.w_x
+        self._stack_u[i] = g.W_u.ravel()
+        self._slot[key] = i
+        return i
 
     def telemetry(self) -> BackendTelemetry:
         """Gain builds so far and the wall time of the last one."""

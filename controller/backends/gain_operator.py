@@ -6,19 +6,27 @@ the safetensors checkpoint (no torch): the computation of
 :class:`controller.nets.GainOperatorNet`, with the input standardisation folded into the first
 layers, batched over delays. Gains are cached per delay (keyed by the bytes of the samples), so a
 control step with a known delay is one dot product; ``control_batch`` predicts the gains of all
-new delays of a batch in one pass.
+new delays of a batch in one pass. Each delay whose gains are predicted counts as one gain solve in
+:meth:`GainOperatorBackend.telemetry` (``solves``; ``last_solve_s`` is the wall time of the last
+prediction pass, which covers every new delay of its batch).
+
+The delay state may be the grid ``u`` or an outlet history
+(:class:`controller.backends.learned_base.LearnedBackend`).
 """
 
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
 
 import numpy as np
 
-from controller.backends.base import BackendBase, check_batch, check_state
+from controller.backends.base import BackendCapabilities, BackendTelemetry
+from controller.backends.learned_base import LearnedBackend, open_checkpoint
 from controller.delay_rules import sanitize_tau_batch
 from controller.gain_features import ROW_OFFSETS
-from controller.learned import check_compatible, load_checkpoint
+
+__all__ = ["GainOperatorBackend", "make"]
 
 _GELU_C = float(np.sqrt(2.0 / np.pi))
 
@@ -28,7 +36,7 @@ def _gelu(z: np.ndarray) -> np.ndarray:
     return 0.5 * z * (1.0 + np.tanh(_GELU_C * (z + 0.044715 * z * z * z)))
 
 
-class GainOperatorBackend(BackendBase):
+class GainOperatorBackend(LearnedBackend):
     """Learned gain operator; see the module docstring.
 
     Parameters
@@ -42,13 +50,20 @@ class GainOperatorBackend(BackendBase):
         The scenario's coefficients; a checkpoint trained for others is refused.
     cache_size : int
         Number of delays whose gains are kept (least recently used are dropped).
+
+    Notes
+    -----
+    Capabilities: caches gains (takes ``cache_size``) and counts every gain prediction in
+    ``telemetry().solves``; no per-run state; may be warmed up with a zero state (that predicts the
+    gains of the run's delay); ``control_batch`` predicts the new delays of a batch in one pass.
     """
 
     name = "gain-operator"
+    capabilities = BackendCapabilities(caches_gains=True, per_run_state=False, warm_up=True, batched=True,
+                                       reports_solves=True)
 
     def __init__(self, checkpoint=None, n: int | None = None, c=None, f=None, cache_size: int = 64):
-        self.checkpoint = load_checkpoint(checkpoint, "gain-operator")
-        check_compatible(self.checkpoint, n=n, c=c, f=f)
+        self.checkpoint = open_checkpoint(self.name, checkpoint, n=n, c=c, f=f)
         sd = {k: np.asarray(v, dtype=np.float64) for k, v in self.checkpoint.tensors.items()}
         self.n = self.checkpoint.n
         n1 = self.n + 1
@@ -85,6 +100,8 @@ class GainOperatorBackend(BackendBase):
         self._nodes = np.arange(n1, dtype=np.float64)
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self._cache_size = int(cache_size)
+        self._solves = 0
+        self._last_solve_s = 0.0
 
     def predict_flat_batch(self, tau) -> np.ndarray:
         """Flat gains ``[w_x, W_u.ravel()]`` of B delays, shape (B, (n+1) + (n+1)^2), float64, no cache.
@@ -135,7 +152,10 @@ class GainOperatorBackend(BackendBase):
             uniq: dict[bytes, int] = {}
             for i in missing:
                 uniq.setdefault(keys[i], i)
+            t0 = time.perf_counter()
             pred = self.predict_flat_batch(tau[list(uniq.values())])
+            self._last_solve_s = time.perf_counter() - t0
+            self._solves += len(uniq)
             for k, g in zip(uniq, pred):
                 self._cache[k] = g
         out = np.stack([self._cache[k] for k in keys])
@@ -154,28 +174,18 @@ class GainOperatorBackend(BackendBase):
         n1 = self.n + 1
         return flat[:n1].copy(), flat[n1:].reshape(n1, n1).copy()
 
-    def control(self, tau, x, u) -> float:
-        """Boundary control ``U = w_x @ x + (W_u * u).sum()``.
+    def telemetry(self) -> BackendTelemetry:
+        """Gain solves so far (one per delay whose gains were predicted) and the wall time of the last pass [s]."""
+        return BackendTelemetry(solves=self._solves, last_solve_s=self._last_solve_s)
 
-        Parameters
-        ----------
-        tau, x : ndarray, shape (n+1,)
-            Delay (seconds) and state on the grid.
-        u : ndarray, shape (n+1, n+1)
-            Delay state ``u[i, j] = u(s_i, r_j)``.
-
-        Returns
-        -------
-        float
-        """
-        tau, x, u = check_state(self.n, tau, x, u)
+    def _control(self, tau, x, u) -> float:
+        """``U = w_x @ x + (W_u * u).sum()`` of one checked state (tau [s], x: (n+1,); u: (n+1, n+1))."""
         flat = self._flat_gains(tau[None])[0]
         n1 = self.n + 1
         return float(flat[:n1] @ x + flat[n1:] @ u.ravel())
 
-    def control_batch(self, tau, x, u) -> np.ndarray:
-        """U of B states, shape (B,): gains of the new delays in one batched pass, then B dot products."""
-        tau, x, u = check_batch(self.n, tau, x, u)
+    def _control_batch(self, tau, x, u) -> np.ndarray:
+        """U of B checked states, shape (B,): gains of the new delays in one batched pass, then B dot products."""
         flat = self._flat_gains(tau)
         n1 = self.n + 1
         return np.einsum("bi,bi->b", flat[:, :n1], x) + np.einsum("bi,bi->b", flat[:, n1:], u.reshape(len(u), -1))

@@ -30,6 +30,14 @@ answered by each law (``steps_by_law``) and the exact law's solves.
 
 ``control`` drives loop 0; ``control_batch`` drives one independent loop per row (a fleet), each
 with its own monitors.
+
+The delay state may be the grid ``u`` or an outlet history (:class:`pide.delay_state.OutletHistory`).
+With a history the exact fallback answers with the history law (its weights on ``y``), the learned
+backend is given the history as it came, and the monitors (``m``, ``S``) read
+``u = history_to_grid(history)``, the one rule by which a grid backend reads a history, so that their
+thresholds mean the same on either state. A measured delay longer than the history (noise on a delay near
+its maximum) is not refused here: lags beyond the history's span read its oldest sample, in the monitors and
+in the fallback alike, so the guard keeps answering.
 """
 
 from __future__ import annotations
@@ -40,10 +48,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from controller.backends.base import BackendBase, BackendTelemetry, check_batch, check_state
+from controller.backends.base import BackendBase, BackendCapabilities, BackendTelemetry, check_batch, check_state
 from controller.backends.exact import ExactBackend
 from controller.delay_rules import admissible_tau, sanitize_tau
 from controller.learned import Envelope
+from pide.delay_state import OutletHistory, as_grid
 
 
 @dataclass(frozen=True)
@@ -129,6 +138,9 @@ class GuardedBackend(BackendBase):
         Default: the learned checkpoint's.
     """
 
+    capabilities = BackendCapabilities(caches_gains=False, per_run_state=True, warm_up=False, batched=True,
+                                       reports_solves=True)
+
     def __init__(self, learned, config: GuardConfig, exact: ExactBackend | None = None,
                  envelope: Envelope | None = None):
         self.learned = learned
@@ -193,8 +205,16 @@ class GuardedBackend(BackendBase):
         lp.since_switch = 0
         lp.agree = 0
 
+    def _exact(self, exact_tau: np.ndarray, x: np.ndarray, u: np.ndarray, history: OutletHistory | None) -> float:
+        """The fallback's U: the history law when the state has a history, else the grid law."""
+        if history is None:
+            return self.exact.gains(exact_tau).control(x, u)
+        return self.exact.history_gains(exact_tau, history.dt, history.length).control(x, history.y, history.t)
+
     # ------------------------------------------------------------------ one step of one loop
-    def _step(self, row: int, tau, x, u, U_learned: float | None, learned_fn) -> float:
+    def _step(self, row: int, tau, x, u, U_learned: float | None, learned_fn,
+              history: OutletHistory | None = None) -> float:
+        """One control step of loop ``row``; ``u`` is the grid (read from ``history`` by the one rule if given)."""
         cfg = self.config
         lp = self._loop(row)
         why_env, exact_tau, window = self._delay(tau)
@@ -221,9 +241,9 @@ class GuardedBackend(BackendBase):
             else:
                 self._switch(lp, "exact", reason, row, "guard_switch")
                 lp.restart_monitor()
-                U, answered = self.exact.gains(exact_tau).control(x, u), "exact"
+                U, answered = self._exact(exact_tau, x, u, history), "exact"
         else:
-            U, answered = self.exact.gains(exact_tau).control(x, u), "exact"
+            U, answered = self._exact(exact_tau, x, u, history), "exact"
             lp.since_switch += 1
             dwell = (cfg.dwell if cfg.dwell is not None else window) * lp.dwell_scale
             if lp.since_switch * cfg.control_period >= dwell and why_env is None and decay_why is None:
@@ -246,26 +266,55 @@ class GuardedBackend(BackendBase):
 
     # ------------------------------------------------------------------ protocol
     def control(self, tau, x, u) -> float:
-        """U for loop 0 (module docstring)."""
+        """U for loop 0 (module docstring); ``u`` the grid or an outlet history of shape (H,)."""
+        history = None
+        if isinstance(u, OutletHistory):
+            history = u
+            tau, x, _ = check_state(self.n, tau, x, np.zeros((self.n + 1, self.n + 1)))
+            history.validate()
+            u = as_grid(history, tau, self.n)
         tau, x, u = check_state(self.n, tau, x, u)
-        return self._step(0, tau, x, u, None, lambda: _safe(self.learned.control, tau, x, u))
+        given = u if history is None else history
+        return self._step(0, tau, x, u, None, lambda: _safe(self.learned.control, tau, x, given), history)
 
     def control_batch(self, tau, x, u) -> np.ndarray:
-        """U for B independent loops, one per row, shape (B,); the learned law runs once for the rows that need it."""
+        """U for B independent loops, one per row, shape (B,); the learned law runs once for the rows that need it.
+
+        ``u`` is the grid (B, n+1, n+1) or an outlet history with ``y`` of shape (B, H).
+        """
+        hist: OutletHistory | None = None
+        if isinstance(u, OutletHistory):
+            hist = u
+            tau = np.asarray(tau, dtype=float)
+            if hist.y.ndim != 2 or tau.ndim != 2 or hist.y.shape[0] != tau.shape[0]:
+                raise ValueError(f"batch: expected tau (B, {self.n + 1}) and a history y (B, H), "
+                                 f"got {tau.shape}, {hist.y.shape}")
+            hist.validate()
+            u = as_grid(hist, tau, self.n)
         tau, x, u = check_batch(self.n, tau, x, u)
         B = tau.shape[0]
+        ts = None if hist is None or hist.t is None else np.broadcast_to(np.asarray(hist.t, dtype=float), (B,))
+
+        def row_history(rows):
+            """The history of some rows, as the learned backend and the fallback are given it."""
+            return OutletHistory(hist.y[rows], hist.dt, t=None if ts is None else ts[rows])
+
+        def given(b):
+            return u[b] if hist is None else row_history(b)
+
         need = [b for b in range(B) if self._wants_learned(self._loop(b), self._delay(tau[b])[2])]
         pred: dict[int, float] = {}
         if need:
             try:
-                vals = self.learned.control_batch(tau[need], x[need], u[need])
+                vals = self.learned.control_batch(tau[need], x[need], u[need] if hist is None else row_history(need))
             except ValueError:
-                vals = [_safe(self.learned.control, tau[b], x[b], u[b]) for b in need]
+                vals = [_safe(self.learned.control, tau[b], x[b], given(b)) for b in need]
             pred = {b: float(v) for b, v in zip(need, vals)}
         out = np.empty(B)
         for b in range(B):
             out[b] = self._step(b, tau[b], x[b], u[b], pred.get(b),
-                                lambda b=b: _safe(self.learned.control, tau[b], x[b], u[b]))
+                                lambda b=b: _safe(self.learned.control, tau[b], x[b], given(b)),
+                                None if hist is None else row_history(b))
         return out
 
     def telemetry(self) -> BackendTelemetry:

@@ -17,8 +17,10 @@ runtimes of the same checkpoint (``runtime="eager"`` or ``"torchscript"``) live 
 :mod:`controller.backends.torch_runtime`, which this module reaches only by name, so the
 inference path never imports torch.
 
-Delay samples pass through :func:`controller.delay_rules.sanitize_tau` first (positive floor,
-class projection).
+The state's entry (a grid ``u`` or an outlet history), the delay rule
+(:func:`controller.delay_rules.sanitize_tau`: positive floor, class projection) and the network
+input (:mod:`controller.input_layout`) are those of every learned operator
+(:class:`controller.backends.learned_base.OperatorBackend`); this module only runs the graph.
 """
 
 from __future__ import annotations
@@ -29,9 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.backends.base import BackendBase, check_batch, check_state
-from controller.delay_rules import TAU_FLOOR, sanitize_tau, sanitize_tau_batch
-from controller.learned import CheckpointError, check_compatible, load_checkpoint, probe_inputs
+from controller.backends.learned_base import OperatorBackend
+from controller.input_layout import INPUT_NAME
+from controller.learned import CheckpointError, probe_inputs
+
+__all__ = ["ONNX_HASH_KEY", "ONNX_FILE_HASH_KEY", "TORCH_RUNTIMES", "file_hash_trailer", "check_file_hash",
+           "onnx_path_for", "open_onnx", "OnnxOperatorBackend", "make_factory"]
 
 #: ONNX metadata key holding the checkpoint's weights sha256
 ONNX_HASH_KEY = "pide_checkpoint_weights_sha256"
@@ -69,12 +74,15 @@ def check_file_hash(path: Path, recorded: str | None) -> None:
     """Raise :class:`CheckpointError` unless the file at ``path`` ends with the trailer of its own bytes."""
     data = path.read_bytes()
     if not recorded:
-        raise CheckpointError(f"{path}: no {ONNX_FILE_HASH_KEY} entry; export it again (python -m controller.onnx_export)")
+        raise CheckpointError(f"{path}: no {ONNX_FILE_HASH_KEY} entry; export it again "
+                              f"(python -m controller.onnx_export)")
     size = len(file_hash_trailer(b""))            # fixed: the key and a 64-digit hex value
     body = data[:-size]
     if len(data) <= size or data[-size:] != file_hash_trailer(body) or hashlib.sha256(body).hexdigest() != recorded:
         raise CheckpointError(f"{path}: sha256 of the file does not match its recorded {ONNX_FILE_HASH_KEY} "
                               f"(file altered); export it again")
+
+
 #: runtimes that need torch, by "module:factory" (never imported on the ONNX path)
 TORCH_RUNTIMES = {"eager": "controller.backends.torch_runtime:make_eager",
                   "torchscript": "controller.backends.torch_runtime:make_torchscript"}
@@ -119,7 +127,7 @@ def open_onnx(ck, path=None, threads: int = 1):
     if not probes:
         raise CheckpointError(f"{ck.path}: no probe outputs recorded; cannot check the ONNX export")
     inp = probe_inputs(ck.n, int(probes["count"]), int(probes["seed"]))
-    got = sess.run(None, {"inp": inp})[0].astype(float)
+    got = sess.run(None, {INPUT_NAME: inp})[0].astype(float)
     want = np.asarray(probes["U"], dtype=float)
     err = np.abs(got - want).max()
     if not np.isfinite(err) or err > 1e-4 * max(1.0, np.abs(want).max()):
@@ -128,7 +136,7 @@ def open_onnx(ck, path=None, threads: int = 1):
     return sess
 
 
-class OnnxOperatorBackend(BackendBase):
+class OnnxOperatorBackend(OperatorBackend):
     """A learned operator ``(tau, x, u) -> U`` through ONNX Runtime; see the module docstring.
 
     Parameters
@@ -147,44 +155,26 @@ class OnnxOperatorBackend(BackendBase):
     """
 
     def __init__(self, name: str, checkpoint=None, n: int | None = None, c=None, f=None, threads: int = 1):
-        self.name = name
-        self.kind = name.removesuffix("-noisy")
-        self.checkpoint = load_checkpoint(checkpoint, name if checkpoint is None else self.kind)
-        check_compatible(self.checkpoint, n=n, c=c, f=f)
-        self.n = self.checkpoint.n
-        self.runtime = "onnx"
+        super().__init__(name, "onnx", checkpoint=checkpoint, n=n, c=c, f=f)
         self._sess = open_onnx(self.checkpoint, threads=threads)
-        n1 = self.n + 1
-        self._buf = np.zeros((1, 3, n1, n1), dtype=np.float32)
-        self._feed = {"inp": self._buf}
-        self._tau_key: bytes | None = None
+        self._feed = {INPUT_NAME: self._one.array}
 
-    def _run(self, inp: np.ndarray) -> np.ndarray:
-        return self._sess.run(None, {"inp": inp})[0]
+    def _run_one(self, inp: np.ndarray) -> np.ndarray:
+        return self._sess.run(None, self._feed)[0]         # the feed holds ``inp``, the reused buffer
 
-    def control(self, tau, x, u) -> float:
-        """Boundary control ``U`` for one state (tau, x: (n+1,); u: (n+1, n+1))."""
-        tau, x, u = check_state(self.n, tau, x, u)
-        key = tau.tobytes()
-        if key != self._tau_key:
-            self._buf[0, 1] = sanitize_tau(tau, TAU_FLOOR)[:, None]
-            self._tau_key = key
-        self._buf[0, 0] = u
-        self._buf[0, 2] = x[:, None]
-        return float(self._sess.run(None, self._feed)[0][0])
-
-    def control_batch(self, tau, x, u) -> np.ndarray:
-        """U of B states in one ONNX Runtime call, shape (B,)."""
-        tau, x, u = check_batch(self.n, tau, x, u)
-        inp = np.empty((tau.shape[0], 3, self.n + 1, self.n + 1), dtype=np.float32)
-        inp[:, 0] = u
-        inp[:, 1] = sanitize_tau_batch(tau, TAU_FLOOR)[:, :, None]
-        inp[:, 2] = x[:, :, None]
-        return self._run(inp).astype(float)
+    def _run_batch(self, inp: np.ndarray) -> np.ndarray:
+        return self._sess.run(None, {INPUT_NAME: inp})[0]
 
 
 def make_factory(name: str):
-    """The registry factory of backend ``name``: ``make(checkpoint=None, n=None, c=None, f=None, runtime="onnx", threads=1)``."""
+    """The registry factory of backend ``name``.
+
+    Returns
+    -------
+    callable
+        ``make(checkpoint=None, n=None, c=None, f=None, runtime="onnx", threads=1)``: an
+        :class:`OnnxOperatorBackend`, or a torch runtime (``runtime="eager"`` / ``"torchscript"``).
+    """
 
     def make(checkpoint=None, n: int | None = None, c=None, f=None, runtime: str = "onnx", threads: int = 1):
         if runtime == "onnx":

@@ -1,7 +1,9 @@
 """Torch runtimes of the ``deeponet`` / ``fno`` checkpoints: ``runtime="eager"`` or ``"torchscript"``.
 
 Needs the ``train`` extra (torch). The default inference path (:mod:`controller.backends.onnx_operator`)
-never imports this module; it reaches it by name only when one of these runtimes is asked for.
+never imports this module; it reaches it by name only when one of these runtimes is asked for. The
+state's entry, the delay rule and the network input are those of every learned operator
+(:class:`controller.backends.learned_base.OperatorBackend`); this module only runs the network.
 """
 
 from __future__ import annotations
@@ -11,31 +13,36 @@ import warnings
 import numpy as np
 import torch
 
-from controller.backends.base import BackendBase, check_batch, check_state
-from controller.delay_rules import TAU_FLOOR, sanitize_tau, sanitize_tau_batch
-from controller.learned import check_compatible, load_checkpoint
+from controller.backends.learned_base import OperatorBackend
 from controller.nets import build_model
 
+__all__ = ["TorchOperatorBackend", "make_eager", "make_torchscript"]
 
-class TorchOperatorBackend(BackendBase):
-    """A ``deeponet`` / ``fno`` checkpoint run by torch (``runtime`` ``"eager"`` or ``"torchscript"``)."""
+
+class TorchOperatorBackend(OperatorBackend):
+    """A ``deeponet`` / ``fno`` checkpoint run by torch.
+
+    Parameters
+    ----------
+    name : str
+        Backend name (``"deeponet"``, ``"fno"``, ``"deeponet-noisy"``, ``"fno-noisy"``).
+    runtime : {"eager", "torchscript"}
+        ``"eager"``: the torch model as it is. ``"torchscript"``: single states through the model
+        traced and frozen (the DeepONet folded first, as in its ONNX export); batches through the
+        eager model.
+    checkpoint, n, c, f
+        As :class:`controller.backends.onnx_operator.OnnxOperatorBackend`.
+    """
 
     def __init__(self, name: str, runtime: str, checkpoint=None, n=None, c=None, f=None):
-        self.name = name
-        self.kind = name.removesuffix("-noisy")
-        self.checkpoint = load_checkpoint(checkpoint, name if checkpoint is None else self.kind)
-        check_compatible(self.checkpoint, n=n, c=c, f=f)
+        super().__init__(name, runtime, checkpoint=checkpoint, n=n, c=c, f=f)
         model = build_model(self.kind, self.checkpoint.meta["model_args"])
         want = model.state_dict()
         model.load_state_dict({k: torch.from_numpy(np.array(self.checkpoint.tensors[k])).reshape(want[k].shape)
                                for k in want})
         model.eval()
         self.model = model
-        self.n = self.checkpoint.n
-        self.runtime = runtime
-        n1 = self.n + 1
-        self._buf = np.zeros((1, 3, n1, n1), dtype=np.float32)
-        self._inp = torch.from_numpy(self._buf)
+        self._inp = torch.from_numpy(self._one.array)       # shares the single-state buffer
         if runtime == "torchscript":
             net = model.folded().eval() if self.kind == "deeponet" else model
             with torch.no_grad(), warnings.catch_warnings():
@@ -44,22 +51,11 @@ class TorchOperatorBackend(BackendBase):
         else:
             self._fn = model
 
-    def control(self, tau, x, u) -> float:
-        """U of one state."""
-        tau, x, u = check_state(self.n, tau, x, u)
-        self._buf[0, 0] = u
-        self._buf[0, 1] = sanitize_tau(tau, TAU_FLOOR)[:, None]
-        self._buf[0, 2] = x[:, None]
+    def _run_one(self, inp: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
-            return float(self._fn(self._inp)[0])
+            return self._fn(self._inp).numpy()              # self._inp is ``inp``, the reused buffer, as a tensor
 
-    def control_batch(self, tau, x, u) -> np.ndarray:
-        """U of B states, shape (B,)."""
-        tau, x, u = check_batch(self.n, tau, x, u)
-        inp = np.empty((tau.shape[0], 3, self.n + 1, self.n + 1), dtype=np.float32)
-        inp[:, 0] = u
-        inp[:, 1] = sanitize_tau_batch(tau, TAU_FLOOR)[:, :, None]
-        inp[:, 2] = x[:, :, None]
+    def _run_batch(self, inp: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             return self.model(torch.from_numpy(inp)).double().numpy()
 

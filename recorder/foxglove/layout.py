@@ -85,11 +85,22 @@ def layout() -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    """``python -m recorder.foxglove.layout [PATH [--overwrite]]``: the layout to PATH (created; an existing
+    file is replaced only with ``--overwrite``) or to stdout."""
+    from pide.errors import InputError
+    from pide.paths import create_exclusive
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    overwrite = "--overwrite" in argv
+    paths = [a for a in argv if a != "--overwrite"]
     text = json.dumps(layout(), indent=2) + "\n"
-    if argv:
-        Path(argv[0]).parent.mkdir(parents=True, exist_ok=True)
-        Path(argv[0]).write_text(text)
+    if paths:
+        try:
+            with create_exclusive(Path(paths[0]), overwrite=overwrite, what="layout") as f:
+                f.write(text.encode())
+        except InputError as exc:
+            print(f"layout: {exc}", file=sys.stderr)
+            return 2
     else:
         sys.stdout.write(text)
     return 0

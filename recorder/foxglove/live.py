@@ -19,6 +19,16 @@ raw channels can only be created when their first sample arrives (their topics c
 run id and node or backend names), so a viewer connected before that can be refused one of
 them, rarely (docs/FOXGLOVE.md).
 
+Whatever is offered, the view goes on: the bridge thread validates each sample with the decoders
+the run's consumers use (:meth:`recorder.foxglove.views.RunView.feed`, with the run id and the
+run's RunMeta) and forwards only what they accept; a refused sample is counted per reason, and an
+error raised while handling one (by the SDK, say) is caught and counted by type. :meth:`LiveView.close`
+returns a summary that says what was skipped.
+
+The server is bound before anything is announced: :class:`LiveView` raises :class:`LiveViewError`
+naming the port when it cannot bind it (:func:`probe_port` checks a port beforehand, for a command
+that must say where the view will be before it starts the recorder).
+
 The derived messages are also handed back (:meth:`LiveView.write_pending`, called from the
 recorder's thread) to be written into the MCAP file on their own channels, so that the
 shipped layout shows a recorded run as it showed the live one; the raw channels and their
@@ -27,12 +37,15 @@ counts are untouched.
 
 from __future__ import annotations
 
+import json
+import socket
 import threading
 import time
 from collections import deque
 
 from recorder.foxglove.views import RunView, ViewMessage, view_channels
 from services import keys, schema
+from services.enums import NodeName
 
 #: raw samples buffered for the bridge thread (at 1 kHz x 3 keys: over a second)
 QUEUE_SIZE = 4096
@@ -53,6 +66,57 @@ INSTALL_HINT = "pip install 'pide[foxglove]'"
 
 class LiveViewError(ValueError):
     """The live view cannot start (SDK missing, port taken, bad host); the message says which."""
+
+
+class LiveViewSummary(dict):
+    """The counts of :meth:`LiveView.stats` (a dict), printed as one line by ``str()``."""
+
+    def __str__(self) -> str:
+        parts = [f"{self.get('url', '')}: offered {self.get('offered', 0)}, forwarded {self.get('forwarded', 0)}, "
+                 f"derived {self.get('derived', 0)} ({self.get('view_written', 0)} written to the file)"]
+        if self.get("dropped"):
+            parts.append(f"dropped {self['dropped']} (the bridge fell behind)")
+        skipped = self.get("skipped") or {}
+        if skipped:
+            parts.append(f"skipped {sum(skipped.values())} invalid sample(s) ("
+                         + ", ".join(f"{r} x{c}" for r, c in sorted(skipped.items())) + ")")
+        errors = self.get("errors") or {}
+        if errors:
+            parts.append(f"{sum(errors.values())} error(s) caught (" + ", ".join(f"{e} x{c}" for e, c in
+                                                                                sorted(errors.items()))
+                         + f"; first: {self.get('first_error', '')})")
+        if not skipped and not errors:
+            parts.append("nothing skipped")
+        return "; ".join(parts)
+
+
+def _bind_error(host: str, port: int, exc: BaseException) -> LiveViewError:
+    text = " ".join(str(exc).split())
+    if "in use" in text.lower():
+        return LiveViewError(f"--foxglove {port}: port {port} on {host} is already in use; choose another port "
+                             f"(or 0 for any free one)")
+    return LiveViewError(f"--foxglove {port}: cannot serve the live view on {host}:{port}: {text[:200]}")
+
+
+def probe_port(port: int, host: str = DEFAULT_HOST) -> None:
+    """Raise :class:`LiveViewError` naming the port if ``host:port`` cannot be bound now (port 0 always can).
+
+    Binds and closes a socket with ``SO_REUSEADDR``, as the SDK's server does. Another program
+    can still take the port before the server binds it: :class:`LiveView` then raises the same error.
+    """
+    if not (isinstance(port, int) and 0 <= port <= 65535):
+        raise LiveViewError(f"--foxglove PORT must be an integer in 0..65535, got {port!r}")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError) as exc:
+        raise LiveViewError(f"--foxglove-host {host!r}: not an address to bind ({exc})") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            raise _bind_error(host, port, exc) from None
 
 
 def check_sdk() -> None:
@@ -97,7 +161,7 @@ class LiveView:
         self._fg = foxglove
         self._ctx = foxglove.Context()
         self._meta_wanted = threading.Event()
-        self.view = view or RunView()
+        self.view = view or RunView(run=run)
         self._fds = schema.file_descriptor_set()
         # before the server starts: a viewer is then advertised them as it connects, which cannot race (module doc)
         self._view_channels = {c.topic: self._new_channel(c.topic, c.schema_name, c.schema_encoding, c.schema_data,
@@ -106,16 +170,16 @@ class LiveView:
         if run is not None:
             # the run's main keys are known now: created before the server starts, a viewer that connects
             # early is never refused them (module docstring: the SDK's advertise/subscribe race)
-            for key in (keys.meta(run), keys.state(run), keys.control(run), keys.end(run, "plant"),
-                        keys.event(run, "plant"), keys.event(run, "controller")):
+            for key in (keys.meta(run), keys.state(run), keys.control(run), keys.end(run, NodeName.PLANT),
+                        keys.event(run, NodeName.PLANT), keys.event(run, NodeName.CONTROLLER)):
                 self._raw_channels[key] = self._new_channel(key, keys.message_type(key), "protobuf", self._fds,
                                                             "protobuf", {"zenoh_key": key})
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
                                                 server_listener=RunMetaListener(self._meta_wanted),
                                                 message_backlog_size=MESSAGE_BACKLOG)
-        except RuntimeError as exc:
-            raise LiveViewError(f"cannot serve the live view on {host}:{port}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - the SDK's RuntimeError (port in use), or a bad host
+            raise _bind_error(host, port, exc) from None
         self.host = host
         self.port = int(self.server.port)
         self._lock = threading.Lock()
@@ -129,6 +193,8 @@ class LiveView:
         self.derived = 0            # derived messages logged to the server
         self.outbox_dropped = 0     # derived messages not written to the MCAP (outbox full)
         self.view_written = 0       # derived messages written to the MCAP
+        self.thread_errors: dict[str, int] = {}   # exceptions caught in the bridge thread, by type
+        self._first_error = ""
         self._stop = threading.Event()
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="foxglove-bridge", daemon=True)
@@ -163,32 +229,49 @@ class LiveView:
         self.view_written += k
         return k
 
-    def close(self, mcap=None) -> dict:
+    def close(self, mcap=None) -> LiveViewSummary:
         """Stop the bridge (after it has taken every offered sample), flush the derived channels, stop the server.
 
         With ``mcap``, the last derived messages and a ``pide.view`` metadata record (these counts) are written.
         While a viewer is subscribed the server goes on for :data:`DRAIN_S` after the flush, so that it gets the
-        end of the run (the final state, the plant's deadline-miss count). Idempotent; returns :meth:`stats`.
+        end of the run (the final state, the plant's deadline-miss count). Idempotent; returns :meth:`stats`
+        (a dict whose ``str()`` is a one-line summary, with what was skipped and the errors caught).
         """
         if not self._closed:
             self._closed = True
             self._stop.set()
             self._thread.join(timeout=10)
-            for m in self.view.flush():
-                self._publish(m)
+            try:
+                for m in self.view.flush():
+                    self._publish(m)
+            except Exception as exc:  # noqa: BLE001 - the summary says so; the recording goes on
+                self._caught(exc)
             if mcap is not None:
                 self.write_pending(mcap)
-                mcap.metadata("pide.view", {k: str(v) for k, v in self.stats().items()})
+                mcap.metadata("pide.view", {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+                                            for k, v in self.stats().items()})
             if any(ch.has_sinks() for ch in (*self._view_channels.values(), *self._raw_channels.values())):
                 time.sleep(DRAIN_S)
             self.server.stop()
         return self.stats()
 
-    def stats(self) -> dict:
-        """Counts of the bridge and of the derived view."""
-        return {"url": self.url, "offered": self.offered, "dropped": self.dropped, "forwarded": self.forwarded,
-                "derived": self.derived, "view_written": self.view_written, "outbox_dropped": self.outbox_dropped,
-                **self.view.stats()}
+    def stats(self) -> LiveViewSummary:
+        """Counts of the bridge and of the derived view; ``skipped`` (per reason) and ``errors`` (per type)."""
+        view = self.view.stats()
+        errors = dict(view.get("errors") or {})
+        for name, k in self.thread_errors.items():
+            errors[name] = errors.get(name, 0) + k
+        return LiveViewSummary({
+            "url": self.url, "offered": self.offered, "dropped": self.dropped, "forwarded": self.forwarded,
+            "derived": self.derived, "view_written": self.view_written, "outbox_dropped": self.outbox_dropped,
+            **view, "errors": dict(sorted(errors.items())),
+            "first_error": view.get("first_error") or self._first_error})
+
+    def _caught(self, exc: BaseException) -> None:
+        name = type(exc).__name__
+        self.thread_errors[name] = self.thread_errors.get(name, 0) + 1
+        if not self._first_error:
+            self._first_error = f"{name}: {' '.join(str(exc).split())[:200]}"
 
     # ------------------------------------------------------------------ bridge thread
     def _run(self) -> None:
@@ -196,14 +279,20 @@ class LiveView:
             with self._lock:
                 batch, self._inbox = self._inbox, deque()
             for key, data, t in batch:
-                self._forward(key, data, t)
-                self.view.feed(key, data, t)
-            for m in self.view.due():
-                self._publish(m)
-            if self._meta_wanted.is_set() and self._meta is not None:
-                # a client subscribed to the run metadata, published once at the start: send it again
-                self._meta_wanted.clear()
-                self._forward(*self._meta, remember=False)
+                try:
+                    if self.view.feed(key, data, t):   # validated as the consumers do; refused ones are counted
+                        self._forward(key, data, t)
+                except Exception as exc:  # noqa: BLE001 - no sample stops the bridge (counted, in the summary)
+                    self._caught(exc)
+            try:
+                for m in self.view.due():
+                    self._publish(m)
+                if self._meta_wanted.is_set() and self._meta is not None:
+                    # a client subscribed to the run metadata, published once at the start: send it again
+                    self._meta_wanted.clear()
+                    self._forward(*self._meta, remember=False)
+            except Exception as exc:  # noqa: BLE001
+                self._caught(exc)
             if not batch:
                 if self._stop.is_set():
                     with self._lock:
@@ -246,4 +335,5 @@ def start_live_view(port: int, host: str = DEFAULT_HOST, **kwargs) -> LiveView:
     return LiveView(port, host, **kwargs)
 
 
-__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "LiveView", "LiveViewError", "check_sdk", "start_live_view"]
+__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "LiveView", "LiveViewError", "LiveViewSummary", "check_sdk", "probe_port",
+           "start_live_view"]

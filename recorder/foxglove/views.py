@@ -23,6 +23,14 @@ Deadline misses are inferred live: state k reports the U held over the previous 
 (``u_applied``); it is a miss when that differs from the control answering seq k-1, or when
 that control has not reached the recorder 64 seqs later. The plant's end-of-run summary has
 the exact count; ``deadline_misses_final`` carries it once it has arrived.
+
+Any sample may arrive: each is validated by the decoders the run's consumers use
+(:mod:`services.schema`, with the run id and the run's RunMeta: a State of another grid size is
+refused as the controller refuses it; a Control must have a finite U, as the plant requires) and
+:meth:`RunView.feed` says whether it was taken. What is refused is counted per reason
+(:attr:`RunView.skipped`), and an unexpected error while handling a sample is counted by type
+(:attr:`RunView.errors`) instead of raised, so no message can stop the view; nothing non-finite
+is shown (JSON numbers are ``null`` then).
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ import numpy as np
 
 from pide.norms import l2_norm
 from services import keys, schema
+from services.enums import NodeName, Reason
 
 PROFILE = "/pide/view/profile"
 WATERFALL = "/pide/view/waterfall"
@@ -243,9 +252,10 @@ class RunView:
     """
 
     def __init__(self, *, clock=time.monotonic, display_hz: float = DISPLAY_HZ, image_hz: float = IMAGE_HZ,
-                 columns: int = WATERFALL_COLUMNS, row_px: int = WATERFALL_ROW_PX):
+                 columns: int = WATERFALL_COLUMNS, row_px: int = WATERFALL_ROW_PX, run: str | None = None):
         if not (display_hz > 0 and image_hz > 0):
             raise ValueError(f"display rates must be > 0 Hz, got {display_hz} and {image_hz}")
+        self.run = run
         self.clock = clock
         self.display_period = 1.0 / display_hz
         self.image_period = 1.0 / image_hz
@@ -260,7 +270,11 @@ class RunView:
         self.waterfall: _Waterfall | None = None
         self.deadline_misses = 0
         self.deadline_misses_final: int | None = None
-        self.undecodable = 0
+        self.undecodable = 0                      # samples refused by a decoder (also counted in skipped)
+        self.skipped: dict[str, int] = {}         # reason -> samples refused (not shown, not forwarded)
+        self.errors: dict[str, int] = {}          # exception type -> samples whose handling failed unexpectedly
+        self.first_error = ""
+        self._meta_payload: bytes | None = None
         self._applied_by_seq: OrderedDict[int, float] = OrderedDict()
         self._awaiting: OrderedDict[int, float] = OrderedDict()  # state seq -> its u_applied, control not seen yet
         self._seen_seqs: set[int] = set()
@@ -270,34 +284,81 @@ class RunView:
         self._image_schema = None
 
     # ------------------------------------------------------------------ input
-    def feed(self, key: str, data: bytes, log_time: int) -> None:
-        """Take one raw sample (payload as on the bus, receive time in ns)."""
-        try:
-            _, kind, detail = keys.parse(key)
-        except ValueError:
-            return
-        try:
-            if kind == "state":
-                self._on_state(schema.decode_state(data), log_time)
-            elif kind == "control":
-                self._on_control(schema.decode_control(data, require_finite=False), log_time)
-            elif kind == "shadow":
-                self.shadows[detail] = schema.decode_control(data, require_finite=False)
-                self._dirty[CONTROL] = True
-            elif kind == "meta":
-                self._on_meta(schema.decode_meta(data))
-            elif kind == "end" and detail == "plant":
-                self.deadline_misses_final = int(schema.decode_summary(data).deadline_misses)
-                self._dirty[TIMING] = True
-        except schema.SchemaError:
-            self.undecodable += 1
+    def feed(self, key: str, data: bytes, log_time: int) -> bool:
+        """Take one raw sample (payload as on the bus, receive time in ns); True if it was valid and taken.
 
-    def _on_meta(self, meta: schema.MetaData) -> None:
+        Never raises: a refused sample is counted in :attr:`skipped` (per reason), an unexpected
+        error in :attr:`errors` (per type).
+        """
+        try:
+            return self._feed(key, data, log_time)
+        except schema.SchemaError as exc:
+            self.undecodable += 1
+            self._skip(getattr(exc, "reason", Reason.INVALID_FIELD))
+        except Exception as exc:  # noqa: BLE001 - whatever a sample does, the view goes on (counted, reported)
+            self.note_error(exc)
+        return False
+
+    def note_error(self, exc: BaseException) -> None:
+        """Count an unexpected error (by type; the first one's text is kept)."""
+        name = type(exc).__name__
+        self.errors[name] = self.errors.get(name, 0) + 1
+        if not self.first_error:
+            self.first_error = f"{name}: {' '.join(str(exc).split())[:200]}"
+
+    def _skip(self, reason) -> bool:
+        reason = str(getattr(reason, "value", reason))
+        self.skipped[reason] = self.skipped.get(reason, 0) + 1
+        return False
+
+    def _feed(self, key: str, data: bytes, log_time: int) -> bool:
+        try:
+            run, kind, detail = keys.parse(key)
+            keys.message_type(key)
+        except ValueError:
+            return self._skip(Reason.NOT_A_PIDE_KEY)
+        if self.run is not None and run != self.run:
+            return self._skip(Reason.OTHER_RUN)
+        if not isinstance(log_time, (int, np.integer)) or not 0 <= log_time < 1 << 64:
+            return self._skip(Reason.OUT_OF_RANGE)
+        run = self.run if self.run is not None else run
+        if kind == "state":
+            self._on_state(schema.decode_state(data, run_id=run, meta=self.meta), log_time)
+        elif kind == "control":
+            self._on_control(schema.decode_control(data, run_id=run, require_finite=True), log_time)
+        elif kind == "shadow":
+            self.shadows[detail] = schema.decode_control(data, run_id=run, require_finite=True)
+            self._dirty[CONTROL] = True
+        elif kind == "meta":
+            meta = schema.decode_meta(data, run_id=run)
+            if self.meta is not None and bytes(data) != self._meta_payload:
+                return self._skip(Reason.CONFLICTING)   # the run's metadata does not change; the first one holds
+            self._on_meta(meta, bytes(data))
+        elif kind == "end":
+            summary = schema.decode_summary(data, run_id=run)
+            if summary.node != detail:
+                return self._skip(Reason.WRONG_NODE)
+            if detail == NodeName.PLANT:
+                self.deadline_misses_final = int(summary.deadline_misses)
+                self._dirty[TIMING] = True
+        elif kind == "event":
+            if schema.decode_event(data, run_id=run).node != detail:
+                return self._skip(Reason.WRONG_NODE)
+        else:
+            schema.decode_any(keys.message_type(key), data)
+        return True
+
+    def _on_meta(self, meta: schema.MetaData, payload: bytes = b"") -> None:
         if self.meta is None:
             self.meta = meta
+            self._meta_payload = payload
             self.waterfall = _Waterfall(meta.n, int(meta.steps), self.columns)
             if self.state is not None:
-                self.waterfall.put(self.state.seq, self.state.x)
+                if self.state.n == meta.n:
+                    self.waterfall.put(self.state.seq, self.state.x)
+                else:   # taken before the run's metadata said n: not this run's grid, no longer shown
+                    self.state = None
+                    self._skip(Reason.GRID_SIZE)
 
     def _on_state(self, st: schema.StateData, log_time: int) -> None:
         if st.seq in self._seen_seqs:  # a lockstep republication of the same state
@@ -410,6 +471,7 @@ class RunView:
         img, _ = self.waterfall.image(self.row_px)
         h, w, _ = img.shape
         sec, nsec = divmod(int(self.state_time), 1_000_000_000)
+        sec = min(sec, 0xFFFFFFFF)   # foxglove.Timestamp's seconds are u32
         msg = RawImage(timestamp=Timestamp(sec=sec, nsec=nsec), frame_id="pide", width=w, height=h,
                        encoding="rgb8", step=3 * w, data=img.tobytes())
         if self._image_schema is None:
@@ -421,4 +483,6 @@ class RunView:
     def stats(self) -> dict:
         """Counts for the recorder's summary."""
         return {"deadline_misses_inferred": self.deadline_misses, "deadline_misses_final": self.deadline_misses_final,
-                "undecodable": self.undecodable, "newest_state_seq": self.state.seq if self.state else None}
+                "undecodable": self.undecodable, "newest_state_seq": self.state.seq if self.state else None,
+                "skipped": dict(sorted(self.skipped.items())), "errors": dict(sorted(self.errors.items())),
+                "first_error": self.first_error}

@@ -1,0 +1,288 @@
+"""Weights of the exact backstepping law on the outlet history: ``U = w_x @ x + w_h @ y``.
+
+With ``y(t) = x(1, t)`` the delay state is ``u(q, r, t) = y(t - tau(q) (1 - r))``, so at ``r = p / tau(q)``
+every delay term of the law reads the history of ``y`` at a fixed lag (docs/MATH.md, "The law on the outlet
+history")::
+
+    U(t) = int_0^1 K(0,q) x(q,t) dq
+           - int_0^{q*} c(q) y(t - tau(q) + q) dq
+           + int_0^1 c(q) int_0^{min(tau(q), q)} K(p,q) y(t - tau(q) + p) dp dq        (D1: q* = 1, min = q)
+
+For a fixed delay each lag ``tau(q) - q`` or ``tau(q) - p`` is a fixed offset into the past. With ``y``
+sampled every ``dt`` (``y[j] = y(t - (H-1-j) dt)``, :class:`pide.delay_state.OutletHistory`) and read by
+linear interpolation in time, both delay terms are a dot product ``w_h @ y`` whose weights are the
+quadrature weights of the integrals, each distributed onto its node's two neighbouring samples by
+:func:`pide.delay_state.lag_stencil`.
+
+Quadrature (chosen so that the history's resolution, not the quadrature, limits the accuracy):
+
+- the x term is :func:`controller.gains.build_gains`' ``w_x``, from the same kernel solve;
+- the single delay integral: composite 2-point Gauss in ``q`` on sub-intervals over which the lag
+  ``tau(q) - q`` moves by at most ``lag_step * dt`` (and no wider than ``h / 4``);
+- the double integral: composite 2-point Gauss in ``q`` on sub-intervals of ``h / 8`` (breaks at the kernel
+  grid and ``q*``); for each ``q`` node the inner integral in ``p`` is split at every sample lag
+  ``tau(q) - p = j dt`` and at every edge of the kernel's interpolation triangles, so that on each piece both
+  the interpolated history and the interpolated kernel are linear and 2-point Gauss integrates their product
+  exactly. (The inner integral smooths the dependence on ``q``: refining the outer sub-intervals where
+  ``tau(q)`` sweeps many samples, near ``q = 1`` for a steep D1 delay, changed nothing measurable, since
+  ``c(1) = 0`` weights that end down.)
+
+Building the weights costs ``O(N_q (min(tau, q) / dt + n))`` kernel look-ups (measured: 17 ms at n = 20 for the
+paper's D1 example with ``dt = 0.005``, H = 701, besides the kernel solve); a control step is one dot product of
+length ``n + 1 + H``.
+
+The start of a run: ``y`` is 0 before ``t = 0`` and jumps to ``x0(1)`` there, and the plant reads exactly 0
+for a lag reaching before the start, where linear interpolation between the samples at ``-dt`` and ``0``
+would read a ramp. When the state's time is known (``t = m dt``, within the span), :meth:`HistoryGains.control`
+removes that ramp: the nodes with a lag strictly inside ``(m dt, (m+1) dt)`` put ``w_start[m]`` on the
+sample at ``t = 0``, which is subtracted. One multiply-add, only during the first ``max tau``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.backstepping import Kernel, as_profile, interpolate_triangle, solve_kernel
+from controller.gains import build_gains
+from pide.delay import DelayProfile
+from pide.delay_state import lag_stencil
+from pide.problem import paper_c, paper_f
+
+#: 2-point Gauss-Legendre nodes on [0, 1] (weights 1/2 each)
+_GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+#: default largest move of the single integral's lag over one q sub-interval, in samples
+LAG_STEP = 0.1
+#: points on which the lag's slope is sampled to place the q sub-intervals
+_DENSITY_POINTS = 4097
+
+
+@dataclass(frozen=True)
+class HistoryGains:
+    """Weights of the exact law on ``x`` (published grid) and on the outlet history ``y``.
+
+    Attributes
+    ----------
+    w_x : ndarray, shape (n+1,)
+        Weights of ``x(s_i)``, ``s_i = i/n`` (identical to :class:`controller.gains.Gains` ``.w_x``).
+    w_h : ndarray, shape (H,)
+        Weights of ``y[j] = y(t - (H-1-j) dt)``, oldest first.
+    dt : float
+        Spacing of the history samples [time units].
+    domain : str
+        ``"D1"`` or ``"D2"``.
+    q_star : float
+        ``g^{-1}(0)`` (1.0 in D1).
+    kernel : Kernel
+        The kernel the weights were built from.
+    nodes : int
+        Quadrature nodes used for the two delay integrals (a measure of the build cost).
+    w_start : ndarray, shape (H,)
+        ``w_start[m]``: the part of ``w_h[H-1-m]`` that comes from nodes whose lag lies strictly between
+        ``m dt`` and ``(m+1) dt``. At ``t = m dt`` those nodes read the history across the jump of ``y`` at
+        the start (0 before, ``x0(1)`` at ``t = 0``), where the plant reads 0: :meth:`control` with ``t``
+        removes it (docs/MATH.md, "The start of a run").
+    """
+
+    w_x: np.ndarray
+    w_h: np.ndarray
+    dt: float
+    domain: str
+    q_star: float
+    kernel: Kernel
+    nodes: int
+    w_start: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Published grid cells."""
+        return self.w_x.size - 1
+
+    @property
+    def length(self) -> int:
+        """History length H the weights are for."""
+        return self.w_h.size
+
+    def control(self, x: np.ndarray, y: np.ndarray, t: float | None = None) -> float:
+        """``U = w_x @ x + w_h @ y`` for ``x`` shape (n+1,) and ``y`` shape (H,).
+
+        With the state's time ``t`` [time units] known and within the history's span, the nodes that reach
+        across the start of the run read 0 there (``- w_start[m] y[H-1-m]`` for ``t = m dt``).
+        """
+        U = float(self.w_x @ x + self.w_h @ y)
+        if t is None:
+            return U
+        m = start_index(t, self.dt, self.w_h.size)
+        return U if m is None else U - float(self.w_start[m] * y[-1 - m])
+
+    def control_batch(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """U for B states: ``x`` shape (B, n+1), ``y`` shape (B, H); returns shape (B,)."""
+        return x @ self.w_x + y @ self.w_h
+
+
+def start_index(t: float, dt: float, length: int) -> int | None:
+    """``m`` with ``t = m dt`` when the start of the run is inside a history of ``length`` samples, else None."""
+    v = float(t) / dt
+    m = round(v)
+    if abs(v - m) > 1e-6 or not 0 <= m < length - 1:
+        return None
+    return int(m)
+
+
+def _partition(a: float, b: float, slope: Callable[[np.ndarray], np.ndarray], max_move: float,
+               max_width: float, fixed: np.ndarray) -> np.ndarray:
+    """Breaks of ``[a, b]`` with sub-intervals no wider than ``max_width`` over which a function of slope
+    ``slope(q)`` moves by at most about ``max_move``, plus the ``fixed`` breaks inside ``(a, b)``.
+
+    The breaks equidistribute the density ``max(1 / max_width, |slope| / max_move)`` (sampled on a fine grid).
+    """
+    if b <= a:
+        return np.array([a, b])
+    qf = np.linspace(a, b, _DENSITY_POINTS)
+    rho = np.maximum(1.0 / max_width, np.abs(slope(qf)) / max_move)
+    A = np.concatenate([[0.0], np.cumsum(0.5 * (rho[1:] + rho[:-1]) * np.diff(qf))])
+    count = max(1, int(np.ceil(A[-1] * (1.0 + 1e-12))))
+    breaks = np.interp(np.linspace(0.0, A[-1], count + 1), A, qf)
+    inner = fixed[(fixed > a) & (fixed < b)]
+    breaks = np.unique(np.concatenate([breaks, inner, [a, b]]))
+    return breaks
+
+
+def _gauss(breaks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights of 2-point Gauss on every interval of ``breaks``."""
+    w = np.diff(breaks)
+    nodes = (breaks[:-1, None] + w[:, None] * _GL_X[None, :]).ravel()
+    return nodes, np.repeat(0.5 * w, 2)
+
+
+def _inner_pieces(q: np.ndarray, tq: np.ndarray, mq: np.ndarray, dt: float, N: int):
+    """Pieces of ``[0, m(q)]`` for every outer node: split at the sample lags and the kernel's triangle edges.
+
+    Parameters
+    ----------
+    q, tq, mq : ndarray, shape (Nq,)
+        Outer nodes, ``tau(q)`` and ``min(tau(q), q)``.
+    dt : float
+        History spacing.
+    N : int
+        Kernel grid cells.
+
+    Returns
+    -------
+    owner : ndarray of intp, shape (P,)
+        Outer node of each piece.
+    left, width : ndarray, shape (P,)
+        The pieces (zero-width ones dropped).
+    """
+    nq = q.size
+    # sample lags tau(q) - p = j dt with p in (0, m): j from ceil((tau - m)/dt) to floor(tau/dt)
+    j_lo = np.ceil((tq - mq) / dt).astype(np.intp)
+    j_hi = np.floor(tq / dt).astype(np.intp)
+    count = np.maximum(0, j_hi - j_lo + 1)
+    owner_s = np.repeat(np.arange(nq), count)
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])
+    j = j_lo[owner_s] + (np.arange(owner_s.size) - first[owner_s])
+    p_s = tq[owner_s] - j * dt
+    # kernel triangle edges: vertical lines p = k/N and diagonal lines p = q - k/N
+    k = np.arange(1, N) / N
+    p_v = np.broadcast_to(k[None, :], (nq, k.size))
+    p_d = q[:, None] - k[None, :]
+    owner_k = np.repeat(np.arange(nq), 2 * k.size + 2)
+    p_k = np.concatenate([p_v, p_d, np.zeros((nq, 1)), mq[:, None]], axis=1).ravel()
+    owner = np.concatenate([owner_s, owner_k])
+    p = np.clip(np.concatenate([p_s, p_k]), 0.0, mq[owner])
+    order = np.lexsort((p, owner))
+    owner, p = owner[order], p[order]
+    same = owner[1:] == owner[:-1]
+    width = np.diff(p)
+    keep = same & (width > 0.0)
+    return owner[:-1][keep], p[:-1][keep], width[keep]
+
+
+def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | None = None,
+                        f: Callable | None = None, kernel_n: int | None = None, kernel: Kernel | None = None,
+                        lag_step: float = LAG_STEP, max_width: float | None = None) -> HistoryGains:
+    """Build the weights of the exact law on ``x`` and on an outlet history of ``length`` samples every ``dt``.
+
+    Parameters
+    ----------
+    tau : DelayProfile, callable or ndarray
+        As in :func:`controller.backstepping.solve_kernel` (samples on a uniform grid: a cubic spline).
+    n : int
+        Published grid cells: ``x`` has shape (n+1,).
+    dt : float
+        History spacing [time units], > 0.
+    length : int
+        H, the number of history samples; lags beyond ``(H-1) dt`` read the oldest sample (so H should be
+        at least ``ceil(max tau / dt) + 1``, :func:`pide.delay_state.history_length`).
+    c, f : callable, optional
+        Plant coefficients; default the paper's.
+    kernel_n : int, optional
+        Grid of the kernel solve (default ``n``), as in :func:`controller.gains.build_gains`.
+    kernel : Kernel, optional
+        A kernel already solved for this tau (then ``kernel_n`` is ignored).
+    lag_step : float
+        Largest move of the single integral's lag over one q sub-interval, in samples (smaller is finer).
+    max_width : float, optional
+        Widest q sub-interval of the single integral (default a quarter cell of the finer of the published and
+        the kernel grid); the double integral's are half as wide.
+
+    Returns
+    -------
+    HistoryGains
+
+    Raises
+    ------
+    ValueError
+        Bad ``n``, ``dt`` or ``length``; or (``DelayDomainError``) tau not in D.
+    """
+    if int(n) != n or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"history spacing dt must be a positive number, got {dt!r}")
+    if int(length) != length or length < 2:
+        raise ValueError(f"history length must be an integer >= 2, got {length!r}")
+    n, length, dt = int(n), int(length), float(dt)
+    c = paper_c() if c is None else c
+    f = paper_f() if f is None else f
+    prof: DelayProfile = as_profile(tau) if kernel is None else kernel.profile
+    if kernel is None:
+        kernel = solve_kernel(prof, int(kernel_n or n), c=c, f=f)
+    w_x = build_gains(prof, n, c=c, f=f, kernel=kernel).w_x
+    N = kernel.n
+    h_max = 0.25 / max(n, N) if max_width is None else float(max_width)
+    q_star = prof.q_star
+    grid_breaks = np.concatenate([np.arange(1, N) / N, [q_star]])
+    w_h = np.zeros(length)
+    w_start = np.zeros(length)
+
+    def spread(lags: np.ndarray, weights: np.ndarray) -> None:
+        """Add the nodes' weights to w_h on their two neighbouring samples (and the newer one's to w_start)."""
+        idx, w = lag_stencil(lags, dt, length)
+        w_h[:] += np.bincount(idx.ravel(), weights=(w * weights[:, None]).ravel(), minlength=length)
+        inside = (w[:, 1] > 0.0) & (w[:, 0] > 0.0)
+        m = (length - 1) - idx[inside, 0]
+        w_start[:] += np.bincount(m, weights=w[inside, 0] * weights[inside], minlength=length)
+
+    # - int_0^{q*} c(q) y(t - (tau(q) - q)) dq
+    breaks = _partition(0.0, q_star, lambda s: prof.dtau(s) - 1.0, lag_step * dt, h_max, grid_breaks)
+    q2, wq2 = _gauss(breaks)
+    spread(prof.tau(q2) - q2, -wq2 * np.asarray(c(q2), dtype=float))
+
+    # int_0^1 c(q) int_0^{min(tau(q), q)} K(p,q) y(t - (tau(q) - p)) dp dq
+    breaks = np.unique(np.concatenate([np.linspace(0.0, 1.0, int(np.ceil(2.0 / h_max)) + 1), grid_breaks]))
+    q3, wq3 = _gauss(breaks)
+    tq = prof.tau(q3)
+    mq = np.minimum(tq, q3)
+    owner, left, width = _inner_pieces(q3, tq, mq, dt, N)
+    P = (left[:, None] + width[:, None] * _GL_X[None, :]).ravel()
+    own = np.repeat(owner, 2)
+    Q = q3[own]
+    kv = interpolate_triangle(kernel.K, np.minimum(P, Q), Q)
+    wt = np.repeat(0.5 * width, 2) * (wq3 * np.asarray(c(q3), dtype=float))[own] * kv
+    spread(tq[own] - P, wt)
+
+    return HistoryGains(w_x=w_x, w_h=w_h, dt=dt, domain=prof.domain, q_star=q_star, kernel=kernel,
+                        nodes=int(q2.size + P.size), w_start=w_start)

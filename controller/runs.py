@@ -1,0 +1,72 @@
+"""What a controller knows about one run: its metadata, gate, backends, liveness and counters."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from controller.seq_gate import SeqGate
+from services import keys
+from services.enums import NodeStatus
+from services.schema import MetaData
+
+__all__ = ["RunContext"]
+
+
+@dataclass
+class RunContext:
+    """One run served (or seen) by a controller.
+
+    Attributes
+    ----------
+    run : str
+        Run id.
+    control_key : str
+        ``pide/<run>/control``.
+    meta : MetaData or None
+        The run's accepted metadata (the first valid one).
+    gate : SeqGate or None
+        Which of its states are answered (built with the metadata).
+    backends : dict of str to Backend
+        Backend name -> the instance serving this run (shared between runs when the backend allows it).
+    error : str
+        Why this run cannot be served ("" if it can).
+    pending_unowned : WorkItem or None
+        Replicas: the newest admitted state of a run owned by another replica (answered on a take-over).
+    ended : bool
+        The run ended (the plant's summary, or its liveliness gone for the grace period).
+    end_status : NodeStatus or None
+    plant_seen : bool
+        The plant's token was seen at least once.
+    plant_lost_at : int or None
+        Monotonic time its token went [ns].
+    meta_asked_at : int
+        Monotonic time of the last metadata query [ns].
+    received, answered, shadowed, skipped : int
+        States received, answered, answered by the shadow, and replaced before they were computed.
+    """
+
+    run: str
+    control_key: str = ""
+    meta: MetaData | None = None
+    gate: SeqGate | None = None
+    backends: dict[str, object] = field(default_factory=dict)
+    error: str = ""
+    pending_unowned: object | None = None
+    ended: bool = False
+    end_status: NodeStatus | None = None
+    plant_seen: bool = False
+    plant_lost_at: int | None = None
+    meta_asked_at: int = 0
+    received: int = 0
+    answered: int = 0
+    shadowed: int = 0
+    skipped: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.control_key:
+            self.control_key = keys.control(self.run)
+
+    def counts(self) -> dict[str, int]:
+        """The run's counters (its part of the controller's summary)."""
+        return {"received": self.received, "answered": self.answered, "skipped": self.skipped,
+                "shadowed": self.shadowed, "resyncs": self.gate.resyncs if self.gate else 0}
