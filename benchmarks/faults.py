@@ -44,6 +44,9 @@ disk-full
 second-writer
     a second ``pide recorder`` on the file of a recording in progress (with and without ``--overwrite``) and on a
     finished recording: refused in one line, the file byte for byte intact (sha256 before and after).
+replay-live-id
+    ``pide replay`` of another recording and a second ``pide plant``, both with the id of a live realtime run:
+    each refused in one line (exit 2); the live run's status, misses and recording as without them.
 
 The machine these figures come from is shared: the load average is recorded with each scenario.
 """
@@ -863,9 +866,45 @@ def second_writer(d: Path, args) -> dict:
     return out
 
 
+def replay_live_id(d: Path, args) -> dict:
+    """``pide replay`` of another recording, and a second ``pide plant``, aimed at the id of a live realtime run.
+
+    Both must be refused in one line (exit 2) and the live run must end as if they had not been started.
+    """
+    base_dir = d / "base"
+    subprocess.run([*NODE_COMMAND, "up", "--run", "base", "--T", "0.5", "--out", str(base_dir)], capture_output=True,
+                   timeout=180, env=single_threaded_env(), check=True)
+    base = next(base_dir.glob("base*.mcap"))
+    r = Run(d, "live", wall_s=6.0)
+    out: dict = {"load_before": load()}
+    try:
+        r.start()
+        r.wait_started()
+        connect = [a for e in r.ep for a in ("--connect", e)]
+        for name, argv in (("replay", ["replay", str(base), "--run", r.run, "--rate", "max", *connect]),
+                           ("plant2", ["plant", "--run", r.run, "--T", "1", "--wait-for", "", *connect])):
+            t0 = time.monotonic()
+            res = subprocess.run([*NODE_COMMAND, *argv], capture_output=True, text=True, timeout=60,
+                                 env=single_threaded_env())
+            lines = [ln for ln in res.stderr.splitlines() + res.stdout.splitlines() if ln.startswith("pide ")]
+            out[name] = {"exit": res.returncode, "refusal_lines": len(lines), "line": lines[0][:240] if lines else "",
+                         "traceback": "Traceback" in res.stderr, "seconds": round(time.monotonic() - t0, 2)}
+        out["codes"] = r.finish()
+    finally:
+        r.kill_all()
+    out["plant"] = _plant_result(r)
+    from recorder.mcapfile import read_run
+
+    log = read_run(r.mcap)
+    out["recording"] = {"complete": log.complete, "states": len(log.states()),
+                        "seqs_in_order": [s.seq for s in log.states()] == list(range(len(log.states())))}
+    return out
+
+
 SCENARIOS = {"controller-kill": controller_kill, "controller-stop": controller_stop, "recorder-kill": recorder_kill,
              "plant-kill": plant_kill, "router": router, "spoof": spoof, "stops": stops, "flood": flood,
              "damaged-chunk": damaged_chunk, "disk-full": disk_full, "second-writer": second_writer,
+             "replay-live-id": replay_live_id,
              "soak": None}
 
 

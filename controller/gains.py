@@ -17,7 +17,7 @@ with gains built once per tau; a control step is one dot product.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -50,6 +50,11 @@ class Gains:
     domain: str
     q_star: float
     kernel: Kernel
+    #: ``[w_x, W_u.ravel()]``, shape (n+1 + (n+1)^2,): the weights of the state ``[x, u.ravel()]`` in one vector
+    w_xu: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "w_xu", np.concatenate((self.w_x, self.W_u.ravel())))
 
     @property
     def n(self) -> int:
@@ -59,17 +64,21 @@ class Gains:
     def control(self, x: np.ndarray, u: np.ndarray) -> float:
         """``U = w_x @ x + <W_u, u>`` for ``x`` shape (n+1,) and ``u`` shape (n+1, n+1).
 
-        Summed as NumPy's pairwise sums of the products (not a BLAS dot, whose order depends on the
-        arrays' alignment), so that :meth:`controller.backends.exact.ExactBackend.control_batch`, which
-        sums the rows of stacked gains the same way, gives the very same bits for every row.
+        Evaluated as :meth:`control_xu` of ``[x, u.ravel()]``: one pairwise sum of the products (not a
+        BLAS dot, whose order depends on the arrays' alignment), the same in every path (one state, a
+        decoded state, a batch of stacked gains), so each gives the very same bits.
         """
-        return float((self.w_x * x).sum() + (self.W_u.ravel() * u.ravel()).sum())
+        return self.control_xu(np.concatenate((x, u.ravel())))
+
+    def control_xu(self, xu: np.ndarray) -> float:
+        """``U`` for the state ``[x, u.ravel()]``, shape (n+1 + (n+1)^2,)."""
+        return float((self.w_xu * xu).sum())
 
 
 def _composite_gauss(breaks: np.ndarray, max_width: float) -> tuple[np.ndarray, np.ndarray]:
     """Nodes and weights of 2-point Gauss on sub-intervals of ``breaks`` no wider than ``max_width``."""
     nodes, weights = [], []
-    for a, b in zip(breaks[:-1], breaks[1:]):
+    for a, b in zip(breaks[:-1], breaks[1:], strict=True):
         if b <= a:
             continue
         ns = max(1, int(np.ceil((b - a) / max_width - 1e-12)))
@@ -154,7 +163,8 @@ def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = 
     WP = (wq * cq * mq / nsub * 0.5)[:, None] * np.ones_like(frac)[None, :]
     Q = np.broadcast_to(q[:, None], P.shape)
     kv = interpolate_triangle(kernel.K, P.ravel(), Q.ravel())
-    flat, wts = bilinear_stencil(n, Q.ravel(), np.minimum(P.ravel() / np.broadcast_to(tq[:, None], P.shape).ravel(), 1.0))
+    r_of_p = np.minimum(P.ravel() / np.broadcast_to(tq[:, None], P.shape).ravel(), 1.0)
+    flat, wts = bilinear_stencil(n, Q.ravel(), r_of_p)
     W += np.bincount(flat.ravel(), weights=(wts * (WP.ravel() * kv)[:, None]).ravel(), minlength=W.size)
 
     return Gains(w_x=w_x, W_u=W.reshape(n + 1, n + 1), domain=prof.domain, q_star=q_star, kernel=kernel)

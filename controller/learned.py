@@ -32,6 +32,7 @@ import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -313,7 +314,7 @@ def probe_inputs(n: int = 20, count: int = 8, seed: int = PROBE_SEED) -> np.ndar
 ROUGHNESS_DEGREE = 8
 
 
-def roughness(tau) -> np.ndarray:
+def roughness(tau) -> float | np.ndarray:
     """RMS residual of the least-squares Chebyshev fit of degree :data:`ROUGHNESS_DEGREE`, seconds.
 
     Smooth delays of the paper's families have a residual of ~1e-3 s or less on 21 samples;
@@ -377,7 +378,7 @@ class Envelope:
     def of_delays(cls, taus: np.ndarray, w_x: np.ndarray, W_u: np.ndarray, noise_sigma: float = 0.0) -> "Envelope":
         """The envelope of the delays ``taus`` (shape (P, n+1)) with their exact gains."""
         taus = np.asarray(taus, dtype=float)
-        rough = roughness(taus)
+        rough = cast(np.ndarray, roughness(taus))   # taus is 2-D: one residual per row
         classes = {}
         for name in ("D1", "D2"):
             sel = taus[:, -1] >= 1.0 if name == "D1" else taus[:, -1] < 1.0

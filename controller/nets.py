@@ -186,7 +186,7 @@ class DeepONet(nn.Module):
         self.trunk2 = nn.Linear(trunk_hidden, p)
         self.b0 = nn.Parameter(torch.zeros(1))
         widths = [n1 * n1, *head, 1]
-        self.head = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.head = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True))
         self.register_buffer("grid", trunk_grid(self.n))
         # normalisation: per-channel input mean/std, output mean/std (physical units)
         self.register_buffer("in_mean", torch.zeros(N_CHANNELS))
@@ -362,7 +362,7 @@ def row_features(tau: torch.Tensor, spline: torch.Tensor | None = None) -> torch
 
 def _mlp(widths, act_last: bool = False) -> nn.Sequential:
     layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
         layers.append(nn.Linear(a, b))
         if i < len(widths) - 2 or act_last:
             layers.append(nn.GELU(approximate="tanh"))
@@ -582,7 +582,7 @@ class FNO(nn.Module):
         z = torch.cat([z, self.coords.expand(z.shape[0], -1, -1, -1)], dim=1)      # (B, 5, n1, n1)
         v = self.lift(z.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)                    # (B, W, n1, n1)
         last = len(self.spectral) - 1
-        for i, (k, w) in enumerate(zip(self.spectral, self.pointwise)):
+        for i, (k, w) in enumerate(zip(self.spectral, self.pointwise, strict=True)):
             v = k(v) + w(v.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
             if i < last:
                 v = torch.nn.functional.gelu(v)

@@ -44,11 +44,13 @@ import math
 import os
 import threading
 import time
+from typing import cast
 
 import numpy as np
 import zenoh
 
 from controller.backends import available, make_backend
+from controller.backends.base import Backend, DecodedStateBackend
 from controller.config import DEFAULT_META_TIMEOUT_S, ControllerConfig
 from controller.mailbox import Mailbox
 from controller.options import add_guard_arg, backend_options
@@ -58,8 +60,8 @@ from controller.seq_gate import SeqGate, Verdict
 from controller.work import Answer, WorkItem
 from pide.delay_state import DelayStateKind, OutletHistory
 from services import keys, schema
-from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
 from services.budget import CpuBudget
+from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
 from services.node import NOBODY_HINT_S, Node, NodeResult, run_node
 from services.rt_knobs import add_rt_args
 from services.session import add_session_args
@@ -99,13 +101,12 @@ class ControllerNode(Node):
         self.pattern = config.runs
         self.single = config.single
         self.use_worker = config.use_worker
-        self.express = self.single   # a controller of many runs lets Zenoh batch its controls (less CPU each)
         self.membership = Membership(config.replica, self._on_members) if config.replica else None
         self.runs: dict[str, RunContext] = {}
         self.gain_solves: list[dict] = []
         self.gain_solve_count = 0
         self.rejected = 0
-        self._shared: dict[tuple, object] = {}
+        self._shared: dict[tuple, Backend] = {}
         self._lock = threading.RLock()            # runs and contexts
         self._changed = threading.Condition(self._lock)
         self._compute_lock = threading.Lock()     # one computation at a time (backends are not thread-safe)
@@ -208,7 +209,7 @@ class ControllerNode(Node):
                 return
             ctx.meta = meta
             ctx.gate = SeqGate(meta.mode, meta.rate_hz, meta.steps)
-        self._build_backends(ctx)
+        self._build_backends(ctx, meta)
         expected = meta.steps / meta.rate_hz if meta.rate_hz > 0 else meta.steps * 1e-3
         self.warn_if_certificates_expire(ctx.run, expected)
         if not ctx.error and ctx.run not in self._tokens:
@@ -217,8 +218,8 @@ class ControllerNode(Node):
         with self._lock:
             self._changed.notify_all()
 
-    def _backend(self, name: str, ctx: RunContext, applied: bool):
-        cfg, sc = self.config, ctx.meta.spec
+    def _backend(self, name: str, meta: schema.MetaData, applied: bool) -> Backend:
+        cfg, sc = self.config, meta.spec
         ckpt = cfg.checkpoint if applied else cfg.shadow_checkpoint
         kernel_n = cfg.kernel_n if applied else None
         guard = cfg.guard if applied else None
@@ -233,20 +234,20 @@ class ControllerNode(Node):
                 self._shared[key] = b
         return b
 
-    def _build_backends(self, ctx: RunContext) -> None:
-        """Build (or share) and warm the run's backends; a failure makes the run unservable, with the reason."""
+    def _build_backends(self, ctx: RunContext, meta: schema.MetaData) -> None:
+        """Build (or share) and warm the run's backends (``meta``: the run's, accepted); a failure makes the run
+        unservable, with the reason."""
         cfg = self.config
         try:
             with self._compute_lock:
                 for name, applied in ((cfg.backend, True), (cfg.shadow, False)):
                     if name is not None:
-                        ctx.backends[name] = self._backend(name, ctx, applied)
+                        ctx.backends[name] = self._backend(name, meta, applied)
         except (ValueError, OSError) as exc:  # e.g. a checkpoint for another grid
             ctx.error = (f"cannot serve run {ctx.run} with backend {cfg.backend}"
                          + (f" / shadow {cfg.shadow}" if cfg.shadow else "") + f": {exc}")
             self.note(ctx.run, LogLevel.ERROR, "backend_error", ctx.error, always=True)
             return
-        meta = ctx.meta
         tau = meta.spec.tau_samples()
         n1 = meta.n + 1
         zero = (OutletHistory(np.zeros(meta.history_len), meta.history_dt)
@@ -355,10 +356,12 @@ class ControllerNode(Node):
             self._reject(run, Reason.BACKEND_ERROR, f"state seq {st.seq} rejected: {ctx.error}", seq=st.seq)
             return None
         with self._lock:
-            verdict = ctx.gate.check(st.seq, st.attempt, t_recv, st.send_mono_ns)
+            gate = ctx.gate
+            assert gate is not None   # built with ctx.meta, under this lock
+            verdict = gate.check(st.seq, st.attempt, t_recv, st.send_mono_ns)
         if verdict is not Verdict.ANSWER:
             self._reject(run, _VERDICT_REASON[verdict], f"state seq {st.seq} (attempt {st.attempt}) dropped: "
-                         f"{verdict.value} (newest answered seq {ctx.gate.last_seq})", seq=st.seq,
+                         f"{verdict.value} (newest answered seq {gate.last_seq})", seq=st.seq,
                          kind="dropped_state")
             return None
         item = WorkItem(ctx, st, t_recv)
@@ -423,7 +426,9 @@ class ControllerNode(Node):
             # a state admitted twice (a duplicate that arrived while the first was computed) is answered once
             fresh = []
             for it in items:
-                if it.ctx.gate.superseded(it.state.seq, it.state.attempt):
+                gate = it.ctx.gate
+                assert gate is not None   # a work item passed its run's gate
+                if gate.superseded(it.state.seq, it.state.attempt):
                     it.ctx.skipped += 1
                 else:
                     fresh.append(it)
@@ -446,10 +451,11 @@ class ControllerNode(Node):
             done += self._publish(group, answers, name, shadow, b)
         return done
 
-    def _publish(self, group: list[WorkItem], answers: list[Answer], name: str, shadow: bool, b) -> list[WorkItem]:
+    def _publish(self, group: list[WorkItem], answers: list[Answer], name: str, shadow: bool,
+                 b: Backend) -> list[WorkItem]:
         """Publish the finite controls of a group (the others are refused with the reason); return the answered."""
         done = []
-        for it, a in zip(group, answers):
+        for it, a in zip(group, answers, strict=True):
             ctx, st = it.ctx, it.state
             if a.refused is not None:
                 self._reject(ctx.run, a.refused, f"state seq {st.seq} rejected by {'shadow ' if shadow else ''}"
@@ -467,15 +473,17 @@ class ControllerNode(Node):
                 ctx.shadowed += 1
             else:
                 self.budget.count()
+                gate = ctx.gate
+                assert gate is not None   # a work item passed its run's gate
                 with self._lock:
-                    ctx.gate.answered(st.seq, st.attempt, it.recv_ns, st.send_mono_ns)   # what was answered
+                    gate.answered(st.seq, st.attempt, it.recv_ns, st.send_mono_ns)   # what was answered
                 ctx.answered += 1
                 done.append(it)
         for ev in b.drain_events():
             self.note(group[0].ctx.run, LogLevel.WARNING, ev.kind, ev.text, value=ev.value, always=True)
         return done
 
-    def _gain_solve_ns(self, b, solves_before: int, name: str, it: WorkItem) -> int:
+    def _gain_solve_ns(self, b: Backend, solves_before: int, name: str, it: WorkItem) -> int:
         """The gain solve this step did, as the backend reports it (0 when none, or when it reports none)."""
         if not b.capabilities.reports_solves:
             return 0
@@ -489,13 +497,16 @@ class ControllerNode(Node):
                   f"{gain_ns / 1e6:.2f} ms (seq {st.seq})", seq=st.seq, value=gain_ns / 1e9)
         return gain_ns
 
-    def _one(self, b, name: str, it: WorkItem) -> Answer:
+    def _one(self, b: Backend, name: str, it: WorkItem) -> Answer:
         st = it.state
         solves = b.telemetry().solves
         t = self.budget.mark()
         t0 = time.perf_counter_ns()
         try:
-            U = float(b.control(st.tau, st.x, st.delay))
+            if b.capabilities.takes_decoded_state:
+                U = float(cast(DecodedStateBackend, b).control_decoded(st))
+            else:
+                U = float(b.control(st.tau, st.x, st.delay))
         except ValueError as exc:
             return Answer(math.nan, refused=Reason.BACKEND_REFUSED, why=str(exc))
         dt = time.perf_counter_ns() - t0
@@ -507,14 +518,20 @@ class ControllerNode(Node):
             self.record(f"compute/{name}", dt)
         return Answer(U, dt, gain_ns)
 
-    def _batch(self, b, name: str, group: list[WorkItem]) -> list[Answer]:
+    def _batch(self, b: Backend, name: str, group: list[WorkItem]) -> list[Answer]:
         states = [it.state for it in group]
         taus = np.stack([st.tau for st in states])
         xs = np.stack([st.x for st in states])
-        if states[0].history is not None:
-            delays = OutletHistory(np.stack([st.history.y for st in states]), states[0].history.dt)
+        # a group shares the form of its delay state (see _answer): one of these holds every state of it
+        histories = [st.history for st in states if st.history is not None]
+        delays: np.ndarray | OutletHistory
+        if histories:
+            # each row's time, as a state alone is answered: the history law's start-of-run correction needs it
+            times = [h.t for h in histories]
+            delays = OutletHistory(np.stack([h.y for h in histories]), histories[0].dt,
+                                   t=None if any(v is None for v in times) else np.array(times, dtype=float))
         else:
-            delays = np.stack([st.u for st in states])
+            delays = np.stack([st.u for st in states if st.u is not None])
         solves = b.telemetry().solves
         t = self.budget.mark()
         t0 = time.perf_counter_ns()
@@ -606,7 +623,7 @@ class ControllerNode(Node):
             if self.config.exit_on_end and contexts and all(o is not None for o in over):
                 idle_since = idle_since or now
                 if self.single or now - idle_since > IDLE_GRACE_S * 1e9:
-                    lost = [c.run for c, o in zip(contexts, over) if o is NodeStatus.PEER_LOST]
+                    lost = [c.run for c, o in zip(contexts, over, strict=True) if o is NodeStatus.PEER_LOST]
                     if lost:
                         return self.finish(NodeStatus.PEER_LOST, f"the plant of run(s) {', '.join(lost[:5])} went "
                                            f"without an end-of-run summary")

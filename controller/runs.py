@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from controller.seq_gate import SeqGate
 from services import keys
 from services.enums import NodeStatus
 from services.schema import MetaData
+
+if TYPE_CHECKING:
+    from controller.backends.base import Backend
+    from controller.work import WorkItem
 
 __all__ = ["RunContext"]
 
@@ -49,9 +54,9 @@ class RunContext:
     control_key: str = ""
     meta: MetaData | None = None
     gate: SeqGate | None = None
-    backends: dict[str, object] = field(default_factory=dict)
+    backends: dict[str, Backend] = field(default_factory=dict)
     error: str = ""
-    pending_unowned: object | None = None
+    pending_unowned: WorkItem | None = None
     ended: bool = False
     end_status: NodeStatus | None = None
     plant_seen: bool = False

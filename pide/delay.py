@@ -100,7 +100,8 @@ class DelayProfile:
         bad = ~np.isfinite(samples)
         if bad.any():
             i = int(np.argmax(bad))
-            raise DelayDomainError(f"{name}: sample {i} (s = {i / (samples.size - 1):.4g}) is not finite ({samples[i]})")
+            raise DelayDomainError(f"{name}: sample {i} (s = {i / (samples.size - 1):.4g}) is not finite "
+                                   f"({samples[i]})")
         grid = np.linspace(0.0, 1.0, samples.size)
         spline = CubicSpline(grid, samples)
         d = spline.derivative()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import operator
 from collections.abc import Callable, Sequence
+from typing import Any, cast
 
 import numpy as np
 
@@ -43,7 +44,7 @@ _BINOPS = {
     ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
     ast.Div: operator.truediv, ast.Pow: operator.pow, ast.Mod: operator.mod,
 }
-_UNARY = {ast.UAdd: operator.pos, ast.USub: operator.neg}
+_UNARY: dict[type[ast.unaryop], Callable[[Any], Any]] = {ast.UAdd: operator.pos, ast.USub: operator.neg}
 _COMPARE = {
     ast.Lt: np.less, ast.LtE: np.less_equal, ast.Gt: np.greater,
     ast.GtE: np.greater_equal, ast.Eq: np.equal, ast.NotEq: np.not_equal,
@@ -157,7 +158,7 @@ class Expression:
         if isinstance(node, ast.Constant):
             # numpy scalars: 1/0 gives inf and 9**9**9 overflows to inf (reported by the finiteness checks)
             # instead of raising ZeroDivisionError / OverflowError or computing a huge Python integer
-            return np.float64(node.value)
+            return np.float64(cast(float, node.value))  # an int or a float: checked at parse time
         if isinstance(node, ast.Name):
             return env[node.id] if node.id in env else CONSTANTS[node.id]
         if isinstance(node, ast.BinOp):
@@ -165,16 +166,18 @@ class Expression:
         if isinstance(node, ast.UnaryOp):
             return _UNARY[type(node.op)](self._eval(node.operand, env))
         if isinstance(node, ast.Compare):
-            return _COMPARE[type(node.ops[0])](self._eval(node.left, env), self._eval(node.comparators[0], env)).astype(float)
+            compare = _COMPARE[type(node.ops[0])]
+            return compare(self._eval(node.left, env), self._eval(node.comparators[0], env)).astype(float)
         if isinstance(node, ast.Call):
-            return FUNCTIONS[node.func.id](*(self._eval(a, env) for a in node.args))
+            func = cast(ast.Name, node.func)  # a name in FUNCTIONS: checked at parse time
+            return FUNCTIONS[func.id](*(self._eval(a, env) for a in node.args))
         raise AssertionError("unreachable: checked at parse time")  # pragma: no cover
 
     def __call__(self, *args) -> np.ndarray:
         if len(args) != len(self.variables):
             raise TypeError(f"{self.name} takes {len(self.variables)} argument(s) {self.variables}, got {len(args)}")
         arrays = [np.asarray(a, dtype=float) for a in args]
-        env = dict(zip(self.variables, arrays))
+        env = dict(zip(self.variables, arrays, strict=True))
         with np.errstate(all="ignore"):
             try:
                 out = self._eval(self._tree, env)

@@ -75,7 +75,8 @@ def random_scenario(rng: np.random.Generator, domain: str, *, T: float = 15.0, n
     base = load_scenario("paper-d1" if domain == "D1" else "paper-d2")
     tau = random_tau(rng, domain)
     x0 = random_x0(rng)
-    problem = Problem(c=base.problem.c.text, f=base.problem.f.text, tau=tau.text, x0=x0.text)
+    problem = Problem(c=base.problem.c, f=base.problem.f, tau=Expression(tau.text, ("s",), "tau"),
+                      x0=Expression(x0.text, ("s",), "x0"))
     sc = Scenario(name=f"random-{domain.lower()}", problem=problem, n=n, T=T,
                   control_period=base.control_period, scheme=scheme, plant_cells=base.plant_cells)
     return sc.validate(), {**tau.params, **x0.params}

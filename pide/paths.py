@@ -166,9 +166,9 @@ def create_exclusive(path: str | Path, *, overwrite: bool = False, what: str = "
     try:
         fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), mode)
     except FileExistsError:
-        fd = _take_empty(p, lock) if take_empty else None
-        if fd is not None:
-            return os.fdopen(fd, "wb")
+        taken = _take_empty(p, lock) if take_empty else None
+        if taken is not None:
+            return os.fdopen(taken, "wb")
         raise InputError(f"{p}: the {what} exists; not replaced (choose another path, or {hint} to replace it)") \
             from None
     except OSError as exc:

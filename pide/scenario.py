@@ -229,7 +229,8 @@ class Scenario:
                 problems.append(f"it must divide control_period = {self.control_period:g} a whole number of times")
             if cx > 1 + 1e-12 or cu > 1 + 1e-12:
                 problems.append(f"it breaks CFL on n = {n} (Courant numbers dt/ds = {cx:.3f} and "
-                                f"dt/(ds*tau_min) = {cu:.3f} must be <= 1, tau_min = {self.problem.profile.tau_min:.4g})")
+                                f"dt/(ds*tau_min) = {cu:.3f} must be <= 1, "
+                                f"tau_min = {self.problem.profile.tau_min:.4g})")
             if problems:
                 raise ScenarioError(f"{where}: upwind plant.dt = {dt:.6g}: " + "; ".join(problems)
                                     + f"; the largest admissible step is dt = {self.admissible_dt():.6g} "

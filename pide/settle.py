@@ -29,15 +29,16 @@ D1_SETTLING_PERIOD = 0.01
 D1_RECOMMENDED_PERIOD = 0.005
 
 
-def known_issues(scenario, backend_name: str) -> list[str]:
+def known_issues(scenario, backend_name: str | None) -> list[str]:
     """Lines saying why this closed loop is known not to settle (empty when none is known).
 
     Parameters
     ----------
     scenario : pide.scenario.Scenario
         A validated scenario.
-    backend_name : str
-        The backend in charge (``exact``, ``zero``, a learned one, ...; a guard's name ``X+guard`` counts as ``X``).
+    backend_name : str or None
+        The backend in charge (``exact``, ``zero``, a learned one, ...; a guard's name ``X+guard`` counts as ``X``;
+        None: not known).
 
     Returns
     -------

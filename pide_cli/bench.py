@@ -35,10 +35,10 @@ from pide.scenario import load_scenario
 from pide_cli import bench_fleet
 from plant_sim.node import PlantNode, PlantSettings
 from services import keys, runtime, schema
+from services.budget import PARTS_ENV, CpuBudget
 from services.enums import RunMode
 from services.local import NODE_COMMAND, free_ports, single_threaded_env
 from services.metrics import hist_stats, new_histogram
-from services.budget import PARTS_ENV, CpuBudget
 from services.node import stop_on_signals
 from services.session import SessionOptions, open_session
 
@@ -57,7 +57,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--base-port", type=int, default=0, help="first loopback port (default: free ports)")
     lat.add_argument("--json", action="store_true", help="print the results as one JSON object")
     lat.add_argument("--secure", action="store_true",
-                     help="also measure both with mutual TLS and access control (--tls), back to back with the plain ones")
+                     help="also measure both with mutual TLS and access control (--tls), back to back with the plain "
+                          "ones")
     lat.add_argument("--cpu-parts", action="store_true",
                      help="also run each loop once more with its hot paths' parts timed (decode, law, step, encode, "
                           "put) and report the CPU split per state (default: off)")
@@ -97,7 +98,8 @@ def run_pong(args) -> int:
                                     tls_role="controller" if args.tls else None))
     pub = s.declare_publisher(keys.control(args.run), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
     reply = bytes(args.reply_bytes)
-    sub = s.declare_subscriber(keys.state(args.run), zenoh.handlers.Callback(lambda smp: pub.put(reply), indirect=False))
+    sub = s.declare_subscriber(keys.state(args.run),
+                               zenoh.handlers.Callback(lambda smp: pub.put(reply), indirect=False))
     tok = s.liveliness().declare_token(keys.alive(args.run, "controller", "bench-pong"))
     while not stop.wait(0.2):
         pass
@@ -284,7 +286,8 @@ def run(args) -> int:
             # plain and secure back to back: loop, loop (tls), raw, raw (tls)
             loop = loop_latency(n, args.count, args.rate, ports[:2], args.backend, args.scenario,
                                 delay_state=args.delay_state)
-            loop_s = loop_latency(n, args.count, args.rate, ports[3:5], args.backend, args.scenario, tls) if tls else None
+            loop_s = (loop_latency(n, args.count, args.rate, ports[3:5], args.backend, args.scenario, tls)
+                      if tls else None)
             state_bytes = loop["state_bytes"]
             raw = raw_floor(n, args.count, args.rate, ports[2], state_bytes, reply)
             raw_s = raw_floor(n, args.count, args.rate, ports[5], state_bytes, reply, tls) if tls else None
@@ -293,7 +296,7 @@ def run(args) -> int:
                 parts = loop_latency(n, args.count, args.rate, _ports(0, 2), args.backend, args.scenario,
                                      cpu_parts=True, delay_state=args.delay_state)
                 row["cpu_parts"] = parts["cpu"]
-            if tls:
+            if loop_s is not None and raw_s is not None:   # (measured when tls is set)
                 row["secure"] = _row(n, state_bytes, reply, loop_s, raw_s, args.rate)
             if no_shm:
                 j = 6 if tls else 3
@@ -304,7 +307,8 @@ def run(args) -> int:
             results.append(row)
             if not args.json:
                 print(f"n={n}: loop p50 {loop['p50']:.0f} us, raw p50 {raw['p50']:.0f} us"
-                      + (f"; secure: loop p50 {loop_s['p50']:.0f} us, raw p50 {raw_s['p50']:.0f} us" if tls else ""),
+                      + (f"; secure: loop p50 {loop_s['p50']:.0f} us, raw p50 {raw_s['p50']:.0f} us"
+                         if loop_s is not None and raw_s is not None else ""),
                       file=sys.stderr)
     out = {"count": args.count, "rate_hz": args.rate, "backend": args.backend, "secure": bool(args.secure),
            "compare_shm": bool(args.compare_shm), "results": results}
@@ -331,7 +335,8 @@ def run(args) -> int:
                     f"{node} {val:.1f}" if val is not None else f"{node} -" for node, val in cpu.items()))
         for node, c in (r.get("cpu_parts") or {}).items():
             parts = c.get("parts_us_per_state") or {}
-            print(f"{'':>4} {'':>6} | {node} CPU split [us/state]: " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))
+            split = ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
+            print(f"{'':>4} {'':>6} | {node} CPU split [us/state]: {split}")
     return 0
 
 

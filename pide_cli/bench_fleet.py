@@ -87,7 +87,7 @@ def fleet(args) -> dict:
     ctl_eps = [f"tcp/127.0.0.1:{p}" for p in ports[1:]]
     names = [None] if args.replicas == 1 else [chr(ord("a") + i) for i in range(args.replicas)]
     ctls = [_controller(f"{prefix}/*", args.backend, ep, ctl_eps[:i], replica=nm)
-            for i, (ep, nm) in enumerate(zip(ctl_eps, names))]
+            for i, (ep, nm) in enumerate(zip(ctl_eps, names, strict=True))]
     log = runtime.setup_logging("bench-fleet", level="WARNING")
     try:
         with FleetNode(open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{ports[0]}"], connect=ctl_eps)),
@@ -198,7 +198,8 @@ def format_result(r: dict) -> str:
     rt = r["rtt_us"]
     lines = [f"{r['plants']} plants x {r['rate_hz']:g} Hz, backend {r['backend']}: {r['states']} states in "
              f"{r['wall_s']:.1f} s ({r['states_per_s']:.0f}/s)",
-             f"  round trip [us]  p50 {rt['p50']:.4g}  p99 {rt['p99']:.4g}  p99.9 {rt['p99.9']:.4g}  max {rt['max']:.4g}",
+             f"  round trip [us]  p50 {rt['p50']:.4g}  p99 {rt['p99']:.4g}  p99.9 {rt['p99.9']:.4g}  "
+             f"max {rt['max']:.4g}",
              f"  deadline misses  {r['deadline_misses']} ({100 * r['miss_rate']:.3g} %), lost {_lost_text(r['lost'])}, "
              f"overruns {r['overruns']}"]
     if "failover_s" in r:

@@ -24,7 +24,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--days", type=int, default=365, help="validity of the certificates [days] (default 365)")
     parser.add_argument("--san", action="append", default=[], metavar="NAME",
                         help="extra subject alternative name on every role certificate: DNS:host or IP:address "
-                             "(repeatable; default: none besides IP:127.0.0.1, DNS:localhost, DNS:router and DNS:<role>, "
+                             "(repeatable; default: none besides IP:127.0.0.1, DNS:localhost, DNS:router and "
+                             "DNS:<role>, "
                              "which are always there)")
     parser.add_argument("--force", action="store_true", help="replace an existing CA and certificates")
     parser.add_argument("--json", action="store_true", help="print the files written as one JSON object")

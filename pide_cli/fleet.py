@@ -34,7 +34,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plants", type=int, default=DEFAULT_PLANTS, help="number of plants (default: %(default)s)")
     parser.add_argument("--rate", type=float, default=DEFAULT_FLEET_RATE_HZ,
                         help="control periods per wall second of every plant [Hz] (default: %(default)s)")
-    parser.add_argument("--T", type=float, default=DEFAULT_FLEET_T, help="horizon of every plant (default: %(default)s)")
+    parser.add_argument("--T", type=float, default=DEFAULT_FLEET_T,
+                        help="horizon of every plant (default: %(default)s)")
     parser.add_argument("--family", choices=("D1", "D2", "both"), default="both",
                         help="delay family of the plants; both alternates D2 and D1 (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the plants' delays and x0 (default: %(default)s)")

@@ -53,14 +53,20 @@ def limit_math_threads(command: str | None) -> None:
             os.environ.setdefault(var, "1")
 
 
-def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+class CommandParser(argparse.ArgumentParser):
+    """The top-level parser; ``command_parser`` is the configured sub-command's parser (None if none is)."""
+
+    command_parser: argparse.ArgumentParser | None = None
+
+
+def build_parser(argv: list[str]) -> CommandParser:
     """Return the top-level parser, configuring only the sub-command named in ``argv``.
 
     The configured sub-command's parser is ``parser.command_parser`` (None if ``argv`` names none).
     """
-    parser = argparse.ArgumentParser(prog="pide", description="Run, compare and benchmark backstepping and "
+    parser = CommandParser(prog="pide", description="Run, compare and benchmark backstepping and "
                                      "neural-operator controllers of the delayed PIDE.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=argparse.ArgumentParser)
     wanted = next((a for a in argv if not a.startswith("-")), None)
     parser.command_parser = None
     for name, (module, help_text) in COMMANDS.items():
@@ -78,7 +84,7 @@ def _options_of(parser: argparse.ArgumentParser) -> list[str]:
     return [o for a in parser._actions for o in a.option_strings]
 
 
-def _parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+def _parse(parser: CommandParser, argv: list[str]) -> argparse.Namespace:
     """Parse ``argv``; an unknown option is reported by the sub-command's own parser (its usage, a suggestion)."""
     wanted = next((a for a in argv if not a.startswith("-")), None)
     if wanted is not None and parser.command_parser is None:

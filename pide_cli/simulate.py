@@ -96,7 +96,7 @@ def run(args) -> int:
         return 2
     first_call_s = time.perf_counter() - t0
     show = args.progress or (sys.stderr.isatty() and sc.steps * sc.substeps() > 20000)
-    bound = divergence_bound(l2_norm(obs0.x))
+    bound = divergence_bound(float(l2_norm(obs0.x)))
     traj = simulate(sc, backend, progress=show, stop_bound=bound)
     xn = traj.x_norm()
     diverged_at = traj.extra.get("diverged_at")
@@ -137,7 +137,7 @@ def run(args) -> int:
             np.savez_compressed(out_file, t=traj.t, x=traj.x, U=traj.U, s=sc.grid(), tau=sc.tau_samples(),
                                 scenario=json.dumps(sc.to_dict()), backend=backend.name)
     if plot_file is not None:
-        from pide_cli.plots import plot_closed_loop   # matplotlib only when a plot is asked for
+        from pide_cli.plots import plot_closed_loop  # matplotlib only when a plot is asked for
 
         with plot_file:
             plot_closed_loop(traj, sc, plot_file,

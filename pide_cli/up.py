@@ -17,7 +17,6 @@ docs/SECURITY.md).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import subprocess
@@ -37,7 +36,7 @@ from plant_sim.node import add_run_args, settings_from_args
 from recorder.mcapfile import read_run
 from recorder.node import output_path
 from services import keys, schema
-from services.enums import NodeStatus, RunMode
+from services.enums import NodeName, NodeStatus, RunMode
 from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
 from services.rt_knobs import RtKnobs
 
@@ -71,7 +70,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="plant and controller under SCHED_FIFO at this priority, needs CAP_SYS_NICE (default: 0, off)")
     g.add_argument("--mlockall", action="store_true", help="plant and controller lock their memory (default: off)")
     g.add_argument("--gc-freeze", action="store_true",
-                   help="plant and controller freeze their start-up objects out of the garbage collector (default: off)")
+                   help="plant and controller freeze their start-up objects out of the garbage collector "
+                        "(default: off)")
     parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                         help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default when given: 8765; "
                              "0: a free port) through the recorder (docs/FOXGLOVE.md)")
@@ -81,7 +81,7 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
                   certs: Path | None = None) -> dict[str, list[str]]:
     """The three node command lines (``python -m pide_cli ...``) for this run (``certs``: secure mode)."""
     proto = "tls" if certs is not None else "tcp"
-    ep = {n: f"{proto}/127.0.0.1:{p}" for n, p in zip(NODES, ports)}
+    ep = {n: f"{proto}/127.0.0.1:{p}" for n, p in zip(NODES, ports, strict=True)}
     base = list(NODE_COMMAND)
     common = ["--run", run, "--zenoh-mode", "peer"] + (["--tls", str(certs)] if certs is not None else [])
     rec = base + ["recorder", *common, "--out", str(output_path(str(out), run)), "--exit-on-end",
@@ -146,6 +146,8 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
             published[k] = published.get(k, 0) + v
     recorded = {k: topics.get(k, 0) for k in published}
     lost = {k: published[k] - recorded[k] for k in published}
+    # a producer whose summary never arrived did not say what it published: the loss is unknown, not 0
+    unsummarized = sorted(n for n in (NodeName.PLANT.value, NodeName.CONTROLLER.value) if n not in summ)
     out: dict = {
         "mcap": str(mcap_path), "file_complete": log.complete,
         "status": plant.status.value if plant else "no plant summary recorded",
@@ -154,7 +156,8 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
         "steps": plant.steps if plant else 0,
         "states_recorded": len(states), "controls_recorded": len(controls),
         "published": sum(published.values()), "recorded": sum(recorded.values()),
-        "lost": int(sum(max(0, v) for v in lost.values())), "lost_by_key": {k: v for k, v in lost.items() if v},
+        "lost": None if unsummarized else int(sum(max(0, v) for v in lost.values())),
+        "lost_unknown_without": unsummarized, "lost_by_key": {k: v for k, v in lost.items() if v},
         "messages_in_file": sum(topics.values()),
     }
     if plant:
@@ -205,7 +208,9 @@ def format_summary(s: dict) -> str:
                                  else "plain TCP, unauthenticated (--secure for mutual TLS + access control)"),
         f"  steps              {s.get('steps')}  ({f(s.get('steps_per_s'), '{:.0f}')} steps/s, "
         f"wall {f(s.get('wall_s'), '{:.2f}')} s)",
-        f"  messages           published {s['published']}, recorded {s['recorded']}, lost {s['lost']}"
+        f"  messages           published {s['published']}, recorded {s['recorded']}, lost "
+        + (f"{s['lost']}" if s.get("lost") is not None else
+           f"unknown (no summary from the {' and '.join(s.get('lost_unknown_without') or ['producers'])})") +
         f"  (states {s['states_recorded']}, controls {s['controls_recorded']})",
         f"  round trip [us]    p50 {f(r.get('p50'))}  p90 {f(r.get('p90'))}  p99 {f(r.get('p99'))}  "
         f"p99.9 {f(r.get('p99.9'))}  max {f(r.get('max'))}  (n={r.get('count', 0)})",
@@ -247,7 +252,7 @@ def check_options(args: argparse.Namespace, run_id: str):
         if nm is not None:
             make_backend(nm, **backend_options(nm, sc, ckpt, guard=args.guard if nm == args.backend else None))
     if args.foxglove is not None:
-        from recorder.foxglove.live import check_sdk   # only this option needs the SDK
+        from recorder.foxglove.live import check_sdk  # only this option needs the SDK
 
         check_sdk()
         if not 0 <= args.foxglove <= 65535:
@@ -390,6 +395,7 @@ def run(args: argparse.Namespace) -> int:
         print(format_summary(s))
     ok = not abnormal and s["lost"] == 0
     if not ok:
-        why = "; ".join(f"{n}: {w}" for n, w in sorted(abnormal.items())) or f"{s['lost']} message(s) lost"
+        why = "; ".join(f"{n}: {w}" for n, w in sorted(abnormal.items())) or (
+            f"{s['lost']} message(s) lost" if s["lost"] is not None else "the number of lost messages is unknown")
         print(f"pide up: run failed ({why}); see the logs {s['logs']}", file=sys.stderr)
     return 0 if ok else 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -54,7 +55,7 @@ class Trajectory:
 
     def x_norm(self) -> np.ndarray:
         """L2 norm of x on [0, 1] at each sample (trapezoid), shape (K+1,)."""
-        return l2_norm(self.x)
+        return cast(np.ndarray, l2_norm(self.x))  # x is 2-D: one norm per sample
 
 
 def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: bool = False,
@@ -124,7 +125,7 @@ def simulate(scenario, backend, *, plant=None, keep_u: bool = False, progress: b
                              f"at t = {obs.t:.6g} (step {k}); it was not applied")
         plant.step(Uk)
         U[k] = Uk
-        if stop_bound is not None and is_diverged(l2_norm(plant.observe().x), stop_bound):
+        if stop_bound is not None and is_diverged(float(l2_norm(plant.observe().x)), stop_bound):
             K = k + 1
             break
         if bar is not None and (k % 50 == 0 or k == K - 1):

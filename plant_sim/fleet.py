@@ -114,7 +114,6 @@ class FleetNode(Node):
         As for :class:`services.node.Node` (the clock's ``sleep`` paces the ticks).
     """
 
-    express = False    # many states per tick: let Zenoh batch them
 
     def __init__(self, session, scenarios, prefix: str = "fleet", rate_hz: float = 100.0, hold_s: float = 0.25, *,
                  wait_timeout_s: float = 0.0, group_size: int = GROUP_SIZE, clock=None, log=None, bus=None):
@@ -172,7 +171,8 @@ class FleetNode(Node):
         def hint(missing) -> str:
             where = self.bus.describe() if self.bus is not None else "its session"
             return (f"no controller serves {len(missing)} of {len(self.runs)} runs yet; this fleet: {where}; start "
-                    f"pide controller --runs '{self.prefix}/*'" + (self.bus.join_hint() if self.bus is not None else ""))
+                    f"pide controller --runs '{self.prefix}/*'"
+                    + (self.bus.join_hint() if self.bus is not None else ""))
 
         want = {(r.run, NodeName.CONTROLLER.value) for r in self.runs}
         return sorted(run for run, _ in self.wait_alive(f"{self.prefix}/*", want, timeout, stop, hint))
@@ -217,7 +217,8 @@ class FleetNode(Node):
         wall = (self.clock() - t0) / 1e9
         results = [r.finish(status if r.steps < r.sc.steps and r.diverged_at is None else NodeStatus.OK, reason, wall)
                    for r in self.runs]
-        diverged = [(r.run, res.reason) for r, res in zip(self.runs, results) if res.status is NodeStatus.DIVERGED]
+        diverged = [(r.run, res.reason) for r, res in zip(self.runs, results, strict=True)
+                    if res.status is NodeStatus.DIVERGED]
         if diverged and status is NodeStatus.OK:
             status = NodeStatus.DIVERGED
             reason = f"{len(diverged)} of {N} runs diverged (e.g. {diverged[0][0]}: {diverged[0][1]})"
@@ -225,7 +226,8 @@ class FleetNode(Node):
             self._summaries_cond.wait_for(lambda: len({run for run, _ in self.controller_summaries}) >= N,
                                           timeout=SUMMARY_GRACE_S)
             summaries = dict(self.controller_summaries)
-        lost, published = 0, 0
+        lost: int | None = 0
+        published = 0
         for r in self.runs:
             sent = sum(s.published.get(keys.control(r.run), 0) for (run, _), s in summaries.items() if run == r.run)
             published += sent
@@ -246,7 +248,8 @@ class FleetNode(Node):
             "controls_received": sum(r.controls_received for r in self.runs),
             "controls_published": published, "lost": lost,
             "controller_summaries": len(summaries),
-            "runs_with_controller_summary": len({run for run, _ in summaries}), "rejected_controls": sum(r.rejected for r in self.runs),
+            "runs_with_controller_summary": len({run for run, _ in summaries}),
+            "rejected_controls": sum(r.rejected for r in self.runs),
             "runs_ok": sum(res.status is NodeStatus.OK for res in results),
             "runs_diverged": sum(res.status is NodeStatus.DIVERGED for res in results),
             "final_x_norm_max": max(res.summary["final_x_norm"] for res in results) if results else None,

@@ -73,6 +73,8 @@ from pide.families import random_scenario
 from pide.norms import l2_norm
 from pide.scenario import Scenario, load_scenario
 from plant_sim import make_plant
+from plant_sim.characteristics import CharacteristicsPlant
+from plant_sim.upwind import UpwindPlant
 
 ENV_ID = "pide/DelayPIDE-v0"
 
@@ -150,7 +152,8 @@ class DelayPIDEEnv(gymnasium.Env):
         self.render_mode = render_mode
         m = self.n + 1
         delay_space = {"u": spaces.Box(-np.inf, np.inf, (m, m), np.float64)}
-        self.history_dt = self.history_len = 0
+        self.history_dt: float = 0       # [time units]; set for the history delay state
+        self.history_len = 0
         if self.delay_state_kind is DelayStateKind.HISTORY:
             self.history_dt = base.plant_dt()
             tau_max = (base.problem.profile.tau_max if self.family is None else FAMILY_TAU_MAX[self.family.value])
@@ -163,10 +166,10 @@ class DelayPIDEEnv(gymnasium.Env):
         })
         self.action_space = spaces.Box(-self.action_bound, self.action_bound, (1,), np.float64)
         self.scenario: Scenario | None = None
-        self.plant = None
+        self.plant: UpwindPlant | CharacteristicsPlant | None = None
         self.k = 0
         self._history: dict[str, list] = {}
-        self._fixed_plant = None
+        self._fixed_plant: UpwindPlant | CharacteristicsPlant | None = None
 
     # ------------------------------------------------------------------ episode
     def _draw_scenario(self) -> tuple[Scenario, dict]:

@@ -33,19 +33,19 @@ import argparse
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.delay_state import DelayStateKind
-from pide.norms import divergence_bound, is_diverged, l2_norm
+from pide.norms import divergence_bound, is_diverged, l2_norm, trapezoid_weights
 from plant_sim import make_plant
 from plant_sim.fallback import Fallback, FallbackMode
 from plant_sim.realtime_inbox import SEND_TIMES_KEEP, ControlRoute, RealtimeInbox
 from services import keys, runtime, schema
-from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role, RunMode
 from services.budget import CpuBudget
+from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role, RunMode
 from services.events import EventBook
 from services.node import Node, NodeResult, run_node
 from services.rt_knobs import add_rt_args
@@ -203,6 +203,7 @@ class PlantRun:
         self.controls_received = 0                 # valid controls of this run, answering any seq
         self.sc = scenario
         self.run = keys.check_run(run)
+        self.state_key = keys.state(self.run)
         self.settings = (settings or PlantSettings()).validate()
         self.plant = make_plant(scenario) if plant is None else plant
         # a fixed float64 ring (step k at k % APPLIED_KEEP), not a deque of Python floats: 8 bytes per step
@@ -218,8 +219,9 @@ class PlantRun:
         self.budget = CpuBudget()
         self.last_state_payload = b""
         obs0 = self.plant.observe()
-        self.x0_norm = l2_norm(obs0.x)
+        self.x0_norm = float(l2_norm(obs0.x))
         self.bound = divergence_bound(self.x0_norm)
+        self._norm_w = trapezoid_weights(scenario.n)        # ||x||^2 = w @ x^2, checked every step
         self.last_norm = self.x0_norm              # the newest finite ||x|| (what the summary reports)
         self.diverged_at: float | None = None      # plant time at which ||x|| left the bound
         self._lock = threading.Lock()
@@ -229,7 +231,8 @@ class PlantRun:
         self._controller_lost_at: int | None = None
         self._controller_seen = False
         self._episode_published = False       # whether the current fallback episode's events are on the bus
-        self._episode_hold: tuple | None = None   # (seq, U, held_seq) of a hold event the rate limit kept back
+        # (seq, U, held_seq) of a hold event the rate limit kept back
+        self._episode_hold: tuple[int, float, int] | None = None
         mode = self.settings.mode
         hist = getattr(obs0, "history", None)
         self.delay_state = DelayStateKind.HISTORY if hist is not None else DelayStateKind.GRID
@@ -318,7 +321,7 @@ class PlantRun:
                                       u_applied=u_prev, last_rtt_ns=last_rtt, send_mono_ns=t_send,
                                       send_wall_ns=self.node.wall_ns(), final=final, attempt=attempt)
         mark = self.budget.lap("encode", mark)
-        self.node.put(keys.state(self.run), payload)
+        self.node.put(self.state_key, payload)
         self.budget.lap("put", mark)
         self.budget.count()
         self.last_state_payload = payload
@@ -337,7 +340,8 @@ class PlantRun:
         """A control period under ``U`` is done and ``obs`` is the new state: keep U, check ``||x||``."""
         self.applied[self.steps % APPLIED_KEEP] = U
         self.steps += 1
-        xn = l2_norm(obs.x)
+        x = obs.x
+        xn = math.sqrt(float(np.dot(self._norm_w, x * x)))     # NaN or inf when x is not finite
         if is_diverged(xn, self.bound):
             if self.diverged_at is None:
                 self.diverged_at = obs.t
@@ -350,7 +354,7 @@ class PlantRun:
 
     # ------------------------------------------------------------------ run
     def run_loop(self, stop: threading.Event | None = None) -> NodeResult:
-        """Run the scenario to T (or until ``stop`` / a timeout / a lost controller / divergence); publish the summary."""
+        """Run the scenario to T (or until ``stop``, a timeout, a lost controller, divergence); publish the summary."""
         self.node.put(keys.meta(self.run), self.meta_payload)
         t0 = self.node.clock()
         self.budget.restart()

@@ -190,6 +190,7 @@ class McapLog:
         self._chunk_ends = array("q")
         self._chunk_messages = array("q")
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.chunk_indexes: PackedChunkIndexes | None
         if isinstance(getattr(self._writer, _WRITER_CHUNK_INDEXES, None), list):
             # bounded memory per chunk (see PackedChunkIndexes); another mcap version keeps its own list
             self.chunk_indexes = PackedChunkIndexes(self._chunk_closed)
@@ -472,8 +473,12 @@ class RunLog:
 
     def messages_lost(self) -> int | None:
         """Messages of the damaged chunks (None if a damaged chunk's count is unknown)."""
-        counts = [c.messages for c in self.damaged_chunks]
-        return None if None in counts else sum(counts)
+        total = 0
+        for c in self.damaged_chunks:
+            if c.messages is None:
+                return None
+            total += c.messages
+        return total
 
     def damage_summary(self) -> str:
         """One line naming the damaged chunks ("" if none)."""
@@ -535,7 +540,8 @@ class RunLog:
 
     def shadow_backends(self) -> list[str]:
         """Names of the shadow backends present."""
-        return sorted({keys.parse(r.topic)[2] for r in self.of_kind("shadow")})
+        # (a shadow key always names its backend)
+        return sorted({name for r in self.of_kind("shadow") if (name := keys.parse(r.topic)[2]) is not None})
 
     def summaries(self) -> dict[str, schema.SummaryData]:
         """node -> its end-of-run summary."""

@@ -227,6 +227,7 @@ class Recorder(Node):
             self.meta = msg
             self._write_run_metadata(msg)
         elif kind == "end":
+            assert detail is not None   # keys.parse: an end key names its node
             self.summaries[detail] = msg
 
     def _validate(self, kind: str, detail: str | None, type_name: str, data: bytes):
@@ -306,9 +307,10 @@ class Recorder(Node):
         producers_seen = {n for n in _PRODUCERS if n in self.alive_seen}
         for k in recorded:
             kind = keys.parse(k)[1]
-            producers_seen.add(NodeName.PLANT if kind in ("state", "meta") else
-                               NodeName.CONTROLLER if kind in ("control", "shadow") else None)
-        producers_seen.discard(None)
+            if kind in ("state", "meta"):
+                producers_seen.add(NodeName.PLANT)
+            elif kind in ("control", "shadow"):
+                producers_seen.add(NodeName.CONTROLLER)
         missing = sorted(str(n) for n in producers_seen if n not in self.summaries)
         return {
             "recorded": recorded, "published": published, "lost": lost,
@@ -406,7 +408,8 @@ class Recorder(Node):
             if self.live is not None:
                 self.log.info(f"live view: {self.live.close(self.mcap)}")
             if not self.mcap.counts:
-                self.mcap.discard_if_empty() or self.mcap.finish()
+                if not self.mcap.discard_if_empty():
+                    self.mcap.finish()
                 msg = (f"nothing of run {self.run} was recorded ({reason}); no file kept"
                        if not self.path.exists() else f"nothing of run {self.run} was recorded ({reason})")
                 self.log.warning(msg)
@@ -463,7 +466,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="finish the file when the run ends (the plant's end plus the other nodes' summaries, "
                              "or the plant gone) (default: record until stopped)")
     parser.add_argument("--end-grace", type=float, default=3.0,
-                        help="seconds to wait after the plant's end for the other nodes' summaries (default: %(default)s)")
+                        help="seconds to wait after the plant's end for the other nodes' summaries "
+                             "(default: %(default)s)")
     parser.add_argument("--flush-interval", type=float, default=1.0,
                         help="close the current chunk at least this often [s]: bounds the loss on SIGKILL "
                              "(default: %(default)s)")
@@ -510,7 +514,7 @@ def _prepare(args) -> _Prepared:
         raise InputError(f"--end-grace and --max-duration must be >= 0 s, got {args.end_grace} and "
                          f"{args.max_duration}")
     if args.foxglove is not None:
-        from recorder.foxglove.live import check_sdk   # only this option needs the Foxglove SDK
+        from recorder.foxglove.live import check_sdk  # only this option needs the Foxglove SDK
 
         check_sdk()
         if not 0 <= args.foxglove <= 65535:

@@ -33,8 +33,8 @@ import numpy as np
 from pide.errors import InputError, PideError
 from pide.norms import l2_norm
 from pide.paths import create_exclusive, output_dir
-from services.enums import NodeName
 from recorder.mcapfile import read_run
+from services.enums import NodeName
 
 #: values plotted are clipped to [-PLOT_LIMIT, PLOT_LIMIT] (and log axes to [1/PLOT_LIMIT, PLOT_LIMIT]): matplotlib's
 #: autoscaling and tick placement overflow on spans near the float64 maximum (1.8e308)
@@ -296,8 +296,8 @@ def plot(log, outdir: str | Path, *, overwrite: bool = False, notes: list[str] |
     for name, path in paths.items():
         clip = _Clip()
         rows = 2 if name == "U" and shadows else 1
-        fig, axes = plt.subplots(rows, 1, figsize=(6, 4 if rows == 1 else 6), sharex=True, squeeze=False)
-        axes = list(axes[:, 0])
+        fig, grid = plt.subplots(rows, 1, figsize=(6, 4 if rows == 1 else 6), sharex=True, squeeze=False)
+        axes = list(grid[:, 0])
         try:
             with warnings.catch_warnings(), np.errstate(all="ignore"):
                 warnings.simplefilter("ignore", RuntimeWarning)
@@ -346,7 +346,8 @@ def table(headers: list[str], rows: list[list[str]]) -> str:
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)]
 
     def line(cells):
-        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                         for i, (c, w) in enumerate(zip(cells, widths, strict=True)))
 
     return "\n".join([line(headers), "  ".join("-" * w for w in widths)] + [line(r) for r in rows])
 

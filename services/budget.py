@@ -73,7 +73,8 @@ class CpuBudget:
             total = t1 - self._t0
             k = self.states
             parts = dict(self._part_ns)
-        out = {"states": k, "process_cpu_s": total / 1e9, "us_per_state": total / k / 1e3 if k else None}
+        out: dict[str, object] = {"states": k, "process_cpu_s": total / 1e9,
+                                  "us_per_state": total / k / 1e3 if k else None}
         if self.parts_on and k:
             per = {name: ns / k / 1e3 for name, ns in sorted(parts.items())}
             per["other"] = max(0.0, total / k / 1e3 - sum(per.values()))

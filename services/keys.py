@@ -38,6 +38,7 @@ MAX_RUN_CHUNKS = 8
 
 #: one key chunk, matched with fullmatch (a "$" anchor would let a trailing newline through)
 _CHUNK = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
+CHUNK = _CHUNK
 
 #: key kind -> protobuf message type name carried on it
 MESSAGE_TYPES: dict[str, str] = {
@@ -75,7 +76,7 @@ def check_chunk(value: str, what: str) -> str:
 
 
 def check_run(value: str, what: str = "run id") -> str:
-    """Return ``value`` if it is a valid run id (1..8 chunks joined by ``/``, no kind word), else raise ``ValueError``."""
+    """``value`` if it is a valid run id (1..8 chunks joined by ``/``, no kind word), else raise ``ValueError``."""
     if not isinstance(value, str) or not value:
         raise ValueError(f"invalid {what} {value!r}: it must not be empty")
     chunks = value.split("/")
@@ -164,9 +165,10 @@ def parse_alive(key: str) -> tuple[str, str, str]:
     """``(run, node, instance)`` of a liveliness token key (raises ``ValueError`` for anything else)."""
     parts = str(key).split("/")
     if len(parts) < 5 or parts[-3] != "alive":
-        raise ValueError(f"not a pide liveliness token: {str(key)[:80]!r} (expected pide/<run>/alive/<node>/<instance>)")
+        raise ValueError(f"not a pide liveliness token: {str(key)[:80]!r} "
+                         f"(expected pide/<run>/alive/<node>/<instance>)")
     run, kind, node = parse("/".join(parts[:-1]))
-    if kind != "alive" or not _CHUNK.fullmatch(parts[-1]):
+    if kind != "alive" or node is None or not _CHUNK.fullmatch(parts[-1]):
         raise ValueError(f"not a pide liveliness token: {str(key)[:80]!r}")
     return run, node, parts[-1]
 

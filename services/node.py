@@ -113,6 +113,7 @@ class Node:
         self.events = EventBook(clock=self.clock)
         self.published: Counter[str] = Counter()
         self.histograms: dict[str, object] = {}
+        self._recorders: dict[str, metrics.BatchRecorder] = {}
         self._hist_lock = threading.Lock()   # HdrHistogram is not safe to read while another thread records
         self._pubs: dict[str, object] = {}
         self._pub_lock = threading.Lock()
@@ -163,8 +164,9 @@ class Node:
         cb = zenoh.handlers.Callback(self.guarded(fn, what or f"queryable {key_expr}"), indirect=False)
         return self._own(self.session.declare_queryable(key_expr, cb))
 
-    #: publishers send each message at once (lowest latency for one loop); a node that publishes many messages
-    #: per tick (a fleet, a controller of many runs) lets Zenoh batch them instead: ~5x less CPU per message
+    #: publishers send each message at once (no batching). Measured on the project's 2-vCPU VM: batching
+    #: (express off) costs ~5x less CPU per put in a tight loop, but a fleet of 100 plants at 100 Hz then missed
+    #: 99.98 % of its deadlines (round trip p50 0.41 s) against 23 % express (7.4 ms): the batches wait
     express: bool = True
 
     def publisher(self, key: str):
@@ -249,7 +251,8 @@ class Node:
         return {n for _, n in missing}
 
     def wait_alive(self, pattern: str, want: set[tuple[str, str]], timeout: float,
-                   stop: threading.Event | None = None, hint: Callable[[set], str] | None = None) -> set[tuple[str, str]]:
+                   stop: threading.Event | None = None,
+                   hint: Callable[[set], str] | None = None) -> set[tuple[str, str]]:
         """Block until every ``(run, node)`` of ``want`` is alive (runs matching ``pattern``); return the missing.
 
         ``hint(missing)`` is logged once after :data:`NOBODY_HINT_S` seconds (or ``timeout`` if shorter).
@@ -348,22 +351,29 @@ class Node:
         return True
 
     def record(self, name: str, value: int) -> None:
-        """Record ``value`` (ns, >= 1) in the named histogram, created on first use (thread-safe)."""
+        """Record ``value`` (ns, >= 1) in the named histogram, created on first use (thread-safe, buffered)."""
         with self._hist_lock:
-            h = self.histograms.get(name)
-            if h is None:
+            r = self._recorders.get(name)
+            if r is None:
                 h = self.histograms[name] = metrics.new_histogram()
-            h.record_value(max(1, int(value)))
+                r = self._recorders[name] = metrics.BatchRecorder(h)
+            r.record(max(1, int(value)))
+
+    def _flush_histograms(self) -> None:
+        for r in self._recorders.values():
+            r.flush()
 
     def histogram_stats(self, name: str, scale: float = 1e-3) -> dict:
         """:func:`services.metrics.hist_stats` of one histogram (``{"count": 0}`` if none), thread-safe."""
         with self._hist_lock:
+            self._flush_histograms()
             h = self.histograms.get(name)
             return metrics.hist_stats(h, scale) if h is not None else {"count": 0}
 
     def base_stats(self) -> dict:
         """Statistics every node reports: events by kind and reason, histograms (us), its instance id."""
         with self._hist_lock:
+            self._flush_histograms()
             # durations in us; histograms of sizes (names ending in "_size") are reported by their node
             hists = {k: metrics.hist_stats(h) for k, h in sorted(self.histograms.items()) if not k.endswith("_size")}
         return {"events": self.events.summary(), "histograms_us": hists, "instance": self.instance}

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import json
 import math
+import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -199,11 +201,16 @@ class StateData:
     attempt: int = 0
     history: OutletHistory | None = None
     schema_version: int = SCHEMA_VERSION
+    #: grid: ``[x, u.ravel()]`` as one read-only view (the exact law's weights meet it in one sum); None otherwise
+    xu: np.ndarray | None = None
 
     @property
     def delay(self) -> np.ndarray | OutletHistory:
         """The delay state a backend takes as its third argument: the grid ``u`` or the :class:`OutletHistory`."""
-        return self.history if self.history is not None else self.u
+        if self.history is not None:
+            return self.history
+        assert self.u is not None, "a State carries a grid u or an outlet history"
+        return self.u
 
     @property
     def delay_kind(self) -> DelayStateKind:
@@ -256,24 +263,95 @@ def encode_state(run_id: str, seq: int, t: float, tau: np.ndarray, x: np.ndarray
         raise ValueError(f"state tau must have shape ({m},) like x, got {tau.shape}")
     if seq < 0 or send_mono_ns < 0 or send_wall_ns < 0:
         raise ValueError(f"seq and send times must be >= 0, got seq {seq}, mono {send_mono_ns}, wall {send_wall_ns}")
-    msg = pb.State(schema_version=SCHEMA_VERSION, run_id=run_id, seq=int(seq), t=float(t), n=m - 1,
-                   tau=tau.tobytes(), x=x.tobytes(), send_mono_ns=int(send_mono_ns), send_wall_ns=int(send_wall_ns),
-                   u_applied=float(u_applied), x_rms=_rms(x),
-                   last_rtt_ns=int(last_rtt_ns), final=bool(final), attempt=int(attempt))
+    # the protobuf wire format written directly (fields in number order, proto3 defaults omitted: byte for byte
+    # what the generated serializer writes, tested), with the parts that depend only on the run id and the grid
+    # built once
+    head, n_part, tau_tag, x_tag, u_tag, shape_part = _state_layout(run_id, m)
+    t = float(t)
+    parts = [head, _v(_F_SEQ, seq), _d(_F_T, t), n_part, tau_tag, tau.tobytes(), x_tag, x.tobytes()]
     if isinstance(u, OutletHistory):
         y = np.ascontiguousarray(u.y, dtype="<f8")
         if y.ndim != 1 or y.size < 2:
             raise ValueError(f"state history must have shape (H,) with H >= 2, got {y.shape}")
-        msg.history = y.tobytes()
-        msg.history_dt = float(u.dt)
-        msg.history_t0 = float(t) - (y.size - 1) * float(u.dt)
+        dt = float(u.dt)
+        tail: tuple[bytes, ...] = (_F_HISTORY + _varint(8 * y.size), y.tobytes(), _d(_F_HISTORY_DT, dt),
+                _d(_F_HISTORY_T0, t - (y.size - 1) * dt))
     else:
         u = np.ascontiguousarray(u, dtype="<f8")
         if u.shape != (m, m):
             raise ValueError(f"state u must have shape ({m}, {m}), got {u.shape}")
-        msg.u = u.tobytes()
-        msg.u_shape.extend((m, m))
-    return msg.SerializeToString()
+        parts += (u_tag, u.tobytes(), shape_part)
+        tail = ()
+    parts += (_v(_F_MONO, send_mono_ns), _v(_F_WALL, send_wall_ns), _d(_F_U_APPLIED, float(u_applied)),
+              _d(_F_X_RMS, _rms(x)), _v(_F_RTT, last_rtt_ns), _F_FINAL_TRUE if final else b"", _v(_F_ATTEMPT, attempt))
+    parts += tail
+    return b"".join(parts)
+
+
+# ----------------------------------------------------------------------------- the State's wire format
+_U64 = (1 << 64) - 1
+_SMALL_VARINTS = [bytes((i,)) for i in range(0x80)]
+_pack_d = struct.Struct("<d").pack
+
+
+def _varint(v: int) -> bytes:
+    """Base-128 varint of ``v`` (a negative int64 as its 10-byte two's complement)."""
+    if 0 <= v < 0x80:
+        return _SMALL_VARINTS[v]
+    v &= _U64
+    out = bytearray()
+    while v >= 0x80:
+        out.append((v & 0x7F) | 0x80)
+        v >>= 7
+    out.append(v)
+    return bytes(out)
+
+
+def _tag(name: str, wire_type: int) -> bytes:
+    """The tag of a State field, from the generated descriptor (number) and the wire type."""
+    return _varint((pb.State.DESCRIPTOR.fields_by_name[name].number << 3) | wire_type)
+
+
+_VARINT, _FIXED64, _LEN = 0, 1, 2
+_F_SV, _F_RUN, _F_SEQ, _F_T, _F_N = (_tag("schema_version", _VARINT), _tag("run_id", _LEN), _tag("seq", _VARINT),
+                                     _tag("t", _FIXED64), _tag("n", _VARINT))
+_F_TAU, _F_X, _F_U, _F_U_SHAPE = _tag("tau", _LEN), _tag("x", _LEN), _tag("u", _LEN), _tag("u_shape", _LEN)
+_F_MONO, _F_WALL, _F_U_APPLIED, _F_X_RMS = (_tag("send_mono_ns", _VARINT), _tag("send_wall_ns", _VARINT),
+                                            _tag("u_applied", _FIXED64), _tag("x_rms", _FIXED64))
+_F_RTT, _F_ATTEMPT = _tag("last_rtt_ns", _VARINT), _tag("attempt", _VARINT)
+_F_FINAL_TRUE = _tag("final", _VARINT) + b"\x01"
+_F_HISTORY, _F_HISTORY_DT, _F_HISTORY_T0 = (_tag("history", _LEN), _tag("history_dt", _FIXED64),
+                                            _tag("history_t0", _FIXED64))
+
+
+def _v(tag: bytes, value: int) -> bytes:
+    """A varint field; proto3 omits 0."""
+    return tag + _varint(value) if value else b""
+
+
+def _d(tag: bytes, value: float) -> bytes:
+    """A double field; proto3 omits +0.0 (-0.0 has another bit pattern and is written)."""
+    return tag + _pack_d(value) if (value != 0.0 or math.copysign(1.0, value) < 0) else b""
+
+
+_LAYOUTS: dict[tuple[str, int], tuple[bytes, ...]] = {}
+
+
+def _state_layout(run_id: str, m: int) -> tuple[bytes, ...]:
+    """The parts of a State's encoding that depend only on the run id and the grid (built once per pair)."""
+    lay = _LAYOUTS.get((run_id, m))
+    if lay is None:
+        if len(_LAYOUTS) > 4096:        # a fleet has one per plant; bound it all the same
+            _LAYOUTS.clear()
+        run = run_id.encode()
+        shape = _varint(m) * 2
+        lay = _LAYOUTS[(run_id, m)] = (
+            _F_SV + _varint(SCHEMA_VERSION) + (_F_RUN + _varint(len(run)) + run if run else b""),
+            _v(_F_N, m - 1),
+            _F_TAU + _varint(8 * m), _F_X + _varint(8 * m), _F_U + _varint(8 * m * m),
+            _F_U_SHAPE + _varint(len(shape)) + shape,
+        )
+    return lay
 
 
 def _rms(x: np.ndarray) -> float:
@@ -315,63 +393,107 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
         Not a State, wrong version / run / size / delay form, a negative time, or a non-finite value.
     """
     payload = _as_bytes(payload)
-    msg = _parse(pb.State, payload, "state")
-    seq = msg.seq
-    what = f"state seq {seq}"
-    _check_run(msg.run_id, run_id, what)
+    msg = _PB_STATE()
+    try:
+        msg.ParseFromString(payload)
+    except (DecodeError, TypeError) as exc:
+        raise SchemaError(f"state: payload ({len(payload)} bytes) is not a pide.v1.State protobuf: {exc}",
+                          Reason.NOT_PROTOBUF) from None
+    # the checks in the order they are documented; the message of a failure is built only when one fails
     nn = msg.n
-    if meta is not None:
-        n = meta.n if n is None else n
-    if nn < 1:
-        raise SchemaError(f"{what}: n = {nn}, must be >= 1", Reason.GRID_SIZE)
-    if n is not None and nn != n:
-        raise SchemaError(f"{what}: n = {nn}, this node expects n = {n}", Reason.GRID_SIZE)
+    if meta is not None and n is None:
+        n = meta.n
+    if (msg.schema_version not in READABLE_VERSIONS or (run_id is not None and msg.run_id != run_id) or nn < 1
+            or (n is not None and nn != n)):
+        _state_header_error(msg, run_id, n)
     m = nn + 1
-    tau_b, x_b = msg.tau, msg.x
+    tau_b, x_b, hist_bytes = msg.tau, msg.x, msg.history
     if len(tau_b) != 8 * m or len(x_b) != 8 * m:
-        raise SchemaError(f"{what}: tau has {len(tau_b) / 8:g} and x has {len(x_b) / 8:g} values, expected n+1 = {m}",
-                          Reason.ARRAY_SIZE)
-    hist_bytes = msg.history
+        raise SchemaError(f"state seq {msg.seq}: tau has {len(tau_b) / 8:g} and x has {len(x_b) / 8:g} values, "
+                          f"expected n+1 = {m}", Reason.ARRAY_SIZE)
     history = None
     if hist_bytes:
         if msg.u or len(msg.u_shape):
-            raise SchemaError(f"{what}: carries both a grid u and an outlet history", Reason.DELAY_STATE)
+            raise SchemaError(f"state seq {msg.seq}: carries both a grid u and an outlet history", Reason.DELAY_STATE)
         delay_b = hist_bytes
         dt = msg.history_dt
         if len(delay_b) & 7 or len(delay_b) < 16 or not (math.isfinite(dt) and dt > 0):
-            raise SchemaError(f"{what}: outlet history of {len(delay_b)} bytes with spacing {dt}: needs >= 2 float64 "
-                              f"samples and a positive spacing", Reason.ARRAY_SIZE)
+            raise SchemaError(f"state seq {msg.seq}: outlet history of {len(delay_b)} bytes with spacing {dt}: needs "
+                              f">= 2 float64 samples and a positive spacing", Reason.ARRAY_SIZE)
     else:
         delay_b = msg.u
-        if len(delay_b) != 8 * m * m:
-            if len(delay_b) & 7:
-                raise SchemaError(f"{what}: u has {len(delay_b)} bytes, not a whole number of float64 values",
-                                  Reason.ARRAY_SIZE)
-            raise SchemaError(f"{what}: u has {len(delay_b) // 8} values, expected (n+1)^2 = {m * m}",
-                              Reason.ARRAY_SIZE)
-        if list(msg.u_shape) != [m, m]:
-            raise SchemaError(f"{what}: u_shape {list(msg.u_shape)[:8]}, expected [{m}, {m}]", Reason.ARRAY_SIZE)
+        if len(delay_b) != 8 * m * m or msg.u_shape != _square(m):
+            _grid_error(msg, delay_b, m)
     # one buffer, one read-only float64 view, one sum: finite unless some value is NaN/inf (or the sum overflows
     # near 1e308); tau, x and the delay state are views into it
-    every = np.frombuffer(tau_b + x_b + delay_b, dtype="<f8")
+    every = _frombuffer(tau_b + x_b + delay_b, dtype="<f8")
     tau, x, rest = every[:m], every[m:2 * m], every[2 * m:]
-    if history is None and hist_bytes:
-        history = OutletHistory(rest, dt, t=msg.t)     # the newest sample is at the state's time
-    u = None if hist_bytes else rest.reshape(m, m)
+    t = msg.t
+    if hist_bytes:
+        history = OutletHistory(rest, dt, t=t)     # the newest sample is at the state's time
+        u = None
+    else:
+        u = rest.reshape(m, m)
     if meta is not None:
-        _check_state_form(meta, history, what)
-    if not math.isfinite(_add_reduce(every)):
-        _finite_array("tau", tau, what)
-        _finite_array("x", x, what)
-        _finite_array("history" if hist_bytes else "u", rest, what)
+        _check_state_form(meta, history, f"state seq {msg.seq}")
+    u_applied, x_rms, mono, wall, rtt = msg.u_applied, msg.x_rms, msg.send_mono_ns, msg.send_wall_ns, msg.last_rtt_ns
+    if (not _isfinite(_add_reduce(every) + t + u_applied + x_rms) or mono < 0 or wall < 0 or rtt < -1
+            or (history is not None and not _isfinite(msg.history_t0))):
+        _state_value_error(msg, tau, x, rest, history is not None)
+    return StateData(msg.run_id, msg.seq, t, nn, tau, x, u, mono, wall, u_applied, x_rms, rtt, msg.final, msg.attempt,
+                     history, msg.schema_version, every[m:] if u is not None else None)
+
+
+_PB_STATE = pb.State
+_frombuffer = np.frombuffer
+_isfinite = math.isfinite
+_SQUARES: dict[int, list[int]] = {}
+
+
+def _square(m: int) -> list[int]:
+    sq = _SQUARES.get(m)
+    if sq is None:
+        sq = _SQUARES[m] = [m, m]
+    return sq
+
+
+def _state_header_error(msg, run_id: str | None, n: int | None) -> None:
+    """Raise the SchemaError of the first failed header check of :func:`decode_state`."""
+    if msg.schema_version not in READABLE_VERSIONS:
+        raise SchemaError(f"state: schema_version {msg.schema_version}, expected {SCHEMA_VERSION}"
+                          + (" (field missing or payload of another type?)" if msg.schema_version == 0 else ""),
+                          Reason.SCHEMA_VERSION)
+    what = f"state seq {msg.seq}"
+    _check_run(msg.run_id, run_id, what)
+    if msg.n < 1:
+        raise SchemaError(f"{what}: n = {msg.n}, must be >= 1", Reason.GRID_SIZE)
+    raise SchemaError(f"{what}: n = {msg.n}, this node expects n = {n}", Reason.GRID_SIZE)
+
+
+def _grid_error(msg, delay_b: bytes, m: int) -> None:
+    what = f"state seq {msg.seq}"
+    if len(delay_b) & 7:
+        raise SchemaError(f"{what}: u has {len(delay_b)} bytes, not a whole number of float64 values",
+                          Reason.ARRAY_SIZE)
+    if len(delay_b) != 8 * m * m:
+        raise SchemaError(f"{what}: u has {len(delay_b) // 8} values, expected (n+1)^2 = {m * m}", Reason.ARRAY_SIZE)
+    raise SchemaError(f"{what}: u_shape {list(msg.u_shape)[:8]}, expected [{m}, {m}]", Reason.ARRAY_SIZE)
+
+
+def _state_value_error(msg, tau, x, rest, is_history: bool) -> None:
+    """Raise the SchemaError naming the non-finite value or the time out of range (the rare path); return when
+    every value is finite after all (only the one-sum check overflowed)."""
+    what = f"state seq {msg.seq}"
+    _finite_array("tau", tau, what)
+    _finite_array("x", x, what)
+    _finite_array("history" if is_history else "u", rest, what)
     _check_finite(what, t=msg.t, u_applied=msg.u_applied, x_rms=msg.x_rms)
-    if history is not None:
+    if is_history:
         _check_finite(what, history_t0=msg.history_t0)
     _check_times(what, send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns)
     if msg.last_rtt_ns < -1:
         raise SchemaError(f"{what}: last_rtt_ns = {msg.last_rtt_ns}, must be -1 or >= 0", Reason.OUT_OF_RANGE)
-    return StateData(msg.run_id, seq, msg.t, nn, tau, x, u, msg.send_mono_ns, msg.send_wall_ns, msg.u_applied,
-                     msg.x_rms, msg.last_rtt_ns, msg.final, msg.attempt, history, msg.schema_version)
+    # every value finite, only their sum overflowed (values near the float64 limit): a valid state
 
 
 def _check_state_form(meta: "MetaData", history: OutletHistory | None, what: str) -> None:
@@ -439,6 +561,20 @@ def decode_control(payload: bytes, *, run_id: str | None = None, require_finite:
         non-finite ``t`` or (``require_finite``, what the plant requires) a non-finite U.
     """
     msg = _parse(pb.Control, _as_bytes(payload), "control")
+    u, t, backend = msg.u, msg.t, msg.backend
+    if ((run_id is not None and msg.run_id != run_id) or (require_finite and not _isfinite(u)) or not _isfinite(t)
+            or not _CHUNK_NAME.fullmatch(backend) or msg.send_mono_ns < 0 or msg.send_wall_ns < 0
+            or msg.compute_ns < 0 or msg.state_send_mono_ns < 0 or msg.state_recv_mono_ns < 0 or msg.gain_solve_ns < 0):
+        _control_error(msg, run_id, require_finite)   # names the first failed check (the rare path)
+    return ControlData(msg.run_id, msg.seq, u, backend, msg.compute_ns, msg.send_mono_ns, msg.send_wall_ns,
+                       msg.state_send_mono_ns, t, msg.shadow, msg.gain_solve_ns, msg.state_recv_mono_ns,
+                       msg.state_latency_ns)
+
+
+_CHUNK_NAME = keys.CHUNK
+
+
+def _control_error(msg, run_id: str | None, require_finite: bool) -> None:
     what = f"control for seq {msg.seq} from backend {msg.backend[:40]!r}"
     _check_run(msg.run_id, run_id, what)
     if require_finite and not math.isfinite(msg.u):
@@ -448,9 +584,6 @@ def decode_control(payload: bytes, *, run_id: str | None = None, require_finite:
     _check_times(what, send_mono_ns=msg.send_mono_ns, send_wall_ns=msg.send_wall_ns, compute_ns=msg.compute_ns,
                  state_send_mono_ns=msg.state_send_mono_ns, state_recv_mono_ns=msg.state_recv_mono_ns,
                  gain_solve_ns=msg.gain_solve_ns)
-    return ControlData(msg.run_id, msg.seq, msg.u, msg.backend, msg.compute_ns, msg.send_mono_ns, msg.send_wall_ns,
-                       msg.state_send_mono_ns, msg.t, msg.shadow, msg.gain_solve_ns, msg.state_recv_mono_ns,
-                       msg.state_latency_ns)
 
 
 # ----------------------------------------------------------------------------- RunMeta
@@ -784,7 +917,7 @@ def decode_summary(payload: bytes, *, run_id: str | None = None) -> SummaryData:
 # ----------------------------------------------------------------------------- any message
 
 #: message type -> decoder that fully validates a payload of that type, as its consumers do
-DECODERS = {
+DECODERS: dict[str, Callable[[bytes], Any]] = {
     "pide.v1.State": decode_state,
     "pide.v1.Control": decode_control,
     "pide.v1.RunMeta": decode_meta,

@@ -33,8 +33,12 @@ import stat
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from services.enums import Role
+
+if TYPE_CHECKING:
+    from cryptography import x509
 
 #: roles that always get a certificate (the three nodes of a run)
 NODE_ROLES: tuple[str, ...] = (Role.PLANT.value, Role.CONTROLLER.value, Role.RECORDER.value)
@@ -88,7 +92,8 @@ class RoleFiles:
 def check_role(role: str) -> str:
     """Return ``role`` if it is a valid role name (lower-case letters, digits, ``_``, ``-``), else raise."""
     if not isinstance(role, str) or not _ROLE.fullmatch(role):
-        raise SecurityError(f"invalid role {role!r}: use lower-case letters, digits, '_' or '-', starting with a letter")
+        raise SecurityError(f"invalid role {role!r}: use lower-case letters, digits, '_' or '-', starting with a "
+                            f"letter")
     return role
 
 
@@ -348,7 +353,7 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
     return files
 
 
-def _certificates(files: RoleFiles) -> list[tuple[Path, object]]:
+def _certificates(files: RoleFiles) -> list[tuple[Path, x509.Certificate]]:
     """The CA, the role's certificate and the other role certificates of the set (same directory, same CA)."""
     from cryptography import x509
 
@@ -421,7 +426,8 @@ def load_policy(path: str | os.PathLike | None = None) -> dict:
     try:
         acl = json.loads(str(zenoh.Config.from_file(str(p))))["access_control"]
     except Exception as exc:
-        raise SecurityError(f"access-control policy {p}: not a valid Zenoh config: {str(exc).splitlines()[0]}") from None
+        first = str(exc).splitlines()[0]
+        raise SecurityError(f"access-control policy {p}: not a valid Zenoh config: {first}") from None
     if not acl.get("enabled") or acl.get("default_permission") != "deny":
         raise SecurityError(f"access-control policy {p}: must be enabled with default_permission 'deny'")
     return acl

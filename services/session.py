@@ -317,6 +317,7 @@ def make_config(opts: SessionOptions):
     if opts.tls_dir is not None:
         from services import security
 
+        assert opts.tls_role, "validate() refuses --tls without --tls-role"
         files = security.role_files(opts.tls_dir, opts.tls_role, allow_loose_keys=opts.tls_allow_loose_keys or None)
         security.apply(cfg, files, security.load_policy(opts.tls_acl))
     return cfg

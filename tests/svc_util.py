@@ -32,13 +32,14 @@ def peer(listen: list[str] | None = None, connect: list[str] | None = None):
     return open_session(SessionOptions(listen=list(listen or []), connect=list(connect or [])))
 
 
-def spawn(args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
-    """``python -m pide_cli ARGS`` with stdout+stderr to ``log``."""
+def spawn(args: list[str], log: Path, env: dict | None = None, cwd: Path | None = None) -> subprocess.Popen:
+    """``python -m pide_cli ARGS`` (in ``cwd``) with stdout+stderr to ``log``."""
     fh = open(log, "wb")
     e = single_threaded_env()
     if env:
         e.update(env)
-    p = subprocess.Popen([sys.executable, "-m", "pide_cli", *args], stdout=fh, stderr=subprocess.STDOUT, env=e)
+    p = subprocess.Popen([sys.executable, "-m", "pide_cli", *args], stdout=fh, stderr=subprocess.STDOUT, env=e,
+                         cwd=cwd)
     fh.close()
     return p
 

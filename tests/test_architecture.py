@@ -62,3 +62,25 @@ def test_the_architecture_map_lists_every_module_and_nothing_that_is_gone():
     modules = _modules()
     assert not sorted(modules - listed), f"modules missing from docs/ARCHITECTURE.md: {sorted(modules - listed)}"
     assert not sorted(listed - modules), f"docs/ARCHITECTURE.md lists modules that do not exist: {sorted(listed - modules)}"
+
+
+#: the packages ``ruff check`` covers (its settings: [tool.ruff] in pyproject.toml)
+LINTED = ("plant_sim", "controller", "recorder", "services", "pide", "pide_cli", "training")
+
+
+def test_ruff_check_passes_on_the_service_packages():
+    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", *LINTED], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
+
+
+def test_mypy_passes_on_the_service_packages():
+    """The files and settings are [tool.mypy] of pyproject.toml. The cache lives in the system's temporary
+    directory, one per checkout: a cold run takes ~25 s on 2 cores, a warm one ~1 s."""
+    import hashlib
+    import tempfile
+
+    cache = Path(tempfile.gettempdir()) / f"pide-mypy-cache-{hashlib.sha1(str(ROOT).encode()).hexdigest()[:12]}"
+    r = subprocess.run([sys.executable, "-m", "mypy", "--cache-dir", str(cache)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]

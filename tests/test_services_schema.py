@@ -327,3 +327,31 @@ def test_session_options_validation_and_config(tmp_path):
     add_session_args(p)
     o = SessionOptions(listen=["tcp/127.0.0.1:1"], connect=["tcp/127.0.0.1:2", "tcp/127.0.0.1:3"])
     assert options_from_args(p.parse_args(o.to_args())) == o
+
+
+def test_the_state_encoder_writes_exactly_what_the_generated_serializer_writes(rng):
+    """The hand-written State encoder (tags from the descriptor) is byte for byte the generated protobuf
+    encoding, for grids and histories, zero and negative-zero values, negative round trips, empty run ids."""
+    for trial in range(400):
+        n = int(rng.integers(1, 8))
+        m = n + 1
+        tau, x, u = rng.normal(size=m), rng.normal(size=m), rng.normal(size=(m, m))
+        if trial % 5 == 0:
+            x[:] = 0.0
+        kw = dict(u_applied=float(rng.choice([0.0, -0.0, 1.5])), last_rtt_ns=int(rng.choice([-1, 0, 5, -(1 << 40)])),
+                  final=bool(trial % 2), attempt=int(rng.choice([0, 1, 300])),
+                  send_mono_ns=int(rng.choice([0, 1, 1 << 62])), send_wall_ns=int(rng.choice([0, 1 << 61])))
+        seq, t = int(rng.choice([0, 1, 127, 128, 1 << 50])), float(rng.choice([0.0, -0.0, 0.35]))
+        run = str(rng.choice(["r", "fleet/p001", ""]))
+        delay = OutletHistory(rng.normal(size=int(rng.integers(2, 30))), 0.005) if trial % 3 == 0 else u
+        ref = pb.State(schema_version=3, run_id=run, seq=seq, t=t, n=n, tau=_f64(tau), x=_f64(x),
+                       send_mono_ns=kw["send_mono_ns"], send_wall_ns=kw["send_wall_ns"], u_applied=kw["u_applied"],
+                       x_rms=math.sqrt(float(np.dot(x, x)) / m), last_rtt_ns=kw["last_rtt_ns"], final=kw["final"],
+                       attempt=kw["attempt"])
+        if isinstance(delay, OutletHistory):
+            ref.history, ref.history_dt = _f64(delay.y), delay.dt
+            ref.history_t0 = t - (delay.y.size - 1) * delay.dt
+        else:
+            ref.u = _f64(u)
+            ref.u_shape.extend((m, m))
+        assert schema.encode_state(run, seq, t, tau, x, delay, **kw) == ref.SerializeToString(), trial

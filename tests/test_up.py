@@ -96,3 +96,24 @@ def test_up_shuts_everything_down_cleanly_on_sigterm(tmp_path):
     assert s["exit_codes"] == {"plant": 1, "controller": 0, "recorder": 0}
     assert 0 < s["steps"] < 80000 and s["lost"] == 0 and s["states_recorded"] == s["steps"] + 1
     assert read_run(s["mcap"]).complete
+
+
+def test_lost_is_unknown_not_zero_when_a_producer_never_sent_its_summary(tmp_path):
+    """A recording with the plant's summary but none of the controller: ``lost`` is None and named, not 0."""
+    from msg_util import record_run, summary
+
+    from pide_cli.up import format_summary, summarize
+
+    p = tmp_path / "r.mcap"
+    record_run(p, "r", steps=20)                       # plant summary only
+    s = summarize(p)
+    assert s["lost"] is None and s["lost_unknown_without"] == ["controller"]
+    assert "lost unknown (no summary from the controller)" in format_summary(s)
+    # with the controller's summary (it says 20 controls published, 20 are in the file) the loss is known: 0
+    log = record_run(tmp_path / "r2.mcap", "r", steps=20, finish=False)
+    log.write(keys.end("r", "controller"), "pide.v1.NodeSummary",
+              summary("r", "controller", published={keys.control("r"): 20}), log_time=10**18 + 10**7,
+              publish_time=10**18 + 10**7, sequence=0)
+    log.finish()
+    s2 = summarize(tmp_path / "r2.mcap")
+    assert s2["lost"] == 0 and s2["lost_unknown_without"] == []

@@ -19,8 +19,7 @@ from __future__ import annotations
 
 import importlib
 
-from controller.backends.base import (Backend, BackendBase, BackendEvent, BackendTelemetry,  # noqa: F401
-                                      check_batch, check_state)
+from controller.backends.base import Backend, BackendBase, BackendEvent, BackendTelemetry, check_batch, check_state  # noqa: F401
 
 #: backend name -> "module:factory"
 REGISTRY: dict[str, str] = {

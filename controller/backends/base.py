@@ -44,6 +44,9 @@ class BackendCapabilities:
         ``control_batch`` evaluates the rows together (one call is cheaper than a loop of ``control``).
     reports_solves : bool
         ``telemetry().solves`` counts every gain solve: a step solved gains exactly when it grew.
+    takes_decoded_state : bool
+        It has ``control_decoded(state)`` for a :class:`services.schema.StateData`, which the codec has
+        validated already (shapes, finiteness, the run's grid): the same U as ``control`` without the checks.
     """
 
     caches_gains: bool = False
@@ -51,6 +54,7 @@ class BackendCapabilities:
     warm_up: bool = True
     batched: bool = False
     reports_solves: bool = False
+    takes_decoded_state: bool = False
 
 
 @dataclass(frozen=True)
@@ -101,6 +105,13 @@ class Backend(Protocol):
         ...
 
 
+class DecodedStateBackend(Backend, Protocol):
+    """A backend that declares ``capabilities.takes_decoded_state``: it also answers a decoded State."""
+
+    def control_decoded(self, state) -> float:  # pragma: no cover
+        ...
+
+
 class BackendBase:
     """Defaults of the protocol: empty telemetry, an event queue, ``control_batch`` as a loop.
 
@@ -142,6 +153,9 @@ class BackendBase:
         return np.array([self.control(tau[b], x[b], u[b]) for b in range(tau.shape[0])], dtype=float)
 
 
+_add = np.add.reduce
+
+
 def check_state(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Validate shapes and finiteness; return float64 arrays ``tau (n+1,)``, ``x (n+1,)``, ``u (n+1, n+1)``.
 
@@ -154,7 +168,7 @@ def check_state(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     if tau.shape != (n + 1,) or x.shape != (n + 1,) or u.shape != (n + 1, n + 1) or not math.isfinite(
-            tau.sum() + x.sum() + u.sum()):
+            _add(tau) + _add(x) + _add(u.ravel())):
         # slow path, only to name what is wrong (a sum of finite values overflows only near 1e308)
         for name, arr, shape in (("tau", tau, (n + 1,)), ("x", x, (n + 1,)), ("u", u, (n + 1, n + 1))):
             if arr.shape != shape:

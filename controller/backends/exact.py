@@ -12,6 +12,7 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from typing import TypeVar, cast
 
 import numpy as np
 
@@ -20,6 +21,11 @@ from controller.gains import Gains, build_gains
 from controller.history_gains import HistoryGains, build_history_gains
 from pide.delay import DelayProfile
 from pide.delay_state import OutletHistory
+
+#: the history weights' cache key: (tau's float64 bytes, spacing dt [time units], length H)
+HistoryKey = tuple[bytes, float, int]
+_K = TypeVar("_K")
+_V = TypeVar("_V")
 
 
 class ExactBackend(BackendBase):
@@ -47,7 +53,7 @@ class ExactBackend(BackendBase):
 
     name = "exact"
     capabilities = BackendCapabilities(caches_gains=True, per_run_state=False, warm_up=True, batched=True,
-                                       reports_solves=True)
+                                       reports_solves=True, takes_decoded_state=True)
 
     def __init__(self, n: int = 20, c: Callable | None = None, f: Callable | None = None,
                  kernel_n: int | None = None, cache_size: int = 64):
@@ -56,16 +62,15 @@ class ExactBackend(BackendBase):
         self.kernel_n = kernel_n
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[bytes, Gains] = OrderedDict()
-        self._history_cache: OrderedDict[bytes, HistoryGains] = OrderedDict()
+        self._history_cache: OrderedDict[HistoryKey, HistoryGains] = OrderedDict()
         self._no_grid = np.zeros((self.n + 1, self.n + 1))
         self.solves = 0
         self.last_solve_s = 0.0
         # the grid gains of the delays seen in batches, stacked: row i holds one delay's w_x and W_u (flattened)
         self._slot: dict[bytes, int] = {}
-        self._stack_x = np.empty((0, self.n + 1))
-        self._stack_u = np.empty((0, (self.n + 1) ** 2))
+        self._stacked = np.empty((0, self.n + 1 + (self.n + 1) ** 2))
 
-    def _remember(self, cache: OrderedDict, key: bytes, value):
+    def _remember(self, cache: OrderedDict[_K, _V], key: _K, value: _V) -> _V:
         cache[key] = value
         if len(cache) > self.cache_size:
             cache.popitem(last=False)
@@ -101,14 +106,14 @@ class ExactBackend(BackendBase):
             If tau is not in D (the message names the condition and where).
         """
         tau_key = np.ascontiguousarray(tau, dtype=float).tobytes()
-        key = (tau_key, float(dt), int(length))
+        key: HistoryKey = (tau_key, float(dt), int(length))
         g = self._history_cache.get(key)
         if g is not None:
             self._history_cache.move_to_end(key)
             return g
         return self._build_history_gains(tau, tau_key, key, dt, length)
 
-    def _build_history_gains(self, tau, tau_key: bytes, key: tuple, dt: float, length: int) -> HistoryGains:
+    def _build_history_gains(self, tau, tau_key: bytes, key: HistoryKey, dt: float, length: int) -> HistoryGains:
         t0 = time.perf_counter()
         grid = self._cache.get(tau_key)
         if grid is not None:
@@ -138,14 +143,14 @@ class ExactBackend(BackendBase):
         if (tau.shape != (n1,) or x.shape != (n1,) or not isinstance(y, np.ndarray) or y.ndim != 1
                 or not math.isfinite(tau.sum() + x.sum() + y.sum())):
             tau, x = self._check_history(tau, x, history)  # raises, naming what is wrong
-        key = (tau.tobytes(), history.dt, y.shape[0])
+        key: HistoryKey = (tau.tobytes(), history.dt, y.shape[0])
         g = self._history_cache.get(key)
         if g is None:
             tau, x = self._check_history(tau, x, history)
             g = self._build_history_gains(tau, key[0], key, float(history.dt), y.shape[0])
         else:
             self._history_cache.move_to_end(key)
-        return g.control(x, y, history.t)
+        return g.control(x, y, cast(float | None, history.t))   # one state's history: t is a scalar
 
     def control(self, tau, x, u) -> float:
         """U for one sampled state; ``u`` the grid or an :class:`~pide.delay_state.OutletHistory` of shape (H,).
@@ -156,6 +161,22 @@ class ExactBackend(BackendBase):
             return self._history_control(tau, x, u)
         tau, x, u = check_state(self.n, tau, x, u)
         return self.gains(tau).control(x, u)
+
+    def control_decoded(self, state) -> float:
+        """U for a decoded State (:class:`services.schema.StateData`, validated by the codec): no second check.
+
+        The grid state's ``xu`` (x and u in one view) meets the stacked weights in one sum; the same U as
+        :meth:`control`, bit for bit.
+        """
+        if state.history is not None:
+            return self._history_control(state.tau, state.x, state.history)
+        key = state.tau.tobytes()
+        g = self._cache.get(key)
+        if g is None:
+            g = self.gains(state.tau)
+        else:
+            self._cache.move_to_end(key)
+        return g.control_xu(state.xu)
 
     def control_batch(self, tau, x, u) -> np.ndarray:
         """U for B states (rows), shape (B,); gains per row's delay from the cache.
@@ -177,9 +198,10 @@ class ExactBackend(BackendBase):
         B = tau.shape[0]
         if rows is None:     # more distinct delays in one batch than the stack holds: one by one
             return np.array([self.gains(tau[b]).control(x[b], u[b]) for b in range(B)])
-        # one gather of the stacked gains and two row-wise sums of products for the whole batch, summed exactly as
+        # one gather of the stacked gains and one row-wise sum of products for the whole batch, summed exactly as
         # Gains.control sums one state (bit for bit the same U per row)
-        return (self._stack_x[rows] * x).sum(axis=1) + (self._stack_u[rows] * u.reshape(B, -1)).sum(axis=1)
+        xu = np.concatenate((x, u.reshape(B, -1)), axis=1)
+        return (self._stacked[rows] * xu).sum(axis=1)
 
     def _rows(self, tau: np.ndarray) -> np.ndarray | None:
         """The stack rows of the delays ``tau`` (B, n+1), building and stacking the gains of new ones.
@@ -205,13 +227,11 @@ class ExactBackend(BackendBase):
     def _stack(self, key: bytes, g: Gains) -> int:
         """Put ``g`` into the next row of the stack (grown by doubling up to ``cache_size`` rows)."""
         i = len(self._slot)
-        if i >= self._stack_x.shape[0]:
-            grow = min(self.cache_size, max(8, 2 * self._stack_x.shape[0]))
-            self._stack_x = np.concatenate([self._stack_x, np.empty((grow - self._stack_x.shape[0], self.n + 1))])
-            self._stack_u = np.concatenate([self._stack_u, np.empty((grow - self._stack_u.shape[0],
-                                                                     (self.n + 1) ** 2))])
-        self._stack_x[i] = g.w_x
-        self._stack_u[i] = g.W_u.ravel()
+        if i >= self._stacked.shape[0]:
+            grow = min(self.cache_size, max(8, 2 * self._stacked.shape[0]))
+            self._stacked = np.concatenate([self._stacked, np.empty((grow - self._stacked.shape[0],
+                                                                     self._stacked.shape[1]))])
+        self._stacked[i] = g.w_xu
         self._slot[key] = i
         return i
 

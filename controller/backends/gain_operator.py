@@ -156,7 +156,7 @@ class GainOperatorBackend(LearnedBackend):
             pred = self.predict_flat_batch(tau[list(uniq.values())])
             self._last_solve_s = time.perf_counter() - t0
             self._solves += len(uniq)
-            for k, g in zip(uniq, pred):
+            for k, g in zip(uniq, pred, strict=True):
                 self._cache[k] = g
         out = np.stack([self._cache[k] for k in keys])
         for k in keys:

@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import asdict, dataclass
+from typing import cast
 
 import numpy as np
 
@@ -209,7 +210,9 @@ class GuardedBackend(BackendBase):
         """The fallback's U: the history law when the state has a history, else the grid law."""
         if history is None:
             return self.exact.gains(exact_tau).control(x, u)
-        return self.exact.history_gains(exact_tau, history.dt, history.length).control(x, history.y, history.t)
+        # one loop's history (y of shape (H,)): its t is a scalar
+        t = cast(float | None, history.t)
+        return self.exact.history_gains(exact_tau, history.dt, history.length).control(x, history.y, t)
 
     # ------------------------------------------------------------------ one step of one loop
     def _step(self, row: int, tau, x, u, U_learned: float | None, learned_fn,
@@ -309,7 +312,7 @@ class GuardedBackend(BackendBase):
                 vals = self.learned.control_batch(tau[need], x[need], u[need] if hist is None else row_history(need))
             except ValueError:
                 vals = [_safe(self.learned.control, tau[b], x[b], given(b)) for b in need]
-            pred = {b: float(v) for b, v in zip(need, vals)}
+            pred = {b: float(v) for b, v in zip(need, vals, strict=True)}
         out = np.empty(B)
         for b in range(B):
             out[b] = self._step(b, tau[b], x[b], u[b], pred.get(b),

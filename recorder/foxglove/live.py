@@ -42,10 +42,14 @@ import socket
 import threading
 import time
 from collections import deque
+from typing import TYPE_CHECKING
 
 from recorder.foxglove.views import RunView, ViewMessage, view_channels
 from services import keys, schema
 from services.enums import NodeName
+
+if TYPE_CHECKING:
+    from foxglove import Channel
 
 #: raw samples buffered for the bridge thread (at 1 kHz x 3 keys: over a second)
 QUEUE_SIZE = 4096
@@ -166,7 +170,7 @@ class LiveView:
         # before the server starts: a viewer is then advertised them as it connects, which cannot race (module doc)
         self._view_channels = {c.topic: self._new_channel(c.topic, c.schema_name, c.schema_encoding, c.schema_data,
                                                           c.message_encoding) for c in view_channels()}
-        self._raw_channels: dict[str, object] = {}   # created by the bridge thread only (and below)
+        self._raw_channels: dict[str, Channel] = {}   # created by the bridge thread only (and below)
         if run is not None:
             # the run's main keys are known now: created before the server starts, a viewer that connects
             # early is never refused them (module docstring: the SDK's advertise/subscribe race)
@@ -302,7 +306,7 @@ class LiveView:
                 self._stop.wait(POLL_S)
 
     def _new_channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
-                     message_encoding: str, metadata: dict | None = None):
+                     message_encoding: str, metadata: dict | None = None) -> Channel:
         fg = self._fg
         return fg.Channel(topic, schema=fg.Schema(name=schema_name, encoding=schema_encoding, data=schema_data),
                           message_encoding=message_encoding, context=self._ctx, metadata=metadata)

@@ -40,12 +40,16 @@ import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pide.norms import l2_norm
 from services import keys, schema
 from services.enums import NodeName, Reason
+
+if TYPE_CHECKING:
+    from foxglove import Schema
 
 PROFILE = "/pide/view/profile"
 WATERFALL = "/pide/view/waterfall"
@@ -281,7 +285,7 @@ class RunView:
         self._dirty = {PROFILE: False, CONTROL: False, NORM: False, TIMING: False, WATERFALL: False}
         self._last = {PROFILE: -math.inf, CONTROL: -math.inf, NORM: -math.inf, TIMING: -math.inf,
                       WATERFALL: -math.inf}
-        self._image_schema = None
+        self._image_schema: Schema | None = None
 
     # ------------------------------------------------------------------ input
     def feed(self, key: str, data: bytes, log_time: int) -> bool:
@@ -327,6 +331,7 @@ class RunView:
         elif kind == "control":
             self._on_control(schema.decode_control(data, run_id=run, require_finite=True), log_time)
         elif kind == "shadow":
+            assert detail is not None   # keys.parse: a shadow key names its backend
             self.shadows[detail] = schema.decode_control(data, run_id=run, require_finite=True)
             self._dirty[CONTROL] = True
         elif kind == "meta":
@@ -457,8 +462,9 @@ class RunView:
         U = _num(c.u) if c is not None else None
         U_sh = shadows[first] if first is not None else None
         # the difference only when both answer the same state
-        same = first is not None and c is not None and self.shadows[first].seq == c.seq
-        diff = _num(c.u - self.shadows[first].u) if same else None
+        diff = None
+        if first is not None and c is not None and self.shadows[first].seq == c.seq:
+            diff = _num(c.u - self.shadows[first].u)
         return _json(CONTROL, {"seq": ref.seq, "t": _num(ref.t), "U": U, "backend": c.backend if c else "",
                                "U_shadow": U_sh, "shadow_backend": first or "", "U_minus_shadow": diff,
                                "shadows": shadows}, self.control_time)
