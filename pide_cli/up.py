@@ -24,8 +24,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from controller.backends import available, make_backend
 from controller.options import add_guard_arg, backend_options, check_backend_flags
 from pide.cli_args import add_scenario_args, scenario_from_args
@@ -33,6 +31,7 @@ from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
 from pide_cli.warnings import settle_warnings
 from plant_sim.node import add_run_args, settings_from_args
+from recorder.compare import control_difference
 from recorder.mcapfile import read_run
 from recorder.node import output_path
 from services import keys, schema
@@ -178,9 +177,7 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
     shadows = {}
     by_seq = {c.seq: c.u for c in controls}
     for b in log.shadow_backends():
-        d = [abs(by_seq[c.seq] - c.u) for c in log.controls(b) if c.seq in by_seq]
-        shadows[b] = {"compared": len(d), "max_abs_diff": float(max(d)) if d else None,
-                      "rms_diff": float(np.sqrt(np.mean(np.square(d)))) if d else None}
+        shadows[b] = control_difference(by_seq, {c.seq: c.u for c in log.controls(b)})
     out["shadow"] = shadows
     out["max_abs_U_minus_shadow"] = max((v["max_abs_diff"] for v in shadows.values()
                                          if v["max_abs_diff"] is not None), default=None)

@@ -31,12 +31,11 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from controller.backends import available, make_backend
 from controller.options import backend_options
 from pide.errors import InputError, PideError
 from pide.jsonable import dumps as json_dumps
+from recorder.compare import control_difference
 from recorder.mcapfile import read_run
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeName, NodeStatus, Role, RunMode
@@ -72,13 +71,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_session_args(parser)
 
 
-def _diff(a: dict[int, float], b: dict[int, float]) -> dict:
-    common = sorted(set(a) & set(b))
-    d = np.array([a[k] - b[k] for k in common])
-    return {"compared": len(common), "max_abs_diff": float(np.abs(d).max()) if d.size else None,
-            "rms_diff": float(np.sqrt(np.mean(d**2))) if d.size else None}
-
-
 def _readable(log) -> tuple[list, schema.MetaData]:
     """The recorded states (one per seq, the last publication) and metadata, or InputError saying what is missing."""
     states = {s.seq: s for s in log.states()}
@@ -112,9 +104,11 @@ def offline(log, backend: str, checkpoint: str | None) -> dict:
     recorded = {c.seq: c.u for c in controls}
     out = {"mcap": log.path, "mode": "offline", "backend": backend, "states": len(states), "evaluated": len(ours),
            "rejected": len(rejected), "rejections": rejected[:10], "eval_wall_s": wall,
-           "vs_recorded": _diff(ours, recorded), "recorded_backend": controls[0].backend if controls else None,
+           "vs_recorded": control_difference(ours, recorded),
+           "recorded_backend": controls[0].backend if controls else None,
            "file_complete": log.complete, "file_error": log.error, "bad_samples": log.bad}
-    out["vs_shadow"] = {sb: _diff(ours, {c.seq: c.u for c in log.controls(sb)}) for sb in log.shadow_backends()}
+    out["vs_shadow"] = {sb: control_difference(ours, {c.seq: c.u for c in log.controls(sb)})
+                        for sb in log.shadow_backends()}
     return out
 
 
@@ -228,7 +222,8 @@ class ReplayNode(Node):
         recorded = {c.seq: c.u for c in self.rec.controls()}
         out = {"mcap": self.rec.path, "mode": "bus", "run": run, "rate": self.rate, "states_sent": len(sent),
                "answers_expected": expected, "answered": len(got), "bad_answers": bad,
-               "answers_to_other_states": foreign, "send_wall_s": wall, "vs_recorded": _diff(got, recorded),
+               "answers_to_other_states": foreign, "send_wall_s": wall,
+               "vs_recorded": control_difference(got, recorded),
                "file_complete": self.rec.complete, "file_error": self.rec.error}
         if self.human:
             _print_human(out, self.rec, offline_mode=False)

@@ -33,6 +33,7 @@ import numpy as np
 from pide.errors import InputError, PideError
 from pide.norms import l2_norm
 from pide.paths import create_exclusive, output_dir
+from recorder.compare import control_difference
 from recorder.mcapfile import read_run
 from services.enums import NodeName
 
@@ -90,14 +91,6 @@ def norm_of(x: np.ndarray) -> float:
         return scale
     with np.errstate(over="ignore"):
         return float(scale * l2_norm(x / scale))
-
-
-def _rms(a: np.ndarray) -> float:
-    """Root mean square of finite values, scaled so that values near 1e308 do not overflow."""
-    scale = float(np.max(np.abs(a)))
-    if scale == 0.0:
-        return 0.0
-    return scale * float(np.sqrt(np.mean((a / scale) ** 2)))
 
 
 def run_id(log) -> str:
@@ -160,12 +153,11 @@ def build_report(log) -> dict:
         fin = u[np.isfinite(u)]
         rep["backends"][name] = {"count": int(u.size), "non_finite": int(u.size - fin.size),
                                  "U_max_abs": float(np.abs(fin).max()) if fin.size else None}
+    applied = {c.seq: c.u for c in controls}
     for b in log.shadow_backends():
-        _, d = applied_minus_shadow(controls, log.controls(b))
-        fin = d[np.isfinite(d)]
-        rep["applied_minus_shadow"][b] = {"count": int(d.size),
-                                          "max_abs": float(np.abs(fin).max()) if fin.size else None,
-                                          "rms": _rms(fin) if fin.size else None}
+        diff = control_difference(applied, {c.seq: c.u for c in log.controls(b)})
+        rep["applied_minus_shadow"][b] = {"count": diff["compared"], "max_abs": diff["max_abs_diff"],
+                                          "rms": diff["rms_diff"]}
     rep["file_error"] = log.error
     rep["damaged_chunks"] = [{"index": c.index, "offset": c.offset, "messages": c.messages, "error": c.error}
                              for c in log.damaged_chunks]

@@ -346,6 +346,9 @@ def _busy(ep: str) -> bool:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     try:
         with socket.socket(family, socket.SOCK_STREAM) as s:
+            # as Zenoh's listener does: connections of a listener that just exited (TIME_WAIT) do not make the
+            # port busy, a listening socket does
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind((host, int(m["port"])))
     except OSError as exc:
         return exc.errno == 98   # EADDRINUSE (other errors, e.g. an address not on this host, are Zenoh's to say)

@@ -115,3 +115,24 @@ def test_a_busy_port_is_one_line_and_exit_2(tmp_path, node):
     assert len(lines) == 1 and "already in use" in lines[0] and f"127.0.0.1:{port}" in lines[0], text
     assert ".rs:" not in text and "Traceback" not in text
     assert not (tmp_path / "r.mcap").exists()          # a recorder that did not start leaves no file
+
+
+def test_a_port_whose_listener_just_exited_is_free_again(tmp_path):
+    """A router restarted on its port (connections of the old one in TIME_WAIT) listens there again: the busy-port
+    check sees a listening socket, not the closed connections an exited listener leaves behind."""
+    (port,) = ports(1)
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.1", port))
+    srv.listen()
+    cli = socket.create_connection(("127.0.0.1", port))
+    conn, _ = srv.accept()
+    conn.close()          # the listener's side closes first: its end of the connection stays in TIME_WAIT
+    srv.close()
+    time.sleep(0.05)
+    cli.close()
+    s, opts = open_node_session(SessionOptions(listen=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        assert opts.listen == [f"tcp/127.0.0.1:{port}"]
+    finally:
+        s.close()

@@ -148,10 +148,23 @@ def test_router_restart_with_every_node_a_client_recovers(tmp_path):
         r2 = spawn(router_args, tmp_path / "router2.log")
         assert finish(plant, 60) == 0, (tmp_path / "plant.log").read_text()[-2000:]
         time.sleep(0.5)
-        for p in (ctl, rec):
-            p.send_signal(signal.SIGINT)
+        # the controller first, so that its summary (what it published) reaches the recorder before it stops: a
+        # client of the same router sees the summary when the router forwards it to the recorder too
+        seen = []
+        watcher = open_session(SessionOptions(mode="client", connect=[ep(port)]))
+        try:
+            sub = watcher.declare_subscriber(keys.end(run, "controller"), lambda smp: seen.append(1))
+            time.sleep(0.3)      # the subscription reaches the router before the summary is sent
+            ctl.send_signal(signal.SIGINT)
+            assert finish(ctl, 20) == 0
+            wait_until(lambda: seen, 10, "the controller's summary on the router")
+            time.sleep(0.2)
+            sub.undeclare()
+        finally:
+            watcher.close()
+        rec.send_signal(signal.SIGINT)
         # the states published while the router was down never reached the recorder: it says so (exit 1)
-        assert finish(ctl, 20) == 0 and finish(rec, 30) == 1
+        assert finish(rec, 30) == 1
         assert "message(s) lost" in (tmp_path / "rec.log").read_text()
     finally:
         for p in (*procs, r1, r2):
