@@ -64,13 +64,13 @@ def main() -> int:
             keep(point(b, int(n), float(hz), args.seconds, args.replicas))
         if args.sweep:
             best = None
-            for n, hz in [(10, 100), (25, 100), (50, 100), (100, 100), (100, 200), (200, 100), (100, 400),
+            for n, hz in [(5, 100), (10, 100), (25, 100), (50, 100), (100, 100), (100, 200), (200, 100), (100, 400),
                           (200, 200), (400, 100)]:
                 r = point(b, n, hz, min(args.seconds, 60.0), args.replicas)
                 keep(r)
                 if r["holds"] and (best is None or n * hz > best[0] * best[1]):
                     best = (n, hz)
-                elif not r["holds"] and n * hz > 10 * 100:
+                elif not r["holds"] and n * hz > 5 * 100:
                     break
             out["largest"][b] = {"plants": best[0], "rate_hz": best[1], "states_per_s": best[0] * best[1]} \
                 if best else None

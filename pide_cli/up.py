@@ -31,6 +31,7 @@ from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
 from pide_cli.warnings import settle_warnings
 from plant_sim.node import add_run_args, settings_from_args
+from recorder.accounting import loss
 from recorder.compare import control_difference
 from recorder.mcapfile import read_run
 from recorder.node import output_path
@@ -137,16 +138,9 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
     states = log.states()
     controls = log.controls()
     topics = log.topics()
-    published: dict[str, int] = {}
-    for s in summ.values():
-        if s.node == "recorder":
-            continue
-        for k, v in s.published.items():
-            published[k] = published.get(k, 0) + v
-    recorded = {k: topics.get(k, 0) for k in published}
-    lost = {k: published[k] - recorded[k] for k in published}
     # a producer whose summary never arrived did not say what it published: the loss is unknown, not 0
-    unsummarized = sorted(n for n in (NodeName.PLANT.value, NodeName.CONTROLLER.value) if n not in summ)
+    unsummarized = [n for n in (NodeName.PLANT.value, NodeName.CONTROLLER.value) if n not in summ]
+    acc = loss((s.published for s in summ.values() if s.node != NodeName.RECORDER), topics, unsummarized)
     out: dict = {
         "mcap": str(mcap_path), "file_complete": log.complete,
         "status": plant.status.value if plant else "no plant summary recorded",
@@ -154,9 +148,8 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
         "node_status": {n: {"status": sm.status.value, "reason": sm.reason} for n, sm in summ.items()},
         "steps": plant.steps if plant else 0,
         "states_recorded": len(states), "controls_recorded": len(controls),
-        "published": sum(published.values()), "recorded": sum(recorded.values()),
-        "lost": None if unsummarized else int(sum(max(0, v) for v in lost.values())),
-        "lost_unknown_without": unsummarized, "lost_by_key": {k: v for k, v in lost.items() if v},
+        "published": acc["published_total"], "recorded": acc["recorded_total"], "lost": acc["lost_total"],
+        "lost_unknown_without": acc["summaries_missing"], "lost_by_key": {k: v for k, v in acc["lost"].items() if v},
         "messages_in_file": sum(topics.values()),
     }
     if plant:

@@ -27,11 +27,20 @@ from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
 from services.node import Node, NodeResult
 
-__all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "SUMMARY_GRACE_S", "GROUP_SIZE"]
+__all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "SUMMARY_GRACE_S", "SUMMARY_WAIT_MAX_S", "GROUP_SIZE", "PHASES",
+           "group_size_for"]
 
-#: plants ticked together (one array operation, their states published back to back); groups are spread over
-#: the period, so the controller gets bursts of at most this many states
+#: the most plants ticked together (one array operation, their states published back to back); groups are
+#: spread over the period, so the controller gets bursts of at most this many states
 GROUP_SIZE = 10
+#: a fleet has about this many tick phases per period: small fleets tick one plant per phase (no burst to wait
+#: behind), large ones group up to GROUP_SIZE plants per phase (fewer, cheaper ticks)
+PHASES = 10
+
+
+def group_size_for(plants: int) -> int:
+    """Plants per tick group for a fleet of ``plants``: ``ceil(plants / PHASES)``, between 1 and GROUP_SIZE."""
+    return max(1, min(GROUP_SIZE, -(-plants // PHASES)))
 
 
 @dataclass
@@ -72,8 +81,10 @@ class TickGroup:
             if self.active[i]:
                 self.active[i] = r.realtime_publish(k, float(U[i]), self.batch.observe(i))
         return any(self.active)
-#: how long the fleet waits for the controller's summaries after its runs ended [s]
+#: how long the fleet waits for the controllers' next summary after its runs ended or the last one came [s]
 SUMMARY_GRACE_S = 3.0
+#: the longest it waits for them in all [s]
+SUMMARY_WAIT_MAX_S = 30.0
 
 
 def fleet_scenarios(count: int, seed: int, family: str = "both", T: float = 15.0, n: int = 20):
@@ -110,15 +121,18 @@ class FleetNode(Node):
         Fallback hold of every plant [s].
     wait_timeout_s : float
         How long :meth:`serve` waits for a controller to serve every run first [s] (0: not at all).
+    group_size : int, optional
+        Plants per tick group (default :func:`group_size_for` the fleet's size).
     clock, log, bus :
         As for :class:`services.node.Node` (the clock's ``sleep`` paces the ticks).
     """
 
 
     def __init__(self, session, scenarios, prefix: str = "fleet", rate_hz: float = 100.0, hold_s: float = 0.25, *,
-                 wait_timeout_s: float = 0.0, group_size: int = GROUP_SIZE, clock=None, log=None, bus=None):
+                 wait_timeout_s: float = 0.0, group_size: int | None = None, clock=None, log=None, bus=None):
         super().__init__(session, NodeName.PLANT, log=log, clock=clock, bus=bus)
         keys.check_run(prefix)
+        group_size = group_size_for(len(scenarios)) if group_size is None else group_size
         if group_size < 1:
             raise ValueError(f"group size must be >= 1, got {group_size}")
         width = max(3, len(str(len(scenarios) - 1)))
@@ -131,6 +145,7 @@ class FleetNode(Node):
         # (run, replica name or "") -> the controller's summary of the run; replicas each send their own
         self.controller_summaries: dict[tuple[str, str], schema.SummaryData] = {}
         self._summaries_cond = threading.Condition()
+        self._last_summary_ns = 0
 
     def _group(self, scenarios, prefix: str, width: int, group_size: int) -> list[TickGroup]:
         """Tick groups of at most ``group_size`` plants; upwind plants of one batch key share an array batch."""
@@ -161,6 +176,7 @@ class FleetNode(Node):
                 return
             with self._summaries_cond:
                 self.controller_summaries[(run, str(s.stats.get("replica") or ""))] = s
+                self._last_summary_ns = self.clock()
                 self._summaries_cond.notify_all()
 
         self.subscribe(keys.end(f"{self.prefix}/*", NodeName.CONTROLLER), on_summary, "controller summaries")
@@ -187,6 +203,21 @@ class FleetNode(Node):
                                   f"after {self.wait_timeout_s} s (e.g. {missing[0]}); start one with: pide controller "
                                   f"--runs '{self.prefix}/*'{hint}")
         return self.tick_all(stop)
+
+    def wait_for_summaries(self, runs: int) -> dict:
+        """The controllers' summaries once every run has one, or when none arrived for :data:`SUMMARY_GRACE_S`
+        (a controller that keeps serving sends none; a busy one sends its runs' one after the other), at most
+        :data:`SUMMARY_WAIT_MAX_S` after the runs ended."""
+        t_end = self.clock()
+        with self._summaries_cond:
+            while True:
+                have = len({run for run, _ in self.controller_summaries})
+                now = self.clock()
+                last = max(t_end, self._last_summary_ns)
+                remaining = min(last + SUMMARY_GRACE_S * 1e9, t_end + SUMMARY_WAIT_MAX_S * 1e9) - now
+                if have >= runs or remaining <= 0:
+                    return dict(self.controller_summaries)
+                self._summaries_cond.wait(min(remaining / 1e9, 0.25))
 
     def tick_all(self, stop: threading.Event | None = None) -> NodeResult:
         """Tick every group to its T (the groups' phases spread over the period); publish each run's summary."""
@@ -222,10 +253,7 @@ class FleetNode(Node):
         if diverged and status is NodeStatus.OK:
             status = NodeStatus.DIVERGED
             reason = f"{len(diverged)} of {N} runs diverged (e.g. {diverged[0][0]}: {diverged[0][1]})"
-        with self._summaries_cond:
-            self._summaries_cond.wait_for(lambda: len({run for run, _ in self.controller_summaries}) >= N,
-                                          timeout=SUMMARY_GRACE_S)
-            summaries = dict(self.controller_summaries)
+        summaries = self.wait_for_summaries(N)
         lost: int | None = 0
         published = 0
         for r in self.runs:

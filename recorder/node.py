@@ -41,6 +41,7 @@ from pathlib import Path
 
 from pide.errors import InputError, PideError, RecordingError
 from pide.paths import create_exclusive, create_unique, output_dir
+from recorder.accounting import loss
 from recorder.mcapfile import McapLog, RejectedChannel
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
@@ -299,11 +300,6 @@ class Recorder(Node):
         not recorded here).
         """
         recorded = dict(self.mcap.counts)
-        published: dict[str, int] = {}
-        for s in self.summaries.values():
-            for k, v in s.published.items():
-                published[k] = published.get(k, 0) + v
-        lost = {k: max(0, v - recorded.get(k, 0)) for k, v in published.items()}
         producers_seen = {n for n in _PRODUCERS if n in self.alive_seen}
         for k in recorded:
             kind = keys.parse(k)[1]
@@ -311,13 +307,14 @@ class Recorder(Node):
                 producers_seen.add(NodeName.PLANT)
             elif kind in ("control", "shadow"):
                 producers_seen.add(NodeName.CONTROLLER)
-        missing = sorted(str(n) for n in producers_seen if n not in self.summaries)
+        acc = loss((s.published for s in self.summaries.values()), recorded,
+                   (n for n in producers_seen if n not in self.summaries), unknown=self.joined_late)
         return {
-            "recorded": recorded, "published": published, "lost": lost,
+            "recorded": recorded, "published": acc["published"], "lost": acc["lost"],
             "recorded_total": sum(recorded.values()),
-            "published_total": sum(published.values()),
-            "lost_total": None if missing or self.joined_late else sum(lost.values()),
-            "summaries_from": sorted(self.summaries), "summaries_missing": missing,
+            "published_total": acc["published_total"],
+            "lost_total": acc["lost_total"],
+            "summaries_from": sorted(self.summaries), "summaries_missing": acc["summaries_missing"],
             "joined_at_seq": self.first_state_seq if self.joined_late else None,
             "rejected": self.rejected, "rejected_kept": self.rejected_channel.count,
             "dropped_queue_full": self.dropped, "other_runs_ignored": self.other_runs,

@@ -116,3 +116,54 @@ class EventBook:
                                 for name, r in sorted(reasons.items())},
                 }
             return out
+
+
+#: event lines a node logs at once, then per second, whatever the kind and run (:class:`LineBudget`)
+DEFAULT_LINE_BURST = 50
+DEFAULT_LINE_RATE_PER_S = 10.0
+
+
+class LineBudget:
+    """One token bucket for the log lines of a node's events, over all kinds and runs (thread-safe).
+
+    A fleet of 100 plants starting together, or a flood, would otherwise write thousands of lines a second
+    (each run's events are rate-limited by its own :class:`EventBook`, the node's log by nothing). Lines
+    over the budget are only counted: the events themselves are still counted in their books and published
+    on the bus as those books allow. The next line logged says how many were left out before it.
+
+    Parameters
+    ----------
+    burst : int
+        Lines that may be logged back to back.
+    rate_per_s : float
+        Sustained lines per second once the burst is used.
+    clock : callable
+        Monotonic clock in ns (injected in tests).
+    """
+
+    def __init__(self, burst: int = DEFAULT_LINE_BURST, rate_per_s: float = DEFAULT_LINE_RATE_PER_S,
+                 clock: Callable[[], int] = time.monotonic_ns):
+        self.burst = int(burst)
+        self.rate_per_s = float(rate_per_s)
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._tokens = float(burst)
+        self._last: int | None = None
+        self.suppressed_total = 0
+        self._suppressed = 0
+
+    def admit(self) -> tuple[bool, int]:
+        """Whether to log one line now, and how many lines were left out since the last one logged."""
+        now = self.clock()
+        with self._lock:
+            if self._last is not None:
+                self._tokens = min(float(self.burst), self._tokens + (now - self._last) * 1e-9 * self.rate_per_s)
+            self._last = now
+            if self._tokens < 1.0:
+                self._suppressed += 1
+                self.suppressed_total += 1
+                return False, 0
+            self._tokens -= 1.0
+            left_out, self._suppressed = self._suppressed, 0
+            return True, left_out
+

@@ -50,7 +50,7 @@ from pide.jsonable import dumps as json_dumps
 from services import keys, metrics, rt_knobs, runtime, schema
 from services.clock import Clock, as_clock
 from services.enums import LogLevel, NodeStatus
-from services.events import EventBook
+from services.events import EventBook, LineBudget
 from services.session import SessionOptions, open_node_session, options_from_args
 
 __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "NodeResult", "run_node",
@@ -111,6 +111,7 @@ class Node:
         self.bus = bus
         self.instance = keys.new_instance()
         self.events = EventBook(clock=self.clock)
+        self.lines = LineBudget(clock=self.clock)   # the log lines of all its events, over every run
         self.published: Counter[str] = Counter()
         self.histograms: dict[str, object] = {}
         self._recorders: dict[str, metrics.BatchRecorder] = {}
@@ -340,7 +341,10 @@ class Node:
         reason = str(reason or kind)
         if not (book or self.events).admit(kind, reason, text, always=always):
             return False
-        getattr(self.log, LogLevel(level).value)(f"[{kind}] {text}")
+        logged, left_out = self.lines.admit()
+        if logged:
+            more = f" ({left_out} event line(s) before this one not logged: rate limit)" if left_out else ""
+            getattr(self.log, LogLevel(level).value)(f"[{kind}] {text}{more}")
         if run is not None and not self._closed:
             try:
                 self.put(keys.event(run, self.name),

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.events import MAX_REASONS_PER_KIND, OTHER_REASON, EventBook
+from services.events import MAX_REASONS_PER_KIND, OTHER_REASON, EventBook, LineBudget
 
 S = 1_000_000_000
 
@@ -44,3 +44,35 @@ def test_distinct_reasons_are_bounded():
         book.admit("k", f"reason {i}", "t")
     reasons = book.summary()["k"]["reasons"]
     assert len(reasons) == MAX_REASONS_PER_KIND + 1 and reasons[OTHER_REASON]["count"] == 50
+
+
+def test_a_node_logs_at_most_its_line_budget_and_says_how_many_it_left_out():
+    clk = Clock()
+    lines = LineBudget(burst=3, rate_per_s=1.0, clock=clk)
+    got = [lines.admit() for _ in range(10)]
+    assert got[:3] == [(True, 0)] * 3 and got[3:] == [(False, 0)] * 7
+    clk.t += 2 * S                                            # 2 s later: 2 tokens
+    assert lines.admit() == (True, 7) and lines.admit() == (True, 0) and lines.admit() == (False, 0)
+    assert lines.suppressed_total == 8
+
+
+def test_many_runs_of_one_node_share_the_line_budget_but_every_event_is_counted_and_published(caplog):
+    """100 runs each with their own book (a fleet): 100 'always' events are published, 50 lines logged."""
+    import logging
+
+    from svc_util import peer
+
+    from services.enums import LogLevel, NodeName
+    from services.node import Node
+
+    s = peer()
+    try:
+        node = Node(s, NodeName.PLANT, log=logging.getLogger("fleet-test"), clock=Clock())
+        books = [EventBook(clock=node.clock) for _ in range(100)]
+        with caplog.at_level(logging.WARNING, logger="fleet-test"):
+            published = [node.note(f"f/p{i:03d}", LogLevel.WARNING, "fallback_zero", "U = 0", always=True,
+                                   book=books[i]) for i in range(100)]
+        assert all(published) and sum(b.count("fallback_zero") for b in books) == 100
+        assert len(caplog.records) == 50 and node.lines.suppressed_total == 50
+    finally:
+        s.close()

@@ -117,3 +117,19 @@ def test_lost_is_unknown_not_zero_when_a_producer_never_sent_its_summary(tmp_pat
     log.finish()
     s2 = summarize(tmp_path / "r2.mcap")
     assert s2["lost"] == 0 and s2["lost_unknown_without"] == []
+
+
+def test_the_open_loop_ends_diverged_with_a_nonzero_exit_in_simulate_and_up(tmp_path):
+    """U = 0 grows past the stated bound (1000 max(||x0||, 1)): status diverged, exit 1, said up front too."""
+    r = _pide("simulate", "--backend", "zero", "--json")
+    assert r.returncode == 1, r.stderr
+    s = json.loads(r.stdout)
+    assert s["status"] == "diverged" and 0 < s["diverged_at"] < 16.0
+    assert "warning: backend zero applies U = 0" in r.stderr and "the loop diverged" in r.stderr
+    # the last reported norm is past the bound, the one before it is not: it stopped where it left the bound
+    assert s["x_norm"][-1] > s["divergence_bound"] >= s["x_norm"][-2]
+    u = _pide("up", "--backend", "zero", "--out", str(tmp_path), "--run", "z", "--json")
+    assert u.returncode == 1, u.stderr
+    su = json.loads(u.stdout)
+    assert su["status"] == "diverged" and su["exit_codes"]["plant"] == 1 and su["steps"] < 3200
+    assert "run failed" in u.stderr
