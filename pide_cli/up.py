@@ -149,6 +149,7 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
         "steps": plant.steps if plant else 0,
         "states_recorded": len(states), "controls_recorded": len(controls),
         "published": acc["published_total"], "recorded": acc["recorded_total"], "lost": acc["lost_total"],
+        "lost_events": acc["lost_events"],
         "lost_unknown_without": acc["summaries_missing"], "lost_by_key": {k: v for k, v in acc["lost"].items() if v},
         "messages_in_file": sum(topics.values()),
     }
@@ -199,7 +200,8 @@ def format_summary(s: dict) -> str:
         f"  steps              {s.get('steps')}  ({f(s.get('steps_per_s'), '{:.0f}')} steps/s, "
         f"wall {f(s.get('wall_s'), '{:.2f}')} s)",
         f"  messages           published {s['published']}, recorded {s['recorded']}, lost "
-        + (f"{s['lost']}" if s.get("lost") is not None else
+        + (f"{s['lost']}" + (f" (+{s['lost_events']} event(s))" if s.get("lost_events") else "")
+           if s.get("lost") is not None else
            f"unknown (no summary from the {' and '.join(s.get('lost_unknown_without') or ['producers'])})") +
         f"  (states {s['states_recorded']}, controls {s['controls_recorded']})",
         f"  round trip [us]    p50 {f(r.get('p50'))}  p90 {f(r.get('p90'))}  p99 {f(r.get('p99'))}  "

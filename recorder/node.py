@@ -134,9 +134,10 @@ class Recorder(Node):
         self.queued_bytes = 0                  # payload bytes in self.q (under _queue_lock)
         self._queue_lock = threading.Lock()
         self.meta: schema.MetaData | None = None
-        self.summaries: dict[str, schema.SummaryData] = {}
-        self.alive_seen: set[str] = set()
-        self.alive_now: set[str] = set()
+        # (node, instance) -> its summary: replicas of a controller are instances of one node, each with its own
+        self.summaries: dict[tuple[str, str], schema.SummaryData] = {}
+        self.alive_seen: set[tuple[str, str]] = set()    # (node, instance) ever alive on the run
+        self.alive_now: set[tuple[str, str]] = set()
         self.plant_lost_at: int | None = None
         self.rejected = 0
         self.dropped = 0
@@ -154,7 +155,8 @@ class Recorder(Node):
             self._enqueue((str(smp.key_expr), smp.payload.to_bytes(), self.wall_ns()))
 
         self.subscribe(keys.run_all(self.run), on_sample, "recorder subscriber")
-        self.watch_alive(self.run, lambda node, alive, _key: self._enqueue(("@alive", node, alive)))
+        self.watch_alive(self.run, lambda node, alive, key: self._enqueue(
+            ("@alive", (node, keys.parse_alive(key)[2]), alive)), per_instance=True)
         self.declare_alive(self.run)
 
     def _enqueue(self, item) -> None:
@@ -182,15 +184,16 @@ class Recorder(Node):
         """Write one queued sample (validated first) or note a liveliness change."""
         key, data, t = item
         if key == "@alive":
-            node, alive = data, t
+            who, alive = data, t
             if alive:
-                self.alive_seen.add(node)
-                self.alive_now.add(node)
-                if node == NodeName.PLANT:
+                self.alive_seen.add(who)
+                self.alive_now.add(who)
+                if who[0] == NodeName.PLANT:
                     self.plant_lost_at = None
             else:
-                self.alive_now.discard(node)
-                if node == NodeName.PLANT and NodeName.PLANT not in self.summaries:
+                self.alive_now.discard(who)
+                if who[0] == NodeName.PLANT and not self.has_summary(NodeName.PLANT) \
+                        and not any(n == NodeName.PLANT for n, _ in self.alive_now):
                     self.plant_lost_at = self.clock()
             return
         try:
@@ -229,7 +232,7 @@ class Recorder(Node):
             self._write_run_metadata(msg)
         elif kind == "end":
             assert detail is not None   # keys.parse: an end key names its node
-            self.summaries[detail] = msg
+            self.summaries[(detail, msg.instance)] = msg
 
     def _validate(self, kind: str, detail: str | None, type_name: str, data: bytes):
         """Decode ``data`` as its consumer does; raise :class:`~services.schema.SchemaError` for what it refuses."""
@@ -300,25 +303,36 @@ class Recorder(Node):
         not recorded here).
         """
         recorded = dict(self.mcap.counts)
-        producers_seen = {n for n in _PRODUCERS if n in self.alive_seen}
+        # producer instances that were alive on the run, and producers whose data is in the file
+        instances_seen = {who for who in self.alive_seen if who[0] in _PRODUCERS}
+        nodes_seen = {n for n, _ in instances_seen}
         for k in recorded:
             kind = keys.parse(k)[1]
             if kind in ("state", "meta"):
-                producers_seen.add(NodeName.PLANT)
+                nodes_seen.add(NodeName.PLANT)
             elif kind in ("control", "shadow"):
-                producers_seen.add(NodeName.CONTROLLER)
-        acc = loss((s.published for s in self.summaries.values()), recorded,
-                   (n for n in producers_seen if n not in self.summaries), unknown=self.joined_late)
+                nodes_seen.add(NodeName.CONTROLLER)
+        summarized_nodes = {n for n, _ in self.summaries}
+        # every producer instance seen alive must say what it published, and every producing node at least once
+        missing = {f"{n} (instance {i})" for n, i in instances_seen if (n, i) not in self.summaries}
+        missing |= {str(n) for n in nodes_seen
+                    if n not in summarized_nodes and not any(m == n for m, _ in instances_seen)}
+        acc = loss((s.published for s in self.summaries.values()), recorded, missing, unknown=self.joined_late)
         return {
             "recorded": recorded, "published": acc["published"], "lost": acc["lost"],
             "recorded_total": sum(recorded.values()),
             "published_total": acc["published_total"],
-            "lost_total": acc["lost_total"],
-            "summaries_from": sorted(self.summaries), "summaries_missing": acc["summaries_missing"],
+            "lost_total": acc["lost_total"], "lost_events": acc["lost_events"],
+            "summaries_from": sorted({str(n) for n, _ in self.summaries}),
+            "summaries_missing": acc["summaries_missing"],
             "joined_at_seq": self.first_state_seq if self.joined_late else None,
             "rejected": self.rejected, "rejected_kept": self.rejected_channel.count,
             "dropped_queue_full": self.dropped, "other_runs_ignored": self.other_runs,
         }
+
+    def has_summary(self, node: str) -> bool:
+        """Whether any instance of ``node`` sent its summary."""
+        return any(n == node for n, _ in self.summaries)
 
     @property
     def joined_late(self) -> bool:
@@ -363,22 +377,22 @@ class Recorder(Node):
                 # nodes stopped by the same signal (Ctrl-C on a terminal reaches them all) send their summaries
                 # right away: take them, for at most STOP_GRACE_S, so the counts are complete
                 stop_at = stop_at or now
-                waiting = self.alive_now - {NodeName.RECORDER} - set(self.summaries)
+                waiting = {who for who in self.alive_now if who[0] != NodeName.RECORDER and who not in self.summaries}
                 if not waiting or now - stop_at > STOP_GRACE_S * 1e9:
                     return "signal"
             if st.max_duration_s and now - t_start > st.max_duration_s * 1e9:
                 return "max-duration"
             if not st.exit_on_end:
                 continue
-            if NodeName.PLANT in self.summaries:
+            if self.has_summary(NodeName.PLANT):
                 end_at = end_at or now
-                # nodes still alive that have not sent their summary (a dead one sends nothing more)
-                waiting = {n for n in self.alive_seen - {NodeName.RECORDER} - set(self.summaries)
-                           if n in self.alive_now}
+                # node instances still alive that have not sent their summary (a dead one sends nothing more)
+                waiting = {who for who in self.alive_now if who[0] != NodeName.RECORDER and who not in self.summaries}
                 if not waiting:
                     return "end-of-run"
                 if now - end_at > st.end_grace_s * 1e9:
-                    return f"end-of-run (no summary from {sorted(waiting)} within {st.end_grace_s} s)"
+                    who = ", ".join(f"{n} (instance {i})" for n, i in sorted(waiting))
+                    return f"end-of-run (no summary from {who} within {st.end_grace_s} s)"
             elif self.plant_lost_at is not None and now - self.plant_lost_at > PEER_GRACE_S * 1e9:
                 return "plant lost (its liveliness token went without an end-of-run summary)" + self.expiry_cause()
 
@@ -446,7 +460,8 @@ def _shown_lost(c: dict) -> str:
         return f"unknown (joined the run at state seq {c['joined_at_seq']})"
     if c["lost_total"] is None:
         return f"unknown (no summary from {', '.join(c['summaries_missing'])})"
-    return str(c["lost_total"])
+    events = f" (and {c['lost_events']} event(s) not recorded)" if c.get("lost_events") else ""
+    return f"{c['lost_total']}{events}"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

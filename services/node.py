@@ -193,13 +193,16 @@ class Node:
         """Declare this node's liveliness token ``pide/<run>/alive/<name>/<instance>``."""
         return self._own(self.session.liveliness().declare_token(keys.alive(run, self.name, self.instance)))
 
-    def watch_alive(self, run: str, on_change: Callable[[str, bool, str], None], history: bool = True):
+    def watch_alive(self, run: str, on_change: Callable[[str, bool, str], None], history: bool = True,
+                    per_instance: bool = False):
         """Call ``on_change(node, alive, key)`` when a node of ``run`` (a run id or pattern) appears or goes.
 
         A node is alive while any of its instances' tokens is; ``on_change`` is called when the
         first instance of a node appears (``alive=True``) and when its last one goes
         (``alive=False``), per run: ``key`` is the token's key (``keys.parse_alive`` gives
-        ``(run, node, instance)``). With ``history`` the nodes already alive are reported first.
+        ``(run, node, instance)``). With ``per_instance`` it is called for every instance that appears or
+        goes (replicas of a controller are instances of one node). With ``history`` the nodes already alive
+        are reported first.
         """
         instances: dict[tuple[str, str], set[str]] = {}
         lock = threading.Lock()
@@ -213,9 +216,9 @@ class Node:
             put = smp.kind == zenoh.SampleKind.PUT
             with lock:
                 live = instances.setdefault((r, node), set())
-                before = bool(live)
+                before = (inst in live) if per_instance else bool(live)
                 (live.add if put else live.discard)(inst)
-                after = bool(live)
+                after = (inst in live) if per_instance else bool(live)
             if before != after:
                 on_change(node, after, key)
 

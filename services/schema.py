@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -444,6 +445,10 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
                      history, msg.schema_version, every[m:] if u is not None else None)
 
 
+# the one-sum finiteness check of decode_state meets NaN, inf and values near 1e308 only in messages it then
+# refuses or re-checks value by value: NumPy's "invalid value" / "overflow" warnings there are not news
+warnings.filterwarnings("ignore", message=r"(invalid value|overflow) encountered in reduce", category=RuntimeWarning,
+                        module=r"services\.schema")
 _PB_STATE = pb.State
 _frombuffer = np.frombuffer
 _isfinite = math.isfinite

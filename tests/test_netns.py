@@ -27,11 +27,10 @@ def _namespaces() -> set[str]:
     return {line.split()[0] for line in topology._ip("netns", "list").stdout.splitlines() if line.strip()}
 
 
-def _check_run(r: dict, K: int, faults: bool = False) -> None:
-    # with faults, a best-effort event sent over the cut link may not reach the recorder: it says so and exits 1
-    # (a loss it can count is never silent); the states and controls must all arrive either way
-    recorder_ok = (0, 1) if faults else (0,)
-    assert (r["plant_exit"], r["status"], r["steps"]) == (0, "ok", K) and r["recorder_exit"] in recorder_ok, r
+def _check_run(r: dict, K: int) -> None:
+    # the run's data all arrives, faults or not (an event a node published before the recorder existed, or one
+    # over a cut link, is counted apart and does not fail the recording: recorder/accounting.py)
+    assert (r["plant_exit"], r["recorder_exit"], r["status"], r["steps"]) == (0, 0, "ok", K), r
     # every state reached the recorder on host c through routers a and c: nothing lost, the file complete
     assert r["recording_complete"] and r["states_seqs_complete"] and r["lost_states"] == 0, r
 
@@ -44,7 +43,7 @@ def test_plain_three_hosts_survive_a_replica_kill_and_a_cut_link(tmp_path):
                                cut_s=cut_s)
         names = {h.name for h in net.hosts.values()}
     assert not names & _namespaces()   # nothing is left of the hosts
-    _check_run(r, int(seconds * RATE), faults=True)
+    _check_run(r, int(seconds * RATE))
     # the replica on host b answered the run within a second of the SIGKILL of its owner on host c
     assert r["failover_s"] is not None and r["failover_s"] < 1.0, r
     assert r["takeover_event_s"] is not None and r["takeover_event_s"] < 1.0, r

@@ -133,3 +133,27 @@ def test_the_open_loop_ends_diverged_with_a_nonzero_exit_in_simulate_and_up(tmp_
     su = json.loads(u.stdout)
     assert su["status"] == "diverged" and su["exit_codes"]["plant"] == 1 and su["steps"] < 3200
     assert "run failed" in u.stderr
+
+
+def test_up_lockstep_with_the_outlet_history_equals_simulate_bit_for_bit(tmp_path):
+    """The exact-transport plant publishes its outlet history; the controller applies the law on it over the bus:
+    the recorded trajectory, the histories and U are the in-process loop's, bit for bit."""
+    args = ["--scenario", "paper-d1", "--scheme", "characteristics", "--control-period", "0.005", "--T", "1.0"]
+    r = _pide("up", *args, "--out", str(tmp_path), "--run", "hist", "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = json.loads(r.stdout)
+    assert s["status"] == "ok" and s["lost"] == 0 and s["steps"] == 200
+    log = read_run(s["mcap"])
+    assert log.meta().delay_state.value == "history" and log.meta().history_len > 0
+    states = log.states()
+    assert all(st.history is not None and st.u is None for st in states)
+    from controller.backends import make_backend
+    from controller.options import backend_options
+    from pide.scenario import load_scenario
+    from plant_sim.closed_loop import simulate
+
+    sc = load_scenario("paper-d1", scheme="characteristics", control_period=0.005, T=1.0)
+    sim = simulate(sc, make_backend("exact", **backend_options("exact", sc)))
+    X = np.array([st.x for st in states])
+    U = np.array([c.u for c in log.controls()])
+    assert np.array_equal(X, sim.x) and np.array_equal(U, sim.U)
