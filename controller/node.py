@@ -114,6 +114,8 @@ class ControllerNode(Node):
         self.budget = CpuBudget()
         self._worker: threading.Thread | None = None
         self._tokens: set[str] = set()
+        # replicas: run -> the newest admitted state of a run another replica owns (answered on a take-over)
+        self._pending_unowned: dict[str, WorkItem] = {}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -309,7 +311,7 @@ class ControllerNode(Node):
                 why = f"replica {before} left" if before not in new else f"members now {sorted(new)}"
                 self.note(ctx.run, LogLevel.WARNING, "replica_takeover",
                           f"replica {me} took over run {ctx.run} from {before} ({why})", always=True)
-                pending, ctx.pending_unowned = ctx.pending_unowned, None
+                pending = self._pending_unowned.pop(ctx.run, None)
                 if pending is not None:
                     self._submit(pending)
             elif before == me:
@@ -366,7 +368,7 @@ class ControllerNode(Node):
             return None
         item = WorkItem(ctx, st, t_recv)
         if not self.owns(run):
-            ctx.pending_unowned = item
+            self._pending_unowned[run] = item
             return None
         return item
 

@@ -12,7 +12,6 @@ from services.schema import MetaData
 
 if TYPE_CHECKING:
     from controller.backends.base import Backend
-    from controller.work import WorkItem
 
 __all__ = ["RunContext"]
 
@@ -35,8 +34,6 @@ class RunContext:
         Backend name -> the instance serving this run (shared between runs when the backend allows it).
     error : str
         Why this run cannot be served ("" if it can).
-    pending_unowned : WorkItem or None
-        Replicas: the newest admitted state of a run owned by another replica (answered on a take-over).
     ended : bool
         The run ended (the plant's summary, or its liveliness gone for the grace period).
     end_status : NodeStatus or None
@@ -56,7 +53,6 @@ class RunContext:
     gate: SeqGate | None = None
     backends: dict[str, Backend] = field(default_factory=dict)
     error: str = ""
-    pending_unowned: WorkItem | None = None
     ended: bool = False
     end_status: NodeStatus | None = None
     plant_seen: bool = False
