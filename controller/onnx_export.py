@@ -24,11 +24,13 @@ from pathlib import Path
 
 from controller.backends.onnx_operator import ONNX_HASH_KEY, file_hash_trailer, onnx_path_for
 from controller.input_layout import INPUT_NAME, OUTPUT_NAME, input_shape
+from pide.errors import InputError
+from pide.paths import create_exclusive
 
 __all__ = ["export", "main"]
 
 
-def export(checkpoint, out=None) -> Path:
+def export(checkpoint, out=None, overwrite: bool = False) -> Path:
     """Export the network of a ``deeponet`` / ``fno`` checkpoint to ONNX.
 
     Parameters
@@ -37,6 +39,8 @@ def export(checkpoint, out=None) -> Path:
         The ``.safetensors`` checkpoint (verified on load).
     out : str or Path, optional
         The ``.onnx`` file to write; default :func:`controller.backends.onnx_operator.onnx_path_for`.
+    overwrite : bool
+        Replace an existing file (otherwise it is refused before anything is computed).
 
     Returns
     -------
@@ -47,15 +51,22 @@ def export(checkpoint, out=None) -> Path:
     ------
     controller.learned.CheckpointError
         An unusable checkpoint, or a model kind without an ONNX export (the gain operator).
+    pide.errors.InputError
+        The output exists (without ``overwrite``), or cannot be created.
     """
+    from controller.learned import CheckpointError, load_checkpoint
+
+    ck = load_checkpoint(checkpoint)
+    out = Path(out) if out is not None else onnx_path_for(ck.path)
+    if out.exists() and not overwrite:
+        raise InputError(f"{out}: the ONNX export exists; not replaced (choose another --out, or --overwrite to "
+                         "replace it)")
     import numpy as np
     import onnx
     import torch
 
-    from controller.learned import CheckpointError, load_checkpoint
     from controller.nets import build_model
 
-    ck = load_checkpoint(checkpoint)
     if ck.kind not in ("deeponet", "fno"):
         raise CheckpointError(f"{ck.path}: a {ck.kind!r} model has no ONNX export (it runs in NumPy)")
     net = build_model(ck.kind, ck.meta["model_args"])
@@ -73,10 +84,10 @@ def export(checkpoint, out=None) -> Path:
     proto = onnx.load_from_string(buf.getvalue())
     entry = proto.metadata_props.add()
     entry.key, entry.value = ONNX_HASH_KEY, ck.weights_sha256
-    out = Path(out) if out is not None else onnx_path_for(ck.path)
     body = proto.SerializeToString()
     # the last field of the file: the sha256 of every byte before it (a repeated field may come last)
-    out.write_bytes(body + file_hash_trailer(body))
+    with create_exclusive(out, overwrite=overwrite, what="ONNX export") as fh:
+        fh.write(body + file_hash_trailer(body))
     return out
 
 
@@ -85,9 +96,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", help="a deeponet or fno checkpoint (.safetensors)")
     ap.add_argument("--out", help="output .onnx (default: beside the checkpoint)")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing output (default: refuse it)")
     args = ap.parse_args(argv)
     try:
-        path = export(args.checkpoint, args.out)
+        path = export(args.checkpoint, args.out, overwrite=args.overwrite)
     except ImportError as exc:
         print(f"onnx_export: {exc}; install the extras: pip install -e '.[train,export]'", file=sys.stderr)
         return 2

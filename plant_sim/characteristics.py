@@ -129,6 +129,10 @@ class CharacteristicsPlant:
         multiple of the published ``n``.
     delayed_source : DelayedSource or str
         How the delayed term is integrated over a step (module docstring); default ``QUADRATURE``.
+    history_span : float, optional
+        With the history delay state: publish at least this span of ``y`` [time units] (default: the
+        longest delay of the plant). A controller told of a longer delay than the plant's own (noisy
+        delay samples in ``pide evaluate``) reads the older samples it needs.
 
     Notes
     -----
@@ -138,7 +142,8 @@ class CharacteristicsPlant:
 
     scheme = "characteristics"
 
-    def __init__(self, scenario, delayed_source: DelayedSource | str = DelayedSource.QUADRATURE):
+    def __init__(self, scenario, delayed_source: DelayedSource | str = DelayedSource.QUADRATURE,
+                 history_span: float | None = None):
         try:
             self.delayed_source = DelayedSource(delayed_source)
         except ValueError:
@@ -167,8 +172,9 @@ class CharacteristicsPlant:
         self.sensor = sc.sensor
         self.delay_state = sc.delay_state_kind
         #: history samples published with each state (H), 0 with the grid delay state
-        self.history_length = (history_length(sc.problem.profile.tau_max, self.dt)
-                               if self.delay_state is DelayStateKind.HISTORY else 0)
+        span = sc.problem.profile.tau_max if history_span is None else max(sc.problem.profile.tau_max,
+                                                                                 float(history_span))
+        self.history_length = history_length(span, self.dt) if self.delay_state is DelayStateKind.HISTORY else 0
         if self.sensor == "average":
             self._Ax = _hat_average_matrix(self.n, self.M)
             if self.delay_state is DelayStateKind.GRID:

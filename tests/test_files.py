@@ -230,3 +230,53 @@ def test_outputs_that_are_not_regular_files_are_refused_before_anything_is_writt
         with pytest.raises(InputError, match=words):
             output_file(path, "x.npz")
     assert fifo.exists() and not fifo.is_file()
+
+
+# ----------------------------------------------------------------------------- the training side's outputs
+def test_training_side_outputs_are_refused_when_they_exist_before_any_work(tmp_path, capsys):
+    """`pide train --out`, `pide evaluate --out` and the ONNX export refuse an existing file in one line, exit 2,
+    the file left byte for byte; `--overwrite` (train: also `--resume`) is the way to replace it."""
+    ck = tmp_path / "dn.safetensors"
+    ck.write_bytes(b"an earlier checkpoint")
+    code, line = _one_line(capsys, "train", "--model", "deeponet", "--data", str(tmp_path / "no-data"),
+                           "--out", str(ck), "--quiet")
+    assert code == 2 and str(ck) in line and "exists" in line and "--overwrite" in line
+    res = tmp_path / "eval.json"
+    res.write_text('{"earlier": 1}')
+    code, line = _one_line(capsys, "evaluate", "--data", str(tmp_path / "no-data"), "--out", str(res), "--quiet")
+    assert code == 2 and str(res) in line and "exists" in line
+    # with --overwrite the refusal is the next problem (no data set), not the file
+    code, line = _one_line(capsys, "evaluate", "--data", str(tmp_path / "no-data"), "--out", str(res), "--quiet",
+                           "--overwrite")
+    assert code == 2 and "no-data" in line
+    assert ck.read_bytes() == b"an earlier checkpoint" and res.read_text() == '{"earlier": 1}'
+
+
+def test_the_onnx_export_refuses_an_existing_file(tmp_path, capsys):
+    from controller.backends.onnx_operator import onnx_path_for
+    from controller.learned import DEFAULT_CHECKPOINTS
+    from controller.onnx_export import main as export_main
+
+    ck = tmp_path / DEFAULT_CHECKPOINTS["deeponet"].name
+    ck.write_bytes(DEFAULT_CHECKPOINTS["deeponet"].read_bytes())
+    out = onnx_path_for(ck)
+    out.write_bytes(b"kept")
+    assert export_main([str(ck)]) == 2                         # refused before torch / onnx are needed
+    err = capsys.readouterr().err
+    assert str(out) in err and "exists" in err and len(err.strip().splitlines()) == 1
+    assert out.read_bytes() == b"kept"
+
+
+def test_the_onnx_export_replaces_a_file_only_with_overwrite(tmp_path):
+    pytest.importorskip("onnx")
+    pytest.importorskip("torch")
+    from controller.backends.onnx_operator import onnx_path_for
+    from controller.learned import DEFAULT_CHECKPOINTS
+    from controller.onnx_export import main as export_main
+
+    ck = tmp_path / DEFAULT_CHECKPOINTS["deeponet"].name
+    ck.write_bytes(DEFAULT_CHECKPOINTS["deeponet"].read_bytes())
+    out = onnx_path_for(ck)
+    out.write_bytes(b"kept")
+    assert export_main([str(ck), "--overwrite"]) == 0
+    assert out.read_bytes() == DEFAULT_CHECKPOINTS["deeponet"].with_suffix(".onnx").read_bytes()

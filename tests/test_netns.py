@@ -1,7 +1,8 @@
 """The multi-host deployment across real network boundaries: three Linux network namespaces joined by veth pairs,
 a ``pide router`` in each (routers b and c reach router a through a relay that delays every byte 1 ms +- 0.2 ms
 each way: deploy/netns/relay.py), the plant on a, controller replicas on b and c, the recorder on c, realtime at
-200 Hz. Plain: the replica that owns the run (on c) is SIGKILLed and the one on b takes over, then the link a-b is
+100 Hz (a 200 Hz tick is about the round trip over these links on 2 vCPUs: deploy/netns/multihost.py measures
+it). Plain: the replica that owns the run (on c) is SIGKILLed and the one on b takes over, then the link a-b is
 cut for 2 s (the plant holds, falls back to U = 0, and recovers). Secure: the same hosts over mutual TLS with the
 routers' and nodes' certificates, through the same relays. deploy/netns/multihost.py runs longer versions and
 gives the figures of deploy/README.md. Root only (skipped elsewhere, with the reason)."""
@@ -20,7 +21,7 @@ import topology  # noqa: E402
 WHY = topology.available()
 pytestmark = pytest.mark.skipif(WHY is not None, reason=f"{WHY}: the multi-host test needs 'ip netns'")
 
-RATE, HOLD = 200.0, 0.25
+RATE, HOLD = 100.0, 0.25
 
 
 def _namespaces() -> set[str]:
@@ -51,8 +52,8 @@ def test_plain_three_hosts_survive_a_replica_kill_and_a_cut_link(tmp_path):
     # (TCP retransmits: the stalled link is not a closed one; the controller resynchronises on the run's states)
     assert r["cut_fallback_zero_s"] is not None and HOLD - 0.05 <= r["cut_fallback_zero_s"] < HOLD + 0.5, r
     assert r["recovered_after_up_s"] is not None and 0 < r["recovered_after_up_s"] < 3.5, r
-    # outside the two fault windows the controller answers the states (in time or late: the deadline misses of
-    # 200 Hz over these links are measured by deploy/netns/multihost.py, deploy/README.md)
+    # outside the two fault windows the controller answers the states (in time or late: the deadline misses over
+    # these links, 100 and 200 Hz, are measured by deploy/netns/multihost.py, deploy/README.md)
     assert r["steps_outside_faults"] > 0.2 * seconds * RATE
     assert r["answered_outside_faults"] >= 0.9 * r["steps_outside_faults"], r
 

@@ -1,15 +1,19 @@
-"""``pide evaluate``: the learned backends against the exact law on held-out pairs, three plants, clean and noisy
+"""``pide evaluate``: the learned backends against the exact law on held-out pairs, four plants, clean and noisy
 delays.
 
 ``pide evaluate [--data data/op] [--models deeponet,fno,deeponet-noisy,fno-noisy,gain-operator] [--plots DIR]``
 
 Held-out cases: the *test* pairs of an operator data set (:mod:`training.operator_data`; split by
 pair, never trained on) and the paper's two examples (presets ``paper-d1``, ``paper-d2``), each on
-the three plant variants of :mod:`training.plants` (``upwind``, ``upwind-late``, ``characteristics``
-with ``M = 200`` and the averaged sensor), ``n = 20``, ``T = 15``. Two delay inputs: *clean* (the
-true samples) and *noisy* (Gaussian ``sigma = 0.05`` added once to the samples the controller sees,
-seeded per case; the learned backends get them through :func:`controller.delay_rules.sanitize_tau`,
-the exact law through :func:`controller.delay_rules.admissible_tau`).
+the plant variants of :mod:`training.plants`: ``upwind``, ``upwind-late``, ``characteristics``
+(``M = 200``, the averaged sensor, the grid delay state) and ``characteristics-history`` (the faithful
+plant: the outlet history as the delay state, answered by the exact law's history weights, point
+sensors and a control period of 0.005 in D1, averaged sensors in D2); ``n = 20``, ``T = 15``. Two
+delay inputs: *clean* (the true samples) and *noisy* (Gaussian ``sigma = 0.05`` added once to the
+samples the controller sees, seeded per case; the learned backends get them through
+:func:`controller.delay_rules.sanitize_tau`, the exact law through
+:func:`controller.delay_rules.admissible_tau`; the history plant then publishes enough history for
+the longest delay a controller is told).
 
 Figures (definitions):
 
@@ -23,9 +27,11 @@ Figures (definitions):
 Targets (issue 10, item 1), judged per model in its regime (clean models on clean delays,
 ``-noisy`` models on noisy ones):
 
-1. per-trajectory U error over all held-out loops on all three plants: median <= 1 %, p95 <= 3 %;
+1. per-trajectory U error over all held-out loops on the three grid-state plants
+   (:data:`training.plants.TRAINING_VARIANTS`): median <= 1 %, p95 <= 3 %;
 2. every held-out loop ``||x(T)|| <= 0.05 ||x0||`` on ``upwind`` and on ``upwind-late``;
-3. ``characteristics``: every held-out loop within 2x the exact law's ``||x(T)||`` or ``<= 0.05 ||x0||``;
+3. ``characteristics`` and ``characteristics-history`` (each): every held-out loop within 2x the exact
+   law's ``||x(T)||`` or ``<= 0.05 ||x0||``;
 4. the paper examples: ``e(T) <= 0.02`` or ``||x(T)||`` within 2x of the exact law's, on every plant.
 
 The learned laws also run under the runtime-assurance guard (:mod:`controller.backends.guard`,
@@ -47,6 +53,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from pide.errors import InputError
 
 __all__ = ["NOISE_SIGMA", "DEFAULT_MODELS", "DEFAULT_RUNS", "ERROR_STRIDES", "state_error", "regime", "Evaluation",
            "load", "describe", "score_u_along_exact_loops", "run_closed_loops", "evaluate", "merge", "targets",
@@ -254,7 +262,10 @@ def run_closed_loops(ev: Evaluation, progress: bool = True) -> tuple[dict, dict,
         if not idx:
             continue
         group = [cases[i] for i in idx]
-        pairs = [make_variant_plant(c["sc"], v) for c in group]
+        # a history plant publishes enough of y for the longest delay any of its controllers is told
+        pairs = [make_variant_plant(c["sc"], v, history_span=max(float(np.max(c[k])) for k in
+                                                                  ("tau", "tau_noisy", "tau_noisy_exact")))
+                 for c in group]
         plants = [p for _, p in pairs]
         sc0 = pairs[0][0]
         steps, period = sc0.steps, sc0.control_period
@@ -317,7 +328,7 @@ def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="d
     per_class : int, optional
         Use at most this many test pairs of each class.
     variants : sequence of str, optional
-        Plant variants (default all three).
+        Plant variants (default all four).
     runs : sequence of (model, "clean" | "noisy", guarded)
         Closed-loop runs (those of models not in ``models`` are skipped).
     plots : str or Path, optional
@@ -371,6 +382,8 @@ def _pooled_errors(res: dict, key: str, variants=None) -> np.ndarray:
 
 def targets(res: dict) -> dict:
     """Met / not met of the four targets of the module docstring, per model in its regime."""
+    from training.plants import TRAINING_VARIANTS, PlantVariant
+
     out = {}
     names = list(res["models"]) + [f"{m}+guard" for m, _ in res["guarded"]]
     for name in names:
@@ -381,7 +394,7 @@ def targets(res: dict) -> dict:
         loops = res["loops"].get(name, {}).get(reg, {})
         t: dict = {}
         if not name.endswith("+guard"):
-            e = _pooled_errors(res, f"{base}|{reg}")
+            e = _pooled_errors(res, f"{base}|{reg}", [v.value for v in TRAINING_VARIANTS])
             if e.size:
                 t["U error per trajectory median <= "
                   "1%"] = {"value": float(np.median(e)), "met": bool(np.median(e) <= 0.01)}
@@ -395,13 +408,14 @@ def targets(res: dict) -> dict:
                 t[f"every held-out loop ||x(T)|| <= 0.05 ||x0|| on {v}"] = {
                     "value": f"{int(np.sum(r <= 0.05))}/{r.size}, worst {np.max(r):.3g}",
                     "met": bool(np.all(r <= 0.05))}
-        recs = [rec for c, rec in loops.get("characteristics", {}).items() if c.startswith("test")]
-        if recs:
-            ok = [rec["ratio"] <= 0.05 or rec["x_final"] <= 2 * rec["x_final_exact"] for rec in recs]
-            worst = max((rec["x_final"] / max(rec["x_final_exact"], 1e-300) for rec in recs if rec["ratio"] > 0.05),
-                        default=0.0)
-            t["characteristics: every held-out loop within 2x exact or <= 0.05 ||x0||"] = {
-                "value": f"{sum(ok)}/{len(ok)}, worst x(T)/x_exact(T) {worst:.3g}", "met": bool(all(ok))}
+        for v in (PlantVariant.CHARACTERISTICS.value, PlantVariant.CHARACTERISTICS_HISTORY.value):
+            recs = [rec for c, rec in loops.get(v, {}).items() if c.startswith("test")]
+            if recs:
+                ok = [rec["ratio"] <= 0.05 or rec["x_final"] <= 2 * rec["x_final_exact"] for rec in recs]
+                worst = max((rec["x_final"] / max(rec["x_final_exact"], 1e-300) for rec in recs
+                             if rec["ratio"] > 0.05), default=0.0)
+                t[f"{v}: every held-out loop within 2x exact or <= 0.05 ||x0||"] = {
+                    "value": f"{sum(ok)}/{len(ok)}, worst x(T)/x_exact(T) {worst:.3g}", "met": bool(all(ok))}
         paper = [(v, c, rec) for v, per in loops.items() for c, rec in per.items() if c.startswith("paper")]
         if paper:
             ok = [rec["e_final"] <= 0.02 or rec["x_final"] <= 2 * rec["x_final_exact"] for _, _, rec in paper]
@@ -546,13 +560,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", action="append", default=[], metavar="MODEL=PATH",
                         help="use this checkpoint for MODEL (repeatable; default: the shipped ones)")
     parser.add_argument("--variants",
-                        help="comma-separated plant variants (default: upwind,upwind-late,characteristics)")
+                        help="comma-separated plant variants (default: "
+                             "upwind,upwind-late,characteristics,characteristics-history)")
     parser.add_argument("--no-guard", action="store_true", help="skip the guarded runs")
     parser.add_argument("--T", type=float, default=15.0, help="closed-loop horizon, s (default: %(default)s)")
     parser.add_argument("--pairs", type=int, help="at most this many held-out pairs per class (default: all)")
     parser.add_argument("--plots", type=Path, help="directory for the Fig. 5 reproduction (default: no plots)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of the tables")
     parser.add_argument("--out", type=Path, help="also write the JSON results to this file (default: none)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out file (default: refuse it before evaluating)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--merge", nargs="+", type=Path, metavar="JSON",
                         help="merge the --out files of evaluations of different models instead of evaluating "
@@ -570,17 +587,23 @@ def checkpoint_args(items: list[str]) -> dict:
     return cks
 
 
-def write_results(res: dict, out: Path | None, as_json: bool) -> None:
-    """Write the JSON results to ``out`` (if given) and print them, or the tables."""
+def write_results(res: dict, out: Path | None, as_json: bool, overwrite: bool = False) -> None:
+    """Write the JSON results to ``out`` (if given; an existing file only with ``overwrite``) and print them,
+    or the tables."""
+    from pide.paths import create_exclusive
+
     text = json.dumps(res, indent=1, default=float)
     if out:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text)
+        with create_exclusive(out, overwrite=overwrite, what="results file") as fh:
+            fh.write(text.encode())
     print(text if as_json else res["table"])
 
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate (or merge earlier results) and print the tables (or JSON)."""
+    if args.out and args.out.exists() and not args.overwrite:
+        raise InputError(f"{args.out}: the results file exists; not replaced (choose another --out, or --overwrite "
+                         "to replace it)")
     if args.merge:
         res = merge([json.loads(Path(p).read_text()) for p in args.merge])
     else:
@@ -589,5 +612,5 @@ def run(args: argparse.Namespace) -> int:
                        variants=args.variants.split(",") if args.variants else None,
                        runs=[r for r in DEFAULT_RUNS if not (args.no_guard and r[2])], plots=args.plots,
                        progress=not args.quiet and not args.json)
-    write_results(res, args.out, args.json)
+    write_results(res, args.out, args.json, overwrite=args.overwrite)
     return 0

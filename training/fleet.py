@@ -4,6 +4,9 @@ The evaluation runs every held-out pair on three plants under several controller
 loops of one class together lets a learned backend answer all of them in one batched call, and
 lets "shadow" backends be evaluated on the very states of the loop (for the error of ``U`` along
 the exact law's trajectories) without storing those states.
+
+A plant that publishes an outlet history hands every backend the history itself, as the service does:
+the exact law answers it with its history weights, a learned backend resamples it onto its grid.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pide.delay_state import as_grid
+from pide.delay_state import OutletHistory
 from pide.norms import l2_norm
 
 __all__ = ["FleetRun", "run_fleet"]
@@ -68,9 +71,10 @@ def run_fleet(plants, backend, tau_seen: np.ndarray, steps: int, period: float, 
     plants : list
         Plants (reset here), all with the same control period.
     backend : Backend
-        Drives every loop through ``control_batch(tau_seen, x, u)``; a plant that publishes an outlet
-        history gives ``u`` by :func:`pide.delay_state.as_grid` with the delay its controller sees, the
-        rule every learned backend applies.
+        Drives every loop through ``control_batch(tau_seen, x, state)``: ``state`` the grids ``u``
+        (B, n+1, n+1), or, when the plants publish outlet histories, one
+        :class:`~pide.delay_state.OutletHistory` of shape (B, H_max) holding each plant's history, the
+        shorter ones padded with zeros at the old end (no lag of that plant's delay reaches them).
     tau_seen : ndarray, shape (B, n+1)
         The delay each loop's controller is given (e.g. noisy samples).
     steps : int
@@ -96,17 +100,30 @@ def run_fleet(plants, backend, tau_seen: np.ndarray, steps: int, period: float, 
     err2 = {k: np.zeros(B) for k in shadows}
     ref2 = {k: np.zeros(B) for k in shadows}
     X = np.zeros((B, n1))
-    Uu = np.zeros((B, n1, n1))
+    hist = obs[0].history is not None
+    if hist:
+        H = max(o.history.y.size for o in obs)
+        Y = np.zeros((B, H))
+        Ts = np.zeros(B)
+        dt = obs[0].history.dt
+    else:
+        Uu = np.zeros((B, n1, n1))
     for k in range(steps + 1):
         for b, o in enumerate(obs):
             if not diverged[b]:
-                X[b], Uu[b] = o.x, as_grid(o.delay_state, tau_seen[b], n1 - 1)
+                X[b] = o.x
+                if hist:
+                    Y[b, H - o.history.y.size:] = o.history.y
+                    Ts[b] = o.history.t
+                else:
+                    Uu[b] = o.u
                 xs[b, k] = o.x
         if k == steps:
             break
-        U = backend.control_batch(tau_seen, X, Uu)
+        state = OutletHistory(Y, dt, t=Ts) if hist else Uu
+        U = backend.control_batch(tau_seen, X, state)
         for name, (sb, tin) in shadows.items():
-            Us_ = sb.control_batch(tin, X, Uu)
+            Us_ = sb.control_batch(tin, X, state)
             live = ~diverged & np.isfinite(Us_)
             err2[name][live] += (Us_[live] - U[live]) ** 2
             ref2[name][live] += U[live] ** 2

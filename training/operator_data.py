@@ -204,7 +204,7 @@ def generate_operator_data(out, d1: int = 1500, d2: int = 2000, seed: int = 11, 
 
     from controller.backends.exact import ExactBackend
     from training.pairs import draw_pair, scenario_for_pair, split_pairs
-    from training.plants import PlantVariant
+    from training.plants import TRAINING_VARIANTS
     from training.provenance import code_version, plant_meta
 
     out = Path(out)
@@ -238,7 +238,7 @@ def generate_operator_data(out, d1: int = 1500, d2: int = 2000, seed: int = 11, 
     np.savez(out / "taus.npz", tau=tau_arr, w_x=np.array(wxs), W_u=np.array(Wus), cls=cls_arr,
              split=split_arr.astype("U5"))
 
-    variants = [v.value for v in PlantVariant]
+    variants = [v.value for v in TRAINING_VARIANTS]
     laws = [law.value for law in StateLaw]
     rng = np.random.default_rng([seed, 77])
     loop_jobs = []

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pide.errors import InputError
+
 __all__ = ["CONFIGS", "train", "train_gain_operator", "configure", "run"]
 
 #: named configurations of the gain operator; command-line options override single fields.
@@ -292,6 +294,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the initialisation and the batches (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT.state.safetensors")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing checkpoint OUT (default: refuse it before training)")
     parser.add_argument("--max-minutes", type=float,
                         help="hard stop after the epoch / step that passes this wall time, minutes (default: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -299,6 +303,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Train and print the final metrics as JSON."""
+    if args.out.exists() and not (args.overwrite or args.resume):
+        raise InputError(f"{args.out}: the checkpoint exists; not replaced (choose another --out, --resume to "
+                         "continue its training, or --overwrite to replace it)")
     if args.model == "gain-operator":
         ov = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "threads": args.threads}
     else:

@@ -75,19 +75,40 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
                      strides=(3, 15), cache_dir=None) -> dict:
     """States and exact ``U`` along exact closed loops of ``per_class`` pairs of each class of ``split``.
 
+    Parameters
+    ----------
+    data : training.operator_data.OperatorData
+        The data set whose pairs are run.
+    split : str
+        Which split's pairs.
+    per_class : int or None
+        Pairs per class (None: every pair of the split).
+    variants : sequence of str, optional
+        Plant variants (default :data:`training.plants.TRAINING_VARIANTS`).
+    T : float
+        Horizon of each loop [time units].
+    strides : tuple of int
+        Keep every ``strides[c-1]``-th control step of a ``D{c}`` loop at the pair's own control period; a
+        variant with a shorter period keeps the same sample times (the stride scaled by the period ratio).
+    cache_dir : path, optional
+        Where the result is cached as ``{split}_loops_*.npz``.
+
     Returns
     -------
     dict of ndarray
         ``tau (N, n+1)``, ``x (N, n+1)``, ``u (N, n+1, n+1)``, ``U (N,)``, ``traj (N,)`` (one id per
-        loop), ``variant (N,)`` (index into ``variants``), ``row (N,)`` (the pair). Cached as
-        ``{split}_loops_*.npz`` in ``cache_dir``. ``per_class=None``: every pair of the split.
+        loop), ``variant (N,)`` (index into ``variants``), ``row (N,)`` (the pair). ``U`` is the exact law
+        the loop ran under: on a plant that publishes an outlet history, the history law, and ``u`` the
+        history read on the grid at the lags of the pair's delay (:func:`pide.delay_state.as_grid`, the
+        rule a learned backend applies).
     """
     from controller.backends.exact import ExactBackend
+    from pide.delay_state import OutletHistory, as_grid
     from plant_sim.closed_loop import simulate
     from training.pairs import scenario_for_pair
-    from training.plants import PlantVariant, make_variant_plant
+    from training.plants import TRAINING_VARIANTS, make_variant_plant
 
-    variants = [v.value for v in PlantVariant] if variants is None else list(variants)
+    variants = [v.value for v in TRAINING_VARIANTS] if variants is None else list(variants)
     key = f"{split}_loops_{per_class}_{'-'.join(variants)}_{T:g}_{strides[0]}-{strides[1]}.npz"
     if cache_dir is not None and (Path(cache_dir) / key).is_file():
         with np.load(Path(cache_dir) / key) as z:
@@ -95,19 +116,24 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
     meta = data.meta
     rows = data.pairs(split)
     chosen = [r for c in (1, 2) for r in rows[data.cls[rows] == c][:per_class]]
-    out = {k: [] for k in ("tau", "x", "u", "U", "traj", "variant", "row")}
+    out: dict[str, list] = {k: [] for k in ("tau", "x", "u", "U", "traj", "variant", "row")}
     tid = 0
     for row in chosen:
         p = meta["pairs"][row]
         sc0 = scenario_for_pair(meta["generation"]["seed"], p["class"], p["k"], n=data.n, T=T)
-        stride = strides[0] if p["class"] == 1 else strides[1]
         for vi, v in enumerate(variants):
             sc, plant = make_variant_plant(sc0, v)
+            stride = (strides[0] if p["class"] == 1 else strides[1]) * round(sc0.control_period / sc.control_period)
             tr = simulate(sc, ExactBackend(n=data.n, cache_size=1), plant=plant, keep_u=True)
             k = np.arange(0, tr.U.size, stride)
+            if tr.history is not None:
+                u = as_grid(OutletHistory(tr.history[k], tr.extra["history_dt"], t=tr.t[k]),
+                            np.repeat(data.tau[row][None], k.size, axis=0), data.n)
+            else:
+                u = tr.u[k]
             out["tau"].append(np.repeat(data.tau[row][None], k.size, axis=0))
             out["x"].append(tr.x[k])
-            out["u"].append(tr.u[k])
+            out["u"].append(u)
             out["U"].append(tr.U[k])
             out["traj"].append(np.full(k.size, tid))
             out["variant"].append(np.full(k.size, vi))
