@@ -32,6 +32,23 @@ def _blocking_file(path: Path) -> Path | None:
     return None
 
 
+def _prepare_output(p: Path, what: str) -> None:
+    """Check that ``p`` can be a regular file (no file on its way, not a FIFO or device) and create its parent.
+
+    Raises ``InputError`` naming the path and what is wrong; nothing is written.
+    """
+    blocker = _blocking_file(p)
+    if blocker is not None:
+        raise InputError(f"cannot write the {what} {p}: {blocker} is a file, not a directory")
+    kind = file_kind(p)
+    if kind is not None:
+        raise InputError(f"cannot write the {what} {p}: it is {kind}, not a regular file")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the directory of the {what} {p}: {exc.strerror or exc}") from None
+
+
 def output_dir(path: str | Path, what: str = "output directory") -> Path:
     """``path`` as a directory that exists (created with its parents).
 
@@ -65,16 +82,7 @@ def output_file(path: str | Path, default_name: str, what: str = "output file") 
     p = Path(path)
     if p.is_dir() or str(path).endswith(("/", "\\")):
         p = p / default_name
-    blocker = _blocking_file(p)
-    if blocker is not None:
-        raise InputError(f"cannot write the {what} {p}: {blocker} is a file, not a directory")
-    kind = file_kind(p)
-    if kind is not None:
-        raise InputError(f"cannot write the {what} {p}: it is {kind}, not a regular file")
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create the directory of the {what} {p}: {exc.strerror or exc}") from None
+    _prepare_output(p, what)
     return p
 
 
@@ -146,16 +154,7 @@ def create_exclusive(path: str | Path, *, overwrite: bool = False, what: str = "
         (a directory, a FIFO, a device), another process is writing it, or it cannot be created.
     """
     p = Path(path)
-    blocker = _blocking_file(p)
-    if blocker is not None:
-        raise InputError(f"cannot write the {what} {p}: {blocker} is a file, not a directory")
-    kind = file_kind(p)
-    if kind is not None:
-        raise InputError(f"cannot write the {what} {p}: it is {kind}, not a regular file")
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create the directory of the {what} {p}: {exc.strerror or exc}") from None
+    _prepare_output(p, what)
     if overwrite and p.is_file():
         if _being_written(p):
             raise InputError(f"{p}: another process is writing this {what}; not replaced")

@@ -126,12 +126,12 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
             stride = (strides[0] if p["class"] == 1 else strides[1]) * round(sc0.control_period / sc.control_period)
             tr = simulate(sc, ExactBackend(n=data.n, cache_size=1), plant=plant, keep_u=True)
             k = np.arange(0, tr.U.size, stride)
+            tau = np.repeat(data.tau[row][None], k.size, axis=0)
             if tr.history is not None:
-                u = as_grid(OutletHistory(tr.history[k], tr.extra["history_dt"], t=tr.t[k]),
-                            np.repeat(data.tau[row][None], k.size, axis=0), data.n)
+                u = as_grid(OutletHistory(tr.history[k], tr.extra["history_dt"], t=tr.t[k]), tau, data.n)
             else:
                 u = tr.u[k]
-            out["tau"].append(np.repeat(data.tau[row][None], k.size, axis=0))
+            out["tau"].append(tau)
             out["x"].append(tr.x[k])
             out["u"].append(u)
             out["U"].append(tr.U[k])
