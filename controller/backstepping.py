@@ -71,6 +71,16 @@ def as_profile(tau) -> DelayProfile:
     return DelayProfile.from_samples(np.asarray(tau, dtype=float))
 
 
+def undelayed_kernel(n: int, *, c: Callable | None = None, f: Callable | None = None) -> Kernel:
+    """The kernel of the undelayed problem on the grid ``s_i = i/n``: ``K1``, the kernel wherever ``q - s <= tau(1)``.
+
+    For every delay of class D1 (``tau(1) >= 1``) the whole kernel is ``K1`` (docs/MATH.md), so it is solved
+    here for the constant delay 2; its ``profile`` is that delay. Shape of ``K``: (n+1, n+1).
+    """
+    return solve_kernel(DelayProfile.from_callable(lambda s: np.full_like(np.asarray(s, dtype=float), 2.0),
+                                                   name="tau = 2 (undelayed kernel)"), n, c=c, f=f)
+
+
 def triangle_stencil(N: int, sp: np.ndarray, qp: np.ndarray):
     """Vertices and weights of piecewise-linear interpolation on the triangle ``s <= q``.
 

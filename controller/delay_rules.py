@@ -9,6 +9,7 @@ that the exact law's cubic-spline check accepts (what the exact law is fed). Pur
 from __future__ import annotations
 
 import numpy as np
+from scipy.interpolate import make_smoothing_spline
 
 from pide.delay import DelayDomainError, DelayProfile
 
@@ -143,3 +144,55 @@ def admissible_tau(tau, max_passes: int = 50) -> tuple[np.ndarray, str]:
         if ok(t):
             return t, f"smoothed-{k}"
     raise ValueError("no admissible delay found for the measured samples")
+
+
+#: noise level the delay filter assumes by default [time units]: the paper's robustness test (Gaussian, sigma = 0.05)
+FILTER_SIGMA = 0.05
+#: bisection steps of the filter's smoothing parameter (log10 lambda over [-12, 3]; 16 steps: 2.3e-4 decades)
+_FILTER_STEPS = 16
+
+
+def filter_tau(tau, sigma: float = FILTER_SIGMA, floor: float = TAU_FLOOR, min_slope: float = 0.5) -> np.ndarray:
+    """A noisy delay measurement made smooth and admissible: the delay filter of ``--tau-filter smooth``.
+
+    Rule:
+
+    1. non-finite samples are replaced by the median of the finite ones (the floor if none is finite);
+    2. a cubic smoothing spline (:func:`scipy.interpolate.make_smoothing_spline`) through the samples, its
+       smoothing parameter chosen by the discrepancy principle: the largest ``lambda`` whose mean squared
+       residual is at most ``sigma**2`` (the spline explains the samples no better than the noise allows);
+       with ``sigma = 0`` the samples are kept;
+    3. :func:`sanitize_tau` of the spline's values on the grid: ``tau >= floor`` and, where ``tau < s``, a
+       slope ``tau' <= 1 - min_slope``, which bounds the factor ``1 / g'(p) = 1 / (1 - tau'(p))`` of the kernel's
+       boundary term by ``1 / min_slope``.
+
+    Parameters
+    ----------
+    tau : array_like, shape (n+1,)
+        Measured delay on the grid ``s_i = i/n`` [time units].
+    sigma : float
+        Standard deviation of the measurement noise [time units], >= 0.
+    floor, min_slope : float
+        As :func:`sanitize_tau`.
+
+    Returns
+    -------
+    ndarray, shape (n+1,), float64
+    """
+    t = np.array(tau, dtype=np.float64, copy=True)
+    finite = np.isfinite(t)
+    t[~finite] = np.median(t[finite]) if finite.any() else floor
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"delay filter: sigma must be a number >= 0, got {sigma!r}")
+    if sigma > 0 and t.size >= 5:
+        s = np.linspace(0.0, 1.0, t.size)
+        lo, hi = -12.0, 3.0
+        for _ in range(_FILTER_STEPS):
+            mid = 0.5 * (lo + hi)
+            resid = make_smoothing_spline(s, t, lam=10.0 ** mid)(s) - t
+            if float(np.mean(resid * resid)) > sigma * sigma:
+                hi = mid
+            else:
+                lo = mid
+        t = make_smoothing_spline(s, t, lam=10.0 ** lo)(s)
+    return sanitize_tau(t, floor, min_slope)

@@ -106,6 +106,16 @@ def bilinear_stencil(n: int, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, 
     return flat, wts
 
 
+def x_weights(kernel: Kernel, n: int) -> np.ndarray:
+    """Weights ``w_x`` (shape (n+1,)) of the term ``int_0^1 K(0,q) x(q) dq``, with ``x`` the piecewise-linear
+    interpolant of its samples on ``s_i = i/n``: composite 2-point Gauss on the cells (and a break at ``q*``)."""
+    q, wq = _composite_gauss(np.unique(np.concatenate([np.linspace(0.0, 1.0, n + 1), [kernel.profile.q_star]])),
+                             1.0 / n)
+    k0 = kernel(np.zeros_like(q), q)
+    xi, xw = hat_stencil(n, q)
+    return np.bincount(xi.ravel(), weights=(xw * (wq * k0)[:, None]).ravel(), minlength=n + 1)
+
+
 def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = None,
                 kernel_n: int | None = None, kernel: Kernel | None = None) -> Gains:
     """Build the gain arrays of the exact law for one delay profile.
@@ -143,10 +153,7 @@ def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = 
     cq = np.asarray(c(q), dtype=float)
     tq = prof.tau(q)
 
-    # term 1: int K(0,q) x_hat(q) dq
-    k0 = kernel(np.zeros_like(q), q)
-    xi, xw = hat_stencil(n, q)
-    w_x = np.bincount(xi.ravel(), weights=(xw * (wq * k0)[:, None]).ravel(), minlength=n + 1)
+    w_x = x_weights(kernel, n)     # term 1: int K(0,q) x_hat(q) dq
 
     W = np.zeros((n + 1) * (n + 1))
     # term 2: - int_0^{q*} c(q) u_hat(q, q/tau(q)) dq

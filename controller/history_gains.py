@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.backstepping import Kernel, as_profile, interpolate_triangle, solve_kernel
-from controller.gains import build_gains
+from controller.gains import x_weights
 from pide.delay import DelayProfile
 from pide.delay_state import lag_stencil
 from pide.problem import paper_c, paper_f
@@ -55,6 +55,8 @@ from pide.problem import paper_c, paper_f
 _GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
 #: default largest move of the single integral's lag over one q sub-interval, in samples
 LAG_STEP = 0.1
+#: 2-point Gauss sub-intervals of the double integral's outer variable q, per cell of the finer grid
+OUTER_CELLS = 3
 #: points on which the lag's slope is sampled to place the q sub-intervals
 _DENSITY_POINTS = 4097
 
@@ -157,53 +159,47 @@ def _gauss(breaks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return nodes, np.repeat(0.5 * w, 2)
 
 
-def _inner_pieces(q: np.ndarray, tq: np.ndarray, mq: np.ndarray, dt: float, N: int):
-    """Pieces of ``[0, m(q)]`` for every outer node: split at the sample lags and the kernel's triangle edges.
+def _inner_pieces(tq: np.ndarray, mq: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pieces of every outer node's inner integral over the lag ``l = tau(q) - p``, split at the sample lags.
+
+    The inner integral of outer node ``k`` runs over ``l`` in ``[tau_k - m_k, tau_k]``; it is cut at every sample
+    lag ``j dt`` strictly inside, so that on each piece the interpolated history is linear (2-point Gauss is then
+    exact but for the kink lines of the piecewise-linear kernel, whose error is second order in ``dt``).
 
     Parameters
     ----------
-    q, tq, mq : ndarray, shape (Nq,)
-        Outer nodes, ``tau(q)`` and ``min(tau(q), q)``.
+    tq, mq : ndarray, shape (Nq,)
+        ``tau(q)`` and ``min(tau(q), q)`` at the outer nodes [time units].
     dt : float
-        History spacing.
-    N : int
-        Kernel grid cells.
+        History spacing [time units].
 
     Returns
     -------
     owner : ndarray of intp, shape (P,)
-        Outer node of each piece.
+        Outer node of each piece (outer nodes with an empty range have none).
     left, width : ndarray, shape (P,)
-        The pieces (zero-width ones dropped).
+        The pieces in lag [time units], width > 0.
     """
-    nq = q.size
-    # sample lags tau(q) - p = j dt with p in (0, m): j from ceil((tau - m)/dt) to floor(tau/dt)
-    j_lo = np.ceil((tq - mq) / dt).astype(np.intp)
-    j_hi = np.floor(tq / dt).astype(np.intp)
-    count = np.maximum(0, j_hi - j_lo + 1)
-    owner_s = np.repeat(np.arange(nq), count)
+    lo, hi = tq - mq, tq
+    j_lo = np.floor(lo / dt).astype(np.intp) + 1
+    j_hi = np.ceil(hi / dt).astype(np.intp) - 1
+    count = np.where(hi > lo, np.maximum(0, j_hi - j_lo + 1) + 2, 0)      # breaks: both ends and the samples
+    owner = np.repeat(np.arange(tq.size), count)
     first = np.concatenate([[0], np.cumsum(count)[:-1]])
-    j = j_lo[owner_s] + (np.arange(owner_s.size) - first[owner_s])
-    p_s = tq[owner_s] - j * dt
-    # kernel triangle edges: vertical lines p = k/N and diagonal lines p = q - k/N
-    k = np.arange(1, N) / N
-    p_v = np.broadcast_to(k[None, :], (nq, k.size))
-    p_d = q[:, None] - k[None, :]
-    owner_k = np.repeat(np.arange(nq), 2 * k.size + 2)
-    p_k = np.concatenate([p_v, p_d, np.zeros((nq, 1)), mq[:, None]], axis=1).ravel()
-    owner = np.concatenate([owner_s, owner_k])
-    p = np.clip(np.concatenate([p_s, p_k]), 0.0, mq[owner])
-    order = np.lexsort((p, owner))
-    owner, p = owner[order], p[order]
-    same = owner[1:] == owner[:-1]
-    width = np.diff(p)
-    keep = same & (width > 0.0)
-    return owner[:-1][keep], p[:-1][keep], width[keep]
+    pos = np.arange(owner.size) - first[owner]
+    lag = np.where(pos == 0, lo[owner], np.where(pos == count[owner] - 1, hi[owner], (j_lo[owner] + pos - 1) * dt))
+    keep = owner[1:] == owner[:-1]
+    width = np.diff(lag)[keep]
+    left = lag[:-1][keep]
+    own = owner[:-1][keep]
+    pos_w = width > 0.0
+    return own[pos_w], left[pos_w], width[pos_w]
 
 
 def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | None = None,
                         f: Callable | None = None, kernel_n: int | None = None, kernel: Kernel | None = None,
-                        lag_step: float = LAG_STEP, max_width: float | None = None) -> HistoryGains:
+                        lag_step: float = LAG_STEP, max_width: float | None = None,
+                        outer_cells: int = OUTER_CELLS) -> HistoryGains:
     """Build the weights of the exact law on ``x`` and on an outlet history of ``length`` samples every ``dt``.
 
     Parameters
@@ -250,7 +246,7 @@ def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | No
     prof: DelayProfile = as_profile(tau) if kernel is None else kernel.profile
     if kernel is None:
         kernel = solve_kernel(prof, int(kernel_n or n), c=c, f=f)
-    w_x = build_gains(prof, n, c=c, f=f, kernel=kernel).w_x
+    w_x = x_weights(kernel, n)
     N = kernel.n
     h_max = 0.25 / max(n, N) if max_width is None else float(max_width)
     q_star = prof.q_star
@@ -271,18 +267,20 @@ def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | No
     q2, wq2 = _gauss(breaks)
     spread(prof.tau(q2) - q2, -wq2 * np.asarray(c(q2), dtype=float))
 
-    # int_0^1 c(q) int_0^{min(tau(q), q)} K(p,q) y(t - (tau(q) - p)) dp dq
-    breaks = np.unique(np.concatenate([np.linspace(0.0, 1.0, int(np.ceil(2.0 / h_max)) + 1), grid_breaks]))
+    # int_0^1 c(q) int_0^{min(tau(q), q)} K(p,q) y(t - (tau(q) - p)) dp dq: the inner integral over the lag on
+    # the sample grid (_inner_nodes), the outer one by 2-point Gauss
+    breaks = np.unique(np.concatenate([np.linspace(0.0, 1.0, int(outer_cells) * max(n, N) + 1),
+                                       grid_breaks]))
     q3, wq3 = _gauss(breaks)
     tq = prof.tau(q3)
     mq = np.minimum(tq, q3)
-    owner, left, width = _inner_pieces(q3, tq, mq, dt, N)
-    P = (left[:, None] + width[:, None] * _GL_X[None, :]).ravel()
+    owner, left, width = _inner_pieces(tq, mq, dt)
+    lag = (left[:, None] + width[:, None] * _GL_X[None, :]).ravel()
     own = np.repeat(owner, 2)
     Q = q3[own]
-    kv = interpolate_triangle(kernel.K, np.minimum(P, Q), Q)
-    wt = np.repeat(0.5 * width, 2) * (wq3 * np.asarray(c(q3), dtype=float))[own] * kv
-    spread(tq[own] - P, wt)
+    P = np.clip(tq[own] - lag, 0.0, Q)
+    wt = np.repeat(0.5 * width, 2) * (wq3 * np.asarray(c(q3), dtype=float))[own] * interpolate_triangle(kernel.K, P, Q)
+    spread(lag, wt)
 
     return HistoryGains(w_x=w_x, w_h=w_h, dt=dt, domain=prof.domain, q_star=q_star, kernel=kernel,
                         nodes=int(q2.size + P.size), w_start=w_start)

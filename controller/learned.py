@@ -5,7 +5,7 @@ A checkpoint is one `safetensors <https://github.com/huggingface/safetensors>`_ 
 tensors, and in the header's ``__metadata__`` one JSON document under the key ``"pide"``::
 
     format          "pide-learned/2"
-    model           "deeponet" | "fno" | "gain-operator"
+    model           "kernel-deeponet" | "deeponet" | "fno" | "gain-operator"
     model_args      keyword arguments of the model class (controller.nets)
     weights_sha256  sha256 of the tensors (:func:`weights_sha256`), checked on every load
     grid            {"n": int, "s": list}  -- the published grid it was trained on
@@ -39,7 +39,8 @@ import numpy as np
 from controller.input_layout import DTYPE, input_shape, pack
 
 __all__ = ["FORMAT", "METADATA_KEY", "CHECKPOINT_DIR", "DEFAULT_CHECKPOINTS", "MODEL_KINDS", "PROBE_SEED",
-           "CheckpointError", "Checkpoint", "weights_sha256", "save_checkpoint", "read_header", "load_checkpoint",
+           "BACKEND_MODELS", "model_kind", "CheckpointError", "Checkpoint", "weights_sha256", "save_checkpoint",
+           "read_header", "load_checkpoint",
            "check_compatible", "probe_inputs", "ROUGHNESS_DEGREE", "roughness", "delay_class", "Envelope"]
 
 FORMAT = "pide-learned/2"
@@ -47,13 +48,25 @@ METADATA_KEY = "pide"
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 #: the shipped checkpoints (controller/checkpoints/), by backend name
 DEFAULT_CHECKPOINTS = {
-    "deeponet": CHECKPOINT_DIR / "deeponet.safetensors",
-    "deeponet-noisy": CHECKPOINT_DIR / "deeponet_noisy.safetensors",
+    "deeponet": CHECKPOINT_DIR / "kernel_deeponet.safetensors",
+    "deeponet-noisy": CHECKPOINT_DIR / "kernel_deeponet_noisy.safetensors",
+    "deeponet-state": CHECKPOINT_DIR / "deeponet.safetensors",
+    "deeponet-state-noisy": CHECKPOINT_DIR / "deeponet_noisy.safetensors",
     "fno": CHECKPOINT_DIR / "fno.safetensors",
     "fno-noisy": CHECKPOINT_DIR / "fno_noisy.safetensors",
     "gain-operator": CHECKPOINT_DIR / "gain_operator.safetensors",
 }
-MODEL_KINDS = ("deeponet", "fno", "gain-operator")
+MODEL_KINDS = ("kernel-deeponet", "deeponet", "fno", "gain-operator")
+#: the model kind of every learned backend: ``deeponet`` is the kernel DeepONet (tau -> kernel, exact assembly),
+#: ``deeponet-state`` the paper's state-to-U DeepONet
+BACKEND_MODELS = {"deeponet": "kernel-deeponet", "deeponet-noisy": "kernel-deeponet", "deeponet-state": "deeponet",
+                  "deeponet-state-noisy": "deeponet", "fno": "fno", "fno-noisy": "fno",
+                  "gain-operator": "gain-operator"}
+
+
+def model_kind(name: str) -> str:
+    """The model kind of backend ``name`` (a model kind is its own)."""
+    return BACKEND_MODELS.get(name, name)
 #: largest header accepted (the shipped ones are ~100 kB: the history is in it)
 _MAX_HEADER = 64 << 20
 
@@ -81,7 +94,7 @@ class Checkpoint:
 
     @property
     def kind(self) -> str:
-        """``"deeponet"``, ``"fno"`` or ``"gain-operator"``."""
+        """``"kernel-deeponet"``, ``"deeponet"``, ``"fno"`` or ``"gain-operator"``."""
         return self.meta["model"]
 
     @property
@@ -185,8 +198,10 @@ def load_checkpoint(path, kind: str | None = None) -> Checkpoint:
         File to read; ``None`` means the shipped default of ``kind`` (a backend name such as
         ``"deeponet"`` or ``"fno-noisy"``).
     kind : str, optional
-        Expected model kind (``"deeponet"``, ``"fno"``, ``"gain-operator"``, or a backend name
-        whose model is one of these); a checkpoint of another kind is refused.
+        With a ``path``: the expected model kind (``"kernel-deeponet"``, ``"deeponet"`` -- the paper's
+        state-to-U network --, ``"fno"``, ``"gain-operator"``, or a backend name such as ``"fno-noisy"``, read as
+        its model); with ``path=None``: a backend name, whose shipped checkpoint is read (``"deeponet"`` is then
+        the kernel DeepONet). A checkpoint of another kind is refused.
 
     Returns
     -------
@@ -197,7 +212,14 @@ def load_checkpoint(path, kind: str | None = None) -> Checkpoint:
     CheckpointError
         One line naming the file and what is wrong.
     """
-    model_kind = None if kind is None else kind.removesuffix("-noisy")
+    # with no path, ``kind`` is a backend name (its shipped checkpoint and model); with a path, a model kind
+    # (or a backend name, read as its model)
+    if kind is None:
+        model_kind_ = None
+    elif path is None or kind not in MODEL_KINDS:
+        model_kind_ = model_kind(kind)
+    else:
+        model_kind_ = kind
     if path is None:
         if kind is None or kind not in DEFAULT_CHECKPOINTS:
             raise CheckpointError(f"no checkpoint path and no shipped default for {kind!r}")
@@ -206,7 +228,7 @@ def load_checkpoint(path, kind: str | None = None) -> Checkpoint:
     where = str(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {where} does not exist"
-                              + (f" (train one with `pide train --model {model_kind}`)" if model_kind else ""))
+                              + (f" (train one with `pide train --model {model_kind_}`)" if model_kind_ else ""))
     if path.suffix == ".pt":
         raise CheckpointError(f"{where}: pickled torch checkpoints are not loaded (they can run code); "
                               f"use a .safetensors checkpoint (format {FORMAT!r})")
@@ -227,8 +249,8 @@ def load_checkpoint(path, kind: str | None = None) -> Checkpoint:
             raise CheckpointError(f"{where}: checkpoint metadata lacks {key!r}")
     if meta["model"] not in MODEL_KINDS:
         raise CheckpointError(f"{where}: unknown model {meta['model']!r} (expected one of {MODEL_KINDS})")
-    if model_kind is not None and meta["model"] != model_kind:
-        raise CheckpointError(f"{where} holds a {meta['model']!r} model, not {model_kind!r}")
+    if model_kind_ is not None and meta["model"] != model_kind_:
+        raise CheckpointError(f"{where} holds a {meta['model']!r} model, not {model_kind_!r}")
     try:
         from safetensors.numpy import load as st_load
 

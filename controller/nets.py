@@ -595,6 +595,62 @@ class FNO(nn.Module):
         return (self.predict_normalized(z) * self.out_std + self.out_mean) * m
 
 
+# --------------------------------------------------------------------------- kernel DeepONet
+def kernel_tau_features(tau: torch.Tensor) -> torch.Tensor:
+    """Branch input of the kernel DeepONet: ``[log tau, tau]`` of the ``n+1`` delay samples, shape (B, 2(n+1))."""
+    return torch.cat([torch.log(tau), tau], dim=-1)
+
+
+def kernel_trunk_points(n: int) -> np.ndarray:
+    """The points ``(s, q, q - s)`` of the kernel grid with ``q >= s``, row-major, shape ((n+1)(n+2)/2, 3)."""
+    i, j = np.triu_indices(n + 1)
+    s, q = i / n, j / n
+    return np.stack([s, q, q - s], axis=1)
+
+
+class KernelDeepONet(nn.Module):
+    """Operator ``tau -> dK``: the delay-dependent part of the backstepping kernel, ``K = K1 + dK``.
+
+    ``dK(s, q) = relu(q - s - tau(1)) * scale * (sum_k b_k(tau) t_k(s, q) + b0)``: a DeepONet whose branch
+    ``b`` reads the delay samples (:func:`kernel_tau_features`, standardised by ``feat_mean``/``feat_std``)
+    and whose trunk ``t`` reads a point of the triangle ``(s, q, q - s)``. The factor ``relu(q - s - tau(1))``
+    is the structure of the kernel (docs/MATH.md): ``dK`` vanishes where ``q - s <= tau(1)``, continuously,
+    with a jump of its derivative on that line, whose place moves with the delay; the network only learns the
+    smooth factor. The trunk takes any point, so one network gives the kernel on any grid.
+
+    Parameters
+    ----------
+    n_tau : int
+        Delay samples the branch reads (``n + 1`` of the training grid).
+    width : int
+        Hidden width of the branch.
+    trunk_width : int
+        Hidden width of the trunk.
+    basis : int
+        Number of basis functions ``p``.
+    depth : int
+        Hidden layers of the branch and of the trunk.
+    """
+
+    def __init__(self, n_tau: int = 21, width: int = 256, trunk_width: int = 128, basis: int = 96, depth: int = 3):
+        super().__init__()
+        self.n_tau = int(n_tau)
+        self.branch = _mlp([2 * n_tau] + [width] * depth + [basis])
+        self.trunk = _mlp([3] + [trunk_width] * depth + [basis])
+        self.b0 = nn.Parameter(torch.zeros(1))
+        self.register_buffer("feat_mean", torch.zeros(2 * n_tau))
+        self.register_buffer("feat_std", torch.ones(2 * n_tau))
+        self.register_buffer("scale", torch.ones(1))
+
+    def forward(self, tau: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """``dK`` at ``points`` (P, 3) for delays ``tau`` (B, n_tau) [time units]; shape (B, P)."""
+        z = (kernel_tau_features(tau) - self.feat_mean) / self.feat_std
+        b = self.branch(z)
+        t = self.trunk(points)
+        g = b @ t.T / b.shape[-1] ** 0.5 + self.b0
+        return torch.relu(points[None, :, 2] - tau[:, -1:]) * self.scale * g
+
+
 def count_parameters(model: nn.Module) -> int:
     """Number of trainable parameters of ``model``."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -608,11 +664,14 @@ def build_model(kind: str, args: dict) -> nn.Module:
         return FNO(**args)
     if kind == "gain-operator":
         return GainOperatorNet(**args)
+    if kind == "kernel-deeponet":
+        return KernelDeepONet(**args)
     raise ValueError(f"unknown model kind {kind!r} (expected 'deeponet', 'fno' or 'gain-operator')")
 
 
 __all__ = [
     "tau_features", "row_features", "branch_input", "trunk_grid", "state_size", "odd_readout",
-    "DeepONet", "FNO", "SpectralConv2d", "GainOperatorNet", "count_parameters", "build_model",
+    "DeepONet", "FNO", "SpectralConv2d", "GainOperatorNet", "KernelDeepONet", "kernel_tau_features",
+    "kernel_trunk_points", "count_parameters", "build_model",
 ]
 

@@ -238,7 +238,7 @@ def test_training_side_outputs_are_refused_when_they_exist_before_any_work(tmp_p
     the file left byte for byte; `--overwrite` (train: also `--resume`) is the way to replace it."""
     ck = tmp_path / "dn.safetensors"
     ck.write_bytes(b"an earlier checkpoint")
-    code, line = _one_line(capsys, "train", "--model", "deeponet", "--data", str(tmp_path / "no-data"),
+    code, line = _one_line(capsys, "train", "--model", "deeponet-state", "--data", str(tmp_path / "no-data"),
                            "--out", str(ck), "--quiet")
     assert code == 2 and str(ck) in line and "exists" in line and "--overwrite" in line
     res = tmp_path / "eval.json"
@@ -257,8 +257,8 @@ def test_the_onnx_export_refuses_an_existing_file(tmp_path, capsys):
     from controller.learned import DEFAULT_CHECKPOINTS
     from controller.onnx_export import main as export_main
 
-    ck = tmp_path / DEFAULT_CHECKPOINTS["deeponet"].name
-    ck.write_bytes(DEFAULT_CHECKPOINTS["deeponet"].read_bytes())
+    ck = tmp_path / DEFAULT_CHECKPOINTS["deeponet-state"].name
+    ck.write_bytes(DEFAULT_CHECKPOINTS["deeponet-state"].read_bytes())
     out = onnx_path_for(ck)
     out.write_bytes(b"kept")
     assert export_main([str(ck)]) == 2                         # refused before torch / onnx are needed
@@ -274,9 +274,9 @@ def test_the_onnx_export_replaces_a_file_only_with_overwrite(tmp_path):
     from controller.learned import DEFAULT_CHECKPOINTS
     from controller.onnx_export import main as export_main
 
-    ck = tmp_path / DEFAULT_CHECKPOINTS["deeponet"].name
-    ck.write_bytes(DEFAULT_CHECKPOINTS["deeponet"].read_bytes())
+    ck = tmp_path / DEFAULT_CHECKPOINTS["deeponet-state"].name
+    ck.write_bytes(DEFAULT_CHECKPOINTS["deeponet-state"].read_bytes())
     out = onnx_path_for(ck)
     out.write_bytes(b"kept")
     assert export_main([str(ck), "--overwrite"]) == 0
-    assert out.read_bytes() == DEFAULT_CHECKPOINTS["deeponet"].with_suffix(".onnx").read_bytes()
+    assert out.read_bytes() == DEFAULT_CHECKPOINTS["deeponet-state"].with_suffix(".onnx").read_bytes()

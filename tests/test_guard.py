@@ -12,7 +12,7 @@ from pide.scenario import load_scenario
 from plant_sim.closed_loop import simulate
 
 pytestmark = pytest.mark.skipif(not (DEFAULT_CHECKPOINTS["gain-operator"].is_file()
-                                     and DEFAULT_CHECKPOINTS["deeponet"].with_suffix(".onnx").is_file()),
+                                     and DEFAULT_CHECKPOINTS["deeponet-state"].with_suffix(".onnx").is_file()),
                                 reason="shipped checkpoints missing")
 
 
@@ -34,7 +34,7 @@ def weakened_gain_operator(tmp_path_factory):
     return path
 
 
-@pytest.mark.parametrize("name,learned", [("paper-d1", "deeponet"), ("paper-d2", "deeponet"),
+@pytest.mark.parametrize("name,learned", [("paper-d1", "deeponet-state"), ("paper-d2", "deeponet-state"),
                                           ("paper-d2", "gain-operator")])
 def test_clean_run_never_switches(name, learned):
     sc = load_scenario(name, T=15.0)
@@ -69,7 +69,7 @@ def test_noisy_delay_leaves_the_clean_envelope():
     sc = load_scenario("paper-d2", T=2.0)
     rng = np.random.default_rng(4)
     noisy = sc.tau_samples() + rng.normal(0, 0.05, sc.n + 1)
-    g = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period)
+    g = make_backend("deeponet-state", guard="exact", n=sc.n, control_period=sc.control_period)
     simulate(sc, g, tau_observed=noisy)
     ev = g.drain_events()
     assert ev[0].kind == "guard_switch" and "roughness" in ev[0].text and ev[0].value == 0.0
@@ -81,7 +81,7 @@ def test_switch_back_after_dwell_with_hysteresis():
     from plant_sim import make_plant
 
     sc = load_scenario("paper-d2", T=6.0)
-    g = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period, dwell=1.0)
+    g = make_backend("deeponet-state", guard="exact", n=sc.n, control_period=sc.control_period, dwell=1.0)
     plant = make_plant(sc)
     rng = np.random.default_rng(0)
     noisy = sc.tau_samples() + rng.normal(0, 0.05, sc.n + 1)
@@ -97,7 +97,7 @@ def test_switch_back_after_dwell_with_hysteresis():
     assert first_exact == int(round(0.5 / sc.control_period))
     back = len(laws) - laws[::-1].index("exact")
     assert back * sc.control_period >= 0.5 + 1.0        # not before the dwell time
-    assert laws[-1] == "deeponet"
+    assert laws[-1] == "deeponet-state"
 
 
 def test_non_finite_learned_output_switches():
@@ -130,13 +130,13 @@ def test_batch_drives_independent_loops():
     sc = load_scenario("paper-d2", T=0.5)
     s = sc.grid()
     taus = np.stack([sc.tau_samples(), sc.tau_samples() + np.random.default_rng(1).normal(0, 0.05, 21)])
-    g = make_backend("deeponet", guard="exact", n=20, control_period=sc.control_period)
+    g = make_backend("deeponet-state", guard="exact", n=20, control_period=sc.control_period)
     x = np.stack([np.cos(3 * s), np.sin(2 * s)])
     u = np.zeros((2, 21, 21))
     U = g.control_batch(taus, x, u)
-    assert g.law(0) == "deeponet" and g.law(1) == "exact"
-    assert U[0] == pytest.approx(make_backend("deeponet", n=20).control(taus[0], x[0], u[0]), rel=1e-6)
-    assert g.telemetry().steps_by_law == {"deeponet": 1, "exact": 1}
+    assert g.law(0) == "deeponet-state" and g.law(1) == "exact"
+    assert U[0] == pytest.approx(make_backend("deeponet-state", n=20).control(taus[0], x[0], u[0]), rel=1e-6)
+    assert g.telemetry().steps_by_law == {"deeponet-state": 1, "exact": 1}
 
 
 def test_guard_rescues_the_shipped_deeponet_where_it_fails():
@@ -147,9 +147,9 @@ def test_guard_rescues_the_shipped_deeponet_where_it_fails():
                        delay_state="grid")
     final = lambda tr: tr.x_norm()[-1]                                          # noqa: E731
     exact = final(simulate(sc, make_backend("exact", n=sc.n)))
-    alone = final(simulate(sc, make_backend("deeponet", n=sc.n)))
+    alone = final(simulate(sc, make_backend("deeponet-state", n=sc.n)))
     assert alone > 2 * exact, (alone, exact)
-    g = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period)
+    g = make_backend("deeponet-state", guard="exact", n=sc.n, control_period=sc.control_period)
     guarded = final(simulate(sc, g))
     assert guarded <= 2 * exact, (guarded, exact)
     tel = g.telemetry()
@@ -201,8 +201,8 @@ def test_monitors_read_a_history_as_its_grid():
     from plant_sim import make_plant
 
     sc = load_scenario("paper-d1", T=6.5, scheme="characteristics", plant_cells=200, sensor="average")
-    by_history = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period)
-    by_grid = make_backend("deeponet", guard="exact", n=sc.n, control_period=sc.control_period)
+    by_history = make_backend("deeponet-state", guard="exact", n=sc.n, control_period=sc.control_period)
+    by_grid = make_backend("deeponet-state", guard="exact", n=sc.n, control_period=sc.control_period)
     plant = make_plant(sc)
     laws = []
     for _ in range(sc.steps):
@@ -212,7 +212,7 @@ def test_monitors_read_a_history_as_its_grid():
         laws.append((by_history.law(), by_grid.law()))
         plant.step(U)
     assert all(a == b for a, b in laws)
-    assert ("exact", "exact") in laws and laws[0] == ("deeponet", "deeponet")   # it did switch
+    assert ("exact", "exact") in laws and laws[0] == ("deeponet-state", "deeponet-state")   # it did switch
     assert [e.kind for e in by_history.drain_events()] == [e.kind for e in by_grid.drain_events()]
 
 
@@ -231,9 +231,9 @@ def test_batch_of_histories_drives_independent_loops():
     taus = np.stack([o.tau, o.tau + np.random.default_rng(1).normal(0, 0.05, 21)])
     y = np.stack([o.history.y, 0.5 * o.history.y])
     x = np.stack([o.x, 0.5 * o.x])
-    batch = make_backend("deeponet", guard="exact", n=20, control_period=sc.control_period)
+    batch = make_backend("deeponet-state", guard="exact", n=20, control_period=sc.control_period)
     U = batch.control_batch(taus, x, OutletHistory(y, o.history.dt, t=np.array([o.t, o.t])))
     for b in range(2):
-        one = make_backend("deeponet", guard="exact", n=20, control_period=sc.control_period)
+        one = make_backend("deeponet-state", guard="exact", n=20, control_period=sc.control_period)
         assert U[b] == pytest.approx(one.control(taus[b], x[b], OutletHistory(y[b], o.history.dt, t=o.t)), rel=1e-9)
-    assert batch.law(0) == "deeponet" and batch.law(1) == "exact"
+    assert batch.law(0) == "deeponet-state" and batch.law(1) == "exact"

@@ -97,14 +97,14 @@ def test_cli_refuses_a_bad_checkpoint_with_exit_2(tmp_path):
 @needs
 def test_onnx_export_is_bound_to_its_checkpoint(tmp_path):
     """An ONNX export with another checkpoint's hash, or with altered weights, is refused."""
-    for src in ("deeponet", "fno"):
+    for src in ("deeponet-state", "fno"):
         ck = DEFAULT_CHECKPOINTS[src]
         d = tmp_path / src
         d.mkdir()
         shutil.copy(ck, d / ck.name)
         onnx_bytes = ck.with_suffix(".onnx").read_bytes()
         # the other model's export next to this checkpoint: hash mismatch
-        other = DEFAULT_CHECKPOINTS["fno" if src == "deeponet" else "deeponet"].with_suffix(".onnx")
+        other = DEFAULT_CHECKPOINTS["fno" if src == "deeponet-state" else "deeponet-state"].with_suffix(".onnx")
         shutil.copy(other, (d / ck.name).with_suffix(".onnx"))
         with pytest.raises(CheckpointError, match="other weights"):
             make_backend(src, checkpoint=d / ck.name)
@@ -154,11 +154,11 @@ def held_out_states():
 
 
 #: stated accuracy on the six held-out states, |U_hat - U| / |U|: (median, max); measured in docs/LEARNED.md
-TOLERANCE = {"deeponet": (0.05, 0.30), "fno": (0.10, 0.60), "gain-operator": (0.01, 0.08)}
+TOLERANCE = {"deeponet-state": (0.05, 0.30), "fno": (0.10, 0.60), "gain-operator": (0.01, 0.08)}
 
 
 @needs
-@pytest.mark.parametrize("kind", ["deeponet", "fno", "gain-operator"])
+@pytest.mark.parametrize("kind", ["deeponet-state", "fno", "gain-operator"])
 def test_shipped_checkpoint_matches_the_exact_law(kind, held_out_states):
     b = make_backend(kind)
     errs = [abs(b.control(tau, x, u) - U) / abs(U) for _, tau, x, u, U in held_out_states]
@@ -167,13 +167,13 @@ def test_shipped_checkpoint_matches_the_exact_law(kind, held_out_states):
 
 
 @needs
-@pytest.mark.parametrize("kind", ["deeponet", "fno", "gain-operator"])
+@pytest.mark.parametrize("kind", ["deeponet-state", "fno", "gain-operator"])
 def test_checkpoint_for_another_grid_or_plant_is_refused(kind):
     with pytest.raises(CheckpointError, match=r"n=20.*n=40"):
         make_backend(kind, n=40)
     with pytest.raises(CheckpointError, match="f ="):
         make_backend(kind, n=20, f=lambda s, q: 5 * np.cos(2 * np.pi * q) + 5 * np.sin(2 * np.pi * s))
-    other = "gain-operator" if kind != "gain-operator" else "deeponet"
+    other = "gain-operator" if kind != "gain-operator" else "deeponet-state"
     with pytest.raises(CheckpointError, match="holds a"):
         make_backend(kind, checkpoint=DEFAULT_CHECKPOINTS[other])
     from pide.scenario import load_scenario
@@ -202,7 +202,7 @@ def test_learned_backends_are_homogeneous():
     rng = np.random.default_rng(2)
     tau = 0.5 * np.exp(-1.6 * np.linspace(0, 1, 21))
     x, u = rng.normal(size=21), rng.normal(size=(21, 21))
-    for kind in ("deeponet", "deeponet-noisy", "fno", "fno-noisy"):
+    for kind in ("deeponet-state", "deeponet-state-noisy", "fno", "fno-noisy"):
         b = make_backend(kind)
         U = b.control(tau, x, u)
         for a in (1e-6, 0.01, 3.0, 250.0):
@@ -215,7 +215,7 @@ def test_noisy_tau_never_gives_nan():
     rng = np.random.default_rng(1)
     tau = 0.5 * np.exp(-1.6 * np.linspace(0, 1, 21))
     x, u = rng.normal(size=21), rng.normal(size=(21, 21))
-    for kind in ("deeponet", "deeponet-noisy", "fno", "fno-noisy", "gain-operator"):
+    for kind in ("deeponet-state", "deeponet-state-noisy", "fno", "fno-noisy", "gain-operator"):
         b = make_backend(kind)
         for _ in range(10):
             assert np.isfinite(b.control(tau + rng.normal(0, 0.2, 21), x, u))
@@ -225,7 +225,7 @@ def test_noisy_tau_never_gives_nan():
 def test_onnx_matches_the_torch_model():
     rng = np.random.default_rng(7)
     s = np.linspace(0, 1, 21)
-    for kind in ("deeponet", "fno"):
+    for kind in ("deeponet-state", "fno"):
         fast, eager = make_backend(kind), make_backend(kind, runtime="eager")
         assert fast.runtime == "onnx" and eager.runtime == "eager"
         for tau in (0.5 * np.exp(-1.6 * s), 3 + 0.5 * np.cos(5 * np.arccos(s))):

@@ -15,10 +15,10 @@ from controller.delay_rules import sanitize_tau_batch
 from controller.input_layout import Channel, pack, state_size, unpack
 from controller.learned import DEFAULT_CHECKPOINTS, load_checkpoint
 
-OPERATORS = ("deeponet", "deeponet-noisy", "fno", "fno-noisy")
+OPERATORS = ("deeponet-state", "deeponet-state-noisy", "fno", "fno-noisy")
 LEARNED = OPERATORS + ("gain-operator",)
 SHIPPED = all(p.is_file() and (k == "gain-operator" or p.with_suffix(".onnx").is_file())
-              for k, p in DEFAULT_CHECKPOINTS.items())
+              for k, p in DEFAULT_CHECKPOINTS.items() if k in LEARNED)
 needs = pytest.mark.skipif(not SHIPPED, reason="shipped checkpoints missing")
 S = np.linspace(0.0, 1.0, 21)
 #: |U_runtime - U_ref| <= AGREE * scale, scale = m * max_b(|U_ref| / m) (m the state size): float32 round-off.
@@ -174,7 +174,7 @@ def test_gain_solves_are_counted_where_there_are_some():
     assert g.telemetry().solves == 3
     g.control(taus[0], x[0], u[0])                                   # evicted (cache of 2): solved again
     assert g.telemetry().solves == 4
-    for name in ("deeponet", "fno"):
+    for name in ("deeponet-state", "fno"):
         b = make_backend(name)
         for tau in taus:
             b.control(tau, x[0], u[0])

@@ -117,19 +117,19 @@ def test_evaluation_prints_the_targets(op_dir, tmp_path):
     train_operator("deeponet", op_dir, ck, overrides={"steps": 2, "eval_every": 2, "batch_size": 16, "warmup": 1},
                    progress=False, val_per_class=1)
     torch.set_num_threads(1)
-    res = evaluate(["deeponet"], checkpoints={"deeponet": ck}, data_dir=op_dir, T=1.0, per_class=1,
+    res = evaluate(["deeponet-state"], checkpoints={"deeponet-state": ck}, data_dir=op_dir, T=1.0, per_class=1,
                    variants=["upwind", "upwind-late", "characteristics-history"],
-                   runs=[("deeponet", "clean", False), ("deeponet", "clean", True)],
+                   runs=[("deeponet-state", "clean", False), ("deeponet-state", "clean", True)],
                    plots=tmp_path / "p",
                    progress=False, runtime="eager")
-    t = res["targets"]["deeponet"]["targets"]
+    t = res["targets"]["deeponet-state"]["targets"]
     assert ("U error per trajectory median <= 1%" in t
             and "every held-out loop ||x(T)|| <= 0.05 ||x0|| on upwind-late" in t
             and "characteristics-history: every held-out loop within 2x exact or <= 0.05 ||x0||" in t)
-    hist = res["loops"]["deeponet"]["clean"]["characteristics-history"]
+    hist = res["loops"]["deeponet-state"]["clean"]["characteristics-history"]
     assert hist and all(np.isfinite(rec["ratio_exact"]) for rec in hist.values())
-    assert "deeponet+guard" in res["loops"] and res["guard"]["deeponet+guard"]["clean"]
-    assert "| deeponet | clean | upwind |" in res["table"]
+    assert "deeponet-state+guard" in res["loops"] and res["guard"]["deeponet-state+guard"]["clean"]
+    assert "| deeponet-state | clean | upwind |" in res["table"]
     assert all(p.endswith(".png") for p in res["plots"])
     json.dumps(res, default=float)
 

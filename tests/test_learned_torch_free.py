@@ -35,7 +35,8 @@ SCRIPT = textwrap.dedent('''
     rng = np.random.default_rng(0)
     tau = np.stack([0.5 * np.exp(-1.6 * s), 3 + 0.5 * np.cos(5 * np.arccos(s))])
     x, u = rng.normal(size=(2, 21)), rng.normal(size=(2, 21, 21))
-    for name in ("exact", "zero", "gain-operator", "deeponet", "deeponet-noisy", "fno", "fno-noisy"):
+    for name in ("exact", "zero", "gain-operator", "deeponet", "deeponet-noisy", "deeponet-state",
+                 "deeponet-state-noisy", "fno", "fno-noisy"):
         b = make_backend(name, n=20)
         U = b.control(tau[0], x[0], u[0])
         UB = b.control_batch(tau, x, u)

@@ -374,6 +374,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="final time of each closed loop, s (default: %(default)s)")
     parser.add_argument("--gains", action="store_true",
                         help="write (tau, w_x, W_u) pairs for the gain operator instead of trajectories")
+    parser.add_argument("--kernels", action="store_true",
+                        help="write a kernel data set (delays and the delay-dependent part of their kernels) for the "
+                             "kernel DeepONet, `pide train --model deeponet` (training.kernel_data); --count delays")
+    parser.add_argument("--count", type=int, default=8000,
+                        help="--kernels: delays drawn (default: %(default)s)")
+    parser.add_argument("--wide-frac", type=float, default=0.4,
+                        help="--kernels: share of delays from the wider D2 family (default: %(default)s)")
     parser.add_argument("--operator", action="store_true",
                         help="write an operator data set (delays, exact gains, a bank of states from three plants) "
                              "for the deeponet and fno trainers (training.operator_data)")
@@ -386,13 +393,25 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--test-d2", type=int, default=40,
                         help="--operator: held-out test pairs, D2 (default: %(default)s)")
     parser.add_argument("--noisy-frac", type=float, default=0.0,
-                        help="--gains: extra fraction of sanitized noisy delays (default: %(default)s)")
-    parser.add_argument("--noise-sigma", type=float, default=0.05, help="--gains: noise std, s (default: %(default)s)")
+                        help="--gains: extra fraction of sanitized noisy delays; --kernels: share of delays stored "
+                             "once more as a filtered noisy measurement (default: %(default)s)")
+    parser.add_argument("--noise-sigma", type=float, default=0.05,
+                        help="--gains, --kernels: noise std, s (default: %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     """Generate the data set; print a summary."""
+    if args.kernels:
+        from training.kernel_data import generate_kernel_data
+
+        meta = generate_kernel_data(args.out, count=args.count, seed=args.seed, n=args.n, wide_frac=args.wide_frac,
+                                    noisy_frac=args.noisy_frac, noise_sigma=args.noise_sigma,
+                                    progress=not args.quiet)
+        c = meta["counts"]
+        print(f"{args.out}: kernel data set {meta['hash']} ({meta['rows']} rows from {meta['count']} delays; train "
+              f"{c['train']}, val {c['val']}, test {c['test']}) in {meta['seconds']} s")
+        return 0
     if args.operator:
         from training.operator_data import generate_operator_data
 

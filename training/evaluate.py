@@ -10,10 +10,13 @@ the plant variants of :mod:`training.plants`: ``upwind``, ``upwind-late``, ``cha
 plant: the outlet history as the delay state, answered by the exact law's history weights, point
 sensors and a control period of 0.005 in D1, averaged sensors in D2); ``n = 20``, ``T = 15``. Two
 delay inputs: *clean* (the true samples) and *noisy* (Gaussian ``sigma = 0.05`` added once to the
-samples the controller sees, seeded per case; the learned backends get them through
-:func:`controller.delay_rules.sanitize_tau`, the exact law through
-:func:`controller.delay_rules.admissible_tau`; the history plant then publishes enough history for
-the longest delay a controller is told).
+samples the controller sees, seeded per case). With noisy samples the exact law and the kernel DeepONets
+(``deeponet``, ``deeponet-noisy``) read them through the delay filter
+(:func:`controller.delay_rules.filter_tau`, ``tau_noise = sigma``: a smoothing spline whose residual matches
+the noise, then the class projection); the grid-state networks (``deeponet-state``, ``fno``, ...) get them
+through :func:`controller.delay_rules.sanitize_tau`, as they were trained; the history plant then publishes
+enough history for the longest delay a controller is told. On a history plant a kernel DeepONet is given
+the history itself (its history weights), a grid-state network the history read on its grid.
 
 Figures (definitions):
 
@@ -54,6 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.learned import model_kind
 from pide.errors import InputError
 
 __all__ = ["NOISE_SIGMA", "DEFAULT_MODELS", "DEFAULT_RUNS", "ERROR_STRIDES", "state_error", "regime", "Evaluation",
@@ -61,14 +65,17 @@ __all__ = ["NOISE_SIGMA", "DEFAULT_MODELS", "DEFAULT_RUNS", "ERROR_STRIDES", "st
            "format_tables", "make_plots", "checkpoint_args", "write_results", "configure", "run"]
 
 NOISE_SIGMA = 0.05
-DEFAULT_MODELS = ("deeponet", "fno", "deeponet-noisy", "fno-noisy", "gain-operator")
+DEFAULT_MODELS = ("deeponet", "deeponet-noisy", "deeponet-state", "fno", "deeponet-state-noisy", "fno-noisy",
+                  "gain-operator")
 #: closed-loop runs: (model, delay input, guarded); each model in its regime, the clean DeepONet and the gain
 #: operator also with noisy delays, and the guard around the neural operators
-DEFAULT_RUNS = (("deeponet", "clean", False), ("deeponet", "noisy", False), ("fno", "clean", False),
-                ("deeponet-noisy", "noisy", False), ("deeponet-noisy", "clean", False), ("fno-noisy", "noisy", False),
-                ("gain-operator", "clean", False), ("gain-operator", "noisy", False),
-                ("deeponet", "clean", True), ("deeponet", "noisy", True), ("fno", "clean", True),
-                ("deeponet-noisy", "noisy", True), ("fno-noisy", "noisy", True))
+DEFAULT_RUNS = (("deeponet", "clean", False), ("deeponet", "noisy", False), ("deeponet-noisy", "noisy", False),
+                ("deeponet-noisy", "clean", False), ("deeponet", "clean", True), ("deeponet-noisy", "noisy", True),
+                ("deeponet-state", "clean", False), ("deeponet-state", "noisy", False), ("fno", "clean", False),
+                ("deeponet-state-noisy", "noisy", False), ("deeponet-state-noisy", "clean", False),
+                ("fno-noisy", "noisy", False), ("gain-operator", "clean", False), ("gain-operator", "noisy", False),
+                ("deeponet-state", "clean", True), ("deeponet-state", "noisy", True), ("fno", "clean", True),
+                ("deeponet-state-noisy", "noisy", True), ("fno-noisy", "noisy", True))
 #: time strides of the exact loops' states on which the U error is computed (D1, D2): the error of a
 #: time series sampled every 2nd / 5th control step (periods 0.025 / 0.005 s)
 ERROR_STRIDES = (2, 5)
@@ -104,9 +111,13 @@ class Evaluation:
     cases : list of dict
         The held-out cases: ``case`` (name), ``class``, ``seed``, ``row`` (test pair row or None for a
         paper example), ``sc`` (scenario), ``tau`` (n+1,), ``tau_noisy`` (n+1,) the samples seen with
-        noise, ``tau_noisy_exact`` and ``noise_rule`` what the exact law is fed instead.
+        noise, ``tau_noisy_exact`` and ``noise_rule`` the delay the exact law builds its law for from them (the
+        delay filter's output).
     learned : dict of str to Backend
-        The unguarded learned backends by model name.
+        The unguarded learned backends by model name (clean delay input).
+    learned_noisy : dict of str to Backend
+        The same for the noisy delay input: a kernel DeepONet with the delay filter on, the others the same
+        instance as in ``learned``.
     runs : list of (str, str, bool)
         Closed-loop runs ``(model, "clean" | "noisy", guarded)`` of the models in ``learned``.
     checkpoints : dict
@@ -124,14 +135,19 @@ class Evaluation:
     variants: list
     cases: list
     learned: dict
+    learned_noisy: dict
     runs: list
     checkpoints: dict
     runtime: str
     models: list
 
-    def backend_options(self, model: str) -> dict:
-        """The ``runtime`` option of a deeponet / fno model when it is not the default ONNX Runtime."""
-        neural = model.removesuffix("-noisy") in ("deeponet", "fno")
+    def backend_options(self, model: str, regime: str = "clean") -> dict:
+        """The options of ``model``: ``runtime`` of a state-to-U network when it is not the default ONNX Runtime,
+        and for a model that filters its delay input (a kernel DeepONet) ``tau_noise`` with noisy delays."""
+        kind = model_kind(model)
+        if kind == "kernel-deeponet":
+            return {"tau_noise": NOISE_SIGMA if regime == "noisy" else 0.0}
+        neural = kind in ("deeponet", "fno")
         return {"runtime": self.runtime} if neural and self.runtime != "onnx" else {}
 
 
@@ -162,7 +178,7 @@ def load(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="data/
     Parameters as :func:`evaluate`.
     """
     from controller.backends import make_backend
-    from controller.delay_rules import admissible_tau
+    from controller.delay_rules import admissible_tau, filter_tau
     from training.operator_data import load_operator_data
     from training.plants import PlantVariant
 
@@ -171,15 +187,20 @@ def load(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="data/
     variants = [PlantVariant(v).value for v in (variants or [v.value for v in PlantVariant])]
     cases = _cases(data, per_class, T)
     ev = Evaluation(data=data, data_dir=data_dir, T=T, per_class=per_class, variants=variants, cases=cases,
-                    learned={}, runs=[], checkpoints=checkpoints, runtime=runtime, models=list(models))
+                    learned={}, learned_noisy={}, runs=[], checkpoints=checkpoints, runtime=runtime,
+                    models=list(models))
     ev.learned = {m: make_backend(m, checkpoint=checkpoints.get(m), n=data.n, **ev.backend_options(m)) for m in models}
+    ev.learned_noisy = {m: (make_backend(m, checkpoint=checkpoints.get(m), n=data.n,
+                                         **ev.backend_options(m, "noisy"))
+                            if model_kind(m) == "kernel-deeponet" else b) for m, b in ev.learned.items()}
     ev.runs = [(m, reg, bool(g)) for m, reg, g in runs if m in ev.learned]
     for c in cases:
         tau = c["sc"].tau_samples()
         rng = np.random.default_rng([1000 + c["seed"], 5])
         c["tau"] = tau
         c["tau_noisy"] = tau + rng.normal(0.0, NOISE_SIGMA, tau.size)
-        c["tau_noisy_exact"], c["noise_rule"] = admissible_tau(c["tau_noisy"])
+        c["tau_noisy_exact"], how = admissible_tau(filter_tau(c["tau_noisy"], sigma=NOISE_SIGMA))
+        c["noise_rule"] = f"filtered, {how}"
     return ev
 
 
@@ -203,6 +224,7 @@ def score_u_along_exact_loops(ev: Evaluation) -> dict:
         ``"{model}|{clean|noisy}" -> variant -> case -> ||U_hat - U||_2 / ||U||_2`` over the loop's
         states every :data:`ERROR_STRIDES` control steps; empty without test pairs.
     """
+    from pide.delay_state import OutletHistory
     from training.train_operator import validation_loops
 
     errors: dict = {}
@@ -213,12 +235,20 @@ def score_u_along_exact_loops(ev: Evaluation) -> dict:
                              strides=ERROR_STRIDES, cache_dir=ev.data_dir)
     noisy_tau = np.stack([by_row[int(r)]["tau_noisy"] for r in loops["row"]])
     ids = np.unique(loops["traj"])
-    for m, b in ev.learned.items():
+    for m in ev.learned:
         for reg, tin in (("clean", loops["tau"]), ("noisy", noisy_tau)):
+            b = ev.learned[m] if reg == "clean" else ev.learned_noisy[m]
             pred = np.empty(len(loops["U"]))
-            for i0 in range(0, pred.size, 1024):
-                sl = slice(i0, i0 + 1024)
-                pred[sl] = b.control_batch(tin[sl], loops["x"][sl], loops["u"][sl])
+            for t in ids:
+                rows = np.flatnonzero(loops["traj"] == t)
+                H = int(loops["H"][rows[0]])
+                if H and getattr(b, "capabilities", None) is not None and b.capabilities.takes_decoded_state:
+                    # a law on the history itself (a kernel DeepONet): given the history, as the service does
+                    hist = OutletHistory(loops["y"][rows, -H:].astype(float), float(loops["history_dt"][rows[0]]),
+                                         t=loops["t"][rows])
+                    pred[rows] = b.control_batch(tin[rows].astype(float), loops["x"][rows].astype(float), hist)
+                else:
+                    pred[rows] = b.control_batch(tin[rows], loops["x"][rows], loops["u"][rows])
             err2 = np.bincount(loops["traj"], weights=(pred - loops["U"]) ** 2, minlength=ids.size)
             ref2 = np.bincount(loops["traj"], weights=loops["U"] ** 2, minlength=ids.size)
             e = np.sqrt(err2 / np.maximum(ref2, 1e-300))
@@ -271,17 +301,16 @@ def run_closed_loops(ev: Evaluation, progress: bool = True) -> tuple[dict, dict,
         steps, period = sc0.steps, sc0.control_period
         tau_c = np.stack([c["tau"] for c in group])
         tau_n = np.stack([c["tau_noisy"] for c in group])
-        tau_ne = np.stack([c["tau_noisy_exact"] for c in group])
         bar.set_postfix(variant=v, cls=cls, run="exact")
         ref = {"clean": run_fleet(plants, ExactBackend(n=n), tau_c, steps, period),
-               "noisy": run_fleet(plants, ExactBackend(n=n), tau_ne, steps, period)}
+               "noisy": run_fleet(plants, ExactBackend(n=n, tau_noise=NOISE_SIGMA), tau_n, steps, period)}
         for m, reg, with_guard in ev.runs:
             bar.set_postfix(variant=v, cls=cls, run=f"{m}{'+guard' if with_guard else ''} {reg}")
             if with_guard:
                 backend = make_backend(m, guard="exact", checkpoint=ev.checkpoints.get(m), n=n, control_period=period,
-                                       **ev.backend_options(m))
+                                       **ev.backend_options(m, reg))
             else:
-                backend = ev.learned[m]
+                backend = ev.learned[m] if reg == "clean" else ev.learned_noisy[m]
             tin = tau_c if reg == "clean" else tau_n
             run = run_fleet(plants, backend, tin, steps, period)
             e = state_error(ref[reg].x, run.x)
@@ -491,8 +520,8 @@ def format_tables(res: dict) -> str:
 def make_plots(series: dict, out: Path, res: dict) -> list[str]:
     """The paper's Fig. 5 layout for paper-d1 and paper-d2 on the upwind plant: U(t), x(s,t), e(t).
 
-    DN and FN with the clean delay, DN_d and FN_d with the noisy one, each against the exact law
-    fed the same delay input.
+    The paper's DN (``deeponet-state``) and FN with the clean delay, DN_d and FN_d with the noisy one, and the
+    kernel DeepONet (``deeponet``, KDN; ``deeponet-noisy``, KDN_d), each against the exact law.
     """
     import matplotlib
 
@@ -501,8 +530,8 @@ def make_plots(series: dict, out: Path, res: dict) -> list[str]:
 
     out.mkdir(parents=True, exist_ok=True)
     files = []
-    panels = [("deeponet", "clean", "DN"), ("fno", "clean", "FN"), ("deeponet-noisy", "noisy", "DN_d"),
-              ("fno-noisy", "noisy", "FN_d")]
+    panels = [("deeponet-state", "clean", "DN"), ("fno", "clean", "FN"), ("deeponet-state-noisy", "noisy", "DN_d"),
+              ("fno-noisy", "noisy", "FN_d"), ("deeponet", "clean", "KDN"), ("deeponet-noisy", "noisy", "KDN_d")]
     for case in ("paper-d1", "paper-d2"):
         ser = series.get((case, "upwind"))
         if not ser:
@@ -519,8 +548,8 @@ def make_plots(series: dict, out: Path, res: dict) -> list[str]:
         axU.set_ylabel("U(t)")
         axU.set_xlabel("t")
         axU.legend(fontsize=8, ncol=5)
-        axU.set_title(f"{case}, upwind plant, n = 20 (paper's Fig. 5): DN, FN clean τ; DN_d, FN_d noisy τ (σ = 0.05)",
-                      fontsize=10)
+        axU.set_title(f"{case}, upwind plant, n = 20 (paper's Fig. 5): clean τ, and noisy τ (σ = 0.05) for the _d "
+                      "models", fontsize=10)
         t_show = 10.0 if case == "paper-d1" else 4.0
         vmax = np.nanmax(np.abs(ex["x"]))
         for ci, (lab, s) in enumerate([("exact", ex)] + [(lab, ser[(m, reg)]) for m, reg, lab in avail]):

@@ -1,7 +1,10 @@
 """``pide train``: fit a learned backend and write a self-describing safetensors checkpoint.
 
-``pide train --model deeponet|fno --data DIR --out X.safetensors [--noisy] [--minutes M]``
-    The paper's DeepONet or the FNO on an operator data set (``pide dataset --operator``):
+``pide train --model deeponet --data DIR --out X.safetensors [--steps N]``
+    The kernel DeepONet (the ``deeponet`` backend) on a kernel data set (``pide dataset --kernels``):
+    :mod:`training.train_kernel`. A data set made with ``--noisy-frac`` gives the ``deeponet-noisy`` model.
+``pide train --model deeponet-state|fno --data DIR --out X.safetensors [--noisy] [--minutes M]``
+    The paper's state-to-U DeepONet or the FNO on an operator data set (``pide dataset --operator``):
     batches made on the fly with exact labels and gradients (:mod:`training.train_operator`).
     ``--noisy`` trains with noisy delay inputs (the paper's DN_d / FN_d).
 ``pide train --model gain-operator --data DIR --out X.safetensors``
@@ -30,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.learned import model_kind
 from pide.errors import InputError
 
 __all__ = ["CONFIGS", "train", "train_gain_operator", "configure", "run"]
@@ -138,9 +142,10 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
 
     Parameters
     ----------
-    kind : {"deeponet", "fno", "gain-operator"}
+    kind : {"deeponet", "deeponet-state", "fno", "gain-operator"}
     data_dir : str or Path
-        An operator data set (deeponet, fno) or a gains data set (gain-operator).
+        A kernel data set (deeponet), an operator data set (deeponet-state, fno) or a gains data set
+        (gain-operator).
     out : str or Path
         Checkpoint to write (``.safetensors``); ``OUT.state.safetensors`` holds the resume state.
     config : str
@@ -163,10 +168,18 @@ def train(kind: str, data_dir, out, config: str = "cpu", overrides: dict | None 
     dict
         ``{"path", "meta"}`` of the checkpoint written.
     """
-    if kind in ("deeponet", "fno"):
+    if kind == "deeponet":
+        from training.train_kernel import train_kernel
+
+        if noisy:
+            raise ValueError("--noisy: a kernel data set made with --noisy-frac gives the noise-trained deeponet")
+        return train_kernel(data_dir, out, overrides={k: overrides.get(k) for k in ("steps", "batch_size", "lr",
+                                                                                     "threads")} if overrides else None,
+                            resume=resume, max_minutes=max_minutes, seed=seed, progress=progress)
+    if kind in ("deeponet-state", "fno"):
         from training.train_operator import train_operator
 
-        return train_operator(kind, data_dir, out, config=config, overrides=overrides, noisy=noisy,
+        return train_operator(model_kind(kind), data_dir, out, config=config, overrides=overrides, noisy=noisy,
                               resume=resume, max_minutes=max_minutes, seed=seed, progress=progress)
     if kind not in CONFIGS:
         raise ValueError(f"unknown model {kind!r}; choose one of deeponet, fno, {', '.join(sorted(CONFIGS))}")
@@ -266,11 +279,11 @@ def _val_metrics(model, va: _Gains) -> dict:
 # --------------------------------------------------------------------------- CLI
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``pide train``."""
-    parser.add_argument("--model", required=True, choices=["deeponet", "fno", "gain-operator"],
+    parser.add_argument("--model", required=True, choices=["deeponet", "deeponet-state", "fno", "gain-operator"],
                         help="which network (required; no default)")
     parser.add_argument("--data", required=True, type=Path,
-                        help="data set directory: pide dataset --operator (deeponet, fno) or --gains (gain-operator); "
-                             "required, no default")
+                        help="data set directory: pide dataset --kernels (deeponet), --operator (deeponet-state, fno) "
+                             "or --gains (gain-operator); required, no default")
     parser.add_argument("--out", required=True, type=Path,
                         help="checkpoint to write, e.g. runs/dn/deeponet.safetensors (required; no default)")
     parser.add_argument("--config", default="cpu", choices=["cpu", "paper"],

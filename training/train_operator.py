@@ -100,7 +100,9 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
         loop), ``variant (N,)`` (index into ``variants``), ``row (N,)`` (the pair). ``U`` is the exact law
         the loop ran under: on a plant that publishes an outlet history, the history law, and ``u`` the
         history read on the grid at the lags of the pair's delay (:func:`pide.delay_state.as_grid`, the
-        rule a learned backend applies).
+        rule a learned backend applies). The histories themselves: ``y (N, Hmax)`` (each row's ``H`` newest
+        samples right-aligned, zeros before; all zero on a grid-state plant), ``H (N,)`` (0 on a grid-state
+        plant), ``t (N,)`` (the state's time) and ``history_dt (N,)``.
     """
     from controller.backends.exact import ExactBackend
     from pide.delay_state import OutletHistory, as_grid
@@ -109,14 +111,15 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
     from training.plants import TRAINING_VARIANTS, make_variant_plant
 
     variants = [v.value for v in TRAINING_VARIANTS] if variants is None else list(variants)
-    key = f"{split}_loops_{per_class}_{'-'.join(variants)}_{T:g}_{strides[0]}-{strides[1]}.npz"
+    key = f"{split}_loops_{per_class}_{'-'.join(variants)}_{T:g}_{strides[0]}-{strides[1]}_y.npz"
     if cache_dir is not None and (Path(cache_dir) / key).is_file():
         with np.load(Path(cache_dir) / key) as z:
             return {k: z[k] for k in z.files}
     meta = data.meta
     rows = data.pairs(split)
     chosen = [r for c in (1, 2) for r in rows[data.cls[rows] == c][:per_class]]
-    out: dict[str, list] = {k: [] for k in ("tau", "x", "u", "U", "traj", "variant", "row")}
+    out: dict[str, list] = {k: [] for k in ("tau", "x", "u", "U", "traj", "variant", "row", "y", "H", "t",
+                                            "history_dt")}
     tid = 0
     for row in chosen:
         p = meta["pairs"][row]
@@ -129,8 +132,14 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
             tau = np.repeat(data.tau[row][None], k.size, axis=0)
             if tr.history is not None:
                 u = as_grid(OutletHistory(tr.history[k], tr.extra["history_dt"], t=tr.t[k]), tau, data.n)
+                y, hdt = tr.history[k], float(tr.extra["history_dt"])
             else:
                 u = tr.u[k]
+                y, hdt = np.zeros((k.size, 0)), 0.0
+            out["y"].append(y)
+            out["H"].append(np.full(k.size, y.shape[1]))
+            out["t"].append(tr.t[k])
+            out["history_dt"].append(np.full(k.size, hdt))
             out["tau"].append(tau)
             out["x"].append(tr.x[k])
             out["u"].append(u)
@@ -139,6 +148,8 @@ def validation_loops(data, split: str = "val", per_class: int = 12, variants=Non
             out["variant"].append(np.full(k.size, vi))
             out["row"].append(np.full(k.size, row))
             tid += 1
+    hmax = max(y.shape[1] for y in out["y"])
+    out["y"] = [np.pad(y, ((0, 0), (hmax - y.shape[1], 0))) for y in out["y"]]
     res = {k: np.concatenate(v) for k, v in out.items()}
     for k in ("tau", "x", "u"):
         res[k] = res[k].astype(np.float32)

@@ -25,14 +25,17 @@ from controller.backends.base import Backend, BackendBase, BackendEvent, Backend
 REGISTRY: dict[str, str] = {
     "exact": "controller.backends.exact:make",
     "zero": "controller.backends.zero:make",
-    "deeponet": "controller.backends.deeponet:make",
-    "deeponet-noisy": "controller.backends.deeponet:make_noisy",
+    "deeponet": "controller.backends.kernel_deeponet:make",
+    "deeponet-noisy": "controller.backends.kernel_deeponet:make_noisy",
+    "deeponet-state": "controller.backends.deeponet:make",
+    "deeponet-state-noisy": "controller.backends.deeponet:make_noisy",
     "fno": "controller.backends.fno:make",
     "fno-noisy": "controller.backends.fno:make_noisy",
     "gain-operator": "controller.backends.gain_operator:make",
 }
 #: the backends a guard can wrap
-LEARNED = ("deeponet", "deeponet-noisy", "fno", "fno-noisy", "gain-operator")
+LEARNED = ("deeponet", "deeponet-noisy", "deeponet-state", "deeponet-state-noisy", "fno", "fno-noisy",
+           "gain-operator")
 #: fallback laws of the guard
 GUARDS = ("exact",)
 

@@ -17,6 +17,8 @@ from typing import TypeVar, cast
 import numpy as np
 
 from controller.backends.base import BackendBase, BackendCapabilities, BackendTelemetry, check_batch, check_state
+from controller.backstepping import Kernel, solve_kernel
+from controller.delay_rules import admissible_tau, filter_tau
 from controller.gains import Gains, build_gains
 from controller.history_gains import HistoryGains, build_history_gains
 from pide.delay import DelayProfile
@@ -42,6 +44,11 @@ class ExactBackend(BackendBase):
     cache_size : int
         Number of delay profiles whose gains are kept (least recently used dropped), for each of the
         two forms of the delay state.
+    tau_noise : float
+        Standard deviation of the noise of the measured delay samples [time units]. With ``tau_noise > 0`` the
+        samples pass the delay filter (:func:`controller.delay_rules.filter_tau`: a smoothing spline whose
+        residual matches the noise, then the class projection) before the kernel; 0 (default) takes them as they
+        are. The filter runs once per new delay (the caches are keyed by the measured samples).
 
     Attributes
     ----------
@@ -56,10 +63,13 @@ class ExactBackend(BackendBase):
                                        reports_solves=True, takes_decoded_state=True)
 
     def __init__(self, n: int = 20, c: Callable | None = None, f: Callable | None = None,
-                 kernel_n: int | None = None, cache_size: int = 64):
+                 kernel_n: int | None = None, cache_size: int = 64, tau_noise: float = 0.0):
         self.n = int(n)
         self.c, self.f = c, f
         self.kernel_n = kernel_n
+        if not (math.isfinite(tau_noise) and tau_noise >= 0):
+            raise ValueError(f"tau_noise must be a number >= 0 [time units], got {tau_noise!r}")
+        self.tau_noise = float(tau_noise)
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[bytes, Gains] = OrderedDict()
         self._history_cache: OrderedDict[HistoryKey, HistoryGains] = OrderedDict()
@@ -76,6 +86,24 @@ class ExactBackend(BackendBase):
             cache.popitem(last=False)
         return value
 
+    def profile(self, tau: np.ndarray) -> DelayProfile:
+        """The delay profile the law is built for from the measured samples ``tau`` (shape (n+1,)): the samples'
+        spline, after the delay filter when ``tau_noise > 0``.
+
+        Raises
+        ------
+        ValueError
+            If tau is not in D (the message names the condition and where).
+        """
+        if self.tau_noise > 0:
+            tau, _ = admissible_tau(filter_tau(tau, sigma=self.tau_noise))
+        return DelayProfile.from_samples(tau)
+
+    def kernel(self, prof: DelayProfile) -> Kernel:
+        """The kernel of ``prof`` on the kernel grid (``kernel_n``, default ``n``): solved here; a learned backend
+        predicts it instead (:mod:`controller.backends.kernel_deeponet`)."""
+        return solve_kernel(prof, int(self.kernel_n or self.n), c=self.c, f=self.f)
+
     def gains(self, tau: np.ndarray) -> Gains:
         """Gains for the delay samples ``tau`` (shape (n+1,)), from the cache or freshly built.
 
@@ -90,8 +118,8 @@ class ExactBackend(BackendBase):
             self._cache.move_to_end(key)
             return g
         t0 = time.perf_counter()
-        prof = DelayProfile.from_samples(tau)
-        g = build_gains(prof, self.n, c=self.c, f=self.f, kernel_n=self.kernel_n)
+        prof = self.profile(tau)
+        g = build_gains(prof, self.n, c=self.c, f=self.f, kernel=self.kernel(prof))
         self.last_solve_s = time.perf_counter() - t0
         self.solves += 1
         return self._remember(self._cache, key, g)
@@ -116,19 +144,20 @@ class ExactBackend(BackendBase):
     def _build_history_gains(self, tau, tau_key: bytes, key: HistoryKey, dt: float, length: int) -> HistoryGains:
         t0 = time.perf_counter()
         grid = self._cache.get(tau_key)
-        if grid is not None:
-            g = build_history_gains(None, self.n, dt, length, c=self.c, f=self.f, kernel=grid.kernel)
-        else:
-            g = build_history_gains(DelayProfile.from_samples(tau), self.n, dt, length, c=self.c, f=self.f,
-                                    kernel_n=self.kernel_n)
+        kernel = grid.kernel if grid is not None else self.kernel(self.profile(tau))
+        g = build_history_gains(None, self.n, dt, length, c=self.c, f=self.f, kernel=kernel)
         self.last_solve_s = time.perf_counter() - t0
         self.solves += 1
         return self._remember(self._history_cache, key, g)
 
     def _check_history(self, tau, x, history: OutletHistory) -> tuple[np.ndarray, np.ndarray]:
-        """``tau`` and ``x`` checked as :func:`check_state` does, the history against the longest delay."""
+        """``tau`` and ``x`` checked as :func:`check_state` does, the history against the longest delay.
+
+        With the delay filter on (``tau_noise > 0``) a measured delay may reach past the history's span (noise on
+        a delay near the span the plant publishes): the history is then not refused for it, and lags beyond the
+        span read the oldest sample (:func:`controller.history_gains.build_history_gains`)."""
         tau, x, _ = check_state(self.n, tau, x, self._no_grid)
-        history.validate(min_span=float(tau.max()))
+        history.validate(min_span=0.0 if self.tau_noise > 0 else float(tau.max()))
         if history.y.ndim != 1:
             raise ValueError(f"outlet history: expected y of shape (H,) for one state, got {history.y.shape}")
         return tau, x
@@ -240,6 +269,7 @@ class ExactBackend(BackendBase):
         return BackendTelemetry(solves=self.solves, last_solve_s=self.last_solve_s)
 
 
-def make(n: int = 20, c=None, f=None, kernel_n: int | None = None, cache_size: int = 64) -> ExactBackend:
+def make(n: int = 20, c=None, f=None, kernel_n: int | None = None, cache_size: int = 64,
+         tau_noise: float = 0.0) -> ExactBackend:
     """Factory for the registry."""
-    return ExactBackend(n=n, c=c, f=f, kernel_n=kernel_n, cache_size=cache_size)
+    return ExactBackend(n=n, c=c, f=f, kernel_n=kernel_n, cache_size=cache_size, tau_noise=tau_noise)

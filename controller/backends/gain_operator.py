@@ -23,18 +23,11 @@ import numpy as np
 
 from controller.backends.base import BackendCapabilities, BackendTelemetry
 from controller.backends.learned_base import LearnedBackend, open_checkpoint
+from controller.backends.learned_base import gelu_tanh as _gelu
 from controller.delay_rules import sanitize_tau_batch
 from controller.gain_features import ROW_OFFSETS
 
 __all__ = ["GainOperatorBackend", "make"]
-
-_GELU_C = float(np.sqrt(2.0 / np.pi))
-
-
-def _gelu(z: np.ndarray) -> np.ndarray:
-    """tanh-approximated GELU, as ``torch.nn.GELU(approximate="tanh")``."""
-    return 0.5 * z * (1.0 + np.tanh(_GELU_C * (z + 0.044715 * z * z * z)))
-
 
 class GainOperatorBackend(LearnedBackend):
     """Learned gain operator; see the module docstring.

@@ -20,7 +20,8 @@ decay
     started; and it must never grow past ``growth_bound`` times its size at that start.
 
 When one fails the guard switches to the exact law (one kernel solve for the delay, then cached;
-a delay the exact law refuses is first made admissible by :func:`controller.delay_rules.admissible_tau`)
+a delay the exact law refuses is first made admissible by :func:`controller.delay_rules.admissible_tau`, or,
+when the learned backend has the delay filter on (``tau_noise``), the fallback gets the same filter)
 and queues a ``guard_switch`` event with the reason. It switches back (``guard_return``) with
 hysteresis: after at least the dwell time on the exact law, and only once the envelope holds and
 the learned ``U``, evaluated alongside, agrees with the exact one to ``return_tol * S`` for
@@ -167,8 +168,10 @@ class GuardedBackend(BackendBase):
         key = tau.tobytes()
         hit = self._tau_cache.get(key)
         if hit is None:
-            why = self.envelope.violation(sanitize_tau(tau), margin=self.config.envelope_margin)
-            exact_tau, _ = admissible_tau(tau)
+            seen = getattr(self.learned, "network_tau", sanitize_tau)
+            why = self.envelope.violation(seen(tau), margin=self.config.envelope_margin)
+            # a fallback with the delay filter filters the measured samples itself
+            exact_tau = tau if self.exact.tau_noise > 0 else admissible_tau(tau)[0]
             hit = (why, exact_tau, 1.0 + float(np.max(exact_tau)))
             if len(self._tau_cache) > 256:
                 self._tau_cache.clear()
@@ -363,7 +366,7 @@ def wrap(learned, exact_options: dict, **config) -> GuardedBackend:
     if "control_period" not in config:
         raise TypeError("guard: the option control_period (seconds between control steps) is required")
     cfg = GuardConfig(**config)
-    exact = ExactBackend(n=learned.n, **{k: v for k, v in exact_options.items() if k in ("c", "f")})
+    exact = ExactBackend(n=learned.n, **{k: v for k, v in exact_options.items() if k in ("c", "f", "tau_noise")})
     return GuardedBackend(learned, cfg, exact=exact)
 
 

@@ -24,10 +24,17 @@ import numpy as np
 from controller.backends.base import BackendBase, BackendCapabilities, check_batch, check_state
 from controller.delay_rules import TAU_FLOOR, sanitize_tau, sanitize_tau_batch
 from controller.input_layout import InputBuffer, pack
-from controller.learned import Checkpoint, check_compatible, load_checkpoint
+from controller.learned import Checkpoint, check_compatible, load_checkpoint, model_kind
 from pide.delay_state import as_grid
 
-__all__ = ["LearnedBackend", "OperatorBackend", "open_checkpoint"]
+__all__ = ["LearnedBackend", "OperatorBackend", "open_checkpoint", "gelu_tanh"]
+
+_GELU_C = float(np.sqrt(2.0 / np.pi))
+
+
+def gelu_tanh(z: np.ndarray) -> np.ndarray:
+    """tanh-approximated GELU, as ``torch.nn.GELU(approximate="tanh")``, elementwise (any shape)."""
+    return 0.5 * z * (1.0 + np.tanh(_GELU_C * (z + 0.044715 * z * z * z)))
 
 
 def open_checkpoint(name: str, checkpoint=None, n: int | None = None, c=None, f=None) -> Checkpoint:
@@ -50,7 +57,7 @@ def open_checkpoint(name: str, checkpoint=None, n: int | None = None, c=None, f=
     controller.learned.CheckpointError
         One line naming the file and what is wrong.
     """
-    kind = name.removesuffix("-noisy")
+    kind = model_kind(name)
     ck = load_checkpoint(checkpoint, name if checkpoint is None else kind)
     check_compatible(ck, n=n, c=c, f=f)
     return ck
@@ -135,7 +142,7 @@ class OperatorBackend(LearnedBackend):
 
     def __init__(self, name: str, runtime: str, checkpoint=None, n: int | None = None, c=None, f=None):
         self.name = name
-        self.kind = name.removesuffix("-noisy")
+        self.kind = model_kind(name)
         self.runtime = runtime
         self.checkpoint = open_checkpoint(name, checkpoint, n=n, c=c, f=f)
         self.n = self.checkpoint.n
