@@ -35,6 +35,8 @@ class ControllerConfig:
         Exact backend: the kernel's grid (default: the run's n).
     guard : str or None
         Runtime-assurance guard around a learned applied backend (``"exact"``).
+    tau_noise : float or None
+        The applied backend's delay filter: the noise of the delay samples [time units] (``--tau-noise``).
     meta_timeout_s : float
         How long a run metadata query may take [s].
     replica : str or None
@@ -59,6 +61,7 @@ class ControllerConfig:
     shadow_checkpoint: str | None = None
     kernel_n: int | None = None
     guard: str | None = None
+    tau_noise: float | None = None
     meta_timeout_s: float = DEFAULT_META_TIMEOUT_S
     replica: str | None = None
     group: str = "default"
@@ -84,7 +87,7 @@ class ControllerConfig:
         else:
             keys.check_run(self.runs)
         check_backend_flags(self.backend, self.shadow, checkpoint=self.checkpoint, kernel_n=self.kernel_n,
-                            guard=self.guard, shadow_checkpoint=self.shadow_checkpoint)
+                            guard=self.guard, shadow_checkpoint=self.shadow_checkpoint, tau_noise=self.tau_noise)
         if not (math.isfinite(self.meta_timeout_s) and self.meta_timeout_s > 0):
             raise ValueError(f"--meta-timeout must be > 0 s, got {self.meta_timeout_s}")
         if self.replica is not None:
@@ -99,5 +102,6 @@ class ControllerConfig:
         """The validated settings of ``pide controller`` from its parsed options."""
         return cls(runs=args.runs or args.run or "default", backend=args.backend, shadow=args.shadow,
                    checkpoint=args.checkpoint, shadow_checkpoint=args.shadow_checkpoint, kernel_n=args.kernel_n,
-                   guard=args.guard, meta_timeout_s=args.meta_timeout, replica=args.replica,
+                   guard=args.guard, tau_noise=getattr(args, "tau_noise", None),
+                   meta_timeout_s=args.meta_timeout, replica=args.replica,
                    group=args.replica_group, exit_on_end=args.exit_on_end, join=args.join).validate()

@@ -53,7 +53,7 @@ from controller.backends import available, make_backend
 from controller.backends.base import Backend, DecodedStateBackend
 from controller.config import DEFAULT_META_TIMEOUT_S, ControllerConfig
 from controller.mailbox import Mailbox
-from controller.options import add_guard_arg, backend_options
+from controller.options import add_guard_arg, add_tau_noise_arg, backend_options
 from controller.replicas import Membership, owner
 from controller.runs import RunContext
 from controller.seq_gate import SeqGate, Verdict
@@ -225,8 +225,9 @@ class ControllerNode(Node):
         ckpt = cfg.checkpoint if applied else cfg.shadow_checkpoint
         kernel_n = cfg.kernel_n if applied else None
         guard = cfg.guard if applied else None
-        opts = backend_options(name, sc, ckpt, kernel_n, guard, cache_size=cfg.cache_size)
-        key = (name, sc.n, sc.problem.c.text, sc.problem.f.text, ckpt, kernel_n, guard)
+        tau_noise = cfg.tau_noise if applied else None
+        opts = backend_options(name, sc, ckpt, kernel_n, guard, cache_size=cfg.cache_size, tau_noise=tau_noise)
+        key = (name, sc.n, sc.problem.c.text, sc.problem.f.text, ckpt, kernel_n, guard, tau_noise)
         b = self._shared.get(key)
         if b is None:
             t0 = self.clock()
@@ -691,6 +692,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kernel-n", type=int,
                         help="exact backend: grid on which the kernel is solved (default: the run's n)")
     add_guard_arg(parser)
+    add_tau_noise_arg(parser)
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--run", default=None, help="run id to serve: key prefix pide/<run>/ (default: default)")
     g.add_argument("--runs", default=None, metavar="PATTERN",

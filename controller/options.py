@@ -4,27 +4,32 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import math
 
 from controller.backends import GUARDS, LEARNED, REGISTRY, available
 from pide.errors import InputError
 from services import keys
 
-__all__ = ["backend_options", "accepted_options", "check_backend_flags", "add_guard_arg"]
+__all__ = ["backend_options", "accepted_options", "check_backend_flags", "add_guard_arg", "add_tau_noise_arg",
+           "TAU_NOISE_MAX"]
+
+#: largest ``--tau-noise`` accepted [time units]
+TAU_NOISE_MAX = 1.0
 
 #: the command-line flag behind each option a command passes on
-_FLAGS = {"checkpoint": "--checkpoint", "kernel_n": "--kernel-n"}
+_FLAGS = {"checkpoint": "--checkpoint", "kernel_n": "--kernel-n", "tau_noise": "--tau-noise"}
 
 
 def check_backend_flags(backend: str, shadow: str | None = None, *, checkpoint: str | None = None,
                         kernel_n: int | None = None, guard: str | None = None, shadow_checkpoint: str | None = None,
-                        flags: frozenset[str] | None = None) -> None:
+                        flags: frozenset[str] | None = None, tau_noise: float | None = None) -> None:
     """Refuse backend flags that cannot work together, in one line naming the flag (every command calls this).
 
     Parameters
     ----------
     backend, shadow : str
         ``--backend`` and ``--shadow``.
-    checkpoint, kernel_n, guard, shadow_checkpoint :
+    checkpoint, kernel_n, guard, shadow_checkpoint, tau_noise :
         The other backend flags (None: not given).
     flags : frozenset of str, optional
         The backend flags the calling command has (``--checkpoint``, ``--kernel-n``, ...): a hint
@@ -47,7 +52,10 @@ def check_backend_flags(backend: str, shadow: str | None = None, *, checkpoint: 
             raise InputError(f"{flag}: {exc}") from None
     if shadow is not None and shadow == backend:
         raise InputError(f"--shadow {shadow!r} is the same backend as --backend")
-    _check_takes(backend, {"checkpoint": checkpoint, "kernel_n": kernel_n}, flags)
+    if tau_noise is not None and not (math.isfinite(tau_noise) and 0.0 <= tau_noise <= TAU_NOISE_MAX):
+        raise InputError(f"--tau-noise must be a number in [0, {TAU_NOISE_MAX:g}] s (the delay samples' noise), "
+                         f"got {tau_noise!r}")
+    _check_takes(backend, {"checkpoint": checkpoint, "kernel_n": kernel_n, "tau_noise": tau_noise}, flags)
     if shadow is not None:
         _check_takes(shadow, {"checkpoint": shadow_checkpoint}, flags, prefix="--shadow-")
     elif shadow_checkpoint:
@@ -74,7 +82,7 @@ def _check_takes(backend: str, given: dict, flags: frozenset[str] | None, prefix
 
 
 def backend_options(backend: str, scenario, checkpoint: str | None = None, kernel_n: int | None = None,
-                    guard: str | None = None, cache_size: int | None = None) -> dict:
+                    guard: str | None = None, cache_size: int | None = None, tau_noise: float | None = None) -> dict:
     """Options for :func:`controller.backends.make_backend` from a scenario and the command's flags.
 
     Parameters
@@ -92,6 +100,9 @@ def backend_options(backend: str, scenario, checkpoint: str | None = None, kerne
         control period, added here).
     cache_size : int, optional
         Gains kept, passed only to a backend whose factory takes ``cache_size`` (it caches gains).
+    tau_noise : float, optional
+        ``--tau-noise``: the delay samples' noise [time units] the delay filter assumes (``exact``, ``deeponet``,
+        ``deeponet-noisy``).
 
     Returns
     -------
@@ -103,9 +114,9 @@ def backend_options(backend: str, scenario, checkpoint: str | None = None, kerne
     pide.errors.InputError
         As :func:`check_backend_flags`.
     """
-    check_backend_flags(backend, checkpoint=checkpoint, kernel_n=kernel_n, guard=guard)
+    check_backend_flags(backend, checkpoint=checkpoint, kernel_n=kernel_n, guard=guard, tau_noise=tau_noise)
     opts: dict = {"n": scenario.n, "c": scenario.problem.c, "f": scenario.problem.f}
-    for name, value in (("checkpoint", checkpoint), ("kernel_n", kernel_n)):
+    for name, value in (("checkpoint", checkpoint), ("kernel_n", kernel_n), ("tau_noise", tau_noise)):
         if value is not None and value != "":
             opts[name] = value
     if cache_size is not None and "cache_size" in accepted_options(backend):
@@ -133,3 +144,11 @@ def add_guard_arg(parser) -> None:
                         help="run a learned backend under the runtime-assurance guard: its U while the monitors hold "
                              "(training envelope, bound and jump of U, decay of the state), this law when one fails, "
                              "back with hysteresis (default: no guard)")
+
+
+def add_tau_noise_arg(parser) -> None:
+    """``--tau-noise SIGMA``: the delay filter for noisy delay samples (same flag in every command)."""
+    parser.add_argument("--tau-noise", type=float, default=None, metavar="SIGMA",
+                        help="standard deviation of the noise of the measured delay samples, s: exact, deeponet and "
+                             "deeponet-noisy then smooth them (a spline whose residual matches SIGMA) and project them "
+                             "onto the delay class before building the law (default: none; deeponet-noisy: 0.05)")

@@ -12,7 +12,7 @@ import numpy as np
 
 from controller.backends import available, make_backend
 from controller.backstepping import solve_kernel
-from controller.options import add_guard_arg, backend_options
+from controller.options import add_guard_arg, add_tau_noise_arg, backend_options
 from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.delay import DelayProfile
 from pide.delay_state import OutletHistory
@@ -36,6 +36,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", help="checkpoint of a learned backend (default: the shipped one)")
     p.add_argument("--kernel-n", type=int, help="exact backend: grid on which the kernel is solved (default: n)")
     add_guard_arg(p)
+    add_tau_noise_arg(p)
     p.add_argument("--json", action="store_true", help="print one JSON object with the summary on stdout")
     p.add_argument("--json-every", type=float, default=0.1,
                    help="spacing of the times listed in --json output (default: %(default)s)")
@@ -59,7 +60,7 @@ def run(args) -> int:
         if not args.json_every > 0:
             raise InputError(f"--json-every must be > 0, got {args.json_every}")
         backend = make_backend(args.backend, **backend_options(args.backend, sc, args.checkpoint, args.kernel_n,
-                                                               args.guard))
+                                                               args.guard, tau_noise=args.tau_noise))
         stem = f"{sc.name}-{sc.scheme}-{args.backend}"
         # created (exclusively, their directories made) before the run, so no simulation time is lost on a bad path
         out_path = output_file(args.out, stem + ".npz", "trajectory file") if args.out else None
@@ -82,7 +83,8 @@ def run(args) -> int:
     kernel_s = time.perf_counter() - t0
     # timed on a twin of the backend (a guarded one keeps the history of the states it was given), on a zero state
     # of the delay state's form
-    twin = make_backend(args.backend, **backend_options(args.backend, sc, args.checkpoint, args.kernel_n))
+    twin = make_backend(args.backend, **backend_options(args.backend, sc, args.checkpoint, args.kernel_n,
+                                                        tau_noise=args.tau_noise))
     obs0 = make_plant(sc).observe()
     zero_delay = (OutletHistory(np.zeros(obs0.history.length), obs0.history.dt) if obs0.history is not None
                   else np.zeros((sc.n + 1, sc.n + 1)))

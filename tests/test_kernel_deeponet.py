@@ -189,3 +189,46 @@ def test_on_the_faithful_plant_the_learned_law_settles_by_itself_and_the_guard_k
     steps = g.telemetry().steps_by_law
     assert alone <= max(2 * exact, 0.05) and guarded <= max(2 * exact, 0.05), (alone, guarded, exact)
     assert steps.get("deeponet", 0) >= 0.95 * sum(steps.values()), steps
+
+
+def test_the_guard_catches_a_failing_learned_law_on_the_history(tmp_path):
+    """The shipped kernel DeepONet with its delay-dependent kernel scaled by 2 (a real checkpoint, deliberately
+    wrong) diverges on the faithful plant in D2; under the guard, whose monitors read the history and whose fallback
+    is the history law, the loop ends within 2x the exact law's residual (or at round-off)."""
+    from controller.learned import load_checkpoint, save_checkpoint
+    from pide.scenario import load_scenario
+    from plant_sim.closed_loop import simulate
+    from training.plants import make_variant_plant
+
+    ck = load_checkpoint(None, "deeponet")
+    tensors = dict(ck.tensors)
+    tensors["scale"] = (tensors["scale"] * 2.0).astype(tensors["scale"].dtype)
+    weak = tmp_path / "weak_kernel_deeponet.safetensors"
+    save_checkpoint(weak, tensors, {k: v for k, v in ck.meta.items() if k not in ("format", "weights_sha256")})
+    base = load_scenario("paper-d2", T=15.0)
+
+    def run(backend):
+        sc, plant = make_variant_plant(base, "characteristics-history")
+        nrm = simulate(sc, backend, plant=plant).x_norm()
+        return nrm[-1] / nrm[0], sc
+
+    exact, sc = run(make_backend("exact"))
+    bad, _ = run(make_backend("deeponet", checkpoint=weak))
+    g = make_backend("deeponet", checkpoint=weak, guard="exact", control_period=sc.control_period)
+    guarded, _ = run(g)
+    assert bad > 1.0, bad
+    assert guarded <= max(2 * exact, 1e-9), (guarded, exact)
+    assert g.telemetry().steps_by_law.get("exact", 0) > 0 and any(e.kind == "guard_switch" for e in g.drain_events())
+
+
+def test_tau_noise_is_one_flag_for_the_laws_that_take_it(capsys):
+    """--tau-noise reaches the backend in pide simulate; a backend without the filter and a bad value are one line."""
+    from pide_cli.main import main
+
+    assert main(["simulate", "--scenario", "paper-d2", "--T", "2", "--backend", "deeponet", "--tau-noise", "0.05"]) == 0
+    for argv, word in ((["--backend", "fno", "--tau-noise", "0.05"], "does not apply to the fno backend"),
+                       (["--backend", "exact", "--tau-noise", "nan"], "--tau-noise must be")):
+        capsys.readouterr()
+        assert main(["simulate", "--scenario", "paper-d2", "--T", "2", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and word in err[0], err
