@@ -28,9 +28,9 @@ import numpy as np
 from pide.delay import DelayProfile
 from pide.problem import paper_c, paper_f
 
-#: 2-point Gauss-Legendre nodes and weights on [0, 1]
-_GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
-_GL_W = np.array([0.5, 0.5])
+#: 2-point Gauss-Legendre nodes on [0, 1], weights 1/2 each (the one definition; gains and history_gains use it)
+GL2_NODES = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+_GL_X = GL2_NODES
 
 
 @dataclass(frozen=True)

@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.backstepping import Kernel, as_profile, interpolate_triangle, solve_kernel
+from controller.backstepping import GL2_NODES, Kernel, as_profile, interpolate_triangle, solve_kernel
 from pide.problem import paper_c, paper_f
 
-_GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+_GL_X = GL2_NODES
 
 
 @dataclass(frozen=True)

@@ -16,20 +16,20 @@ quadrature weights of the integrals, each distributed onto its node's two neighb
 
 Quadrature (chosen so that the history's resolution, not the quadrature, limits the accuracy):
 
-- the x term is :func:`controller.gains.build_gains`' ``w_x``, from the same kernel solve;
+- the x term is :func:`controller.gains.x_weights` (the grid law's ``w_x``), from the same kernel;
 - the single delay integral: composite 2-point Gauss in ``q`` on sub-intervals over which the lag
   ``tau(q) - q`` moves by at most ``lag_step * dt`` (and no wider than ``h / 4``);
-- the double integral: composite 2-point Gauss in ``q`` on sub-intervals of ``h / 8`` (breaks at the kernel
-  grid and ``q*``); for each ``q`` node the inner integral in ``p`` is split at every sample lag
-  ``tau(q) - p = j dt`` and at every edge of the kernel's interpolation triangles, so that on each piece both
-  the interpolated history and the interpolated kernel are linear and 2-point Gauss integrates their product
-  exactly. (The inner integral smooths the dependence on ``q``: refining the outer sub-intervals where
-  ``tau(q)`` sweeps many samples, near ``q = 1`` for a steep D1 delay, changed nothing measurable, since
-  ``c(1) = 0`` weights that end down.)
+- the double integral: composite 2-point Gauss in ``q`` on ``outer_cells`` sub-intervals per cell of the finer
+  grid (breaks at the kernel grid and ``q*``); for each ``q`` node the inner integral over the lag
+  ``tau(q) - p`` is split at every sample lag ``j dt``, so that on each piece the interpolated history is linear,
+  and integrated by 2-point Gauss. The kink lines of the piecewise-linear kernel interpolant are not breaks: a
+  single weight whose support meets one is off by up to ~3e-3 of itself, below that interpolant's own error, and
+  the sums the law forms converge at second order in ``dt`` (tests/test_history_law.py). (The inner integral
+  smooths the dependence on ``q``: refining the outer sub-intervals where ``tau(q)`` sweeps many samples, near
+  ``q = 1`` for a steep D1 delay, changed nothing measurable, since ``c(1) = 0`` weights that end down.)
 
-Building the weights costs ``O(N_q (min(tau, q) / dt + n))`` kernel look-ups (measured: 17 ms at n = 20 for the
-paper's D1 example with ``dt = 0.005``, H = 701, besides the kernel solve); a control step is one dot product of
-length ``n + 1 + H``.
+Building the weights costs ``O(N_q min(tau, q) / dt)`` kernel look-ups, all vectorised (no sort); the figures are
+in benchmarks/bench_kernel_deeponet.py; a control step is one dot product of length ``n + 1 + H``.
 
 The start of a run: ``y`` is 0 before ``t = 0`` and jumps to ``x0(1)`` there, and the plant reads exactly 0
 for a lag reaching before the start, where linear interpolation between the samples at ``-dt`` and ``0``
@@ -45,14 +45,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.backstepping import Kernel, as_profile, interpolate_triangle, solve_kernel
+from controller.backstepping import GL2_NODES, Kernel, as_profile, interpolate_triangle, solve_kernel
 from controller.gains import x_weights
 from pide.delay import DelayProfile
 from pide.delay_state import lag_stencil
 from pide.problem import paper_c, paper_f
 
-#: 2-point Gauss-Legendre nodes on [0, 1] (weights 1/2 each)
-_GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+_GL_X = GL2_NODES   # 2-point Gauss-Legendre nodes on [0, 1] (weights 1/2 each)
 #: default largest move of the single integral's lag over one q sub-interval, in samples
 LAG_STEP = 0.1
 #: 2-point Gauss sub-intervals of the double integral's outer variable q, per cell of the finer grid
@@ -221,6 +220,8 @@ def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | No
         A kernel already solved for this tau (then ``kernel_n`` is ignored).
     lag_step : float
         Largest move of the single integral's lag over one q sub-interval, in samples (smaller is finer).
+    outer_cells : int
+        2-point Gauss sub-intervals in ``q`` of the double integral per cell of the finer grid.
     max_width : float, optional
         Widest q sub-interval of the single integral (default a quarter cell of the finer of the published and
         the kernel grid); the double integral's are half as wide.

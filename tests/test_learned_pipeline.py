@@ -130,6 +130,10 @@ def test_evaluation_prints_the_targets(op_dir, tmp_path):
     assert hist and all(np.isfinite(rec["ratio_exact"]) for rec in hist.values())
     assert "deeponet-state+guard" in res["loops"] and res["guard"]["deeponet-state+guard"]["clean"]
     assert "| deeponet-state | clean | upwind |" in res["table"]
+    cost = res["cost"]
+    assert set(cost) == {"exact", "deeponet-state"} and all(c["new_delay_s"] > 0 and c["step_s"] > 0
+                                                            for c in cost.values())
+    assert "| backend | new delay" in res["table"]
     assert all(p.endswith(".png") for p in res["plots"])
     json.dumps(res, default=float)
 

@@ -61,7 +61,8 @@ from controller.learned import model_kind
 from pide.errors import InputError
 
 __all__ = ["NOISE_SIGMA", "DEFAULT_MODELS", "DEFAULT_RUNS", "ERROR_STRIDES", "state_error", "regime", "Evaluation",
-           "load", "describe", "score_u_along_exact_loops", "run_closed_loops", "evaluate", "merge", "targets",
+           "load", "describe", "score_u_along_exact_loops", "run_closed_loops", "measure_cost", "evaluate", "merge",
+           "targets",
            "format_tables", "make_plots", "checkpoint_args", "write_results", "configure", "run"]
 
 NOISE_SIGMA = 0.05
@@ -338,6 +339,45 @@ def run_closed_loops(ev: Evaluation, progress: bool = True) -> tuple[dict, dict,
     return loops, guard, series
 
 
+def measure_cost(ev: Evaluation, repeats: int = 5, steps: int = 300) -> dict:
+    """Phase 4: what each learned backend (and the exact law) costs on the outlet history of paper-d1 (n = 20,
+    dt = 0.005, H = 701): the first control of a delay not seen before (its weights built, or one network pass),
+    and a control step once the delay is known; medians over ``repeats`` fresh backends and ``steps`` steps [s].
+
+    Returns
+    -------
+    dict
+        ``model -> {"new_delay_s", "step_s"}`` (``"exact"`` included).
+    """
+    import time as _time
+
+    from controller.backends import make_backend
+    from pide.delay_state import OutletHistory, history_length
+
+    s = np.linspace(0.0, 1.0, ev.data.n + 1)
+    tau = 3 + 0.5 * np.cos(5 * np.arccos(s))
+    dt = 0.005
+    H = history_length(float(tau.max()), dt)
+    rng = np.random.default_rng(0)
+    x, hist = rng.normal(size=s.size), OutletHistory(rng.normal(size=H), dt)
+    out = {}
+    for m in ["exact", *ev.learned]:
+        opts = {} if m == "exact" else {"checkpoint": ev.checkpoints.get(m), **ev.backend_options(m)}
+        first, per = [], []
+        for k in range(repeats):
+            b = make_backend(m, n=ev.data.n, **opts)
+            b.control(tau * 0.99, x, hist)                        # warm: imports, first touch
+            t0 = _time.perf_counter()
+            b.control(tau * (1.0 - 1e-3 * (k + 1)), x, hist)
+            first.append(_time.perf_counter() - t0)
+        for _ in range(steps):
+            t0 = _time.perf_counter()
+            b.control(tau * (1.0 - 1e-3 * repeats), x, hist)
+            per.append(_time.perf_counter() - t0)
+        out[m] = {"new_delay_s": float(np.median(first)), "step_s": float(np.median(per[steps // 10:]))}
+    return out
+
+
 def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="data/op", T: float = 15.0,
              per_class: int | None = None, variants=None, runs=DEFAULT_RUNS, plots=None,
              progress: bool = True, runtime: str = "onnx") -> dict:
@@ -379,6 +419,7 @@ def evaluate(models=DEFAULT_MODELS, checkpoints: dict | None = None, data_dir="d
     if guard:
         res["guard"] = guard
     res["targets"] = targets(res)
+    res["cost"] = measure_cost(ev)
     res["seconds"] = round(time.perf_counter() - t0, 1)
     if plots is not None:
         res["plots"] = make_plots(series, Path(plots), res)
@@ -395,7 +436,7 @@ def merge(results: list[dict]) -> dict:
         out["models"] += [m for m in r["models"] if m not in out["models"]]
         out["runs"] += [x for x in r["runs"] if x not in out["runs"]]
         out["guarded"] += [g for g in r["guarded"] if g not in out["guarded"]]
-        for key in ("checkpoints", "parameters", "errors", "loops", "guard"):
+        for key in ("checkpoints", "parameters", "errors", "loops", "guard", "cost"):
             out.setdefault(key, {}).update(r.get(key, {}))
         out["seconds"] = out.get("seconds", 0) + r.get("seconds", 0)
     out["targets"] = targets(out)
@@ -508,6 +549,10 @@ def format_tables(res: dict) -> str:
                     on_ex = st.get("exact", 0)
                     lines.append(f"| {name} | {reg} | {grp} | {1 - on_ex / tot:.1%} | {on_ex / tot:.1%} | "
                                  f"{g['switches']} |")
+    if res.get("cost"):
+        lines += ["", "| backend | new delay (weights or one pass) [ms] | control step [µs] |", "| --- | ---: | ---: |"]
+        for name, c in res["cost"].items():
+            lines.append(f"| {name} | {c['new_delay_s'] * 1e3:.2f} | {c['step_s'] * 1e6:.1f} |")
     lines += ["", "| model | judged on | target | measured | met |", "| --- | --- | --- | --- | --- |"]
     for name, t in res["targets"].items():
         for tgt, val in t["targets"].items():

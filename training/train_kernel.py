@@ -81,6 +81,7 @@ def kernel_envelope(data: dict, n: int, noise_sigma: float = 0.0, d2_rows: int =
     paper's D1 family (``d1_draws`` draws), where the predicted kernel is ``K1`` by construction. The gain bounds
     are those of the exact gains of these delays.
     """
+    from controller.delay_rules import admissible_tau
     from controller.gains import build_gains
     from controller.learned import Envelope
     from pide.expr import Expression
@@ -92,7 +93,8 @@ def kernel_envelope(data: dict, n: int, noise_sigma: float = 0.0, d2_rows: int =
     taus = [data["tau_in"][i] for i in rng.choice(tr, size=min(d2_rows, tr.size), replace=False)]
     taus += [np.asarray(Expression(random_tau_d1(rng).text)(s), dtype=float) for _ in range(d1_draws)]
     taus_all = np.stack(taus)
-    gains = [build_gains(t, n) for t in taus_all]
+    # a filtered noisy measurement may fail the exact law's spline check: its gains are those of what the law uses
+    gains = [build_gains(admissible_tau(t)[0], n) for t in taus_all]
     env = Envelope.of_delays(np.concatenate([data["tau_in"][tr], taus_all[len(taus) - d1_draws:]]),
                              np.stack([g.w_x for g in gains]), np.stack([g.W_u for g in gains]),
                              noise_sigma=noise_sigma)
