@@ -125,9 +125,30 @@ def triangle_stencil(N: int, sp: np.ndarray, qp: np.ndarray):
 
 def interpolate_triangle(K: np.ndarray, sp: np.ndarray, qp: np.ndarray) -> np.ndarray:
     """Piecewise-linear interpolation of ``K`` (shape (N+1, N+1), used for ``j >= i``) at points
-    ``(sp, qp)`` of shape (m,), ``sp <= qp``; returns shape (m,). See :func:`triangle_stencil`."""
-    flat, weights, _ = triangle_stencil(K.shape[0] - 1, sp, qp)
-    return (K.reshape(-1)[flat] * weights).sum(axis=1)
+    ``(sp, qp)`` of shape (m,), ``sp <= qp``; returns shape (m,).
+
+    The stencil of :func:`triangle_stencil`, evaluated without building its (m, 3) arrays (the weight assembly of
+    the history law calls this on ~10^4-10^5 points per new delay); the same three products summed in the same
+    order, so the same bits.
+    """
+    N = K.shape[0] - 1
+    a = np.clip(np.asarray(sp, float) * N, 0.0, N)
+    b = np.clip(np.asarray(qp, float) * N, 0.0, N)
+    i0 = np.minimum(a.astype(np.intp), N - 1)       # a >= 0: truncation is floor
+    j0 = np.minimum(b.astype(np.intp), N - 1)
+    fa = a - i0
+    fb = b - j0
+    fa = np.where(i0 >= j0, np.minimum(fa, fb), fa)
+    upper = fb >= fa
+    M = N + 1
+    Kf = K.reshape(-1)
+    base = i0 * M + j0
+    # vertices (i0, j0); the middle one (i0, j0+1) above the diagonal, (i0+1, j0) below; (i0+1, j0+1)
+    mid = np.where(upper, base + 1, base + M)
+    w0 = np.where(upper, 1.0 - fb, 1.0 - fa)
+    w1 = np.where(upper, fb - fa, fa - fb)
+    w2 = np.where(upper, fa, fb)
+    return Kf[base] * w0 + Kf[mid] * w1 + Kf[base + M + 1] * w2
 
 
 def _boundary_quadrature(prof: DelayProfile, N: int, c: Callable) -> dict:

@@ -48,7 +48,7 @@ import numpy as np
 from controller.backstepping import GL2_NODES, Kernel, as_profile, interpolate_triangle, solve_kernel
 from controller.gains import x_weights
 from pide.delay import DelayProfile
-from pide.delay_state import lag_stencil
+from pide.delay_state import lag_stencil  # noqa: F401  (the stencil spread() writes out)
 from pide.problem import paper_c, paper_f
 
 _GL_X = GL2_NODES   # 2-point Gauss-Legendre nodes on [0, 1] (weights 1/2 each)
@@ -256,12 +256,19 @@ def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | No
     w_start = np.zeros(length)
 
     def spread(lags: np.ndarray, weights: np.ndarray) -> None:
-        """Add the nodes' weights to w_h on their two neighbouring samples (and the newer one's to w_start)."""
-        idx, w = lag_stencil(lags, dt, length)
-        w_h[:] += np.bincount(idx.ravel(), weights=(w * weights[:, None]).ravel(), minlength=length)
-        inside = (w[:, 1] > 0.0) & (w[:, 0] > 0.0)
-        m = (length - 1) - idx[inside, 0]
-        w_start[:] += np.bincount(m, weights=w[inside, 0] * weights[inside], minlength=length)
+        """Add the nodes' weights to w_h on their two neighbouring samples (and the newer one's to w_start).
+
+        The stencil of :func:`pide.delay_state.lag_stencil` (m samples back, the newer sample ``H-1-m`` with
+        weight ``1 - th``, the older one ``th``), written out so that no (P, 2) arrays are built."""
+        nu = np.clip(lags / dt, 0.0, length - 1.0)
+        m = np.minimum(nu.astype(np.intp), length - 2)
+        th = nu - m
+        newer = (length - 1) - m
+        w_new = (1.0 - th) * weights
+        w_h[:] += np.bincount(newer, weights=w_new, minlength=length)
+        w_h[:] += np.bincount(newer - 1, weights=th * weights, minlength=length)
+        inside = (th > 0.0) & (th < 1.0)
+        w_start[:] += np.bincount(m[inside], weights=w_new[inside], minlength=length)
 
     # - int_0^{q*} c(q) y(t - (tau(q) - q)) dq
     breaks = _partition(0.0, q_star, lambda s: prof.dtau(s) - 1.0, lag_step * dt, h_max, grid_breaks)
