@@ -4,7 +4,8 @@ Serve them with one controller: ``pide controller --runs 'fleet/*'`` (or several
 ``--replica a``, ``--replica b``); started with no endpoint flags, both meet at the local meeting
 point. Prints a JSON summary: round-trip percentiles over all plants, states, deadline misses,
 overruns and lost controls (from the controller's summaries; ``null`` when they did not all
-arrive, which is said on stderr). Exit status 0 when every run ended ok and no control was lost.
+arrive, which is said on stderr). Exit status 0 when every run ended ok (none ``late``: over its
+``--miss-budget`` of missed deadlines) and no control was lost.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import argparse
 
 from pide.errors import InputError
 from plant_sim.fleet import FleetNode, fleet_scenarios
-from plant_sim.node import DEFAULT_HOLD_S, DEFAULT_WAIT_TIMEOUT_S
+from plant_sim.node import DEFAULT_HOLD_S, DEFAULT_MISS_BUDGET_PCT, DEFAULT_WAIT_TIMEOUT_S
 from services import keys
 from services.enums import Role
 from services.node import run_node
@@ -42,6 +43,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefix", default="fleet", help="run ids are <prefix>/p<i> (default: %(default)s)")
     parser.add_argument("--hold", type=float, default=DEFAULT_HOLD_S,
                         help="fallback hold of every plant [s] (default: %(default)s)")
+    parser.add_argument("--miss-budget", type=float, default=DEFAULT_MISS_BUDGET_PCT, metavar="PCT",
+                        help="the share of its deadlines each plant may miss [%%]; past it that run ends 'late' and "
+                             "the fleet exits 1 (default: %(default)s)")
     parser.add_argument("--wait-timeout", type=float, default=DEFAULT_WAIT_TIMEOUT_S,
                         help="seconds to wait for a controller to serve every run, 0: do not wait "
                              "(default: %(default)s)")
@@ -53,6 +57,8 @@ def _prepare(args):
         raise InputError(f"--plants must be between 1 and 10000, got {args.plants}")
     if not args.rate > 0:
         raise InputError(f"--rate must be > 0 Hz, got {args.rate}")
+    if not 0 <= args.miss_budget <= 100:
+        raise InputError(f"--miss-budget must be a share of the deadlines between 0 and 100 %, got {args.miss_budget}")
     if not args.wait_timeout >= 0:
         raise InputError(f"--wait-timeout must be >= 0 s, got {args.wait_timeout}")
     keys.check_run(args.prefix)
@@ -61,7 +67,7 @@ def _prepare(args):
 
 def _make(session, args, scenarios, bus) -> FleetNode:
     return FleetNode(session, scenarios, args.prefix, args.rate, args.hold, wait_timeout_s=args.wait_timeout,
-                     bus=bus)
+                     bus=bus, miss_budget_pct=args.miss_budget)
 
 
 def run(args: argparse.Namespace) -> int:

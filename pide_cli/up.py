@@ -41,6 +41,8 @@ from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_p
 from services.rt_knobs import RtKnobs
 
 NODES = ("recorder", "controller", "plant")
+#: exit status of a run stopped by Ctrl-C or SIGTERM (the shell's 128 + SIGINT)
+EXIT_INTERRUPTED = 130
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -100,6 +102,7 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
         ctl += ["--guard", args.guard]
     plant = base + ["plant", *common, "--scenario", str(args.scenario), "--mode", args.mode,
                     "--rate", repr(args.rate), "--hold", repr(args.hold), "--timeout", repr(args.timeout),
+                    "--miss-budget", repr(args.miss_budget),
                     "--wait-for", "controller,recorder", "--listen", ep["plant"],
                     "--connect", ep["recorder"], "--connect", ep["controller"]]
     knobs = RtKnobs(cpus=[], fifo_priority=args.fifo, mlockall=args.mlockall, gc_freeze=args.gc_freeze).to_args()
@@ -160,6 +163,7 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
             "rtt_us": st.get("rtt_us", {}), "deadline_misses": plant.deadline_misses, "fallbacks": plant.fallbacks,
             "final_x_norm": plant.final_x_norm, "wall_s": st.get("wall_s"), "steps_per_s": st.get("steps_per_s"),
             "rejected_controls": st.get("rejected_controls"), "gain_solve_steps": st.get("gain_solve_steps"),
+            "miss_budget_pct": st.get("miss_budget_pct"),
         })
     ctl = summ.get("controller")
     if ctl:
@@ -185,6 +189,25 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
     return out
 
 
+def _misses(s: dict) -> str:
+    """``672 of 3200 (21.0 %, budget 1 %)`` in realtime, the bare count otherwise."""
+    misses, steps, budget = s.get("deadline_misses"), s.get("steps"), s.get("miss_budget_pct")
+    if s.get("mode") != RunMode.REALTIME.value or budget is None or not steps or misses is None:
+        return str(misses)
+    return f"{misses} of {steps} ({100 * misses / steps:.1f} %, budget {budget:g} %)"
+
+
+def verdict(s: dict, interrupted: bool = False) -> str:
+    """The word of the last line of a run that is not ok: ``stopped`` (Ctrl-C or SIGTERM), ``late`` (only the
+    miss budget was exceeded), else ``failed``."""
+    if interrupted:
+        return "stopped"
+    abnormal = s.get("abnormal") or {}
+    if set(abnormal) == {"plant"} and s.get("status") == NodeStatus.LATE.value and s.get("lost") == 0:
+        return "late"
+    return "failed"
+
+
 def format_summary(s: dict) -> str:
     """Human-readable summary lines."""
     r = s.get("rtt_us", {}) or {}
@@ -206,7 +229,7 @@ def format_summary(s: dict) -> str:
         f"  (states {s['states_recorded']}, controls {s['controls_recorded']})",
         f"  round trip [us]    p50 {f(r.get('p50'))}  p90 {f(r.get('p90'))}  p99 {f(r.get('p99'))}  "
         f"p99.9 {f(r.get('p99.9'))}  max {f(r.get('max'))}  (n={r.get('count', 0)})",
-        f"  deadline misses    {s.get('deadline_misses')}  (fallbacks {s.get('fallbacks')})",
+        f"  deadline misses    {_misses(s)}  (fallbacks {s.get('fallbacks')})",
         f"  final ||x||        {f(s.get('final_x_norm'), '{:.3e}')}",
     ]
     for b, v in (s.get("shadow") or {}).items():
@@ -346,6 +369,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _on_term)
     procs: dict[str, subprocess.Popen] = {}
     failed_early: list[str] = []
+    interrupted = False
     try:
         procs = start_nodes(cmds, logs, instances)
         if args.foxglove is not None:
@@ -353,6 +377,7 @@ def run(args: argparse.Namespace) -> int:
         budget = 120 + sc.steps * (1.0 / settings.rate_hz if settings.mode is RunMode.REALTIME else 0.02)
         codes, failed_early = wait_for_the_run(procs, budget)
     except KeyboardInterrupt:
+        interrupted = True
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
@@ -370,6 +395,10 @@ def run(args: argparse.Namespace) -> int:
                   *("    " + t for t in tail), sep="\n", file=sys.stderr)
         return 1
     if not mcap.exists():
+        if interrupted:
+            print(f"pide up: stopped (signal) before anything was recorded; see the logs {out / f'{stem}.*.log'}",
+                  file=sys.stderr)
+            return EXIT_INTERRUPTED
         print(f"pide up: no MCAP file was written ({mcap}); see {logs['recorder']}", file=sys.stderr)
         return 1
     try:
@@ -385,9 +414,16 @@ def run(args: argparse.Namespace) -> int:
         print(json_dumps(s, sort_keys=True))
     else:
         print(format_summary(s))
-    ok = not abnormal and s["lost"] == 0
+    ok = not abnormal and s["lost"] == 0 and not interrupted
     if not ok:
-        why = "; ".join(f"{n}: {w}" for n, w in sorted(abnormal.items())) or (
-            f"{s['lost']} message(s) lost" if s["lost"] is not None else "the number of lost messages is unknown")
-        print(f"pide up: run failed ({why}); see the logs {s['logs']}", file=sys.stderr)
-    return 0 if ok else 1
+        word = verdict(s, interrupted)
+        if word == "stopped":
+            why = f"signal; the plant ended {s.get('status')} after {s.get('steps')} of its steps"
+        elif word == "late":
+            why = s.get("reason") or "past the miss budget"
+        else:
+            why = "; ".join(f"{n}: {w}" for n, w in sorted(abnormal.items())) or (
+                f"{s['lost']} message(s) lost" if s["lost"] is not None else "the number of lost messages is unknown")
+        print(f"pide up: run {word} ({why}); see the logs {s['logs']}", file=sys.stderr)
+        return EXIT_INTERRUPTED if interrupted else 1
+    return 0

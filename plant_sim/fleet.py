@@ -22,7 +22,7 @@ import numpy as np
 
 from pide.families import random_scenario
 from plant_sim.batch import BatchMember, UpwindBatch, batch_key
-from plant_sim.node import PlantRun, PlantSettings
+from plant_sim.node import DEFAULT_MISS_BUDGET_PCT, PlantRun, PlantSettings
 from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
 from services.node import Node, NodeResult
@@ -119,6 +119,8 @@ class FleetNode(Node):
         Ticks per second of every plant [Hz].
     hold_s : float
         Fallback hold of every plant [s].
+    miss_budget_pct : float
+        The share of its deadlines each run may miss before it ends ``late`` [%].
     wait_timeout_s : float
         How long :meth:`serve` waits for a controller to serve every run first [s] (0: not at all).
     group_size : int, optional
@@ -129,14 +131,16 @@ class FleetNode(Node):
 
 
     def __init__(self, session, scenarios, prefix: str = "fleet", rate_hz: float = 100.0, hold_s: float = 0.25, *,
-                 wait_timeout_s: float = 0.0, group_size: int | None = None, clock=None, log=None, bus=None):
+                 wait_timeout_s: float = 0.0, group_size: int | None = None, clock=None, log=None, bus=None,
+                 miss_budget_pct: float = DEFAULT_MISS_BUDGET_PCT):
         super().__init__(session, NodeName.PLANT, log=log, clock=clock, bus=bus)
         keys.check_run(prefix)
         group_size = group_size_for(len(scenarios)) if group_size is None else group_size
         if group_size < 1:
             raise ValueError(f"group size must be >= 1, got {group_size}")
         width = max(3, len(str(len(scenarios) - 1)))
-        self.settings = PlantSettings(mode=RunMode.REALTIME, rate_hz=rate_hz, hold_s=hold_s).validate()
+        self.settings = PlantSettings(mode=RunMode.REALTIME, rate_hz=rate_hz, hold_s=hold_s,
+                                      miss_budget_pct=miss_budget_pct).validate()
         self.groups = self._group(scenarios, prefix, width, group_size)
         self.runs = sorted((r for g in self.groups for r in g.runs), key=lambda r: r.run)
         self.prefix = prefix
@@ -246,13 +250,18 @@ class FleetNode(Node):
             if self.groups[i].tick(k):
                 heapq.heappush(heap, (due + period, i, k + 1))
         wall = (self.clock() - t0) / 1e9
-        results = [r.finish(status if r.steps < r.sc.steps and r.diverged_at is None else NodeStatus.OK, reason, wall)
+        results = [r.finish(status if r.steps < r.sc.steps and r.diverged_at is None else NodeStatus.OK, reason, wall,
+                            overruns=self.overruns)
                    for r in self.runs]
         diverged = [(r.run, res.reason) for r, res in zip(self.runs, results, strict=True)
                     if res.status is NodeStatus.DIVERGED]
+        late = [(r.run, res.reason) for r, res in zip(self.runs, results, strict=True) if res.status is NodeStatus.LATE]
         if diverged and status is NodeStatus.OK:
             status = NodeStatus.DIVERGED
             reason = f"{len(diverged)} of {N} runs diverged (e.g. {diverged[0][0]}: {diverged[0][1]})"
+        elif late and status is NodeStatus.OK:
+            status = NodeStatus.LATE
+            reason = f"{len(late)} of {N} runs late (e.g. {late[0][0]}: {late[0][1]})"
         summaries = self.wait_for_summaries(N)
         lost: int | None = 0
         published = 0
@@ -280,5 +289,6 @@ class FleetNode(Node):
             "rejected_controls": sum(r.rejected for r in self.runs),
             "runs_ok": sum(res.status is NodeStatus.OK for res in results),
             "runs_diverged": sum(res.status is NodeStatus.DIVERGED for res in results),
+            "runs_late": len(late), "miss_budget_pct": self.settings.miss_budget_pct,
             "final_x_norm_max": max(res.summary["final_x_norm"] for res in results) if results else None,
         })

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -52,7 +53,7 @@ from services.rt_knobs import add_rt_args
 from services.session import add_session_args
 
 __all__ = ["PlantSettings", "PlantRun", "PlantNode", "LockstepProgress", "add_run_args", "settings_from_args",
-           "configure", "run"]
+           "late_reason", "machine_load", "configure", "run"]
 
 #: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
 ROLE = Role.PLANT
@@ -64,6 +65,8 @@ DEFAULT_HOLD_S = 0.25
 DEFAULT_REPUBLISH_S = 1.0
 DEFAULT_WAIT_TIMEOUT_S = 30.0
 DEFAULT_LINGER_S = 0.2
+#: realtime deadline budget: a run that misses more than this share of its deadlines ends ``late`` [%]
+DEFAULT_MISS_BUDGET_PCT = 1.0
 #: applied controls kept in memory, in a ring buffer allocated once (800 kB); older ones are only counted
 APPLIED_KEEP = 100_000
 
@@ -86,6 +89,9 @@ class PlantSettings:
     republish_s : float
         Lockstep: publish the awaited state again after this long without its control [s]
         (0: never).
+    miss_budget_pct : float
+        Realtime: the share of deadlines a run may miss and still end ``ok`` [%]; past it the run ends
+        ``late`` (0: not one miss; 100: never late).
     """
 
     mode: RunMode = RunMode.LOCKSTEP
@@ -93,6 +99,7 @@ class PlantSettings:
     timeout_s: float = DEFAULT_TIMEOUT_S
     hold_s: float = DEFAULT_HOLD_S
     republish_s: float = DEFAULT_REPUBLISH_S
+    miss_budget_pct: float = DEFAULT_MISS_BUDGET_PCT
 
     def validate(self) -> "PlantSettings":
         """Raise ``ValueError`` naming the option that is wrong; return self."""
@@ -110,6 +117,9 @@ class PlantSettings:
             raise ValueError(f"--hold must be >= 0 s, got {self.hold_s}")
         if not (self.republish_s >= 0 and math.isfinite(self.republish_s)):
             raise ValueError(f"--republish must be >= 0 s, got {self.republish_s}")
+        if not 0 <= self.miss_budget_pct <= 100:   # also refuses NaN
+            raise ValueError(f"--miss-budget must be a share of the deadlines between 0 and 100 %, "
+                             f"got {self.miss_budget_pct}")
         return self
 
 
@@ -127,6 +137,9 @@ def add_run_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hold", type=float, default=DEFAULT_HOLD_S,
                         help="realtime fallback: hold the newest valid U at most this long [s], then U = 0 "
                              "(default: %(default)s)")
+    parser.add_argument("--miss-budget", type=float, default=DEFAULT_MISS_BUDGET_PCT, metavar="PCT",
+                        help="realtime: the share of deadlines a run may miss [%%]; past it the run ends 'late' "
+                             "(exit status 1) (default: %(default)s)")
 
 
 def expected_duration_s(scenario, settings: PlantSettings) -> float:
@@ -140,7 +153,57 @@ def expected_duration_s(scenario, settings: PlantSettings) -> float:
 def settings_from_args(args: argparse.Namespace) -> PlantSettings:
     """Validated :class:`PlantSettings` from parsed options."""
     return PlantSettings(mode=RunMode(args.mode), rate_hz=args.rate, timeout_s=args.timeout, hold_s=args.hold,
-                         republish_s=getattr(args, "republish", DEFAULT_REPUBLISH_S)).validate()
+                         republish_s=getattr(args, "republish", DEFAULT_REPUBLISH_S),
+                         miss_budget_pct=getattr(args, "miss_budget", DEFAULT_MISS_BUDGET_PCT)).validate()
+
+
+def late_reason(misses: int, ticks: int, settings: PlantSettings, rtt_us: dict | None = None, overruns: int = 0,
+                load: tuple[float, int] | None = None) -> str:
+    """Why a realtime run is ``late``, or ``""`` when its misses are within the budget.
+
+    Parameters
+    ----------
+    misses, ticks : int
+        Deadlines missed, and deadlines the run had (its ticks).
+    settings : PlantSettings
+        The run's rate and ``miss_budget_pct``.
+    rtt_us : dict, optional
+        The round-trip percentiles [us] (:func:`services.metrics.hist_stats`): where the time went.
+    overruns : int
+        Ticks the plant itself started more than a period late (its own CPU was behind).
+    load : (float, int), optional
+        The 1-minute load average and the CPU count of the machine.
+
+    Returns
+    -------
+    str
+        One line: how many deadlines were missed against the budget, at which rate, and what is known of why.
+    """
+    if settings.mode is not RunMode.REALTIME or ticks <= 0 or misses * 100 <= settings.miss_budget_pct * ticks:
+        return ""
+    period_ms = 1e3 / settings.rate_hz
+    parts = [f"{misses} of {ticks} deadlines missed ({100 * misses / ticks:.1f} %, budget "
+             f"{settings.miss_budget_pct:g} %, --miss-budget) at {settings.rate_hz:g} Hz (period {period_ms:.3g} ms)"]
+    r = rtt_us or {}
+    if r.get("count"):
+        parts.append(f"round trip p50 {r['p50'] / 1e3:.3g} ms, p99 {r['p99'] / 1e3:.3g} ms"
+                     + (" (longer than the period: the controller or the bus is too slow for this rate)"
+                        if r["p50"] / 1e3 > period_ms else ""))
+    else:
+        parts.append("no control arrived in time (is a controller serving the run?)")
+    if overruns:
+        parts.append(f"{overruns} tick(s) of the plant itself over a period late (its own step or a busy CPU)")
+    if load is not None:
+        parts.append(f"load average {load[0]:.2f} on {load[1]} CPU(s)")
+    return "; ".join(parts)
+
+
+def machine_load() -> tuple[float, int] | None:
+    """The 1-minute load average and the CPU count, or None where the system does not say."""
+    try:
+        return os.getloadavg()[0], os.cpu_count() or 1
+    except (OSError, AttributeError):
+        return None
 
 
 @dataclass
@@ -364,10 +427,25 @@ class PlantRun:
             status, reason = self._realtime(stop)
         return self.finish(status, reason, (self.node.clock() - t0) / 1e9)
 
-    def finish(self, status: NodeStatus, reason: str, wall: float) -> NodeResult:
-        """Publish the run's end-of-run summary; return it as a :class:`NodeResult`."""
+    def late_reason(self, overruns: int | None = None) -> str:
+        """Why this realtime run is ``late`` (:func:`late_reason`), ``""`` when it is within its miss budget."""
+        return late_reason(self.deadline_misses, self.steps, self.settings,
+                           self.node.histogram_stats(self.rtt_name), self.overruns if overruns is None else overruns,
+                           machine_load())
+
+    def finish(self, status: NodeStatus, reason: str, wall: float, overruns: int | None = None) -> NodeResult:
+        """Publish the run's end-of-run summary; return it as a :class:`NodeResult`.
+
+        A run that ended ``ok`` is ``diverged`` when ``||x||`` left the bound, and a realtime one ``late`` when it
+        missed more deadlines than ``settings.miss_budget_pct`` allows (``overruns``: the plant's own late ticks,
+        default this run's).
+        """
         if self.diverged_at is not None and status is not NodeStatus.STOPPED:
             status, reason = NodeStatus.DIVERGED, self._diverged_reason()
+        elif status is NodeStatus.OK:
+            late = self.late_reason(overruns)
+            if late:
+                status, reason = NodeStatus.LATE, late
         self.budget.stop()
         obs = self.plant.observe()
         s = self.settings
@@ -380,6 +458,7 @@ class PlantRun:
             "diverged_at": self.diverged_at, "delay_state": self.delay_state.value, "cpu": self.budget.report(),
             "scenario": self.sc.name, "n": self.sc.n, "scheme": self.sc.scheme, "domain": self.sc.domain,
             "t_final": obs.t, "steps_planned": self.sc.steps,
+            "miss_budget_pct": s.miss_budget_pct if s.mode is RunMode.REALTIME else None,
         }
         self.node.end(self.run, status, reason, steps=self.steps, deadline_misses=self.deadline_misses,
                       fallbacks=self.fallback.episodes, final_x_norm=self.last_norm,

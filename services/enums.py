@@ -29,6 +29,7 @@ class NodeStatus(StrEnum):
     TIMEOUT = "timeout"      # waited longer than allowed (a control, the metadata, a peer)
     PEER_LOST = "peer_lost"  # a node it depends on disappeared (its liveliness token went)
     DIVERGED = "diverged"    # the loop diverged: x non-finite or its norm past the stated bound
+    LATE = "late"            # a realtime run that missed more deadlines than its budget (--miss-budget)
     ERROR = "error"          # failed (bad options, a backend that cannot serve, an exception)
 
 

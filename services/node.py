@@ -78,7 +78,7 @@ class NodeResult:
     def exit_code(self) -> int:
         """0 for ``ok`` (and ``stopped`` when that is normal) without problems; 2 for ``error`` (the node could
         not serve what it was given); 1 otherwise (the run failed: timeout, lost peer, diverged, stopped before
-        its end, or a problem such as lost messages)."""
+        its end, late past its deadline budget, or a problem such as lost messages)."""
         if self.status is NodeStatus.OK or (self.status is NodeStatus.STOPPED and self.stopped_is_ok):
             return EXIT_FAILED if self.problems else EXIT_OK
         return EXIT_USAGE if self.status is NodeStatus.ERROR else EXIT_FAILED
@@ -509,6 +509,8 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
     log.info(f"{command} {result.status.value}" + (f": {result.reason}" if result.reason else ""))
     if result.status is NodeStatus.ERROR and result.reason:
         print(f"pide {command}: {result.reason}", file=sys.stderr)
+    elif result.status is NodeStatus.LATE:   # not ok (exit status 1): say how many deadlines and why, on its own line
+        print(f"pide {command}: run late: {result.reason}", file=sys.stderr)
     for problem in result.problems:
         print(f"pide {command}: {problem}", file=sys.stderr)
     if print_json:
