@@ -13,6 +13,7 @@ import importlib
 import math
 import os
 import sys
+import typing
 
 from pide.errors import PideError
 from services.local import THREAD_VARS
@@ -53,7 +54,15 @@ def limit_math_threads(command: str | None) -> None:
             os.environ.setdefault(var, "1")
 
 
-class CommandParser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
+    """A parser whose mistakes are one line, said first, then a one-line hint where the usage is (exit status 2)."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        """Print ``<prog>: error: <message>`` and the hint on stderr, exit 2 (argparse prints the usage first)."""
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n  (usage: {self.prog} --help)\n")
+
+
+class CommandParser(OneLineParser):
     """The top-level parser; ``command_parser`` is the configured sub-command's parser (None if none is)."""
 
     command_parser: argparse.ArgumentParser | None = None
@@ -66,7 +75,7 @@ def build_parser(argv: list[str]) -> CommandParser:
     """
     parser = CommandParser(prog="pide", description="Run, compare and benchmark backstepping and "
                                      "neural-operator controllers of the delayed PIDE.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=argparse.ArgumentParser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     wanted = next((a for a in argv if not a.startswith("-")), None)
     parser.command_parser = None
     for name, (module, help_text) in COMMANDS.items():
@@ -141,12 +150,51 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:  # output piped into e.g. `head`
         return 0
+    except ModuleNotFoundError as exc:
+        # an optional dependency that is not installed: name the extra that brings it
+        if os.environ.get("PIDE_DEBUG") == "1":
+            raise
+        print(f"pide {args.command}: {missing_module_line(exc.name or str(exc))}", file=sys.stderr)
+        return 2
     except (PideError, ValueError, OSError) as exc:
         # bad input (missing file, invalid scenario, checkpoint or option): the message names it
         if os.environ.get("PIDE_DEBUG") == "1":
             raise
         print(f"pide {args.command}: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except (RecursionError, MemoryError) as exc:
+        # an input nested or sized past what the process can hold; every known one is refused earlier by name,
+        # so this is a bug to report with the input that caused it, but the user still gets one line
+        if os.environ.get("PIDE_DEBUG") == "1":
+            raise
+        what = "nested too deep" if isinstance(exc, RecursionError) else "too large for this machine's memory"
+        inputs = [f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items())
+                  if k in INPUT_OPTIONS and v not in (None, "")]
+        print(f"pide {args.command}: an input is {what} ({type(exc).__name__}"
+              + (f"; inputs: {', '.join(inputs)}" if inputs else "") + "); stopped. This is a bug of pide: please "
+              "report it with the input (PIDE_DEBUG=1 shows where)", file=sys.stderr)
+        return 2
+
+
+#: the options that name an input file or text (said in the line of an input too deep or too large)
+INPUT_OPTIONS = ("scenario", "mcap", "data", "checkpoint", "shadow_checkpoint", "zenoh_config", "tls_acl")
+
+
+#: optional dependency (top-level module) -> the extra of pyproject.toml that installs it
+EXTRAS = {"torch": "train", "foxglove": "foxglove", "gymnasium": "gym", "stable_baselines3": "rl", "onnx": "export"}
+
+
+def missing_module_line(module: str) -> str:
+    """One line naming a missing optional module and the ``pip install`` that brings it."""
+    top = module.split(".", 1)[0]
+    extra = EXTRAS.get(top)
+    if extra is None:
+        return f"the Python module {top!r} is not installed (pip install -e . installs what pide needs)"
+    line = f"this command needs {top}, which is not installed: pip install -e \".[{extra}]\""
+    if top == "torch":   # a version pin does not choose the build: without a local CPU wheel pip takes CUDA's
+        line += (" (a version pin does not choose the CPU build; for it: pip install --index-url "
+                 "https://download.pytorch.org/whl/cpu torch==2.13.0 first)")
+    return line
 
 
 def _one_line(exc: BaseException) -> str:

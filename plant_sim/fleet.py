@@ -27,8 +27,8 @@ from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
 from services.node import Node, NodeResult
 
-__all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "SUMMARY_GRACE_S", "SUMMARY_WAIT_MAX_S", "GROUP_SIZE", "PHASES",
-           "group_size_for"]
+__all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "FLEET_QUIET_KINDS", "SUMMARY_GRACE_S", "SUMMARY_WAIT_MAX_S",
+           "GROUP_SIZE", "PHASES", "group_size_for"]
 
 #: the most plants ticked together (one array operation, their states published back to back); groups are
 #: spread over the period, so the controller gets bursts of at most this many states
@@ -81,6 +81,9 @@ class TickGroup:
             if self.active[i]:
                 self.active[i] = r.realtime_publish(k, float(U[i]), self.batch.observe(i))
         return any(self.active)
+#: event kinds of the fleet's runs that are published (``pide/<prefix>/p<i>/event/plant``) and counted in the
+#: summary's ``events``, but not logged line by line
+FLEET_QUIET_KINDS = frozenset({"fallback_hold", "fallback_zero", "recovered"})
 #: how long the fleet waits for the controllers' next summary after its runs ended or the last one came [s]
 SUMMARY_GRACE_S = 3.0
 #: the longest it waits for them in all [s]
@@ -145,6 +148,8 @@ class FleetNode(Node):
         self.runs = sorted((r for g in self.groups for r in g.runs), key=lambda r: r.run)
         self.prefix = prefix
         self.wait_timeout_s = wait_timeout_s
+        # one line per fallback of N runs floods a terminal: they stay on the bus, the summary counts them
+        self.quiet_kinds = FLEET_QUIET_KINDS
         self.overruns = 0
         # (run, replica name or "") -> the controller's summary of the run; replicas each send their own
         self.controller_summaries: dict[tuple[str, str], schema.SummaryData] = {}
@@ -269,6 +274,14 @@ class FleetNode(Node):
             sent = sum(s.published.get(keys.control(r.run), 0) for (run, _), s in summaries.items() if run == r.run)
             published += sent
             lost += max(0, sent - r.controls_received)
+        events: dict[str, int] = {}
+        for r in self.runs:
+            for kind, d in r.book.summary().items():
+                events[kind] = events.get(kind, 0) + int(d["count"])
+        quiet = {k: v for k, v in sorted(events.items()) if k in self.quiet_kinds}
+        if quiet:
+            self.log.info("events of the runs (each on pide/<run>/event/plant, not logged one by one): "
+                          + ", ".join(f"{k} x{v}" for k, v in quiet.items()))
         problems = []
         if len({run for run, _ in summaries}) < N:
             lost = None       # unknown: without every run's controller summary the count would be a guess
@@ -289,6 +302,6 @@ class FleetNode(Node):
             "rejected_controls": sum(r.rejected for r in self.runs),
             "runs_ok": sum(res.status is NodeStatus.OK for res in results),
             "runs_diverged": sum(res.status is NodeStatus.DIVERGED for res in results),
-            "runs_late": len(late), "miss_budget_pct": self.settings.miss_budget_pct,
+            "runs_late": len(late), "miss_budget_pct": self.settings.miss_budget_pct, "events": events,
             "final_x_norm_max": max(res.summary["final_x_norm"] for res in results) if results else None,
         })

@@ -434,8 +434,15 @@ class Recorder(Node):
             c = {**self.counts(), "messages_kept": self.mcap.kept_messages()}
             self.end(self.run, NodeStatus.ERROR, str(exc), stats=c)
             return NodeResult(NodeStatus.ERROR, str(exc), {"mcap": str(self.path), **c})
-        self.log.info(f"finished {self.path} ({reason}): recorded {c['recorded_total']} messages, published "
-                      f"{c['published_total']}, lost {_shown_lost(c)}, rejected {c['rejected']}")
+        # the same count as pide up's "recorded": the messages of the keys the nodes counted; what else the file
+        # holds (the end-of-run summaries, which no sender counts in itself) is named apart
+        counted = sum(int(c["recorded"].get(k, 0)) for k in c["published"])
+        extra = {k: v for k, v in c["recorded"].items() if k not in c["published"]}
+        kinds = sorted({_EXTRA.get(keys.parse(k)[1], keys.parse(k)[1]) for k in extra})
+        self.log.info(f"finished {self.path} ({reason}): recorded {counted} of the {c['published_total']} messages "
+                      f"the nodes published, lost {_shown_lost(c)}, rejected {c['rejected']}"
+                      + (f"; the file holds {c['recorded_total']} (+{sum(extra.values())} not counted by their "
+                         f"senders: {', '.join(kinds)})" if extra else ""))
         problems = []
         if c["lost_total"]:
             problems.append(f"{c['lost_total']} message(s) lost (published by the nodes, not recorded)")
@@ -453,6 +460,10 @@ class Recorder(Node):
                 except RecordingError as exc:
                     self.log.error(str(exc))
             super().close()
+
+
+#: key kinds a recording holds that no sender counts in its summary, as the finish line names them
+_EXTRA = {"end": "the end-of-run summaries"}
 
 
 def _shown_lost(c: dict) -> str:

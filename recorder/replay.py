@@ -26,6 +26,7 @@ nothing readable is an error (exit status 2).
 from __future__ import annotations
 
 import argparse
+import math
 import queue
 import sys
 import threading
@@ -251,6 +252,9 @@ def _print_human(out: dict, log, offline_mode: bool) -> None:
 
 
 def _prepare(args):
+    for flag, v in (("--wait-timeout", args.wait_timeout), ("--answer-timeout", args.answer_timeout)):
+        if not (v >= 0 and math.isfinite(v)):     # NaN would wait for ever (every comparison with it is false)
+            raise InputError(f"{flag} must be a finite number of seconds >= 0, got {v}")
     log = read_run(args.mcap)
     _, meta = _readable(log)
     run = keys.check_run(args.run or f"{meta.run_id}-replay")

@@ -113,6 +113,9 @@ class Node:
         self.events = EventBook(clock=self.clock)
         self.lines = LineBudget(clock=self.clock)   # the log lines of all its events, over every run
         self.published: Counter[str] = Counter()
+        #: event kinds counted and published but not logged line by line (a fleet's per-run fallbacks: its
+        #: summary gives their counts); see :meth:`note`
+        self.quiet_kinds: frozenset[str] = frozenset()
         self.histograms: dict[str, object] = {}
         self._recorders: dict[str, metrics.BatchRecorder] = {}
         self._hist_lock = threading.Lock()   # HdrHistogram is not safe to read while another thread records
@@ -339,12 +342,12 @@ class Node:
         ``reason`` is the event's stable category within ``kind`` (default: ``kind``); the summary
         reports each reason's count with its first and latest text. ``book``: count it there instead
         of in the node's own :attr:`events` (a node hosting several runs keeps a book per run).
-        Returns whether it was published.
+        Returns whether it was published. Kinds in :attr:`quiet_kinds` are published and counted, never logged.
         """
         reason = str(reason or kind)
         if not (book or self.events).admit(kind, reason, text, always=always):
             return False
-        logged, left_out = self.lines.admit()
+        logged, left_out = self.lines.admit() if kind not in self.quiet_kinds else (False, 0)
         if logged:
             more = f" ({left_out} event line(s) before this one not logged: rate limit)" if left_out else ""
             getattr(self.log, LogLevel(level).value)(f"[{kind}] {text}{more}")

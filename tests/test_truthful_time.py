@@ -9,10 +9,10 @@ import subprocess
 import sys
 
 import pytest
+import stamped  # noqa: E402  (tests/ is on sys.path)
 import zenoh
 from svc_util import ep, peer, ports, wait_until
 
-import stamped  # noqa: E402  (tests/ is on sys.path)
 from pide.scenario import load_scenario
 from plant_sim.fleet import FleetNode, fleet_scenarios
 from plant_sim.node import PlantNode, PlantSettings, late_reason
