@@ -86,10 +86,11 @@ def fleet(args) -> dict:
     ports = free_ports(1 + args.replicas)
     ctl_eps = [f"tcp/127.0.0.1:{p}" for p in ports[1:]]
     names = [None] if args.replicas == 1 else [chr(ord("a") + i) for i in range(args.replicas)]
-    ctls = [_controller(f"{prefix}/*", args.backend, ep, ctl_eps[:i], replica=nm)
-            for i, (ep, nm) in enumerate(zip(ctl_eps, names, strict=True))]
     log = runtime.setup_logging("bench-fleet", level="WARNING")
-    try:
+    ctls: list[subprocess.Popen] = []
+    try:   # all or nothing: whatever fails after the first controller started stops the ones started
+        for i, (ep, nm) in enumerate(zip(ctl_eps, names, strict=True)):
+            ctls.append(_controller(f"{prefix}/*", args.backend, ep, ctl_eps[:i], replica=nm))
         with FleetNode(open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{ports[0]}"], connect=ctl_eps)),
                        _steps_scenarios(args, args.seconds), prefix, args.rate, args.hold, log=log) as node:
             node.start()
@@ -109,18 +110,22 @@ def failover(args) -> dict:
     p_ra, p_rb = free_ports(2)
     ra, rb = f"tcp/127.0.0.1:{p_ra}", f"tcp/127.0.0.1:{p_rb}"
     env = single_threaded_env()
-    routers = [subprocess.Popen([*NODE_COMMAND, "router", "--listen", ra], stderr=subprocess.DEVNULL, env=env),
-               subprocess.Popen([*NODE_COMMAND, "router", "--listen", rb, "--connect", ra], stderr=subprocess.DEVNULL,
-                                env=env)]
-    for port in (p_ra, p_rb):   # a Zenoh client fails at once without its router: wait until both listen
-        _wait_listening(port, 30.0)
-    ctl = {nm: _controller(f"{prefix}/*", args.backend, "", [rb], mode="client", replica=nm) for nm in ("a", "b")}
     scenarios = _steps_scenarios(args, args.seconds)
     log = runtime.setup_logging("bench-failover", level="WARNING")
     seen: dict[str, list[float]] = defaultdict(list)
     lock = threading.Lock()
     t: dict[str, float] = {}
-    try:
+    routers: list[subprocess.Popen] = []
+    ctl: dict[str, subprocess.Popen] = {}
+    try:   # all or nothing: a router that does not listen, a controller that fails, stops everything started
+        routers.append(subprocess.Popen([*NODE_COMMAND, "router", "--listen", ra], stderr=subprocess.DEVNULL,
+                                        env=env))
+        routers.append(subprocess.Popen([*NODE_COMMAND, "router", "--listen", rb, "--connect", ra],
+                                        stderr=subprocess.DEVNULL, env=env))
+        for port in (p_ra, p_rb):   # a Zenoh client fails at once without its router: wait until both listen
+            _wait_listening(port, 30.0)
+        for nm in ("a", "b"):
+            ctl[nm] = _controller(f"{prefix}/*", args.backend, "", [rb], mode="client", replica=nm)
         with FleetNode(open_session(SessionOptions(mode="client", connect=[ra])), scenarios, prefix, args.rate,
                        args.hold, log=log) as node:
 

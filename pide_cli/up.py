@@ -41,8 +41,8 @@ from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_p
 from services.rt_knobs import RtKnobs
 
 NODES = ("recorder", "controller", "plant")
-#: exit status of a run stopped by Ctrl-C or SIGTERM (the shell's 128 + SIGINT)
-EXIT_INTERRUPTED = 130
+#: exit status of a run stopped by Ctrl-C or SIGTERM: not a clean run, as every status but ok
+EXIT_INTERRUPTED = 1
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -278,15 +278,41 @@ def check_options(args: argparse.Namespace, run_id: str):
     return sc, settings
 
 
-def start_nodes(cmds: dict[str, list[str]], logs: dict[str, Path], instances: dict[str, str]) -> dict:
-    """Phase 2: the three node processes, recorder first, plant last (each with its instance id)."""
-    procs: dict[str, subprocess.Popen] = {}
-    for name in NODES:
-        env = single_threaded_env()
-        env["PIDE_INSTANCE"] = instances[name]
-        with open(logs[name], "xb") as fh:
-            procs[name] = subprocess.Popen(cmds[name], stdout=fh, stderr=subprocess.STDOUT, env=env)
+def check_logs(logs: dict[str, Path]) -> None:
+    """Refuse, before any process starts, a node log that exists already (it is never overwritten)."""
+    for name, path in logs.items():
+        if path.exists() or path.is_symlink():
+            raise FileExistsError(f"{path}: the {name}'s log of this run exists; not replaced (pick another --run "
+                                  f"or --out, or remove it)")
+
+
+def start_nodes(cmds: dict[str, list[str]], logs: dict[str, Path], instances: dict[str, str],
+                procs: dict[str, subprocess.Popen] | None = None) -> dict:
+    """Phase 2: the three node processes, recorder first, plant last (each with its instance id).
+
+    All or nothing: when one cannot be started (its log cannot be created, the command fails to spawn), the
+    ones already started are stopped before the error goes on. ``procs`` is filled as they start.
+    """
+    procs = {} if procs is None else procs
+    try:
+        for name in NODES:
+            env = single_threaded_env()
+            env["PIDE_INSTANCE"] = instances[name]
+            with open(logs[name], "xb") as fh:
+                procs[name] = subprocess.Popen(cmds[name], stdout=fh, stderr=subprocess.STDOUT, env=env)
+    except BaseException:
+        stop_started(procs)
+        raise
     return procs
+
+
+def stop_started(procs: dict[str, subprocess.Popen]) -> None:
+    """Stop every node process of ``procs`` that still runs (SIGINT, then SIGKILL after 10 s), and reap it."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs.values():
+        stop_process(p, 10)
 
 
 def announce_live_view(log: Path, procs: dict, timeout_s: float = 20.0) -> None:
@@ -360,6 +386,11 @@ def run(args: argparse.Namespace) -> int:
     cmds = node_commands(args, run_id, ports, out, certs)
     stem = output_path(str(out), run_id).stem      # a run id of several parts: '/' becomes '.'
     logs = {n: out / f"{stem}.{n}.log" for n in NODES}
+    try:
+        check_logs(logs)
+    except OSError as exc:
+        print(f"pide up: {exc}", file=sys.stderr)
+        return 2
     instances = {n: f"{n}-{os.getpid()}-{keys.new_instance().rsplit('-', 1)[1]}" for n in NODES}
     t0 = time.monotonic()
 
@@ -371,17 +402,20 @@ def run(args: argparse.Namespace) -> int:
     failed_early: list[str] = []
     interrupted = False
     try:
-        procs = start_nodes(cmds, logs, instances)
+        try:
+            start_nodes(cmds, logs, instances, procs)
+        except OSError as exc:   # a log made in the meantime, a command that cannot be spawned: none left running
+            what = f"{exc.filename}: {(exc.strerror or str(exc)).lower()}" if exc.filename else str(exc)
+            print(f"pide up: {what}; not started (no node left running)", file=sys.stderr)
+            return 2
         if args.foxglove is not None:
             announce_live_view(logs["recorder"], procs)
         budget = 120 + sc.steps * (1.0 / settings.rate_hz if settings.mode is RunMode.REALTIME else 0.02)
         codes, failed_early = wait_for_the_run(procs, budget)
     except KeyboardInterrupt:
         interrupted = True
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        codes = {name: stop_process(p, 10) for name, p in procs.items()}
+        stop_started(procs)
+        codes = {name: p.returncode for name, p in procs.items()}
     finally:
         for p in procs.values():
             if p.poll() is None:

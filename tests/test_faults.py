@@ -60,6 +60,7 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
     ctl = spawn(["controller", "--run", run, "--exit-on-end", "--listen", ep(p_ctl), "--connect", ep(p_rec)],
                 tmp_path / "ctl.log")
     plant = spawn(["plant", "--run", run, "--T", str(T), "--mode", "realtime", "--rate", str(RATE), "--hold", "0.25",
+                   "--miss-budget", "100",
                    "--json", "--wait-for", "controller,recorder", "--listen", ep(p_plant), "--connect", ep(p_rec),
                    "--connect", ep(p_ctl)], tmp_path / "plant.log")
     flooder = peer(connect=[ep(p_rec), ep(p_ctl), ep(p_plant)])
@@ -137,6 +138,7 @@ def test_router_restart_with_every_node_a_client_recovers(tmp_path):
         rec = spawn(["recorder", "--run", run, "--out", str(tmp_path / "r.mcap"), *client], tmp_path / "rec.log")
         ctl = spawn(["controller", "--run", run, *client], tmp_path / "ctl.log")
         plant = spawn(["plant", "--run", run, "--T", str(T), "--mode", "realtime", "--rate", str(RATE), "--json",
+                       "--miss-budget", "100",
                        "--wait-for", "controller,recorder", *client], tmp_path / "plant.log")
         procs = [plant, ctl, rec]
         wait_until(lambda: "mode=realtime" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")
@@ -202,6 +204,7 @@ def test_no_message_from_another_role_stops_a_secure_run(tmp_path):
     ctl = spawn(["controller", "--run", run, "--exit-on-end", "--listen", tep["ctl"], "--connect", tep["rec"], *tls],
                 tmp_path / "ctl.log")
     plant = spawn(["plant", "--run", run, "--T", "3", "--mode", "realtime", "--rate", str(RATE), "--json",
+                   "--miss-budget", "100",
                    "--wait-for", "controller,recorder", "--listen", tep["plant"], "--connect", tep["rec"],
                    "--connect", tep["ctl"], *tls], tmp_path / "plant.log")
     attackers = []

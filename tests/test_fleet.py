@@ -55,7 +55,8 @@ def test_one_controller_serves_a_fleet_through_a_run_pattern(tmp_path):
     p_fleet, p_ctl = ports(2)
     ctl = spawn(["controller", "--runs", "fleet/*", "--exit-on-end", "--listen", ep(p_ctl)], tmp_path / "ctl.log")
     scenarios = fleet_scenarios(4, seed=7, family="both", T=0.5)   # D2: 100 steps, 2 s at 50 Hz
-    fleet = FleetNode(peer(listen=[ep(p_fleet)], connect=[ep(p_ctl)]), scenarios, "fleet", rate_hz=50.0)
+    fleet = FleetNode(peer(listen=[ep(p_fleet)], connect=[ep(p_ctl)]), scenarios, "fleet", rate_hz=50.0,
+                      miss_budget_pct=100.0)
     watcher = peer(connect=[ep(p_fleet), ep(p_ctl)])
     try:
         watch = _Watch(watcher)
@@ -83,7 +84,7 @@ def test_two_replicas_share_the_runs_and_one_takes_over_when_the_other_dies(tmp_
     b = spawn(common + ["--replica", "b", "--listen", ep(p_b), "--connect", ep(p_a)], tmp_path / "b.log")
     scenarios = fleet_scenarios(6, seed=3, family="D2", T=1.2)     # 240 steps: 4.8 s at 50 Hz
     fleet = FleetNode(peer(listen=[ep(p_fleet)], connect=[ep(p_a), ep(p_b)]), scenarios, "fleet", rate_hz=50.0,
-                      hold_s=2.0)
+                      hold_s=2.0, miss_budget_pct=100.0)
     watcher = peer(connect=[ep(p_fleet)])
     moved = [r.run for r in fleet.runs if owner({"a", "b"}, r.run) == "a"]
     assert 0 < len(moved) < 6   # the rendezvous hash splits these six runs between the two replicas

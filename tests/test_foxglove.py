@@ -403,7 +403,8 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
     run = "live"
     proc = subprocess.Popen(
         [sys.executable, "-m", "pide_cli", "up", "--scenario", "paper-d2", "--T", "5", "--mode", "realtime",
-         "--rate", "200", "--shadow", "zero", "--out", str(tmp_path), "--run", run, "--json", "--foxglove", str(port)],
+         "--rate", "200", "--miss-budget", "100", "--shadow", "zero", "--out", str(tmp_path), "--run", run, "--json",
+         "--foxglove", str(port)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=single_threaded_env())
     try:
         got = asyncio.run(_watch(port, time.monotonic() + 90))

@@ -26,6 +26,7 @@ def _live_run(tmp_path, run: str, T: str = "30"):
     ctl = spawn(["controller", "--run", run, "--exit-on-end", "--listen", ep(p_ctl), "--connect", ep(p_rec)],
                 tmp_path / "ctl.log")
     plant = spawn(["plant", "--run", run, "--T", T, "--mode", "realtime", "--rate", "200", "--json",
+                   "--miss-budget", "100",
                    "--wait-for", "controller,recorder", "--listen", ep(p_plant), "--connect", ep(p_rec),
                    "--connect", ep(p_ctl)], tmp_path / "plant.log")
     wait_until(lambda: "mode=realtime" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")

@@ -194,6 +194,7 @@ def run_once(mesh: Mesh, run: str, seconds: float, rate: float, hold: float, fau
     T = seconds * rate * CONTROL_PERIOD
     plant_log = tmp / f"{tag}-plant.log"
     argv = _pide(["plant", "--run", run, "--mode", "realtime", "--rate", str(rate), "--T", str(T), "--hold", str(hold),
+                  "--miss-budget", "100",   # the misses are measured here (miss_pct), not judged by the plant
                   "--wait-for", "controller,recorder", "--wait-timeout", "60", "--json", *mesh.client("plant")])
     plant = net.spawn(h["a"], mesh.cmd(argv), plant_log, env)
     _wait_log(plant_log, "mode=realtime", 90, plant)
