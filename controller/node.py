@@ -582,10 +582,27 @@ class ControllerNode(Node):
         return None
 
     def refuse_taken_run(self) -> NodeResult | None:
-        """A single run that another controller already serves is refused (unless ``join`` or replicas)."""
+        """A single run that another controller already serves, or waits to serve, is refused (unless ``join`` or
+        replicas).
+
+        A controller's liveliness token says "ready" (the plant waits for it), so it is declared only once the
+        run's RunMeta came; before that a controller holds a claim token ``pide/_replica/_serves/<run>/<instance>``
+        (the replica key space its certificate may declare), declared first and then compared with the
+        others': a second controller started before any plant is refused too, in one line.
+        """
         if not self.single or self.config.join or self.config.replica:
             return None
+        claims = f"pide/_replica/_serves/{self.pattern}"
+        self._own(self.session.liveliness().declare_token(f"{claims}/{self.instance}"))
         others = self.alive_elsewhere(self.pattern, NodeName.CONTROLLER)
+        if not others:
+            try:
+                for reply in self.session.liveliness().get(f"{claims}/*", timeout=1.0):
+                    inst = str(reply.ok.key_expr).rsplit("/", 1)[-1] if reply.ok is not None else self.instance
+                    if inst != self.instance:
+                        others.append(inst)
+            except Exception as exc:  # noqa: BLE001 - a failed query is "nobody found", said in the log
+                self.log.debug(f"liveliness query on {claims}/* failed: {exc}")
         if not others:
             return None
         return NodeResult(NodeStatus.ERROR, f"run {self.pattern} is already served by controller instance "
@@ -594,7 +611,7 @@ class ControllerNode(Node):
 
     def serve(self, stop: threading.Event | None = None) -> NodeResult:
         """Serve until stopped, or (``exit_on_end``) until every run seen has ended; publish the summaries."""
-        taken = self.refuse_taken_run()
+        taken = self.check_taken()
         if taken is not None:
             return taken
         try:

@@ -41,6 +41,8 @@ from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_p
 from services.rt_knobs import RtKnobs
 
 NODES = ("recorder", "controller", "plant")
+#: how long the plant ``pide up`` starts waits for the controller and the recorder it starts beside it [s]
+UP_WAIT_TIMEOUT_S = 60.0
 #: exit status of a run stopped by Ctrl-C or SIGTERM: not a clean run, as every status but ok
 EXIT_INTERRUPTED = 1
 
@@ -103,7 +105,8 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
     plant = base + ["plant", *common, "--scenario", str(args.scenario), "--mode", args.mode,
                     "--rate", repr(args.rate), "--hold", repr(args.hold), "--timeout", repr(args.timeout),
                     "--miss-budget", repr(args.miss_budget),
-                    "--wait-for", "controller,recorder", "--listen", ep["plant"],
+                    "--wait-for", "controller,recorder", "--wait-timeout", repr(UP_WAIT_TIMEOUT_S),
+                    "--listen", ep["plant"],
                     "--connect", ep["recorder"], "--connect", ep["controller"]]
     knobs = RtKnobs(cpus=[], fifo_priority=args.fifo, mlockall=args.mlockall, gc_freeze=args.gc_freeze).to_args()
     ctl += knobs + (["--cpus", "1"] if args.pin and (os.cpu_count() or 1) > 1 else [])

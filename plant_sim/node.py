@@ -669,8 +669,8 @@ class PlantNode(Node):
         The node's clocks (a bare callable: the monotonic clock [ns]); its ``sleep`` paces the realtime ticks.
     wait : list of str
         Nodes to wait for (liveliness) before the run starts.
-    wait_timeout_s : float
-        How long to wait for them [s].
+    wait_timeout_s : float or None
+        How long to wait for them [s]; None: until stopped.
     linger_s : float
         How long to keep the session after the end message, so it drains [s].
     name : str
@@ -679,7 +679,7 @@ class PlantNode(Node):
 
     def __init__(self, session, scenario, run: str, settings: PlantSettings | None = None, *,
                  clock=None, name: str = NodeName.PLANT, log=None, bus=None, wait: list[str] | None = None,
-                 wait_timeout_s: float = DEFAULT_WAIT_TIMEOUT_S, linger_s: float = DEFAULT_LINGER_S):
+                 wait_timeout_s: float | None = DEFAULT_WAIT_TIMEOUT_S, linger_s: float = DEFAULT_LINGER_S):
         super().__init__(session, name, log=log, clock=clock, bus=bus)
         self.run = keys.check_run(run)
         self.plant_run = PlantRun(self, scenario, run, settings)
@@ -705,15 +705,16 @@ class PlantNode(Node):
 
     def serve(self, stop: threading.Event | None = None) -> NodeResult:
         """Wait for the ``wait`` nodes, run the scenario, linger; return the run's result."""
-        taken = self.refuse_taken_run()
+        taken = self.check_taken()
         if taken is not None:
             return taken
         sc, settings = self.plant_run.sc, self.plant_run.settings
         if self.wait:
-            missing = self.wait_for(self.run, self.wait, self.wait_timeout_s, stop)
+            missing = self.wait_for(self.run, self.wait, math.inf if self.wait_timeout_s is None
+                                    else self.wait_timeout_s, stop)
             if missing:
                 msg = (f"node(s) {sorted(missing)} not alive on {keys.alive_all(self.run)} after "
-                       f"{self.wait_timeout_s} s")
+                       f"{self.wait_timeout_s} s (--wait-timeout; without it the plant waits until stopped)")
                 if stop is not None and stop.is_set():
                     return NodeResult(NodeStatus.STOPPED, "stopped (signal) before the run started")
                 if settings.mode is RunMode.LOCKSTEP:
@@ -771,8 +772,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", default="controller",
                         help="comma-separated nodes to wait for before starting (liveliness), '' for none "
                              "(default: %(default)s)")
-    parser.add_argument("--wait-timeout", type=float, default=DEFAULT_WAIT_TIMEOUT_S,
-                        help="seconds to wait for the --wait-for nodes (default: %(default)s)")
+    parser.add_argument("--wait-timeout", type=float, default=None,
+                        help="seconds to wait for the --wait-for nodes, then give up (default: wait until stopped)")
     parser.add_argument("--linger", type=float, default=DEFAULT_LINGER_S,
                         help="seconds to keep the session after the end message, so it drains (default: %(default)s)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
@@ -783,8 +784,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def _prepare(args):
     keys.check_run(args.run)
     wait = [keys.check_chunk(w.strip(), "node name") for w in args.wait_for.split(",") if w.strip()]
-    if not (args.wait_timeout > 0 and args.linger >= 0):
-        raise ValueError(f"--wait-timeout must be > 0 and --linger >= 0 s, got {args.wait_timeout} and {args.linger}")
+    if args.wait_timeout is not None and not (args.wait_timeout > 0 and math.isfinite(args.wait_timeout)):
+        raise ValueError(f"--wait-timeout must be a finite number of seconds > 0, got {args.wait_timeout}")
+    if not (args.linger >= 0 and math.isfinite(args.linger)):
+        raise ValueError(f"--linger must be a finite number of seconds >= 0, got {args.linger}")
     return scenario_from_args(args), settings_from_args(args), wait
 
 

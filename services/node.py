@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import sys
 import threading
@@ -58,8 +59,12 @@ __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "Nod
 
 #: exit status of a node command: finished normally / the run failed / bad input before the run
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-#: a node waiting for peers says so (once, one line) after this long [s]
-NOBODY_HINT_S = 5.0
+#: a node waiting for peers says so (once, one line) after this long [s]: within 5 s of its start, its own start-up
+#: and the log line included
+NOBODY_HINT_S = 4.0
+#: nodes whose waiting :func:`run_node` announces for them (they wait inside their serve loop without a hint of
+#: their own): node name -> the peers of its run it waits for
+ANNOUNCED_WAITS = {"recorder": ("plant", "controller")}
 
 
 @dataclass
@@ -123,6 +128,8 @@ class Node:
         self._pub_lock = threading.Lock()
         self._stack = ExitStack()
         self._closed = False
+        self._taken_checked = False
+        self._taken_result: NodeResult | None = None
 
     # ------------------------------------------------------------------ the lifecycle contract
     def start(self) -> None:
@@ -135,6 +142,19 @@ class Node:
     def summary(self) -> dict:
         """Node-specific statistics (JSON values); the base: events and histograms."""
         return self.base_stats()
+
+    def refuse_taken_run(self) -> NodeResult | None:
+        """The refusal of a run another node of this kind already has (None: not taken; the base: never)."""
+        return None
+
+    def check_taken(self) -> NodeResult | None:
+        """:meth:`refuse_taken_run`, asked once: :func:`run_node` asks it before :meth:`start`, so a refused node
+        declares nothing (no subscription whose callbacks would run into its closing session); ``serve`` gets
+        the same answer."""
+        if not self._taken_checked:
+            self._taken_checked = True
+            self._taken_result = self.refuse_taken_run()
+        return self._taken_result
 
     def wall_ns(self) -> int:
         """The node's Unix time [ns]."""
@@ -153,6 +173,9 @@ class Node:
             try:
                 fn(arg)
             except Exception as exc:  # noqa: BLE001 - a callback must never raise into the Zenoh runtime
+                if self._closed:   # e.g. a reply arriving while the session closes: nothing to serve any more
+                    self.log.debug(f"{what} after close: {type(exc).__name__}: {exc}")
+                    return
                 self.note(None, LogLevel.ERROR, "callback_error", f"{what} failed: {type(exc).__name__}: {exc}",
                           reason=f"{what}: {type(exc).__name__}")
 
@@ -251,10 +274,14 @@ class Node:
 
         Wakes on arrival (a liveliness subscriber and a condition, no polling). After
         :data:`NOBODY_HINT_S` seconds without them it logs one line: who is missing, on which
-        key, where this node is reachable and what to start.
+        key, where this node is reachable, what to start, and how long it waits (``timeout``: ``math.inf`` waits
+        until stopped).
         """
+        until = "until stopped (--wait-timeout S gives up after S)" if math.isinf(timeout) else \
+            f"at most {timeout:g} s (--wait-timeout)"
         missing = self.wait_alive(run, {(run, str(n)) for n in nodes}, timeout, stop,
-                                  hint=lambda left: self.nobody_hint(run, sorted({n for _, n in left})))
+                                  hint=lambda left: self.nobody_hint(run, sorted({n for _, n in left}))
+                                  + f"; it waits {until}")
         return {n for _, n in missing}
 
     def wait_alive(self, pattern: str, want: set[tuple[str, str]], timeout: float,
@@ -289,6 +316,39 @@ class Node:
                 return want - alive
         finally:
             _undeclare(sub)
+
+    def alive_nodes(self, run: str, timeout: float = 0.5) -> set[str]:
+        """The node names with a live token on ``run`` other than this node's instance (a liveliness query)."""
+        found = set()
+        try:
+            for reply in self.session.liveliness().get(keys.alive_all(run), timeout=timeout):
+                if reply.ok is None:
+                    continue
+                try:
+                    _, node, inst = keys.parse_alive(str(reply.ok.key_expr))
+                except ValueError:
+                    continue
+                if inst != self.instance:
+                    found.add(node)
+        except Exception as exc:  # noqa: BLE001 - a failed query is "nobody found"
+            self.log.debug(f"liveliness query on {keys.alive_all(run)} failed: {exc}")
+        return found
+
+    def announce_waiting(self, run: str, peers: tuple[str, ...], stop: threading.Event,
+                         after_s: float = NOBODY_HINT_S) -> threading.Thread:
+        """A thread that says once, after ``after_s`` seconds, which of ``peers`` of ``run`` are not alive (with
+        :meth:`nobody_hint`), unless ``stop`` is set or the node closed first; nothing when they all are."""
+
+        def watch():
+            if stop.wait(after_s) or self._closed:
+                return
+            missing = [p for p in peers if p not in self.alive_nodes(run)]
+            if missing and not stop.is_set() and not self._closed:
+                self.log.warning(self.nobody_hint(run, missing) + "; it waits until stopped")
+
+        th = threading.Thread(target=watch, name=f"{self.name}-waiting", daemon=True)
+        th.start()
+        return th
 
     def nobody_hint(self, run: str, missing: list[str]) -> str:
         """One line: which nodes of ``run`` are not there, where this node is, and what to start."""
@@ -505,8 +565,20 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
         session.close()
     else:
         with node:
-            node.start()
-            result = node.serve(stop)
+            taken = node.check_taken()     # a run another node already has: refused before anything is declared
+            if taken is not None:
+                result = taken
+            else:
+                node.start()
+                peers = ANNOUNCED_WAITS.get(node.name)
+                run_id = getattr(node, "run", None)
+                done = threading.Event()
+                if peers and isinstance(run_id, str):
+                    node.announce_waiting(run_id, peers, done)
+                try:
+                    result = node.serve(stop)
+                finally:
+                    done.set()
     if applied:
         result.summary["rt_knobs"] = applied
     log.info(f"{command} {result.status.value}" + (f": {result.reason}" if result.reason else ""))
