@@ -18,7 +18,8 @@
 # router and network. The router's container makes the certificates into ./certs (PIDE_CERTS) when there
 # are none. Name the four services (with only the profile, the plain services would start too):
 #
-#   RUN=sexp1 docker compose --profile secure up router-secure recorder-secure controller-secure plant-secure
+#   RUN=sexp1 docker compose --profile secure up --exit-code-from router-secure \
+#       router-secure recorder-secure controller-secure plant-secure   # exit status 0 only if every node ended ok
 #
 # Who owns what: the nodes run as PIDE_UID:PIDE_GID (default 1000:1000; `export PIDE_UID=$(id -u)
 # PIDE_GID=$(id -g)` for yours), so ./runs/*.mcap and ./certs belong to that user. The router's container
