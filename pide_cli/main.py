@@ -16,7 +16,7 @@ import sys
 import typing
 
 from pide.errors import PideError
-from services.local import THREAD_VARS
+from services.local import THREAD_VARS, error_line, input_options
 
 #: sub-command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         # bad input (missing file, invalid scenario, checkpoint or option): the message names it
         if os.environ.get("PIDE_DEBUG") == "1":
             raise
-        print(f"pide {args.command}: {_one_line(exc)}", file=sys.stderr)
+        print(f"pide {args.command}: {_one_line(exc, args)}", file=sys.stderr)
         return 2
     except (RecursionError, MemoryError) as exc:
         # an input nested or sized past what the process can hold; every known one is refused earlier by name,
@@ -168,16 +168,11 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("PIDE_DEBUG") == "1":
             raise
         what = "nested too deep" if isinstance(exc, RecursionError) else "too large for this machine's memory"
-        inputs = [f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items())
-                  if k in INPUT_OPTIONS and v not in (None, "")]
+        inputs = input_options(args)
         print(f"pide {args.command}: an input is {what} ({type(exc).__name__}"
               + (f"; inputs: {', '.join(inputs)}" if inputs else "") + "); stopped. This is a bug of pide: please "
               "report it with the input (PIDE_DEBUG=1 shows where)", file=sys.stderr)
         return 2
-
-
-#: the options that name an input file or text (said in the line of an input too deep or too large)
-INPUT_OPTIONS = ("scenario", "mcap", "data", "checkpoint", "shadow_checkpoint", "zenoh_config", "tls_acl")
 
 
 #: optional dependency (top-level module) -> the extra of pyproject.toml that installs it
@@ -197,13 +192,14 @@ def missing_module_line(module: str) -> str:
     return line
 
 
-def _one_line(exc: BaseException) -> str:
-    """The message of an exception on one line (an OSError as "<path>: <what>")."""
+def _one_line(exc: BaseException, args: argparse.Namespace | None = None) -> str:
+    """The message of an exception on one line (an OSError as "<path>: <what>"; text that is not UTF-8 names
+    the input options, :func:`services.node.error_line`)."""
     if isinstance(exc, FileNotFoundError) and exc.filename:
         return f"{exc.filename}: no such file"
     if isinstance(exc, OSError) and exc.strerror:
         return f"{exc.filename}: {exc.strerror.lower()}" if exc.filename else exc.strerror
-    return " ".join(str(exc).split()) or type(exc).__name__
+    return error_line(exc, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

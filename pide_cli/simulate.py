@@ -23,6 +23,7 @@ from pide.paths import create_exclusive, output_file
 from pide_cli.warnings import settle_warnings
 from plant_sim import make_plant
 from plant_sim.closed_loop import simulate
+from services.local import error_line
 
 #: most values of x a simulate run keeps in memory, (T / control_period + 1) (n + 1): 400 MB of float64
 MAX_TRAJECTORY_VALUES = 50_000_000
@@ -71,7 +72,7 @@ def run(args) -> int:
             _discard(out_file, out_path)
             raise
     except (PideError, ValueError, OSError) as exc:
-        print(f"pide simulate: {exc}", file=sys.stderr)
+        print(f"pide simulate: {error_line(exc, args)}", file=sys.stderr)
         return 2
     for warning in settle_warnings(sc, args.backend):
         print(f"pide simulate: warning: {warning}", file=sys.stderr)
@@ -92,7 +93,7 @@ def run(args) -> int:
     except ValueError as exc:
         _discard(out_file, out_path)
         _discard(plot_file, plot_path)
-        print(f"pide simulate: {exc}", file=sys.stderr)
+        print(f"pide simulate: {error_line(exc, args)}", file=sys.stderr)
         return 2
     first_call_s = time.perf_counter() - t0
     show = args.progress or (sys.stderr.isatty() and sc.steps * sc.substeps() > 20000)

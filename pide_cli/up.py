@@ -37,7 +37,7 @@ from recorder.mcapfile import read_run
 from recorder.node import output_path
 from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
-from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
+from services.local import NODE_COMMAND, error_line, free_ports, single_threaded_env, stop_process
 from services.rt_knobs import RtKnobs
 
 NODES = ("recorder", "controller", "plant")
@@ -367,7 +367,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         sc, settings = check_options(args, run_id)
     except (PideError, ValueError, OSError) as exc:
-        print(f"pide up: {exc}", file=sys.stderr)
+        print(f"pide up: {error_line(exc, args)}", file=sys.stderr)
         return 2
     for warning in settle_warnings(sc, args.backend):
         print(f"pide up: warning: {warning}", file=sys.stderr)

@@ -52,6 +52,7 @@ from services import keys, metrics, rt_knobs, runtime, schema
 from services.clock import Clock, as_clock
 from services.enums import LogLevel, NodeStatus
 from services.events import EventBook, LineBudget
+from services.local import error_line
 from services.session import SessionOptions, open_node_session, options_from_args
 
 __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "NodeResult", "run_node",
@@ -542,7 +543,7 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
         opts = options_from_args(args, default_role=role or command)
         knobs = rt_knobs.knobs_from_args(args) if hasattr(args, "fifo") else None
     except (PideError, ValueError, OSError) as exc:
-        print(f"pide {command}: {exc}", file=sys.stderr)
+        print(f"pide {command}: {error_line(exc, args)}", file=sys.stderr)
         return EXIT_USAGE
     stop = stop_on_signals()
     # before the session opens: on Linux affinity and scheduling policy are per thread, and Zenoh's runtime

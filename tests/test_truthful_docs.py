@@ -285,3 +285,24 @@ def test_8_the_plant_events_reasons_are_documented():
                  "timeout", "peer_lost"):
         assert f"`{kind}`" in para
     assert "`future seq`" in para and "`older seq`" in para
+
+
+def test_every_help_line_shows_its_default():
+    """``pide plant --help`` shows the default of ``--mode``, and so for every option with a default."""
+    import argparse
+
+    missing = []
+    for c in COMMANDS:
+        stack = [([c], build_parser([c]).command_parser)]
+        while stack:
+            name, p = stack.pop()
+            for a in p._actions:
+                if isinstance(a, argparse._SubParsersAction):
+                    stack += [(name + [n], sp) for n, sp in a.choices.items()]
+                elif (a.option_strings and a.default not in (None, False, argparse.SUPPRESS)
+                      and not isinstance(a, (argparse._StoreTrueAction, argparse._HelpAction))
+                      and "default" not in (a.help or "")):
+                    missing.append((" ".join(name), a.option_strings[0]))
+    assert missing == []
+    mode = next(a for a in build_parser(["plant"]).command_parser._actions if "--mode" in a.option_strings)
+    assert "(default: %(default)s)" in mode.help

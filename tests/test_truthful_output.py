@@ -191,3 +191,14 @@ def test_start_nodes_stops_the_nodes_it_started_when_a_later_one_cannot_start(tm
         up.start_nodes({n: sleeper for n in up.NODES}, logs, {n: n for n in up.NODES}, procs)
     assert sorted(procs) == ["controller", "recorder"]
     assert all(p.poll() is not None for p in procs.values()), "a started node was left running"
+
+
+@pytest.mark.parametrize("cmd", [["simulate"], ["plant", "--wait-for", ""], ["up"]])
+def test_a_scenario_that_is_not_utf8_is_one_line_naming_the_file(tmp_path, cmd):
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"\xff\xfe name = 1\n")
+    p = _pide(*cmd, "--scenario", str(bad), *(["--out", str(tmp_path)] if cmd == ["up"] else []), timeout=60)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.strip().splitlines()
+    assert line == (f"pide {cmd[0]}: --scenario {bad}: not UTF-8 text (utf-8 cannot decode byte 0xff at position "
+                    f"0: invalid start byte)")
