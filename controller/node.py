@@ -581,6 +581,8 @@ class ControllerNode(Node):
             return ctx.end_status
         return None
 
+    refuse_before_start = True   # refused before its subscriptions exist: no callback runs into the closing session
+
     def refuse_taken_run(self) -> NodeResult | None:
         """A single run that another controller already serves, or waits to serve, is refused (unless ``join`` or
         replicas).

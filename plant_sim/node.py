@@ -695,6 +695,8 @@ class PlantNode(Node):
         """Run the scenario to T (or until ``stop`` / a timeout / a lost controller); publish the summary."""
         return self.plant_run.run_loop(stop)
 
+    refuse_before_start = True
+
     def refuse_taken_run(self) -> NodeResult | None:
         """A run id whose plant is already alive elsewhere is refused: two plants would publish one run."""
         others = self.alive_elsewhere(self.run, NodeName.PLANT)

@@ -144,6 +144,10 @@ class Node:
         """Node-specific statistics (JSON values); the base: events and histograms."""
         return self.base_stats()
 
+    #: whether :func:`run_node` asks :meth:`check_taken` before :meth:`start` (a node whose ``serve`` cleans up
+    #: after its own refusal, as the recorder does with its empty file, keeps asking there)
+    refuse_before_start: bool = False
+
     def refuse_taken_run(self) -> NodeResult | None:
         """The refusal of a run another node of this kind already has (None: not taken; the base: never)."""
         return None
@@ -566,7 +570,8 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
         session.close()
     else:
         with node:
-            taken = node.check_taken()     # a run another node already has: refused before anything is declared
+            # a run another node already has: refused before anything is declared
+            taken = node.check_taken() if node.refuse_before_start else None
             if taken is not None:
                 result = taken
             else:

@@ -306,3 +306,30 @@ def test_every_help_line_shows_its_default():
     assert missing == []
     mode = next(a for a in build_parser(["plant"]).command_parser._actions if "--mode" in a.option_strings)
     assert "(default: %(default)s)" in mode.help
+
+
+def _command_lines(text: str):
+    """(command, line) of every ``pide <command> ...`` line in the bash blocks of ``text`` (continuations
+    joined)."""
+    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            m = re.search(r"(?:^|\s)pide ([a-z]+)\b(.*)", line.split("#", 1)[0])
+            if m and m.group(1) in COMMANDS:
+                yield m.group(1), m.group(2)
+
+
+@pytest.mark.parametrize("doc", ["docs/GUIDE.md", "README.md", "docs/SERVICE.md", "deploy/README.md"])
+def test_every_option_in_a_documented_command_line_exists(doc):
+    bad = []
+    for cmd, rest in _command_lines((ROOT / doc).read_text()):
+        sub = rest.split()
+        argv = [cmd] + ([sub[0]] if cmd == "bench" and sub and not sub[0].startswith("-") else [])
+        p = build_parser(argv).command_parser
+        if cmd == "bench" and len(argv) == 2:
+            import argparse
+
+            sp = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+            p = sp.choices.get(argv[1], p)
+        known = {o for a in p._actions for o in a.option_strings}
+        bad += [(cmd, o) for o in re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", rest) if o not in known]
+    assert bad == [], f"{doc}: options that do not exist: {bad}"
