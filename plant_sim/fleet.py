@@ -197,7 +197,8 @@ class FleetNode(Node):
             where = self.bus.describe() if self.bus is not None else "its session"
             return (f"no controller serves {len(missing)} of {len(self.runs)} runs yet; this fleet: {where}; start "
                     f"pide controller --runs '{self.prefix}/*'"
-                    + (self.bus.join_hint() if self.bus is not None else ""))
+                    + (self.bus.join_hint() if self.bus is not None else "")
+                    + f"; it waits at most {timeout:g} s (--wait-timeout)")
 
         want = {(r.run, NodeName.CONTROLLER.value) for r in self.runs}
         return sorted(run for run, _ in self.wait_alive(f"{self.prefix}/*", want, timeout, stop, hint))
