@@ -200,6 +200,15 @@ def _misses(s: dict) -> str:
     return f"{misses} of {steps} ({100 * misses / steps:.1f} %, budget {budget:g} %)"
 
 
+def _compute_note(s: dict) -> str:
+    """``; controller compute p50 .. p99 .. ms`` of the applied backend: the part of the round trip spent computing."""
+    stats = (s.get("controller_compute_us") or {}).get(s.get("backend") or "", {})
+    if not stats.get("count"):
+        return ""
+    return (f"; of the round trip, the controller's compute took p50 {stats['p50'] / 1e3:.3g} ms, p99 "
+            f"{stats['p99'] / 1e3:.3g} ms (the rest is the bus, the scheduling and the plant)")
+
+
 def verdict(s: dict, interrupted: bool = False) -> str:
     """The word of the last line of a run that is not ok: ``stopped`` (Ctrl-C or SIGTERM), ``late`` (only the
     miss budget was exceeded), else ``failed``."""
@@ -457,7 +466,7 @@ def run(args: argparse.Namespace) -> int:
         if word == "stopped":
             why = f"signal; the plant ended {s.get('status')} after {s.get('steps')} of its steps"
         elif word == "late":
-            why = s.get("reason") or "past the miss budget"
+            why = (s.get("reason") or "past the miss budget") + _compute_note(s)
         else:
             why = "; ".join(f"{n}: {w}" for n, w in sorted(abnormal.items())) or (
                 f"{s['lost']} message(s) lost" if s["lost"] is not None else "the number of lost messages is unknown")

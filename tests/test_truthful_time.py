@@ -152,6 +152,7 @@ def test_pide_up_past_its_rate_ends_late_with_exit_1_and_the_count(tmp_path):
     assert n >= 90 and f"{n} of 100 (" in misses and "budget 1 %)" in misses, misses
     last = p.stderr.strip().splitlines()[-1]
     assert last.startswith(f"pide up: run late ({n} of 100 deadlines missed") and "run failed" not in p.stderr, last
+    assert "; of the round trip, the controller's compute took p50 " in last, last
     # the recording says it too: the plant's summary has the status and the reason
     log = read_run(tmp_path / "lt.mcap")
     (plant,) = [schema.decode_summary(r.data) for r in log.of_kind("end")
