@@ -641,8 +641,11 @@ class PlantRun:
                 self._note_hold(*self._episode_hold, hold, always=True)
             self._episode_hold = None
             self._episode_published = True
-            self._note(LogLevel.WARNING, "fallback_zero",
-                       f"no valid control for {hold} s (seq {seq}): applying U = 0", seq=seq, always=True)
+            with self._lock:
+                never = self._rt.newest is None
+            text = (f"no control received yet (seq {seq}): applying U = 0" if never
+                    else f"no valid control for {hold} s (seq {seq}): applying U = 0")
+            self._note(LogLevel.WARNING, "fallback_zero", text, seq=seq, always=True)
         else:
             self._note(LogLevel.INFO, "recovered",
                        f"control back at seq {seq} after {tr.misses} missed deadline(s)", seq=seq, value=tr.misses,

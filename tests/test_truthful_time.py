@@ -138,6 +138,9 @@ def test_a_fleet_nobody_serves_ends_late_and_counts_its_late_runs():
     assert res.status is NodeStatus.LATE and res.exit_code == 1
     assert s["runs_late"] == 2 and s["runs_ok"] == 0 and s["deadline_misses"] == s["steps"] > 0
     assert res.reason.startswith("2 of 2 runs late (e.g. lf/p000: ") and "deadlines missed" in res.reason
+    # nothing ever arrived: the U = 0 line says so (not "no valid control for 0.25 s" at the first tick)
+    first = {r.book.summary()["fallback_zero"]["reasons"]["fallback_zero"]["first"] for r in fleet.runs}
+    assert first == {"no control received yet (seq 0): applying U = 0"}, first
 
 
 def test_pide_up_past_its_rate_ends_late_with_exit_1_and_the_count(tmp_path):
