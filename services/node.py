@@ -359,8 +359,9 @@ class Node:
         """One line: which nodes of ``run`` are not there, where this node is, and what to start."""
         where = self.bus.describe() if self.bus is not None else "its Zenoh session"
         starts = " and ".join(f"pide {m} --run {run}" for m in missing)
-        return (f"waiting for {', '.join(missing)} of run {run} (none alive on {keys.alive_all(run)}); this node: "
-                f"{where}; start {starts}" + (self.bus.join_hint() if self.bus is not None else ""))
+        which = "it" if len(missing) == 1 else "them"
+        return (f"waiting for {', '.join(missing)} of run {run} (no token of {which} on {keys.alive_all(run)}); "
+                f"this node: {where}; start {starts}" + (self.bus.join_hint() if self.bus is not None else ""))
 
     # ------------------------------------------------------------------ secure mode: certificate lifetimes
     def _role_files(self):

@@ -135,3 +135,19 @@ def test_any_start_order_completes_and_a_second_controller_is_refused_before_and
         assert json.loads(text.strip().splitlines()[-1])["status"] == "error"
     log = read_run(tmp_path / f"{run}.mcap")
     assert log.complete and len(log.states()) == 8001 and len(log.controls()) == 8000
+
+
+def test_the_waiting_line_does_not_say_none_are_alive_when_only_some_are_missing():
+    """A recorder that sees the plant but not the controller says the controller has no token, not that none is
+    alive (measured: plant first, recorder 70 s later, controller 140 s later completed the run)."""
+    from services.node import Node
+
+    (port,) = ports(1)
+    node = Node(peer(listen=[ep(port)]), "recorder")
+    try:
+        assert node.nobody_hint("r", ["controller"]) == ("waiting for controller of run r (no token of it on "
+                                                         "pide/r/alive/*/*); this node: its Zenoh session; start "
+                                                         "pide controller --run r")
+        assert "(no token of them on" in node.nobody_hint("r", ["plant", "controller"])
+    finally:
+        node.close()
