@@ -340,16 +340,17 @@ class Node:
         return found
 
     def announce_waiting(self, run: str, peers: tuple[str, ...], stop: threading.Event,
-                         after_s: float = NOBODY_HINT_S) -> threading.Thread:
+                         after_s: float = NOBODY_HINT_S, until: str = "until stopped") -> threading.Thread:
         """A thread that says once, after ``after_s`` seconds, which of ``peers`` of ``run`` are not alive (with
-        :meth:`nobody_hint`), unless ``stop`` is set or the node closed first; nothing when they all are."""
+        :meth:`nobody_hint`, and how long it waits: ``until``), unless ``stop`` is set or the node closed first;
+        nothing when they all are."""
 
         def watch():
             if stop.wait(after_s) or self._closed:
                 return
             missing = [p for p in peers if p not in self.alive_nodes(run)]
             if missing and not stop.is_set() and not self._closed:
-                self.log.warning(self.nobody_hint(run, missing) + "; it waits until stopped")
+                self.log.warning(self.nobody_hint(run, missing) + f"; it waits {until}")
 
         th = threading.Thread(target=watch, name=f"{self.name}-waiting", daemon=True)
         th.start()
@@ -581,7 +582,9 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
                 run_id = getattr(node, "run", None)
                 done = threading.Event()
                 if peers and isinstance(run_id, str):
-                    node.announce_waiting(run_id, peers, done)
+                    limit = getattr(getattr(node, "settings", None), "max_duration_s", None)
+                    node.announce_waiting(run_id, peers, done, until=f"at most {limit:g} s (--max-duration)"
+                                          if limit else "until stopped")
                 try:
                     result = node.serve(stop)
                 finally:
