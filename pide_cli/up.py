@@ -37,10 +37,14 @@ from recorder.mcapfile import read_run
 from recorder.node import output_path
 from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
-from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
+from services.local import NODE_COMMAND, error_line, free_ports, single_threaded_env, stop_process
 from services.rt_knobs import RtKnobs
 
 NODES = ("recorder", "controller", "plant")
+#: how long the plant ``pide up`` starts waits for the controller and the recorder it starts beside it [s]
+UP_WAIT_TIMEOUT_S = 60.0
+#: exit status of a run stopped by Ctrl-C or SIGTERM: not a clean run, as every status but ok
+EXIT_INTERRUPTED = 1
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -100,7 +104,9 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
         ctl += ["--guard", args.guard]
     plant = base + ["plant", *common, "--scenario", str(args.scenario), "--mode", args.mode,
                     "--rate", repr(args.rate), "--hold", repr(args.hold), "--timeout", repr(args.timeout),
-                    "--wait-for", "controller,recorder", "--listen", ep["plant"],
+                    "--miss-budget", repr(args.miss_budget),
+                    "--wait-for", "controller,recorder", "--wait-timeout", repr(UP_WAIT_TIMEOUT_S),
+                    "--listen", ep["plant"],
                     "--connect", ep["recorder"], "--connect", ep["controller"]]
     knobs = RtKnobs(cpus=[], fifo_priority=args.fifo, mlockall=args.mlockall, gc_freeze=args.gc_freeze).to_args()
     ctl += knobs + (["--cpus", "1"] if args.pin and (os.cpu_count() or 1) > 1 else [])
@@ -160,6 +166,7 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
             "rtt_us": st.get("rtt_us", {}), "deadline_misses": plant.deadline_misses, "fallbacks": plant.fallbacks,
             "final_x_norm": plant.final_x_norm, "wall_s": st.get("wall_s"), "steps_per_s": st.get("steps_per_s"),
             "rejected_controls": st.get("rejected_controls"), "gain_solve_steps": st.get("gain_solve_steps"),
+            "miss_budget_pct": st.get("miss_budget_pct"),
         })
     ctl = summ.get("controller")
     if ctl:
@@ -185,6 +192,34 @@ def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) ->
     return out
 
 
+def _misses(s: dict) -> str:
+    """``672 of 3200 (21.0 %, budget 1 %)`` in realtime, the bare count otherwise."""
+    misses, steps, budget = s.get("deadline_misses"), s.get("steps"), s.get("miss_budget_pct")
+    if s.get("mode") != RunMode.REALTIME.value or budget is None or not steps or misses is None:
+        return str(misses)
+    return f"{misses} of {steps} ({100 * misses / steps:.1f} %, budget {budget:g} %)"
+
+
+def _compute_note(s: dict) -> str:
+    """``; controller compute p50 .. p99 .. ms`` of the applied backend: the part of the round trip spent computing."""
+    stats = (s.get("controller_compute_us") or {}).get(s.get("backend") or "", {})
+    if not stats.get("count"):
+        return ""
+    return (f"; of the round trip, the controller's compute took p50 {stats['p50'] / 1e3:.3g} ms, p99 "
+            f"{stats['p99'] / 1e3:.3g} ms (the rest is the bus, the scheduling and the plant)")
+
+
+def verdict(s: dict, interrupted: bool = False) -> str:
+    """The word of the last line of a run that is not ok: ``stopped`` (Ctrl-C or SIGTERM), ``late`` (only the
+    miss budget was exceeded), else ``failed``."""
+    if interrupted:
+        return "stopped"
+    abnormal = s.get("abnormal") or {}
+    if set(abnormal) == {"plant"} and s.get("status") == NodeStatus.LATE.value and s.get("lost") == 0:
+        return "late"
+    return "failed"
+
+
 def format_summary(s: dict) -> str:
     """Human-readable summary lines."""
     r = s.get("rtt_us", {}) or {}
@@ -206,7 +241,7 @@ def format_summary(s: dict) -> str:
         f"  (states {s['states_recorded']}, controls {s['controls_recorded']})",
         f"  round trip [us]    p50 {f(r.get('p50'))}  p90 {f(r.get('p90'))}  p99 {f(r.get('p99'))}  "
         f"p99.9 {f(r.get('p99.9'))}  max {f(r.get('max'))}  (n={r.get('count', 0)})",
-        f"  deadline misses    {s.get('deadline_misses')}  (fallbacks {s.get('fallbacks')})",
+        f"  deadline misses    {_misses(s)}  (fallbacks {s.get('fallbacks')})",
         f"  final ||x||        {f(s.get('final_x_norm'), '{:.3e}')}",
     ]
     for b, v in (s.get("shadow") or {}).items():
@@ -255,15 +290,41 @@ def check_options(args: argparse.Namespace, run_id: str):
     return sc, settings
 
 
-def start_nodes(cmds: dict[str, list[str]], logs: dict[str, Path], instances: dict[str, str]) -> dict:
-    """Phase 2: the three node processes, recorder first, plant last (each with its instance id)."""
-    procs: dict[str, subprocess.Popen] = {}
-    for name in NODES:
-        env = single_threaded_env()
-        env["PIDE_INSTANCE"] = instances[name]
-        with open(logs[name], "xb") as fh:
-            procs[name] = subprocess.Popen(cmds[name], stdout=fh, stderr=subprocess.STDOUT, env=env)
+def check_logs(logs: dict[str, Path]) -> None:
+    """Refuse, before any process starts, a node log that exists already (it is never overwritten)."""
+    for name, path in logs.items():
+        if path.exists() or path.is_symlink():
+            raise FileExistsError(f"{path}: the {name}'s log of this run exists; not replaced (pick another --run "
+                                  f"or --out, or remove it)")
+
+
+def start_nodes(cmds: dict[str, list[str]], logs: dict[str, Path], instances: dict[str, str],
+                procs: dict[str, subprocess.Popen] | None = None) -> dict:
+    """Phase 2: the three node processes, recorder first, plant last (each with its instance id).
+
+    All or nothing: when one cannot be started (its log cannot be created, the command fails to spawn), the
+    ones already started are stopped before the error goes on. ``procs`` is filled as they start.
+    """
+    procs = {} if procs is None else procs
+    try:
+        for name in NODES:
+            env = single_threaded_env()
+            env["PIDE_INSTANCE"] = instances[name]
+            with open(logs[name], "xb") as fh:
+                procs[name] = subprocess.Popen(cmds[name], stdout=fh, stderr=subprocess.STDOUT, env=env)
+    except BaseException:
+        stop_started(procs)
+        raise
     return procs
+
+
+def stop_started(procs: dict[str, subprocess.Popen]) -> None:
+    """Stop every node process of ``procs`` that still runs (SIGINT, then SIGKILL after 10 s), and reap it."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs.values():
+        stop_process(p, 10)
 
 
 def announce_live_view(log: Path, procs: dict, timeout_s: float = 20.0) -> None:
@@ -315,7 +376,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         sc, settings = check_options(args, run_id)
     except (PideError, ValueError, OSError) as exc:
-        print(f"pide up: {exc}", file=sys.stderr)
+        print(f"pide up: {error_line(exc, args)}", file=sys.stderr)
         return 2
     for warning in settle_warnings(sc, args.backend):
         print(f"pide up: warning: {warning}", file=sys.stderr)
@@ -337,6 +398,11 @@ def run(args: argparse.Namespace) -> int:
     cmds = node_commands(args, run_id, ports, out, certs)
     stem = output_path(str(out), run_id).stem      # a run id of several parts: '/' becomes '.'
     logs = {n: out / f"{stem}.{n}.log" for n in NODES}
+    try:
+        check_logs(logs)
+    except OSError as exc:
+        print(f"pide up: {exc}", file=sys.stderr)
+        return 2
     instances = {n: f"{n}-{os.getpid()}-{keys.new_instance().rsplit('-', 1)[1]}" for n in NODES}
     t0 = time.monotonic()
 
@@ -346,17 +412,22 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _on_term)
     procs: dict[str, subprocess.Popen] = {}
     failed_early: list[str] = []
+    interrupted = False
     try:
-        procs = start_nodes(cmds, logs, instances)
+        try:
+            start_nodes(cmds, logs, instances, procs)
+        except OSError as exc:   # a log made in the meantime, a command that cannot be spawned: none left running
+            what = f"{exc.filename}: {(exc.strerror or str(exc)).lower()}" if exc.filename else str(exc)
+            print(f"pide up: {what}; not started (no node left running)", file=sys.stderr)
+            return 2
         if args.foxglove is not None:
             announce_live_view(logs["recorder"], procs)
         budget = 120 + sc.steps * (1.0 / settings.rate_hz if settings.mode is RunMode.REALTIME else 0.02)
         codes, failed_early = wait_for_the_run(procs, budget)
     except KeyboardInterrupt:
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        codes = {name: stop_process(p, 10) for name, p in procs.items()}
+        interrupted = True
+        stop_started(procs)
+        codes = {name: p.returncode for name, p in procs.items()}
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -370,6 +441,10 @@ def run(args: argparse.Namespace) -> int:
                   *("    " + t for t in tail), sep="\n", file=sys.stderr)
         return 1
     if not mcap.exists():
+        if interrupted:
+            print(f"pide up: stopped (signal) before anything was recorded; see the logs {out / f'{stem}.*.log'}",
+                  file=sys.stderr)
+            return EXIT_INTERRUPTED
         print(f"pide up: no MCAP file was written ({mcap}); see {logs['recorder']}", file=sys.stderr)
         return 1
     try:
@@ -385,9 +460,16 @@ def run(args: argparse.Namespace) -> int:
         print(json_dumps(s, sort_keys=True))
     else:
         print(format_summary(s))
-    ok = not abnormal and s["lost"] == 0
+    ok = not abnormal and s["lost"] == 0 and not interrupted
     if not ok:
-        why = "; ".join(f"{n}: {w}" for n, w in sorted(abnormal.items())) or (
-            f"{s['lost']} message(s) lost" if s["lost"] is not None else "the number of lost messages is unknown")
-        print(f"pide up: run failed ({why}); see the logs {s['logs']}", file=sys.stderr)
-    return 0 if ok else 1
+        word = verdict(s, interrupted)
+        if word == "stopped":
+            why = f"signal; the plant ended {s.get('status')} after {s.get('steps')} of its steps"
+        elif word == "late":
+            why = (s.get("reason") or "past the miss budget") + _compute_note(s)
+        else:
+            why = "; ".join(f"{n}: {w}" for n, w in sorted(abnormal.items())) or (
+                f"{s['lost']} message(s) lost" if s["lost"] is not None else "the number of lost messages is unknown")
+        print(f"pide up: run {word} ({why}); see the logs {s['logs']}", file=sys.stderr)
+        return EXIT_INTERRUPTED if interrupted else 1
+    return 0

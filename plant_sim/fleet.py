@@ -22,13 +22,13 @@ import numpy as np
 
 from pide.families import random_scenario
 from plant_sim.batch import BatchMember, UpwindBatch, batch_key
-from plant_sim.node import PlantRun, PlantSettings
+from plant_sim.node import DEFAULT_MISS_BUDGET_PCT, PlantRun, PlantSettings
 from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
 from services.node import Node, NodeResult
 
-__all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "SUMMARY_GRACE_S", "SUMMARY_WAIT_MAX_S", "GROUP_SIZE", "PHASES",
-           "group_size_for"]
+__all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "FLEET_QUIET_KINDS", "SUMMARY_GRACE_S", "SUMMARY_WAIT_MAX_S",
+           "GROUP_SIZE", "PHASES", "group_size_for"]
 
 #: the most plants ticked together (one array operation, their states published back to back); groups are
 #: spread over the period, so the controller gets bursts of at most this many states
@@ -81,6 +81,9 @@ class TickGroup:
             if self.active[i]:
                 self.active[i] = r.realtime_publish(k, float(U[i]), self.batch.observe(i))
         return any(self.active)
+#: event kinds of the fleet's runs that are published (``pide/<prefix>/p<i>/event/plant``) and counted in the
+#: summary's ``events``, but not logged line by line
+FLEET_QUIET_KINDS = frozenset({"fallback_hold", "fallback_zero", "recovered"})
 #: how long the fleet waits for the controllers' next summary after its runs ended or the last one came [s]
 SUMMARY_GRACE_S = 3.0
 #: the longest it waits for them in all [s]
@@ -119,6 +122,8 @@ class FleetNode(Node):
         Ticks per second of every plant [Hz].
     hold_s : float
         Fallback hold of every plant [s].
+    miss_budget_pct : float
+        The share of its deadlines each run may miss before it ends ``late`` [%].
     wait_timeout_s : float
         How long :meth:`serve` waits for a controller to serve every run first [s] (0: not at all).
     group_size : int, optional
@@ -129,18 +134,22 @@ class FleetNode(Node):
 
 
     def __init__(self, session, scenarios, prefix: str = "fleet", rate_hz: float = 100.0, hold_s: float = 0.25, *,
-                 wait_timeout_s: float = 0.0, group_size: int | None = None, clock=None, log=None, bus=None):
+                 wait_timeout_s: float = 0.0, group_size: int | None = None, clock=None, log=None, bus=None,
+                 miss_budget_pct: float = DEFAULT_MISS_BUDGET_PCT):
         super().__init__(session, NodeName.PLANT, log=log, clock=clock, bus=bus)
         keys.check_run(prefix)
         group_size = group_size_for(len(scenarios)) if group_size is None else group_size
         if group_size < 1:
             raise ValueError(f"group size must be >= 1, got {group_size}")
         width = max(3, len(str(len(scenarios) - 1)))
-        self.settings = PlantSettings(mode=RunMode.REALTIME, rate_hz=rate_hz, hold_s=hold_s).validate()
+        self.settings = PlantSettings(mode=RunMode.REALTIME, rate_hz=rate_hz, hold_s=hold_s,
+                                      miss_budget_pct=miss_budget_pct).validate()
         self.groups = self._group(scenarios, prefix, width, group_size)
         self.runs = sorted((r for g in self.groups for r in g.runs), key=lambda r: r.run)
         self.prefix = prefix
         self.wait_timeout_s = wait_timeout_s
+        # one line per fallback of N runs floods a terminal: they stay on the bus, the summary counts them
+        self.quiet_kinds = FLEET_QUIET_KINDS
         self.overruns = 0
         # (run, replica name or "") -> the controller's summary of the run; replicas each send their own
         self.controller_summaries: dict[tuple[str, str], schema.SummaryData] = {}
@@ -188,7 +197,8 @@ class FleetNode(Node):
             where = self.bus.describe() if self.bus is not None else "its session"
             return (f"no controller serves {len(missing)} of {len(self.runs)} runs yet; this fleet: {where}; start "
                     f"pide controller --runs '{self.prefix}/*'"
-                    + (self.bus.join_hint() if self.bus is not None else ""))
+                    + (self.bus.join_hint() if self.bus is not None else "")
+                    + f"; it waits at most {timeout:g} s (--wait-timeout)")
 
         want = {(r.run, NodeName.CONTROLLER.value) for r in self.runs}
         return sorted(run for run, _ in self.wait_alive(f"{self.prefix}/*", want, timeout, stop, hint))
@@ -246,13 +256,18 @@ class FleetNode(Node):
             if self.groups[i].tick(k):
                 heapq.heappush(heap, (due + period, i, k + 1))
         wall = (self.clock() - t0) / 1e9
-        results = [r.finish(status if r.steps < r.sc.steps and r.diverged_at is None else NodeStatus.OK, reason, wall)
+        results = [r.finish(status if r.steps < r.sc.steps and r.diverged_at is None else NodeStatus.OK, reason, wall,
+                            overruns=self.overruns)
                    for r in self.runs]
         diverged = [(r.run, res.reason) for r, res in zip(self.runs, results, strict=True)
                     if res.status is NodeStatus.DIVERGED]
+        late = [(r.run, res.reason) for r, res in zip(self.runs, results, strict=True) if res.status is NodeStatus.LATE]
         if diverged and status is NodeStatus.OK:
             status = NodeStatus.DIVERGED
             reason = f"{len(diverged)} of {N} runs diverged (e.g. {diverged[0][0]}: {diverged[0][1]})"
+        elif late and status is NodeStatus.OK:
+            status = NodeStatus.LATE
+            reason = f"{len(late)} of {N} runs late (e.g. {late[0][0]}: {late[0][1]})"
         summaries = self.wait_for_summaries(N)
         lost: int | None = 0
         published = 0
@@ -260,6 +275,14 @@ class FleetNode(Node):
             sent = sum(s.published.get(keys.control(r.run), 0) for (run, _), s in summaries.items() if run == r.run)
             published += sent
             lost += max(0, sent - r.controls_received)
+        events: dict[str, int] = {}
+        for r in self.runs:
+            for kind, d in r.book.summary().items():
+                events[kind] = events.get(kind, 0) + int(d["count"])
+        quiet = {k: v for k, v in sorted(events.items()) if k in self.quiet_kinds}
+        if quiet:
+            self.log.info("events of the runs (each on pide/<run>/event/plant, not logged one by one): "
+                          + ", ".join(f"{k} x{v}" for k, v in quiet.items()))
         problems = []
         if len({run for run, _ in summaries}) < N:
             lost = None       # unknown: without every run's controller summary the count would be a guess
@@ -280,5 +303,6 @@ class FleetNode(Node):
             "rejected_controls": sum(r.rejected for r in self.runs),
             "runs_ok": sum(res.status is NodeStatus.OK for res in results),
             "runs_diverged": sum(res.status is NodeStatus.DIVERGED for res in results),
+            "runs_late": len(late), "miss_budget_pct": self.settings.miss_budget_pct, "events": events,
             "final_x_norm_max": max(res.summary["final_x_norm"] for res in results) if results else None,
         })

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import sys
 import threading
@@ -51,6 +52,7 @@ from services import keys, metrics, rt_knobs, runtime, schema
 from services.clock import Clock, as_clock
 from services.enums import LogLevel, NodeStatus
 from services.events import EventBook, LineBudget
+from services.local import error_line
 from services.session import SessionOptions, open_node_session, options_from_args
 
 __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "NodeResult", "run_node",
@@ -58,8 +60,12 @@ __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "Nod
 
 #: exit status of a node command: finished normally / the run failed / bad input before the run
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-#: a node waiting for peers says so (once, one line) after this long [s]
-NOBODY_HINT_S = 5.0
+#: a node waiting for peers says so (once, one line) after this long [s]: within 5 s of its start, its own start-up
+#: and the log line included
+NOBODY_HINT_S = 4.0
+#: nodes whose waiting :func:`run_node` announces for them (they wait inside their serve loop without a hint of
+#: their own): node name -> the peers of its run it waits for
+ANNOUNCED_WAITS = {"recorder": ("plant", "controller")}
 
 
 @dataclass
@@ -78,7 +84,7 @@ class NodeResult:
     def exit_code(self) -> int:
         """0 for ``ok`` (and ``stopped`` when that is normal) without problems; 2 for ``error`` (the node could
         not serve what it was given); 1 otherwise (the run failed: timeout, lost peer, diverged, stopped before
-        its end, or a problem such as lost messages)."""
+        its end, late past its deadline budget, or a problem such as lost messages)."""
         if self.status is NodeStatus.OK or (self.status is NodeStatus.STOPPED and self.stopped_is_ok):
             return EXIT_FAILED if self.problems else EXIT_OK
         return EXIT_USAGE if self.status is NodeStatus.ERROR else EXIT_FAILED
@@ -113,6 +119,9 @@ class Node:
         self.events = EventBook(clock=self.clock)
         self.lines = LineBudget(clock=self.clock)   # the log lines of all its events, over every run
         self.published: Counter[str] = Counter()
+        #: event kinds counted and published but not logged line by line (a fleet's per-run fallbacks: its
+        #: summary gives their counts); see :meth:`note`
+        self.quiet_kinds: frozenset[str] = frozenset()
         self.histograms: dict[str, object] = {}
         self._recorders: dict[str, metrics.BatchRecorder] = {}
         self._hist_lock = threading.Lock()   # HdrHistogram is not safe to read while another thread records
@@ -120,6 +129,8 @@ class Node:
         self._pub_lock = threading.Lock()
         self._stack = ExitStack()
         self._closed = False
+        self._taken_checked = False
+        self._taken_result: NodeResult | None = None
 
     # ------------------------------------------------------------------ the lifecycle contract
     def start(self) -> None:
@@ -132,6 +143,23 @@ class Node:
     def summary(self) -> dict:
         """Node-specific statistics (JSON values); the base: events and histograms."""
         return self.base_stats()
+
+    #: whether :func:`run_node` asks :meth:`check_taken` before :meth:`start` (a node whose ``serve`` cleans up
+    #: after its own refusal, as the recorder does with its empty file, keeps asking there)
+    refuse_before_start: bool = False
+
+    def refuse_taken_run(self) -> NodeResult | None:
+        """The refusal of a run another node of this kind already has (None: not taken; the base: never)."""
+        return None
+
+    def check_taken(self) -> NodeResult | None:
+        """:meth:`refuse_taken_run`, asked once: :func:`run_node` asks it before :meth:`start`, so a refused node
+        declares nothing (no subscription whose callbacks would run into its closing session); ``serve`` gets
+        the same answer."""
+        if not self._taken_checked:
+            self._taken_checked = True
+            self._taken_result = self.refuse_taken_run()
+        return self._taken_result
 
     def wall_ns(self) -> int:
         """The node's Unix time [ns]."""
@@ -150,6 +178,9 @@ class Node:
             try:
                 fn(arg)
             except Exception as exc:  # noqa: BLE001 - a callback must never raise into the Zenoh runtime
+                if self._closed:   # e.g. a reply arriving while the session closes: nothing to serve any more
+                    self.log.debug(f"{what} after close: {type(exc).__name__}: {exc}")
+                    return
                 self.note(None, LogLevel.ERROR, "callback_error", f"{what} failed: {type(exc).__name__}: {exc}",
                           reason=f"{what}: {type(exc).__name__}")
 
@@ -248,10 +279,14 @@ class Node:
 
         Wakes on arrival (a liveliness subscriber and a condition, no polling). After
         :data:`NOBODY_HINT_S` seconds without them it logs one line: who is missing, on which
-        key, where this node is reachable and what to start.
+        key, where this node is reachable, what to start, and how long it waits (``timeout``: ``math.inf`` waits
+        until stopped).
         """
+        until = "until stopped (--wait-timeout S gives up after S)" if math.isinf(timeout) else \
+            f"at most {timeout:g} s (--wait-timeout)"
         missing = self.wait_alive(run, {(run, str(n)) for n in nodes}, timeout, stop,
-                                  hint=lambda left: self.nobody_hint(run, sorted({n for _, n in left})))
+                                  hint=lambda left: self.nobody_hint(run, sorted({n for _, n in left}))
+                                  + f"; it waits {until}")
         return {n for _, n in missing}
 
     def wait_alive(self, pattern: str, want: set[tuple[str, str]], timeout: float,
@@ -287,12 +322,47 @@ class Node:
         finally:
             _undeclare(sub)
 
+    def alive_nodes(self, run: str, timeout: float = 0.5) -> set[str]:
+        """The node names with a live token on ``run`` other than this node's instance (a liveliness query)."""
+        found = set()
+        try:
+            for reply in self.session.liveliness().get(keys.alive_all(run), timeout=timeout):
+                if reply.ok is None:
+                    continue
+                try:
+                    _, node, inst = keys.parse_alive(str(reply.ok.key_expr))
+                except ValueError:
+                    continue
+                if inst != self.instance:
+                    found.add(node)
+        except Exception as exc:  # noqa: BLE001 - a failed query is "nobody found"
+            self.log.debug(f"liveliness query on {keys.alive_all(run)} failed: {exc}")
+        return found
+
+    def announce_waiting(self, run: str, peers: tuple[str, ...], stop: threading.Event,
+                         after_s: float = NOBODY_HINT_S, until: str = "until stopped") -> threading.Thread:
+        """A thread that says once, after ``after_s`` seconds, which of ``peers`` of ``run`` are not alive (with
+        :meth:`nobody_hint`, and how long it waits: ``until``), unless ``stop`` is set or the node closed first;
+        nothing when they all are."""
+
+        def watch():
+            if stop.wait(after_s) or self._closed:
+                return
+            missing = [p for p in peers if p not in self.alive_nodes(run)]
+            if missing and not stop.is_set() and not self._closed:
+                self.log.warning(self.nobody_hint(run, missing) + f"; it waits {until}")
+
+        th = threading.Thread(target=watch, name=f"{self.name}-waiting", daemon=True)
+        th.start()
+        return th
+
     def nobody_hint(self, run: str, missing: list[str]) -> str:
         """One line: which nodes of ``run`` are not there, where this node is, and what to start."""
         where = self.bus.describe() if self.bus is not None else "its Zenoh session"
         starts = " and ".join(f"pide {m} --run {run}" for m in missing)
-        return (f"waiting for {', '.join(missing)} of run {run} (none alive on {keys.alive_all(run)}); this node: "
-                f"{where}; start {starts}" + (self.bus.join_hint() if self.bus is not None else ""))
+        which = "it" if len(missing) == 1 else "them"
+        return (f"waiting for {', '.join(missing)} of run {run} (no token of {which} on {keys.alive_all(run)}); "
+                f"this node: {where}; start {starts}" + (self.bus.join_hint() if self.bus is not None else ""))
 
     # ------------------------------------------------------------------ secure mode: certificate lifetimes
     def _role_files(self):
@@ -339,12 +409,12 @@ class Node:
         ``reason`` is the event's stable category within ``kind`` (default: ``kind``); the summary
         reports each reason's count with its first and latest text. ``book``: count it there instead
         of in the node's own :attr:`events` (a node hosting several runs keeps a book per run).
-        Returns whether it was published.
+        Returns whether it was published. Kinds in :attr:`quiet_kinds` are published and counted, never logged.
         """
         reason = str(reason or kind)
         if not (book or self.events).admit(kind, reason, text, always=always):
             return False
-        logged, left_out = self.lines.admit()
+        logged, left_out = self.lines.admit() if kind not in self.quiet_kinds else (False, 0)
         if logged:
             more = f" ({left_out} event line(s) before this one not logged: rate limit)" if left_out else ""
             getattr(self.log, LogLevel(level).value)(f"[{kind}] {text}{more}")
@@ -479,7 +549,7 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
         opts = options_from_args(args, default_role=role or command)
         knobs = rt_knobs.knobs_from_args(args) if hasattr(args, "fifo") else None
     except (PideError, ValueError, OSError) as exc:
-        print(f"pide {command}: {exc}", file=sys.stderr)
+        print(f"pide {command}: {error_line(exc, args)}", file=sys.stderr)
         return EXIT_USAGE
     stop = stop_on_signals()
     # before the session opens: on Linux affinity and scheduling policy are per thread, and Zenoh's runtime
@@ -502,13 +572,30 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
         session.close()
     else:
         with node:
-            node.start()
-            result = node.serve(stop)
+            # a run another node already has: refused before anything is declared
+            taken = node.check_taken() if node.refuse_before_start else None
+            if taken is not None:
+                result = taken
+            else:
+                node.start()
+                peers = ANNOUNCED_WAITS.get(node.name)
+                run_id = getattr(node, "run", None)
+                done = threading.Event()
+                if peers and isinstance(run_id, str):
+                    limit = getattr(getattr(node, "settings", None), "max_duration_s", None)
+                    node.announce_waiting(run_id, peers, done, until=f"at most {limit:g} s (--max-duration)"
+                                          if limit else "until stopped")
+                try:
+                    result = node.serve(stop)
+                finally:
+                    done.set()
     if applied:
         result.summary["rt_knobs"] = applied
     log.info(f"{command} {result.status.value}" + (f": {result.reason}" if result.reason else ""))
     if result.status is NodeStatus.ERROR and result.reason:
         print(f"pide {command}: {result.reason}", file=sys.stderr)
+    elif result.status is NodeStatus.LATE:   # not ok (exit status 1): say how many deadlines and why, on its own line
+        print(f"pide {command}: run late: {result.reason}", file=sys.stderr)
     for problem in result.problems:
         print(f"pide {command}: {problem}", file=sys.stderr)
     if print_json:
