@@ -51,7 +51,7 @@ services:
     environment:
       PIDE_ZENOH_MODE: client
       PIDE_CONNECT: tcp/router:7447
-    command: ["pide", "fleet", "--plants", "${PLANTS:-20}", "--rate", "${RATE:-100}", "--T", "${T:-15}", "--family", "${FAMILY:-both}", "--seed", "${SEED:-0}", "--prefix", "${PREFIX:-plants}", "--hold", "${HOLD:-0.25}", "--wait-timeout", "120"]
+    command: ["pide", "fleet", "--plants", "${PLANTS:-20}", "--rate", "${RATE:-100}", "--T", "${T:-15}", "--family", "${FAMILY:-both}", "--seed", "${SEED:-0}", "--prefix", "${PREFIX:-plants}", "--hold", "${HOLD:-0.25}", "--miss-budget", "${MISS_BUDGET:-1}", "--wait-timeout", "120"]
 
   recorder:
     <<: *node

@@ -105,8 +105,10 @@ def test_deploy_commands_serve_runs_across_two_routers_and_a_replica_takes_over(
     assert set(controllers) == {"router", "replica-a", "replica-b"}
     p_a, p_b = ports(2)
     # the values a user would set, small sizes; everything else keeps the files' defaults
+    # (the kill below makes the moved runs miss deadlines until the other replica answers: a budget of 100 % keeps
+    # that out of the fleet's status, which this test judges on the failover itself)
     values = {"ROUTER_BIND": "127.0.0.1", "PLANTS_HOST": "127.0.0.1", "PLANTS": "4", "RATE": "100", "T": "1",
-              "FAMILY": "D2", "HOLD": "1.0"}
+              "FAMILY": "D2", "HOLD": "1.0", "MISS_BUDGET": "100"}
     # endpoints of the two hosts, as the containers see them -> loopback ports of this machine
     endpoints = {
         "plants": {"tcp/0.0.0.0:7447": ep(p_a), "tcp/router:7447": ep(p_a)},
