@@ -99,16 +99,23 @@ def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
                  ("(b) exact, kernel + gains re-solved every step", make_backend("exact", n=20, cache_size=1).control,
                   resolve_calls, new_taus)]
         sc_period = 0.025 if name == "paper-d1" else 0.005
-        for kind, label in (("deeponet", "(c) DeepONet"), ("fno", "(d) FNO")):
+        for kind, label in (("deeponet-state", "(c) DeepONet (paper's, state-to-U)"), ("fno", "(d) FNO")):
             try:
                 cases.append((f"{label}, ONNX Runtime (default)", make_backend(kind, runtime="onnx").control, calls, None))
                 if torch is not None:
-                    if kind == "deeponet":
+                    if kind == "deeponet-state":
                         cases.append((f"{label}, folded + TorchScript",
                                       make_backend(kind, runtime="torchscript").control, calls, None))
                     cases.append((f"{label}, eager (torch)", make_backend(kind, runtime="eager").control, calls, None))
             except Exception as exc:  # noqa: BLE001 - a missing checkpoint leaves its rows out
                 print(f"{kind}: {exc}")
+        try:
+            k = make_backend("deeponet")
+            k2 = make_backend("deeponet", cache_size=1)
+            cases += [("(g) kernel DeepONet, cached weights", k.control, calls, None),
+                      ("(g) kernel DeepONet, new tau every step", k2.control, calls, new_taus)]
+        except Exception as exc:  # noqa: BLE001
+            print(f"deeponet: {exc}")
         try:
             g = make_backend("gain-operator")
             g2 = make_backend("gain-operator", cache_size=1)
@@ -122,7 +129,8 @@ def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
                          "p99_us": float(np.percentile(us, 99)), "mean_us": float(us.mean())})
             print(f"{name:9s} {label:48s} p50 {rows[-1]['p50_us']:9.1f} us  p99 {rows[-1]['p99_us']:9.1f} us")
         # the guard's monitors follow the loop (the norm must keep falling), so it is timed in a closed loop
-        for kind, label in (("deeponet", "(f) DeepONet + guard"), ("fno", "(f) FNO + guard")):
+        for kind, label in (("deeponet-state", "(f) DeepONet + guard"), ("fno", "(f) FNO + guard"),
+                            ("deeponet", "(g) kernel DeepONet + guard")):
             try:
                 gb = make_backend(kind, guard="exact", control_period=sc_period)
             except Exception as exc:  # noqa: BLE001

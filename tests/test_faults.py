@@ -113,7 +113,11 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
     assert all(s.u_applied == 0.0 or s.u_applied in real for s in states[1:])
     assert len({c.seq for c in controls}) == len(controls) and max(c.seq for c in controls) < K
     ctl_out = _last_json(tmp_path / "ctl.log")
-    assert ctl_out["events"]["rejected_state"]["reasons"]["other run"]["count"] == 1000
+    # each of the 1000 foreign states was decoded and refused as another run's, or, when the controller was behind,
+    # replaced in its newest-state mailbox by a later state before it was decoded (counted as skipped): on a quiet
+    # machine all 1000 are refused; under load some are shed, never answered
+    other = ctl_out["events"]["rejected_state"]["reasons"]["other run"]["count"]
+    assert 0 < other <= 1000 and other + ctl_out["skipped"] >= 1000, (other, ctl_out["skipped"])
     assert ctl_out["answered"] <= K and ctl_out["status"] == "ok"
     counts = decode_metadata_json(log, "pide.recorder", "counts")
     # every flood message reached the recorder (reliable, blocking publishers) and was refused, none recorded
