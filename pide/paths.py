@@ -16,12 +16,19 @@ from __future__ import annotations
 import errno as _errno
 import fcntl
 import os
+import stat
 from pathlib import Path
 
 from pide.errors import InputError, file_kind, no_such_file
 
 #: ``unique_path`` tries ``<stem>-2`` .. ``<stem>-<MAX_SUFFIX>`` before giving up
 MAX_SUFFIX = 9999
+#: the size limit of an input read by :func:`read_input` when the caller names none [bytes]
+MAX_INPUT_BYTES = 1024 * 1024
+
+
+#: the final component of an output is never followed (a link planted there is refused, not written through)
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
 
 
 def _blocking_file(path: Path) -> Path | None:
@@ -86,19 +93,86 @@ def output_file(path: str | Path, default_name: str, what: str = "output file") 
     return p
 
 
-def input_file(path: str | Path, what: str = "file") -> Path:
-    """``path`` if it is an existing regular file that can be read.
+def input_file(path: str | Path, what: str = "file", limit: int | None = None) -> Path:
+    """``path`` if it is an existing regular file that can be read (and, with ``limit``, of at most that size).
+
+    For inputs read by a library that opens the path itself (an MCAP recording, a checkpoint);
+    inputs read here whole go through :func:`read_input`.
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        What the file is, for the message.
+    limit : int, optional
+        Largest size accepted [bytes] (default: none).
 
     Raises
     ------
     InputError
         ``"<path>: no such <what>"``, or what the path is instead (``is a directory``, ``is a FIFO``,
-        ``is a character device``, ``permission denied``).
+        ``is a character device``, ``permission denied``), or its size over ``limit``.
     """
     p = Path(path)
     if not p.is_file() or not os.access(p, os.R_OK):
         raise no_such_file(p, what)
+    if limit is not None and p.stat().st_size > limit:
+        raise InputError(f"{p}: the {what} is {p.stat().st_size:,} bytes; the limit is {limit:,}")
     return p
+
+
+def read_input(path: str | Path, what: str = "file", limit: int = MAX_INPUT_BYTES, *,
+               limit_name: str = "MAX_INPUT_BYTES") -> bytes:
+    """The bytes of an input file, read as a regular file of at most ``limit`` bytes: the one check of every input.
+
+    The file is opened with ``O_NONBLOCK`` (a FIFO never blocks the open) and checked on the open
+    descriptor (``fstat``: what is read is what was checked, also through a symbolic link): a
+    directory, FIFO, socket or device (``/dev/zero``, ``/dev/urandom``) is refused before a byte is
+    read, and at most ``limit + 1`` bytes are ever read (a file that grows while read is refused too).
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        What the file is, for the message (``"scenario file"``, ``"CA certificate"``).
+    limit : int
+        Largest size accepted [bytes].
+    limit_name : str
+        The name of the limit, given in the refusal.
+
+    Raises
+    ------
+    InputError
+        One line naming the path and what is wrong (no such file, not a regular file, over the limit,
+        unreadable).
+    """
+    p = Path(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise no_such_file(p, what) from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise no_such_file(p, what)
+        if st.st_size > limit:
+            raise InputError(f"{p}: the {what} is {st.st_size:,} bytes; the limit is {limit:,} ({limit_name})")
+        chunks, got = [], 0
+        while got <= limit:
+            chunk = os.read(fd, min(1 << 16, limit + 1 - got))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            got += len(chunk)
+        if got > limit:
+            raise InputError(f"{p}: the {what} grew past {limit:,} bytes while read ({limit_name})")
+        return b"".join(chunks)
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
 
 
 def _being_written(path: Path) -> bool:
@@ -120,7 +194,8 @@ def create_exclusive(path: str | Path, *, overwrite: bool = False, what: str = "
                      hint: str = "--overwrite", lock: bool = True, mode: int = 0o644, take_empty: bool = False):
     """Create ``path`` for writing; never truncate an existing file.
 
-    The file is opened with ``O_CREAT | O_EXCL`` (parent directories are created) and, with
+    The file is opened with ``O_CREAT | O_EXCL | O_NOFOLLOW`` (parent directories are created): a
+    symbolic link at ``path`` is refused, also one to an empty file, never written through. With
     ``lock``, holds an exclusive advisory lock (``flock``) for as long as the returned file object
     is open, so that a second writer, even one told to overwrite, can see it is being written.
 
@@ -163,8 +238,11 @@ def create_exclusive(path: str | Path, *, overwrite: bool = False, what: str = "
         except OSError as exc:
             raise InputError(f"cannot replace the {what} {p}: {exc.strerror or exc}") from None
     try:
-        fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), mode)
+        fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW, mode)
     except FileExistsError:
+        if p.is_symlink():
+            raise InputError(f"{p}: is a symbolic link (to {os.readlink(p)}); an output is never written through a "
+                             f"link (remove it, or name the file itself)") from None
         taken = _take_empty(p, lock) if take_empty else None
         if taken is not None:
             return os.fdopen(taken, "wb")
@@ -181,17 +259,23 @@ def create_exclusive(path: str | Path, *, overwrite: bool = False, what: str = "
 
 
 def _take_empty(p: Path, lock: bool) -> int | None:
-    """An fd open for writing on ``p`` if it is an empty regular file no other writer holds, else None."""
-    if not p.is_file() or p.stat().st_size or _being_written(p):
+    """An fd open for writing on ``p`` if it is an empty regular file no other writer holds, else None.
+
+    A symbolic link is never taken (``O_NOFOLLOW``), even to an empty file: what is written is the
+    path named, not a file elsewhere.
+    """
+    if p.is_symlink() or not p.is_file() or p.stat().st_size or _being_written(p):
         return None
     try:
-        fd = os.open(p, os.O_WRONLY | getattr(os, "O_CLOEXEC", 0))
+        fd = os.open(p, os.O_WRONLY | os.O_NONBLOCK | _NOFOLLOW)   # never through a link, never a FIFO's wait
     except OSError:
         return None
     try:
         if lock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        if os.fstat(fd).st_size == 0:
+        st = os.fstat(fd)
+        if stat.S_ISREG(st.st_mode) and st.st_size == 0:
+            os.set_blocking(fd, True)
             return fd
     except OSError:
         pass

@@ -25,7 +25,9 @@ A scenario is a TOML file (or a shipped preset, ``pide/presets/NAME.toml``)::
 
 from __future__ import annotations
 
+import difflib
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -33,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pide.delay_state import DelayStateKind
+from pide.delay_state import DelayStateKind, history_length
 from pide.errors import InputError, quote
+from pide.paths import read_input
 from pide.problem import Problem, ProblemError
 
 SCHEMES = ("upwind", "characteristics")
@@ -53,12 +56,37 @@ DEFAULT_DELAY_STATE = {"upwind": DelayStateKind.GRID, "characteristics": DelaySt
 DELAY_STATES = {"upwind": (DelayStateKind.GRID,),
                 "characteristics": (DelayStateKind.GRID, DelayStateKind.HISTORY)}
 
-#: largest published grid accepted: the kernel solve is O(n^3) and a State carries (n+1)^2 doubles
+#: the keys of each section (a key outside them is refused with the nearest one suggested)
+SECTION_KEYS: dict[str, tuple[str, ...]] = {
+    "functions": ("c", "f", "tau", "x0"),
+    "grid": ("n",),
+    "time": ("T", "control_period"),
+    "plant": ("scheme", "dt", "cells", "sensor", "delay_state"),
+}
+#: the top-level keys (``domain`` is written by :meth:`Scenario.to_dict` and ignored when read)
+TOP_KEYS: tuple[str, ...] = ("name", "description", *SECTION_KEYS, "domain")
+
+# ---- limits: every quantity that sets a node's memory or time, checked in validate() before anything is built
+#: largest published grid accepted: the kernel solve is O(n^3) and a State carries (n+1)^2 doubles (8 MB at 1000)
 MAX_N = 1000
-#: largest characteristics plant grid accepted
-MAX_PLANT_CELLS = 20000
+#: largest characteristics plant grid M: the plant's integral matrix holds (M+1)^2 doubles (32 MB at 2000)
+MAX_PLANT_CELLS = 2000
 #: most control periods in one run (10^7: 14 h at 200 Hz)
 MAX_STEPS = 10_000_000
+#: most upwind plant steps per control period (``control_period / dt``; each costs O(n^2))
+MAX_SUBSTEPS = 1000
+#: most outlet samples a characteristics plant keeps for its run, ``T * M`` (the whole run's y: 160 MB)
+MAX_OUTLET_SAMPLES = 20_000_000
+#: longest outlet history H of a State, ``ceil(tau_max * M) + 1`` (800 kB of doubles per State)
+MAX_HISTORY_LEN = 100_000
+#: most weights of the averaged-sensor lag matrix, ``(n+1)^2 x (tau_max * M)`` (160 MB)
+MAX_LAG_WEIGHTS = 20_000_000
+#: most quadrature nodes of the characteristics plant's delayed source (grows with M and the variation of tau)
+MAX_SOURCE_NODES = 1_000_000
+#: largest scenario file read [bytes]
+MAX_SCENARIO_BYTES = 1024 * 1024
+#: deepest nesting of tables and arrays in a scenario (a file, or the JSON of a RunMeta)
+MAX_NESTING = 8
 
 
 class ScenarioError(InputError):
@@ -209,11 +237,14 @@ class Scenario:
                 raise ScenarioError(f"{where}: plant.cells must be a whole number, got {M!r}")
             if not n <= M <= MAX_PLANT_CELLS or M % n:
                 raise ScenarioError(f"{where}: plant.cells = {M} must be a multiple of grid.n = {n} "
-                                    f"and at most {MAX_PLANT_CELLS}")
+                                    f"and at most {MAX_PLANT_CELLS} (MAX_PLANT_CELLS: the plant's integral "
+                                    f"matrix holds (M+1)^2 doubles)")
         try:
             self.problem.validate()
         except ProblemError as exc:
             raise ScenarioError(f"{where}: {exc}") from None
+        if self.scheme == "characteristics":
+            self._check_characteristics_size(where)
         if self.scheme == "upwind" and self.dt is not None and (
                 isinstance(self.dt, bool) or not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt)
                                                   and self.dt > 0)):
@@ -235,6 +266,10 @@ class Scenario:
                 raise ScenarioError(f"{where}: upwind plant.dt = {dt:.6g}: " + "; ".join(problems)
                                     + f"; the largest admissible step is dt = {self.admissible_dt():.6g} "
                                       f"(control_period / {round(self.control_period / self.admissible_dt())})")
+            if round(k) > MAX_SUBSTEPS:
+                raise ScenarioError(f"{where}: upwind plant.dt = {dt:.6g} is {round(k)} plant steps per control "
+                                    f"period (tau_min = {self.problem.profile.tau_min:.4g}); the limit is "
+                                    f"{MAX_SUBSTEPS} (MAX_SUBSTEPS)")
         else:
             k = self.control_period / dt
             if abs(k - round(k)) > 1e-6 or round(k) < 1:
@@ -242,6 +277,45 @@ class Scenario:
                                     f"whole multiple of 1/plant.cells = {dt:.6g}")
         self._checked = True
         return self
+
+    def history_length(self) -> int:
+        """H, the outlet samples of each State with the history delay state: ``ceil(tau_max * M) + 1`` (0 else).
+
+        What a plant of this scenario publishes and what a RunMeta of it must announce (at spacing
+        ``1/M`` [time units]).
+        """
+        if self.scheme != "characteristics" or self.delay_state_kind is not DelayStateKind.HISTORY:
+            return 0
+        return history_length(self.problem.profile.tau_max, 1.0 / self.plant_cells)
+
+    def _check_characteristics_size(self, where: str) -> None:
+        """Refuse a characteristics plant whose arrays would exceed the limits (before any is built)."""
+        M, n = int(self.plant_cells), int(self.n)
+        tau_max = float(self.problem.profile.tau_max)
+        outlet = self.T * M
+        if outlet > MAX_OUTLET_SAMPLES:
+            raise ScenarioError(f"{where}: time.T * plant.cells = {self.T:g} * {M} = {outlet:.3g} outlet samples "
+                                f"kept for the run; the limit is {MAX_OUTLET_SAMPLES:,} (MAX_OUTLET_SAMPLES)")
+        lag_cells = tau_max * M
+        if not math.isfinite(lag_cells) or lag_cells + 1 > MAX_HISTORY_LEN:
+            raise ScenarioError(f"{where}: the longest delay tau_max = {tau_max:.4g} spans {lag_cells:.3g} plant "
+                                f"steps of 1/plant.cells = 1/{M}; the limit is {MAX_HISTORY_LEN:,} "
+                                f"(MAX_HISTORY_LEN: the outlet history of a State)")
+        if self.sensor == "average" and self.delay_state_kind is DelayStateKind.GRID:
+            weights = (n + 1) ** 2 * (lag_cells + 2)
+            if weights > MAX_LAG_WEIGHTS:
+                raise ScenarioError(f"{where}: averaged sensors with the grid delay state need (n+1)^2 * "
+                                    f"tau_max * M = {weights:.3g} weights; the limit is {MAX_LAG_WEIGHTS:,} "
+                                    f"(MAX_LAG_WEIGHTS; use delay_state = 'history' or a smaller grid)")
+        s = np.linspace(0.0, 1.0, M + 1)
+        tau = np.asarray(self.problem.tau(s), dtype=float) * np.ones(M + 1)
+        dt = 1.0 / M
+        parts = np.maximum(1.0, np.ceil(2.0 * np.abs(np.diff(tau) - dt) / dt - 1e-9))
+        nodes = 2.0 * float(parts.sum())
+        if not math.isfinite(nodes) or nodes > MAX_SOURCE_NODES:
+            raise ScenarioError(f"{where}: tau varies by {float(np.abs(np.diff(tau)).sum()):.3g} over [0, 1], "
+                                f"which is {nodes:.3g} quadrature nodes of the delayed source on plant.cells = {M}; "
+                                f"the limit is {MAX_SOURCE_NODES:,} (MAX_SOURCE_NODES)")
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict:
@@ -261,16 +335,21 @@ class Scenario:
     @classmethod
     def from_dict(cls, d: dict, name: str | None = None) -> "Scenario":
         """Build from the structure of a scenario file (see the module docstring)."""
-        known = {"name", "description", "functions", "grid", "time", "plant", "domain"}
         if not isinstance(d, dict):
             raise ScenarioError(f"scenario: expected a table of sections, got a {type(d).__name__}")
-        for section in ("functions", "grid", "time", "plant"):
+        depth = nesting_depth(d, MAX_NESTING + 1)
+        if depth > MAX_NESTING:
+            raise ScenarioError(f"scenario {quote(str(name or 'scenario'), 60)}: tables and arrays nested more than "
+                                f"{MAX_NESTING} deep; the limit is "
+                                f"{MAX_NESTING} (MAX_NESTING)")
+        for section in SECTION_KEYS:
             # (a RunMeta from the bus carries any JSON here: a string or a list must be refused, not indexed)
             if section in d and not isinstance(d[section], dict):
                 raise ScenarioError(f"scenario: [{section}] must be a table, got a {type(d[section]).__name__}")
-        extra = set(d) - known
-        if extra:
-            raise ScenarioError(f"scenario: unknown top-level key(s) {sorted(extra)}; expected {sorted(known)}")
+        where = f"scenario {quote(str(name or d.get('name', 'scenario')), 60)}"
+        _refuse_unknown(d, TOP_KEYS, "top-level key", where)
+        for section, names in SECTION_KEYS.items():
+            _refuse_unknown(d.get(section, {}), names, f"key in [{section}]", where)
         fn = d.get("functions", {})
         missing = [k for k in ("c", "f", "tau", "x0") if k not in fn]
         if missing:
@@ -315,6 +394,34 @@ class Scenario:
         return replace(self, **kw, _checked=False).validate()
 
 
+def nesting_depth(value, stop: int) -> int:
+    """Depth of nested dicts and lists in ``value`` (a scalar is 0), counted without recursion up to ``stop``."""
+    deepest, todo = 0, [(value, 1)]
+    while todo:
+        v, d = todo.pop()
+        if isinstance(v, dict):
+            items = list(v.values())
+        elif isinstance(v, list):
+            items = v
+        else:
+            continue
+        deepest = max(deepest, d)
+        if deepest >= stop:
+            return deepest
+        todo.extend((x, d + 1) for x in items)
+    return deepest
+
+
+def _refuse_unknown(table: dict, names: tuple[str, ...], what: str, where: str) -> None:
+    """Raise :class:`ScenarioError` for a key of ``table`` not in ``names``, suggesting the nearest one."""
+    for key in table:
+        if key in names:
+            continue
+        near = difflib.get_close_matches(str(key), names, n=1, cutoff=0.5)
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        raise ScenarioError(f"{where}: unknown {what} {quote(str(key), 40)}{hint} (known: {', '.join(names)})")
+
+
 def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
     """Load a preset by name (``paper-d1``, ``paper-d2``, ...) or a TOML file by path, then validate.
 
@@ -330,8 +437,16 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
     if str(name_or_path) in preset_names():
         text = resources.files("pide.presets").joinpath(f"{name_or_path}.toml").read_text()
         label = str(name_or_path)
-    elif path.is_file():
-        text = path.read_text()
+    elif os.path.lexists(path):
+        # one check of every input file: a regular file (no FIFO, device or directory), at most the size limit
+        try:
+            raw = read_input(path, "scenario file", MAX_SCENARIO_BYTES, limit_name="MAX_SCENARIO_BYTES")
+        except InputError as exc:   # (the message names the path)
+            raise ScenarioError(f"scenario {exc}") from None
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(f"scenario {str(name_or_path)!r}: not UTF-8 text (byte {exc.start})") from None
         label = path.stem
     else:
         raise ScenarioError(f"scenario {str(name_or_path)!r}: neither a preset ({', '.join(preset_names())}) "
@@ -340,5 +455,8 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"scenario {label!r}: invalid TOML: {exc}") from None
+    except RecursionError:   # tables or arrays nested thousands deep: refused before anything is built
+        raise ScenarioError(f"scenario {label!r}: tables and arrays nested more than {MAX_NESTING} deep; "
+                            f"the limit is {MAX_NESTING} (MAX_NESTING)") from None
     sc = Scenario.from_dict(data, name=data.get("name", label))
     return sc.with_overrides(**overrides)

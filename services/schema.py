@@ -38,11 +38,11 @@ import numpy as np
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 
-from pide.delay_state import DelayStateKind, OutletHistory, history_length
+from pide.delay_state import DelayStateKind, OutletHistory
 from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
 from pide.jsonable import loads_strict
-from pide.scenario import Scenario
+from pide.scenario import MAX_HISTORY_LEN, MAX_N, Scenario
 from services import keys
 from services import pide_pb2 as pb
 from services.enums import LogLevel, NodeStatus, Reason, RunMode
@@ -60,6 +60,16 @@ READABLE_VERSIONS = frozenset({2, 3})
 #: longest text fields accepted in events and summaries [characters]
 MAX_TEXT = 4096
 MAX_REASON = 200
+#: largest payload of each message type a decoder parses [bytes]: a State of the largest scenario (the
+#: (n+1)^2 grid at ``MAX_N``, or ``MAX_HISTORY_LEN`` history samples) with room for its header; the others far
+#: above what a node sends (a RunMeta's four expressions are at most 2000 characters each)
+MAX_PAYLOAD: dict[str, int] = {
+    "State": 8 * ((MAX_N + 1) ** 2 + 2 * (MAX_N + 1) + MAX_HISTORY_LEN) + 64 * 1024,
+    "Control": 4 * 1024,
+    "RunMeta": 256 * 1024,
+    "Event": 64 * 1024,
+    "NodeSummary": 1024 * 1024,
+}
 
 
 class SchemaError(PideError, ValueError):
@@ -87,7 +97,16 @@ def file_descriptor_set() -> bytes:
 
 # ----------------------------------------------------------------------------- shared checks
 
+def _check_size(payload: bytes, type_name: str, what: str) -> None:
+    """Refuse a payload larger than :data:`MAX_PAYLOAD` of its type before it is parsed."""
+    limit = MAX_PAYLOAD[type_name]
+    if len(payload) > limit:
+        raise SchemaError(f"{what}: payload of {len(payload):,} bytes; the limit of a {type_name} is {limit:,} "
+                          f"(MAX_PAYLOAD)", Reason.OUT_OF_RANGE)
+
+
 def _parse(cls, payload: bytes, what: str):
+    _check_size(payload, cls.DESCRIPTOR.name, what)
     msg = cls()
     try:
         msg.ParseFromString(payload)
@@ -394,6 +413,7 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
         Not a State, wrong version / run / size / delay form, a negative time, or a non-finite value.
     """
     payload = _as_bytes(payload)
+    _check_size(payload, "State", "state")
     msg = _PB_STATE()
     try:
         msg.ParseFromString(payload)
@@ -730,10 +750,16 @@ def decode_meta(payload: bytes, *, run_id: str | None = None) -> MetaData:
         raise SchemaError(f"{what}: {k} = {_shown(stated[k])} but its scenario has {_shown(own[k])}",
                           Reason.INVALID_SCENARIO)
     if delay_state is DelayStateKind.HISTORY:
-        need = history_length(spec.problem.profile.tau_max, msg.history_dt) if msg.history_dt > 0 else 0
-        if not (math.isfinite(msg.history_dt) and msg.history_dt > 0) or msg.history_len < max(2, need):
-            raise SchemaError(f"{what}: an outlet history of {msg.history_len} samples every {msg.history_dt} does "
-                              f"not cover the longest delay ({need} samples needed)", Reason.ARRAY_SIZE)
+        # exactly what its own scenario implies (H = ceil(tau_max M) + 1 every 1/M), which validate() caps at
+        # MAX_HISTORY_LEN: a RunMeta never sets a consumer's memory beyond what its scenario needs
+        want_len, want_dt = spec.history_length(), 1.0 / spec.plant_cells
+        if msg.history_len > MAX_HISTORY_LEN:
+            raise SchemaError(f"{what}: an outlet history of {msg.history_len} samples; the limit is "
+                              f"{MAX_HISTORY_LEN:,} (MAX_HISTORY_LEN)", Reason.ARRAY_SIZE)
+        if msg.history_len != want_len or not math.isclose(msg.history_dt, want_dt, rel_tol=1e-12, abs_tol=0.0):
+            raise SchemaError(f"{what}: an outlet history of {msg.history_len} samples every {msg.history_dt:.6g}, "
+                              f"but its scenario implies {want_len} every 1/plant.cells = {want_dt:.6g}",
+                              Reason.ARRAY_SIZE)
     elif msg.history_len or msg.history_dt:
         raise SchemaError(f"{what}: history_len / history_dt set with a grid delay state", Reason.DELAY_STATE)
     return MetaData(
