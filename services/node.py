@@ -302,7 +302,8 @@ class Node:
         from services import security
 
         try:
-            return security.role_files(bus.tls_dir, bus.tls_role, allow_loose_keys=True, warn=lambda _m: None)
+            return security.role_files(bus.tls_dir, bus.tls_role, allow_loose_keys=True, allow_other_owner=True,
+                                       allow_ca_bundle=True, warn=lambda _m: None)   # (checked at start already)
         except (ValueError, OSError):
             return None
 

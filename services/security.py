@@ -63,6 +63,13 @@ _CLOCK_SKEW = _dt.timedelta(minutes=5)  # certificates are valid from a little b
 #: set to 1 to accept key files readable by others (a warning instead of a refusal); the ``--tls-allow-loose-keys``
 #: option of the node commands sets the same thing
 ALLOW_LOOSE_KEYS_ENV = "PIDE_TLS_ALLOW_LOOSE_KEYS"
+#: set to 1 to accept TLS files (or their directory) owned by another user than this process's and root's, with a
+#: warning; the ``--tls-allow-other-owner`` option sets the same thing
+ALLOW_OTHER_OWNER_ENV = "PIDE_TLS_ALLOW_OTHER_OWNER"
+#: set to 1 to accept a ``ca.pem`` holding more than one CA certificate; ``--tls-allow-ca-bundle`` sets the same
+ALLOW_CA_BUNDLE_ENV = "PIDE_TLS_ALLOW_CA_BUNDLE"
+#: largest TLS file read (a CA, a certificate, a key) [bytes]; each is read as a regular file of at most this size
+MAX_TLS_FILE_BYTES = 64 * 1024
 
 _warned: set[str] = set()   # each loose-key warning once per process (a session's options are checked twice)
 
@@ -233,10 +240,16 @@ def generate(directory: str | os.PathLike, roles=(), *, days: int = 365, sans=()
 
 
 def _read(path: Path, what: str) -> bytes:
+    """A TLS file's bytes, read as a regular file of at most :data:`MAX_TLS_FILE_BYTES` (never a FIFO or device)."""
+    from pide.errors import InputError
+    from pide.paths import read_input
+
+    if not os.path.exists(path):
+        raise SecurityError(f"--tls: cannot read the {what} {path}: No such file or directory")
     try:
-        return path.read_bytes()
-    except OSError as exc:
-        raise SecurityError(f"--tls: cannot read the {what} {path}: {exc.strerror or exc}") from None
+        return read_input(path, what, MAX_TLS_FILE_BYTES, limit_name="MAX_TLS_FILE_BYTES")
+    except InputError as exc:
+        raise SecurityError(f"--tls: {exc}") from None
 
 
 def common_name(cert) -> str | None:
@@ -273,14 +286,65 @@ def key_exposure(files: RoleFiles) -> str | None:
     return "; ".join(problems) or None
 
 
-def _loose_keys_allowed(allow: bool | None) -> bool:
+def foreign_owner(files: RoleFiles) -> str | None:
+    """One line naming the files of a role's set (and their directories) owned by another user, or None.
+
+    As ssh's StrictModes: a file or directory owned by neither this process's user nor root can be
+    changed by its owner, whatever its mode (links followed: the files used are checked).
+    """
+    me = os.geteuid()
+    problems = []
+    seen: set[Path] = set()
+    for path in (files.ca, files.cert, files.key, files.ca.parent, files.key.parent):
+        if path in seen:
+            continue
+        seen.add(path)
+        try:
+            uid = os.stat(path).st_uid
+        except OSError as exc:
+            return f"cannot check the owner of {exc.filename}: {exc.strerror}"
+        if uid not in (me, 0):
+            problems.append(f"{path} is owned by uid {uid}, not by this user (uid {me}) or root: its owner can "
+                            f"replace it")
+    return "; ".join(problems) or None
+
+
+def _allowed(allow: bool | None, env: str) -> bool:
     if allow is not None:
         return bool(allow)
-    return os.environ.get(ALLOW_LOOSE_KEYS_ENV, "").strip().lower() in ("1", "true", "yes")
+    return os.environ.get(env, "").strip().lower() in ("1", "true", "yes")
+
+
+def _warn_once(line: str, warn) -> None:
+    if warn is not None:
+        warn(line)
+    elif line not in _warned:
+        _warned.add(line)
+        print(line, file=sys.stderr)
+
+
+def load_ca_bundle(path: Path, data: bytes) -> list[x509.Certificate]:
+    """Every certificate of a CA file (PEM), each checked to be a CA; raise :class:`SecurityError` naming the file."""
+    from cryptography import x509
+
+    try:
+        cas = x509.load_pem_x509_certificates(data)
+    except ValueError:
+        raise SecurityError(f"--tls: {path} is not a PEM certificate") from None
+    for i, ca in enumerate(cas):
+        try:
+            bc = ca.extensions.get_extension_for_class(x509.BasicConstraints).value
+        except x509.ExtensionNotFound:
+            bc = None
+        if bc is None or not bc.ca:
+            raise SecurityError(f"--tls: certificate {i + 1} of {len(cas)} in {path} ({common_name(ca)!r}) is not "
+                                f"a CA certificate")
+    return cas
 
 
 def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | None = None,
-               allow_loose_keys: bool | None = None, warn=None) -> RoleFiles:
+               allow_loose_keys: bool | None = None, allow_other_owner: bool | None = None,
+               allow_ca_bundle: bool | None = None, warn=None) -> RoleFiles:
     """Check and return the CA, certificate and key of ``role`` in ``directory``.
 
     Parameters
@@ -292,6 +356,12 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
     allow_loose_keys : bool, optional
         Accept files others can read or change (:func:`key_exposure`) with a warning instead of refusing
         them; None: as the environment variable :data:`ALLOW_LOOSE_KEYS_ENV` says (default: refuse).
+    allow_other_owner : bool, optional
+        Accept files or directories owned by another user (:func:`foreign_owner`) with a warning; None: as
+        :data:`ALLOW_OTHER_OWNER_ENV` says (default: refuse).
+    allow_ca_bundle : bool, optional
+        Accept a ``ca.pem`` of more than one CA (Zenoh trusts every one of them); None: as
+        :data:`ALLOW_CA_BUNDLE_ENV` says (default: refuse). The certificate must be signed by one of them.
     warn : callable, optional
         Gets the one-line warning (default: printed on stderr once per process).
 
@@ -311,10 +381,16 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
     ca_pem = _read(files.ca, "CA certificate")
     cert_pem = _read(files.cert, f"certificate of role {role!r}")
     key_pem = _read(files.key, f"private key of role {role!r}")
-    try:
-        ca = x509.load_pem_x509_certificate(ca_pem)
-    except ValueError:
-        raise SecurityError(f"--tls: {files.ca} is not a PEM certificate") from None
+    cas = load_ca_bundle(files.ca, ca_pem)
+    if len(cas) > 1:
+        names = ", ".join(repr(common_name(c)) for c in cas[:4]) + (", ..." if len(cas) > 4 else "")
+        line = (f"{files.ca} holds {len(cas)} CA certificates ({names}); Zenoh trusts every one of them, so a "
+                f"certificate of any of them joins the run")
+        if not _allowed(allow_ca_bundle, ALLOW_CA_BUNDLE_ENV):
+            raise SecurityError(f"--tls: {line}; refused (keep one CA in the file, or accept the bundle with "
+                                f"--tls-allow-ca-bundle or {ALLOW_CA_BUNDLE_ENV}=1)")
+        _warn_once(f"--tls: warning: {line}; accepted as told (--tls-allow-ca-bundle / {ALLOW_CA_BUNDLE_ENV})",
+                   warn)
     try:
         cert = x509.load_pem_x509_certificate(cert_pem)
     except ValueError:
@@ -326,12 +402,18 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
     cn = common_name(cert)
     if cn != role:
         raise SecurityError(f"--tls: {files.cert} has common name {cn!r}, expected the role {role!r}")
-    try:
-        cert.verify_directly_issued_by(ca)
-    except Exception:
-        raise SecurityError(f"--tls: {files.cert} is not signed by the CA in {files.ca}") from None
+    issuers = []
+    for ca in cas:   # every CA of the file, not only the first: Zenoh trusts each one
+        try:
+            cert.verify_directly_issued_by(ca)
+            issuers.append(ca)
+        except Exception:  # noqa: BLE001, S112 - not this CA
+            continue
+    if not issuers:
+        raise SecurityError(f"--tls: {files.cert} is not signed by "
+                            f"{'the CA' if len(cas) == 1 else f'any of the {len(cas)} CAs'} in {files.ca}")
     now = (now or _dt.datetime.now(_dt.timezone.utc)).astimezone(_dt.timezone.utc)
-    for path, c in ((files.ca, ca), (files.cert, cert)):
+    for path, c in [*((files.ca, ca) for ca in cas), (files.cert, cert)]:
         if not c.not_valid_before_utc <= now <= c.not_valid_after_utc:
             raise SecurityError(f"--tls: {path} is valid from {c.not_valid_before_utc:%Y-%m-%d %H:%M} to "
                                 f"{c.not_valid_after_utc:%Y-%m-%d %H:%M} UTC, not now")
@@ -341,15 +423,18 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
         raise SecurityError(f"--tls: {files.key} is not the private key of {files.cert}")
     exposed = key_exposure(files)
     if exposed:
-        if not _loose_keys_allowed(allow_loose_keys):
+        if not _allowed(allow_loose_keys, ALLOW_LOOSE_KEYS_ENV):
             raise SecurityError(f"--tls: {exposed}; refused (accept them anyway with --tls-allow-loose-keys or "
                                 f"{ALLOW_LOOSE_KEYS_ENV}=1)")
-        line = f"--tls: warning: {exposed}; accepted as told ({ALLOW_LOOSE_KEYS_ENV} / --tls-allow-loose-keys)"
-        if warn is not None:
-            warn(line)
-        elif line not in _warned:
-            _warned.add(line)
-            print(line, file=sys.stderr)
+        _warn_once(f"--tls: warning: {exposed}; accepted as told ({ALLOW_LOOSE_KEYS_ENV} / --tls-allow-loose-keys)",
+                   warn)
+    owned = foreign_owner(files)
+    if owned:
+        if not _allowed(allow_other_owner, ALLOW_OTHER_OWNER_ENV):
+            raise SecurityError(f"--tls: {owned}; refused (chown them, or accept them anyway with "
+                                f"--tls-allow-other-owner or {ALLOW_OTHER_OWNER_ENV}=1)")
+        _warn_once(f"--tls: warning: {owned}; accepted as told ({ALLOW_OTHER_OWNER_ENV} / --tls-allow-other-owner)",
+                   warn)
     return files
 
 
@@ -359,21 +444,30 @@ def _certificates(files: RoleFiles) -> list[tuple[Path, x509.Certificate]]:
 
     out = []
     try:
-        ca = x509.load_pem_x509_certificate(files.ca.read_bytes())
-        out.append((files.ca, ca))
-        out.append((files.cert, x509.load_pem_x509_certificate(files.cert.read_bytes())))
-    except (OSError, ValueError):
+        cas = x509.load_pem_x509_certificates(_read(files.ca, "CA certificate"))
+        out += [(files.ca, ca) for ca in cas]
+        out.append((files.cert, x509.load_pem_x509_certificate(_read(files.cert, "certificate"))))
+    except (SecurityError, ValueError):
         return out
     for path in sorted(files.cert.parent.glob("*.pem")):
         if path.resolve() in (files.ca, files.cert):
             continue
         try:
-            cert = x509.load_pem_x509_certificate(path.read_bytes())
-            cert.verify_directly_issued_by(ca)
-        except Exception:  # noqa: BLE001 - not a certificate of this set
+            cert = x509.load_pem_x509_certificate(_read(path, "certificate"))
+            if not any(_issued_by(cert, ca) for ca in cas):
+                continue
+        except (SecurityError, ValueError):  # not a certificate of this set (or not a regular file)
             continue
         out.append((path.resolve(), cert))
     return out
+
+
+def _issued_by(cert, ca) -> bool:
+    try:
+        cert.verify_directly_issued_by(ca)
+    except Exception:  # noqa: BLE001 - any failure: not issued by it
+        return False
+    return True
 
 
 def _utc(t: _dt.datetime) -> _dt.datetime:
@@ -420,9 +514,14 @@ def load_policy(path: str | os.PathLike | None = None) -> dict:
     """
     import zenoh
 
+    from pide.errors import InputError
+    from pide.paths import read_input
+
     p = Path(path) if path is not None else POLICY_FILE
-    if not p.is_file():
-        raise SecurityError(f"access-control policy {p}: no such file")
+    try:
+        read_input(p, "access-control policy", MAX_TLS_FILE_BYTES, limit_name="MAX_TLS_FILE_BYTES")
+    except InputError as exc:
+        raise SecurityError(str(exc)) from None
     try:
         acl = json.loads(str(zenoh.Config.from_file(str(p))))["access_control"]
     except Exception as exc:

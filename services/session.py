@@ -48,9 +48,9 @@ import re
 import socket
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
-from pathlib import Path
 
 from pide.errors import InputError
+from pide.paths import read_input
 
 __all__ = ["SessionOptions", "Discovery", "add_session_args", "options_from_args", "make_config", "open_session",
            "open_node_session", "local_port", "DEFAULT_LOCAL_PORT", "DEFAULT_CONNECT_TIMEOUT_S"]
@@ -59,6 +59,8 @@ __all__ = ["SessionOptions", "Discovery", "add_session_args", "options_from_args
 DEFAULT_LOCAL_PORT = 7447
 #: client mode: how long a node keeps trying to reach its router [s]
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
+#: largest ``--zenoh-config`` file read [bytes]
+MAX_CONFIG_BYTES = 1024 * 1024
 
 #: ``proto/host:port`` (host a name, an IPv4 address or a bracketed IPv6 one), optional ``#metadata``
 _ENDPOINT = re.compile(r"^(?P<proto>tcp|udp|tls|quic|ws)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.\-]*)"
@@ -124,6 +126,10 @@ class SessionOptions:
         Client mode: how long to keep trying to reach the router [s] (0: fail at once).
     tls_allow_loose_keys : bool
         Secure mode: accept key files that others can read (with a warning) instead of refusing them.
+    tls_allow_other_owner : bool
+        Secure mode: accept TLS files or their directory owned by another user (with a warning).
+    tls_allow_ca_bundle : bool
+        Secure mode: accept a ``ca.pem`` of more than one CA (with a warning).
     discovery : Discovery
         How the endpoints were chosen (set by :func:`open_node_session`).
     """
@@ -138,6 +144,8 @@ class SessionOptions:
     tls_acl: str | None = None
     connect_timeout_s: float = 0.0
     tls_allow_loose_keys: bool = False
+    tls_allow_other_owner: bool = False
+    tls_allow_ca_bundle: bool = False
     discovery: Discovery = Discovery.EXPLICIT
 
     def validate(self) -> "SessionOptions":
@@ -152,8 +160,9 @@ class SessionOptions:
             raise ValueError("--listen is not allowed in client mode (clients connect to a router)")
         if self.mode == "client" and not self.connect and not self.config_file and not self.multicast_scouting:
             raise ValueError("client mode needs --connect ENDPOINT of a Zenoh router (or --zenoh-config)")
-        if self.config_file is not None and not Path(self.config_file).is_file():
-            raise ValueError(f"--zenoh-config {self.config_file!r}: no such file")
+        if self.config_file is not None:   # the one check of an input file: regular, bounded (never a FIFO)
+            read_input(self.config_file, "Zenoh config file (--zenoh-config)", MAX_CONFIG_BYTES,
+                       limit_name="MAX_CONFIG_BYTES")
         if not (self.connect_timeout_s >= 0 and self.connect_timeout_s < 1e6):
             raise ValueError(f"--connect-timeout must be a number of seconds >= 0, got {self.connect_timeout_s}")
         if self.tls_dir is not None:
@@ -165,11 +174,19 @@ class SessionOptions:
             from services import security
 
             # one clear line now rather than a TLS error later
-            security.role_files(self.tls_dir, self.tls_role, allow_loose_keys=self.tls_allow_loose_keys or None)
+            security.role_files(self.tls_dir, self.tls_role, **self.tls_allowances())
             security.load_policy(self.tls_acl)
-        elif self.tls_role or self.tls_acl or self.tls_allow_loose_keys:
-            raise ValueError("--tls-role, --tls-acl and --tls-allow-loose-keys need --tls DIR")
+        elif (self.tls_role or self.tls_acl or self.tls_allow_loose_keys or self.tls_allow_other_owner
+              or self.tls_allow_ca_bundle):
+            raise ValueError("--tls-role, --tls-acl, --tls-allow-loose-keys, --tls-allow-other-owner and "
+                             "--tls-allow-ca-bundle need --tls DIR")
         return self
+
+    def tls_allowances(self) -> dict[str, bool | None]:
+        """The overrides of :func:`services.security.role_files` (None: as the environment says)."""
+        return {"allow_loose_keys": self.tls_allow_loose_keys or None,
+                "allow_other_owner": self.tls_allow_other_owner or None,
+                "allow_ca_bundle": self.tls_allow_ca_bundle or None}
 
     @property
     def local_discovery(self) -> bool:
@@ -222,6 +239,10 @@ class SessionOptions:
             out += ["--tls-acl", self.tls_acl]
         if self.tls_allow_loose_keys:
             out.append("--tls-allow-loose-keys")
+        if self.tls_allow_other_owner:
+            out.append("--tls-allow-other-owner")
+        if self.tls_allow_ca_bundle:
+            out.append("--tls-allow-ca-bundle")
         if self.connect_timeout_s:
             out += ["--connect-timeout", repr(self.connect_timeout_s)]
         return out
@@ -272,6 +293,12 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tls-allow-loose-keys", action="store_true",
                    help="accept key files that group or others can read, with a warning (env "
                         "PIDE_TLS_ALLOW_LOOSE_KEYS=1; default: refuse them)")
+    g.add_argument("--tls-allow-other-owner", action="store_true",
+                   help="accept TLS files or their directory owned by another user than this one and root, with a "
+                        "warning (env PIDE_TLS_ALLOW_OTHER_OWNER=1; default: refuse them)")
+    g.add_argument("--tls-allow-ca-bundle", action="store_true",
+                   help="accept a ca.pem holding more than one CA (Zenoh trusts each of them), with a warning (env "
+                        "PIDE_TLS_ALLOW_CA_BUNDLE=1; default: refuse it)")
 
 
 def options_from_args(args: argparse.Namespace, default_role: str | None = None) -> SessionOptions:
@@ -295,6 +322,8 @@ def options_from_args(args: argparse.Namespace, default_role: str | None = None)
         tls_role=role,
         tls_acl=getattr(args, "tls_acl", None),
         tls_allow_loose_keys=bool(getattr(args, "tls_allow_loose_keys", False)),
+        tls_allow_other_owner=bool(getattr(args, "tls_allow_other_owner", False)),
+        tls_allow_ca_bundle=bool(getattr(args, "tls_allow_ca_bundle", False)),
         connect_timeout_s=float(timeout) if args.zenoh_mode == "client" else 0.0,
     ).validate()
 
@@ -318,7 +347,7 @@ def make_config(opts: SessionOptions):
         from services import security
 
         assert opts.tls_role, "validate() refuses --tls without --tls-role"
-        files = security.role_files(opts.tls_dir, opts.tls_role, allow_loose_keys=opts.tls_allow_loose_keys or None)
+        files = security.role_files(opts.tls_dir, opts.tls_role, **opts.tls_allowances())
         security.apply(cfg, files, security.load_policy(opts.tls_acl))
     return cfg
 
