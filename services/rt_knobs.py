@@ -14,6 +14,7 @@ import ctypes.util
 import gc
 import logging
 import os
+import resource
 from dataclasses import dataclass
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -122,3 +123,48 @@ def apply(knobs: RtKnobs, log: logging.Logger) -> dict[str, str]:
         if v.startswith("not applied"):
             log.warning(f"realtime knob --{k.replace('_', '-')} {v}")
     return done
+
+
+#: the open-file limit a node asks for when its hard limit is lower and the system lets it raise it (root, or
+#: CAP_SYS_RESOURCE): room for the connections an unauthenticated peer can hold before Zenoh drops them
+WANTED_OPEN_FILES = 65536
+
+
+def raise_open_file_limit(wanted: int = WANTED_OPEN_FILES) -> tuple[int, int]:
+    """Raise this process's open-file soft limit (``RLIMIT_NOFILE``) to its hard limit; return ``(before, after)``.
+
+    Called before every session opens (:func:`services.session.make_config`). Where the hard limit is below
+    ``wanted`` the hard limit is raised too when the process may (root, ``CAP_SYS_RESOURCE``), never above the
+    kernel's ``fs.nr_open``; otherwise it stays as it is (no error: the soft limit still goes up to it).
+
+    Parameters
+    ----------
+    wanted : int
+        The number of open files asked for when the hard limit is lower [files].
+
+    Returns
+    -------
+    tuple of int
+        The soft limit before and after [files].
+    """
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    try:
+        with open("/proc/sys/fs/nr_open") as f:
+            ceiling = int(f.read().strip())
+    except (OSError, ValueError):
+        ceiling = wanted
+    if hard != resource.RLIM_INFINITY and hard < wanted:
+        target = min(wanted, ceiling)
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, target))
+            return soft, target
+        except (OSError, ValueError):   # not allowed to raise the hard limit: the soft one up to it
+            pass
+    new = hard if hard != resource.RLIM_INFINITY else min(ceiling, max(soft, wanted))
+    if new > soft:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+        except (OSError, ValueError):
+            return soft, soft
+        return soft, new
+    return soft, soft

@@ -61,6 +61,19 @@ DEFAULT_LOCAL_PORT = 7447
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
 #: largest ``--zenoh-config`` file read [bytes]
 MAX_CONFIG_BYTES = 1024 * 1024
+#: largest message Zenoh reassembles for a node [bytes] (Zenoh's default is 1 GiB): above the largest State
+#: (``services.schema.MAX_PAYLOAD["State"]``, 8.9 MB), so a bigger put is dropped by the transport, unread
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+#: the transport limits pide sets in every mode (Zenoh 1.10 keys, values in ms / links / sessions / bytes):
+#: an unauthenticated peer's handshake is closed after ``accept_timeout``, at most ``accept_pending`` are in
+#: progress at once, a node keeps at most ``max_sessions`` sessions and ``max_links`` links per peer
+TRANSPORT_LIMITS: dict[str, int] = {
+    "transport/unicast/accept_timeout": 2000,
+    "transport/unicast/accept_pending": 100,
+    "transport/unicast/max_sessions": 256,
+    "transport/unicast/max_links": 1,
+    "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES,
+}
 
 #: ``proto/host:port`` (host a name, an IPv4 address or a bracketed IPv6 one), optional ``#metadata``
 _ENDPOINT = re.compile(r"^(?P<proto>tcp|udp|tls|quic|ws)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.\-]*)"
@@ -332,9 +345,14 @@ def make_config(opts: SessionOptions):
     """Return a ``zenoh.Config`` for ``opts`` (validated first)."""
     import zenoh
 
+    from services.rt_knobs import raise_open_file_limit
+
     opts.validate()
+    raise_open_file_limit()   # (before the session: room for the connections it accepts)
     cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
     cfg.insert_json5("mode", json.dumps(opts.mode))
+    for key, value in TRANSPORT_LIMITS.items():   # every mode, also over a --zenoh-config file
+        cfg.insert_json5(key, json.dumps(value))
     if opts.listen or opts.tls_dir is not None:
         # (secure mode without --listen: listen nowhere, instead of Zenoh's default tcp/[::]:0)
         cfg.insert_json5("listen/endpoints", json.dumps(opts.listen))

@@ -1,0 +1,176 @@
+"""Issue 25 items 1 and 2: what a peer a node does not own can hold or send is bounded.
+
+Real Zenoh sessions and real node processes on loopback (explicit endpoints, no multicast): the transport limits
+pide writes into every session's config, a put larger than the largest valid message dropped by the transport, the
+open-file limit raised before a session opens, and a secure run that completes while 1100 idle TCP connections
+are held against its nodes at ``ulimit -n 1024``.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from svc_util import ports, wait_until
+
+from services import schema, security
+from services.session import MAX_MESSAGE_BYTES, TRANSPORT_LIMITS, SessionOptions, make_config
+
+
+def _may_raise_hard_limit() -> bool:
+    """Whether a process may raise its own hard open-file limit (root with CAP_SYS_RESOURCE)."""
+    code = ("import resource as r; r.setrlimit(r.RLIMIT_NOFILE, (1024, 1024)); "
+            "r.setrlimit(r.RLIMIT_NOFILE, (4096, 4096))")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=30).returncode == 0
+
+
+PRIVILEGED = _may_raise_hard_limit()
+
+
+@pytest.mark.parametrize("opts", [
+    SessionOptions(listen=["tcp/127.0.0.1:0"]),
+    SessionOptions(mode="client", connect=["tcp/127.0.0.1:9"]),
+    SessionOptions(mode="router", listen=["tcp/127.0.0.1:0"]),
+], ids=["peer", "client", "router"])
+def test_every_mode_gets_the_transport_limits(opts, tmp_path):
+    for config_file in (None, tmp_path / "z.json5"):
+        if config_file is not None:   # a user's config file does not lift them
+            config_file.write_text('{ transport: { unicast: { accept_timeout: 600000, max_sessions: 100000 } } }')
+            opts.config_file = str(config_file)
+        cfg = json.loads(str(make_config(opts)))
+        for key, value in TRANSPORT_LIMITS.items():
+            node = cfg
+            for part in key.split("/"):
+                node = node[part]
+            assert node == value, key
+
+
+def test_the_message_limit_is_above_the_largest_valid_state():
+    assert schema.MAX_PAYLOAD["State"] < MAX_MESSAGE_BYTES < 1 << 30
+
+
+def test_a_put_larger_than_any_valid_message_is_dropped_by_the_transport():
+    """A 20 MB put (no valid message is above 8.9 MB), sent with blocking congestion control so that the sender's
+    queue does not drop it first, never reaches the receiving node's callback (Zenoh's default limit of 1 GiB
+    delivered it); the link stays usable for the puts before and after it."""
+    (port,) = ports(1)
+    rx = zenoh.open(make_config(SessionOptions(listen=[f"tcp/127.0.0.1:{port}"])))
+    tx = zenoh.open(make_config(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"])))
+    got: list[int] = []
+    try:
+        rx.declare_subscriber("pide/**", lambda smp: got.append(len(smp.payload.to_bytes())))
+        wait_until(lambda: list(tx.info.peers_zid()), 5, "the link")
+        time.sleep(0.3)
+        block = zenoh.CongestionControl.BLOCK
+        tx.put("pide/r1/state", b"a" * 1_000_000, congestion_control=block)
+        wait_until(lambda: got, 10, "the 1 MB put")
+        tx.put("pide/r1/state", b"b" * 20_000_000, congestion_control=block)
+        time.sleep(2.0)
+        tx.put("pide/r1/state", b"c" * 1000, congestion_control=block)
+        wait_until(lambda: 1000 in got or len(got) > 2, 10, "the put after the large one")
+        time.sleep(0.3)
+    finally:
+        tx.close()
+        rx.close()
+    assert got == [1_000_000, 1000], got
+
+
+def _limits_of(preexec_limits) -> tuple[int, int]:
+    code = ("import resource; from services.rt_knobs import raise_open_file_limit as r; r(); "
+            "print(*resource.getrlimit(resource.RLIMIT_NOFILE))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NOFILE, preexec_limits))
+    assert out.returncode == 0, out.stderr
+    soft, hard = map(int, out.stdout.split())
+    return soft, hard
+
+
+def test_the_soft_open_file_limit_is_raised_to_the_hard_limit():
+    _soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard < 2048:
+        pytest.skip(f"hard limit {hard}: nothing to raise to")
+    soft, new_hard = _limits_of((1024, 2048))
+    assert soft == new_hard >= 2048
+
+
+@pytest.mark.skipif(not PRIVILEGED, reason="only a privileged process (CAP_SYS_RESOURCE) may raise its hard limit")
+def test_a_privileged_node_raises_a_hard_limit_of_1024():
+    assert _limits_of((1024, 1024)) == (65536, 65536)
+
+
+# ----------------------------------------------------------------------------- 1100 idle connections, a secure run
+
+def _node(args, limits):
+    return subprocess.Popen([sys.executable, "-m", "pide_cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NOFILE, limits))
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hard", ["inherited", "1024"])
+def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1024(tmp_path, hard):
+    """`ulimit -n 1024`: recorder and controller listen on TLS ports, an outsider without a certificate holds 1100
+    idle TCP connections to each, then the plant connects; the run (lockstep, 200 steps) completes and is recorded.
+
+    ``inherited``: soft limit 1024 under the system's hard limit (raised to it before the session opens).
+    ``1024``: soft = hard = 1024 (`ulimit -n 1024`, as the probe of issue 25): only a node allowed to raise its
+    hard limit gets past it; elsewhere the case is skipped (docs/SECURITY.md: what is left).
+    """
+    if hard == "1024" and not PRIVILEGED:
+        pytest.skip("no CAP_SYS_RESOURCE: a hard limit of 1024 cannot be raised, and 1100 idle connections then "
+                    "exhaust it (docs/SECURITY.md)")
+    certs = tmp_path / "pki"
+    security.generate(certs, days=2)
+    run, out = "idle1", tmp_path / "idle1.mcap"
+    p_rec, p_ctl, p_plant = ports(3)
+    tls = lambda p: f"tls/127.0.0.1:{p}"  # noqa: E731
+    own = resource.getrlimit(resource.RLIMIT_NOFILE)
+    limits = (1024, 1024) if hard == "1024" else (1024, own[1])
+    resource.setrlimit(resource.RLIMIT_NOFILE, (max(own[0], min(own[1], 8192)), own[1]))
+    if resource.getrlimit(resource.RLIMIT_NOFILE)[0] < 2400:
+        pytest.skip("this test process cannot hold 2200 connections")
+    procs, held = [], []
+    try:
+        procs.append(_node(["recorder", "--run", run, "--tls", str(certs), "--listen", tls(p_rec), "--out", str(out),
+                            "--exit-on-end"], limits))
+        procs.append(_node(["controller", "--run", run, "--tls", str(certs), "--listen", tls(p_ctl),
+                            "--connect", tls(p_rec), "--exit-on-end"], limits))
+        wait_until(lambda: _listening(p_rec) and _listening(p_ctl), 60, "the recorder and controller listening")
+        for port in (p_rec, p_ctl):
+            for _ in range(1100):
+                held.append(socket.create_connection(("127.0.0.1", port), timeout=5))
+        time.sleep(1.0)
+        plant = _node(["plant", "--run", run, "--tls", str(certs), "--listen", tls(p_plant), "--connect",
+                       tls(p_rec), "--connect", tls(p_ctl), "--T", "1.0", "--wait-timeout", "60"], limits)
+        procs.append(plant)
+        out_p, err_p = plant.communicate(timeout=150)
+        assert plant.returncode == 0, err_p[-2000:]
+        for p in procs[:2]:
+            p.wait(timeout=60)
+            assert p.returncode == 0, p.stderr.read()[-2000:]
+    finally:
+        for s in held:
+            s.close()
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    from recorder.mcapfile import read_run
+
+    log = read_run(out)
+    assert len(held) == 2200
+    assert len(log.states()) == 201, len(log.states())
