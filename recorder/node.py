@@ -497,6 +497,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "default: off)")
     parser.add_argument("--foxglove-host", default="127.0.0.1",
                         help="address the live view binds (default: %(default)s)")
+    parser.add_argument("--foxglove-insecure-view", action="store_true",
+                        help="with --tls: serve the live view anyway, on loopback only, to clients without a "
+                             "certificate (the Foxglove WebSocket takes no token; default: --foxglove with --tls "
+                             "is refused)")
     add_session_args(parser)
     add_rt_args(parser)
 
@@ -531,6 +535,14 @@ def _prepare(args) -> _Prepared:
         check_sdk()
         if not 0 <= args.foxglove <= 65535:
             raise InputError(f"--foxglove PORT must be in 0..65535, got {args.foxglove}")
+        from recorder.foxglove.live import check_secure_view
+
+        warning = check_secure_view(bool(getattr(args, "tls", None)), args.foxglove_host,
+                                    bool(getattr(args, "foxglove_insecure_view", False)))
+        if warning:
+            print(f"pide recorder: {warning}", file=sys.stderr)
+    elif getattr(args, "foxglove_insecure_view", False):
+        raise InputError("--foxglove-insecure-view needs --foxglove")
     settings = RecorderSettings(args.exit_on_end, args.end_grace, args.flush_interval, args.max_duration)
     target = output_path(args.out, args.run)
     if Path(args.out).suffix == ".mcap":

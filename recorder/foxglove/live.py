@@ -131,6 +131,54 @@ def check_sdk() -> None:
         raise LiveViewError(f"--foxglove needs the Foxglove SDK (package foxglove-sdk): {INSTALL_HINT}") from None
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names only this machine (``localhost``, ``127.0.0.0/8``, ``::1``)."""
+    import ipaddress
+
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def check_secure_view(secure: bool, host: str, insecure_view: bool) -> str | None:
+    """The rule of ``--foxglove`` in secure mode; returns the one warning line to print, or None.
+
+    The Foxglove SDK's WebSocket server (foxglove-sdk 0.30.3) authenticates no client: it takes no
+    token and no client certificate (``tls_cert`` / ``tls_key`` only encrypt, ``wss://``), so whoever
+    reaches the port reads the whole run. With ``--tls`` the view is therefore refused unless the
+    user says how it is protected: bound to loopback *and* ``--foxglove-insecure-view``.
+
+    Parameters
+    ----------
+    secure : bool
+        The recorder runs in secure mode (``--tls``).
+    host : str
+        The address the view binds (``--foxglove-host``).
+    insecure_view : bool
+        ``--foxglove-insecure-view`` was given.
+
+    Raises
+    ------
+    LiveViewError
+        One line: the view would show a secure run to clients without a certificate.
+    """
+    if not secure:
+        return None
+    if not insecure_view:
+        raise LiveViewError("--foxglove with --tls/--secure: the live view is an unauthenticated WebSocket (the "
+                            "Foxglove SDK takes no token or client certificate), so anyone who reaches its port "
+                            "reads the secure run; refused (bind it to loopback and add --foxglove-insecure-view "
+                            "to accept that, docs/SECURITY.md)")
+    if not is_loopback(host):
+        raise LiveViewError(f"--foxglove-insecure-view: the live view of a secure run must bind to loopback, not "
+                            f"{host!r} (--foxglove-host 127.0.0.1)")
+    return (f"warning: --foxglove-insecure-view: the live view on {host} shows this secure run to any local "
+            f"process that connects, without a certificate (as told)")
+
+
 class LiveView:
     """A Foxglove WebSocket server fed from the recorder.
 
