@@ -378,9 +378,11 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
     if not d.is_dir():
         raise SecurityError(f"--tls {directory}: no such directory (create one with: pide certs {directory})")
     files = RoleFiles(role, (d / CA_CERT).resolve(), (d / f"{role}.pem").resolve(), (d / f"{role}.key").resolve())
-    ca_pem = _read(files.ca, "CA certificate")
-    cert_pem = _read(files.cert, f"certificate of role {role!r}")
-    key_pem = _read(files.key, f"private key of role {role!r}")
+    name = str(role)
+    # (read through the names given, so that a refusal names ca.pem, not what a link points to)
+    ca_pem = _read(d / CA_CERT, "CA certificate")
+    cert_pem = _read(d / f"{name}.pem", f"certificate of role {name!r}")
+    key_pem = _read(d / f"{name}.key", f"private key of role {name!r}")
     cas = load_ca_bundle(files.ca, ca_pem)
     if len(cas) > 1:
         names = ", ".join(repr(common_name(c)) for c in cas[:4]) + (", ..." if len(cas) > 4 else "")
