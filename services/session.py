@@ -187,7 +187,7 @@ class SessionOptions:
             from services import security
 
             # one clear line now rather than a TLS error later
-            security.role_files(self.tls_dir, self.tls_role, **self.tls_allowances())
+            self.role_files()
             security.load_policy(self.tls_acl)
         elif (self.tls_role or self.tls_acl or self.tls_allow_loose_keys or self.tls_allow_other_owner
               or self.tls_allow_ca_bundle):
@@ -195,11 +195,15 @@ class SessionOptions:
                              "--tls-allow-ca-bundle need --tls DIR")
         return self
 
-    def tls_allowances(self) -> dict[str, bool | None]:
-        """The overrides of :func:`services.security.role_files` (None: as the environment says)."""
-        return {"allow_loose_keys": self.tls_allow_loose_keys or None,
-                "allow_other_owner": self.tls_allow_other_owner or None,
-                "allow_ca_bundle": self.tls_allow_ca_bundle or None}
+    def role_files(self):
+        """:func:`services.security.role_files` of this session's role, with its overrides (None: as the
+        environment says)."""
+        from services import security
+
+        assert self.tls_dir is not None and self.tls_role, "secure mode needs --tls DIR and a role"
+        return security.role_files(self.tls_dir, self.tls_role, allow_loose_keys=self.tls_allow_loose_keys or None,
+                                   allow_other_owner=self.tls_allow_other_owner or None,
+                                   allow_ca_bundle=self.tls_allow_ca_bundle or None)
 
     @property
     def local_discovery(self) -> bool:
@@ -365,7 +369,7 @@ def make_config(opts: SessionOptions):
         from services import security
 
         assert opts.tls_role, "validate() refuses --tls without --tls-role"
-        files = security.role_files(opts.tls_dir, opts.tls_role, **opts.tls_allowances())
+        files = opts.role_files()
         security.apply(cfg, files, security.load_policy(opts.tls_acl))
     return cfg
 
