@@ -83,6 +83,9 @@ _VERDICT_REASON = {Verdict.STALE: Reason.STALE_SEQ, Verdict.DUPLICATE: Reason.DU
                    Verdict.FUTURE: Reason.FUTURE_SEQ}
 
 
+#: RunMetas per run kept while their plant instance holds no live token (the oldest goes first)
+MAX_WAITING_METAS = 8
+
 class ControllerNode(Node):
     """The controller on a Zenoh session.
 
@@ -116,6 +119,9 @@ class ControllerNode(Node):
         self._tokens: set[str] = set()
         # replicas: run -> the newest admitted state of a run another replica owns (answered on a take-over)
         self._pending_unowned: dict[str, WorkItem] = {}
+        # run -> plant instances holding a live token, and RunMetas of instances that held none when they came
+        self._live_plants: dict[str, set[str]] = {}
+        self._meta_waiting: dict[str, dict[str, bytes]] = {}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -125,6 +131,7 @@ class ControllerNode(Node):
         self.subscribe(keys.meta(p), self._on_meta, "meta subscriber")
         self.subscribe(keys.end(p, NodeName.PLANT), self._on_end, "end subscriber")
         self.watch_alive(p, self._on_alive)
+        self.watch_alive(p, self._on_plant_instance, per_instance=True)
         if self.config.replica:
             g, me = self.config.group, self.config.replica
             self._own(self.session.liveliness().declare_token(keys.replica(g, me)))
@@ -176,6 +183,39 @@ class ControllerNode(Node):
         if alive and ctx.meta is None:
             self._ask_meta(ctx)
 
+    def _on_plant_instance(self, node: str, alive: bool, key: str) -> None:
+        """Track which plant instances of each run hold a live token; take a RunMeta that waited for its token."""
+        if node != NodeName.PLANT:
+            return
+        run, _, instance = keys.parse_alive(key)
+        with self._lock:
+            live = self._live_plants.setdefault(run, set())
+            (live.add if alive else live.discard)(instance)
+            waiting = self._meta_waiting.get(run, {}).pop(instance, None) if alive else None
+        if waiting is not None:
+            self._accept_meta(run, waiting)
+
+    def _meta_from_bus(self, run: str, payload: bytes) -> None:
+        """A RunMeta from the bus is the run's only when its plant instance holds a live token (item 7 of issue 25).
+
+        One naming an instance with no live token waits (at most :data:`MAX_WAITING_METAS` per run) until that
+        token appears; a RunMeta without an instance (a version-2 plant) cannot be checked and is taken as before.
+        """
+        try:
+            instance = schema.decode_meta(payload, run_id=run).instance
+        except schema.SchemaError as exc:
+            self._reject(run, exc.reason, f"run metadata ignored: {exc}", kind="rejected_meta")
+            return
+        with self._lock:
+            held = not instance or instance in self._live_plants.get(run, set())
+            if not held:
+                waiting = self._meta_waiting.setdefault(run, {})
+                if instance not in waiting and len(waiting) >= MAX_WAITING_METAS:
+                    waiting.pop(next(iter(waiting)))
+                waiting[instance] = payload
+        if held:   # (one that waits is counted as rejected only if another is taken: _accept_meta)
+            self._accept_meta(run, payload)
+
     def _ask_meta(self, ctx: RunContext) -> None:
         """Query the plant's RunMeta queryable without blocking (the reply goes through :meth:`_accept_meta`)."""
         now = self.clock()
@@ -185,14 +225,14 @@ class ControllerNode(Node):
 
         def on_reply(reply):
             if reply.ok is not None:
-                self._accept_meta(ctx.run, reply.ok.payload.to_bytes())
+                self._meta_from_bus(ctx.run, reply.ok.payload.to_bytes())
 
         self.session.get(keys.meta(ctx.run), zenoh.handlers.Callback(self.guarded(on_reply, "meta reply"),
                                                                      indirect=False),
                          timeout=self.config.meta_timeout_s)
 
     def _on_meta(self, smp) -> None:
-        self._accept_meta(keys.parse(str(smp.key_expr))[0], smp.payload.to_bytes())
+        self._meta_from_bus(keys.parse(str(smp.key_expr))[0], smp.payload.to_bytes())
 
     def _accept_meta(self, run: str, payload: bytes) -> None:
         """Validate a RunMeta (the first valid one wins; one for another run is refused) and build the backends."""
@@ -211,6 +251,11 @@ class ControllerNode(Node):
                 return
             ctx.meta = meta
             ctx.gate = SeqGate(meta.mode, meta.rate_hz, meta.steps)
+            never = [i for i in self._meta_waiting.pop(run, {}) if i != meta.instance]
+        for instance in never:
+            self._reject(run, Reason.OTHER_INSTANCE, f"run metadata of plant instance {instance!r}, which held no "
+                         f"live token on {keys.alive(run, NodeName.PLANT)} when the run's was taken: not the run's",
+                         kind="rejected_meta")
         self._build_backends(ctx, meta)
         expected = meta.steps / meta.rate_hz if meta.rate_hz > 0 else meta.steps * 1e-3
         self.warn_if_certificates_expire(ctx.run, expected)

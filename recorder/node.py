@@ -75,6 +75,9 @@ def output_path(out: str, run: str) -> Path:
     return p if p.suffix == ".mcap" else p / f"{run.replace('/', '.')}.mcap"
 
 
+#: RunMetas kept while their plant instance holds no live token (the oldest goes first)
+MAX_WAITING_METAS = 8
+
 class RecorderSettings:
     """How a recorder ends and flushes.
 
@@ -138,6 +141,10 @@ class Recorder(Node):
         self.summaries: dict[tuple[str, str], schema.SummaryData] = {}
         self.alive_seen: set[tuple[str, str]] = set()    # (node, instance) ever alive on the run
         self.alive_now: set[tuple[str, str]] = set()
+        # item 7 of issue 25: with the bus's liveliness watched (start()), a RunMeta is the run's only when its plant
+        # instance holds a live token; one that came before its token waits here (instance -> queued item)
+        self.require_live_plant = False
+        self.meta_waiting: dict[str, tuple] = {}
         self.plant_lost_at: int | None = None
         self.rejected = 0
         self.dropped = 0
@@ -157,6 +164,7 @@ class Recorder(Node):
         self.subscribe(keys.run_all(self.run), on_sample, "recorder subscriber")
         self.watch_alive(self.run, lambda node, alive, key: self._enqueue(
             ("@alive", (node, keys.parse_alive(key)[2]), alive)), per_instance=True)
+        self.require_live_plant = True
         self.declare_alive(self.run)
 
     def _enqueue(self, item) -> None:
@@ -190,6 +198,9 @@ class Recorder(Node):
                 self.alive_now.add(who)
                 if who[0] == NodeName.PLANT:
                     self.plant_lost_at = None
+                    waiting = self.meta_waiting.pop(who[1], None)
+                    if waiting is not None and self.meta is None:
+                        self.handle(waiting)   # its RunMeta came before its token: taken now
             else:
                 self.alive_now.discard(who)
                 if who[0] == NodeName.PLANT and not self.has_summary(NodeName.PLANT) \
@@ -215,6 +226,12 @@ class Recorder(Node):
         except ValueError as exc:      # a key outside the layout
             self._reject(key, data, t, Reason.NOT_A_PIDE_KEY, exc)
             return
+        if kind == "meta" and self.meta is None and self.require_live_plant and msg.instance \
+                and (NodeName.PLANT, msg.instance) not in self.alive_now:
+            if msg.instance not in self.meta_waiting and len(self.meta_waiting) >= MAX_WAITING_METAS:
+                self.meta_waiting.pop(next(iter(self.meta_waiting)))
+            self.meta_waiting[msg.instance] = item   # (counted as rejected only if it is never taken)
+            return
         seq, send = schema.send_times(msg)
         try:
             self.mcap.write(key, type_name, data, log_time=t, publish_time=send or t, sequence=seq)
@@ -230,6 +247,7 @@ class Recorder(Node):
         if kind == "meta" and self.meta is None:
             self.meta = msg
             self._write_run_metadata(msg)
+            self._reject_waiting_metas()
         elif kind == "end":
             assert detail is not None   # keys.parse: an end key names its node
             self.summaries[(detail, msg.instance)] = msg
@@ -343,8 +361,17 @@ class Recorder(Node):
         """The recorder's statistics: the counts and the file."""
         return {"mcap": str(self.path), **self.counts()}
 
+    def _reject_waiting_metas(self) -> None:
+        """The RunMetas whose plant instance never held a live token: rejected (kept on the ``_rejected`` channel)."""
+        for instance, (key, data, t) in self.meta_waiting.items():
+            self._reject(key, data, t, Reason.OTHER_INSTANCE,
+                         ValueError(f"run metadata of plant instance {instance!r}, which held no live token when "
+                                    f"the run's was taken: not the run's"))
+        self.meta_waiting.clear()
+
     def finish(self, reason: str) -> dict:
         """Write the counts as ``pide.recorder`` metadata, finish the file, publish our summary."""
+        self._reject_waiting_metas()
         c = self.counts()
         self.mcap.metadata("pide.recorder", {
             "reason": reason, "counts": json.dumps(c, sort_keys=True),
