@@ -198,8 +198,12 @@ class Scenario:
         """Check the problem and the discretisation; raise :class:`ScenarioError` naming the field.
 
         Sizes are checked before anything is computed (``grid.n <= MAX_N``, at most ``MAX_STEPS``
-        control periods, ``plant.cells <= MAX_PLANT_CELLS``); the upwind step's divisibility and
-        CFL conditions are reported together, with the largest admissible step.
+        control periods, ``plant.cells <= MAX_PLANT_CELLS``; for the characteristics plant the outlet
+        samples ``T * M <= MAX_OUTLET_SAMPLES``, the history ``ceil(tau_max M) + 1 <= MAX_HISTORY_LEN``,
+        the averaged-sensor lag weights ``<= MAX_LAG_WEIGHTS`` and the delayed source's quadrature nodes
+        ``<= MAX_SOURCE_NODES``; for the upwind plant at most ``MAX_SUBSTEPS`` steps per control period),
+        each refusal naming its limit; the upwind step's divisibility and CFL conditions are reported
+        together, with the largest admissible step.
         """
         where = f"scenario {quote(self.name, 60)}"
         n = self.n

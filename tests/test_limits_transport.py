@@ -120,8 +120,7 @@ def _listening(port: int) -> bool:
         return False
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("hard", ["inherited", "1024"])
+@pytest.mark.parametrize("hard", ["inherited", "1024"])   # (7.8 s on the 2-vCPU VM: not marked slow)
 def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1024(tmp_path, hard):
     """`ulimit -n 1024`: recorder and controller listen on TLS ports, an outsider without a certificate holds 1100
     idle TCP connections to each, then the plant connects; the run (lockstep, 200 steps) completes and is recorded.
