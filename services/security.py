@@ -260,12 +260,23 @@ def common_name(cert) -> str | None:
     return str(attrs[0].value) if attrs else None
 
 
-def key_exposure(files: RoleFiles) -> str | None:
+def _directories(files: RoleFiles, directory: Path | None) -> list[Path]:
+    """The directories a role's set depends on: ``--tls DIR`` as given (its links can be replaced there) and the
+    directories of the files the links lead to, each once."""
+    out = [] if directory is None else [Path(directory)]
+    for p in (files.ca.parent, files.cert.parent, files.key.parent):
+        if p not in out:
+            out.append(p)
+    return out
+
+
+def key_exposure(files: RoleFiles, directory: Path | None = None) -> str | None:
     """One line naming what in a role's set others can read or change, or None if nothing.
 
     Checked: the private key readable or writable by group or others; the CA and the certificate
-    writable by them; the directory of the key writable by them (without the sticky bit: anyone
-    could replace a file in it). The permission bits are those of the files themselves (links followed).
+    writable by them; ``directory`` (the ``--tls DIR`` given) and the directories of the files writable by
+    them (without the sticky bit: anyone could replace a file in it). The permission bits are those of the
+    files themselves (links followed).
     """
     problems = []
     try:
@@ -277,16 +288,17 @@ def key_exposure(files: RoleFiles) -> str | None:
             mode = stat.S_IMODE(os.stat(path).st_mode)
             if mode & 0o022:
                 problems.append(f"{path} has mode {mode:04o} (group/others can replace it)")
-        dmode = os.stat(files.key.parent).st_mode
-        if stat.S_IMODE(dmode) & 0o022 and not dmode & stat.S_ISVTX:
-            problems.append(f"its directory {files.key.parent} has mode {stat.S_IMODE(dmode):04o} "
-                            f"(group/others can replace the files; chmod 700 it)")
+        for folder in _directories(files, directory):
+            dmode = os.stat(folder).st_mode
+            if stat.S_IMODE(dmode) & 0o022 and not dmode & stat.S_ISVTX:
+                problems.append(f"its directory {folder} has mode {stat.S_IMODE(dmode):04o} "
+                                f"(group/others can replace the files; chmod 700 it)")
     except OSError as exc:   # unreadable: role_files says so with the file's name
         return f"cannot check the permissions of {exc.filename}: {exc.strerror}"
     return "; ".join(problems) or None
 
 
-def foreign_owner(files: RoleFiles) -> str | None:
+def foreign_owner(files: RoleFiles, directory: Path | None = None) -> str | None:
     """One line naming the files of a role's set (and their directories) owned by another user, or None.
 
     As ssh's StrictModes: a file or directory owned by neither this process's user nor root can be
@@ -295,7 +307,7 @@ def foreign_owner(files: RoleFiles) -> str | None:
     me = os.geteuid()
     problems = []
     seen: set[Path] = set()
-    for path in (files.ca, files.cert, files.key, files.ca.parent, files.key.parent):
+    for path in (files.ca, files.cert, files.key, *_directories(files, directory)):
         if path in seen:
             continue
         seen.add(path)
@@ -423,14 +435,14 @@ def role_files(directory: str | os.PathLike, role: str, *, now: _dt.datetime | N
     if key.public_key().public_bytes(serialization.Encoding.DER, pub) != \
             cert.public_key().public_bytes(serialization.Encoding.DER, pub):
         raise SecurityError(f"--tls: {files.key} is not the private key of {files.cert}")
-    exposed = key_exposure(files)
+    exposed = key_exposure(files, d)
     if exposed:
         if not _allowed(allow_loose_keys, ALLOW_LOOSE_KEYS_ENV):
             raise SecurityError(f"--tls: {exposed}; refused (accept them anyway with --tls-allow-loose-keys or "
                                 f"{ALLOW_LOOSE_KEYS_ENV}=1)")
         _warn_once(f"--tls: warning: {exposed}; accepted as told ({ALLOW_LOOSE_KEYS_ENV} / --tls-allow-loose-keys)",
                    warn)
-    owned = foreign_owner(files)
+    owned = foreign_owner(files, d)
     if owned:
         if not _allowed(allow_other_owner, ALLOW_OTHER_OWNER_ENV):
             raise SecurityError(f"--tls: {owned}; refused (chown them, or accept them anyway with "

@@ -170,6 +170,24 @@ def test_a_tls_file_or_directory_another_user_owns_is_refused_unless_allowed(tmp
         .validate()
 
 
+def test_a_ca_linked_into_a_directory_others_can_write_is_refused(tmp_path, ours):
+    """The directory of a file a link leads to counts as much as the ``--tls DIR`` itself: anyone who can write
+    there can replace the CA."""
+    d = _copy(ours, tmp_path / "linked")
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o777)
+    shutil.move(d / "ca.pem", shared / "ca.pem")
+    os.symlink(shared / "ca.pem", d / "ca.pem")
+    with pytest.raises(security.SecurityError, match=f"its directory {shared} has mode 0777"):
+        security.role_files(d, "plant")
+    os.chmod(shared, 0o755)
+    assert security.role_files(d, "plant").role == "plant"
+    os.chmod(d, 0o777)   # the DIR given, where the links themselves can be replaced
+    with pytest.raises(security.SecurityError, match="has mode 0777"):
+        security.role_files(d, "plant")
+
+
 # ----------------------------------------------------------------------------------------- what a file is
 @pytest.mark.parametrize("name", ["ca.pem", "plant.pem", "plant.key"])
 def test_a_tls_file_linked_to_dev_zero_is_refused_at_once(tmp_path, ours, name):
