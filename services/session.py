@@ -46,6 +46,7 @@ import json
 import os
 import re
 import socket
+import sys
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
@@ -59,6 +60,9 @@ __all__ = ["SessionOptions", "Discovery", "add_session_args", "options_from_args
 DEFAULT_LOCAL_PORT = 7447
 #: client mode: how long a node keeps trying to reach its router [s]
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
+#: below this many open files a listening node warns once at start [files]
+LOW_OPEN_FILES = 4096
+_warned: set[str] = set()
 #: largest ``--zenoh-config`` file read [bytes]
 MAX_CONFIG_BYTES = 1024 * 1024
 #: largest message Zenoh reassembles for a node [bytes] (Zenoh's default is 1 GiB): above the largest State
@@ -352,7 +356,13 @@ def make_config(opts: SessionOptions):
     from services.rt_knobs import raise_open_file_limit
 
     opts.validate()
-    raise_open_file_limit()   # (before the session: room for the connections it accepts)
+    _, files = raise_open_file_limit()   # (before the session: room for the connections it accepts)
+    if files < LOW_OPEN_FILES and (opts.listen or opts.local_discovery or opts.mode == "router") \
+            and "open-files" not in _warned:
+        _warned.add("open-files")
+        print(f"pide: warning: this process may open only {files} files (hard limit, not raised: no "
+              f"CAP_SYS_RESOURCE); idle connections to its listening port can use them up and cut the node off "
+              f"(raise it: ulimit -Hn, LimitNOFILE=, docker --ulimit nofile=; docs/SECURITY.md)", file=sys.stderr)
     cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
     cfg.insert_json5("mode", json.dumps(opts.mode))
     for key, value in TRANSPORT_LIMITS.items():   # every mode, also over a --zenoh-config file

@@ -104,6 +104,17 @@ def test_a_privileged_node_raises_a_hard_limit_of_1024():
     assert _limits_of((1024, 1024)) == (65536, 65536)
 
 
+@pytest.mark.skipif(PRIVILEGED, reason="a privileged process lifts a hard limit of 1024 instead of warning")
+def test_a_listening_node_stuck_at_a_low_hard_limit_says_so_in_one_line(tmp_path):
+    """Not silent: a node that cannot get past `ulimit -n 1024` says at start what idle connections can do to it."""
+    r = subprocess.run([sys.executable, "-m", "pide_cli", "recorder", "--run", "w1", "--listen", "tcp/127.0.0.1:0",
+                        "--out", str(tmp_path / "w1.mcap"), "--max-duration", "0.5"], capture_output=True, text=True,
+                       timeout=60, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 1024)))
+    assert r.returncode == 0, r.stderr
+    warned = [ln for ln in r.stderr.splitlines() if "may open only 1024 files" in ln]
+    assert len(warned) == 1 and "docs/SECURITY.md" in warned[0]
+
+
 # ----------------------------------------------------------------------------- 1100 idle connections, a secure run
 
 def _node(args, limits):
