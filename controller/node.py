@@ -86,6 +86,7 @@ _VERDICT_REASON = {Verdict.STALE: Reason.STALE_SEQ, Verdict.DUPLICATE: Reason.DU
 #: RunMetas per run kept while their plant instance holds no live token (the oldest goes first)
 MAX_WAITING_METAS = 8
 
+
 class ControllerNode(Node):
     """The controller on a Zenoh session.
 

@@ -78,6 +78,7 @@ def output_path(out: str, run: str) -> Path:
 #: RunMetas kept while their plant instance holds no live token (the oldest goes first)
 MAX_WAITING_METAS = 8
 
+
 class RecorderSettings:
     """How a recorder ends and flushes.
 
