@@ -282,7 +282,8 @@ def test_compose_init_makes_the_certificates_once_for_the_user_and_refuses_a_set
     r = _init(["--certs", str(certs), "--", "true"])
     assert r.returncode == 0, r.stderr
     for role in ("plant", "controller", "recorder", "router"):
-        files = security.role_files(certs, role)   # a valid set, signed by one CA
+        # a valid set, signed by one CA (owned by the compose user 4242, not by this test: hence the override)
+        files = security.role_files(certs, role, allow_other_owner=True, warn=lambda _m: None)
         assert files.key.stat().st_uid == 4242 and stat.S_IMODE(files.key.stat().st_mode) == 0o600
     ca = (certs / "ca.pem").read_bytes()
     assert _init(["--certs", str(certs), "--", "true"]).returncode == 0
