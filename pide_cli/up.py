@@ -79,6 +79,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                         help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default when given: 8765; "
                              "0: a free port) through the recorder (docs/FOXGLOVE.md)")
+    parser.add_argument("--foxglove-insecure-view", action="store_true",
+                        help="with --secure: accept that the live view (loopback only) has no authentication, as the "
+                             "Foxglove SDK's WebSocket takes no token or client certificate (default: refused, "
+                             "docs/SECURITY.md)")
 
 
 def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Path,
@@ -94,6 +98,8 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
                   "--listen", ep["controller"], "--connect", ep["recorder"]]
     if getattr(args, "foxglove", None) is not None:
         rec += ["--foxglove", str(args.foxglove)]
+        if getattr(args, "foxglove_insecure_view", False):
+            rec += ["--foxglove-insecure-view"]
     if args.shadow:
         ctl += ["--shadow", args.shadow]
     if args.checkpoint:
@@ -279,11 +285,15 @@ def check_options(args: argparse.Namespace, run_id: str):
         if nm is not None:
             make_backend(nm, **backend_options(nm, sc, ckpt, guard=args.guard if nm == args.backend else None))
     if args.foxglove is not None:
-        from recorder.foxglove.live import check_sdk  # only this option needs the SDK
+        from recorder.foxglove.live import check_sdk, check_secure_view  # only this option needs the SDK
 
         check_sdk()
         if not 0 <= args.foxglove <= 65535:
             raise ValueError(f"--foxglove PORT must be in 0..65535, got {args.foxglove}")
+        # refused here, before any node starts, in the recorder's words (the view binds 127.0.0.1)
+        check_secure_view(bool(args.secure), "127.0.0.1", bool(args.foxglove_insecure_view))
+    elif args.foxglove_insecure_view:
+        raise ValueError("--foxglove-insecure-view needs --foxglove")
     mcap = output_path(str(args.out), run_id)
     if mcap.exists():
         raise ValueError(f"{mcap}: a recording of run {run_id} exists; not replaced (pick another --run)")

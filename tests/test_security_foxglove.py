@@ -59,3 +59,16 @@ def test_the_sdk_server_takes_no_token_or_client_certificate():
     params = set(inspect.signature(foxglove.start_server).parameters)
     assert not {p for p in params if any(w in p for w in ("token", "auth", "password", "client_ca", "verify"))}
     assert {"tls_cert", "tls_key"} <= params
+
+
+def test_pide_up_secure_with_foxglove_is_refused_before_any_node_starts(tmp_path):
+    """`pide up --secure --foxglove`: one line, exit 2, and nothing started (no certificates, no node log, no MCAP);
+    `--foxglove-insecure-view` without `--foxglove` is a mistake too."""
+    out = tmp_path / "runs"
+    for extra, word in ((["--secure", "--foxglove"], "unauthenticated WebSocket"),
+                        (["--foxglove-insecure-view"], "needs --foxglove")):
+        r = subprocess.run([sys.executable, "-m", "pide_cli", "up", *extra, "--out", str(out)], capture_output=True,
+                           text=True, timeout=60)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and word in lines[0], r.stderr
+        assert not out.exists() or not any(out.iterdir()), sorted(out.iterdir())
