@@ -440,7 +440,7 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
     path = Path(str(name_or_path))
     if str(name_or_path) in preset_names():
         text = resources.files("pide.presets").joinpath(f"{name_or_path}.toml").read_text()
-        label = str(name_or_path)
+        label = where = str(name_or_path)
     elif os.path.lexists(path):
         # one check of every input file: a regular file (no FIFO, device or directory), at most the size limit
         try:
@@ -450,17 +450,21 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
         try:
             text = raw.decode("utf-8")
         except UnicodeDecodeError as exc:
-            raise ScenarioError(f"scenario {str(name_or_path)!r}: not UTF-8 text (byte {exc.start})") from None
-        label = path.stem
+            raise ScenarioError(f"--scenario {path}: not UTF-8 text ({exc.encoding} cannot decode byte "
+                                f"0x{raw[exc.start]:02x} at position {exc.start}: {exc.reason})") from None
+        label, where = path.stem, str(path)     # the scenario's name; the file the messages name
     else:
         raise ScenarioError(f"scenario {str(name_or_path)!r}: neither a preset ({', '.join(preset_names())}) "
                             f"nor a readable file")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario {label!r}: invalid TOML: {exc}") from None
+        raise ScenarioError(f"scenario {where!r}: invalid TOML: {exc}") from None
     except RecursionError:   # tables or arrays nested thousands deep: refused before anything is built
-        raise ScenarioError(f"scenario {label!r}: tables and arrays nested more than {MAX_NESTING} deep; "
+        raise ScenarioError(f"scenario {where!r}: tables and arrays nested more than {MAX_NESTING} deep; "
                             f"the limit is {MAX_NESTING} (MAX_NESTING)") from None
+    if nesting_depth(data, MAX_NESTING + 1) > MAX_NESTING:   # (from_dict checks it too; here the file is named)
+        raise ScenarioError(f"scenario {where!r}: tables and arrays nested more than {MAX_NESTING} deep; "
+                            f"the limit is {MAX_NESTING} (MAX_NESTING)")
     sc = Scenario.from_dict(data, name=data.get("name", label))
     return sc.with_overrides(**overrides)

@@ -312,7 +312,7 @@ def test_session_options_validation_and_config(tmp_path):
         SessionOptions(mode="client", listen=["tcp/127.0.0.1:1"], connect=["tcp/127.0.0.1:2"]).validate()
     with pytest.raises(ValueError, match="client mode needs --connect"):
         SessionOptions(mode="client").validate()
-    with pytest.raises(ValueError, match="no such file"):
+    with pytest.raises(ValueError, match="no such Zenoh config file"):
         SessionOptions(config_file=str(tmp_path / "missing.json5")).validate()
     cfg = make_config(SessionOptions(listen=["tcp/127.0.0.1:17000"], connect=["tcp/127.0.0.1:17001"]))
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
