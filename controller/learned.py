@@ -64,6 +64,11 @@ BACKEND_MODELS = {"deeponet": "kernel-deeponet", "deeponet-noisy": "kernel-deepo
                   "gain-operator": "gain-operator"}
 
 
+#: the ``pide train --model`` value that makes a model kind
+TRAIN_MODEL = {"kernel-deeponet": "deeponet", "deeponet": "deeponet-state", "fno": "fno",
+               "gain-operator": "gain-operator"}
+
+
 def model_kind(name: str) -> str:
     """The model kind of backend ``name`` (a model kind is its own)."""
     return BACKEND_MODELS.get(name, name)
@@ -228,7 +233,8 @@ def load_checkpoint(path, kind: str | None = None) -> Checkpoint:
     where = str(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {where} does not exist"
-                              + (f" (train one with `pide train --model {model_kind_}`)" if model_kind_ else ""))
+                              + (f" (train one with `pide train --model {TRAIN_MODEL[model_kind_]}`)"
+                                 if model_kind_ in TRAIN_MODEL else ""))
     if path.suffix == ".pt":
         raise CheckpointError(f"{where}: pickled torch checkpoints are not loaded (they can run code); "
                               f"use a .safetensors checkpoint (format {FORMAT!r})")

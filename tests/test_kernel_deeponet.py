@@ -232,3 +232,25 @@ def test_tau_noise_is_one_flag_for_the_laws_that_take_it(capsys):
         assert main(["simulate", "--scenario", "paper-d2", "--T", "2", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and word in err[0], err
+
+
+def test_dataset_and_training_commands_make_a_checkpoint_the_backend_loads(tmp_path, capsys):
+    """`pide dataset --kernels` then `pide train --model deeponet` (tiny): the checkpoint carries its envelope, its
+    learning curve falls, and the backend loads it and answers; an existing output is refused before any work."""
+    pytest.importorskip("torch")
+    from pide_cli.main import main
+
+    data, ck = tmp_path / "k", tmp_path / "k.safetensors"
+    assert main(["dataset", "--kernels", "--out", str(data), "--count", "60", "--quiet"]) == 0
+    assert main(["train", "--model", "deeponet", "--data", str(data), "--out", str(ck), "--steps", "60",
+                 "--quiet"]) == 0
+    from controller.learned import load_checkpoint
+
+    meta = load_checkpoint(ck, "kernel-deeponet").meta
+    hist = meta["history"]
+    assert meta["model"] == "kernel-deeponet" and {"D1", "D2"} <= set(meta["envelope"]["classes"])
+    assert hist[-1]["val_dK_rel_mean"] < hist[0]["val_dK_rel_mean"], hist
+    assert np.isfinite(make_backend("deeponet", checkpoint=ck).control(D2, np.ones(21), np.zeros((21, 21))))
+    capsys.readouterr()
+    assert main(["dataset", "--kernels", "--out", str(data), "--count", "60", "--quiet"]) == 2
+    assert "not empty" in capsys.readouterr().err

@@ -42,7 +42,7 @@ class _KernelObjective:
 
     def batch(self, step: int):
         rng = np.random.default_rng([self.seed, step])
-        return rng.choice(self.tr, size=self.bs, replace=False)
+        return rng.choice(self.tr, size=self.bs, replace=self.tr.size < self.bs)
 
     def loss(self, idx):
         pred = self.model(self.tau[idx], self.points)
@@ -136,7 +136,8 @@ def train_kernel(data_dir, out, overrides: dict | None = None, resume: bool = Fa
     objective = _KernelObjective(model, data, points, cfg["batch_size"], seed)
     opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
     out.parent.mkdir(parents=True, exist_ok=True)
-    loop = LoopConfig(total=int(cfg["steps"]), eval_every=int(cfg["eval_every"]),
+    # (a short run is still evaluated four times, so its curve says whether it learned)
+    loop = LoopConfig(total=int(cfg["steps"]), eval_every=min(int(cfg["eval_every"]), max(1, int(cfg["steps"]) // 4)),
                       schedule=lambda step, planned: lr(step, cfg["lr"], planned, cfg["warmup"], cfg["min_frac"]),
                       state_path=out.with_name(out.name + ".state.safetensors"),
                       identity={"config": cfg, "dataset_hash": meta["hash"]}, resume=resume,
