@@ -21,9 +21,9 @@ import numpy as np
 from controller.backends import make_backend
 from controller.backstepping import solve_kernel
 from controller.gains import build_gains
-from plant_sim.closed_loop import simulate
 from pide.delay import DelayProfile
 from pide.scenario import load_scenario
+from plant_sim.closed_loop import simulate
 
 PRESETS = {"D1": "paper-d1", "D2": "paper-d2"}
 
@@ -54,9 +54,9 @@ def bench_kernel(quick: bool) -> list[dict]:
             samples = sc.problem.tau(s)
             prof = DelayProfile.from_samples(samples)
             reps = (10 if quick else 50) if n <= 40 else (3 if quick else 10)
-            t_prof = timed(lambda: DelayProfile.from_samples(samples), reps)
-            t_kern = timed(lambda: solve_kernel(prof, n), reps)
-            t_gain = timed(lambda: build_gains(prof, n), max(3, reps // 2))
+            t_prof = timed(lambda samples=samples: DelayProfile.from_samples(samples), reps)
+            t_kern = timed(lambda prof=prof, n=n: solve_kernel(prof, n), reps)
+            t_gain = timed(lambda prof=prof, n=n: build_gains(prof, n), max(3, reps // 2))
             rows.append({"domain": dom, "n": n, "profile_ms_p50": pct(t_prof, 50) * 1e3,
                          "kernel_ms_p50": pct(t_kern, 50) * 1e3, "kernel_ms_p90": pct(t_kern, 90) * 1e3,
                          "gains_total_ms_p50": pct(t_gain, 50) * 1e3})
@@ -73,8 +73,8 @@ def bench_step(quick: bool) -> list[dict]:
         b.control(tau, x, u)
         g = b.gains(tau)
         reps = 2000 if quick else 20000
-        t_b = timed(lambda: b.control(tau, x, u), reps, warmup=100)
-        t_g = timed(lambda: g.control(x, u), reps, warmup=100)
+        t_b = timed(lambda b=b, tau=tau, x=x, u=u: b.control(tau, x, u), reps, warmup=100)
+        t_g = timed(lambda g=g, x=x, u=u: g.control(x, u), reps, warmup=100)
         rows.append({"n": n, "backend_us_p50": pct(t_b, 50) * 1e6, "backend_us_p99": pct(t_b, 99) * 1e6,
                      "dot_us_p50": pct(t_g, 50) * 1e6, "dot_us_p99": pct(t_g, 99) * 1e6})
     return rows
@@ -104,7 +104,8 @@ def bench_loop(quick: bool) -> list[dict]:
 
 
 def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
+    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            f"Python {platform.python_version()}, numpy {np.__version__}")
 
 
 def main() -> int:
@@ -125,12 +126,14 @@ def main() -> int:
     for r in res["step"]:
         print(f"| {r['n']} | {r['backend_us_p50']:.1f} / {r['backend_us_p99']:.1f} | "
               f"{r['dot_us_p50']:.1f} / {r['dot_us_p99']:.1f} |")
-    print("\n| class | ds (n) | control steps (plant steps) | T = 16 cached gains (s) | re-solve every step (s) | speed-up | ||x(16)||/||x0|| |")
+    print("\n| class | ds (n) | control steps (plant steps) | T = 16 cached gains (s) | re-solve every step (s) "
+          "| speed-up | ||x(16)||/||x0|| |")
     print("|---|---|---|---|---|---|---|")
     for r in res["loop"]:
         rs = f"{r['resolve_every_step_s']:.2f}" if "resolve_every_step_s" in r else "-"
         sp = f"{r['speedup']:.0f}x" if "speedup" in r else "-"
-        print(f"| {r['domain']} | {r['ds']} ({r['n']}) | {r['steps']} ({r['plant_steps']}) | {r['cached_s']:.3f} | {rs} | {sp} | {r['final_ratio']:.1e} |")
+        print(f"| {r['domain']} | {r['ds']} ({r['n']}) | {r['steps']} ({r['plant_steps']}) | {r['cached_s']:.3f} "
+              f"| {rs} | {sp} | {r['final_ratio']:.1e} |")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(res, fh, indent=1)

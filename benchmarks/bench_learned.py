@@ -34,8 +34,8 @@ except ImportError:  # pragma: no cover
 
 def _states(name: str, count: int):
     from controller.backends import make_backend
-    from plant_sim.closed_loop import simulate
     from pide.scenario import load_scenario
+    from plant_sim.closed_loop import simulate
 
     sc = load_scenario(name, T=3.0)
     tr = simulate(sc, make_backend("exact", n=sc.n), keep_u=True)
@@ -101,7 +101,8 @@ def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
         sc_period = 0.025 if name == "paper-d1" else 0.005
         for kind, label in (("deeponet", "(c) DeepONet"), ("fno", "(d) FNO")):
             try:
-                cases.append((f"{label}, ONNX Runtime (default)", make_backend(kind, runtime="onnx").control, calls, None))
+                cases.append((f"{label}, ONNX Runtime (default)", make_backend(kind, runtime="onnx").control, calls,
+                              None))
                 if torch is not None:
                     if kind == "deeponet":
                         cases.append((f"{label}, folded + TorchScript",
@@ -133,7 +134,8 @@ def run(calls: int = 2000, resolve_calls: int = 200) -> dict:
                                                   f"the learned law)", "calls": int(us.size),
                          "p50_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
                          "mean_us": float(us.mean()), "learned_share": share})
-            print(f"{name:9s} {rows[-1]['backend']:48s} p50 {rows[-1]['p50_us']:9.1f} us  p99 {rows[-1]['p99_us']:9.1f} us")
+            print(f"{name:9s} {rows[-1]['backend']:48s} p50 {rows[-1]['p50_us']:9.1f} us  "
+                  f"p99 {rows[-1]['p99_us']:9.1f} us")
     import onnxruntime
 
     return {"rows": rows, "threads": 1, "torch": getattr(torch, "__version__", None),

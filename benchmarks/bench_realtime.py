@@ -54,7 +54,8 @@ def main() -> int:
                "miss_pct": 100.0 * (r.get("deadline_misses") or 0) / ticks if ticks else None,
                "rtt_us": r.get("rtt_us"), "lost": r.get("lost"), "published": r.get("published"),
                "recorded": r.get("recorded"), "exit_code": r.get("exit_code"), "load_avg_1min": r.get("load_avg_1min"),
-               "rss_spread_mb": {k: v.get("spread_mb") for k, v in r.get("rss", {}).items()}, "command": r.get("command")}
+               "rss_spread_mb": {k: v.get("spread_mb") for k, v in r.get("rss", {}).items()},
+               "command": r.get("command")}
         rows.append(row)
         rt = row["rtt_us"] or {}
         print(f"{name:9} misses {row['deadline_misses']} ({row['miss_pct']:.3g} %)  rtt p50 {rt.get('p50', 0):.0f} "

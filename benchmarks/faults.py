@@ -338,10 +338,10 @@ def controller_kill(d: Path, args) -> dict:
         "kill_to_hold_s": since(hold, t_kill), "kill_to_zero_s": since(zero, t_kill),
         "restart_to_recovered_s": since(rec, t_restart), "kill_to_recovered_s": since(rec, t_kill),
         "recovered_event": rec_text[:120]}
-    from pide.scenario import load_scenario
-    from plant_sim.closed_loop import simulate
     from controller.backends import make_backend
     from controller.options import backend_options
+    from pide.scenario import load_scenario
+    from plant_sim.closed_loop import simulate
     from recorder.mcapfile import read_run
 
     r = Run(d, "ck-ls", mode="lockstep", steps=2400, controllers=2, plant_extra=("--republish", "0.5",
@@ -498,7 +498,7 @@ def router(d: Path, args) -> dict:
         name = "rt-exit" if exit_on_end else "rt-serve"
         rlog = d / f"{name}.router.log"
         rt = _router(port, rlog)
-        wait_until(lambda: "routing on" in rlog.read_text(errors="replace"), 60, "the router")
+        wait_until(lambda log=rlog: "routing on" in log.read_text(errors="replace"), 60, "the router")
         r = Run(d, name, wall_s=8.0, router=port, exit_on_end=exit_on_end)
         exits: dict[str, float] = {}
         rt2 = None
@@ -551,8 +551,9 @@ def router(d: Path, args) -> dict:
 # ----------------------------------------------------------------------------- spoofing, one-message stops
 def spoof(d: Path, args) -> dict:
     """tests/test_security_spoof.py's probe, plain and secure, 4 s of plant time (800 lockstep steps)."""
-    from services import security
     from test_security_spoof import spoof_probe
+
+    from services import security
 
     certs = d / "pki"
     security.generate(certs, ["viewer"])
@@ -566,10 +567,11 @@ def spoof(d: Path, args) -> dict:
 
 def stops(d: Path, args) -> dict:
     """Forged end/meta/summary/state messages against a realtime run, plain and secure: nodes still serving?"""
+    from test_robustness import _forgeries
+
     from services import keys, security
     from services.node import Node
     from services.session import SessionOptions, open_session
-    from test_robustness import _forgeries
 
     certs = d / "pki"
     security.generate(certs, ["viewer"])
@@ -588,8 +590,8 @@ def stops(d: Path, args) -> dict:
                                       tls_role=role if secure else None)
                 attackers.append(Node(open_session(opts), "viewer"))
             # a plain reader of the controls (secure: the viewer's certificate may read them)
-            attackers[0].subscribe(keys.control(run), lambda smp: answered.append(time.monotonic()))
-            wait_until(lambda: len(answered) > 20, 30, "controls to be seen")
+            attackers[0].subscribe(keys.control(run), lambda smp, seen=answered: seen.append(time.monotonic()))
+            wait_until(lambda seen=answered: len(seen) > 20, 30, "controls to be seen")
             t_forge = time.monotonic()
             for a in attackers:
                 for key, payload in forged * 3:
@@ -623,7 +625,8 @@ def extra_forgeries(run: str) -> list[tuple[str, bytes]]:
 
     scenario = {"functions": {"c": "20*(1-s)", "f": "1", "tau": "0.5", "x0": "1"}, "plant": {"dt": []}}
     return [(keys.meta(run), schema.encode_meta(run, {"functions": "cftaux0"}, n=20, control_period=0.005,
-                                                steps=10, mode="realtime", rate_hz=200.0, start_wall_ns=time.time_ns())),
+                                                steps=10, mode="realtime", rate_hz=200.0,
+                                                start_wall_ns=time.time_ns())),
             (keys.meta(run), schema.encode_meta(run, scenario, n=20, control_period=0.005, steps=10,
                                                 mode="realtime", rate_hz=200.0, start_wall_ns=time.time_ns())),
             (keys.end(run, "plant"), pb.NodeSummary(schema_version=schema.SCHEMA_VERSION, run_id=run, node="plant",

@@ -38,7 +38,7 @@ def run(scale: float, derandomize: bool, only: list[str] | None) -> dict:
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # overflow in random arrays, SyntaxWarning of ast.parse
-            test_fuzz.property_test(name, n, derandomize, on_outcome=lambda o: outcomes.update([o]))()
+            test_fuzz.property_test(name, n, derandomize, on_outcome=lambda o, seen=outcomes: seen.update([o]))()
         out[name] = {"examples": n, "cases": sum(outcomes.values()), "seconds": round(time.perf_counter() - t0, 2),
                      "outcomes": dict(outcomes.most_common())}
         top = ", ".join(f"{k} {v}" for k, v in outcomes.most_common(3))

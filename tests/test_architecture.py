@@ -61,15 +61,14 @@ def test_the_architecture_map_lists_every_module_and_nothing_that_is_gone():
     listed = set(re.findall(r"^\| `([a-z_/]+(?:/[a-z_]+)*\.py)` \|", text, flags=re.M))
     modules = _modules()
     assert not sorted(modules - listed), f"modules missing from docs/ARCHITECTURE.md: {sorted(modules - listed)}"
-    assert not sorted(listed - modules), f"docs/ARCHITECTURE.md lists modules that do not exist: {sorted(listed - modules)}"
+    gone = sorted(listed - modules)
+    assert not gone, f"docs/ARCHITECTURE.md lists modules that do not exist: {gone}"
 
 
-#: the packages ``ruff check`` covers (its settings: [tool.ruff] in pyproject.toml)
-LINTED = ("plant_sim", "controller", "recorder", "services", "pide", "pide_cli", "training")
-
-
-def test_ruff_check_passes_on_the_service_packages():
-    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", *LINTED], cwd=ROOT,
+def test_ruff_check_passes_on_the_whole_repository():
+    """``ruff check .`` at the root: the packages, tests/, benchmarks/, deploy/ and .ci/ (the rules and what is
+    excluded: [tool.ruff] in pyproject.toml)."""
+    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "."], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
 

@@ -26,7 +26,7 @@ def test_a_batch_equals_its_members_stepped_alone():
     for _ in range(60):
         U = rng.normal(size=len(group))
         batch.step(U)
-        for p, u in zip(alone, U):
+        for p, u in zip(alone, U, strict=True):
             p.step(float(u))
     for g, p in enumerate(alone):
         o = batch.observe(g)

@@ -10,9 +10,10 @@ import plant_sim.node as plant_node
 from pide.scenario import load_scenario
 from recorder.mcapfile import read_run
 from recorder.node import REJECTED_BURST, REJECTED_PER_S, Recorder
-from services import keys, schema
+from services import keys
 from services.events import MAX_REASONS_PER_KIND
 from services.node import Node
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from controller.backends import make_backend
-from plant_sim.closed_loop import simulate
 from pide.scenario import load_scenario
+from plant_sim.closed_loop import simulate
 
 from conftest import observed_order
 
@@ -58,7 +58,8 @@ def test_cli_json_summary():
 
 
 def test_cli_reports_bad_input():
-    out = subprocess.run([sys.executable, "-m", "pide_cli", "simulate", "--scenario", "paper-d2", "--n", "40", "--dt", "0.005"],
+    out = subprocess.run([sys.executable, "-m", "pide_cli", "simulate", "--scenario", "paper-d2", "--n", "40",
+                          "--dt", "0.005"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "breaks CFL" in out.stderr

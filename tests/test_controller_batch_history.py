@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import time
 
+from svc_util import peer
+
 from controller.backends import make_backend
 from controller.config import ControllerConfig
 from controller.node import ControllerNode
 from pide.scenario import load_scenario
 from plant_sim import make_plant
 from services import keys, schema
-from svc_util import peer
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 

@@ -6,13 +6,14 @@ from __future__ import annotations
 import time
 from types import SimpleNamespace
 
+from svc_util import peer
 
 from controller.config import ControllerConfig
 from controller.node import ControllerNode
 from pide.scenario import load_scenario
 from plant_sim import make_plant
 from services import keys, schema
-from svc_util import peer
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 

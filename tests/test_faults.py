@@ -18,6 +18,7 @@ from services import keys, schema, security
 from services import pide_pb2 as pb
 from services.node import Node
 from services.session import SessionOptions, open_session
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 RATE = 200.0

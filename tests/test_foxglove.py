@@ -20,6 +20,7 @@ import pytest
 pytest.importorskip("foxglove")
 websockets = pytest.importorskip("websockets")
 
+import msg_util as msgs  # noqa: E402
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
 
 from pide.norms import l2_norm  # noqa: E402
@@ -29,8 +30,6 @@ from recorder.foxglove.live import LiveView  # noqa: E402
 from recorder.mcapfile import read_run  # noqa: E402
 from services import keys, schema  # noqa: E402
 from services.local import free_ports, single_threaded_env  # noqa: E402
-
-import msg_util as msgs  # noqa: E402
 
 RUN = "fx"
 N = 20
@@ -467,9 +466,9 @@ def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path
     # controller publishes it after the applied U, so a first message can lack it): each is missing only in a prefix
     applied, shadowed = [c["backend"] != "" for c in ctl], [c["shadows"] != {} for c in ctl]
     assert applied == sorted(applied) and shadowed == sorted(shadowed) and applied[-1] and shadowed[-1]
-    assert all(c["backend"] == "exact" for c, a in zip(ctl, applied) if a)
+    assert all(c["backend"] == "exact" for c, a in zip(ctl, applied, strict=True) if a)
     assert all((c["shadow_backend"], c["U_shadow"], c["shadows"]) == ("zero", 0.0, {"zero": 0.0})
-               for c, sh in zip(ctl, shadowed) if sh)
+               for c, sh in zip(ctl, shadowed, strict=True) if sh)
     timing = [m for _, m, _ in decoded[views.TIMING]]
     assert timing[-1]["deadline_misses_final"] == summary["deadline_misses"]
     img = decoded[views.WATERFALL][-1][1]

@@ -34,6 +34,7 @@ from pide.scenario import Scenario
 from services import keys, schema
 from services import pide_pb2 as pb
 from services.enums import LogLevel, NodeStatus, RunMode
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 #: longest random payload [bytes] and expression text [characters]: bounded, so nothing can hang

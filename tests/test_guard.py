@@ -86,7 +86,7 @@ def test_switch_back_after_dwell_with_hysteresis():
     rng = np.random.default_rng(0)
     noisy = sc.tau_samples() + rng.normal(0, 0.05, sc.n + 1)
     laws = []
-    for k in range(sc.steps):
+    for _ in range(sc.steps):
         o = plant.observe()
         tau = noisy if 0.5 <= o.t < 1.0 else o.tau
         plant.step(g.control(tau, o.x, o.u))

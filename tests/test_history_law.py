@@ -70,7 +70,7 @@ def test_closed_form_in_D1_with_f_zero(tau):
     c, f = Expression(f"{a}*(1-s)"), Expression("0*s*q", ("s", "q"))
     prof = DelayProfile.from_callable(Expression(tau))
     for yfun, exact in [(lambda t: 1.5 - 0.7 * t, True), (lambda t: np.cos(3 * t), False)]:
-        ref = -quad(lambda q: a * (1 - q) * yfun(-float(prof.tau(np.array([q]))[0]) + q), 0, 1,
+        ref = -quad(lambda q, yfun=yfun: a * (1 - q) * yfun(-float(prof.tau(np.array([q]))[0]) + q), 0, 1,
                     epsabs=1e-13, epsrel=1e-13, limit=400)[0]
         errs = []
         for dt in (0.02, 0.01, 0.005, 0.0025):
@@ -260,7 +260,7 @@ def test_plant_publishes_its_own_outlet_history(name):
     H = history_length(sc.problem.profile.tau_max, 1.0 / sc.plant_cells)
     assert hist_plant.history_length == H
     rng = np.random.default_rng(3)
-    for k in range(sc.steps):
+    for _ in range(sc.steps):
         oh, og = hist_plant.observe(), grid_plant.observe()
         assert oh.u.shape == (0, 0) and og.history is None
         h = oh.history
@@ -408,9 +408,9 @@ def test_steep_delay_settles_once_the_plant_resolves_its_delayed_source():
     """A steep draw of the paper's D1 family (tau'(1) ~ 50): along a characteristic the delayed time sweeps ~50
     plant steps per step near s = 1. Heun's two end points (the plant before issue 17) leave the history law at
     ~10 % of ||x0||; integrating the delayed source against the history settles the same loop."""
-    from conftest import make_scenario
-
     from plant_sim.characteristics import CharacteristicsPlant, DelayedSource
+
+    from conftest import make_scenario
 
     sc = make_scenario("3 + 0.9512307627899039*cos(7.326788435*arccos(s))", x0="3.0*cos(4.14*arccos(s - 0.3))",
                        T=16.0, scheme="characteristics", control_period=0.005, cells=200)

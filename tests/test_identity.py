@@ -10,11 +10,12 @@ import time
 import numpy as np
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
-import stamped  # noqa: E402  (tests/ is on sys.path)
 from recorder.mcapfile import read_run
 from services import keys, schema
 from services.enums import NodeName, NodeStatus
 from services.node import Node
+
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
 def _live_run(tmp_path, run: str, T: str = "30"):

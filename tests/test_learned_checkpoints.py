@@ -15,8 +15,16 @@ import numpy as np
 import pytest
 
 from controller.backends import make_backend
-from controller.learned import (DEFAULT_CHECKPOINTS, FORMAT, CheckpointError, Envelope, load_checkpoint, roughness,
-                                save_checkpoint, weights_sha256)
+from controller.learned import (
+    DEFAULT_CHECKPOINTS,
+    FORMAT,
+    CheckpointError,
+    Envelope,
+    load_checkpoint,
+    roughness,
+    save_checkpoint,
+    weights_sha256,
+)
 
 SHIPPED = {k: p for k, p in DEFAULT_CHECKPOINTS.items() if p.is_file()}
 needs = pytest.mark.skipif(len(SHIPPED) < 5, reason="shipped checkpoints missing")

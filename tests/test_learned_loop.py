@@ -4,6 +4,7 @@ files; the training package has no import circle."""
 from __future__ import annotations
 
 import ast
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ def test_schedule_warms_up_linearly_then_decays_by_a_cosine_to_its_floor():
     assert lr(total, peak, total, warm, lo) == pytest.approx(lo * peak)
     assert lr(10 * total, peak, total, warm, lo) == lr(total, peak, total, warm, lo)  # the floor holds after the plan
     decay = [lr(s, peak, total, warm, lo) for s in range(warm, total + 1)]
-    assert all(a >= b for a, b in zip(decay, decay[1:]))
+    assert all(a >= b for a, b in itertools.pairwise(decay))
     # no warm-up, floor 0: the plain cosine of the gain operator, 0 at the end and symmetric about the middle
     assert lr(0, 1.0, 8) == 1.0 and lr(8, 1.0, 8) == pytest.approx(0.0, abs=1e-16)
     assert lr(2, 1.0, 8) + lr(6, 1.0, 8) == pytest.approx(1.0)
@@ -83,7 +84,8 @@ def test_loop_evaluates_keeps_the_best_and_resumes_the_same_run(tmp_path):
     assert part.stopped_early and part.step == 1 and part.history == []
     again, model2 = _run(tmp_path, "part", resume=True)
     assert again.history == full.history and again.step == 12
-    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), model2.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), model2.state_dict().values(),
+                                                 strict=True))
 
 
 def test_stop_at_evaluation_ends_only_after_an_evaluation(tmp_path):

@@ -20,6 +20,7 @@ from services import keys, runtime, schema
 from services import pide_pb2 as pb
 from services.enums import NodeStatus
 from services.node import Node
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
@@ -177,7 +178,8 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
     (["controller", "--backend", "nonesuch"], "unknown backend"),
     (["controller", "--backend", "exact", "--shadow", "exact"], "same backend"),
     (["recorder", "--run", "x y"], "invalid run id 'x y'"),
-    (["recorder", "--out", "/proc/no/such/dir/x.mcap"], "cannot create the directory of the recording /proc/no/such/dir/x.mcap"),
+    (["recorder", "--out", "/proc/no/such/dir/x.mcap"],
+     "cannot create the directory of the recording /proc/no/such/dir/x.mcap"),
     (["plant", "--mode", "realtime", "--rate", "-5", "--wait-for", ""], "--rate must be a positive"),
 ])
 def test_nodes_refuse_bad_options_with_a_clear_message(args, message):

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from controller.backends import make_backend
-from plant_sim.closed_loop import simulate
 from pide.scenario import load_scenario
 from plant_sim import make_plant
+from plant_sim.closed_loop import simulate
 
 from conftest import make_scenario, observed_order
 

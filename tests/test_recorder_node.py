@@ -13,11 +13,11 @@ from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from pide.scenario import load_scenario
 from recorder.mcapfile import read_run
-from services import keys, runtime, schema
+from services import keys, runtime
 from services.enums import LogLevel, NodeStatus
 from services.node import Node
-import stamped  # noqa: E402  (tests/ is on sys.path)
 
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 SCENARIO = load_scenario("paper-d2", n=4, T=0.25).to_dict()
 
@@ -74,7 +74,7 @@ def test_recorder_counts_channels_times_and_metadata(tmp_path):
                           keys.end(run, "plant"): 1}
         assert all(ci.compression == "zstd" for ci in summary.chunk_indexes)
         seqs, decoded = [], []
-        for sch, ch, msg, dec in reader.iter_decoded_messages(topics=[keys.state(run)], log_time_order=False):
+        for _sch, _ch, msg, dec in reader.iter_decoded_messages(topics=[keys.state(run)], log_time_order=False):
             seqs.append(msg.sequence)
             decoded.append(dec)
             assert msg.publish_time == dec.send_wall_ns >= t_before

@@ -8,15 +8,16 @@ import signal
 import time
 
 import numpy as np
-from svc_util import ep, finish, peer, ports, spawn, wait_until
+from svc_util import ep, peer, ports, spawn, wait_until
 
+from pide.scenario import load_scenario
 from plant_sim.node import PlantNode, PlantSettings
 from recorder.mcapfile import read_run
-from pide.scenario import load_scenario
 from services import keys, schema
 from services import pide_pb2 as pb
 from services.enums import NodeStatus
 from services.node import Node
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
@@ -75,7 +76,8 @@ def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(t
     assert ctl.returncode == 1 and ctl_out["status"] == "peer_lost", ctl_out["reason"]
     ev = ctl_out["events"]
     # (the controller listens to end/plant only: 4 forged kinds x 3)
-    assert ev["rejected_end"]["count"] == 12 and ev["rejected_meta"]["count"] == 6 and ev["rejected_state"]["count"] == 3
+    assert ev["rejected_end"]["count"] == 12 and ev["rejected_meta"]["count"] == 6
+    assert ev["rejected_state"]["count"] == 3
     assert rec.returncode == 0
     log = read_run(tmp_path / "r.mcap")
     assert log.complete and "plant lost" in log.metadata["pide.recorder"]["reason"]

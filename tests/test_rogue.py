@@ -20,16 +20,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
-import stamped  # noqa: E402  (tests/ is on sys.path)
-from pide.delay_state import OutletHistory
-from pide.scenario import load_scenario
-from plant_sim.closed_loop import simulate
 from controller.backends import make_backend
 from controller.options import backend_options
+from pide.scenario import load_scenario
+from plant_sim.closed_loop import simulate
 from recorder.mcapfile import read_run
 from services import keys, schema
 from services import pide_pb2 as pb
 from services.enums import NodeName
+
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 U64 = (1 << 64) - 1
 

@@ -58,7 +58,8 @@ def test_pide_certs_writes_a_ca_and_one_owner_only_key_per_role(tmp_path):
     r = pide("certs", str(d), "--role", "viewer", "--days", "30", "--san", "DNS:pide.example", "--san", "10.1.2.3")
     assert r.returncode == 0, r.stderr
     roles = ["plant", "controller", "recorder", "viewer"]
-    assert sorted(p.name for p in d.iterdir()) == sorted(["ca.pem"] + [f"{x}.{e}" for x in roles for e in ("pem", "key")])
+    assert sorted(p.name for p in d.iterdir()) == sorted(["ca.pem"] + [f"{x}.{e}" for x in roles
+                                                                         for e in ("pem", "key")])
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
     assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
@@ -227,7 +228,7 @@ def test_each_role_reaches_exactly_its_own_keys_and_liveliness(certs):
                 keys = [f"pide/{run}/{kind}" for run in RUNS for kind in KINDS] + ["pide/a/shadow/state"]
                 pubs = {k: tx.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys}
                 for k, pub in pubs.items():
-                    wait_until(lambda: pub.matching_status.matching, 10, f"{role}'s publisher on {k} to match")
+                    wait_until(lambda pub=pub: pub.matching_status.matching, 10, f"{role}'s publisher on {k} to match")
                 tokens = [tx.liveliness().declare_token(f"pide/r1/alive/{name}/i1") for name in (role, "impostor")]
                 if role != "plant":
                     tokens.append(tx.liveliness().declare_token("pide/r1/alive/plant/i1"))

@@ -19,7 +19,6 @@ from svc_util import compose_services, finish, interpolate, ports, spawn, wait_u
 from test_security_spoof import SPOOF_U, Spoofer
 from test_up_compose import COMPOSE, NODES, local, router_command
 
-import stamped
 from controller.backends import make_backend
 from controller.options import backend_options
 from pide.scenario import load_scenario
@@ -27,6 +26,8 @@ from plant_sim.closed_loop import simulate
 from recorder.mcapfile import read_run
 from services import keys, schema, security
 from services.session import SessionOptions, open_session
+
+import stamped
 
 SECURE = ("router-secure", "recorder-secure", "controller-secure", "plant-secure")
 

@@ -30,6 +30,7 @@ from plant_sim.node import PlantNode, PlantSettings  # noqa: E402
 from recorder.mcapfile import read_run  # noqa: E402
 from services import keys, runtime, schema, security  # noqa: E402
 from services.session import SessionOptions, open_session  # noqa: E402
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 SPOOF_U = 1.0e3  # a spoofed control that is applied shows at once in U and in ||x||

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import struct
 
 import numpy as np
 import pytest
@@ -17,6 +16,7 @@ from services import keys, schema
 from services import pide_pb2 as pb
 from services.enums import Reason
 from services.session import SessionOptions, add_session_args, make_config, options_from_args
+
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
@@ -38,7 +38,8 @@ def _v2_state_class():
     state = fdp.message_type[0]
     for f in state.field:
         if f.name in ("tau", "x", "u"):
-            f.type, f.label = descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE, descriptor_pb2.FieldDescriptorProto.LABEL_REPEATED
+            fdp = descriptor_pb2.FieldDescriptorProto
+            f.type, f.label = fdp.TYPE_DOUBLE, fdp.LABEL_REPEATED
             f.options.packed = True
     keep = [f for f in state.field if f.number <= 16]
     del state.field[:]
@@ -138,8 +139,8 @@ def _state_pb(n=4, **over):
     (_state_pb(last_rtt_ns=-7), {}, "last_rtt_ns = -7", Reason.OUT_OF_RANGE),
     (_state_pb(history=_f64([0.0] * 3), history_dt=0.01), {}, "both a grid u and an outlet history",
      Reason.DELAY_STATE),
-    (_state_pb(u=b"", u_shape=[], history=_f64([0.0] * 3), history_dt=0.0), {}, "needs >= 2 float64 samples and a positive",
-     Reason.ARRAY_SIZE),
+    (_state_pb(u=b"", u_shape=[], history=_f64([0.0] * 3), history_dt=0.0), {},
+     "needs >= 2 float64 samples and a positive", Reason.ARRAY_SIZE),
 ])
 def test_decode_state_rejects_with_reason(payload, kw, message, reason):
     with pytest.raises(schema.SchemaError, match=message) as exc:

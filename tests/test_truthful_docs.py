@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import stamped  # noqa: E402  (tests/ is on sys.path)
 
 from pide.norms import l2_norm
 from pide.scenario import load_scenario
@@ -18,6 +17,8 @@ from plant_sim import make_plant
 from services import keys, schema
 from services import pide_pb2 as pb
 from services.enums import NodeStatus, Reason
+
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVICE = (ROOT / "docs" / "SERVICE.md").read_text()

@@ -9,7 +9,6 @@ import subprocess
 import sys
 
 import pytest
-import stamped  # noqa: E402  (tests/ is on sys.path)
 import zenoh
 from svc_util import ep, peer, ports, wait_until
 
@@ -21,6 +20,8 @@ from services import keys, schema
 from services.enums import NodeStatus, RunMode
 from services.local import single_threaded_env
 from services.node import EXIT_FAILED, NodeResult
+
+import stamped  # noqa: E402  (tests/ is on sys.path)
 
 RT = PlantSettings(mode=RunMode.REALTIME, rate_hz=500.0)
 

@@ -22,12 +22,13 @@ from pathlib import Path
 import pytest
 from svc_util import compose_services, ep, finish, interpolate, ports, spawn, wait_until
 
-import stamped
 from pide_cli import router
 from pide_cli.router import RunWatch
 from recorder.mcapfile import read_run
 from services import keys, security
 from services.session import SessionOptions, open_session
+
+import stamped
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
@@ -41,7 +42,7 @@ def config_blocks(text: str) -> dict[str, str]:
     body = text[text.index("\nservices:\n") + len("\nservices:\n"):]
     body = re.split(r"\n[a-z]", body, maxsplit=1)[0]
     parts = re.split(r"^  ([a-z][a-z0-9_-]*):\n", body, flags=re.M)
-    return dict(zip(parts[1::2], parts[2::2]))
+    return dict(zip(parts[1::2], parts[2::2], strict=True))
 
 
 def router_command(spec: dict) -> list[str]:
@@ -70,8 +71,8 @@ def test_docker_compose_config_is_valid_and_each_up_is_one_run_that_returns():
     assert r.returncode == 0, r.stderr
     blocks = config_blocks(r.stdout)
     assert "- --backend\n    - deeponet" in blocks["controller"] and "PIDE_SHADOW: exact" in blocks["controller"]
-    for router, nodes in (("router", NODES), ("router-secure", tuple(f"{n}-secure" for n in NODES))):
-        rb = blocks[router]
+    for rsvc, nodes in (("router", NODES), ("router-secure", tuple(f"{n}-secure" for n in NODES))):
+        rb = blocks[rsvc]
         # the router's life is the run's: no restart policy, and it is the one service that builds the image
         assert "restart:" not in rb and "build:" in rb and "pull_policy: build" in rb and "init: true" in rb
         assert "healthcheck:" in rb and "PIDE_UID: '4242'" in rb and "PIDE_GID: '4343'" in rb
@@ -79,20 +80,20 @@ def test_docker_compose_config_is_valid_and_each_up_is_one_run_that_returns():
             b = blocks[n]
             assert "restart:" not in b and "build:" not in b, n
             assert "pull_policy: never" in b and "init: true" in b and "user: 4242:4343" in b, n
-            assert re.search(rf"      {router}:\n        condition: service_healthy", b), n
+            assert re.search(rf"      {rsvc}:\n        condition: service_healthy", b), n
 
 
 def test_compose_router_is_the_project_image_running_pide_router_until_the_run_is_over():
     svc = compose_services(COMPOSE)
     text = COMPOSE.read_text()
     assert "eclipse/zenoh" not in text   # one image: pide router is the Zenoh of the Python binding
-    for router, suffix in (("router", ""), ("router-secure", "-secure")):
-        cmd = router_command(svc[router])
+    for rsvc, suffix in (("router", ""), ("router-secure", "-secure")):
+        cmd = router_command(svc[rsvc])
         assert cmd[:2] == ["pide", "router"]
         run = cmd[cmd.index("--exit-after-run") + 1]
         for n in NODES:   # the router waits for the very run its nodes serve (same RUN and default)
             node_cmd = svc[n + suffix]["command"]
-            assert node_cmd[node_cmd.index("--run") + 1] == run, (router, n)
+            assert node_cmd[node_cmd.index("--run") + 1] == run, (rsvc, n)
     from importlib.metadata import requires, version
 
     assert f"eclipse-zenoh=={version('eclipse-zenoh')}" in requires("pide")
