@@ -37,6 +37,7 @@ from typing import cast
 import numpy as np
 
 from controller.input_layout import DTYPE, input_shape, pack
+from pide.errors import PideError
 
 __all__ = ["FORMAT", "METADATA_KEY", "CHECKPOINT_DIR", "DEFAULT_CHECKPOINTS", "MODEL_KINDS", "PROBE_SEED",
            "BACKEND_MODELS", "model_kind", "CheckpointError", "Checkpoint", "weights_sha256", "save_checkpoint",
@@ -71,7 +72,7 @@ def model_kind(name: str) -> str:
 _MAX_HEADER = 64 << 20
 
 
-class CheckpointError(ValueError):
+class CheckpointError(PideError, ValueError):
     """A checkpoint cannot be used: unreadable, tampered, another model, or trained on another grid or plant."""
 
 

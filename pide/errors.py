@@ -1,9 +1,23 @@
 """The exception root of the project.
 
-Every error that a user's input can cause (a scenario, an option, a file, a message on the bus,
-a checkpoint) is a :class:`PideError`; the ``pide`` command prints its message on one line and
-exits with status 2. The concrete classes also derive from :class:`ValueError` (the invalid
-value is the cause), so ``except ValueError`` in library code keeps working.
+:class:`PideError` is the root of the errors the project raises on purpose about what it was given; the
+message says what was wrong. The classes under it, each where it is defined:
+
+- :class:`InputError` (here): a value given by the user (an option, a file, a size), and its subclasses
+  ``ExpressionError`` (pide.expr), ``ProblemError`` (pide.problem), ``ScenarioError`` (pide.scenario) and
+  ``DelayDomainError`` (pide.delay);
+- ``SchemaError`` (services.schema): a message on the bus that does not decode;
+- ``SecurityError`` (services.security): bad secure-mode input (certificates, roles, access rules);
+- ``CheckpointError`` (controller.learned): a learned backend's checkpoint that cannot be used;
+- ``FieldRangeError`` (recorder.mcapfile): a value an MCAP record cannot hold;
+- ``LiveViewError`` (recorder.foxglove.live): the live view cannot start;
+- :class:`RecordingError` (here): writing an output file failed.
+
+All of them but :class:`RecordingError` also derive from :class:`ValueError` (the invalid value is the cause),
+so ``except ValueError`` in library code keeps working; :class:`RecordingError` derives from :class:`OSError`.
+Some checks still raise a plain ``ValueError``; the ``pide`` command (pide_cli.main) catches ``PideError``,
+``ValueError`` and ``OSError`` alike, prints the message on one line and exits with status 2.
+tests/test_errors.py checks this list against the packages.
 """
 
 from __future__ import annotations

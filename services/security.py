@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from pide.errors import PideError
 from services.enums import Role
 
 if TYPE_CHECKING:
@@ -67,7 +68,7 @@ ALLOW_LOOSE_KEYS_ENV = "PIDE_TLS_ALLOW_LOOSE_KEYS"
 _warned: set[str] = set()   # each loose-key warning once per process (a session's options are checked twice)
 
 
-class SecurityError(ValueError):
+class SecurityError(PideError, ValueError):
     """Bad secure-mode input (missing or wrong certificate, bad role, bad SAN); the message names it."""
 
 

@@ -44,6 +44,7 @@ import time
 from collections import deque
 from typing import TYPE_CHECKING
 
+from pide.errors import PideError
 from recorder.foxglove.views import RunView, ViewMessage, view_channels
 from services import keys, schema
 from services.enums import NodeName
@@ -68,7 +69,7 @@ DEFAULT_HOST = "127.0.0.1"
 INSTALL_HINT = "pip install 'pide[foxglove]'"
 
 
-class LiveViewError(ValueError):
+class LiveViewError(PideError, ValueError):
     """The live view cannot start (SDK missing, port taken, bad host); the message says which."""
 
 
