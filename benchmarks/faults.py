@@ -24,7 +24,7 @@ router
     every node in client mode through ``pide router``; the router killed and restarted on the same port:
     with ``--exit-on-end`` (as ``pide up`` runs them) and as long-running servers.
 spoof
-    the spoofing probe of tests/test_security_spoof.py on a plain bus and with ``--secure``.
+    the spoofing probe of tests/test_security_spoof.py (pide_testkit.probes) on a plain bus and with ``--secure``.
 stops
     one-message stops: forged end/meta/summary/state messages (plain bus, and secure mode from sessions
     holding the viewer and recorder certificates); nodes still serving afterwards.
@@ -66,7 +66,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
@@ -550,9 +549,8 @@ def router(d: Path, args) -> dict:
 
 # ----------------------------------------------------------------------------- spoofing, one-message stops
 def spoof(d: Path, args) -> dict:
-    """tests/test_security_spoof.py's probe, plain and secure, 4 s of plant time (800 lockstep steps)."""
-    from test_security_spoof import spoof_probe
-
+    """The spoofing probe of tests/test_security_spoof.py, plain and secure, 4 s of plant time (800 lockstep steps)."""
+    from pide_testkit.probes import spoof_probe
     from services import security
 
     certs = d / "pki"
@@ -567,8 +565,7 @@ def spoof(d: Path, args) -> dict:
 
 def stops(d: Path, args) -> dict:
     """Forged end/meta/summary/state messages against a realtime run, plain and secure: nodes still serving?"""
-    from test_robustness import _forgeries
-
+    from pide_testkit.probes import forgeries, fuzzed_forgeries
     from services import keys, security
     from services.node import Node
     from services.session import SessionOptions, open_session
@@ -579,7 +576,7 @@ def stops(d: Path, args) -> dict:
     for secure in (False, True):
         run = "stops-" + ("tls" if secure else "tcp")
         r = Run(d, run, wall_s=6.0, tls=certs if secure else None)
-        forged = _forgeries(run) + extra_forgeries(run)
+        forged = forgeries(run) + fuzzed_forgeries(run)
         attackers, answered = [], []
         try:
             r.start()
@@ -615,23 +612,6 @@ def stops(d: Path, args) -> dict:
             "controller_rejected": {k: v.get("count") for k, v in ev.items() if k.startswith(("rejected", "dropped"))},
         }
     return out
-
-
-def extra_forgeries(run: str) -> list[tuple[str, bytes]]:
-    """Forgeries found by the fuzzing (a scenario section that is not a table, a plant step that is a list, an
-    integer of 5000 digits)."""
-    from services import keys, schema
-    from services import pide_pb2 as pb
-
-    scenario = {"functions": {"c": "20*(1-s)", "f": "1", "tau": "0.5", "x0": "1"}, "plant": {"dt": []}}
-    return [(keys.meta(run), schema.encode_meta(run, {"functions": "cftaux0"}, n=20, control_period=0.005,
-                                                steps=10, mode="realtime", rate_hz=200.0,
-                                                start_wall_ns=time.time_ns())),
-            (keys.meta(run), schema.encode_meta(run, scenario, n=20, control_period=0.005, steps=10,
-                                                mode="realtime", rate_hz=200.0, start_wall_ns=time.time_ns())),
-            (keys.end(run, "plant"), pb.NodeSummary(schema_version=schema.SCHEMA_VERSION, run_id=run, node="plant",
-                                                    status="ok", stats_json='{"a": ' + "7" * 5000 + "}"
-                                                    ).SerializeToString())]
 
 
 # ----------------------------------------------------------------------------- floods

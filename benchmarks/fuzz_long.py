@@ -1,4 +1,4 @@
-"""The fuzzing properties of tests/test_fuzz.py with many more examples, and the count of every outcome.
+"""The fuzzing properties of tests/test_fuzz.py (pide_testkit.fuzz) with many more examples, and every outcome counted.
 
 Usage::
 
@@ -21,16 +21,15 @@ import warnings
 from collections import Counter
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import test_fuzz  # noqa: E402
+from pide_testkit import fuzz  # noqa: E402
 
 
 def run(scale: float, derandomize: bool, only: list[str] | None) -> dict:
     """Run the properties; return ``{name: {"examples", "cases", "seconds", "outcomes"}}``."""
     out = {}
-    for name, (_strategy, _check, examples, _batched) in test_fuzz.PROPERTIES.items():
+    for name, (_strategy, _check, examples, _batched) in fuzz.PROPERTIES.items():
         if only and name not in only:
             continue
         n = max(1, int(examples * scale))
@@ -38,7 +37,7 @@ def run(scale: float, derandomize: bool, only: list[str] | None) -> dict:
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # overflow in random arrays, SyntaxWarning of ast.parse
-            test_fuzz.property_test(name, n, derandomize, on_outcome=lambda o, seen=outcomes: seen.update([o]))()
+            fuzz.property_test(name, n, derandomize, on_outcome=lambda o, seen=outcomes: seen.update([o]))()
         out[name] = {"examples": n, "cases": sum(outcomes.values()), "seconds": round(time.perf_counter() - t0, 2),
                      "outcomes": dict(outcomes.most_common())}
         top = ", ".join(f"{k} {v}" for k, v in outcomes.most_common(3))
@@ -52,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scale", type=float, default=50.0,
                    help="examples = scale x the test suite's (default: %(default)s)")
     p.add_argument("--random", action="store_true", help="a new random seed (default: the tests' fixed one)")
-    p.add_argument("--only", nargs="*", choices=sorted(test_fuzz.PROPERTIES), help="run only these properties")
+    p.add_argument("--only", nargs="*", choices=sorted(fuzz.PROPERTIES), help="run only these properties")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
     args = p.parse_args(argv)
     if not args.scale > 0:

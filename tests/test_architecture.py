@@ -52,6 +52,31 @@ def _modules() -> set[str]:
     return out
 
 
+def test_no_package_imports_the_test_kit():
+    """pide_testkit (what the tests and the benchmarks share) is not part of the service: no module of the
+    packages names it (the Docker image, which copies the packages only, leaves it out)."""
+    users = sorted(f.relative_to(ROOT).as_posix() for pkg in PACKAGES for f in (ROOT / pkg).rglob("*.py")
+                   if "pide_testkit" in f.read_text())
+    assert not users, users
+
+
+def test_no_benchmark_imports_a_test_file():
+    """The benchmarks share helpers with the tests through pide_testkit, never by importing tests/ modules."""
+    import ast
+
+    test_modules = {f.stem for f in (ROOT / "tests").glob("*.py")}
+    found = []
+    for f in sorted((ROOT / "benchmarks").glob("*.py")):
+        text = f.read_text()
+        for node in ast.walk(ast.parse(text)):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            found += [f"{f.name}: import {n}" for n in names if n.split(".")[0] in test_modules | {"tests"}]
+        if '"tests"' in text:
+            found.append(f"{f.name}: puts tests/ on sys.path")
+    assert not found, found
+
+
 def test_the_architecture_map_lists_every_module_and_nothing_that_is_gone():
     """docs/ARCHITECTURE.md is checked: a module added without its line there, or a line for a module that is
     gone, fails here."""

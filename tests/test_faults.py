@@ -13,9 +13,9 @@ import numpy as np
 import zenoh
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
+from pide_testkit.probes import forgeries, fuzzed_forgeries
 from recorder.mcapfile import decode_metadata_json, read_run
-from services import keys, schema, security
-from services import pide_pb2 as pb
+from services import keys, security
 from services.node import Node
 from services.session import SessionOptions, open_session
 
@@ -32,19 +32,6 @@ def _events(log) -> list[tuple[str, int]]:
 
 def _last_json(path: Path) -> dict:
     return json.loads(path.read_text().strip().splitlines()[-1])
-
-
-def _forged_extra(run: str) -> list[tuple[str, bytes]]:
-    """Forgeries the fuzzing found: a scenario section that is not a table and a plant step that is a list (each
-    stopped the recorder with a TypeError), and a 5000-digit integer in a summary's statistics."""
-    scenario = {"functions": {"c": "20*(1-s)", "f": "1", "tau": "0.5", "x0": "1"}, "plant": {"dt": []}}
-    return [(keys.meta(run), stamped.encode_meta(run, {"functions": "cftaux0"}, n=20, control_period=0.005, steps=10,
-                                                 mode="realtime", rate_hz=200.0)),
-            (keys.meta(run), stamped.encode_meta(run, scenario, n=20, control_period=0.005, steps=10, mode="realtime",
-                                                 rate_hz=200.0)),
-            (keys.end(run, "plant"), pb.NodeSummary(schema_version=schema.SCHEMA_VERSION, run_id=run, node="plant",
-                                                    status="ok", stats_json='{"a": ' + "7" * 5000 + "}"
-                                                    ).SerializeToString())]
 
 
 def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
@@ -192,8 +179,6 @@ def test_no_message_from_another_role_stops_a_secure_run(tmp_path):
     test (and the ones the fuzzing found) on the run's keys; the access-control policy drops them, so the
     controller and the recorder serve to the end and exit 0 on the plant's real end, which the recorder records
     alone."""
-    from test_robustness import _forgeries
-
     certs = tmp_path / "pki"
     security.generate(certs, ["viewer"])
     run = "fault-s"
@@ -216,7 +201,7 @@ def test_no_message_from_another_role_stops_a_secure_run(tmp_path):
                                                               tls_role=role)), "viewer"))
         attackers[0].subscribe(keys.control(run), lambda smp: seen.append(time.monotonic()))
         wait_until(lambda: len(seen) > 20, 60, "the viewer to see the controls")
-        forged = _forgeries(run) + _forged_extra(run)
+        forged = forgeries(run) + fuzzed_forgeries(run)
         t_forge = time.monotonic()
         for a in attackers:
             for key, payload in forged * 3:
@@ -250,7 +235,7 @@ def test_the_recorder_rejects_the_forgeries_the_fuzzing_found_and_keeps_recordin
     run = "fault-f"
     rec = Recorder(peer(listen=[ep(port)]), run, tmp_path / "f.mcap")
     try:
-        for i, (key, payload) in enumerate(_forged_extra(run)):
+        for i, (key, payload) in enumerate(fuzzed_forgeries(run)):
             rec.handle((key, payload, 1_000 + i))
         good = stamped.encode_state(run, 0, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)))
         rec.handle((keys.state(run), good, 2_000))

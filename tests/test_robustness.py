@@ -11,32 +11,12 @@ import numpy as np
 from svc_util import ep, peer, ports, spawn, wait_until
 
 from pide.scenario import load_scenario
+from pide_testkit.probes import forgeries
 from plant_sim.node import PlantNode, PlantSettings
 from recorder.mcapfile import read_run
 from services import keys, schema
-from services import pide_pb2 as pb
 from services.enums import NodeStatus
 from services.node import Node
-
-import stamped  # noqa: E402  (tests/ is on sys.path)
-
-
-def _forgeries(run: str) -> list[tuple[str, bytes]]:
-    """One-message stops and poisoned metadata that a plain (unauthenticated) bus lets anyone publish."""
-    bad_stats = pb.NodeSummary(schema_version=schema.SCHEMA_VERSION, run_id=run, node="plant", status="ok",
-                               stats_json="{").SerializeToString()
-    return [
-        (keys.end(run, "plant"), b"\x00garbage"),                                     # not a NodeSummary
-        (keys.end(run, "plant"), bad_stats),                                          # stats_json = "{"
-        (keys.end(run, "plant"), stamped.encode_summary("other-run", "plant", "ok", {})),  # another run
-        (keys.end(run, "plant"), stamped.encode_summary(run, "viewer", "ok", {})),     # not from the plant
-        (keys.end(run, "controller"), bad_stats),
-        (keys.meta(run), stamped.encode_meta(run, {"not": "a scenario"}, n=20, control_period=0.005, steps=10,
-                                            mode="lockstep")),
-        (keys.meta(run), pb.RunMeta(schema_version=schema.SCHEMA_VERSION, run_id=run, scenario_json="{",
-                                    n=20).SerializeToString()),
-        (keys.state(run), b"\xff" * 64),
-    ]
 
 
 def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(tmp_path):
@@ -55,7 +35,7 @@ def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(t
         attacker.subscribe(keys.control(run), lambda smp: controls.append(schema.decode_control(
             smp.payload.to_bytes()).seq))
         wait_until(lambda: len(controls) > 50, 60, "the controller answering the plant")
-        for key, payload in _forgeries(run) * 3:
+        for key, payload in forgeries(run) * 3:
             attacker.put(key, payload)
         n_before = len(controls)
         time.sleep(0.5)

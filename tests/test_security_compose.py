@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import zenoh
 from svc_util import compose_services, finish, interpolate, ports, spawn, wait_until
-from test_security_spoof import SPOOF_U, Spoofer
 from test_up_compose import COMPOSE, NODES, local, router_command
 
 from controller.backends import make_backend
 from controller.options import backend_options
 from pide.scenario import load_scenario
+from pide_testkit.probes import SPOOF_U, Spoofer
 from plant_sim.closed_loop import simulate
 from recorder.mcapfile import read_run
 from services import keys, schema, security
