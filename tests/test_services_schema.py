@@ -38,8 +38,8 @@ def _v2_state_class():
     state = fdp.message_type[0]
     for f in state.field:
         if f.name in ("tau", "x", "u"):
-            fdp = descriptor_pb2.FieldDescriptorProto
-            f.type, f.label = fdp.TYPE_DOUBLE, fdp.LABEL_REPEATED
+            field_proto = descriptor_pb2.FieldDescriptorProto
+            f.type, f.label = field_proto.TYPE_DOUBLE, field_proto.LABEL_REPEATED
             f.options.packed = True
     keep = [f for f in state.field if f.number <= 16]
     del state.field[:]
