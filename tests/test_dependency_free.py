@@ -61,6 +61,7 @@ def test_simulate_runs_every_backend_without_zenoh_mcap_or_torch():
 
 
 @needs_checkpoints
+@pytest.mark.slow
 def test_the_main_job_runs_learned_backends_with_torch_blocked_in_every_process(tmp_path):
     site = tmp_path / "site"
     site.mkdir()

@@ -29,6 +29,7 @@ def _nodes(run: str, out):
 
 
 @pytest.mark.parametrize("order", [("plant", "controller", "recorder"), ("recorder", "controller", "plant")])
+@pytest.mark.slow
 def test_three_nodes_with_no_endpoint_flags_complete_a_run_in_either_order(tmp_path, order):
     (port,) = ports(1)
     env = {"PIDE_LOCAL_PORT": str(port)}
@@ -57,6 +58,7 @@ def test_three_nodes_with_no_endpoint_flags_complete_a_run_in_either_order(tmp_p
     assert len(hub) == 1 and all(f"at the local meeting point tcp/127.0.0.1:{port}" in logs[n] for n in order)
 
 
+@pytest.mark.slow
 def test_a_node_that_finds_nobody_says_so_within_5_s_and_keeps_waiting(tmp_path):
     (port,) = ports(1)
     p = spawn(["controller", "--run", "lonely"], tmp_path / "ctl.log", env={"PIDE_LOCAL_PORT": str(port)})
@@ -100,6 +102,7 @@ def test_the_first_node_listens_on_the_meeting_point_and_the_next_one_joins_it(m
 
 
 @pytest.mark.parametrize("node", ["plant", "controller", "recorder", "router"])
+@pytest.mark.slow
 def test_a_busy_port_is_one_line_and_exit_2(tmp_path, node):
     with socket.socket() as blocker:
         blocker.bind(("127.0.0.1", 0))

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
@@ -34,6 +35,7 @@ def _last_json(path: Path) -> dict:
     return json.loads(path.read_text().strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
     """Realtime at 200 Hz: SIGSTOP the controller for 0.6 s (hold 0.25 s): hold -> zero -> recovered after
     SIGCONT, then 1 s of random bytes on every key of the run and of valid states of another run on the state
@@ -109,6 +111,7 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
     assert counts["rejected_kept"] <= 200 + 20 * 10   # the rejected channel is rate-limited, the rest counted
 
 
+@pytest.mark.slow
 def test_router_restart_with_every_node_a_client_recovers(tmp_path):
     """Nodes in client mode through ``pide router``, served without --exit-on-end; the router is killed and
     restarted on the same port: the clients reconnect, the plant recovers from U = 0 and the recorder records
@@ -174,6 +177,7 @@ def test_router_restart_with_every_node_a_client_recovers(tmp_path):
     assert sum(1 for k in range(K - int(RATE), K) if k in controls) > 0.5 * RATE
 
 
+@pytest.mark.slow
 def test_no_message_from_another_role_stops_a_secure_run(tmp_path):
     """Secure mode: sessions holding the viewer and the recorder certificates put every forgery of the plain-bus
     test (and the ones the fuzzing found) on the run's keys; the access-control policy drops them, so the

@@ -8,6 +8,7 @@ import threading
 import time
 from collections import defaultdict
 
+import pytest
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from controller.backends import make_backend
@@ -51,6 +52,7 @@ def _check_every_control_is_its_own_plants_exact_law(watch, fleet):
     return checked
 
 
+@pytest.mark.slow
 def test_one_controller_serves_a_fleet_through_a_run_pattern(tmp_path):
     p_fleet, p_ctl = ports(2)
     ctl = spawn(["controller", "--runs", "fleet/*", "--exit-on-end", "--listen", ep(p_ctl)], tmp_path / "ctl.log")
@@ -77,6 +79,7 @@ def test_one_controller_serves_a_fleet_through_a_run_pattern(tmp_path):
     assert _check_every_control_is_its_own_plants_exact_law(watch, fleet) >= 0.5 * s["steps"]
 
 
+@pytest.mark.slow
 def test_two_replicas_share_the_runs_and_one_takes_over_when_the_other_dies(tmp_path):
     p_fleet, p_a, p_b = ports(3)
     common = ["controller", "--runs", "fleet/*", "--exit-on-end"]

@@ -36,6 +36,7 @@ def weakened_gain_operator(tmp_path_factory):
 
 @pytest.mark.parametrize("name,learned", [("paper-d1", "deeponet-state"), ("paper-d2", "deeponet-state"),
                                           ("paper-d2", "gain-operator")])
+@pytest.mark.slow
 def test_clean_run_never_switches(name, learned):
     sc = load_scenario(name, T=15.0)
     g = make_backend(learned, guard="exact", n=sc.n, control_period=sc.control_period)
@@ -139,6 +140,7 @@ def test_batch_drives_independent_loops():
     assert g.telemetry().steps_by_law == {"deeponet-state": 1, "exact": 1}
 
 
+@pytest.mark.slow
 def test_guard_rescues_the_shipped_deeponet_where_it_fails():
     """paper-d1 on the accurate plant (exact transport, M = 200, averaged sensor): the shipped DeepONet ends
     beyond 2x the exact law's residual on its own; guarded, within 2x."""

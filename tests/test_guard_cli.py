@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from pide_cli.main import main
 
 
@@ -22,6 +24,7 @@ def test_a_guard_around_the_exact_law_is_refused_in_one_line(capsys):
     assert len(err.splitlines()) == 1 and "--guard applies to a learned backend" in err
 
 
+@pytest.mark.slow
 def test_up_with_a_guard_passes_it_to_the_controller_and_sums_the_laws(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pide_cli", "up", "--backend", "deeponet", "--guard", "exact",
                         "--T", "1", "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=180)

@@ -36,6 +36,7 @@ def _run_law(env, backend, seed=0):
     return np.array(xs), np.array(Us), np.array(rewards), terminated, truncated
 
 
+@pytest.mark.slow
 def test_registered_and_check_env_passes():
     env = gymnasium.make(MAKE_ID, scenario="paper-d2", T=0.2)
     assert env.spec.id == gym_env.ENV_ID == "pide/DelayPIDE-v0"
@@ -133,6 +134,7 @@ def test_actions_are_clipped_and_a_non_finite_action_is_never_applied():
     assert steps + 1 == env.scenario.steps == 10
 
 
+@pytest.mark.slow
 def test_render_gives_a_fig4_frame():
     env = gym_env.DelayPIDEEnv("paper-d2", T=0.3, render_mode="rgb_array")
     law = make_backend("exact", n=20)

@@ -355,6 +355,7 @@ def test_scenario_delay_state_defaults_overrides_and_round_trip(tmp_path):
         load_scenario(path)
 
 
+@pytest.mark.slow
 def test_simulate_cli_takes_the_delay_state():
     cmd = [sys.executable, "-m", "pide_cli", "simulate", "--scenario", "paper-d1", "--scheme", "characteristics",
            "--T", "0.5", "--control-period", "0.005", "--json"]
@@ -384,6 +385,7 @@ def test_finite_time_convergence_with_the_history(name, T, bound):
     assert resid[-1] < bound, resid
 
 
+@pytest.mark.slow
 def test_paper_d1_settles_on_the_exact_transport_plant_with_the_history():
     """Issue 17's target: paper-d1, characteristics M = 200, control period 0.005, point sensors, T = 16:
     ||x(16)|| <= 0.03 ||x0|| with the history (measured 7.8e-6, asserted 1e-4); the grid delay state on the same
@@ -404,6 +406,7 @@ def test_paper_d2_settles_with_averaged_sensors_and_the_history():
     assert xn.max() > xn[0]                                          # the loop was not trivially small
 
 
+@pytest.mark.slow
 def test_steep_delay_settles_once_the_plant_resolves_its_delayed_source():
     """A steep draw of the paper's D1 family (tau'(1) ~ 50): along a characteristic the delayed time sweeps ~50
     plant steps per step near s = 1. Heun's two end points (the plant before issue 17) leave the history law at

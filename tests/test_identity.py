@@ -8,6 +8,7 @@ import json
 import time
 
 import numpy as np
+import pytest
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from recorder.mcapfile import read_run
@@ -42,6 +43,7 @@ def _stop_all(procs):
         finish(p, 20)
 
 
+@pytest.mark.slow
 def test_a_replay_or_a_second_plant_on_a_live_run_id_is_refused_and_changes_nothing(tmp_path):
     run = "live-a"
     # a recording to replay: any valid file of another run will do
@@ -67,6 +69,7 @@ def test_a_replay_or_a_second_plant_on_a_live_run_id_is_refused_and_changes_noth
     assert [s.seq for s in log.states()] == list(range(1201)) and log.summaries()["plant"].ok
 
 
+@pytest.mark.slow
 def test_a_second_recorder_refuses_a_live_run_and_an_existing_file_stays_byte_for_byte(tmp_path):
     run = "live-b"
     procs, eps, out = _live_run(tmp_path, run, T="5")
@@ -93,6 +96,7 @@ def test_a_second_recorder_refuses_a_live_run_and_an_existing_file_stays_byte_fo
     assert len(a.states()) == 1001 and len(b.states()) > 100              # joined late, recorded its own copy
 
 
+@pytest.mark.slow
 def test_an_end_of_run_from_another_plant_instance_ends_nothing(tmp_path):
     """A forged end/plant (valid, from another instance id) neither stops the controller nor enters the file."""
     run = "live-c"

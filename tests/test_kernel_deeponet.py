@@ -165,6 +165,7 @@ def test_noisy_samples_the_clean_law_refuses_are_answered_with_the_filter():
 
 
 @pytest.mark.parametrize("case", ["paper-d1", "paper-d2"])
+@pytest.mark.slow
 def test_on_the_faithful_plant_the_learned_law_settles_by_itself_and_the_guard_keeps_it(case):
     """Exact transport (M = 200), the outlet history as the delay state, point sensors and a 0.005 control period in
     D1, averaged sensors in D2 (training.plants.variant_scenario): ``deeponet`` alone ends within 2x the exact law's
@@ -191,6 +192,7 @@ def test_on_the_faithful_plant_the_learned_law_settles_by_itself_and_the_guard_k
     assert steps.get("deeponet", 0) >= 0.95 * sum(steps.values()), steps
 
 
+@pytest.mark.slow
 def test_the_guard_catches_a_failing_learned_law_on_the_history(tmp_path):
     """The shipped kernel DeepONet with its delay-dependent kernel scaled by 2 (a real checkpoint, deliberately
     wrong) diverges on the faithful plant in D2; under the guard, whose monitors read the history and whose fallback

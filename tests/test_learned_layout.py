@@ -63,6 +63,7 @@ def test_pack_is_the_documented_layout_and_unpack_inverts_it():
 
 @needs
 @pytest.mark.parametrize("name", OPERATORS)
+@pytest.mark.slow
 def test_runtimes_and_training_agree_on_the_shipped_checkpoint(name):
     import torch
 

@@ -36,6 +36,7 @@ def test_split_is_by_pair_and_stratified():
     assert sp == split_pairs(50, 10, seed=0) and sp != split_pairs(50, 10, seed=1)
 
 
+@pytest.mark.slow
 def test_operator_data_labels_are_the_exact_law(op_dir):
     from controller.backends.exact import ExactBackend
 
@@ -60,6 +61,7 @@ def test_operator_data_labels_are_the_exact_law(op_dir):
     assert np.array_equal(again.x, b.x) and np.array_equal(again.U, b.U)      # a pure function of (seed, step)
 
 
+@pytest.mark.slow
 def test_noisy_batches_keep_the_true_labels(op_dir):
     d = load_operator_data(op_dir)
     clean = BatchSampler(d, SamplerConfig(noisy_frac=0.0), seed=2).batch(5, 128)
@@ -70,6 +72,7 @@ def test_noisy_batches_keep_the_true_labels(op_dir):
 
 
 @pytest.mark.parametrize("kind", ["deeponet", "fno"])
+@pytest.mark.slow
 def test_tiny_training_lowers_the_error_and_resumes(kind, op_dir, tmp_path):
     from controller.learned import load_checkpoint
     from training.train_operator import train_operator
@@ -94,6 +97,7 @@ def test_tiny_training_lowers_the_error_and_resumes(kind, op_dir, tmp_path):
     assert [r["loss_value"] for r in res["meta"]["history"]] == pytest.approx([r["loss_value"] for r in h], rel=1e-5)
 
 
+@pytest.mark.slow
 def test_gain_operator_training_and_resume(gains_dir, tmp_path):
     from training.train import train
 
@@ -109,6 +113,7 @@ def test_gain_operator_training_and_resume(gains_dir, tmp_path):
     assert not (tmp_path / "b.safetensors.state.pt").exists()
 
 
+@pytest.mark.slow
 def test_evaluation_prints_the_targets(op_dir, tmp_path):
     from training.evaluate import evaluate
     from training.train_operator import train_operator
@@ -138,6 +143,7 @@ def test_evaluation_prints_the_targets(op_dir, tmp_path):
     json.dumps(res, default=float)
 
 
+@pytest.mark.slow
 def test_both_trainers_follow_the_one_schedule(op_dir, gains_dir, tmp_path):
     """The learning rate each trainer records is training.loop.lr of the step: cosine to 0 for the gain
     operator (epochs of ceil(samples / batch) steps), warm-up then cosine to min_lr_frac for the operators."""

@@ -36,6 +36,7 @@ def _check_run(r: dict, K: int) -> None:
     assert r["recording_complete"] and r["states_seqs_complete"] and r["lost_states"] == 0, r
 
 
+@pytest.mark.slow
 def test_plain_three_hosts_survive_a_replica_kill_and_a_cut_link(tmp_path):
     seconds, kill_at, cut_at, cut_s = 7.0, 1.0, 2.0, 2.0
     with topology.Topology() as net:
@@ -58,6 +59,7 @@ def test_plain_three_hosts_survive_a_replica_kill_and_a_cut_link(tmp_path):
     assert r["answered_outside_faults"] >= 0.9 * r["steps_outside_faults"], r
 
 
+@pytest.mark.slow
 def test_secure_three_hosts_run_over_tls_through_the_relays(tmp_path):
     seconds = 2.5
     with topology.Topology() as net:

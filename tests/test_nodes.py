@@ -114,6 +114,7 @@ def _state_pb(run, seq, n, **over):
     return pb.State(**d).SerializeToString()
 
 
+@pytest.mark.slow
 def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving(tmp_path):
     run = "ctl-a"
     p_ctl, p_me = ports(2)
@@ -182,6 +183,7 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
      "cannot create the directory of the recording /proc/no/such/dir/x.mcap"),
     (["plant", "--mode", "realtime", "--rate", "-5", "--wait-for", ""], "--rate must be a positive"),
 ])
+@pytest.mark.slow
 def test_nodes_refuse_bad_options_with_a_clear_message(args, message):
     import subprocess
     import sys
@@ -190,6 +192,7 @@ def test_nodes_refuse_bad_options_with_a_clear_message(args, message):
     assert r.returncode == 2 and message in r.stderr, (r.returncode, r.stderr)
 
 
+@pytest.mark.slow
 def test_lockstep_survives_a_controller_restart_and_still_equals_simulate(tmp_path):
     run = "ls-restart"
     p_c1, p_c2, p_plant = ports(3)

@@ -66,6 +66,7 @@ def local(tmp_path):
     return {"PIDE_LOCAL_PORT": str(port)}
 
 
+@pytest.mark.slow
 def test_three_terminals_by_hand_then_a_replay_of_the_recording(tmp_path, local):
     out = run_recipe("by-hand", tmp_path, local)
     assert [c for c, _ in out] == [0, 0, 0], "\n".join(o for _, o in out)
@@ -80,6 +81,7 @@ def test_three_terminals_by_hand_then_a_replay_of_the_recording(tmp_path, local)
     assert "3200/3200 answered; vs recorded U: 3200 compared, max |dU| = 0, rms = 0" in replay, replay
 
 
+@pytest.mark.slow
 def test_a_fleet_and_one_controller_for_all_its_runs(tmp_path, local):
     out = run_recipe("fleet", tmp_path, local)
     assert [c for c, _ in out] == [0, 0], "\n".join(o for _, o in out)

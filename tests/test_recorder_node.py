@@ -7,6 +7,7 @@ import signal
 import time
 
 import numpy as np
+import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from svc_util import ep, finish, peer, ports, spawn, wait_until
@@ -43,6 +44,7 @@ def _publish_states(bus, k0, k1, n=4):
                                                          rng.normal(size=n + 1), rng.normal(size=(n + 1, n + 1))))
 
 
+@pytest.mark.slow
 def test_recorder_counts_channels_times_and_metadata(tmp_path):
     run = "rec-a"
     (port,) = ports(1)
@@ -88,6 +90,7 @@ def test_recorder_counts_channels_times_and_metadata(tmp_path):
     assert rc["lost_total"] == 0 and rc["published"][keys.state(run)] == 50 and rc["recorded"][keys.state(run)] == 50
 
 
+@pytest.mark.slow
 def test_recorder_reports_lost_messages(tmp_path):
     """A node that claims one more state than the recorder saw shows up as lost = 1."""
     run = "rec-b"
@@ -106,6 +109,7 @@ def test_recorder_reports_lost_messages(tmp_path):
     assert rc["lost"][keys.state(run)] == 1 and rc["lost_total"] == 1 and rc["recorded"][keys.state(run)] == 10
 
 
+@pytest.mark.slow
 def test_recorder_finishes_the_file_on_sigterm(tmp_path):
     run = "rec-c"
     (port,) = ports(1)
@@ -124,6 +128,7 @@ def test_recorder_finishes_the_file_on_sigterm(tmp_path):
     assert [s.seq for s in log.states()] == list(range(20))
 
 
+@pytest.mark.slow
 def test_sigkilled_recorder_leaves_a_file_readable_to_its_last_chunk(tmp_path):
     run = "rec-d"
     (port,) = ports(1)

@@ -22,6 +22,7 @@ def recorded(tmp_path_factory):
     return json.loads(r.stdout)["mcap"]
 
 
+@pytest.mark.slow
 def test_replay_on_the_bus_is_answered_by_a_live_controller(recorded, tmp_path):
     (port,) = ports(1)
     ctl = spawn(["controller", "--run", "again", "--exit-on-end", "--listen", ep(port)], tmp_path / "ctl.log")
@@ -41,6 +42,7 @@ def test_replay_on_the_bus_is_answered_by_a_live_controller(recorded, tmp_path):
     assert out["vs_recorded"]["compared"] == out["answered"] and out["vs_recorded"]["max_abs_diff"] == 0.0
 
 
+@pytest.mark.slow
 def test_offline_replay_compares_a_backend_with_the_recorded_u(recorded):
     r = _pide("replay", recorded, "--offline", "--backend", "zero", "--json")
     assert r.returncode == 0, r.stderr
@@ -50,6 +52,7 @@ def test_offline_replay_compares_a_backend_with_the_recorded_u(recorded):
     assert out["recorded_backend"] == "exact"
 
 
+@pytest.mark.slow
 def test_replay_and_report_reject_missing_or_foreign_files(tmp_path):
     r = _pide("replay", str(tmp_path / "nope.mcap"), "--offline")
     assert r.returncode == 2 and "nope.mcap" in r.stderr

@@ -69,6 +69,7 @@ def test_json_is_strict_null_for_non_finite(extreme, capsys):
         {"a": [1.0, None, {"b": None}], "c": None}
 
 
+@pytest.mark.slow
 def test_plots_survive_1e308_and_say_what_was_clipped(extreme, tmp_path, capsys):
     out = tmp_path / "plots"
     code, _, err = _report(capsys, str(extreme), "--plot", str(out), "--json")
@@ -82,6 +83,7 @@ def test_plots_survive_1e308_and_say_what_was_clipped(extreme, tmp_path, capsys)
     assert wu == wx and hu > 1.4 * hx
 
 
+@pytest.mark.slow
 def test_plots_get_per_run_names_and_never_replace_a_plot(tmp_path, capsys):
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     msgs.record_run(a, "run-a", steps=STEPS)

@@ -8,6 +8,7 @@ import signal
 import time
 
 import numpy as np
+import pytest
 from svc_util import ep, peer, ports, spawn, wait_until
 
 from pide.scenario import load_scenario
@@ -19,6 +20,7 @@ from services.enums import NodeStatus
 from services.node import Node
 
 
+@pytest.mark.slow
 def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(tmp_path):
     run = "rob-a"
     p_rec, p_ctl, p_plant = ports(3)
@@ -70,6 +72,7 @@ def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(t
     assert seqs == list(range(len(seqs)))
 
 
+@pytest.mark.slow
 def test_lockstep_plant_ends_peer_lost_when_its_controller_dies_and_stays_away(tmp_path):
     run = "rob-b"
     p_ctl, p_plant = ports(2)

@@ -115,6 +115,7 @@ def _consumer_accepts_everything_in(path, run: str) -> dict:
     return counts
 
 
+@pytest.mark.slow
 def test_a_run_under_a_rogue_peer_ends_ok_equal_to_the_in_process_loop(tmp_path):
     run = "rogue-a"
     p_rec, p_ctl, p_plant = ports(3)
@@ -178,6 +179,7 @@ def one_session():
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                  HealthCheck.too_slow])
 @given(st.data())
+@pytest.mark.slow
 def test_any_message_through_the_recorder_reaches_the_file_only_if_a_consumer_accepts_it(tmp_path_factory,
                                                                                        one_session, data):
     """Property: generated protobuf messages of every type with extreme field values, pushed through the

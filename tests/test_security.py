@@ -126,6 +126,7 @@ def test_role_files_name_what_is_wrong(tmp_path, certs, other_ca):
     (["controller", "--connect", "tcp/127.0.0.1:7451"], "endpoint 'tcp/127.0.0.1:7451' is not allowed with --tls"),
     (["recorder", "--tls-role", "nobody"], "cannot read the certificate of role 'nobody'"),
 ])
+@pytest.mark.slow
 def test_nodes_refuse_plain_endpoints_and_missing_certificates_with_one_line(certs, tmp_path, args, message):
     extra = ["--out", str(tmp_path / "x.mcap")] if args[0] == "recorder" else []
     r = pide(*args, *extra, "--tls", str(certs))
@@ -161,6 +162,7 @@ def _plain_config(endpoint: str):
     return c
 
 
+@pytest.mark.slow
 def test_only_a_certificate_of_the_ca_gets_a_link(certs, other_ca):
     """tcp to the tls port, TLS without a client certificate, and a full config with another CA's certificates
     (same role name) get no link at all: nothing they put arrives, nothing of the node reaches them. The same
@@ -210,6 +212,7 @@ WRITES = {
 }
 
 
+@pytest.mark.slow
 def test_each_role_reaches_exactly_its_own_keys_and_liveliness(certs):
     """A receiver subscribed to pide/** gets, from a sender holding role R's certificate, the puts on R's keys
     only (for run ids of one and two chunks), and sees R's liveliness token under R's name only. Each put is
@@ -249,6 +252,7 @@ def test_each_role_reaches_exactly_its_own_keys_and_liveliness(certs):
     assert seen == expected
 
 
+@pytest.mark.slow
 def test_a_certificate_of_an_unknown_role_reads_and_writes_nothing(certs):
     """``mallory`` is signed by the CA but named in no policy subject: default deny both ways, so it does not
     even learn of the node's subscription (its publisher never matches) and receives none of the node's data."""
@@ -296,6 +300,7 @@ def test_only_the_plant_can_answer_a_meta_query(certs):
 
 
 # ------------------------------------------------------------------------------- pide up / bench
+@pytest.mark.slow
 def test_pide_up_secure_runs_the_whole_system_and_equals_simulate(tmp_path):
     from controller.backends import make_backend
     from controller.options import backend_options
@@ -319,6 +324,7 @@ def test_pide_up_secure_runs_the_whole_system_and_equals_simulate(tmp_path):
     assert f"bus                secure: mutual TLS + access control, certificates {certs}" in format_summary(s)
 
 
+@pytest.mark.slow
 def test_bench_latency_secure_measures_both_in_one_invocation():
     count = 30
     r = pide("bench", "latency", "--n", "8", "--count", str(count), "--secure", "--json", timeout=240)
@@ -430,6 +436,7 @@ def test_a_peer_certificate_of_the_set_expiring_first_is_the_one_named(tmp_path)
     assert security.expired_now(files, soon) is not None
 
 
+@pytest.mark.slow
 def test_a_link_closed_by_certificate_expiry_is_named_as_such(tmp_path):
     """Real sessions with certificates that expire a few seconds after the link is up: the link closes at the
     expiry (close_link_on_expiration), and expired_now names the expiry, not a lost peer."""

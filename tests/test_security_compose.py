@@ -69,6 +69,7 @@ def test_secure_profile_is_valid_and_binds_to_loopback():
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.slow
 def test_secure_compose_commands_run_against_the_secure_router_and_no_spoof_gets_through(tmp_path):
     svc = compose_services(COMPOSE)
     certs = tmp_path / "certs"
@@ -130,6 +131,7 @@ def _unguarded_client(certs, role: str, port: int):
     return zenoh.open(cfg)
 
 
+@pytest.mark.slow
 def test_the_secure_router_itself_enforces_the_policy(tmp_path):
     """What a role may not send is dropped by ``pide router --tls`` (as the zenohd config did), not only by the
     nodes: a receiver whose own session enforces nothing gets the controller's controls and the plant's end,

@@ -14,10 +14,13 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 from pide_testkit.probes import spoof_probe
 from services import security
 
 
+@pytest.mark.slow
 def test_spoofers_with_other_roles_certificates_change_nothing_in_a_secure_run(tmp_path):
     certs = tmp_path / "pki"
     security.generate(certs, ["viewer"])

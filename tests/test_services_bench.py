@@ -6,7 +6,10 @@ import json
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow
 def test_bench_latency_reports_loop_raw_and_ratio():
     count = 150
     r = subprocess.run([sys.executable, "-m", "pide_cli", "bench", "latency", "--n", "8", "--count", str(count),
@@ -29,6 +32,7 @@ def test_bench_latency_reports_loop_raw_and_ratio():
     assert off["state_bytes"] == row["state_bytes"] and out["compare_shm"] is True
 
 
+@pytest.mark.slow
 def test_bench_rejects_bad_sizes():
     r = subprocess.run([sys.executable, "-m", "pide_cli", "bench", "latency", "--n", "2", "--count", "20"],
                        capture_output=True, text=True, timeout=60)

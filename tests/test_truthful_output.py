@@ -32,6 +32,7 @@ def _pide(*argv: str, timeout: float = 120.0, env: dict | None = None, cwd: Path
                           env=e, cwd=cwd)
 
 
+@pytest.mark.slow
 def test_a_fleet_counts_its_fallbacks_in_the_summary_and_keeps_the_events_on_the_bus():
     """10 plants nobody serves: each falls back to U = 0 once. Not one line each on stderr, but a count in the
     JSON summary, and every event still on pide/lq/p<i>/event/plant."""
@@ -70,6 +71,7 @@ def test_pide_train_without_torch_names_the_extra_in_one_line(tmp_path):
     assert "--index-url https://download.pytorch.org/whl/cpu torch==2.13.0" in line
 
 
+@pytest.mark.slow
 def test_the_recorder_and_pide_up_say_one_message_count(tmp_path):
     p = _pide("up", "--T", "0.05", "--out", str(tmp_path), "--run", "cnt", "--json", timeout=120)
     assert p.returncode == 0, p.stderr
@@ -82,6 +84,7 @@ def test_the_recorder_and_pide_up_say_one_message_count(tmp_path):
             in log), log
 
 
+@pytest.mark.slow
 def test_ctrl_c_on_pide_up_is_stopped_not_failed(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "pide_cli", "up", "--T", "300", "--out", str(tmp_path),
                              "--run", "cc"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -109,6 +112,7 @@ def test_ctrl_c_on_pide_up_is_stopped_not_failed(tmp_path):
     (["up", "--mode", "fast"], "pide up: error: argument --mode: invalid choice: 'fast'"),
     (["simulat"], "pide: error: unknown command 'simulat'; did you mean 'simulate'?"),
 ])
+@pytest.mark.slow
 def test_an_option_mistake_prints_its_one_line_first_then_a_short_hint(argv, first):
     p = _pide(*argv, timeout=60)
     lines = p.stderr.strip().splitlines()
@@ -118,6 +122,7 @@ def test_an_option_mistake_prints_its_one_line_first_then_a_short_hint(argv, fir
 
 @pytest.mark.parametrize("flag", ["--answer-timeout", "--wait-timeout"])
 @pytest.mark.parametrize("value", ["nan", "inf", "-1"])
+@pytest.mark.slow
 def test_replay_refuses_a_timeout_that_is_not_a_finite_number_of_seconds(tmp_path, flag, value):
     p = _pide("replay", str(tmp_path / "absent.mcap"), flag, value, timeout=60)
     assert p.returncode == 2, p.stderr
@@ -140,6 +145,7 @@ def test_a_recursion_or_memory_error_at_the_command_boundary_is_one_line_exit_2(
     assert line.startswith(f"pide simulate: an input is {what} ({exc.__name__}; inputs: --scenario x.toml)")
 
 
+@pytest.mark.slow
 def test_a_scenario_nested_100000_deep_is_one_line_naming_it(tmp_path):
     deep = tmp_path / "deep.toml"
     deep.write_text("x = " + "[" * 100_000 + "]" * 100_000 + "\n")
@@ -167,6 +173,7 @@ def _processes_of_run(run: str) -> list:
     return found
 
 
+@pytest.mark.slow
 def test_pide_up_with_a_stale_node_log_starts_nothing_and_says_so_in_one_line(tmp_path):
     """Issue 25 item 6: a stale <run>.controller.log used to stop pide up (exit 2) after the recorder had started,
     and leave it running."""
@@ -194,6 +201,7 @@ def test_start_nodes_stops_the_nodes_it_started_when_a_later_one_cannot_start(tm
 
 
 @pytest.mark.parametrize("cmd", [["simulate"], ["plant", "--wait-for", ""], ["up"]])
+@pytest.mark.slow
 def test_a_scenario_that_is_not_utf8_is_one_line_naming_the_file(tmp_path, cmd):
     bad = tmp_path / "bad.toml"
     bad.write_bytes(b"\xff\xfe name = 1\n")

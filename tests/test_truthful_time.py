@@ -44,6 +44,7 @@ def test_the_budget_is_a_share_of_the_ticks_and_the_line_says_where_the_time_wen
 
 
 @pytest.mark.parametrize("bad", ["-1", "101", "nan"])
+@pytest.mark.slow
 def test_a_miss_budget_outside_0_to_100_is_refused_in_one_line(bad):
     for cmd in (["plant", "--mode", "realtime", "--wait-for", ""], ["fleet", "--plants", "1"]):
         p = _pide(*cmd, "--miss-budget", bad, timeout=60)
@@ -51,6 +52,7 @@ def test_a_miss_budget_outside_0_to_100_is_refused_in_one_line(bad):
         assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
+@pytest.mark.slow
 def test_a_realtime_plant_nobody_answers_ends_late_with_the_count_and_exit_1():
     (port,) = ports(1)
     base = ["plant", "--mode", "realtime", "--rate", "200", "--T", "0.5", "--wait-for", "", "--json",
@@ -68,6 +70,7 @@ def test_a_realtime_plant_nobody_answers_ends_late_with_the_count_and_exit_1():
     assert p.returncode == 0 and s["status"] == "ok" and s["deadline_misses"] == 100
 
 
+@pytest.mark.slow
 def test_a_slow_controller_that_answers_every_other_state_makes_the_run_late():
     run = "late-half"
     p_plant, = ports(1)
@@ -127,6 +130,7 @@ def test_a_lockstep_run_is_never_late():
     assert res.status is NodeStatus.OK and res.summary["deadline_misses"] == 0
 
 
+@pytest.mark.slow
 def test_a_fleet_nobody_serves_ends_late_and_counts_its_late_runs():
     p_fleet, = ports(1)
     fleet = FleetNode(peer(listen=[ep(p_fleet)]), fleet_scenarios(2, 0, T=0.25), "lf", rate_hz=200.0)
@@ -144,6 +148,7 @@ def test_a_fleet_nobody_serves_ends_late_and_counts_its_late_runs():
     assert first == {"no control received yet (seq 0): applying U = 0"}, first
 
 
+@pytest.mark.slow
 def test_pide_up_past_its_rate_ends_late_with_exit_1_and_the_count(tmp_path):
     """100 kHz (a 10 us period) is faster than any round trip between processes: every deadline is missed."""
     p = _pide("up", "--mode", "realtime", "--rate", "100000", "--T", "0.5", "--out", str(tmp_path), "--run", "lt",

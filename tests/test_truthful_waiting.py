@@ -11,6 +11,7 @@ import json
 import logging
 import threading
 
+import pytest
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from pide.scenario import load_scenario
@@ -35,6 +36,7 @@ def _plant(run, wait_timeout_s, caplog_name):
                      log=logging.getLogger(caplog_name))
 
 
+@pytest.mark.slow
 def test_a_plant_without_wait_timeout_waits_until_stopped_and_says_how(caplog):
     caplog.set_level(logging.INFO, logger="t-plant-wait")
     node = _plant("w-forever", None, "t-plant-wait")
@@ -76,6 +78,7 @@ def _stamp(line: str) -> dt.datetime:
     return dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
 
 
+@pytest.mark.slow
 def test_a_recorder_alone_says_within_5_s_what_it_waits_for(tmp_path):
     (port,) = ports(1)
     log = tmp_path / "rec.log"
@@ -94,6 +97,7 @@ def test_a_recorder_alone_says_within_5_s_what_it_waits_for(tmp_path):
     assert "start pide plant --run alone and pide controller --run alone" in hint and "waits until stopped" in hint
 
 
+@pytest.mark.slow
 def test_any_start_order_completes_and_a_second_controller_is_refused_before_and_during_the_run(tmp_path):
     """Controller first, then the plant, then (after the plant's waiting line) the recorder: the run completes.
     A second controller is refused in one line before any plant exists, and a third while the run goes, neither

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from recorder.mcapfile import read_run
 from services import keys
@@ -16,6 +17,7 @@ def _pide(*args, timeout=180):
     return subprocess.run([sys.executable, "-m", "pide_cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_up_lockstep_equals_simulate_and_loses_nothing(tmp_path):
     T, K = "0.5", 100  # control_period 0.005
     r = _pide("up", "--scenario", "paper-d2", "--T", T, "--shadow", "zero", "--out", str(tmp_path), "--run", "e2e",
@@ -70,6 +72,7 @@ def sim_norm(x):
     return float(np.sqrt((x**2) @ w))
 
 
+@pytest.mark.slow
 def test_up_rejects_bad_arguments_with_a_clear_error(tmp_path):
     r = _pide("up", "--backend", "nonesuch", "--out", str(tmp_path), timeout=60)
     assert r.returncode == 2 and "unknown backend 'nonesuch'" in r.stderr
@@ -77,6 +80,7 @@ def test_up_rejects_bad_arguments_with_a_clear_error(tmp_path):
     assert r.returncode == 2 and "invalid run id 'a b'" in r.stderr
 
 
+@pytest.mark.slow
 def test_up_shuts_everything_down_cleanly_on_sigterm(tmp_path):
     import signal
     import time
@@ -119,6 +123,7 @@ def test_lost_is_unknown_not_zero_when_a_producer_never_sent_its_summary(tmp_pat
     assert s2["lost"] == 0 and s2["lost_unknown_without"] == []
 
 
+@pytest.mark.slow
 def test_the_open_loop_ends_diverged_with_a_nonzero_exit_in_simulate_and_up(tmp_path):
     """U = 0 grows past the stated bound (1000 max(||x0||, 1)): status diverged, exit 1, said up front too."""
     r = _pide("simulate", "--backend", "zero", "--json")
@@ -135,6 +140,7 @@ def test_the_open_loop_ends_diverged_with_a_nonzero_exit_in_simulate_and_up(tmp_
     assert "run failed" in u.stderr
 
 
+@pytest.mark.slow
 def test_up_lockstep_with_the_outlet_history_equals_simulate_bit_for_bit(tmp_path):
     """The exact-transport plant publishes its outlet history; the controller applies the law on it over the bus:
     the recorded trajectory, the histories and U are the in-process loop's, bit for bit."""

@@ -115,6 +115,7 @@ def _healthy(port: int) -> bool | None:
     return subprocess.run(_health_grep(port), timeout=10).returncode == 0
 
 
+@pytest.mark.slow
 def test_compose_commands_run_as_local_processes_and_the_router_exits_with_the_run(tmp_path):
     svc = compose_services(COMPOSE)
     assert {"router", "plant", "controller", "recorder"} <= set(svc)
@@ -158,6 +159,7 @@ def test_compose_commands_run_as_local_processes_and_the_router_exits_with_the_r
     assert counts["lost_total"] == 0 and counts["published"][keys.state(run)] == K + 1
 
 
+@pytest.mark.slow
 def test_router_exits_1_when_a_node_of_the_run_goes_without_its_end_summary(tmp_path):
     """Tokens and summaries from a client session (the per-instance token layout alive/<node>/<instance>)."""
     (port,) = ports(1)
@@ -200,6 +202,7 @@ def _router_in_process(argv: list[str]) -> int:
             signal.signal(s, h)
 
 
+@pytest.mark.slow
 def test_router_gives_up_when_no_plant_appears_and_refuses_bad_options(capsys):
     (port,) = ports(1)
     t = time.monotonic()

@@ -111,6 +111,7 @@ def test_an_option_the_backend_does_not_take_is_refused(capsys):
     assert code == 2 and "--kernel-n does not apply to the zero backend" in err
 
 
+@pytest.mark.slow
 def test_up_with_a_learned_backend_on_another_grid_exits_2_once(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pide_cli", "up", "--backend", "gain-operator", "--n", "7",
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
@@ -129,6 +130,7 @@ def recording(tmp_path_factory):
 
 
 @pytest.mark.parametrize("cut", ["last byte", "half", "magic only"])
+@pytest.mark.slow
 def test_report_and_replay_read_what_a_truncated_file_holds(capsys, tmp_path, recording, cut):
     f = tmp_path / "t.mcap"
     f.write_bytes({"last byte": recording[:-1], "half": recording[: len(recording) // 2],
@@ -161,6 +163,7 @@ def test_report_on_an_empty_file_and_on_garbage_that_starts_with_the_magic(capsy
     assert code == 2 and "nothing to replay" in err
 
 
+@pytest.mark.slow
 def test_replay_on_the_bus_says_at_once_what_it_waits_for(tmp_path, recording):
     f = tmp_path / "m.mcap"
     f.write_bytes(recording)

@@ -142,6 +142,7 @@ def _check_shown(view_messages) -> int:
 
 
 @pytest.mark.parametrize("type_name", list(BASES))
+@pytest.mark.slow
 def test_any_message_reaches_the_file_or_a_value_error_and_the_view_survives_it(tmp_path, type_name):
     pytest.importorskip("foxglove")
     from recorder.foxglove.views import RunView
