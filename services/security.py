@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from pide.errors import PideError
 from services.enums import Role
 
 if TYPE_CHECKING:
@@ -74,7 +75,7 @@ MAX_TLS_FILE_BYTES = 64 * 1024
 _warned: set[str] = set()   # each loose-key warning once per process (a session's options are checked twice)
 
 
-class SecurityError(ValueError):
+class SecurityError(PideError, ValueError):
     """Bad secure-mode input (missing or wrong certificate, bad role, bad SAN); the message names it."""
 
 

@@ -52,6 +52,31 @@ def _modules() -> set[str]:
     return out
 
 
+def test_no_package_imports_the_test_kit():
+    """pide_testkit (what the tests and the benchmarks share) is not part of the service: no module of the
+    packages names it (the Docker image, which copies the packages only, leaves it out)."""
+    users = sorted(f.relative_to(ROOT).as_posix() for pkg in PACKAGES for f in (ROOT / pkg).rglob("*.py")
+                   if "pide_testkit" in f.read_text())
+    assert not users, users
+
+
+def test_no_benchmark_imports_a_test_file():
+    """The benchmarks share helpers with the tests through pide_testkit, never by importing tests/ modules."""
+    import ast
+
+    test_modules = {f.stem for f in (ROOT / "tests").glob("*.py")}
+    found = []
+    for f in sorted((ROOT / "benchmarks").glob("*.py")):
+        text = f.read_text()
+        for node in ast.walk(ast.parse(text)):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            found += [f"{f.name}: import {n}" for n in names if n.split(".")[0] in test_modules | {"tests"}]
+        if '"tests"' in text:
+            found.append(f"{f.name}: puts tests/ on sys.path")
+    assert not found, found
+
+
 def test_the_architecture_map_lists_every_module_and_nothing_that_is_gone():
     """docs/ARCHITECTURE.md is checked: a module added without its line there, or a line for a module that is
     gone, fails here."""
@@ -61,15 +86,14 @@ def test_the_architecture_map_lists_every_module_and_nothing_that_is_gone():
     listed = set(re.findall(r"^\| `([a-z_/]+(?:/[a-z_]+)*\.py)` \|", text, flags=re.M))
     modules = _modules()
     assert not sorted(modules - listed), f"modules missing from docs/ARCHITECTURE.md: {sorted(modules - listed)}"
-    assert not sorted(listed - modules), f"docs/ARCHITECTURE.md lists modules that do not exist: {sorted(listed - modules)}"
+    gone = sorted(listed - modules)
+    assert not gone, f"docs/ARCHITECTURE.md lists modules that do not exist: {gone}"
 
 
-#: the packages ``ruff check`` covers (its settings: [tool.ruff] in pyproject.toml)
-LINTED = ("plant_sim", "controller", "recorder", "services", "pide", "pide_cli", "training")
-
-
-def test_ruff_check_passes_on_the_service_packages():
-    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", *LINTED], cwd=ROOT,
+def test_ruff_check_passes_on_the_whole_repository():
+    """``ruff check .`` at the root: the packages, tests/, benchmarks/, deploy/ and .ci/ (the rules and what is
+    excluded: [tool.ruff] in pyproject.toml)."""
+    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "."], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
 

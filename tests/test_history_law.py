@@ -70,7 +70,7 @@ def test_closed_form_in_D1_with_f_zero(tau):
     c, f = Expression(f"{a}*(1-s)"), Expression("0*s*q", ("s", "q"))
     prof = DelayProfile.from_callable(Expression(tau))
     for yfun, exact in [(lambda t: 1.5 - 0.7 * t, True), (lambda t: np.cos(3 * t), False)]:
-        ref = -quad(lambda q: a * (1 - q) * yfun(-float(prof.tau(np.array([q]))[0]) + q), 0, 1,
+        ref = -quad(lambda q, yfun=yfun: a * (1 - q) * yfun(-float(prof.tau(np.array([q]))[0]) + q), 0, 1,
                     epsabs=1e-13, epsrel=1e-13, limit=400)[0]
         errs = []
         for dt in (0.02, 0.01, 0.005, 0.0025):
@@ -260,7 +260,7 @@ def test_plant_publishes_its_own_outlet_history(name):
     H = history_length(sc.problem.profile.tau_max, 1.0 / sc.plant_cells)
     assert hist_plant.history_length == H
     rng = np.random.default_rng(3)
-    for k in range(sc.steps):
+    for _ in range(sc.steps):
         oh, og = hist_plant.observe(), grid_plant.observe()
         assert oh.u.shape == (0, 0) and og.history is None
         h = oh.history
@@ -355,6 +355,7 @@ def test_scenario_delay_state_defaults_overrides_and_round_trip(tmp_path):
         load_scenario(path)
 
 
+@pytest.mark.slow
 def test_simulate_cli_takes_the_delay_state():
     cmd = [sys.executable, "-m", "pide_cli", "simulate", "--scenario", "paper-d1", "--scheme", "characteristics",
            "--T", "0.5", "--control-period", "0.005", "--json"]
@@ -384,6 +385,7 @@ def test_finite_time_convergence_with_the_history(name, T, bound):
     assert resid[-1] < bound, resid
 
 
+@pytest.mark.slow
 def test_paper_d1_settles_on_the_exact_transport_plant_with_the_history():
     """Issue 17's target: paper-d1, characteristics M = 200, control period 0.005, point sensors, T = 16:
     ||x(16)|| <= 0.03 ||x0|| with the history (measured 7.8e-6, asserted 1e-4); the grid delay state on the same
@@ -404,13 +406,14 @@ def test_paper_d2_settles_with_averaged_sensors_and_the_history():
     assert xn.max() > xn[0]                                          # the loop was not trivially small
 
 
+@pytest.mark.slow
 def test_steep_delay_settles_once_the_plant_resolves_its_delayed_source():
     """A steep draw of the paper's D1 family (tau'(1) ~ 50): along a characteristic the delayed time sweeps ~50
     plant steps per step near s = 1. Heun's two end points (the plant before issue 17) leave the history law at
     ~10 % of ||x0||; integrating the delayed source against the history settles the same loop."""
-    from conftest import make_scenario
-
     from plant_sim.characteristics import CharacteristicsPlant, DelayedSource
+
+    from conftest import make_scenario
 
     sc = make_scenario("3 + 0.9512307627899039*cos(7.326788435*arccos(s))", x0="3.0*cos(4.14*arccos(s - 0.3))",
                        T=16.0, scheme="characteristics", control_period=0.005, cells=200)

@@ -8,36 +8,19 @@ import signal
 import time
 
 import numpy as np
-from svc_util import ep, finish, peer, ports, spawn, wait_until
+import pytest
+from svc_util import ep, peer, ports, spawn, wait_until
 
+from pide.scenario import load_scenario
+from pide_testkit.probes import forgeries
 from plant_sim.node import PlantNode, PlantSettings
 from recorder.mcapfile import read_run
-from pide.scenario import load_scenario
 from services import keys, schema
-from services import pide_pb2 as pb
 from services.enums import NodeStatus
 from services.node import Node
-import stamped  # noqa: E402  (tests/ is on sys.path)
 
 
-def _forgeries(run: str) -> list[tuple[str, bytes]]:
-    """One-message stops and poisoned metadata that a plain (unauthenticated) bus lets anyone publish."""
-    bad_stats = pb.NodeSummary(schema_version=schema.SCHEMA_VERSION, run_id=run, node="plant", status="ok",
-                               stats_json="{").SerializeToString()
-    return [
-        (keys.end(run, "plant"), b"\x00garbage"),                                     # not a NodeSummary
-        (keys.end(run, "plant"), bad_stats),                                          # stats_json = "{"
-        (keys.end(run, "plant"), stamped.encode_summary("other-run", "plant", "ok", {})),  # another run
-        (keys.end(run, "plant"), stamped.encode_summary(run, "viewer", "ok", {})),     # not from the plant
-        (keys.end(run, "controller"), bad_stats),
-        (keys.meta(run), stamped.encode_meta(run, {"not": "a scenario"}, n=20, control_period=0.005, steps=10,
-                                            mode="lockstep")),
-        (keys.meta(run), pb.RunMeta(schema_version=schema.SCHEMA_VERSION, run_id=run, scenario_json="{",
-                                    n=20).SerializeToString()),
-        (keys.state(run), b"\xff" * 64),
-    ]
-
-
+@pytest.mark.slow
 def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(tmp_path):
     run = "rob-a"
     p_rec, p_ctl, p_plant = ports(3)
@@ -54,7 +37,7 @@ def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(t
         attacker.subscribe(keys.control(run), lambda smp: controls.append(schema.decode_control(
             smp.payload.to_bytes()).seq))
         wait_until(lambda: len(controls) > 50, 60, "the controller answering the plant")
-        for key, payload in _forgeries(run) * 3:
+        for key, payload in forgeries(run) * 3:
             attacker.put(key, payload)
         n_before = len(controls)
         time.sleep(0.5)
@@ -75,7 +58,8 @@ def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(t
     assert ctl.returncode == 1 and ctl_out["status"] == "peer_lost", ctl_out["reason"]
     ev = ctl_out["events"]
     # (the controller listens to end/plant only: 4 forged kinds x 3)
-    assert ev["rejected_end"]["count"] == 12 and ev["rejected_meta"]["count"] == 6 and ev["rejected_state"]["count"] == 3
+    assert ev["rejected_end"]["count"] == 12 and ev["rejected_meta"]["count"] == 6
+    assert ev["rejected_state"]["count"] == 3
     assert rec.returncode == 0
     log = read_run(tmp_path / "r.mcap")
     assert log.complete and "plant lost" in log.metadata["pide.recorder"]["reason"]
@@ -88,6 +72,7 @@ def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(t
     assert seqs == list(range(len(seqs)))
 
 
+@pytest.mark.slow
 def test_lockstep_plant_ends_peer_lost_when_its_controller_dies_and_stays_away(tmp_path):
     run = "rob-b"
     p_ctl, p_plant = ports(2)

@@ -16,17 +16,18 @@ import numpy as np
 import pytest
 import zenoh
 from svc_util import compose_services, finish, interpolate, ports, spawn, wait_until
-from test_security_spoof import SPOOF_U, Spoofer
 from test_up_compose import COMPOSE, NODES, local, router_command
 
-import stamped
 from controller.backends import make_backend
 from controller.options import backend_options
 from pide.scenario import load_scenario
+from pide_testkit.probes import SPOOF_U, Spoofer
 from plant_sim.closed_loop import simulate
 from recorder.mcapfile import read_run
 from services import keys, schema, security
 from services.session import SessionOptions, open_session
+
+import stamped
 
 SECURE = ("router-secure", "recorder-secure", "controller-secure", "plant-secure")
 
@@ -68,6 +69,7 @@ def test_secure_profile_is_valid_and_binds_to_loopback():
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.slow
 def test_secure_compose_commands_run_against_the_secure_router_and_no_spoof_gets_through(tmp_path):
     svc = compose_services(COMPOSE)
     certs = tmp_path / "certs"
@@ -129,6 +131,7 @@ def _unguarded_client(certs, role: str, port: int):
     return zenoh.open(cfg)
 
 
+@pytest.mark.slow
 def test_the_secure_router_itself_enforces_the_policy(tmp_path):
     """What a role may not send is dropped by ``pide router --tls`` (as the zenohd config did), not only by the
     nodes: a receiver whose own session enforces nothing gets the controller's controls and the plant's end,
