@@ -55,6 +55,7 @@ def test_the_message_limit_is_above_the_largest_valid_state():
     assert schema.MAX_PAYLOAD["State"] < MAX_MESSAGE_BYTES < 1 << 30
 
 
+@pytest.mark.slow
 def test_a_put_larger_than_any_valid_message_is_dropped_by_the_transport():
     """A 20 MB put (no valid message is above 8.9 MB), sent with blocking congestion control so that the sender's
     queue does not drop it first, never reaches the receiving node's callback (Zenoh's default limit of 1 GiB
@@ -105,6 +106,7 @@ def test_a_privileged_node_raises_a_hard_limit_of_1024():
 
 
 @pytest.mark.skipif(PRIVILEGED, reason="a privileged process lifts a hard limit of 1024 instead of warning")
+@pytest.mark.slow
 def test_a_listening_node_stuck_at_a_low_hard_limit_says_so_in_one_line(tmp_path):
     """Not silent: a node that cannot get past `ulimit -n 1024` says at start what idle connections can do to it."""
     r = subprocess.run([sys.executable, "-m", "pide_cli", "recorder", "--run", "w1", "--listen", "tcp/127.0.0.1:0",
@@ -132,6 +134,7 @@ def _listening(port: int) -> bool:
 
 
 @pytest.mark.parametrize("hard", ["inherited", "1024"])   # (7.8 s on the 2-vCPU VM: not marked slow)
+@pytest.mark.slow
 def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1024(tmp_path, hard):
     """`ulimit -n 1024`: recorder and controller listen on TLS ports, an outsider without a certificate holds 1100
     idle TCP connections to each, then the plant connects; the run (lockstep, 200 steps) completes and is recorded.

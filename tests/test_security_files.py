@@ -100,6 +100,7 @@ def test_the_certificate_is_checked_against_every_ca_of_the_bundle(tmp_path, our
         security.role_files(d, "plant", allow_ca_bundle=True, warn=lambda _m: None)
 
 
+@pytest.mark.slow
 def test_zenoh_trusts_every_ca_of_the_file_which_is_why_a_bundle_is_refused(tmp_path, ours, foreign):
     """Measured with real sessions: a node whose ca.pem also holds a foreign CA (accepted only as told) links with a
     peer holding only a foreign-CA certificate and receives its puts; the same node with a one-CA file does not."""
@@ -152,6 +153,7 @@ def test_zenoh_trusts_every_ca_of_the_file_which_is_why_a_bundle_is_refused(tmp_
 # ----------------------------------------------------------------------------------------- owners
 @pytest.mark.skipif(not ROOT, reason="needs root to give a file to another user")
 @pytest.mark.parametrize("target", ["ca.pem", "plant.pem", "plant.key", "."])
+@pytest.mark.slow
 def test_a_tls_file_or_directory_another_user_owns_is_refused_unless_allowed(tmp_path, ours, target):
     d = _copy(ours, tmp_path / "owned")
     os.chown(d / target, 4242, -1)
@@ -190,6 +192,7 @@ def test_a_ca_linked_into_a_directory_others_can_write_is_refused(tmp_path, ours
 
 # ----------------------------------------------------------------------------------------- what a file is
 @pytest.mark.parametrize("name", ["ca.pem", "plant.pem", "plant.key"])
+@pytest.mark.slow
 def test_a_tls_file_linked_to_dev_zero_is_refused_at_once(tmp_path, ours, name):
     d = _copy(ours, tmp_path / "zero")
     os.remove(d / name)
@@ -203,6 +206,7 @@ def test_a_tls_file_linked_to_dev_zero_is_refused_at_once(tmp_path, ours, name):
 
 
 @pytest.mark.parametrize("name", ["ca.pem", "plant.key"])
+@pytest.mark.slow
 def test_a_tls_file_that_is_a_fifo_is_refused_and_never_blocks(tmp_path, ours, name):
     d = _copy(ours, tmp_path / "fifo")
     os.remove(d / name)

@@ -28,6 +28,7 @@ def recorder(certs, tmp_path, *extra, timeout=60):
     return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_foxglove_with_tls_is_refused_in_one_line(certs, tmp_path):
     r = recorder(certs, tmp_path, "--foxglove", "0")
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
@@ -37,12 +38,14 @@ def test_foxglove_with_tls_is_refused_in_one_line(certs, tmp_path):
 
 
 @pytest.mark.parametrize("host", ["0.0.0.0", "192.0.2.1", "::"])
+@pytest.mark.slow
 def test_the_insecure_view_must_bind_to_loopback(certs, tmp_path, host):
     r = recorder(certs, tmp_path, "--foxglove", "0", "--foxglove-insecure-view", "--foxglove-host", host)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "must bind to loopback" in lines[0], r.stderr
 
 
+@pytest.mark.slow
 def test_the_insecure_view_on_loopback_starts_with_one_warning_line(certs, tmp_path):
     r = recorder(certs, tmp_path, "--foxglove", "0", "--foxglove-insecure-view", "--max-duration", "1")
     assert r.returncode == 0, r.stderr
@@ -61,6 +64,7 @@ def test_the_sdk_server_takes_no_token_or_client_certificate():
     assert {"tls_cert", "tls_key"} <= params
 
 
+@pytest.mark.slow
 def test_pide_up_secure_with_foxglove_is_refused_before_any_node_starts(tmp_path):
     """`pide up --secure --foxglove`: one line, exit 2, and nothing started (no certificates, no node log, no MCAP);
     `--foxglove-insecure-view` without `--foxglove` is a mistake too."""

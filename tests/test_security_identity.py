@@ -12,6 +12,7 @@ import json
 import threading
 import time
 
+import pytest
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from pide.scenario import load_scenario
@@ -23,6 +24,7 @@ from tests import stamped
 FORGED = "f0rged0instance"
 
 
+@pytest.mark.slow
 def test_a_runmeta_whose_plant_holds_no_token_is_not_the_runs(tmp_path):
     run = "ident7"
     p_rec, p_ctl, p_plant, p_forger = ports(4)

@@ -78,6 +78,7 @@ def test_every_input_read_whole_is_a_bounded_regular_file(tmp_path, kind):
 
 
 @pytest.mark.parametrize("kind", ["fifo", "dev-zero"])
+@pytest.mark.slow
 def test_a_scenario_that_is_a_fifo_or_dev_zero_is_one_line_and_never_blocks(tmp_path, kind):
     p = tmp_path / "s.toml"
     if kind == "fifo":
