@@ -77,16 +77,17 @@ class Gains:
 
 def _composite_gauss(breaks: np.ndarray, max_width: float) -> tuple[np.ndarray, np.ndarray]:
     """Nodes and weights of 2-point Gauss on sub-intervals of ``breaks`` no wider than ``max_width``."""
-    nodes, weights = [], []
-    for a, b in zip(breaks[:-1], breaks[1:], strict=True):
-        if b <= a:
-            continue
-        ns = max(1, int(np.ceil((b - a) / max_width - 1e-12)))
-        w = (b - a) / ns
-        left = a + w * np.arange(ns)
-        nodes.append((left[:, None] + w * _GL_X[None, :]).ravel())
-        weights.append(np.full(2 * ns, 0.5 * w))
-    return np.concatenate(nodes), np.concatenate(weights)
+    a, b = breaks[:-1], breaks[1:]
+    keep = b > a
+    a, b = a[keep], b[keep]
+    ns = np.maximum(1, np.ceil((b - a) / max_width - 1e-12).astype(np.intp))
+    w = (b - a) / ns
+    # sub-interval k of interval i starts at a_i + w_i k (the same operations as one interval at a time)
+    owner = np.repeat(np.arange(a.size), ns)
+    k = np.arange(owner.size) - np.repeat(np.cumsum(ns) - ns, ns)
+    left = a[owner] + w[owner] * k
+    nodes = (left[:, None] + w[owner][:, None] * _GL_X[None, :]).ravel()
+    return nodes, np.repeat(0.5 * w[owner], 2)
 
 
 def hat_stencil(n: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
