@@ -142,6 +142,9 @@ def test_a_run_under_a_rogue_peer_ends_ok_equal_to_the_in_process_loop(tmp_path)
 
     try:
         wait_until(lambda: "mode=lockstep" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")
+        # the rogue's links to the three nodes are up (its connects are retried while a node starts listening):
+        # else a fast lockstep run can end before anything it sends reaches the recorder
+        wait_until(lambda: len(list(rogue.info.peers_zid())) >= 3, 30, "the rogue linked to the three nodes")
         th = threading.Thread(target=attack, daemon=True)
         th.start()
         assert finish(plant, 90) == 0, (tmp_path / "plant.log").read_text()[-2000:]
@@ -161,7 +164,7 @@ def test_a_run_under_a_rogue_peer_ends_ok_equal_to_the_in_process_loop(tmp_path)
     counts = _consumer_accepts_everything_in(out, run)
     assert counts["state"] == 801 and counts["control"] == 800
     rc = json.loads(read_run(out).metadata["pide.recorder"]["counts"])
-    assert rc["rejected"] > 0 and rc["lost_total"] == 0
+    assert rc["rejected"] > 0 and rc["lost_total"] == 0, (rc, sent[0])
     # nothing the rogue sent was applied: the trajectory is the in-process loop's, bit for bit
     sc = load_scenario("paper-d2", T=float(T))
     sim = simulate(sc, make_backend("exact", **backend_options("exact", sc)))
