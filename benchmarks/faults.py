@@ -70,6 +70,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
+from pide_testkit.bus import wait_until  # noqa: E402  (the one poll-until-a-condition helper)
 from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process  # noqa: E402
 
 #: nodes of a run and the verbs that start them
@@ -87,17 +88,6 @@ def spawn(args: list[str], log: Path) -> subprocess.Popen:
     p = subprocess.Popen([*NODE_COMMAND, *args], stdout=fh, stderr=subprocess.STDOUT, env=single_threaded_env())
     fh.close()
     return p
-
-
-def wait_until(pred, timeout: float, what: str, step: float = 0.02):
-    """Poll ``pred()`` until truthy, at most ``timeout`` s; raise RuntimeError naming ``what``."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    raise RuntimeError(f"timed out after {timeout} s waiting for {what}")
 
 
 def last_json(log: Path) -> dict:
