@@ -361,7 +361,8 @@ def make_config(opts: SessionOptions):
             and "open-files" not in _warned:
         _warned.add("open-files")
         print(f"pide: warning: this process may open only {files} files (hard limit, not raised: no "
-              f"CAP_SYS_RESOURCE); idle connections to its listening port can use them up and cut the node off "
+              f"CAP_SYS_RESOURCE); connections that stall their handshake on its listening port can use them up and "
+              f"cut the node off "
               f"(raise it: ulimit -Hn, LimitNOFILE=, docker --ulimit nofile=; docs/SECURITY.md)", file=sys.stderr)
     cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
     cfg.insert_json5("mode", json.dumps(opts.mode))
@@ -386,9 +387,19 @@ def make_config(opts: SessionOptions):
 
 def open_session(opts: SessionOptions):
     """Open and return a ``zenoh.Session`` configured by ``opts`` (as given: no local meeting point)."""
+    return _open(make_config(opts))
+
+
+def _open(config):
+    """``zenoh.open(config)``, then keep idle connections to its new listening sockets out of Zenoh's accept loop."""
     import zenoh
 
-    return zenoh.open(make_config(opts))
+    from services.listen_guard import defer_idle_accepts, listening_snapshot
+
+    before = listening_snapshot()
+    session = zenoh.open(config)
+    defer_idle_accepts(before)
+    return session
 
 
 def _zenoh_reason(exc: Exception) -> str:
@@ -437,12 +448,12 @@ def open_node_session(opts: SessionOptions):
         if not _busy(hub):
             first = replace(opts, listen=[hub], discovery=Discovery.HUB)
             try:
-                return zenoh.open(make_config(first)), first
+                return _open(make_config(first)), first
             except zenoh.ZError:
                 pass    # taken between the check and the bind: join the one who took it
         member = replace(opts, listen=[f"{proto}/127.0.0.1:0"], connect=[hub], discovery=Discovery.MEMBER)
         try:
-            return zenoh.open(make_config(member)), member
+            return _open(make_config(member)), member
         except zenoh.ZError as exc:
             raise InputError(f"cannot join the local meeting point {hub}: {_zenoh_reason(exc)}") from None
     for ep in opts.listen:
@@ -450,7 +461,7 @@ def open_node_session(opts: SessionOptions):
             raise InputError(f"cannot listen on {ep}: the address is already in use (another node or program "
                              f"listens there; pick another --listen port)")
     try:
-        return zenoh.open(make_config(opts)), opts
+        return _open(make_config(opts)), opts
     except zenoh.ZError as exc:
         eps = ", ".join(opts.listen + opts.connect) or "no endpoints"
         raise InputError(f"cannot open the Zenoh session ({eps}): {_zenoh_reason(exc)}") from None

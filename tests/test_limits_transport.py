@@ -8,7 +8,9 @@ are held against its nodes at ``ulimit -n 1024``.
 
 from __future__ import annotations
 
+import ctypes
 import json
+import os
 import resource
 import socket
 import subprocess
@@ -20,7 +22,7 @@ import zenoh
 from svc_util import ports, wait_until
 
 from services import schema, security
-from services.session import MAX_MESSAGE_BYTES, TRANSPORT_LIMITS, SessionOptions, make_config
+from services.session import MAX_MESSAGE_BYTES, TRANSPORT_LIMITS, SessionOptions, make_config, open_session
 
 
 def _may_raise_hard_limit() -> bool:
@@ -31,6 +33,27 @@ def _may_raise_hard_limit() -> bool:
 
 
 PRIVILEGED = _may_raise_hard_limit()
+
+
+def _stuck_at_1024() -> None:
+    """``preexec_fn``: ``ulimit -n 1024`` that the process cannot lift, also when the tests run as root.
+
+    Root keeps ``CAP_SYS_RESOURCE`` through ``exec`` only if it is in the bounding set: it is dropped there first
+    (``prctl(PR_CAPBSET_DROP, CAP_SYS_RESOURCE)``), as a container or an unprivileged user would have it.
+    """
+    if os.geteuid() == 0:
+        ctypes.CDLL(None, use_errno=True).prctl(24, 24, 0, 0, 0)   # PR_CAPBSET_DROP, CAP_SYS_RESOURCE
+    resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 1024))
+
+
+def _pinned_at_1024() -> bool:
+    """Whether :func:`_stuck_at_1024` holds here (a process started with it cannot raise its hard limit)."""
+    code = "import resource as r; r.setrlimit(r.RLIMIT_NOFILE, (4096, 4096))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=30,
+                          preexec_fn=_stuck_at_1024).returncode != 0
+
+
+PINNED = _pinned_at_1024()
 
 
 @pytest.mark.parametrize("opts", [
@@ -105,13 +128,13 @@ def test_a_privileged_node_raises_a_hard_limit_of_1024():
     assert _limits_of((1024, 1024)) == (65536, 65536)
 
 
-@pytest.mark.skipif(PRIVILEGED, reason="a privileged process lifts a hard limit of 1024 instead of warning")
+@pytest.mark.skipif(not PINNED, reason="this process cannot start a child pinned at a hard limit of 1024")
 @pytest.mark.slow
 def test_a_listening_node_stuck_at_a_low_hard_limit_says_so_in_one_line(tmp_path):
     """Not silent: a node that cannot get past `ulimit -n 1024` says at start what idle connections can do to it."""
     r = subprocess.run([sys.executable, "-m", "pide_cli", "recorder", "--run", "w1", "--listen", "tcp/127.0.0.1:0",
                         "--out", str(tmp_path / "w1.mcap"), "--max-duration", "0.5"], capture_output=True, text=True,
-                       timeout=60, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 1024)))
+                       timeout=60, preexec_fn=_stuck_at_1024)
     assert r.returncode == 0, r.stderr
     warned = [ln for ln in r.stderr.splitlines() if "may open only 1024 files" in ln]
     assert len(warned) == 1 and "docs/SECURITY.md" in warned[0]
@@ -120,9 +143,9 @@ def test_a_listening_node_stuck_at_a_low_hard_limit_says_so_in_one_line(tmp_path
 # ----------------------------------------------------------------------------- 1100 idle connections, a secure run
 
 def _node(args, limits):
+    pin = _stuck_at_1024 if limits == "pinned" else (lambda: resource.setrlimit(resource.RLIMIT_NOFILE, limits))
     return subprocess.Popen([sys.executable, "-m", "pide_cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NOFILE, limits))
+                            stderr=subprocess.PIPE, text=True, preexec_fn=pin)
 
 
 def _listening(port: int) -> bool:
@@ -133,26 +156,26 @@ def _listening(port: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("hard", ["inherited", "1024"])   # (7.8 s on the 2-vCPU VM: not marked slow)
+@pytest.mark.parametrize("hard", ["inherited", "1024"])   # (8–25 s on the 2-vCPU VM)
 @pytest.mark.slow
 def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1024(tmp_path, hard):
     """`ulimit -n 1024`: recorder and controller listen on TLS ports, an outsider without a certificate holds 1100
     idle TCP connections to each, then the plant connects; the run (lockstep, 200 steps) completes and is recorded.
 
     ``inherited``: soft limit 1024 under the system's hard limit (raised to it before the session opens).
-    ``1024``: soft = hard = 1024 (`ulimit -n 1024`, as the probe of issue 25): only a node allowed to raise its
-    hard limit gets past it; elsewhere the case is skipped (docs/SECURITY.md: what is left).
+    ``1024``: soft = hard = 1024 and no ``CAP_SYS_RESOURCE`` (`ulimit -n 1024` as an unprivileged user, the probe
+    of issue 25): the limit stays, and the connections that never speak are kept out of Zenoh's accept loop by
+    ``services.listen_guard``. (Without it the nodes' 1024 descriptors fill and the plant times out.)
     """
-    if hard == "1024" and not PRIVILEGED:
-        pytest.skip("no CAP_SYS_RESOURCE: a hard limit of 1024 cannot be raised, and 1100 idle connections then "
-                    "exhaust it (docs/SECURITY.md)")
+    if hard == "1024" and not PINNED:
+        pytest.skip("this process cannot start a child pinned at a hard limit of 1024")
     certs = tmp_path / "pki"
     security.generate(certs, days=2)
     run, out = "idle1", tmp_path / "idle1.mcap"
     p_rec, p_ctl, p_plant = ports(3)
     tls = lambda p: f"tls/127.0.0.1:{p}"  # noqa: E731
     own = resource.getrlimit(resource.RLIMIT_NOFILE)
-    limits = (1024, 1024) if hard == "1024" else (1024, own[1])
+    limits = "pinned" if hard == "1024" else (1024, own[1])
     resource.setrlimit(resource.RLIMIT_NOFILE, (max(own[0], min(own[1], 8192)), own[1]))
     if resource.getrlimit(resource.RLIMIT_NOFILE)[0] < 2400:
         pytest.skip("this test process cannot hold 2200 connections")
@@ -174,7 +197,9 @@ def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1
         assert plant.returncode == 0, err_p[-2000:]
         for p in procs[:2]:
             p.wait(timeout=60)
-            assert p.returncode == 0, p.stderr.read()[-2000:]
+            err = p.stderr.read()
+            assert p.returncode == 0, err[-2000:]
+            assert (hard == "1024") == ("may open only 1024 files" in err), err[-2000:]
     finally:
         for s in held:
             s.close()
@@ -187,3 +212,41 @@ def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1
     log = read_run(out)
     assert len(held) == 2200
     assert len(log.states()) == 201, len(log.states())
+
+
+# ----------------------------------------------------------------------------- connections that never speak
+
+def _socket_descriptors() -> int:
+    """How many of this process's descriptors are sockets (read from /proc, independently of the guard)."""
+    count = 0
+    for name in os.listdir("/proc/self/fd"):
+        try:
+            count += os.readlink(f"/proc/self/fd/{name}").startswith("socket:")
+        except OSError:
+            pass
+    return count
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc")
+def test_connections_that_never_speak_cost_a_node_no_descriptor():
+    """40 TCP connections that send nothing, then a real peer: the peer's link is accepted (Zenoh accepts in
+    arrival order, so without the guard the 40 would have been accepted before it), and the node holds no
+    descriptor for any of the 40 (only this process's own 40 client ends are counted)."""
+    (port,) = ports(1)
+    node = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{port}"]))
+    idle: list[socket.socket] = []
+    peer = None
+    try:
+        base = _socket_descriptors()
+        idle = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(40)]
+        peer = open_session(SessionOptions(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"]))
+        wait_until(lambda: list(node.info.peers_zid()), 10, "the real peer's link")
+        grown = _socket_descriptors() - base
+    finally:
+        for s in idle:
+            s.close()
+        if peer is not None:
+            peer.close()
+        node.close()
+    # 40 client ends + the peer's own listener, its link and the node's end of it; without the guard also 40 more
+    assert 40 <= grown <= 50, grown
