@@ -75,6 +75,8 @@ def model_kind(name: str) -> str:
     return BACKEND_MODELS.get(name, name)
 #: largest header accepted (the shipped ones are ~100 kB: the history is in it)
 _MAX_HEADER = 64 << 20
+#: largest checkpoint or ONNX export read [bytes] (the shipped ones are under 3 MB)
+MAX_CHECKPOINT_BYTES = 256 << 20
 
 
 class CheckpointError(PideError, ValueError):
@@ -177,6 +179,23 @@ def _json_default(v):
     raise TypeError(f"not JSON-serialisable: {type(v).__name__}")
 
 
+def read_checkpoint_bytes(path: Path, what: str) -> bytes:
+    """The bytes of a checkpoint file, read as a regular file of at most :data:`MAX_CHECKPOINT_BYTES`.
+
+    Raises
+    ------
+    CheckpointError
+        One line: a directory, FIFO or device, a file over the limit, or an unreadable one.
+    """
+    from pide.errors import InputError
+    from pide.paths import read_input
+
+    try:
+        return read_input(path, what, MAX_CHECKPOINT_BYTES, limit_name="MAX_CHECKPOINT_BYTES")
+    except InputError as exc:
+        raise CheckpointError(str(exc)) from None
+
+
 def read_header(data: bytes, where: str) -> dict:
     """The JSON header of safetensors bytes (tensor index and ``__metadata__``); CheckpointError if malformed."""
     if len(data) < 8:
@@ -232,14 +251,14 @@ def load_checkpoint(path, kind: str | None = None) -> Checkpoint:
         path = DEFAULT_CHECKPOINTS[kind]
     path = Path(path)
     where = str(path)
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"checkpoint {where} does not exist"
                               + (f" (train one with `pide train --model {TRAIN_MODEL[model_kind_]}`)"
                                  if model_kind_ in TRAIN_MODEL else ""))
     if path.suffix == ".pt":
         raise CheckpointError(f"{where}: pickled torch checkpoints are not loaded (they can run code); "
                               f"use a .safetensors checkpoint (format {FORMAT!r})")
-    data = path.read_bytes()
+    data = read_checkpoint_bytes(path, "checkpoint")
     header = read_header(data, where)
     meta_text = (header.get("__metadata__") or {}).get(METADATA_KEY)
     if not isinstance(meta_text, str):

@@ -560,6 +560,12 @@ class RunLog:
 MAGIC = b"\x89MCAP0\r\n"
 #: a footer record: opcode, length, summary_start, summary_offset_start, summary_crc
 _FOOTER_BYTES = 1 + 8 + 8 + 8 + 4
+#: largest recording :func:`read_run` reads [bytes] (it holds every message in memory; a 16-time-unit run at
+#: n = 200 is about 1 GB)
+MAX_RECORDING_BYTES = 4 << 30
+#: largest record, and largest chunk once decompressed, that is read [bytes]: the writer's chunks are 512 KiB and
+#: the largest valid message (a State at the largest grid) 8.9 MB, so a bigger claim is damage, never allocated
+MAX_RECORD_BYTES = 64 << 20
 
 
 def _short(exc: BaseException) -> str:
@@ -616,7 +622,7 @@ def _summary(f, size: int) -> tuple[Summary | None, str]:
             return None, "the summary section is damaged (CRC mismatch)"
     f.seek(start)
     summary = Summary()
-    for rec in StreamReader(f, skip_magic=True).records:
+    for rec in StreamReader(f, skip_magic=True, record_size_limit=MAX_RECORD_BYTES).records:
         if isinstance(rec, Schema):
             summary.schemas[rec.id] = rec
         elif isinstance(rec, Channel):
@@ -630,10 +636,44 @@ def _summary(f, size: int) -> tuple[Summary | None, str]:
     return summary, ""
 
 
+def _chunk_records(chunk: Chunk) -> list:
+    """The records of one chunk, decompressed within :data:`MAX_RECORD_BYTES` and CRC-checked (raises on damage).
+
+    The size a chunk claims, and the content size its zstd frame claims, are checked before anything is
+    allocated, so a small file cannot make the reader reserve gigabytes.
+    """
+    if chunk.uncompressed_size > MAX_RECORD_BYTES:
+        raise ValueError(f"the chunk claims {chunk.uncompressed_size:,} bytes uncompressed, over "
+                         f"MAX_RECORD_BYTES = {MAX_RECORD_BYTES:,}")
+    if chunk.compression == "zstd":
+        import zstandard
+
+        framed = zstandard.frame_content_size(chunk.data)
+        if framed > chunk.uncompressed_size:   # (-1: the frame does not say)
+            raise ValueError(f"the chunk's zstd frame claims {framed:,} bytes, its record "
+                             f"{chunk.uncompressed_size:,}")
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=chunk.uncompressed_size + 1)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unknown chunk compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size:
+        raise ValueError(f"the chunk holds {len(data):,} bytes uncompressed, its record says "
+                         f"{chunk.uncompressed_size:,}")
+    plain = Chunk(compression="", data=data, message_start_time=chunk.message_start_time,
+                  message_end_time=chunk.message_end_time, uncompressed_crc=chunk.uncompressed_crc,
+                  uncompressed_size=chunk.uncompressed_size)
+    return breakup_chunk(plain, validate_crc=True)
+
+
 def _one_record(f, offset: int):
     """The record at ``offset`` (read with the stream reader)."""
     f.seek(offset)
-    return next(StreamReader(f, skip_magic=True).records)
+    return next(StreamReader(f, skip_magic=True, record_size_limit=MAX_RECORD_BYTES).records)
 
 
 def _index_message_count(f, ci: ChunkIndex) -> int | None:
@@ -659,7 +699,7 @@ def _read_chunk_at(f, ci: ChunkIndex) -> list:
     chunk = Chunk.read(ReadDataStream(io.BytesIO(f.read(ci.chunk_length - 9))))
     if chunk.compression != ci.compression or len(chunk.data) != ci.compressed_size:
         raise ValueError("the chunk's compression or size does not match its chunk index")
-    return breakup_chunk(chunk, validate_crc=True)
+    return _chunk_records(chunk)
 
 
 def _read_indexed(f, summary: Summary, log: RunLog) -> None:
@@ -707,13 +747,13 @@ def _read_streaming(f, log: RunLog, why: str) -> None:
     damaged: list[list] = []
     offset = len(MAGIC)
     try:
-        reader = StreamReader(f, emit_chunks=True, validate_crcs=False)
+        reader = StreamReader(f, emit_chunks=True, validate_crcs=False, record_size_limit=MAX_RECORD_BYTES)
         for rec in reader.records:
             if isinstance(rec, Chunk):
                 n_chunks += 1
                 last_damaged = None
                 try:
-                    records = breakup_chunk(rec, validate_crc=True)
+                    records = _chunk_records(rec)
                 except Exception as exc:  # noqa: BLE001
                     last_damaged = [n_chunks - 1, offset, None, 0, None, None, _short(exc)]
                     damaged.append(last_damaged)
@@ -787,6 +827,9 @@ def read_run(path: str | Path) -> RunLog:
         if head != MAGIC:
             raise InputError(f"{path}: not an MCAP file (its first bytes are {head!r}, not the MCAP magic)")
         size = os.fstat(f.fileno()).st_size
+        if size > MAX_RECORDING_BYTES:
+            raise InputError(f"{path}: {size:,} bytes; the limit is {MAX_RECORDING_BYTES:,} "
+                             f"(MAX_RECORDING_BYTES): not read")
         try:
             summary, why = _summary(f, size)
         except Exception as exc:  # noqa: BLE001 - a summary that does not parse: stream instead

@@ -4,6 +4,8 @@ flipped in one chunk, read back through the summary's chunk indexes (and by stre
 from __future__ import annotations
 
 import io
+import struct
+import time
 from pathlib import Path
 
 import msg_util as msgs
@@ -127,3 +129,47 @@ def test_the_file_written_by_the_recorder_reads_whole_through_its_index(recordin
     log = read_run(p)
     assert log.complete and log.indexed and log.error == "" and log.damaged_chunks == []
     assert [(r.topic, r.sequence) for r in log.records] == [m for _, g in chunks for m in g]
+
+
+def _chunk_record(data: bytes, claimed: int, compression: str = "zstd") -> bytes:
+    body = (struct.pack("<QQQI", 0, 0, claimed, 0) + struct.pack("<I", len(compression)) + compression.encode()
+            + struct.pack("<Q", len(data)) + data)
+    return bytes([0x06]) + struct.pack("<Q", len(body)) + body
+
+
+@pytest.mark.parametrize("claim", ["true", "understated"])
+def test_a_decompression_bomb_chunk_is_damage_and_is_never_inflated(recording, tmp_path, claim):
+    """A chunk of 200 MB of zeros, zstd-compressed to a few kB, put in the place of the third chunk: refused by
+    the size it claims (or, claiming 1 kB, by the size its zstd frame claims) before anything is allocated; the
+    other chunks are read (the file's offsets moved, so it is streamed; the first chunk defines the channels)."""
+    import zstandard
+
+    data, chunks = recording
+    ci0 = chunks[2][0]
+    bomb = zstandard.ZstdCompressor(write_content_size=True).compress(bytes(200 << 20))
+    rec = _chunk_record(bomb, 200 << 20 if claim == "true" else 1000)
+    p = tmp_path / "bomb.mcap"
+    p.write_bytes(data[:ci0.chunk_start_offset] + rec + data[ci0.chunk_start_offset + ci0.chunk_length:])
+    t0 = time.perf_counter()
+    log = read_run(p)
+    assert time.perf_counter() - t0 < 3.0
+    assert len(log.damaged_chunks) == 1 and log.damaged_chunks[0].index == 2
+    why = log.damaged_chunks[0].error
+    assert ("MAX_RECORD_BYTES" if claim == "true" else "zstd frame claims 209,715,200 bytes") in why, why
+    want = {key for i, (_, group) in enumerate(chunks) if i != 2 for key in group}
+    got = {(r.topic, r.sequence) for r in log.records}
+    assert want <= got and not (got - want), (len(want), len(got))
+
+
+def test_a_recording_over_the_size_limit_is_refused_in_one_line(tmp_path):
+    """A (sparse) file of MAX_RECORDING_BYTES + 1 bytes that starts like an MCAP file: refused by its size."""
+    from pide.errors import InputError
+    from recorder.mcapfile import MAGIC, MAX_RECORDING_BYTES
+
+    p = tmp_path / "huge.mcap"
+    with open(p, "wb") as f:
+        f.write(MAGIC)
+        f.truncate(MAX_RECORDING_BYTES + 1)
+    with pytest.raises(InputError) as exc:
+        read_run(p)
+    assert "MAX_RECORDING_BYTES" in str(exc.value) and "\n" not in str(exc.value)

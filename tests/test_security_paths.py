@@ -89,3 +89,33 @@ def test_a_scenario_that_is_a_fifo_or_dev_zero_is_one_line_and_never_blocks(tmp_
     line = _one_line(pide("simulate", "--scenario", str(p), timeout=20))
     assert ("is a FIFO" if kind == "fifo" else "is a character device") in line
     assert time.perf_counter() - t0 < 15.0
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero", "too large"])
+@pytest.mark.parametrize("which", ["checkpoint", "onnx"])
+def test_a_checkpoint_or_its_onnx_export_is_read_as_a_bounded_regular_file(tmp_path, kind, which):
+    """What a learned backend loads goes through the same check: a FIFO never blocks, /dev/zero is not read,
+    a file over MAX_CHECKPOINT_BYTES is refused by its size (a sparse file: nothing is allocated)."""
+    from controller import learned
+
+    ck = learned.load_checkpoint(path=learned.DEFAULT_CHECKPOINTS["deeponet-state"])
+    target = tmp_path / ("m.safetensors" if which == "checkpoint" else "m.onnx")
+    if kind == "fifo":
+        os.mkfifo(target)
+    elif kind == "dev-zero":
+        target.symlink_to("/dev/zero")
+    else:
+        with open(target, "wb") as f:
+            f.truncate(learned.MAX_CHECKPOINT_BYTES + 1)
+    t0 = time.perf_counter()
+    with pytest.raises(learned.CheckpointError) as exc:
+        if which == "checkpoint":
+            learned.load_checkpoint(path=target)
+        else:
+            pytest.importorskip("onnxruntime")
+            from controller.backends.onnx_operator import open_onnx
+
+            open_onnx(ck, target)
+    assert time.perf_counter() - t0 < 1.0 and "\n" not in str(exc.value)
+    assert {"fifo": "is a FIFO", "dev-zero": "is a character device",
+            "too large": "MAX_CHECKPOINT_BYTES"}[kind] in str(exc.value), str(exc.value)

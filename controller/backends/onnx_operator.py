@@ -33,7 +33,7 @@ import numpy as np
 
 from controller.backends.learned_base import OperatorBackend
 from controller.input_layout import INPUT_NAME
-from controller.learned import CheckpointError, probe_inputs
+from controller.learned import CheckpointError, probe_inputs, read_checkpoint_bytes
 
 __all__ = ["ONNX_HASH_KEY", "ONNX_FILE_HASH_KEY", "TORCH_RUNTIMES", "file_hash_trailer", "check_file_hash",
            "onnx_path_for", "open_onnx", "OnnxOperatorBackend", "make_factory"]
@@ -70,9 +70,11 @@ def file_hash_trailer(body: bytes) -> bytes:
     return _METADATA_TAG + _varint(len(entry)) + entry
 
 
-def check_file_hash(path: Path, recorded: str | None) -> None:
-    """Raise :class:`CheckpointError` unless the file at ``path`` ends with the trailer of its own bytes."""
-    data = path.read_bytes()
+def check_file_hash(path: Path, recorded: str | None, data: bytes | None = None) -> None:
+    """Raise :class:`CheckpointError` unless the file at ``path`` (its bytes ``data`` when read already) ends with
+    the trailer of its own bytes."""
+    if data is None:
+        data = read_checkpoint_bytes(path, "ONNX export")
     if not recorded:
         raise CheckpointError(f"{path}: no {ONNX_FILE_HASH_KEY} entry; export it again "
                               f"(python -m controller.onnx_export)")
@@ -106,19 +108,20 @@ def open_onnx(ck, path=None, threads: int = 1):
         import onnxruntime as ort
     except ImportError:
         raise CheckpointError("onnxruntime is not installed (pip install onnxruntime)") from None
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"{path}: no ONNX export of {ck.path} (python -m controller.onnx_export {ck.path})")
+    data = read_checkpoint_bytes(path, "ONNX export")   # read once: the bytes checked are the bytes loaded
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads)
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
     try:
-        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        sess = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
     except Exception as exc:  # noqa: BLE001 - any load failure means an unusable file
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CheckpointError(f"{path}: unreadable ONNX export ({msg[:200]})") from None
     meta = sess.get_modelmeta().custom_metadata_map
-    check_file_hash(path, meta.get(ONNX_FILE_HASH_KEY))
+    check_file_hash(path, meta.get(ONNX_FILE_HASH_KEY), data)
     recorded = meta.get(ONNX_HASH_KEY)
     if recorded != ck.weights_sha256:
         raise CheckpointError(f"{path} was exported from other weights (recorded hash "
