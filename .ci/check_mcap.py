@@ -20,7 +20,7 @@ def check(runs_dir: Path, run: str, steps: int) -> list[str]:
     from recorder.mcapfile import read_run
     from services import keys, schema
 
-    path = runs_dir / f"{run.replace('/', '.')}.mcap"
+    path = runs_dir / f"{keys.file_stem(run)}.mcap"
     if not path.is_file():
         return [f"{path}: no such recording (files there: {sorted(p.name for p in runs_dir.glob('*.mcap'))})"]
     log = read_run(path)

@@ -62,15 +62,6 @@ class Kernel:
         return interpolate_triangle(self.K, s.ravel(), q.ravel()).reshape(s.shape)
 
 
-def as_profile(tau) -> DelayProfile:
-    """Turn ``tau`` (a :class:`DelayProfile`, a callable, or samples on a uniform grid) into a profile."""
-    if isinstance(tau, DelayProfile):
-        return tau
-    if callable(tau):
-        return DelayProfile.from_callable(tau)
-    return DelayProfile.from_samples(np.asarray(tau, dtype=float))
-
-
 def undelayed_kernel(n: int, *, c: Callable | None = None, f: Callable | None = None) -> Kernel:
     """The kernel of the undelayed problem on the grid ``s_i = i/n``: ``K1``, the kernel wherever ``q - s <= tau(1)``.
 
@@ -195,14 +186,14 @@ def _boundary_quadrature(prof: DelayProfile, N: int, c: Callable) -> dict:
     return out
 
 
-def solve_kernel(tau, n: int, *, c: Callable | None = None, f: Callable | None = None) -> Kernel:
+def solve_kernel(prof: DelayProfile, n: int, *, c: Callable | None = None, f: Callable | None = None) -> Kernel:
     """Solve the backstepping kernel on the grid ``s_i = i/n``.
 
     Parameters
     ----------
-    tau : DelayProfile, callable or ndarray
-        The delay: a profile, a vectorised callable ``tau(s)``, or samples on a uniform
-        grid of any size >= 4 (a not-a-knot cubic spline then gives tau, tau' and g^-1).
+    prof : DelayProfile
+        The delay's profile: tau, tau' and g^-1 (:meth:`DelayProfile.from_samples` of samples on a uniform grid
+        of any size >= 4, or :meth:`DelayProfile.from_callable`).
     n : int
         Number of cells (n+1 points); the step is ``h = 1/n``.
     c : callable, optional
@@ -219,7 +210,9 @@ def solve_kernel(tau, n: int, *, c: Callable | None = None, f: Callable | None =
     if int(n) != n or n < 2:
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
     n = int(n)
-    prof = as_profile(tau)
+    if not isinstance(prof, DelayProfile):   # a delay is turned into its profile once, where it enters
+        raise TypeError(f"solve_kernel takes the delay as a DelayProfile (DelayProfile.from_samples or "
+                        f"DelayProfile.from_callable), got {type(prof).__name__}")
     c = paper_c() if c is None else c
     f = paper_f() if f is None else f
     N = n

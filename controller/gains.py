@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.backstepping import GL2_NODES, Kernel, as_profile, interpolate_triangle, solve_kernel
+from controller.backstepping import GL2_NODES, Kernel, interpolate_triangle, solve_kernel
+from pide.delay import DelayProfile
 from pide.problem import paper_c, paper_f
 
 _GL_X = GL2_NODES
@@ -117,14 +118,14 @@ def x_weights(kernel: Kernel, n: int) -> np.ndarray:
     return np.bincount(xi.ravel(), weights=(xw * (wq * k0)[:, None]).ravel(), minlength=n + 1)
 
 
-def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = None,
+def build_gains(prof: DelayProfile, n: int, *, c: Callable | None = None, f: Callable | None = None,
                 kernel_n: int | None = None, kernel: Kernel | None = None) -> Gains:
     """Build the gain arrays of the exact law for one delay profile.
 
     Parameters
     ----------
-    tau : DelayProfile, callable or ndarray
-        As in :func:`controller.backstepping.solve_kernel` (samples of any uniform grid).
+    prof : DelayProfile
+        The delay's profile, as in :func:`controller.backstepping.solve_kernel`.
     n : int
         Published grid: x has shape (n+1,), u has shape (n+1, n+1).
     c, f : callable, optional
@@ -133,7 +134,7 @@ def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = 
         Grid on which the kernel is solved (default ``n``); a multiple of ``n`` or any
         larger grid gives a more accurate kernel for the same sensor grid.
     kernel : Kernel, optional
-        A kernel already solved for this tau (then ``kernel_n`` is ignored).
+        A kernel already solved for this profile (then ``kernel_n`` is ignored).
 
     Returns
     -------
@@ -144,7 +145,6 @@ def build_gains(tau, n: int, *, c: Callable | None = None, f: Callable | None = 
     n = int(n)
     c = paper_c() if c is None else c
     f = paper_f() if f is None else f
-    prof = as_profile(tau) if kernel is None else kernel.profile
     if kernel is None:
         kernel = solve_kernel(prof, int(kernel_n or n), c=c, f=f)
     h = 1.0 / n

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.backstepping import GL2_NODES, Kernel, as_profile, interpolate_triangle, solve_kernel
+from controller.backstepping import GL2_NODES, Kernel, interpolate_triangle, solve_kernel
 from controller.gains import x_weights
 from pide.delay import DelayProfile
 from pide.delay_state import lag_stencil  # noqa: F401  (the stencil spread() writes out)
@@ -195,7 +195,7 @@ def _inner_pieces(tq: np.ndarray, mq: np.ndarray, dt: float) -> tuple[np.ndarray
     return own[pos_w], left[pos_w], width[pos_w]
 
 
-def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | None = None,
+def build_history_gains(prof: DelayProfile, n: int, dt: float, length: int, *, c: Callable | None = None,
                         f: Callable | None = None, kernel_n: int | None = None, kernel: Kernel | None = None,
                         lag_step: float = LAG_STEP, max_width: float | None = None,
                         outer_cells: int = OUTER_CELLS) -> HistoryGains:
@@ -203,8 +203,8 @@ def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | No
 
     Parameters
     ----------
-    tau : DelayProfile, callable or ndarray
-        As in :func:`controller.backstepping.solve_kernel` (samples on a uniform grid: a cubic spline).
+    prof : DelayProfile
+        The delay's profile, as in :func:`controller.backstepping.solve_kernel`.
     n : int
         Published grid cells: ``x`` has shape (n+1,).
     dt : float
@@ -217,7 +217,7 @@ def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | No
     kernel_n : int, optional
         Grid of the kernel solve (default ``n``), as in :func:`controller.gains.build_gains`.
     kernel : Kernel, optional
-        A kernel already solved for this tau (then ``kernel_n`` is ignored).
+        A kernel already solved for this profile (then ``kernel_n`` is ignored).
     lag_step : float
         Largest move of the single integral's lag over one q sub-interval, in samples (smaller is finer).
     outer_cells : int
@@ -244,7 +244,6 @@ def build_history_gains(tau, n: int, dt: float, length: int, *, c: Callable | No
     n, length, dt = int(n), int(length), float(dt)
     c = paper_c() if c is None else c
     f = paper_f() if f is None else f
-    prof: DelayProfile = as_profile(tau) if kernel is None else kernel.profile
     if kernel is None:
         kernel = solve_kernel(prof, int(kernel_n or n), c=c, f=f)
     w_x = x_weights(kernel, n)

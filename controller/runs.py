@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from controller.seq_gate import SeqGate
 from services import keys
 from services.enums import NodeStatus
+from services.peer_watch import PEER_GRACE_S, PeerWatch
 from services.schema import MetaData
 
 if TYPE_CHECKING:
@@ -37,10 +39,8 @@ class RunContext:
     ended : bool
         The run ended (the plant's summary, or its liveliness gone for the grace period).
     end_status : NodeStatus or None
-    plant_seen : bool
-        The plant's token was seen at least once.
-    plant_lost_at : int or None
-        Monotonic time its token went [ns].
+    plant : PeerWatch
+        The plant's liveliness and the rule that says it is lost (grace :data:`services.peer_watch.PEER_GRACE_S`).
     meta_asked_at : int
         Monotonic time of the last metadata query [ns].
     received, answered, shadowed, skipped : int
@@ -55,8 +55,7 @@ class RunContext:
     error: str = ""
     ended: bool = False
     end_status: NodeStatus | None = None
-    plant_seen: bool = False
-    plant_lost_at: int | None = None
+    plant: PeerWatch = field(default_factory=lambda: PeerWatch(PEER_GRACE_S, time.monotonic_ns))
     meta_asked_at: int = 0
     received: int = 0
     answered: int = 0

@@ -5,7 +5,7 @@ client mode connect to their host's router. This is the Zenoh router of the Pyth
 same Zenoh version as the nodes), so no zenohd binary or image is needed; docker-compose.yml and
 deploy/*.yml run it. It routes until SIGINT or SIGTERM, or, with ``--exit-after-run RUN``, until
 that run is over: its plant has been seen alive and then every node of the run has gone (their
-liveliness tokens ``pide/RUN/alive/**``). That makes a compose project of one run return by itself.
+liveliness tokens ``pide/RUN/alive/<node>/<instance>``). That makes a compose project of one run return by itself.
 The exit status then says how the run went: 0 when every node of the run that was seen alive
 published an ``ok`` end summary, 1 otherwise (or when no plant appeared within ``--exit-wait``, or
 nodes outlived the plant by more than that).
@@ -21,6 +21,7 @@ import time
 
 from pide.errors import PideError
 from services.node import EXIT_FAILED, EXIT_OK, EXIT_USAGE, stop_on_signals
+from services.peer_watch import PeerWatch
 from services.session import add_session_args, open_node_session, options_from_args
 
 #: seconds the router keeps routing after the run is over, for messages still in flight to other clients
@@ -53,8 +54,14 @@ class RunWatch:
         self.tokens: dict[str, str] = {}      # live token key -> node name
         self.seen: set[str] = set()
         self.ended: dict[str, str] = {}       # node -> status of its (latest) end summary
-        self.plant_gone_at: float | None = None
+        # the plant: the other nodes of the run may outlive it by wait_s (the methods here are given the time)
+        self.plant = PeerWatch(wait_s, clock=time.monotonic_ns)
         self.cond = threading.Condition()
+
+    @property
+    def plant_gone_at(self) -> float | None:
+        """When the plant went [s] (None while it is alive or was never seen)."""
+        return None if self.plant.gone_at is None else self.plant.gone_at / 1e9
 
     @property
     def alive(self) -> set[str]:
@@ -69,11 +76,11 @@ class RunWatch:
                 self.tokens[token] = node
                 self.seen.add(node)
                 if node == "plant":
-                    self.plant_gone_at = None
+                    self.plant.back()
             else:
                 self.tokens.pop(token, None)
-                if node == "plant" and "plant" in self.seen and "plant" not in self.alive:
-                    self.plant_gone_at = now
+                if node == "plant" and "plant" not in self.alive:
+                    self.plant.gone(_ns(now))
             self.cond.notify_all()
 
     def on_end(self, node: str, status: str) -> None:
@@ -90,7 +97,7 @@ class RunWatch:
         """Why waiting longer makes no sense (a line), or None."""
         if "plant" not in self.seen and now - self.started > self.wait_s:
             return f"no plant of run {self.run} appeared in {self.wait_s:g} s"
-        if self.plant_gone_at is not None and self.alive and now - self.plant_gone_at > self.wait_s:
+        if self.alive and self.plant.lost(_ns(now)):
             return (f"run {self.run}: {', '.join(sorted(self.alive))} still alive {self.wait_s:g} s after the plant "
                     f"went")
         return None
@@ -105,6 +112,10 @@ class RunWatch:
         return (EXIT_OK if ok else EXIT_FAILED), f"run {self.run} is over: " + ", ".join(parts)
 
 
+def _ns(seconds: float) -> int:
+    return int(round(seconds * 1e9))
+
+
 def _watch_run(session, run: str, wait_s: float):
     """Declare the subscribers that feed a :class:`RunWatch`; return it and the entities to undeclare."""
     import zenoh
@@ -112,14 +123,14 @@ def _watch_run(session, run: str, wait_s: float):
     from services import keys, schema
 
     watch = RunWatch(run, wait_s, time.monotonic())
-    prefix = keys.run_prefix(run)
 
     def on_token(smp):
-        # pide/<run>/alive/<node>[/<instance>]: the node is the chunk after "alive"
         key = str(smp.key_expr)
-        rest = key[len(prefix) + len("/alive/"):].split("/") if key.startswith(f"{prefix}/alive/") else []
-        if rest and rest[0]:
-            watch.on_alive(rest[0], smp.kind == zenoh.SampleKind.PUT, time.monotonic(), key)
+        try:
+            node = keys.parse_alive(key)[1]
+        except ValueError:
+            return       # not a node's token
+        watch.on_alive(node, smp.kind == zenoh.SampleKind.PUT, time.monotonic(), key)
 
     def on_end(smp):
         try:
@@ -129,9 +140,9 @@ def _watch_run(session, run: str, wait_s: float):
         watch.on_end(s.node, s.status.value)
 
     entities = [
-        session.liveliness().declare_subscriber(f"{prefix}/alive/**", zenoh.handlers.Callback(on_token, indirect=False),
+        session.liveliness().declare_subscriber(keys.alive_all(run), zenoh.handlers.Callback(on_token, indirect=False),
                                                 history=True),
-        session.declare_subscriber(f"{prefix}/end/*", zenoh.handlers.Callback(on_end, indirect=False)),
+        session.declare_subscriber(keys.end_all(run), zenoh.handlers.Callback(on_end, indirect=False)),
     ]
     return watch, entities
 

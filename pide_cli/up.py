@@ -39,6 +39,7 @@ from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
 from services.local import NODE_COMMAND, error_line, free_ports, single_threaded_env, stop_process
 from services.rt_knobs import RtKnobs
+from services.summary_book import SummaryBook
 
 NODES = ("recorder", "controller", "plant")
 #: how long the plant ``pide up`` starts waits for the controller and the recorder it starts beside it [s]
@@ -124,18 +125,19 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
     return {"recorder": rec, "controller": ctl, "plant": plant}
 
 
-def _own_summaries(log, instances: dict[str, str] | None) -> dict:
-    """node -> its end-of-run summary, only from the node instances this ``pide up`` started (when known)."""
-    out = {}
+def _own_summaries(log, instances: dict[str, str] | None) -> dict[str, schema.SummaryData]:
+    """node -> its end-of-run summary, only from the node instances this ``pide up`` started (when known; else the
+    one recorded last of each node)."""
+    book = SummaryBook()
     for rec in log.of_kind("end"):
         try:
-            sm = schema.decode_summary(rec.data)
+            book.add(schema.decode_summary(rec.data))
         except schema.SchemaError:
             continue
-        if instances is not None and sm.instance != instances.get(sm.node):
-            continue      # not one of our nodes: another process publishing on this run
-        out[sm.node] = sm
-    return out
+    if instances is None:
+        return book.latest()
+    # another instance's summary is not one of our nodes: another process publishing on this run
+    return {node: sm for node in book.latest() if (sm := book.get(node, instances.get(node, ""))) is not None}
 
 
 def summarize(mcap_path: str | Path, instances: dict[str, str] | None = None) -> dict:

@@ -26,6 +26,7 @@ from plant_sim.node import DEFAULT_MISS_BUDGET_PCT, PlantRun, PlantSettings
 from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
 from services.node import Node, NodeResult
+from services.summary_book import SummaryBook
 
 __all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "FLEET_QUIET_KINDS", "SUMMARY_GRACE_S", "SUMMARY_WAIT_MAX_S",
            "GROUP_SIZE", "PHASES", "group_size_for"]
@@ -151,8 +152,8 @@ class FleetNode(Node):
         # one line per fallback of N runs floods a terminal: they stay on the bus, the summary counts them
         self.quiet_kinds = FLEET_QUIET_KINDS
         self.overruns = 0
-        # (run, replica name or "") -> the controller's summary of the run; replicas each send their own
-        self.controller_summaries: dict[tuple[str, str], schema.SummaryData] = {}
+        # run -> the controllers' summaries of the run, one per controller instance (replicas each send their own)
+        self.controller_summaries: dict[str, SummaryBook] = {}
         self._summaries_cond = threading.Condition()
         self._last_summary_ns = 0
 
@@ -184,7 +185,7 @@ class FleetNode(Node):
             except schema.SchemaError:
                 return
             with self._summaries_cond:
-                self.controller_summaries[(run, str(s.stats.get("replica") or ""))] = s
+                self.controller_summaries.setdefault(run, SummaryBook()).add(s)
                 self._last_summary_ns = self.clock()
                 self._summaries_cond.notify_all()
 
@@ -214,19 +215,19 @@ class FleetNode(Node):
                                   f"--runs '{self.prefix}/*'{hint}")
         return self.tick_all(stop)
 
-    def wait_for_summaries(self, runs: int) -> dict:
+    def wait_for_summaries(self, runs: int) -> dict[str, SummaryBook]:
         """The controllers' summaries once every run has one, or when none arrived for :data:`SUMMARY_GRACE_S`
         (a controller that keeps serving sends none; a busy one sends its runs' one after the other), at most
         :data:`SUMMARY_WAIT_MAX_S` after the runs ended."""
         t_end = self.clock()
         with self._summaries_cond:
             while True:
-                have = len({run for run, _ in self.controller_summaries})
+                have = len(self.controller_summaries)
                 now = self.clock()
                 last = max(t_end, self._last_summary_ns)
                 remaining = min(last + SUMMARY_GRACE_S * 1e9, t_end + SUMMARY_WAIT_MAX_S * 1e9) - now
                 if have >= runs or remaining <= 0:
-                    return dict(self.controller_summaries)
+                    return {run: SummaryBook(book) for run, book in self.controller_summaries.items()}
                 self._summaries_cond.wait(min(remaining / 1e9, 0.25))
 
     def tick_all(self, stop: threading.Event | None = None) -> NodeResult:
@@ -272,7 +273,8 @@ class FleetNode(Node):
         lost: int | None = 0
         published = 0
         for r in self.runs:
-            sent = sum(s.published.get(keys.control(r.run), 0) for (run, _), s in summaries.items() if run == r.run)
+            book = summaries.get(r.run)
+            sent = book.published(keys.control(r.run)) if book is not None else 0
             published += sent
             lost += max(0, sent - r.controls_received)
         events: dict[str, int] = {}
@@ -284,11 +286,11 @@ class FleetNode(Node):
             self.log.info("events of the runs (each on pide/<run>/event/plant, not logged one by one): "
                           + ", ".join(f"{k} x{v}" for k, v in quiet.items()))
         problems = []
-        if len({run for run, _ in summaries}) < N:
+        if len(summaries) < N:
             lost = None       # unknown: without every run's controller summary the count would be a guess
             # controllers that keep serving (no --exit-on-end) or died send no summary: unknown is said, not failed
             self.log.warning(f"lost controls unknown: controller summaries arrived for "
-                             f"{len({run for run, _ in summaries})} of {N} runs")
+                             f"{len(summaries)} of {N} runs")
         elif lost:
             problems.append(f"{lost} control(s) lost between the controller and the plants")
         return NodeResult(status, reason, problems=problems, summary={
@@ -298,8 +300,8 @@ class FleetNode(Node):
             "fallbacks": sum(r.fallback.episodes for r in self.runs), "overruns": self.overruns,
             "controls_received": sum(r.controls_received for r in self.runs),
             "controls_published": published, "lost": lost,
-            "controller_summaries": len(summaries),
-            "runs_with_controller_summary": len({run for run, _ in summaries}),
+            "controller_summaries": sum(len(book) for book in summaries.values()),
+            "runs_with_controller_summary": len(summaries),
             "rejected_controls": sum(r.rejected for r in self.runs),
             "runs_ok": sum(res.status is NodeStatus.OK for res in results),
             "runs_diverged": sum(res.status is NodeStatus.DIVERGED for res in results),

@@ -42,13 +42,15 @@ from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.delay_state import DelayStateKind
 from pide.norms import divergence_bound, is_diverged, l2_norm, trapezoid_weights
 from plant_sim import make_plant
-from plant_sim.fallback import Fallback, FallbackMode
-from plant_sim.realtime_inbox import SEND_TIMES_KEEP, ControlRoute, RealtimeInbox
+from plant_sim.fallback import Fallback
+from plant_sim.pacing import LockstepPacing, LockstepProgress, RealtimePacing
+from plant_sim.realtime_inbox import RealtimeInbox
 from services import keys, runtime, schema
 from services.budget import CpuBudget
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role, RunMode
 from services.events import EventBook
 from services.node import Node, NodeResult, run_node
+from services.peer_watch import PeerWatch
 from services.rt_knobs import add_rt_args
 from services.session import add_session_args
 
@@ -206,43 +208,11 @@ def machine_load() -> tuple[float, int] | None:
         return None
 
 
-@dataclass
-class LockstepProgress:
-    """Where a lockstep run is, shared between the Zenoh callback and the main thread.
-
-    Attributes
-    ----------
-    k : int
-        Seq of the state awaiting its control.
-    t_send : int
-        Monotonic time of the latest publication of state k [ns].
-    t_first : int
-        Monotonic time of the first publication of state k [ns].
-    attempt : int
-        Publications of state k so far minus one.
-    obs : Observation
-        State k (republished as is).
-    u_prev : float
-        Control applied over the previous period (``State.u_applied``).
-    rtt_ns : int
-        Round trip of the previous step [ns] (-1 before the first).
-    status, reason :
-        Set when the run ends.
-    """
-
-    k: int
-    t_send: int
-    t_first: int
-    obs: object
-    u_prev: float
-    attempt: int = 0
-    rtt_ns: int = -1
-    status: NodeStatus | None = None
-    reason: str = ""
-
-
-class PlantRun:
+class PlantRun(LockstepPacing, RealtimePacing):
     """One plant's run on a node's session: the plant node hosts one, a fleet many.
+
+    What is common to both modes is here (validation of controls, bookkeeping, the end-of-run summary); how the
+    run is paced is :class:`~plant_sim.pacing.LockstepPacing` or :class:`~plant_sim.pacing.RealtimePacing`.
 
     Parameters
     ----------
@@ -291,8 +261,8 @@ class PlantRun:
         self._cond = threading.Condition(self._lock)
         self._ls: LockstepProgress | None = None
         self._rt = RealtimeInbox()
-        self._controller_lost_at: int | None = None
-        self._controller_seen = False
+        # the controller of a lockstep run: lost when its token stays away for the run's --timeout
+        self.controller_watch = PeerWatch(self.settings.timeout_s, node.clock)
         self._episode_published = False       # whether the current fallback episode's events are on the bus
         # (seq, U, held_seq) of a hold event the rate limit kept back
         self._episode_hold: tuple[int, float, int] | None = None
@@ -340,10 +310,9 @@ class PlantRun:
             return
         with self._cond:
             if alive:
-                self._controller_seen = True
-                self._controller_lost_at = None
-            elif self._controller_seen and self._controller_lost_at is None:
-                self._controller_lost_at = self.node.clock()
+                self.controller_watch.back()
+            else:
+                self.controller_watch.gone()
             self._cond.notify_all()
 
     def _reject(self, kind: str, reason: Reason, text: str, seq: int) -> None:
@@ -468,196 +437,6 @@ class PlantRun:
                    "events": self.book.summary()}
         return NodeResult(status, reason, summary)
 
-    # ------------------------------------------------------------------ lockstep
-    def _lockstep_on_control(self, t_recv: int, ctrl) -> None:
-        """Lockstep, on the Zenoh thread: apply the control answering the awaited seq and publish the next state.
-
-        Stepping right in the subscriber callback saves a thread hand-off per step; the main
-        thread only watches for the end, a timeout, a lost controller or a stop signal.
-        """
-        with self._cond:
-            ls = self._ls
-            if ls is None or ls.status is not None:
-                return
-            k = ls.k
-            if ctrl.seq != k:
-                if ctrl.seq < k:
-                    self._reject("stale_control", Reason.OLDER_SEQ,
-                                 f"control answering seq {ctrl.seq} ignored while waiting for seq {k}", k)
-                else:
-                    self._reject("rejected_control", Reason.FUTURE_SEQ,
-                                 f"control answers seq {ctrl.seq}, which was not published yet (waiting for {k})", k)
-                return
-            rtt = t_recv - ls.t_send
-            self._record_rtt(rtt, ctrl)
-            obs = self._apply(ctrl.u)  # finite: decode_control rejected anything else
-            k += 1
-            final = k == self.sc.steps or self.diverged_at is not None
-            t = self._publish_state(obs, ctrl.u, rtt, final=final)
-            ls.k, ls.t_send, ls.t_first, ls.attempt, ls.obs, ls.u_prev, ls.rtt_ns = k, t, t, 0, obs, ctrl.u, rtt
-            if final:
-                ls.status = NodeStatus.OK
-                self._cond.notify_all()
-
-    def _lockstep(self, stop) -> tuple[NodeStatus, str]:
-        s = self.settings
-        u0 = float(self.sc.problem.x0(np.array([0.0]))[0])
-        if self.sc.steps == 0:
-            self._publish_state(self.plant.observe(), u0, -1, final=True)
-            return NodeStatus.OK, ""
-        timeout_ns = int(s.timeout_s * 1e9)
-        republish_ns = int(s.republish_s * 1e9) if s.republish_s > 0 else None
-        with self._cond:
-            obs = self.plant.observe()
-            t = self._publish_state(obs, u0, -1)
-            self._ls = ls = LockstepProgress(k=0, t_send=t, t_first=t, obs=obs, u_prev=u0)
-            while ls.status is None:
-                now = self.node.clock()
-                k = ls.k
-                lost = self._controller_lost_at
-                if stop is not None and stop.is_set():
-                    ls.status, ls.reason = NodeStatus.STOPPED, f"stopped at seq {k} (signal)"
-                elif lost is not None and (now - lost > timeout_ns or now - ls.t_first > timeout_ns):
-                    # no control because the controller is gone: say that, whichever deadline came first
-                    ls.status = NodeStatus.PEER_LOST
-                    ls.reason = (f"the controller's liveliness token went {(now - lost) / 1e9:.2f} s ago (at seq {k}) "
-                                 f"and did not come back; no valid control for seq {k} within {s.timeout_s} s"
-                                 + self.node.expiry_cause())
-                    self._note(LogLevel.ERROR, "peer_lost", ls.reason, seq=k, always=True)
-                elif now - ls.t_first > timeout_ns:
-                    ls.status = NodeStatus.TIMEOUT
-                    ls.reason = f"no valid control for seq {k} within {s.timeout_s} s"
-                    self._note(LogLevel.ERROR, "timeout", ls.reason + "; run stopped", seq=k, always=True)
-                elif republish_ns is not None and now - ls.t_send > republish_ns:
-                    # e.g. a controller restarted after the state went out: publish the same state again
-                    self.republished += 1
-                    ls.attempt += 1
-                    self._note(LogLevel.WARNING, "republish",
-                               f"no control for seq {k} after {(now - ls.t_first) / 1e9:.2f} s: publishing state {k} "
-                               f"again (attempt {ls.attempt})", seq=k, always=True)
-                    ls.t_send = self._publish_state(ls.obs, ls.u_prev, ls.rtt_ns, attempt=ls.attempt)
-                else:
-                    deadlines = [ls.t_first + timeout_ns]
-                    if republish_ns is not None:
-                        deadlines.append(ls.t_send + republish_ns)
-                    if lost is not None:
-                        deadlines.append(lost + timeout_ns)
-                    # sleep until the next deadline; a control, a liveliness change or the end wakes it earlier.
-                    # The 0.25 s cap only bounds how late a stop signal (set in a signal handler) is seen.
-                    self._cond.wait(min(0.25, max(0.0, (min(deadlines) - now) / 1e9)))
-            self._ls = None
-            return ls.status, ls.reason
-
-    # ------------------------------------------------------------------ realtime
-    def _realtime_on_control(self, t_recv: int, ctrl) -> None:
-        """Realtime, on the Zenoh thread: route the control (:class:`~plant_sim.realtime_inbox.RealtimeInbox`)."""
-        with self._lock:
-            route, rtt = self._rt.on_control(ctrl.seq, ctrl.u, t_recv)
-            published = self._rt.published
-        if route is ControlRoute.FUTURE:
-            self._reject("rejected_control", Reason.FUTURE_SEQ,
-                         f"control answers seq {ctrl.seq}, which was not published yet", published)
-        elif route is ControlRoute.STALE:
-            self._reject("stale_control", Reason.OLDER_SEQ,
-                         f"control answering seq {ctrl.seq} arrived after {SEND_TIMES_KEEP} newer states or twice; "
-                         f"ignored", published)
-        else:
-            self._record_rtt(rtt, ctrl)
-
-    def _publish_realtime(self, obs, u_prev: float, final: bool) -> None:
-        with self._lock:
-            t = self._publish_state(obs, u_prev, self._rt.last_rtt_ns, final=final)
-            self._rt.on_published(obs.k, t, final)
-
-    def realtime_begin(self) -> None:
-        """Realtime: publish the RunMeta and state 0 (the ticks that follow are :meth:`realtime_tick`)."""
-        self.node.put(keys.meta(self.run), self.meta_payload)
-        u0 = float(self.sc.problem.x0(np.array([0.0]))[0])
-        self._publish_realtime(self.plant.observe(), u0, final=self.sc.steps == 0)
-
-    def realtime_choose(self, k: int) -> float:
-        """Realtime tick k (1..K), first half: the control answering state k-1, or the fallback's choice."""
-        now = self.node.clock()
-        with self._lock:
-            fresh = self._rt.take_fresh(k - 1)
-            newest = self._rt.newest
-        U, tr = self.fallback.tick(now, fresh, newest)
-        if tr is not None:
-            self._note_transition(tr, k, U, self.settings.hold_s)
-        return U
-
-    def realtime_publish(self, k: int, U: float, obs) -> bool:
-        """Realtime tick k, second half, after the plant stepped under ``U`` to ``obs``: bookkeeping, state k out.
-
-        Returns False when the run is over at this tick (its last step, or the loop diverged).
-        """
-        self._record_step(U, obs)
-        last = k == self.sc.steps or self.diverged_at is not None
-        self._publish_realtime(obs, U, final=last)
-        return not last
-
-    def realtime_tick(self, k: int) -> bool:
-        """Realtime tick k (1..K): apply the control answering state k-1 (or the fallback's), publish state k.
-
-        Returns False when the run is over at this tick (its last step, or the loop diverged).
-        """
-        U = self.realtime_choose(k)
-        mark = self.budget.mark()
-        self.plant.step(U)
-        obs = self.plant.observe()
-        self.budget.lap("step+observe", mark)
-        return self.realtime_publish(k, U, obs)
-
-    def _realtime(self, stop) -> tuple[NodeStatus, str]:
-        K = self.sc.steps
-        period_ns = int(round(1e9 / self.settings.rate_hz))
-        clock, sleep = self.node.clock, self.node.clocks.sleep
-        tick = clock()
-        self.realtime_begin()
-        for k in range(1, K + 1):
-            if stop is not None and stop.is_set():
-                return NodeStatus.STOPPED, f"stopped at seq {k - 1} (signal)"
-            tick += period_ns
-            now = clock()
-            if now < tick:
-                sleep((tick - now) / 1e9)
-            elif now - tick > period_ns:
-                self.overruns += 1
-                tick = now  # re-phase; the schedule does not try to catch up
-            if not self.realtime_tick(k):
-                break
-        return NodeStatus.OK, ""
-
-    def _note_transition(self, tr, k: int, U: float, hold: float) -> None:
-        """Events of fallback transitions: a hold may be rate-limited (isolated misses under load are many), but
-        an episode that reaches U = 0 is always published whole (hold, zero, recovered), and a published episode
-        always gets its recovery."""
-        seq = k - 1
-        if tr.to is FallbackMode.HOLD:
-            self._episode_hold = (seq, U, tr.held_seq)
-            self._episode_published = self._note_hold(seq, U, tr.held_seq, hold, always=False)
-        elif tr.to is FallbackMode.ZERO:
-            if self._episode_hold is not None and not self._episode_published:
-                self._note_hold(*self._episode_hold, hold, always=True)
-            self._episode_hold = None
-            self._episode_published = True
-            with self._lock:
-                never = self._rt.newest is None
-            text = (f"no control received yet (seq {seq}): applying U = 0" if never
-                    else f"no valid control for {hold} s (seq {seq}): applying U = 0")
-            self._note(LogLevel.WARNING, "fallback_zero", text, seq=seq, always=True)
-        else:
-            self._note(LogLevel.INFO, "recovered",
-                       f"control back at seq {seq} after {tr.misses} missed deadline(s)", seq=seq, value=tr.misses,
-                       always=self._episode_published)
-            self._episode_hold, self._episode_published = None, False
-
-    def _note_hold(self, seq: int, U: float, held_seq: int, hold: float, always: bool) -> bool:
-        return self._note(LogLevel.WARNING, "fallback_hold",
-                          f"no control for seq {seq} by its deadline: holding U = {U:.6g} (answer to seq {held_seq}) "
-                          f"for at most {hold} s", seq=seq, value=hold, always=always)
-
-
 class PlantNode(Node):
     """The plant node: one :class:`PlantRun` on its own Zenoh session.
 
@@ -702,11 +481,9 @@ class PlantNode(Node):
 
     def refuse_taken_run(self) -> NodeResult | None:
         """A run id whose plant is already alive elsewhere is refused: two plants would publish one run."""
-        others = self.alive_elsewhere(self.run, NodeName.PLANT)
-        if not others:
-            return None
-        return NodeResult(NodeStatus.ERROR, f"run {self.run} already has a live plant (instance {others[0]}); "
-                          f"a second plant would publish the same run: stop it or pick another --run")
+        return self.refuse_if_taken(self.run, NodeName.PLANT, lambda other: f"run {self.run} already has a live "
+                                    f"plant (instance {other}); a second plant would publish the same run: stop it "
+                                    f"or pick another --run")
 
     def serve(self, stop: threading.Event | None = None) -> NodeResult:
         """Wait for the ``wait`` nodes, run the scenario, linger; return the run's result."""

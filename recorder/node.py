@@ -31,7 +31,6 @@ that published on the run sent no summary.
 from __future__ import annotations
 
 import argparse
-import base64
 import json
 import os
 import queue
@@ -42,13 +41,14 @@ from pathlib import Path
 from pide.errors import InputError, PideError, RecordingError
 from pide.paths import create_exclusive, create_unique, output_dir
 from recorder.accounting import loss
+from recorder.intake import RefusedSamples, RunPeers, SampleQueue, check_sample
 from recorder.mcapfile import McapLog, RejectedChannel
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
-from services.events import EventBook
 from services.node import Node, NodeResult, run_node
 from services.rt_knobs import add_rt_args
 from services.session import add_session_args
+from services.summary_book import SummaryBook
 
 __all__ = ["Recorder", "RecorderSettings", "output_path", "configure", "run"]
 
@@ -56,15 +56,6 @@ __all__ = ["Recorder", "RecorderSettings", "output_path", "configure", "run"]
 ROLE = Role.RECORDER
 
 STOP_GRACE_S = 1.0   # after a stop signal, wait this long at most for the live nodes' summaries
-PEER_GRACE_S = 0.5   # a plant gone without its summary: wait this long for one in flight
-#: samples waiting to be written, and their payload bytes; beyond either they are dropped and counted (a flood,
-#: a stalled disk). The byte bound is what bounds memory: freed payloads stay in the process's heap, so the
-#: largest backlog of a run sets the recorder's RSS (64 MiB: 16 s of states at 1 kHz with n = 20)
-QUEUE_LIMIT = 200_000
-QUEUE_LIMIT_BYTES = 64 * 2**20
-#: rejected samples kept in the file: a burst, then per second (all are counted)
-REJECTED_BURST, REJECTED_PER_S = 200, 20.0
-REJECTED_BYTES_KEPT = 256
 #: the nodes whose messages the recorder counts against their summaries
 _PRODUCERS = (NodeName.PLANT, NodeName.CONTROLLER)
 
@@ -72,11 +63,9 @@ _PRODUCERS = (NodeName.PLANT, NodeName.CONTROLLER)
 def output_path(out: str, run: str) -> Path:
     """``out`` itself if it ends in .mcap, else ``out/<run>.mcap`` (``/`` in a run id becomes ``.``)."""
     p = Path(out)
-    return p if p.suffix == ".mcap" else p / f"{run.replace('/', '.')}.mcap"
+    return p if p.suffix == ".mcap" else p / f"{keys.file_stem(run)}.mcap"
 
 
-#: RunMetas kept while their plant instance holds no live token (the oldest goes first)
-MAX_WAITING_METAS = 8
 
 
 class RecorderSettings:
@@ -132,81 +121,39 @@ class Recorder(Node):
         self.settings = settings or RecorderSettings()
         self.join = join
         self.mcap = McapLog(self.path, chunk_size=chunk_size, overwrite=overwrite, file=file)
-        self.rejected_channel = RejectedChannel(self.mcap, f"{keys.run_prefix(run)}/_rejected")
-        self._keep_rejected = EventBook(burst=REJECTED_BURST, rate_per_s=REJECTED_PER_S, clock=self.clock)
-        self.q: queue.Queue = queue.Queue(maxsize=QUEUE_LIMIT)
-        self.queued_bytes = 0                  # payload bytes in self.q (under _queue_lock)
-        self._queue_lock = threading.Lock()
+        self.refused = RefusedSamples(RejectedChannel(self.mcap, keys.rejected(run)), self.clock)
+        self.queue = SampleQueue()             # filled on Zenoh's thread, written from the serving thread
         self.meta: schema.MetaData | None = None
-        # (node, instance) -> its summary: replicas of a controller are instances of one node, each with its own
-        self.summaries: dict[tuple[str, str], schema.SummaryData] = {}
-        self.alive_seen: set[tuple[str, str]] = set()    # (node, instance) ever alive on the run
-        self.alive_now: set[tuple[str, str]] = set()
+        self.summaries = SummaryBook()           # one per (node, instance): replicas each send their own
+        self.peers = RunPeers(self.clock)        # (node, instance) alive on the run, the plant's loss
         # item 7 of issue 25: with the bus's liveliness watched (start()), a RunMeta is the run's only when its plant
-        # instance holds a live token; one that came before its token waits here (instance -> queued item)
+        # instance holds a live token; one that came before its token waits in peers.metas
         self.require_live_plant = False
-        self.meta_waiting: dict[str, tuple] = {}
-        self.plant_lost_at: int | None = None
-        self.rejected = 0
-        self.dropped = 0
         self.other_runs = 0   # samples of runs nested under this run id, not recorded
         self.live = live
         self.tap = live.offer if live is not None else None   # called for every sample written
         self.write_error: RecordingError | None = None
         self.first_state_seq: int | None = None   # > 0: the recorder joined a run in progress
 
-    # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         """Declare the subscriptions (data and liveliness), then the liveliness token."""
 
         def on_sample(smp):
-            self._enqueue((str(smp.key_expr), smp.payload.to_bytes(), self.wall_ns()))
+            self.queue.offer((str(smp.key_expr), smp.payload.to_bytes(), self.wall_ns()))
 
         self.subscribe(keys.run_all(self.run), on_sample, "recorder subscriber")
-        self.watch_alive(self.run, lambda node, alive, key: self._enqueue(
+        self.watch_alive(self.run, lambda node, alive, key: self.queue.offer(
             ("@alive", (node, keys.parse_alive(key)[2]), alive)), per_instance=True)
         self.require_live_plant = True
         self.declare_alive(self.run)
 
-    def _enqueue(self, item) -> None:
-        size = len(item[1]) if isinstance(item[1], bytes) else 0
-        with self._queue_lock:
-            if self.queued_bytes + size > QUEUE_LIMIT_BYTES:
-                self.dropped += 1  # counted, reported as lost / dropped in the summary and the metadata
-                return
-            self.queued_bytes += size
-        try:
-            self.q.put_nowait(item)
-        except queue.Full:
-            self._taken(item)
-            self.dropped += 1
-
-    def _taken(self, item):
-        """``item`` left the queue: its bytes no longer count against :data:`QUEUE_LIMIT_BYTES`."""
-        if isinstance(item[1], bytes):
-            with self._queue_lock:
-                self.queued_bytes -= len(item[1])
-        return item
-
-    # ------------------------------------------------------------------ one sample
     def handle(self, item) -> None:
         """Write one queued sample (validated first) or note a liveliness change."""
         key, data, t = item
         if key == "@alive":
-            who, alive = data, t
-            if alive:
-                self.alive_seen.add(who)
-                self.alive_now.add(who)
-                if who[0] == NodeName.PLANT:
-                    self.plant_lost_at = None
-                    waiting = self.meta_waiting.pop(who[1], None)
-                    if waiting is not None and self.meta is None:
-                        self.handle(waiting)   # its RunMeta came before its token: taken now
-            else:
-                self.alive_now.discard(who)
-                if who[0] == NodeName.PLANT and not self.has_summary(NodeName.PLANT) \
-                        and not any(n == NodeName.PLANT for n, _ in self.alive_now):
-                    self.plant_lost_at = self.clock()
+            waiting = self.peers.update(data, t, self.has_summary(NodeName.PLANT))
+            if waiting is not None and self.meta is None:
+                self.handle(waiting)   # its RunMeta came before its token: taken now
             return
         try:
             run, kind, detail = keys.parse(key)
@@ -220,7 +167,7 @@ class Recorder(Node):
             return
         try:
             type_name = keys.message_type(key)
-            msg = self._validate(kind, detail, type_name, data)
+            msg = check_sample(self.run, self.meta, kind, detail, type_name, data)
         except schema.SchemaError as exc:
             self._reject(key, data, t, exc.reason, exc)
             return
@@ -228,10 +175,8 @@ class Recorder(Node):
             self._reject(key, data, t, Reason.NOT_A_PIDE_KEY, exc)
             return
         if kind == "meta" and self.meta is None and self.require_live_plant and msg.instance \
-                and (NodeName.PLANT, msg.instance) not in self.alive_now:
-            if msg.instance not in self.meta_waiting and len(self.meta_waiting) >= MAX_WAITING_METAS:
-                self.meta_waiting.pop(next(iter(self.meta_waiting)))
-            self.meta_waiting[msg.instance] = item   # (counted as rejected only if it is never taken)
+                and (NodeName.PLANT, msg.instance) not in self.peers.now:
+            self.peers.hold_meta(msg.instance, item)   # (counted as rejected only if it is never taken)
             return
         seq, send = schema.send_times(msg)
         try:
@@ -247,111 +192,33 @@ class Recorder(Node):
             self.first_state_seq = seq
         if kind == "meta" and self.meta is None:
             self.meta = msg
-            self._write_run_metadata(msg)
+            self.mcap.metadata("pide.run", run_metadata(msg))
             self._reject_waiting_metas()
         elif kind == "end":
             assert detail is not None   # keys.parse: an end key names its node
-            self.summaries[(detail, msg.instance)] = msg
-
-    def _validate(self, kind: str, detail: str | None, type_name: str, data: bytes):
-        """Decode ``data`` as its consumer does; raise :class:`~services.schema.SchemaError` for what it refuses."""
-        msg = schema.decode_any(type_name, data, meta=self.meta)
-        if msg.run_id != self.run:
-            raise schema.SchemaError(f"{type_name}: run_id {msg.run_id[:60]!r} on a key of run {self.run!r}",
-                                     Reason.OTHER_RUN)
-        if kind in ("event", "end") and msg.node != detail:
-            raise schema.SchemaError(f"{type_name}: node {msg.node[:60]!r} on the key of node {detail!r}",
-                                     Reason.WRONG_NODE)
-        if kind == "meta" and self.meta is not None:
-            diff = self.meta.differences(msg)
-            if diff:
-                raise schema.SchemaError(f"run metadata that differs from the run's in {', '.join(diff)}",
-                                         Reason.CONFLICTING)
-        if kind in ("control", "shadow", "state") and self.meta is not None and msg.seq > self.meta.steps:
-            # past the run's last seq: no plant of this run publishes or applies it (a comparison with the newest
-            # recorded state would refuse genuine answers: states and controls arrive on different links)
-            raise schema.SchemaError(f"{kind} for seq {msg.seq}, beyond the run's last seq {self.meta.steps}",
-                                     Reason.FUTURE_SEQ)
-        if kind == "end" and detail == NodeName.PLANT and self.meta is not None and self.meta.instance \
-                and msg.instance != self.meta.instance:
-            raise schema.SchemaError(f"plant summary from instance {msg.instance!r}, but the run's plant is "
-                                     f"{self.meta.instance!r}", Reason.OTHER_INSTANCE)
-        return msg
+            self.summaries.add(msg)
 
     def _reject(self, key: str, data: bytes, t: int, reason: Reason | str, exc: Exception) -> None:
-        self.rejected += 1
-        reason = str(reason)
-        text = f"not recorded on its channel: sample on {key[:80]!r} ({len(data)} bytes): {exc}"
-        self.note(None, LogLevel.WARNING, "rejected_sample", text, reason=reason)
-        if self._keep_rejected.admit("rejected", reason, text):
-            try:
-                self.rejected_channel.write(t, {"key": key[:200], "reason": reason, "error": str(exc)[:300],
-                                                "bytes": len(data),
-                                                "head_b64": base64.b64encode(data[:REJECTED_BYTES_KEPT]).decode()})
-            except ValueError:   # a time the file cannot hold: counted above, not kept
-                pass
-
-    def _write_run_metadata(self, m: schema.MetaData) -> None:
-        self.mcap.metadata("pide.run", {
-            "run_id": m.run_id, "scenario": json.dumps(m.scenario, sort_keys=True), "n": str(m.n),
-            "s": json.dumps(m.s.tolist()), "r": json.dumps(m.r.tolist()),
-            "control_period": repr(m.control_period), "steps": str(m.steps), "mode": m.mode.value,
-            "rate_hz": repr(m.rate_hz), "scheme": m.scheme, "domain": m.domain,
-            "delay_state": m.delay_state.value, "history_len": str(m.history_len),
-            "history_dt": repr(m.history_dt), "plant_instance": m.instance,
-            "versions": json.dumps(m.versions, sort_keys=True),
-        })
+        text = self.refused.add(key, data, t, reason, exc)
+        self.note(None, LogLevel.WARNING, "rejected_sample", text, reason=str(reason))
 
     def drain(self) -> int:
         """Write everything queued now; return how many items were handled."""
         n = 0
         while True:
             try:
-                self.handle(self._taken(self.q.get_nowait()))
+                self.handle(self.queue.take())
             except queue.Empty:
                 return n
             n += 1
 
-    # ------------------------------------------------------------------ end
     def counts(self) -> dict:
-        """Recorded / published / lost per key (published from the nodes' summaries), rejected, dropped.
-
-        ``lost_total`` is None (unknown) when a producer (plant or controller) was alive on the run or
-        published on it but sent no summary (without its count, a loss could not be seen), and when the
-        recorder joined a run in progress (its first state had seq > 0: what came before is not lost, only
-        not recorded here).
-        """
-        recorded = dict(self.mcap.counts)
-        # producer instances that were alive on the run, and producers whose data is in the file
-        instances_seen = {who for who in self.alive_seen if who[0] in _PRODUCERS}
-        nodes_seen = {n for n, _ in instances_seen}
-        for k in recorded:
-            kind = keys.parse(k)[1]
-            if kind in ("state", "meta"):
-                nodes_seen.add(NodeName.PLANT)
-            elif kind in ("control", "shadow"):
-                nodes_seen.add(NodeName.CONTROLLER)
-        summarized_nodes = {n for n, _ in self.summaries}
-        # every producer instance seen alive must say what it published, and every producing node at least once
-        missing = {f"{n} (instance {i})" for n, i in instances_seen if (n, i) not in self.summaries}
-        missing |= {str(n) for n in nodes_seen
-                    if n not in summarized_nodes and not any(m == n for m, _ in instances_seen)}
-        acc = loss((s.published for s in self.summaries.values()), recorded, missing, unknown=self.joined_late)
-        return {
-            "recorded": recorded, "published": acc["published"], "lost": acc["lost"],
-            "recorded_total": sum(recorded.values()),
-            "published_total": acc["published_total"],
-            "lost_total": acc["lost_total"], "lost_events": acc["lost_events"],
-            "summaries_from": sorted({str(n) for n, _ in self.summaries}),
-            "summaries_missing": acc["summaries_missing"],
-            "joined_at_seq": self.first_state_seq if self.joined_late else None,
-            "rejected": self.rejected, "rejected_kept": self.rejected_channel.count,
-            "dropped_queue_full": self.dropped, "other_runs_ignored": self.other_runs,
-        }
+        """:func:`recording_counts` of this recording: recorded / published / lost per key, rejected, dropped."""
+        return recording_counts(self)
 
     def has_summary(self, node: str) -> bool:
         """Whether any instance of ``node`` sent its summary."""
-        return any(n == node for n, _ in self.summaries)
+        return self.summaries.has(node)
 
     @property
     def joined_late(self) -> bool:
@@ -364,11 +231,10 @@ class Recorder(Node):
 
     def _reject_waiting_metas(self) -> None:
         """The RunMetas whose plant instance never held a live token: rejected (kept on the ``_rejected`` channel)."""
-        for instance, (key, data, t) in self.meta_waiting.items():
-            self._reject(key, data, t, Reason.OTHER_INSTANCE,
-                         ValueError(f"run metadata of plant instance {instance!r}, which held no live token when "
-                                    f"the run's was taken: not the run's"))
-        self.meta_waiting.clear()
+        for instance, (key, data, t) in self.peers.drop_metas():
+            self._reject(key, data, t, Reason.OTHER_INSTANCE, ValueError(
+                f"run metadata of plant instance {instance!r}, which held no live token when the run's was taken: "
+                f"not the run's"))
 
     def finish(self, reason: str) -> dict:
         """Write the counts as ``pide.recorder`` metadata, finish the file, publish our summary."""
@@ -390,7 +256,7 @@ class Recorder(Node):
         end_at = stop_at = None
         while True:
             try:
-                self.handle(self._taken(self.q.get(timeout=0.05)))
+                self.handle(self.queue.take(0.05))
                 self.drain()
                 if self.live is not None:
                     self.live.write_pending(self.mcap)
@@ -405,7 +271,7 @@ class Recorder(Node):
                 # nodes stopped by the same signal (Ctrl-C on a terminal reaches them all) send their summaries
                 # right away: take them, for at most STOP_GRACE_S, so the counts are complete
                 stop_at = stop_at or now
-                waiting = {who for who in self.alive_now if who[0] != NodeName.RECORDER and who not in self.summaries}
+                waiting = self.summaries.waiting(self.peers.now, skip=(NodeName.RECORDER,))
                 if not waiting or now - stop_at > STOP_GRACE_S * 1e9:
                     return "signal"
             if st.max_duration_s and now - t_start > st.max_duration_s * 1e9:
@@ -414,29 +280,24 @@ class Recorder(Node):
                 continue
             if self.has_summary(NodeName.PLANT):
                 end_at = end_at or now
-                # node instances still alive that have not sent their summary (a dead one sends nothing more)
-                waiting = {who for who in self.alive_now if who[0] != NodeName.RECORDER and who not in self.summaries}
-                if not waiting:
-                    return "end-of-run"
-                if now - end_at > st.end_grace_s * 1e9:
-                    who = ", ".join(f"{n} (instance {i})" for n, i in sorted(waiting))
-                    return f"end-of-run (no summary from {who} within {st.end_grace_s} s)"
-            elif self.plant_lost_at is not None and now - self.plant_lost_at > PEER_GRACE_S * 1e9:
+                why = _run_ended(self.summaries.waiting(self.peers.now, skip=(NodeName.RECORDER,)), now - end_at,
+                                 st.end_grace_s)
+                if why:
+                    return why
+            elif self.peers.plant.lost(now):
                 return "plant lost (its liveliness token went without an end-of-run summary)" + self.expiry_cause()
 
     def refuse_taken_run(self) -> NodeResult | None:
         """A run that another recorder already records is refused unless ``join``."""
         if self.join:
             return None
-        others = self.alive_elsewhere(self.run, NodeName.RECORDER)
-        if not others:
-            return None
-        return NodeResult(NodeStatus.ERROR, f"run {self.run} is already recorded by recorder instance {others[0]}; "
-                          f"add --join to record it a second time (to another file)")
+        return self.refuse_if_taken(self.run, NodeName.RECORDER, lambda other: f"run {self.run} is already recorded "
+                                    f"by recorder instance {other}; add --join to record it a second time (to "
+                                    f"another file)")
 
     def serve(self, stop: threading.Event) -> NodeResult:
         """Record the run (:meth:`loop`), finish the file; return the counts (or why the recording failed)."""
-        taken = self.refuse_taken_run()
+        taken = self.check_taken()
         if taken is not None:
             self.mcap.discard_if_empty()
             return taken
@@ -462,15 +323,7 @@ class Recorder(Node):
             c = {**self.counts(), "messages_kept": self.mcap.kept_messages()}
             self.end(self.run, NodeStatus.ERROR, str(exc), stats=c)
             return NodeResult(NodeStatus.ERROR, str(exc), {"mcap": str(self.path), **c})
-        # the same count as pide up's "recorded": the messages of the keys the nodes counted; what else the file
-        # holds (the end-of-run summaries, which no sender counts in itself) is named apart
-        counted = sum(int(c["recorded"].get(k, 0)) for k in c["published"])
-        extra = {k: v for k, v in c["recorded"].items() if k not in c["published"]}
-        kinds = sorted({_EXTRA.get(keys.parse(k)[1], keys.parse(k)[1]) for k in extra})
-        self.log.info(f"finished {self.path} ({reason}): recorded {counted} of the {c['published_total']} messages "
-                      f"the nodes published, lost {_shown_lost(c)}, rejected {c['rejected']}"
-                      + (f"; the file holds {c['recorded_total']} (+{sum(extra.values())} not counted by their "
-                         f"senders: {', '.join(kinds)})" if extra else ""))
+        self.log.info(_finished_line(self.path, reason, c))
         problems = []
         if c["lost_total"]:
             problems.append(f"{c['lost_total']} message(s) lost (published by the nodes, not recorded)")
@@ -488,6 +341,79 @@ class Recorder(Node):
                 except RecordingError as exc:
                     self.log.error(str(exc))
             super().close()
+
+
+def run_metadata(m: schema.MetaData) -> dict[str, str]:
+    """The ``pide.run`` metadata record of a recording, from the run's accepted RunMeta."""
+    return {
+        "run_id": m.run_id, "scenario": json.dumps(m.scenario, sort_keys=True), "n": str(m.n),
+        "s": json.dumps(m.s.tolist()), "r": json.dumps(m.r.tolist()),
+        "control_period": repr(m.control_period), "steps": str(m.steps), "mode": m.mode.value,
+        "rate_hz": repr(m.rate_hz), "scheme": m.scheme, "domain": m.domain,
+        "delay_state": m.delay_state.value, "history_len": str(m.history_len),
+        "history_dt": repr(m.history_dt), "plant_instance": m.instance,
+        "versions": json.dumps(m.versions, sort_keys=True),
+    }
+
+
+def recording_counts(rec: Recorder) -> dict:
+    """Recorded / published / lost per key (published from the nodes' summaries), rejected, dropped.
+
+    ``lost_total`` is None (unknown) when a producer (plant or controller) was alive on the run or
+    published on it but sent no summary (without its count, a loss could not be seen), and when the
+    recorder joined a run in progress (its first state had seq > 0: what came before is not lost, only
+    not recorded here).
+    """
+    recorded = dict(rec.mcap.counts)
+    # producer instances that were alive on the run, and producers whose data is in the file
+    instances_seen = {who for who in rec.peers.seen if who[0] in _PRODUCERS}
+    nodes_seen = {n for n, _ in instances_seen}
+    for k in recorded:
+        kind = keys.parse(k)[1]
+        if kind in ("state", "meta"):
+            nodes_seen.add(NodeName.PLANT)
+        elif kind in ("control", "shadow"):
+            nodes_seen.add(NodeName.CONTROLLER)
+    summarized_nodes = rec.summaries.nodes()
+    # every producer instance seen alive must say what it published, and every producing node at least once
+    missing = {f"{n} (instance {i})" for n, i in instances_seen if (n, i) not in rec.summaries}
+    missing |= {str(n) for n in nodes_seen
+                if n not in summarized_nodes and not any(m == n for m, _ in instances_seen)}
+    acc = loss((s.published for s in rec.summaries), recorded, missing, unknown=rec.joined_late)
+    return {
+        "recorded": recorded, "published": acc["published"], "lost": acc["lost"],
+        "recorded_total": sum(recorded.values()),
+        "published_total": acc["published_total"],
+        "lost_total": acc["lost_total"], "lost_events": acc["lost_events"],
+        "summaries_from": sorted(rec.summaries.nodes()),
+        "summaries_missing": acc["summaries_missing"],
+        "joined_at_seq": rec.first_state_seq if rec.joined_late else None,
+        "rejected": rec.refused.count, "rejected_kept": rec.refused.channel.count,
+        "dropped_queue_full": rec.queue.dropped, "other_runs_ignored": rec.other_runs,
+    }
+
+
+def _run_ended(waiting: set[tuple[str, str]], since_plant_end_ns: int, grace_s: float) -> str | None:
+    """After the plant's summary: why the recording ends now (None: it waits), given the node instances still
+    alive that have not sent theirs (a dead one sends nothing more)."""
+    if not waiting:
+        return "end-of-run"
+    if since_plant_end_ns > grace_s * 1e9:
+        who = ", ".join(f"{n} (instance {i})" for n, i in sorted(waiting))
+        return f"end-of-run (no summary from {who} within {grace_s} s)"
+    return None
+
+
+def _finished_line(path: Path, reason: str, c: dict) -> str:
+    """The recorder's last log line. The same count as pide up's "recorded": the messages of the keys the nodes
+    counted; what else the file holds (the end-of-run summaries, which no sender counts in itself) is named apart."""
+    counted = sum(int(c["recorded"].get(k, 0)) for k in c["published"])
+    extra = {k: v for k, v in c["recorded"].items() if k not in c["published"]}
+    kinds = sorted({_EXTRA.get(keys.parse(k)[1], keys.parse(k)[1]) for k in extra})
+    return (f"finished {path} ({reason}): recorded {counted} of the {c['published_total']} messages the nodes "
+            f"published, lost {_shown_lost(c)}, rejected {c['rejected']}"
+            + (f"; the file holds {c['recorded_total']} (+{sum(extra.values())} not counted by their senders: "
+               f"{', '.join(kinds)})" if extra else ""))
 
 
 #: key kinds a recording holds that no sender counts in its summary, as the finish line names them

@@ -159,10 +159,10 @@ class ReplayNode(Node):
     def serve(self, stop: threading.Event) -> NodeResult:
         """Refuse a live run id, wait for the controller, publish the states, collect the answers."""
         run = self.run
-        others = self.alive_elsewhere(run, NodeName.PLANT)
-        if others:
-            return NodeResult(NodeStatus.ERROR, f"run {run} has a live plant (instance {others[0]}): a replay never "
-                              f"takes over a live run; pick another --run")
+        taken = self.refuse_if_taken(run, NodeName.PLANT, lambda other: f"run {run} has a live plant (instance "
+                                     f"{other}): a replay never takes over a live run; pick another --run")
+        if taken is not None:
+            return taken
         self.declare_alive(run)
         states = self.states
         if self.wait:

@@ -35,6 +35,7 @@ from pide.norms import l2_norm
 from pide.paths import create_exclusive, output_dir
 from recorder.compare import control_difference
 from recorder.mcapfile import read_run
+from services import keys
 from services.enums import NodeName
 
 #: values plotted are clipped to [-PLOT_LIMIT, PLOT_LIMIT] (and log axes to [1/PLOT_LIMIT, PLOT_LIMIT]): matplotlib's
@@ -93,6 +94,14 @@ def norm_of(x: np.ndarray) -> float:
         return float(scale * l2_norm(x / scale))
 
 
+def _kind(key: str) -> str | None:
+    """The kind of a pide key (:func:`services.keys.parse`), None for a topic that is not one."""
+    try:
+        return keys.parse(key)[1]
+    except ValueError:
+        return None
+
+
 def run_id(log) -> str:
     """The run id of a recording (its RunMeta, else the ``pide.run`` metadata, else the file name)."""
     meta = log.meta()
@@ -135,7 +144,7 @@ def build_report(log) -> dict:
             "plant->controller": _pct(p2c),
             "controller compute": _pct(compute),
             **{f"to recorder {k}": _pct(v) for k, v in sorted(to_rec.items())
-               if k.endswith(("/state", "/control")) or "/shadow/" in k},
+               if _kind(k) in ("state", "control", "shadow")},
         },
         "deadline_misses": plant.deadline_misses if plant else None,
         "fallbacks": plant.fallbacks if plant else None,
@@ -201,7 +210,7 @@ class _Clip:
 def plot_paths(log, outdir: str | Path) -> dict[str, Path]:
     """plot name -> ``DIR/<run>.<name>.png`` (a ``/`` in the run id becomes ``.``); DIR is created."""
     out = output_dir(outdir, "plot directory")
-    stem = run_id(log).replace("/", ".")
+    stem = keys.file_stem(run_id(log))
     return {name: out / f"{stem}.{name}.png" for name in PLOTS}
 
 

@@ -9,7 +9,9 @@ Layout (``<run>`` is a run id, ``<node>`` a node name, ``<backend>`` a backend n
     pide/<run>/event/<node>       Event        any node: fallback, recovery, rejection, gains
     pide/<run>/end/<node>         NodeSummary  any node's last word; end/plant ends the run
     pide/<run>/alive/<node>/<instance>  liveliness token of a running node (no payload)
+    pide/<run>/_rejected          (a recording's channel, never on the bus) samples refused, as JSON
     pide/_replica/<group>/<name>  liveliness token of a controller replica (no payload)
+    pide/_replica/_serves/<run>/<instance>  a controller's claim of a run before it is ready (no payload)
 
 The ``<instance>`` chunk of a token is the node's instance id (:func:`new_instance`), also
 carried in its ``NodeSummary`` (and the plant's in ``RunMeta``): two plants of one run id are two
@@ -54,6 +56,7 @@ _PLAIN_KINDS = ("meta", "state", "control")
 _NAMED_KINDS = ("shadow", "event", "end", "alive")
 KIND_WORDS = frozenset(_PLAIN_KINDS + _NAMED_KINDS)
 _REPLICA = "_replica"
+_CLAIMS = "_serves"
 
 
 def check_chunk(value: str, what: str) -> str:
@@ -150,6 +153,25 @@ def end(run: str, node: str) -> str:
     return f"{run_prefix(run)}/end/{check_chunk(node, 'node name')}"
 
 
+def end_all(run: str) -> str:
+    """``pide/<run>/end/*``: the end-of-run summaries of every node of ``run``."""
+    return f"{run_prefix(run)}/end/*"
+
+
+def rejected(run: str) -> str:
+    """``pide/<run>/_rejected``: the channel of a recording that keeps refused samples (not a bus key)."""
+    return f"{run_prefix(run)}/_rejected"
+
+
+def file_stem(run: str) -> str:
+    """The file name stem of a run's recording: the run id with ``/`` as ``.`` (``fleet/p003`` -> ``fleet.p003``).
+
+    Used by the recorder (``--out DIR/``), the report's plot names and the scripts that find a run's file; two
+    run ids that differ only in ``/`` against ``.`` share a stem (the recorder then writes ``<stem>-2.mcap``).
+    """
+    return str(run).replace("/", ".")
+
+
 def alive(run: str, node: str, instance: str = "*") -> str:
     """``pide/<run>/alive/<node>/<instance>`` (liveliness token; ``*``: any instance of the node)."""
     inst = instance if instance == "*" else check_chunk(instance, "instance id")
@@ -186,6 +208,34 @@ def replica(group: str, name: str = "*") -> str:
     """``pide/_replica/<group>/<name>``: liveliness token of a controller replica (``*``: all of a group)."""
     name = name if name == "*" else check_chunk(name, "replica name")
     return f"{PREFIX}/{_REPLICA}/{check_chunk(group, 'replica group')}/{name}"
+
+
+def claim(run: str, instance: str = "*") -> str:
+    """``pide/_replica/_serves/<run>/<instance>``: a controller's claim of ``run`` (``*``: every instance's).
+
+    A controller's liveliness token says "ready", so it is declared only once the run's RunMeta came; its claim
+    comes first, in the replica key space its certificate may declare, so two controllers started before any
+    plant see each other.
+    """
+    inst = instance if instance == "*" else check_chunk(instance, "instance id")
+    return f"{PREFIX}/{_REPLICA}/{_CLAIMS}/{check_run(run)}/{inst}"
+
+
+def parse_claim(key: str) -> tuple[str, str]:
+    """``(run, instance)`` of a claim token key (:func:`claim`); raises ``ValueError`` for anything else."""
+    parts = str(key).split("/")
+    if len(parts) < 5 or parts[:3] != [PREFIX, _REPLICA, _CLAIMS] or not _CHUNK.fullmatch(parts[-1]):
+        raise ValueError(f"not a pide claim token: {str(key)[:80]!r} "
+                         f"(expected {PREFIX}/{_REPLICA}/{_CLAIMS}/<run>/<instance>)")
+    return check_run("/".join(parts[3:-1])), parts[-1]
+
+
+def parse_replica(key: str) -> tuple[str, str]:
+    """``(group, name)`` of a replica token key (:func:`replica`); raises ``ValueError`` for anything else."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[:2] != [PREFIX, _REPLICA] or not all(_CHUNK.fullmatch(c) for c in parts[2:]):
+        raise ValueError(f"not a pide replica token: {str(key)[:80]!r} (expected {PREFIX}/{_REPLICA}/<group>/<name>)")
+    return parts[2], parts[3]
 
 
 def parse(key: str) -> tuple[str, str, str | None]:

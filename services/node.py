@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import signal
 import sys
 import threading
@@ -49,9 +48,11 @@ import zenoh
 from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
 from services import keys, metrics, rt_knobs, runtime, schema
+from services.cert_watch import CertificateWatch
 from services.clock import Clock, as_clock
 from services.enums import LogLevel, NodeStatus
 from services.events import EventBook, LineBudget
+from services.liveliness import NOBODY_HINT_S, Liveliness, undeclare
 from services.local import error_line
 from services.session import SessionOptions, open_node_session, options_from_args
 
@@ -60,9 +61,6 @@ __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "Nod
 
 #: exit status of a node command: finished normally / the run failed / bad input before the run
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-#: a node waiting for peers says so (once, one line) after this long [s]: within 5 s of its start, its own start-up
-#: and the log line included
-NOBODY_HINT_S = 4.0
 #: nodes whose waiting :func:`run_node` announces for them (they wait inside their serve loop without a hint of
 #: their own): node name -> the peers of its run it waits for
 ANNOUNCED_WAITS = {"recorder": ("plant", "controller")}
@@ -90,8 +88,11 @@ class NodeResult:
         return EXIT_USAGE if self.status is NodeStatus.ERROR else EXIT_FAILED
 
 
-class Node:
+class Node(Liveliness, CertificateWatch):
     """Base class of every node: the lifecycle contract and what all nodes share.
+
+    Its liveliness (:class:`services.liveliness.Liveliness`) and its certificates' lifetimes
+    (:class:`services.cert_watch.CertificateWatch`) are parts of their own, mixed in.
 
     Parameters
     ----------
@@ -149,7 +150,7 @@ class Node:
     refuse_before_start: bool = False
 
     def refuse_taken_run(self) -> NodeResult | None:
-        """The refusal of a run another node of this kind already has (None: not taken; the base: never)."""
+        """The refusal of a run another node of this kind has (None: not taken); with :meth:`refuse_if_taken`."""
         return None
 
     def check_taken(self) -> NodeResult | None:
@@ -161,6 +162,35 @@ class Node:
             self._taken_result = self.refuse_taken_run()
         return self._taken_result
 
+    def refuse_if_taken(self, run: str, kind: str, refusal: Callable[[str], str], *,
+                        claim: bool = False) -> NodeResult | None:
+        """The rule "one node of a kind per run": refuse ``run`` when another ``kind`` node is alive on it.
+
+        Parameters
+        ----------
+        run : str
+            The run id this node would serve.
+        kind : str
+            The node name that may be there only once (usually this node's own).
+        refusal : callable
+            ``refusal(instance)``: the one-line reason, given the instance id of the node already there.
+        claim : bool
+            First declare a claim token (:func:`services.keys.claim`, kept until :meth:`close`) and count the other
+            instances' claims too: for a node whose liveliness token comes only once it is ready (the controller),
+            so that two started before any peer still see each other.
+
+        Returns
+        -------
+        NodeResult or None
+            An ``error`` result with ``refusal(...)`` as its reason, or None when the run is free.
+        """
+        if claim:
+            self._own(self.session.liveliness().declare_token(keys.claim(run, self.instance)))
+        others = self.alive_elsewhere(run, kind)
+        if not others and claim:
+            others = self._claims_elsewhere(run)
+        return NodeResult(NodeStatus.ERROR, refusal(others[0])) if others else None
+
     def wall_ns(self) -> int:
         """The node's Unix time [ns]."""
         return self.clocks.wall_ns()
@@ -168,7 +198,7 @@ class Node:
     # ------------------------------------------------------------------ declarations
     def _own(self, entity):
         """Register a declared entity so that :meth:`close` undeclares it."""
-        self._stack.callback(_undeclare, entity)
+        self._stack.callback(undeclare, entity)
         return entity
 
     def guarded(self, fn: Callable, what: str) -> Callable:
@@ -218,189 +248,6 @@ class Node:
         """Publish ``payload`` on ``key`` and count it."""
         self.publisher(key).put(payload)
         self.published[key] += 1
-
-    # ------------------------------------------------------------------ liveliness
-    def declare_alive(self, run: str):
-        """Declare this node's liveliness token ``pide/<run>/alive/<name>/<instance>``."""
-        return self._own(self.session.liveliness().declare_token(keys.alive(run, self.name, self.instance)))
-
-    def watch_alive(self, run: str, on_change: Callable[[str, bool, str], None], history: bool = True,
-                    per_instance: bool = False):
-        """Call ``on_change(node, alive, key)`` when a node of ``run`` (a run id or pattern) appears or goes.
-
-        A node is alive while any of its instances' tokens is; ``on_change`` is called when the
-        first instance of a node appears (``alive=True``) and when its last one goes
-        (``alive=False``), per run: ``key`` is the token's key (``keys.parse_alive`` gives
-        ``(run, node, instance)``). With ``per_instance`` it is called for every instance that appears or
-        goes (replicas of a controller are instances of one node). With ``history`` the nodes already alive
-        are reported first.
-        """
-        instances: dict[tuple[str, str], set[str]] = {}
-        lock = threading.Lock()
-
-        def on_sample(smp):
-            key = str(smp.key_expr)
-            try:
-                r, node, inst = keys.parse_alive(key)
-            except ValueError:
-                return
-            put = smp.kind == zenoh.SampleKind.PUT
-            with lock:
-                live = instances.setdefault((r, node), set())
-                before = (inst in live) if per_instance else bool(live)
-                (live.add if put else live.discard)(inst)
-                after = (inst in live) if per_instance else bool(live)
-            if before != after:
-                on_change(node, after, key)
-
-        cb = zenoh.handlers.Callback(self.guarded(on_sample, f"liveliness {run}"), indirect=False)
-        return self._own(self.session.liveliness().declare_subscriber(keys.alive_all(run), cb, history=history))
-
-    def alive_elsewhere(self, run: str, node: str, timeout: float = 1.0) -> list[str]:
-        """Instance ids of ``node`` already alive on ``run`` other than this one (a liveliness query)."""
-        found = []
-        try:
-            replies = self.session.liveliness().get(keys.alive(run, node), timeout=timeout)
-            for reply in replies:
-                if reply.ok is None:
-                    continue
-                try:
-                    _, _, inst = keys.parse_alive(str(reply.ok.key_expr))
-                except ValueError:
-                    continue
-                if inst != self.instance:
-                    found.append(inst)
-        except Exception as exc:  # noqa: BLE001 - a failed query is "nobody found", said in the log
-            self.log.debug(f"liveliness query on {keys.alive(run, node)} failed: {exc}")
-        return found
-
-    def wait_for(self, run: str, nodes: list[str], timeout: float, stop: threading.Event | None = None) -> set[str]:
-        """Block until every node in ``nodes`` of ``run`` is alive; return the missing ones (empty on success).
-
-        Wakes on arrival (a liveliness subscriber and a condition, no polling). After
-        :data:`NOBODY_HINT_S` seconds without them it logs one line: who is missing, on which
-        key, where this node is reachable, what to start, and how long it waits (``timeout``: ``math.inf`` waits
-        until stopped).
-        """
-        until = "until stopped (--wait-timeout S gives up after S)" if math.isinf(timeout) else \
-            f"at most {timeout:g} s (--wait-timeout)"
-        missing = self.wait_alive(run, {(run, str(n)) for n in nodes}, timeout, stop,
-                                  hint=lambda left: self.nobody_hint(run, sorted({n for _, n in left}))
-                                  + f"; it waits {until}")
-        return {n for _, n in missing}
-
-    def wait_alive(self, pattern: str, want: set[tuple[str, str]], timeout: float,
-                   stop: threading.Event | None = None,
-                   hint: Callable[[set], str] | None = None) -> set[tuple[str, str]]:
-        """Block until every ``(run, node)`` of ``want`` is alive (runs matching ``pattern``); return the missing.
-
-        ``hint(missing)`` is logged once after :data:`NOBODY_HINT_S` seconds (or ``timeout`` if shorter).
-        """
-        alive: set[tuple[str, str]] = set()
-        cond = threading.Condition()
-
-        def on_change(node, is_alive, key):
-            pair = (keys.parse_alive(key)[0], node)
-            with cond:
-                (alive.add if is_alive else alive.discard)(pair)
-                cond.notify_all()
-
-        sub = self.watch_alive(pattern, on_change)
-        t0 = self.clock()
-        hinted = False
-        try:
-            with cond:
-                while not want <= alive:
-                    waited = (self.clock() - t0) / 1e9
-                    if waited >= timeout or (stop is not None and stop.is_set()):
-                        break
-                    if hint is not None and not hinted and waited >= min(NOBODY_HINT_S, timeout):
-                        hinted = True
-                        self.log.warning(hint(want - alive))
-                    cond.wait(min(timeout - waited, 0.25))  # wakes early on arrival; the cap bounds the stop check
-                return want - alive
-        finally:
-            _undeclare(sub)
-
-    def alive_nodes(self, run: str, timeout: float = 0.5) -> set[str]:
-        """The node names with a live token on ``run`` other than this node's instance (a liveliness query)."""
-        found = set()
-        try:
-            for reply in self.session.liveliness().get(keys.alive_all(run), timeout=timeout):
-                if reply.ok is None:
-                    continue
-                try:
-                    _, node, inst = keys.parse_alive(str(reply.ok.key_expr))
-                except ValueError:
-                    continue
-                if inst != self.instance:
-                    found.add(node)
-        except Exception as exc:  # noqa: BLE001 - a failed query is "nobody found"
-            self.log.debug(f"liveliness query on {keys.alive_all(run)} failed: {exc}")
-        return found
-
-    def announce_waiting(self, run: str, peers: tuple[str, ...], stop: threading.Event,
-                         after_s: float = NOBODY_HINT_S, until: str = "until stopped") -> threading.Thread:
-        """A thread that says once, after ``after_s`` seconds, which of ``peers`` of ``run`` are not alive (with
-        :meth:`nobody_hint`, and how long it waits: ``until``), unless ``stop`` is set or the node closed first;
-        nothing when they all are."""
-
-        def watch():
-            if stop.wait(after_s) or self._closed:
-                return
-            missing = [p for p in peers if p not in self.alive_nodes(run)]
-            if missing and not stop.is_set() and not self._closed:
-                self.log.warning(self.nobody_hint(run, missing) + f"; it waits {until}")
-
-        th = threading.Thread(target=watch, name=f"{self.name}-waiting", daemon=True)
-        th.start()
-        return th
-
-    def nobody_hint(self, run: str, missing: list[str]) -> str:
-        """One line: which nodes of ``run`` are not there, where this node is, and what to start."""
-        where = self.bus.describe() if self.bus is not None else "its Zenoh session"
-        starts = " and ".join(f"pide {m} --run {run}" for m in missing)
-        which = "it" if len(missing) == 1 else "them"
-        return (f"waiting for {', '.join(missing)} of run {run} (no token of {which} on {keys.alive_all(run)}); "
-                f"this node: {where}; start {starts}" + (self.bus.join_hint() if self.bus is not None else ""))
-
-    # ------------------------------------------------------------------ secure mode: certificate lifetimes
-    def _role_files(self):
-        bus = self.bus
-        if bus is None or bus.tls_dir is None:
-            return None
-        from services import security
-
-        try:
-            return security.role_files(bus.tls_dir, bus.tls_role, allow_loose_keys=True, allow_other_owner=True,
-                                       allow_ca_bundle=True, warn=lambda _m: None)   # (checked at start already)
-        except (ValueError, OSError):
-            return None
-
-    def warn_if_certificates_expire(self, run: str | None, seconds_ahead: float) -> str | None:
-        """Secure mode: say (an event, and the returned line) when a certificate expires within ``seconds_ahead``."""
-        files = self._role_files()
-        if files is None:
-            return None
-        import datetime as _dt
-
-        from services import security
-
-        until = _dt.datetime.now(_dt.timezone.utc) + _dt.timedelta(seconds=max(0.0, seconds_ahead))
-        line = security.expiry_warning(files, until)
-        if line:
-            self.note(run, LogLevel.WARNING, "certificate_expiry", line, always=True)
-        return line
-
-    def expiry_cause(self) -> str:
-        """Secure mode: ``"; <why>"`` when an expired certificate explains a dropped link, else ""."""
-        files = self._role_files()
-        if files is None:
-            return ""
-        from services import security
-
-        line = security.expired_now(files)
-        return f"; {line}" if line else ""
 
     # ------------------------------------------------------------------ events, histograms, summary
     def note(self, run: str | None, level: LogLevel, kind: str, text: str, *, reason: str = "", seq: int = 0,
@@ -492,13 +339,6 @@ class Node:
         self.close()
 
 
-def _undeclare(entity) -> None:
-    try:
-        entity.undeclare()
-    except Exception:  # noqa: BLE001 - already undeclared, or the session is closing
-        pass
-
-
 #: signals that end a node the way Ctrl-C does (SIGHUP: the terminal went; the node still finishes its files)
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -572,26 +412,35 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
         result = node
         session.close()
     else:
-        with node:
-            # a run another node already has: refused before anything is declared
-            taken = node.check_taken() if node.refuse_before_start else None
-            if taken is not None:
-                result = taken
-            else:
-                node.start()
-                peers = ANNOUNCED_WAITS.get(node.name)
-                run_id = getattr(node, "run", None)
-                done = threading.Event()
-                if peers and isinstance(run_id, str):
-                    limit = getattr(getattr(node, "settings", None), "max_duration_s", None)
-                    node.announce_waiting(run_id, peers, done, until=f"at most {limit:g} s (--max-duration)"
-                                          if limit else "until stopped")
-                try:
-                    result = node.serve(stop)
-                finally:
-                    done.set()
+        result = _lifecycle(node, stop)
     if applied:
         result.summary["rt_knobs"] = applied
+    return _report(command, result, log, print_json)
+
+
+def _lifecycle(node: Node, stop: threading.Event) -> NodeResult:
+    """The node's ``start``, ``serve`` and ``close`` (a run another node already has: refused before anything is
+    declared); :data:`ANNOUNCED_WAITS` said for the nodes that wait inside ``serve``."""
+    with node:
+        taken = node.check_taken() if node.refuse_before_start else None
+        if taken is not None:
+            return taken
+        node.start()
+        peers = ANNOUNCED_WAITS.get(node.name)
+        run_id = getattr(node, "run", None)
+        done = threading.Event()
+        if peers and isinstance(run_id, str):
+            limit = getattr(getattr(node, "settings", None), "max_duration_s", None)
+            node.announce_waiting(run_id, peers, done, until=f"at most {limit:g} s (--max-duration)"
+                                  if limit else "until stopped")
+        try:
+            return node.serve(stop)
+        finally:
+            done.set()
+
+
+def _report(command: str, result: NodeResult, log: logging.Logger, print_json: bool) -> int:
+    """Say how the node ended (log, stderr lines, the JSON summary on stdout); return its exit status."""
     log.info(f"{command} {result.status.value}" + (f": {result.reason}" if result.reason else ""))
     if result.status is NodeStatus.ERROR and result.reason:
         print(f"pide {command}: {result.reason}", file=sys.stderr)

@@ -8,8 +8,9 @@ from svc_util import ep, peer, ports
 
 import plant_sim.node as plant_node
 from pide.scenario import load_scenario
+from recorder.intake import REJECTED_BURST, REJECTED_PER_S
 from recorder.mcapfile import read_run
-from recorder.node import REJECTED_BURST, REJECTED_PER_S, Recorder
+from recorder.node import Recorder
 from services import keys
 from services.events import MAX_REASONS_PER_KIND
 from services.node import Node
@@ -48,8 +49,8 @@ def test_a_flood_of_bad_samples_keeps_the_recorder_file_and_counts_bounded(tmp_p
             rec.handle((keys.state(run), junk[i % 50], 1_000 + i))
         good = stamped.encode_state(run, 0, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)))
         rec.handle((keys.state(run), good, 30_000))
-        kept = rec.rejected_channel.count
-        assert rec.rejected == 20_000
+        kept = rec.refused.channel.count
+        assert rec.refused.count == 20_000
         assert REJECTED_BURST <= kept <= REJECTED_BURST + REJECTED_PER_S * 10 + 1
         summary = rec.events.summary()["rejected_sample"]
         assert summary["count"] == 20_000 and len(summary["reasons"]) <= MAX_REASONS_PER_KIND
@@ -106,8 +107,6 @@ def test_the_recorder_keeps_about_a_hundred_bytes_per_chunk_and_writes_the_same_
 def test_the_recorder_queue_is_bounded_in_bytes(tmp_path, monkeypatch):
     """A backlog beyond QUEUE_LIMIT_BYTES is dropped and counted (memory bounded, loss visible); the bytes are
     released as samples are written, so recording goes on."""
-    import recorder.node as rn
-
     (port,) = ports(1)
     run = "qbytes"
     rec = Recorder(peer(listen=[ep(port)]), run, tmp_path / "q.mcap")
@@ -116,14 +115,14 @@ def test_the_recorder_queue_is_bounded_in_bytes(tmp_path, monkeypatch):
                                         send_wall_ns=1) for k in range(1, 61)]     # all of one size
         size = len(payloads[0])
         assert {len(p) for p in payloads} == {size}
-        monkeypatch.setattr(rn, "QUEUE_LIMIT_BYTES", 10 * size + size // 2)   # room for 10
+        rec.queue.limit_bytes = 10 * size + size // 2   # room for 10
         for k in range(30):
-            rec._enqueue((keys.state(run), payloads[k], k))
-        assert rec.q.qsize() == 10 and rec.dropped == 20 and rec.queued_bytes == 10 * size
-        assert rec.drain() == 10 and rec.queued_bytes == 0
+            rec.queue.offer((keys.state(run), payloads[k], k))
+        assert rec.queue.qsize() == 10 and rec.queue.dropped == 20 and rec.queue.queued_bytes == 10 * size
+        assert rec.drain() == 10 and rec.queue.queued_bytes == 0
         for k in range(30, 40):
-            rec._enqueue((keys.state(run), payloads[k], k))
-        assert rec.dropped == 20 and rec.drain() == 10
+            rec.queue.offer((keys.state(run), payloads[k], k))
+        assert rec.queue.dropped == 20 and rec.drain() == 10
         assert rec.counts()["dropped_queue_full"] == 20 and rec.mcap.counts[keys.state(run)] == 20
     finally:
         rec.close()

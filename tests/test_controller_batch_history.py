@@ -28,17 +28,19 @@ def test_a_batch_of_history_states_gets_the_start_of_run_correction_of_each_stat
     runs = ["fleet/p000", "fleet/p001"]
     node = ControllerNode(peer(), ControllerConfig(runs="fleet/*", backend="exact"))
     got: dict[str, float] = {}
-    node.put = lambda key, payload: got.__setitem__(key, schema.decode_control(payload).u)   # no bus needed
+    node.responder.publish = lambda key, payload: got.__setitem__(  # no bus needed
+        key, schema.decode_control(payload).u)
     try:
         items = []
         for run in runs:
-            node._accept_meta(run, stamped.encode_meta(run, sc.to_dict(), n=sc.n, control_period=sc.control_period,
-                                                      steps=sc.steps, mode="realtime", rate_hz=200.0,
-                                                      delay_state="history", history_len=h.length,
-                                                      history_dt=h.dt))
+            node.intake.accept_meta(run, stamped.encode_meta(run, sc.to_dict(), n=sc.n,
+                                                             control_period=sc.control_period, steps=sc.steps,
+                                                             mode="realtime", rate_hz=200.0,
+                                                             delay_state="history", history_len=h.length,
+                                                             history_dt=h.dt))
             payload = stamped.encode_state(run, 80, obs.t, obs.tau, obs.x, h, u_applied=0.3, last_rtt_ns=-1)
-            items.append(node._admit(run, payload, time.monotonic_ns()))
-        node._compute(items)                   # one batch: both runs share the exact backend
+            items.append(node.intake.admit(run, payload, time.monotonic_ns()))
+        node.responder.compute(items)                   # one batch: both runs share the exact backend
         alone = make_backend("exact", n=sc.n).control(obs.tau, obs.x, h)
         without_t = make_backend("exact", n=sc.n).control(obs.tau, obs.x, type(h)(h.y, h.dt))
         assert abs(alone - without_t) > 1e-3             # the correction matters at this t

@@ -28,13 +28,15 @@ def test_a_busy_worker_keeps_only_the_newest_state_of_each_run():
     obs = plant.observe()
     node = ControllerNode(peer(), ControllerConfig(runs="fleet/*", backend="exact"))
     answered: list[tuple[str, int]] = []
-    node.put = lambda key, payload: answered.append((key, schema.decode_control(payload).seq))  # no bus needed
+    node.responder.publish = lambda key, payload: answered.append(  # no bus needed
+        (key, schema.decode_control(payload).seq))
     try:
         for run in runs:
-            node._accept_meta(run, stamped.encode_meta(run, sc.to_dict(), n=sc.n, control_period=sc.control_period,
-                                                      steps=sc.steps, mode="realtime", rate_hz=200.0))
+            node.intake.accept_meta(run, stamped.encode_meta(run, sc.to_dict(), n=sc.n,
+                                                             control_period=sc.control_period, steps=sc.steps,
+                                                             mode="realtime", rate_hz=200.0))
         node.start()
-        with node._compute_lock:                # the worker is busy computing: states pile up behind it
+        with node.responder.compute_lock:                # the worker is busy computing: states pile up behind it
             for seq in range(6):
                 for run in runs:
                     node._on_state(_sample(keys.state(run), stamped.encode_state(

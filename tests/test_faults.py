@@ -247,7 +247,7 @@ def test_the_recorder_rejects_the_forgeries_the_fuzzing_found_and_keeps_recordin
             rec.handle((key, payload, 1_000 + i))
         good = stamped.encode_state(run, 0, 0.0, np.full(5, 0.3), np.zeros(5), np.zeros((5, 5)))
         rec.handle((keys.state(run), good, 2_000))
-        assert rec.rejected == 3 and rec.rejected_channel.count == 3 and rec.mcap.counts[keys.state(run)] == 1
+        assert rec.refused.count == 3 and rec.refused.channel.count == 3 and rec.mcap.counts[keys.state(run)] == 1
         reasons = rec.events.summary()["rejected_sample"]["reasons"]
         assert set(reasons) == {"invalid scenario", "invalid json"}
         rec.finish("test")

@@ -34,7 +34,7 @@ def test_U_converges_with_second_order(tau):
 
 def test_gain_terms_by_hand_for_D1():
     """With u = 1 the u-terms reduce to -int c(q) dq + int c(q) int_0^q K(p,q) dp dq."""
-    t = Expression("3 + 0*s")
+    t = DelayProfile.from_callable(Expression("3 + 0*s"))
     n = 80
     g = build_gains(t, n)
     s = np.linspace(0, 1, n + 1)

@@ -37,7 +37,7 @@ def test_matches_exact_solution(tau0, min_order, tol):
     f = Expression("0*s*q", ("s", "q"))
     errs = []
     for n in (20, 40, 80, 160, 320):
-        k = solve_kernel(Expression(f"{tau0} + 0*s"), n, c=c, f=f)
+        k = solve_kernel(DelayProfile.from_callable(Expression(f"{tau0} + 0*s")), n, c=c, f=f)
         S, Q = np.meshgrid(k.s, k.s, indexing="ij")
         upper = S <= Q
         ref = exact_kernel_f0(S, Q, a, tau0)
@@ -48,16 +48,16 @@ def test_matches_exact_solution(tau0, min_order, tol):
 
 
 def test_D1_kernel_does_not_depend_on_tau():
-    k1 = solve_kernel(Expression(D1_TAU), 40)
-    k2 = solve_kernel(Expression("2 + s**2"), 40)
+    k1 = solve_kernel(DelayProfile.from_callable(Expression(D1_TAU)), 40)
+    k2 = solve_kernel(DelayProfile.from_callable(Expression("2 + s**2")), 40)
     np.testing.assert_array_equal(k1.K, k2.K)
     assert np.abs(k1.K).max() > 0.1
 
 
 def test_D2_kernel_equals_undelayed_kernel_below_tau1():
     n = 40
-    kd2 = solve_kernel(Expression(D2_TAU), n)
-    kd1 = solve_kernel(Expression(D1_TAU), n)
+    kd2 = solve_kernel(DelayProfile.from_callable(Expression(D2_TAU)), n)
+    kd1 = solve_kernel(DelayProfile.from_callable(Expression(D1_TAU)), n)
     tau1 = 0.5 * np.exp(-1.6)
     i, j = np.triu_indices(n + 1)
     k1_region = (j - i) / n <= tau1
@@ -95,11 +95,18 @@ def test_tau_as_samples_matches_callable():
     n = 40
     s = np.linspace(0, 1, n + 1)
     tau = Expression(D2_TAU)
-    k_call = solve_kernel(tau, n)
-    k_samp = solve_kernel(tau(s), n)
+    k_call = solve_kernel(DelayProfile.from_callable(tau), n)
+    k_samp = solve_kernel(DelayProfile.from_samples(tau(s)), n)
     assert np.abs(k_call.K - k_samp.K).max() < 1e-3 * np.abs(k_call.K).max()
+
+
+def test_takes_the_delay_as_a_profile_only():
+    """A delay is turned into its DelayProfile once, where it enters: samples or a callable here are refused."""
+    for raw in (Expression(D2_TAU), np.full(21, 0.5)):
+        with pytest.raises(TypeError, match="DelayProfile"):
+            solve_kernel(raw, 20)
 
 
 def test_rejects_bad_grid():
     with pytest.raises(ValueError, match="n must be an integer"):
-        solve_kernel(Expression(D2_TAU), 1)
+        solve_kernel(DelayProfile.from_callable(Expression(D2_TAU)), 1)

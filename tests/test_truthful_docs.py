@@ -162,21 +162,14 @@ def test_1_x0_with_averaged_sensors_is_the_average_not_the_boundary_value():
 
 
 def test_2_the_pide_run_record_has_exactly_the_documented_keys():
-    from recorder.node import Recorder
+    from recorder.node import run_metadata
 
     written: dict[str, dict] = {}
-
-    class _Mcap:
-        def metadata(self, name, data):
-            written[name] = data
-
-    fake = Recorder.__new__(Recorder)
-    fake.mcap = _Mcap()
     sc = load_scenario("paper-d2", T=0.05)
     meta = schema.decode_meta(stamped.encode_meta("r", sc.to_dict(), n=sc.n, control_period=sc.control_period,
                                                   steps=sc.steps, mode="lockstep", rate_hz=0.0, scheme=sc.scheme,
                                                   domain=sc.domain))
-    Recorder._write_run_metadata(fake, meta)
+    written["pide.run"] = run_metadata(meta)
     para = SERVICE[SERVICE.index("metadata records: **`pide.run`**"):]
     para = para[: para.index("**`pide.recorder`**")]
     assert set(written["pide.run"]) == _ticked(para) - {"pide.run", "instance"}

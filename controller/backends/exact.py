@@ -145,7 +145,7 @@ class ExactBackend(BackendBase):
         t0 = time.perf_counter()
         grid = self._cache.get(tau_key)
         kernel = grid.kernel if grid is not None else self.kernel(self.profile(tau))
-        g = build_history_gains(None, self.n, dt, length, c=self.c, f=self.f, kernel=kernel)
+        g = build_history_gains(kernel.profile, self.n, dt, length, c=self.c, f=self.f, kernel=kernel)
         self.last_solve_s = time.perf_counter() - t0
         self.solves += 1
         return self._remember(self._history_cache, key, g)

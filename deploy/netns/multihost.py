@@ -180,7 +180,9 @@ def run_once(mesh: Mesh, run: str, seconds: float, rate: float, hold: float, fau
     """One realtime run across the hosts; with ``faults`` the owner replica is killed and the link a-b cut."""
     net, h, tmp = mesh.net, mesh.hosts, mesh.tmp
     env = _env()
-    tag = run.replace("/", ".")
+    from services.keys import file_stem
+
+    tag = file_stem(run)   # the recorder's file of the run is <tag>.mcap
     name_b, name_c = replica_names(run)
     group = tag.replace(".", "-")
     pattern = run.rsplit("/", 1)[0] + "/*"
