@@ -70,8 +70,8 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
+from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process  # noqa: E402
 from pide_testkit.bus import wait_until  # noqa: E402  (the one poll-until-a-condition helper)
-from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process  # noqa: E402
 
 #: nodes of a run and the verbs that start them
 NODES = ("recorder", "controller", "plant")

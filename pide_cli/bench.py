@@ -33,11 +33,11 @@ import zenoh
 
 from pide.scenario import load_scenario
 from pide_cli import bench_fleet
+from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env
 from plant_sim.node import PlantNode, PlantSettings
 from services import keys, runtime, schema
 from services.budget import PARTS_ENV, CpuBudget
 from services.enums import RunMode
-from services.local import NODE_COMMAND, free_ports, single_threaded_env
 from services.metrics import hist_stats, new_histogram
 from services.node import stop_on_signals
 from services.session import SessionOptions, open_session

@@ -24,9 +24,9 @@ from collections import defaultdict
 
 from controller.backends import available
 from controller.replicas import owner
+from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
 from plant_sim.fleet import FleetNode, fleet_scenarios
 from services import keys, runtime
-from services.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
 from services.session import SessionOptions, open_session
 
 #: the fleet waits this long for its controllers (their start-up, then a kernel solve per delay) [s]

@@ -14,7 +14,7 @@ import argparse
 
 from pide.errors import InputError
 from plant_sim.fleet import FleetNode, fleet_scenarios
-from plant_sim.node import DEFAULT_HOLD_S, DEFAULT_MISS_BUDGET_PCT, DEFAULT_WAIT_TIMEOUT_S
+from plant_sim.settings import DEFAULT_HOLD_S, DEFAULT_MISS_BUDGET_PCT, DEFAULT_WAIT_TIMEOUT_S
 from services import keys
 from services.enums import Role
 from services.node import run_node

@@ -15,13 +15,13 @@ import os
 import sys
 import typing
 
-from pide.errors import PideError
-from services.local import THREAD_VARS, error_line, input_options
+from pide.errors import PideError, error_line, input_options
+from pide_cli.local import THREAD_VARS
 
 #: sub-command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("pide_cli.simulate", "run the closed loop in one process (no middleware)"),
-    "plant": ("plant_sim.node", "plant simulator node: publishes x and u on Zenoh"),
+    "plant": ("pide_cli.plant", "plant simulator node: publishes x and u on Zenoh"),
     "controller": ("controller.node", "controller node: answers each state with U(t)"),
     "recorder": ("recorder.node", "recorder node: logs every pide/** message to MCAP"),
     "fleet": ("pide_cli.fleet", "N plants in one process, each its own realtime run, for one controller --runs"),

@@ -26,18 +26,18 @@ from pathlib import Path
 
 from controller.backends import available, make_backend
 from controller.options import add_guard_arg, backend_options, check_backend_flags
-from pide.cli_args import add_scenario_args, scenario_from_args
-from pide.errors import PideError
+from pide.errors import PideError, error_line
 from pide.jsonable import dumps as json_dumps
+from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
+from pide_cli.plant import add_run_args, settings_from_args
+from pide_cli.scenario_args import add_scenario_args, scenario_from_args
 from pide_cli.warnings import settle_warnings
-from plant_sim.node import add_run_args, settings_from_args
 from recorder.accounting import loss
 from recorder.compare import control_difference
 from recorder.mcapfile import read_run
 from recorder.node import output_path
 from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
-from services.local import NODE_COMMAND, error_line, free_ports, single_threaded_env, stop_process
 from services.rt_knobs import RtKnobs
 from services.summary_book import SummaryBook
 

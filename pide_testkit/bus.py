@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.local import free_ports, single_threaded_env, stop_process
+from pide_cli.local import free_ports, single_threaded_env, stop_process
 from services.session import SessionOptions, open_session
 
 

@@ -22,7 +22,8 @@ import numpy as np
 
 from pide.families import random_scenario
 from plant_sim.batch import BatchMember, UpwindBatch, batch_key
-from plant_sim.node import DEFAULT_MISS_BUDGET_PCT, PlantRun, PlantSettings
+from plant_sim.node import PlantRun
+from plant_sim.settings import DEFAULT_MISS_BUDGET_PCT, PlantSettings
 from services import keys, schema
 from services.enums import NodeName, NodeStatus, RunMode
 from services.node import Node, NodeResult

@@ -29,119 +29,39 @@ realtime ``--rate HZ``
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-from pide.cli_args import add_scenario_args, scenario_from_args
 from pide.delay_state import DelayStateKind
 from pide.norms import divergence_bound, is_diverged, l2_norm, trapezoid_weights
 from plant_sim import make_plant
 from plant_sim.fallback import Fallback
 from plant_sim.pacing import LockstepPacing, LockstepProgress, RealtimePacing
 from plant_sim.realtime_inbox import RealtimeInbox
+from plant_sim.settings import (
+    DEFAULT_LINGER_S,
+    DEFAULT_WAIT_TIMEOUT_S,
+    PlantSettings,
+)
 from services import keys, runtime, schema
 from services.budget import CpuBudget
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role, RunMode
 from services.events import EventBook
-from services.node import Node, NodeResult, run_node
+from services.node import Node, NodeResult
 from services.peer_watch import PeerWatch
-from services.rt_knobs import add_rt_args
-from services.session import add_session_args
 
-__all__ = ["PlantSettings", "PlantRun", "PlantNode", "LockstepProgress", "add_run_args", "settings_from_args",
-           "late_reason", "machine_load", "configure", "run"]
+__all__ = ["PlantSettings", "PlantRun", "PlantNode", "LockstepProgress", "expected_duration_s", "late_reason",
+           "machine_load"]
 
 #: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
 ROLE = Role.PLANT
 
-#: defaults of the run settings (``pide plant`` and ``pide up`` take them from here)
-DEFAULT_RATE_HZ = 200.0
-DEFAULT_TIMEOUT_S = 5.0
-DEFAULT_HOLD_S = 0.25
-DEFAULT_REPUBLISH_S = 1.0
-DEFAULT_WAIT_TIMEOUT_S = 30.0
-DEFAULT_LINGER_S = 0.2
-#: realtime deadline budget: a run that misses more than this share of its deadlines ends ``late`` [%]
-DEFAULT_MISS_BUDGET_PCT = 1.0
 #: applied controls kept in memory, in a ring buffer allocated once (800 kB); older ones are only counted
 APPLIED_KEEP = 100_000
-
-
-@dataclass
-class PlantSettings:
-    """How the plant paces and guards a run (defaults above).
-
-    Attributes
-    ----------
-    mode : RunMode
-        ``LOCKSTEP`` or ``REALTIME``.
-    rate_hz : float
-        Realtime: control periods per wall second [Hz].
-    timeout_s : float
-        Lockstep: longest wait for the control answering a state [s]; also how long a vanished
-        controller may stay away.
-    hold_s : float
-        Realtime: longest hold of the newest valid U after it arrived [s], then U = 0.
-    republish_s : float
-        Lockstep: publish the awaited state again after this long without its control [s]
-        (0: never).
-    miss_budget_pct : float
-        Realtime: the share of deadlines a run may miss and still end ``ok`` [%]; past it the run ends
-        ``late`` (0: not one miss; 100: never late).
-    """
-
-    mode: RunMode = RunMode.LOCKSTEP
-    rate_hz: float = DEFAULT_RATE_HZ
-    timeout_s: float = DEFAULT_TIMEOUT_S
-    hold_s: float = DEFAULT_HOLD_S
-    republish_s: float = DEFAULT_REPUBLISH_S
-    miss_budget_pct: float = DEFAULT_MISS_BUDGET_PCT
-
-    def validate(self) -> "PlantSettings":
-        """Raise ``ValueError`` naming the option that is wrong; return self."""
-        try:
-            self.mode = RunMode(self.mode)
-        except ValueError:
-            raise ValueError(f"plant mode must be lockstep or realtime, got {self.mode!r}") from None
-        if self.mode not in (RunMode.LOCKSTEP, RunMode.REALTIME):
-            raise ValueError(f"--mode must be lockstep or realtime, got {self.mode.value!r}")
-        if self.mode is RunMode.REALTIME and not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
-            raise ValueError(f"--rate must be a positive number of Hz, got {self.rate_hz}")
-        if not (self.timeout_s > 0 and math.isfinite(self.timeout_s)):
-            raise ValueError(f"--timeout must be > 0 s, got {self.timeout_s}")
-        if not (self.hold_s >= 0 and math.isfinite(self.hold_s)):
-            raise ValueError(f"--hold must be >= 0 s, got {self.hold_s}")
-        if not (self.republish_s >= 0 and math.isfinite(self.republish_s)):
-            raise ValueError(f"--republish must be >= 0 s, got {self.republish_s}")
-        if not 0 <= self.miss_budget_pct <= 100:   # also refuses NaN
-            raise ValueError(f"--miss-budget must be a share of the deadlines between 0 and 100 %, "
-                             f"got {self.miss_budget_pct}")
-        return self
-
-
-def add_run_args(parser: argparse.ArgumentParser) -> None:
-    """The run-pacing options shared by ``pide plant`` and ``pide up``."""
-    parser.add_argument("--mode", choices=[m.value for m in (RunMode.LOCKSTEP, RunMode.REALTIME)],
-                        default=RunMode.LOCKSTEP.value,
-                        help="lockstep: each state waits for its control (deterministic, equals pide simulate); "
-                             "realtime: a fixed-rate clock with deadline misses and fallback (default: %(default)s)")
-    parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
-                        help="realtime: control periods per wall second [Hz] (default: %(default)s)")
-    parser.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
-                        help="lockstep: seconds to wait for each control, and for a vanished controller to come "
-                             "back (default: %(default)s)")
-    parser.add_argument("--hold", type=float, default=DEFAULT_HOLD_S,
-                        help="realtime fallback: hold the newest valid U at most this long [s], then U = 0 "
-                             "(default: %(default)s)")
-    parser.add_argument("--miss-budget", type=float, default=DEFAULT_MISS_BUDGET_PCT, metavar="PCT",
-                        help="realtime: the share of deadlines a run may miss [%%]; past it the run ends 'late' "
-                             "(exit status 1) (default: %(default)s)")
 
 
 def expected_duration_s(scenario, settings: PlantSettings) -> float:
@@ -150,13 +70,6 @@ def expected_duration_s(scenario, settings: PlantSettings) -> float:
     if settings.mode is RunMode.REALTIME:
         return scenario.steps / settings.rate_hz
     return scenario.steps * 1e-3
-
-
-def settings_from_args(args: argparse.Namespace) -> PlantSettings:
-    """Validated :class:`PlantSettings` from parsed options."""
-    return PlantSettings(mode=RunMode(args.mode), rate_hz=args.rate, timeout_s=args.timeout, hold_s=args.hold,
-                         republish_s=getattr(args, "republish", DEFAULT_REPUBLISH_S),
-                         miss_budget_pct=getattr(args, "miss_budget", DEFAULT_MISS_BUDGET_PCT)).validate()
 
 
 def late_reason(misses: int, ticks: int, settings: PlantSettings, rtt_us: dict | None = None, overruns: int = 0,
@@ -540,45 +453,3 @@ class PlantNode(Node):
     def last_state_payload(self) -> bytes:
         """The latest State published."""
         return self.plant_run.last_state_payload
-
-
-# ---------------------------------------------------------------------- command
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the plant's options."""
-    add_scenario_args(parser)
-    parser.add_argument("--run", default="default", help="run id: key prefix pide/<run>/ (default: %(default)s)")
-    add_run_args(parser)
-    parser.add_argument("--republish", type=float, default=DEFAULT_REPUBLISH_S,
-                        help="lockstep: publish the awaited state again after this many seconds, 0: never "
-                             "(default: %(default)s)")
-    parser.add_argument("--wait-for", default="controller",
-                        help="comma-separated nodes to wait for before starting (liveliness), '' for none "
-                             "(default: %(default)s)")
-    parser.add_argument("--wait-timeout", type=float, default=None,
-                        help="seconds to wait for the --wait-for nodes, then give up (default: wait until stopped)")
-    parser.add_argument("--linger", type=float, default=DEFAULT_LINGER_S,
-                        help="seconds to keep the session after the end message, so it drains (default: %(default)s)")
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
-    add_session_args(parser)
-    add_rt_args(parser)
-
-
-def _prepare(args):
-    keys.check_run(args.run)
-    wait = [keys.check_chunk(w.strip(), "node name") for w in args.wait_for.split(",") if w.strip()]
-    if args.wait_timeout is not None and not (args.wait_timeout > 0 and math.isfinite(args.wait_timeout)):
-        raise ValueError(f"--wait-timeout must be a finite number of seconds > 0, got {args.wait_timeout}")
-    if not (args.linger >= 0 and math.isfinite(args.linger)):
-        raise ValueError(f"--linger must be a finite number of seconds >= 0, got {args.linger}")
-    return scenario_from_args(args), settings_from_args(args), wait
-
-
-def _make(session, args, prepared, bus) -> PlantNode:
-    sc, settings, wait = prepared
-    return PlantNode(session, sc, args.run, settings, bus=bus, wait=wait, wait_timeout_s=args.wait_timeout,
-                     linger_s=args.linger)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Entry point of ``pide plant``."""
-    return run_node(NodeName.PLANT, args, _prepare, _make, role=ROLE, print_json=args.json)

@@ -22,8 +22,8 @@ from services.enums import LogLevel, NodeStatus, Reason
 
 if TYPE_CHECKING:
     from plant_sim.fallback import Fallback
-    from plant_sim.node import PlantSettings
     from plant_sim.realtime_inbox import RealtimeInbox
+    from plant_sim.settings import PlantSettings
     from services.budget import CpuBudget
     from services.node import Node
     from services.peer_watch import PeerWatch

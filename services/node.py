@@ -25,9 +25,13 @@ What the base class owns, so that no node repeats it:
 - events through an :class:`~services.events.EventBook` (rate limit per kind, every reason
   counted with its first and latest text), logged locally when published;
 - named latency histograms (:func:`services.metrics.new_histogram`);
-- liveliness: :meth:`declare_alive`, :meth:`watch_alive` (per node, over all its instances),
-  :meth:`wait_for` (wakes on arrival; says once, after :data:`NOBODY_HINT_S`, who it waits for
-  and what to start) and :meth:`alive_elsewhere` (a run id already taken);
+- liveliness (its part :class:`~services.liveliness.Liveliness`): :meth:`declare_alive`,
+  :meth:`watch_alive` (per node, over all its instances), :meth:`wait_for` (wakes on arrival; says
+  once, after :data:`NOBODY_HINT_S`, who it waits for and what to start) and :meth:`alive_elsewhere`;
+- the run rules: :meth:`refuse_if_taken` (one node of a kind per run, asked once through
+  :meth:`check_taken`); when a peer is lost is :class:`services.peer_watch.PeerWatch`, the
+  summaries a node collects a :class:`services.summary_book.SummaryBook`;
+- secure mode's certificate lifetimes (its part :class:`~services.cert_watch.CertificateWatch`);
 - the end-of-run ``NodeSummary`` (:meth:`end`) with status, reason, statistics and instance.
 """
 
@@ -45,7 +49,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from pide.errors import PideError
+from pide.errors import PideError, error_line
 from pide.jsonable import dumps as json_dumps
 from services import keys, metrics, rt_knobs, runtime, schema
 from services.cert_watch import CertificateWatch
@@ -53,7 +57,6 @@ from services.clock import Clock, as_clock
 from services.enums import LogLevel, NodeStatus
 from services.events import EventBook, LineBudget
 from services.liveliness import NOBODY_HINT_S, Liveliness, undeclare
-from services.local import error_line
 from services.session import SessionOptions, open_node_session, options_from_args
 
 __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "NodeResult", "run_node",

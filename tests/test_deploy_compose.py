@@ -28,10 +28,10 @@ from controller.backends import make_backend
 from controller.options import backend_options
 from controller.replicas import owner
 from pide.scenario import load_scenario
+from pide_cli.local import single_threaded_env
 from plant_sim.closed_loop import simulate
 from recorder.mcapfile import read_run
 from services import keys, schema
-from services.local import single_threaded_env
 from services.session import SessionOptions, open_session
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -24,12 +24,12 @@ import msg_util as msgs  # noqa: E402
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
 
 from pide.norms import l2_norm  # noqa: E402
+from pide_cli.local import free_ports, single_threaded_env  # noqa: E402
 from recorder.foxglove import layout as fx_layout  # noqa: E402
 from recorder.foxglove import views  # noqa: E402
 from recorder.foxglove.live import LiveView  # noqa: E402
 from recorder.mcapfile import read_run  # noqa: E402
 from services import keys, schema  # noqa: E402
-from services.local import free_ports, single_threaded_env  # noqa: E402
 
 RUN = "fx"
 N = 20

@@ -130,3 +130,17 @@ def test_the_size_check_counts_a_class_and_a_function_whole():
     assert too_long(tree) == [f"class Big: {MAX_FUNCTION_LINES + 2 + 200} lines",
                               f"def long: {MAX_FUNCTION_LINES + 1} lines"]
     assert too_long(ast.parse("def short():\n    return 1\n")) == []
+
+
+def test_the_core_and_the_wire_layer_parse_no_command_line():
+    """argparse belongs to the commands (pide_cli): the problem definition imports it nowhere, and the plant's
+    verb lives in pide_cli/plant.py."""
+    found = []
+    for f, tree in _sources(("pide",)):
+        for node in ast.walk(tree):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            found += [f"{f.relative_to(ROOT)}:{node.lineno}" for n in names if n.split(".")[0] == "argparse"]
+    assert not found, found
+    plant = (ROOT / "plant_sim" / "node.py").read_text()
+    assert "argparse" not in plant and "add_argument" not in plant

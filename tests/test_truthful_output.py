@@ -21,8 +21,8 @@ import zenoh
 from svc_util import ep, peer, ports, wait_until
 
 from pide_cli import main as cli
+from pide_cli.local import single_threaded_env
 from services import schema
-from services.local import single_threaded_env
 
 
 def _pide(*argv: str, timeout: float = 120.0, env: dict | None = None, cwd: Path | None = None):

@@ -13,12 +13,12 @@ import zenoh
 from svc_util import ep, peer, ports, wait_until
 
 from pide.scenario import load_scenario
+from pide_cli.local import single_threaded_env
 from plant_sim.fleet import FleetNode, fleet_scenarios
 from plant_sim.node import PlantNode, PlantSettings, late_reason
 from recorder.mcapfile import read_run
 from services import keys, schema
 from services.enums import NodeStatus, RunMode
-from services.local import single_threaded_env
 from services.node import EXIT_FAILED, NodeResult
 
 import stamped  # noqa: E402  (tests/ is on sys.path)

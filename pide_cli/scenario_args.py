@@ -1,4 +1,4 @@
-"""Command-line flags shared by every command that builds a scenario."""
+"""Command-line flags shared by every command that builds a scenario (``plant``, ``simulate``, ``up``)."""
 
 from __future__ import annotations
 
