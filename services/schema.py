@@ -274,8 +274,8 @@ def encode_state(run_id: str, seq: int, t: float, tau: np.ndarray, x: np.ndarray
     ValueError
         If the shapes are inconsistent or a time is negative.
     """
-    tau = np.ascontiguousarray(tau, dtype="<f8")
-    x = np.ascontiguousarray(x, dtype="<f8")
+    tau = _ascontiguous(tau, _F8)
+    x = _ascontiguous(x, _F8)
     if x.ndim != 1 or x.size < 2:
         raise ValueError(f"state x must have shape (n+1,) with n >= 1, got {x.shape}")
     m = x.size
@@ -288,24 +288,35 @@ def encode_state(run_id: str, seq: int, t: float, tau: np.ndarray, x: np.ndarray
     # built once
     head, n_part, tau_tag, x_tag, u_tag, shape_part = _state_layout(run_id, m)
     t = float(t)
-    parts = [head, _v(_F_SEQ, seq), _d(_F_T, t), n_part, tau_tag, tau.tobytes(), x_tag, x.tobytes()]
+    tail = (_F_MONO + _varint(send_mono_ns) if send_mono_ns else b"") + (
+        _F_WALL + _varint(send_wall_ns) if send_wall_ns else b"")
+    if u_applied:
+        tail += _F_U_APPLIED + _pack_d(u_applied)
+    elif math.copysign(1.0, u_applied) < 0:         # -0.0 has another bit pattern than the default and is written
+        tail += _F_U_APPLIED + _pack_d(u_applied)
+    tail += _d(_F_X_RMS, _rms(x))
+    if last_rtt_ns:
+        tail += _F_RTT + _varint(last_rtt_ns)
+    if final:
+        tail += _F_FINAL_TRUE
+    if attempt:
+        tail += _F_ATTEMPT + _varint(attempt)
+    front = head + (_F_SEQ + _varint(seq) if seq else b"") + _d(_F_T, t) + n_part
     if isinstance(u, OutletHistory):
-        y = np.ascontiguousarray(u.y, dtype="<f8")
+        y = _ascontiguous(u.y, _F8)
         if y.ndim != 1 or y.size < 2:
             raise ValueError(f"state history must have shape (H,) with H >= 2, got {y.shape}")
         dt = float(u.dt)
-        tail: tuple[bytes, ...] = (_F_HISTORY + _varint(8 * y.size), y.tobytes(), _d(_F_HISTORY_DT, dt),
-                _d(_F_HISTORY_T0, t - (y.size - 1) * dt))
-    else:
-        u = np.ascontiguousarray(u, dtype="<f8")
-        if u.shape != (m, m):
-            raise ValueError(f"state u must have shape ({m}, {m}), got {u.shape}")
-        parts += (u_tag, u.tobytes(), shape_part)
-        tail = ()
-    parts += (_v(_F_MONO, send_mono_ns), _v(_F_WALL, send_wall_ns), _d(_F_U_APPLIED, float(u_applied)),
-              _d(_F_X_RMS, _rms(x)), _v(_F_RTT, last_rtt_ns), _F_FINAL_TRUE if final else b"", _v(_F_ATTEMPT, attempt))
-    parts += tail
-    return b"".join(parts)
+        return b"".join((front, tau_tag, tau.tobytes(), x_tag, x.tobytes(), tail, _F_HISTORY, _varint(8 * y.size),
+                         y.tobytes(), _d(_F_HISTORY_DT, dt), _d(_F_HISTORY_T0, t - (y.size - 1) * dt)))
+    u = _ascontiguous(u, _F8)
+    if u.shape != (m, m):
+        raise ValueError(f"state u must have shape ({m}, {m}), got {u.shape}")
+    return b"".join((front, tau_tag, tau.tobytes(), x_tag, x.tobytes(), u_tag, u.tobytes(), shape_part, tail))
+
+
+_F8 = np.dtype("<f8")
+_ascontiguous = np.ascontiguousarray
 
 
 # ----------------------------------------------------------------------------- the State's wire format
@@ -315,10 +326,43 @@ _pack_d = struct.Struct("<d").pack
 
 
 def _varint(v: int) -> bytes:
-    """Base-128 varint of ``v`` (a negative int64 as its 10-byte two's complement)."""
+    """Base-128 varint of ``v`` (a negative int64 as its 10-byte two's complement).
+
+    Two 7-bit groups at a time from a table of the 16384 two-byte pairs, and the part above bit 28 (a clock's,
+    which changes every 0.27 s) from a small cache: a 64-bit clock in a few operations on small integers
+    instead of a loop over its bytes (:func:`_varint_reference` is that loop; tested equal).
+    """
     if 0 <= v < 0x80:
         return _SMALL_VARINTS[v]
-    v &= _U64
+    v = int(v)
+    if v < 0:
+        v &= _U64
+    if v < 0x4000:
+        return bytes((v & 0x7F | 0x80, v >> 7))
+    i = (v & 0x3FFF) << 1
+    if v < 0x10000000:
+        return _PAIRS[i:i + 2] + _varint(v >> 14)
+    j = (v >> 13) & 0x7FFE
+    hi = v >> 28
+    rest = _HIGH.get(hi)
+    if rest is None:
+        if len(_HIGH) > 256:
+            _HIGH.clear()
+        rest = _HIGH[hi] = _varint_reference(hi)
+    return _PAIRS[i:i + 2] + _PAIRS[j:j + 2] + rest
+
+
+#: the two varint bytes (both with the continuation bit) of each 14-bit value c, at ``2c``
+_PAIRS = b"".join(bytes((c & 0x7F | 0x80, c >> 7 | 0x80)) for c in range(1 << 14))
+#: varints of ``v >> 28`` met so far (a clock has a handful over a run)
+_HIGH: dict[int, bytes] = {}
+
+
+def _varint_reference(v: int) -> bytes:
+    """The byte-by-byte varint (what :func:`_varint` must equal; kept for the tests)."""
+    if 0 <= v < 0x80:
+        return _SMALL_VARINTS[v]
+    v = int(v) & _U64
     out = bytearray()
     while v >= 0x80:
         out.append((v & 0x7F) | 0x80)
@@ -376,7 +420,7 @@ def _state_layout(run_id: str, m: int) -> tuple[bytes, ...]:
 
 def _rms(x: np.ndarray) -> float:
     """``sqrt(mean(x^2))`` without overflow for |x| up to the float64 limit (a diverging plant's state)."""
-    ss = float(np.dot(x, x))
+    ss = float(x.dot(x))
     if math.isfinite(ss):
         return math.sqrt(ss / x.size)
     scale = float(np.max(np.abs(x)))
@@ -412,8 +456,10 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
     SchemaError
         Not a State, wrong version / run / size / delay form, a negative time, or a non-finite value.
     """
-    payload = _as_bytes(payload)
-    _check_size(payload, "State", "state")
+    if type(payload) is not bytes:
+        payload = bytes(payload)
+    if len(payload) > _MAX_STATE:
+        _check_size(payload, "State", "state")
     msg = _PB_STATE()
     try:
         msg.ParseFromString(payload)
@@ -432,37 +478,59 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
     if len(tau_b) != 8 * m or len(x_b) != 8 * m:
         raise SchemaError(f"state seq {msg.seq}: tau has {len(tau_b) / 8:g} and x has {len(x_b) / 8:g} values, "
                           f"expected n+1 = {m}", Reason.ARRAY_SIZE)
-    history = None
+    t = msg.t
     if hist_bytes:
         if msg.u or len(msg.u_shape):
             raise SchemaError(f"state seq {msg.seq}: carries both a grid u and an outlet history", Reason.DELAY_STATE)
-        delay_b = hist_bytes
         dt = msg.history_dt
-        if len(delay_b) & 7 or len(delay_b) < 16 or not (math.isfinite(dt) and dt > 0):
-            raise SchemaError(f"state seq {msg.seq}: outlet history of {len(delay_b)} bytes with spacing {dt}: needs "
-                              f">= 2 float64 samples and a positive spacing", Reason.ARRAY_SIZE)
+        if len(hist_bytes) & 7 or len(hist_bytes) < 16 or not (_isfinite(dt) and dt > 0):
+            raise SchemaError(f"state seq {msg.seq}: outlet history of {len(hist_bytes)} bytes with spacing {dt}: "
+                              f"needs >= 2 float64 samples and a positive spacing", Reason.ARRAY_SIZE)
+        if meta is not None and (meta.delay_state is not _HISTORY or len(hist_bytes) != 8 * meta.history_len
+                                 or dt != meta.history_dt):
+            _check_state_form(meta, OutletHistory(_frombuffer(hist_bytes, _F8), dt, t=t), f"state seq {msg.seq}")
+        every = _frombuffer(tau_b + x_b + hist_bytes, _F8)
+        rest = every[2 * m:]
+        history = OutletHistory(rest, dt, t=t)     # the newest sample is at the state's time
+        u = xu = None
+        finite = _isfinite(msg.history_t0)
     else:
         delay_b = msg.u
         if len(delay_b) != 8 * m * m or msg.u_shape != _square(m):
             _grid_error(msg, delay_b, m)
-    # one buffer, one read-only float64 view, one sum: finite unless some value is NaN/inf (or the sum overflows
-    # near 1e308); tau, x and the delay state are views into it
-    every = _frombuffer(tau_b + x_b + delay_b, dtype="<f8")
-    tau, x, rest = every[:m], every[m:2 * m], every[2 * m:]
-    t = msg.t
-    if hist_bytes:
-        history = OutletHistory(rest, dt, t=t)     # the newest sample is at the state's time
-        u = None
-    else:
+        if meta is not None and meta.delay_state is not _GRID:
+            _check_state_form(meta, None, f"state seq {msg.seq}")
+        # one buffer, one read-only float64 view: tau, x and the delay state are views into it
+        every = _frombuffer(tau_b + x_b + delay_b, _F8)
+        rest = every[2 * m:]
         u = rest.reshape(m, m)
-    if meta is not None:
-        _check_state_form(meta, history, f"state seq {msg.seq}")
+        xu = every[m:]
+        history = None
+        finite = True
+    tau, x = every[:m], every[m:2 * m]
     u_applied, x_rms, mono, wall, rtt = msg.u_applied, msg.x_rms, msg.send_mono_ns, msg.send_wall_ns, msg.last_rtt_ns
-    if (not _isfinite(_add_reduce(every) + t + u_applied + x_rms) or mono < 0 or wall < 0 or rtt < -1
-            or (history is not None and not _isfinite(msg.history_t0))):
+    # one dot product with ones: finite unless some value is NaN/inf (or the sum overflows near 1e308, which the
+    # value-by-value check then clears)
+    if (not (finite and _isfinite(every.dot(_ones(every.size)) + t + u_applied + x_rms)) or mono < 0 or wall < 0
+            or rtt < -1):
         _state_value_error(msg, tau, x, rest, history is not None)
     return StateData(msg.run_id, msg.seq, t, nn, tau, x, u, mono, wall, u_applied, x_rms, rtt, msg.final, msg.attempt,
-                     history, msg.schema_version, every[m:] if u is not None else None)
+                     history, msg.schema_version, xu)
+
+
+_MAX_STATE = MAX_PAYLOAD["State"]
+_ONES: dict[int, np.ndarray] = {}
+
+
+def _ones(size: int) -> np.ndarray:
+    """A read-only vector of ``size`` ones (cached per size): the finiteness check's one dot product."""
+    v = _ONES.get(size)
+    if v is None:
+        if len(_ONES) > 64:
+            _ONES.clear()
+        v = _ONES[size] = np.ones(size)
+        v.flags.writeable = False
+    return v
 
 
 # the one-sum finiteness check of decode_state meets NaN, inf and values near 1e308 only in messages it then
@@ -470,6 +538,7 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
 warnings.filterwarnings("ignore", message=r"(invalid value|overflow) encountered in reduce", category=RuntimeWarning,
                         module=r"services\.schema")
 _PB_STATE = pb.State
+_GRID, _HISTORY = DelayStateKind.GRID, DelayStateKind.HISTORY
 _frombuffer = np.frombuffer
 _isfinite = math.isfinite
 _SQUARES: dict[int, list[int]] = {}
@@ -566,14 +635,62 @@ def encode_control(run_id: str, seq: int, u: float, backend: str, *, send_mono_n
     ``send_mono_ns`` / ``send_wall_ns`` are the controller's clocks at publication [ns];
     ``state_send_mono_ns`` echoes the state's send time, ``state_recv_mono_ns`` is when it arrived.
     """
+    if seq < 0:
+        raise ValueError(f"control seq must be >= 0, got {seq}")
     latency = state_recv_mono_ns - state_send_mono_ns if state_recv_mono_ns and state_send_mono_ns else 0
-    return pb.Control(
-        schema_version=SCHEMA_VERSION, run_id=run_id, seq=int(seq), u=float(u), backend=backend,
-        compute_ns=int(compute_ns), send_mono_ns=int(send_mono_ns), send_wall_ns=int(send_wall_ns),
-        state_send_mono_ns=int(state_send_mono_ns), t=float(t), shadow=bool(shadow),
-        gain_solve_ns=int(gain_solve_ns), state_recv_mono_ns=int(state_recv_mono_ns),
-        state_latency_ns=int(latency),
-    ).SerializeToString()
+    # the wire format written directly, as encode_state does (fields in number order, proto3 defaults omitted:
+    # byte for byte the generated serializer's, tested); the run id's and the backend's parts built once
+    head = _CONTROL_HEADS.get(run_id)
+    if head is None:
+        if len(_CONTROL_HEADS) > 4096:
+            _CONTROL_HEADS.clear()
+        run = run_id.encode()
+        head = _CONTROL_HEADS[run_id] = (_C_SV + _varint(SCHEMA_VERSION)
+                                         + (_C_RUN + _varint(len(run)) + run if run else b""))
+    back = _BACKEND_PARTS.get(backend)
+    if back is None:
+        if len(_BACKEND_PARTS) > 4096:
+            _BACKEND_PARTS.clear()
+        name = backend.encode()
+        back = _BACKEND_PARTS[backend] = _C_BACKEND + _varint(len(name)) + name if name else b""
+    out = head
+    if seq:
+        out += _C_SEQ + _varint(seq)
+    out += _d(_C_U, float(u)) + back
+    if compute_ns:
+        out += _C_COMPUTE + _varint(compute_ns)
+    if send_mono_ns:
+        out += _C_MONO + _varint(send_mono_ns)
+    if send_wall_ns:
+        out += _C_WALL + _varint(send_wall_ns)
+    if state_send_mono_ns:
+        out += _C_STATE_SEND + _varint(state_send_mono_ns)
+    out += _d(_C_T, float(t))
+    if shadow:
+        out += _C_SHADOW_TRUE
+    if gain_solve_ns:
+        out += _C_GAIN + _varint(gain_solve_ns)
+    if state_recv_mono_ns:
+        out += _C_STATE_RECV + _varint(state_recv_mono_ns)
+    if latency:
+        out += _C_LATENCY + _varint(latency)
+    return out
+
+
+def _control_tag(name: str, wire_type: int) -> bytes:
+    return _varint((pb.Control.DESCRIPTOR.fields_by_name[name].number << 3) | wire_type)
+
+
+_C_SV, _C_RUN, _C_SEQ, _C_U, _C_BACKEND = (_control_tag("schema_version", _VARINT), _control_tag("run_id", _LEN),
+                                           _control_tag("seq", _VARINT), _control_tag("u", _FIXED64),
+                                           _control_tag("backend", _LEN))
+_C_COMPUTE, _C_MONO = _control_tag("compute_ns", _VARINT), _control_tag("send_mono_ns", _VARINT)
+_C_WALL, _C_STATE_SEND = _control_tag("send_wall_ns", _VARINT), _control_tag("state_send_mono_ns", _VARINT)
+_C_T, _C_SHADOW_TRUE, _C_GAIN = (_control_tag("t", _FIXED64), _control_tag("shadow", _VARINT) + b"\x01",
+                                 _control_tag("gain_solve_ns", _VARINT))
+_C_STATE_RECV, _C_LATENCY = _control_tag("state_recv_mono_ns", _VARINT), _control_tag("state_latency_ns", _VARINT)
+_CONTROL_HEADS: dict[str, bytes] = {}
+_BACKEND_PARTS: dict[str, bytes] = {}
 
 
 def decode_control(payload: bytes, *, run_id: str | None = None, require_finite: bool = True) -> ControlData:
@@ -585,15 +702,42 @@ def decode_control(payload: bytes, *, run_id: str | None = None, require_finite:
         Not a Control, wrong version or run, an invalid backend name, a negative time, a
         non-finite ``t`` or (``require_finite``, what the plant requires) a non-finite U.
     """
-    msg = _parse(pb.Control, _as_bytes(payload), "control")
+    if type(payload) is not bytes:
+        payload = bytes(payload)
+    if len(payload) > _MAX_CONTROL:
+        _check_size(payload, "Control", "control")
+    msg = _PB_CONTROL()
+    try:
+        msg.ParseFromString(payload)
+    except (DecodeError, TypeError):
+        _parse(pb.Control, payload, "control")    # raises the NOT_PROTOBUF error
     u, t, backend = msg.u, msg.t, msg.backend
-    if ((run_id is not None and msg.run_id != run_id) or (require_finite and not _isfinite(u)) or not _isfinite(t)
-            or not _CHUNK_NAME.fullmatch(backend) or msg.send_mono_ns < 0 or msg.send_wall_ns < 0
-            or msg.compute_ns < 0 or msg.state_send_mono_ns < 0 or msg.state_recv_mono_ns < 0 or msg.gain_solve_ns < 0):
+    if (msg.schema_version not in READABLE_VERSIONS or (run_id is not None and msg.run_id != run_id)
+            or (require_finite and not _isfinite(u)) or not _isfinite(t)
+            or (backend not in _GOOD_BACKENDS and not _good_backend(backend)) or msg.send_mono_ns < 0
+            or msg.send_wall_ns < 0 or msg.compute_ns < 0 or msg.state_send_mono_ns < 0
+            or msg.state_recv_mono_ns < 0 or msg.gain_solve_ns < 0):
+        _parse(pb.Control, payload, "control")        # the schema version's error, if that is what failed
         _control_error(msg, run_id, require_finite)   # names the first failed check (the rare path)
     return ControlData(msg.run_id, msg.seq, u, backend, msg.compute_ns, msg.send_mono_ns, msg.send_wall_ns,
                        msg.state_send_mono_ns, t, msg.shadow, msg.gain_solve_ns, msg.state_recv_mono_ns,
                        msg.state_latency_ns)
+
+
+_PB_CONTROL = pb.Control
+_MAX_CONTROL = MAX_PAYLOAD["Control"]
+#: backend names already found valid key chunks (a controller has one or two)
+_GOOD_BACKENDS: set[str] = set()
+
+
+def _good_backend(name: str) -> bool:
+    """Whether ``name`` is a valid backend name (a key chunk), remembered when it is."""
+    if not _CHUNK_NAME.fullmatch(name):
+        return False
+    if len(_GOOD_BACKENDS) > 256:
+        _GOOD_BACKENDS.clear()
+    _GOOD_BACKENDS.add(name)
+    return True
 
 
 _CHUNK_NAME = keys.CHUNK
