@@ -46,7 +46,7 @@ import enum
 
 import numpy as np
 
-from pide.delay_state import DelayStateKind, OutletHistory, history_length, recent_samples
+from pide.delay_state import DelayStateKind, OutletHistory, history_length
 from plant_sim.base import Observation, check_control, integral_matrix
 
 #: ``Observation.u`` when the plant publishes the outlet history instead of the grid
@@ -85,6 +85,39 @@ class _Lag:
         out = (1.0 - self.th) * v0 + self.th * v1
         # y jumps at t = 0 (from 0 to x0(1)): times before 0 read exactly 0
         return np.where(k - self.nu < 0.0, 0.0, out)
+
+    def bind(self, pad: int) -> None:
+        """Prepare :meth:`padded` for a history stored after ``pad`` zeros (``pad`` > the largest ``m``)."""
+        assert pad > int(self.m.max(initial=0)), "the zeros before t = 0 must cover the longest lag"
+        size = self.m.size
+        # both reads of every lag in one gather (y[k - m] then y[k - m - 1]) and both weights in one product
+        self._size = size
+        self._idx = np.concatenate((pad - self.m, pad - self.m - 1))
+        self._w01 = np.concatenate((1.0 - self.th, self.th))
+        self._buf = np.empty(2 * size)
+        # the one case the zeros do not give: m == k with th > 0 reads y[0] at weight 1 - th, where the time
+        # t_k - lag < 0 must read 0 (the jump at t = 0); those entries, for each such k
+        self._zero_at = {int(k): np.flatnonzero((self.m == k) & (self.th > 0.0))
+                         for k in np.unique(self.m[self.th > 0.0])}
+
+    def padded(self, ypad: np.ndarray, k: int) -> np.ndarray:
+        """``self(y, k)`` bit for bit, read from ``ypad`` (``y`` after the ``pad`` zeros of :meth:`bind`).
+
+        The zeros stand for the times before 0, so neither the clamping nor the masks of ``__call__`` are
+        needed: one gather of both reads, one product with both weights, one sum of the halves (and, on the few
+        steps where some lag reaches exactly the jump at t = 0, the entries that read 0 there).
+        """
+        buf, size = self._buf, self._size
+        _take(ypad[k:], self._idx, out=buf)
+        _multiply(buf, self._w01, out=buf)
+        out = buf[:size] + buf[size:]
+        zero = self._zero_at.get(k)
+        if zero is not None:
+            out[zero] = 0.0
+        return out
+
+
+_take, _multiply = np.take, np.multiply
 
 
 def _hat_average_matrix(n: int, M: int) -> np.ndarray:
@@ -179,6 +212,11 @@ class CharacteristicsPlant:
             self._Ax = _hat_average_matrix(self.n, self.M)
             if self.delay_state is DelayStateKind.GRID:
                 self._Hu, self._window = _lag_average_matrix(self.tau, r, self.n, self.dt)
+        # y is kept after this many zeros (the times before 0), so that every lag reads it without clamping
+        lags = [self._delay, self._u_lag] + ([self._d_lag] if self.delayed_source is DelayedSource.QUADRATURE else [])
+        self._pad = max([int(lag.m.max(initial=0)) + 2 for lag in lags] + [self.history_length])
+        for lag in lags:
+            lag.bind(self._pad)
         self.reset()
 
     def reset(self) -> None:
@@ -186,7 +224,8 @@ class CharacteristicsPlant:
         self.k = 0
         self.j = 0  # plant step index
         self.xs = np.asarray(self.scenario.problem.x0(self.s_plant), dtype=float).copy()
-        self.y = np.zeros(self._capacity)
+        self._ybuf = np.zeros(self._pad + self._capacity)
+        self.y = self._ybuf[self._pad:]     # y[j] = y(j dt); a view after the zeros of the times before 0
         self.y[0] = self.xs[-1]
 
     @property
@@ -203,14 +242,15 @@ class CharacteristicsPlant:
         x = self._Ax @ self.xs if self.sensor == "average" else self.xs[:: self.stride].copy()
         if self.delay_state is DelayStateKind.HISTORY:
             H = self.history_length
-            hist = OutletHistory(recent_samples(self.y, self.j, H), self.dt, t=self.j * self.dt)
+            end = self._pad + self.j + 1     # recent_samples(self.y, self.j, H): the zeros before 0 are there
+            hist = OutletHistory(self._ybuf[end - H: end].copy(), self.dt, t=self.j * self.dt)
             return Observation(self.k, self.t, self.tau.copy(), x, _NO_GRID, history=hist)
         if self.sensor == "average":
             j, W = self.j, self._window
             recent = self.y[max(0, j - W + 1): j + 1][::-1]  # y(t_j - c dt), c = 0, 1, ...
             u = (self._Hu[:, : recent.size] @ recent).reshape(self.n + 1, self.n + 1)
         else:
-            u = self._u_lag(self.y, self.j).reshape(self.n + 1, self.n + 1)
+            u = self._u_lag.padded(self._ybuf, self.j).reshape(self.n + 1, self.n + 1)
         return Observation(self.k, self.t, self.tau.copy(), x, u)
 
     def _source_nodes(self, sc) -> None:
@@ -230,14 +270,25 @@ class CharacteristicsPlant:
         self._d_lag = _Lag(np.asarray(sc.problem.tau(sq), dtype=float) - theta, dt)
 
     def _source(self, x: np.ndarray, j: int) -> np.ndarray:
-        return self._A @ x + self._c * self._delay(self.y, j)
+        return self._A @ x + self._c * self._delay.padded(self._ybuf, j)
 
     def _delayed_integral(self, j: int) -> np.ndarray:
         """``D_m(t_j)`` for m = 0..M (0 at the inlet), shape (M+1,); needs ``y[j + 1]`` (its provisional value)."""
-        return np.bincount(self._d_cell, weights=self._d_weight * self._d_lag(self.y, j), minlength=self.M + 1)
+        return np.bincount(self._d_cell, weights=self._d_weight * self._d_lag.padded(self._ybuf, j),
+                           minlength=self.M + 1)
+
+    def _grow(self) -> None:
+        """Double the room for y (keeping the zeros before it)."""
+        size = self.y.size
+        buf = np.zeros(self._pad + 2 * size)
+        buf[self._pad: self._pad + size] = self.y
+        self._ybuf, self.y = buf, buf[self._pad:]
 
     def step(self, U: float) -> None:
         """Hold ``U`` on the boundary for one control period and advance along the characteristics.
+
+        The same operations as :meth:`step_reference` (bit for bit, tested), with the history read through the
+        padded lags and the arrays of each substep written in place.
 
         Raises
         ------
@@ -245,11 +296,40 @@ class CharacteristicsPlant:
             If ``U`` is not finite (the state is left unchanged).
         """
         U = check_control(U)
+        dt, half_dt, A, c, heun = self.dt, 0.5 * self.dt, self._A, self._c, self.delayed_source is DelayedSource.HEUN
+        delay = self._delay.padded
+        for _ in range(self.substeps):
+            j = self.j
+            if j + 1 >= self.y.size:
+                self._grow()
+            x = self.xs
+            x[0] = U
+            Ax0 = A @ x
+            S0 = Ax0 + c * delay(self._ybuf, j)
+            pred = np.empty_like(x)
+            pred[0] = U
+            pred[1:] = x[:-1] + dt * S0[:-1]
+            self.y[j + 1] = pred[-1]  # provisional, for lags shorter than dt
+            new = np.empty_like(x)
+            new[0] = U
+            if heun:
+                S1 = self._source(pred, j + 1)
+                new[1:] = x[:-1] + half_dt * (S0[:-1] + S1[1:])
+            else:
+                new[1:] = x[:-1] + half_dt * (Ax0[:-1] + (A @ pred)[1:]) + self._delayed_integral(j)[1:]
+            self.xs = new
+            self.y[j + 1] = new[-1]
+            self.j = j + 1
+        self.k += 1
+
+    def step_reference(self, U: float) -> None:
+        """:meth:`step` as first written, with the clamped and masked lag reads (the tests' reference)."""
+        U = check_control(U)
         dt = self.dt
         for _ in range(self.substeps):
             j = self.j
             if j + 1 >= self.y.size:
-                self.y = np.concatenate([self.y, np.zeros(self.y.size)])
+                self._grow()
             x = self.xs
             x[0] = U
             Ax0 = self._A @ x
@@ -257,14 +337,15 @@ class CharacteristicsPlant:
             pred = np.empty_like(x)
             pred[0] = U
             pred[1:] = x[:-1] + dt * S0[:-1]
-            self.y[j + 1] = pred[-1]  # provisional, for lags shorter than dt
+            self.y[j + 1] = pred[-1]
             new = np.empty_like(x)
             new[0] = U
             if self.delayed_source is DelayedSource.HEUN:
-                S1 = self._source(pred, j + 1)
+                S1 = self._A @ pred + self._c * self._delay(self.y, j + 1)
                 new[1:] = x[:-1] + 0.5 * dt * (S0[:-1] + S1[1:])
             else:
-                new[1:] = x[:-1] + 0.5 * dt * (Ax0[:-1] + (self._A @ pred)[1:]) + self._delayed_integral(j)[1:]
+                D = np.bincount(self._d_cell, weights=self._d_weight * self._d_lag(self.y, j), minlength=self.M + 1)
+                new[1:] = x[:-1] + 0.5 * dt * (Ax0[:-1] + (self._A @ pred)[1:]) + D[1:]
             self.xs = new
             self.y[j + 1] = new[-1]
             self.j = j + 1

@@ -81,6 +81,12 @@ class UpwindPlant:
         self._B = B
         self._dtc = self.dt * np.asarray(sc.problem.c(self.s), dtype=float)
         self._dtc[0] = 0.0
+        # the transport of u as three operations on the flattened grid: entry p = i (n+1) + j moves by
+        # mu_i (u[p+1] - u[p]); the last column's entries (j = n) get weight 0 and are then set from x_n
+        mu_flat = np.repeat(self._mu[:, 0], n1)
+        mu_flat[n1 - 1::n1] = 0.0
+        self._mu_flat = mu_flat[:-1].copy()
+        self._diff = np.empty(n1 * n1 - 1)
         self.reset()
 
     def reset(self) -> None:
@@ -114,6 +120,27 @@ class UpwindPlant:
             If ``U`` is not finite (the state is left unchanged).
         """
         U = check_control(U)
+        u, B, dtc = self.u, self._B, self._dtc
+        flat = u.reshape(-1)       # a view: u is C-contiguous
+        head, tail, diff, mu = flat[:-1], flat[1:], self._diff, self._mu_flat
+        x = self.x
+        before = self.convention is UpwindConvention.PAPER
+        for _ in range(self.substeps):
+            if before:
+                x[0] = U
+            x = B @ x + dtc * u[:, 0]
+            x[0] = U
+            # u[:, :-1] += mu * (u[:, 1:] - u[:, :-1]), the same operations on each entry (bit for bit)
+            _subtract(tail, head, out=diff)
+            _multiply(diff, mu, out=diff)
+            _add(head, diff, out=head)
+            u[:, -1] = x[-1]
+        self.x = x
+        self.k += 1
+
+    def step_reference(self, U: float) -> None:
+        """:meth:`step` as the plain 2-D array expressions it replaces (the reference the tests hold it to)."""
+        U = check_control(U)
         u, B, dtc, mu = self.u, self._B, self._dtc, self._mu
         x = self.x
         before = self.convention is UpwindConvention.PAPER
@@ -126,3 +153,6 @@ class UpwindPlant:
             u[:, -1] = x[-1]
         self.x = x
         self.k += 1
+
+
+_subtract, _multiply, _add = np.subtract, np.multiply, np.add
