@@ -72,7 +72,10 @@ class Gains:
 
     def control_xu(self, xu: np.ndarray) -> float:
         """``U`` for the state ``[x, u.ravel()]``, shape (n+1 + (n+1)^2,)."""
-        return float((self.w_xu * xu).sum())
+        return float(_add_reduce(_multiply(self.w_xu, xu)))     # ndarray.sum's pairwise sum, with fewer calls
+
+
+_add_reduce, _multiply = np.add.reduce, np.multiply
 
 
 def _composite_gauss(breaks: np.ndarray, max_width: float) -> tuple[np.ndarray, np.ndarray]:

@@ -288,35 +288,28 @@ def encode_state(run_id: str, seq: int, t: float, tau: np.ndarray, x: np.ndarray
     # built once
     head, n_part, tau_tag, x_tag, u_tag, shape_part = _state_layout(run_id, m)
     t = float(t)
-    tail = (_F_MONO + _varint(send_mono_ns) if send_mono_ns else b"") + (
-        _F_WALL + _varint(send_wall_ns) if send_wall_ns else b"")
-    if u_applied:
-        tail += _F_U_APPLIED + _pack_d(u_applied)
-    elif math.copysign(1.0, u_applied) < 0:         # -0.0 has another bit pattern than the default and is written
-        tail += _F_U_APPLIED + _pack_d(u_applied)
-    tail += _d(_F_X_RMS, _rms(x))
-    if last_rtt_ns:
-        tail += _F_RTT + _varint(last_rtt_ns)
-    if final:
-        tail += _F_FINAL_TRUE
-    if attempt:
-        tail += _F_ATTEMPT + _varint(attempt)
+    # fields 10..16 (and 17..19, the history) by the generated serializer of a State holding only them: it writes
+    # them in number order after the arrays, as it would in the whole message, in less time than Python's varints
+    tail = _PB_STATE_NEW(send_mono_ns=send_mono_ns, send_wall_ns=send_wall_ns, u_applied=u_applied, x_rms=_rms(x),
+                         last_rtt_ns=last_rtt_ns, final=final, attempt=attempt)
     front = head + (_F_SEQ + _varint(seq) if seq else b"") + _d(_F_T, t) + n_part
     if isinstance(u, OutletHistory):
         y = _ascontiguous(u.y, _F8)
         if y.ndim != 1 or y.size < 2:
             raise ValueError(f"state history must have shape (H,) with H >= 2, got {y.shape}")
         dt = float(u.dt)
-        return b"".join((front, tau_tag, tau.tobytes(), x_tag, x.tobytes(), tail, _F_HISTORY, _varint(8 * y.size),
-                         y.tobytes(), _d(_F_HISTORY_DT, dt), _d(_F_HISTORY_T0, t - (y.size - 1) * dt)))
+        tail.history, tail.history_dt, tail.history_t0 = y.tobytes(), dt, t - (y.size - 1) * dt
+        return b"".join((front, tau_tag, tau.tobytes(), x_tag, x.tobytes(), tail.SerializeToString()))
     u = _ascontiguous(u, _F8)
     if u.shape != (m, m):
         raise ValueError(f"state u must have shape ({m}, {m}), got {u.shape}")
-    return b"".join((front, tau_tag, tau.tobytes(), x_tag, x.tobytes(), u_tag, u.tobytes(), shape_part, tail))
+    return b"".join((front, tau_tag, tau.tobytes(), x_tag, x.tobytes(), u_tag, u.tobytes(), shape_part,
+                     tail.SerializeToString()))
 
 
 _F8 = np.dtype("<f8")
 _ascontiguous = np.ascontiguousarray
+_PB_STATE_NEW = pb.State
 
 
 # ----------------------------------------------------------------------------- the State's wire format
@@ -635,62 +628,18 @@ def encode_control(run_id: str, seq: int, u: float, backend: str, *, send_mono_n
     ``send_mono_ns`` / ``send_wall_ns`` are the controller's clocks at publication [ns];
     ``state_send_mono_ns`` echoes the state's send time, ``state_recv_mono_ns`` is when it arrived.
     """
-    if seq < 0:
-        raise ValueError(f"control seq must be >= 0, got {seq}")
     latency = state_recv_mono_ns - state_send_mono_ns if state_recv_mono_ns and state_send_mono_ns else 0
-    # the wire format written directly, as encode_state does (fields in number order, proto3 defaults omitted:
-    # byte for byte the generated serializer's, tested); the run id's and the backend's parts built once
-    head = _CONTROL_HEADS.get(run_id)
-    if head is None:
-        if len(_CONTROL_HEADS) > 4096:
-            _CONTROL_HEADS.clear()
-        run = run_id.encode()
-        head = _CONTROL_HEADS[run_id] = (_C_SV + _varint(SCHEMA_VERSION)
-                                         + (_C_RUN + _varint(len(run)) + run if run else b""))
-    back = _BACKEND_PARTS.get(backend)
-    if back is None:
-        if len(_BACKEND_PARTS) > 4096:
-            _BACKEND_PARTS.clear()
-        name = backend.encode()
-        back = _BACKEND_PARTS[backend] = _C_BACKEND + _varint(len(name)) + name if name else b""
-    out = head
-    if seq:
-        out += _C_SEQ + _varint(seq)
-    out += _d(_C_U, float(u)) + back
-    if compute_ns:
-        out += _C_COMPUTE + _varint(compute_ns)
-    if send_mono_ns:
-        out += _C_MONO + _varint(send_mono_ns)
-    if send_wall_ns:
-        out += _C_WALL + _varint(send_wall_ns)
-    if state_send_mono_ns:
-        out += _C_STATE_SEND + _varint(state_send_mono_ns)
-    out += _d(_C_T, float(t))
-    if shadow:
-        out += _C_SHADOW_TRUE
-    if gain_solve_ns:
-        out += _C_GAIN + _varint(gain_solve_ns)
-    if state_recv_mono_ns:
-        out += _C_STATE_RECV + _varint(state_recv_mono_ns)
-    if latency:
-        out += _C_LATENCY + _varint(latency)
-    return out
+    # the generated (upb) serializer: with its keyword constructor, faster than writing the fields in Python
+    return _PB_CONTROL_NEW(
+        schema_version=SCHEMA_VERSION, run_id=run_id, seq=int(seq), u=float(u), backend=backend,
+        compute_ns=int(compute_ns), send_mono_ns=int(send_mono_ns), send_wall_ns=int(send_wall_ns),
+        state_send_mono_ns=int(state_send_mono_ns), t=float(t), shadow=bool(shadow),
+        gain_solve_ns=int(gain_solve_ns), state_recv_mono_ns=int(state_recv_mono_ns),
+        state_latency_ns=int(latency),
+    ).SerializeToString()
 
 
-def _control_tag(name: str, wire_type: int) -> bytes:
-    return _varint((pb.Control.DESCRIPTOR.fields_by_name[name].number << 3) | wire_type)
-
-
-_C_SV, _C_RUN, _C_SEQ, _C_U, _C_BACKEND = (_control_tag("schema_version", _VARINT), _control_tag("run_id", _LEN),
-                                           _control_tag("seq", _VARINT), _control_tag("u", _FIXED64),
-                                           _control_tag("backend", _LEN))
-_C_COMPUTE, _C_MONO = _control_tag("compute_ns", _VARINT), _control_tag("send_mono_ns", _VARINT)
-_C_WALL, _C_STATE_SEND = _control_tag("send_wall_ns", _VARINT), _control_tag("state_send_mono_ns", _VARINT)
-_C_T, _C_SHADOW_TRUE, _C_GAIN = (_control_tag("t", _FIXED64), _control_tag("shadow", _VARINT) + b"\x01",
-                                 _control_tag("gain_solve_ns", _VARINT))
-_C_STATE_RECV, _C_LATENCY = _control_tag("state_recv_mono_ns", _VARINT), _control_tag("state_latency_ns", _VARINT)
-_CONTROL_HEADS: dict[str, bytes] = {}
-_BACKEND_PARTS: dict[str, bytes] = {}
+_PB_CONTROL_NEW = pb.Control
 
 
 def decode_control(payload: bytes, *, run_id: str | None = None, require_finite: bool = True) -> ControlData:

@@ -370,25 +370,3 @@ def test_the_table_varint_equals_the_byte_by_byte_varint(rng):
     assert schema._varint(np.int64(300)) == schema._varint_reference(300)
     assert schema._varint(np.uint64(1 << 40)) == schema._varint_reference(1 << 40)
 
-
-def test_the_control_encoder_writes_exactly_what_the_generated_serializer_writes(rng):
-    """The hand-written Control encoder is byte for byte the generated protobuf encoding: zero and negative-zero
-    values, NaN and infinities, negative durations, clocks of every size, empty run ids and backend names."""
-    big = [0, 1, 127, 128, 1 << 30, 1 << 62]
-    for trial in range(3000):
-        kw = dict(send_mono_ns=int(rng.choice(big)), send_wall_ns=int(rng.choice([0, 1 << 61, 1766370000123456789])),
-                  compute_ns=int(rng.choice([0, 5, -3, 12345])), state_send_mono_ns=int(rng.choice(big)),
-                  state_recv_mono_ns=int(rng.choice(big)), t=float(rng.choice([0.0, -0.0, 0.35, math.nan])),
-                  shadow=bool(trial % 2), gain_solve_ns=int(rng.choice([0, 1, 10 ** 9])))
-        run, backend = str(rng.choice(["", "r", "fleet/p001"])), str(rng.choice(["", "exact", "x" * 200]))
-        seq, u = int(rng.choice([0, 1, 127, 128, 1 << 50])), float(rng.choice([0.0, -0.0, 1.5, math.inf, -math.inf]))
-        latency = (kw["state_recv_mono_ns"] - kw["state_send_mono_ns"]
-                   if kw["state_recv_mono_ns"] and kw["state_send_mono_ns"] else 0)
-        ref = pb.Control(schema_version=3, run_id=run, seq=seq, u=u, backend=backend, compute_ns=kw["compute_ns"],
-                         send_mono_ns=kw["send_mono_ns"], send_wall_ns=kw["send_wall_ns"],
-                         state_send_mono_ns=kw["state_send_mono_ns"], t=kw["t"], shadow=kw["shadow"],
-                         gain_solve_ns=kw["gain_solve_ns"], state_recv_mono_ns=kw["state_recv_mono_ns"],
-                         state_latency_ns=latency)
-        assert schema.encode_control(run, seq, u, backend, **kw) == ref.SerializeToString(), trial
-    with pytest.raises(ValueError, match="seq must be >= 0"):
-        schema.encode_control("r", -1, 0.0, "exact", send_mono_ns=1, send_wall_ns=1)

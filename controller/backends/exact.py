@@ -197,8 +197,16 @@ class ExactBackend(BackendBase):
         The grid state's ``xu`` (x and u in one view) meets the stacked weights in one sum; the same U as
         :meth:`control`, bit for bit.
         """
-        if state.history is not None:
-            return self._history_control(state.tau, state.x, state.history)
+        history = state.history
+        if history is not None:
+            # shapes and finiteness checked by the codec; the weights' per-delay checks ran when they were built
+            y = history.y
+            hkey: HistoryKey = (state.tau.tobytes(), history.dt, y.shape[0])
+            hg = self._history_cache.get(hkey)
+            if hg is None:
+                return self._history_control(state.tau, state.x, history)
+            self._history_cache.move_to_end(hkey)
+            return hg.control(state.x, y, cast(float | None, history.t))
         key = state.tau.tobytes()
         g = self._cache.get(key)
         if g is None:
