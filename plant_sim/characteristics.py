@@ -47,6 +47,7 @@ import enum
 import numpy as np
 
 from pide.delay_state import DelayStateKind, OutletHistory, history_length
+from plant_sim import kernels
 from plant_sim.base import Observation, check_control, integral_matrix
 
 #: ``Observation.u`` when the plant publishes the outlet history instead of the grid
@@ -95,10 +96,17 @@ class _Lag:
         self._idx = np.concatenate((pad - self.m, pad - self.m - 1))
         self._w01 = np.concatenate((1.0 - self.th, self.th))
         self._buf = np.empty(2 * size)
+        # the same, apart, for the compiled substep (plant_sim.kernels)
+        self.i0, self.i1 = self._idx[:size], self._idx[size:]
+        self.w0, self.w1 = self._w01[:size], self._w01[size:]
         # the one case the zeros do not give: m == k with th > 0 reads y[0] at weight 1 - th, where the time
         # t_k - lag < 0 must read 0 (the jump at t = 0); those entries, for each such k
         self._zero_at = {int(k): np.flatnonzero((self.m == k) & (self.th > 0.0))
                          for k in np.unique(self.m[self.th > 0.0])}
+
+    def zero_at(self, k: int) -> np.ndarray:
+        """The entries that read exactly 0 at step ``k`` though the zeros do not give it (mostly none)."""
+        return self._zero_at.get(k, _NO_ENTRIES)
 
     def padded(self, ypad: np.ndarray, k: int) -> np.ndarray:
         """``self(y, k)`` bit for bit, read from ``ypad`` (``y`` after the ``pad`` zeros of :meth:`bind`).
@@ -118,6 +126,7 @@ class _Lag:
 
 
 _take, _multiply = np.take, np.multiply
+_NO_ENTRIES = np.zeros(0, dtype=np.intp)
 
 
 def _hat_average_matrix(n: int, M: int) -> np.ndarray:
@@ -217,6 +226,9 @@ class CharacteristicsPlant:
         self._pad = max([int(lag.m.max(initial=0)) + 2 for lag in lags] + [self.history_length])
         for lag in lags:
             lag.bind(self._pad)
+        #: the quadrature substep runs in the compiled loops of plant_sim.kernels (numba installed and not off)
+        self._kernels = kernels.load() if self.delayed_source is DelayedSource.QUADRATURE else None
+        self.compiled = self._kernels is not None
         self.reset()
 
     def reset(self) -> None:
@@ -297,6 +309,9 @@ class CharacteristicsPlant:
         """
         U = check_control(U)
         dt, half_dt, A, c, heun = self.dt, 0.5 * self.dt, self._A, self._c, self.delayed_source is DelayedSource.HEUN
+        if self.compiled and not heun:
+            self._step_compiled(U)
+            return
         delay = self._delay.padded
         for _ in range(self.substeps):
             j = self.j
@@ -317,6 +332,32 @@ class CharacteristicsPlant:
                 new[1:] = x[:-1] + half_dt * (S0[:-1] + S1[1:])
             else:
                 new[1:] = x[:-1] + half_dt * (Ax0[:-1] + (A @ pred)[1:]) + self._delayed_integral(j)[1:]
+            self.xs = new
+            self.y[j + 1] = new[-1]
+            self.j = j + 1
+        self.k += 1
+
+    def _step_compiled(self, U: float) -> None:
+        """:meth:`step` (quadrature) with the work around the two products in the compiled loops of
+        :mod:`plant_sim.kernels`: the same operations in the same order, bit for bit (tested)."""
+        dt, half_dt, A, c = self.dt, 0.5 * self.dt, self._A, self._c
+        dl, ql = self._delay, self._d_lag
+        assert self._kernels is not None
+        predictor, corrector = self._kernels
+        for _ in range(self.substeps):
+            j = self.j
+            if j + 1 >= self.y.size:
+                self._grow()
+            ypad = self._ybuf
+            x = self.xs
+            x[0] = U
+            Ax0 = A @ x
+            pred = np.empty_like(x)
+            predictor(x, U, Ax0, c, ypad, j, dl.i0, dl.i1, dl.w0, dl.w1, dl.zero_at(j), dt, pred)
+            self.y[j + 1] = pred[-1]  # provisional, for lags shorter than dt
+            new = np.empty_like(x)
+            corrector(x, U, Ax0, A @ pred, ypad, j, ql.i0, ql.i1, ql.w0, ql.w1, ql.zero_at(j), self._d_weight,
+                      self._d_cell, half_dt, new)
             self.xs = new
             self.y[j + 1] = new[-1]
             self.j = j + 1

@@ -3,6 +3,7 @@
 import pytest
 
 from pide.scenario import load_scenario
+from plant_sim import kernels
 from plant_sim.characteristics import CharacteristicsPlant, DelayedSource
 from plant_sim.upwind import UpwindConvention, UpwindPlant
 
@@ -25,16 +26,20 @@ def test_upwind_step_is_the_reference_step_bit_for_bit(name, convention, rng):
         assert _same(a.x, b.x) and _same(a.u, b.u), k
 
 
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.skipif(
+    kernels.load() is None, reason="numba is not installed (the compiled substep is optional)"))])
 @pytest.mark.parametrize("source", list(DelayedSource))
 @pytest.mark.parametrize("name,over", [
     ("paper-d1", {"delay_state": "history"}), ("paper-d2", {}), ("paper-d1", {"sensor": "average"}),
     ("paper-d2", {"delay_state": "history", "sensor": "average"})])
-def test_characteristics_step_is_the_reference_step_bit_for_bit(name, over, source, rng):
+def test_characteristics_step_is_the_reference_step_bit_for_bit(name, over, source, compiled, rng):
     """From t = 0 (every lag reaching before the start, and exactly the jump at t = 0 on some steps) to past the
-    run's end (the history's buffer grows), for both delayed sources, both delay states and both sensors."""
+    run's end (the history's buffer grows), for both delayed sources, both delay states and both sensors, with
+    NumPy alone and with the compiled substep (numba, quadrature only)."""
     sc = load_scenario(name, n=20, T=4.0, scheme="characteristics", **over)
     fast = CharacteristicsPlant(sc, delayed_source=source)
     ref = CharacteristicsPlant(sc, delayed_source=source)
+    fast.compiled = compiled and source is DelayedSource.QUADRATURE
     for k in range(sc.steps + 20):
         U = float(rng.normal())
         fast.step(U)
