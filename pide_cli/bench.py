@@ -296,6 +296,7 @@ def run(args) -> int:
                 parts = loop_latency(n, args.count, args.rate, _ports(0, 2), args.backend, args.scenario,
                                      cpu_parts=True, delay_state=args.delay_state)
                 row["cpu_parts"] = parts["cpu"]
+                row["own_work_us"] = _own_work_us(parts["cpu"])
             if loop_s is not None and raw_s is not None:   # (measured when tls is set)
                 row["secure"] = _row(n, state_bytes, reply, loop_s, raw_s, args.rate)
             if no_shm:
@@ -336,8 +337,31 @@ def run(args) -> int:
         for node, c in (r.get("cpu_parts") or {}).items():
             parts = c.get("parts_us_per_state") or {}
             split = ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
-            print(f"{'':>4} {'':>6} | {node} CPU split [us/state]: {split}")
+            clock = c.get("clock_read_us")
+            print(f"{'':>4} {'':>6} | {node} CPU split [us/state]: {split}"
+                  + (f" (each part includes ~1 thread-clock read of {clock:.2f} us)" if clock is not None else ""))
+        own = _own_work_us(r.get("cpu_parts") or {})
+        if own is not None:
+            print(f"{'':>4} {'':>6} | pide's own work per round trip [us]: {own:.1f} (decode+validate, step+observe, "
+                  f"law, encode of both nodes; budget {OWN_WORK_BUDGET_US:g})")
     return 0
+
+
+#: issue 24's budget of pide's own CPU per round trip at n = 20 (everything but the two puts and Zenoh's work) [us]
+OWN_WORK_BUDGET_US = 30.0
+#: the parts that make up pide's own work per round trip (a law part is named ``law/<backend>``)
+OWN_PARTS = ("decode+validate", "encode", "step+observe")
+
+
+def _own_work_us(cpu_parts: dict) -> float | None:
+    """The sum of both nodes' parts that are pide's own work (:data:`OWN_PARTS` and the law), None if untimed."""
+    total, seen = 0.0, False
+    for c in cpu_parts.values():
+        for k, v in (c.get("parts_us_per_state") or {}).items():
+            if k in OWN_PARTS or k.startswith("law/"):
+                total += v
+                seen = True
+    return total if seen else None
 
 
 def _row(n: int, state_bytes: int, control_bytes: int, loop: dict, raw: dict, rate: float) -> dict:

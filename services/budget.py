@@ -7,6 +7,8 @@ at the end of a node's work. With ``PIDE_CPU_PARTS=1`` the hot paths also read t
 thread's CPU clock around their parts (decode and validation, the law, the plant step, encode,
 the Zenoh ``put``), about 0.3 us per reading, so the split costs a little and is off by default;
 what no part covers (Zenoh's own threads, the callbacks' dispatch) is reported as ``other``.
+Each part includes about one reading of that clock (a system call on some VMs, about 1 us): the
+report gives its cost, measured when the parts are switched on, as ``clock_read_us``.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ class CpuBudget:
         self.states = 0
         self._t0 = time.process_time_ns()
         self._t1: int | None = None
+        self.clock_read_ns = _clock_read_ns() if self.parts_on else 0
 
     def restart(self) -> None:
         """Start counting now (a node calls it when its work starts, after its set-up)."""
@@ -67,7 +70,8 @@ class CpuBudget:
             self.states += states
 
     def report(self) -> dict:
-        """``{"states", "process_cpu_s", "us_per_state", "parts_us_per_state"}`` (parts only when timed)."""
+        """``{"states", "process_cpu_s", "us_per_state", "parts_us_per_state", "clock_read_us"}`` (the last two
+        only when the parts are timed)."""
         t1 = self._t1 if self._t1 is not None else time.process_time_ns()
         with self._lock:
             total = t1 - self._t0
@@ -79,4 +83,15 @@ class CpuBudget:
             per = {name: ns / k / 1e3 for name, ns in sorted(parts.items())}
             per["other"] = max(0.0, total / k / 1e3 - sum(per.values()))
             out["parts_us_per_state"] = per
+            out["clock_read_us"] = self.clock_read_ns / 1e3
         return out
+
+
+def _clock_read_ns(reads: int = 2001) -> float:
+    """The median cost of one reading of the thread CPU clock [ns] (back-to-back readings, after a warm-up)."""
+    clock = time.thread_time_ns
+    for _ in range(100):
+        clock()
+    stamps = [clock() for _ in range(reads)]
+    gaps = sorted(b - a for a, b in zip(stamps, stamps[1:], strict=False))
+    return float(gaps[len(gaps) // 2])

@@ -37,3 +37,23 @@ def test_bench_rejects_bad_sizes():
     r = subprocess.run([sys.executable, "-m", "pide_cli", "bench", "latency", "--n", "2", "--count", "20"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "grid sizes must be >= 4" in r.stderr
+
+
+def test_own_work_is_the_sum_of_both_nodes_own_parts_and_the_clock_read_is_reported():
+    """pide's own work per round trip sums decode, step, law and encode of both nodes, never the puts or 'other';
+    a budget with parts on measures what one reading of its clock costs."""
+    from pide_cli.bench import _own_work_us
+    from services.budget import CpuBudget
+
+    parts = {"plant": {"parts_us_per_state": {"decode+validate": 1.5, "encode": 2.0, "put": 100.0,
+                                              "step+observe": 4.0, "other": 500.0}},
+             "controller": {"parts_us_per_state": {"decode+validate": 3.0, "encode": 1.0, "law/exact": 0.5,
+                                                   "put": 50.0, "other": 70.0}}}
+    assert _own_work_us(parts) == 12.0
+    assert _own_work_us({"plant": {}}) is None
+    b = CpuBudget(parts=True)
+    b.lap("x", b.mark())
+    b.count()
+    rep = b.report()
+    assert 0 < rep["clock_read_us"] < 1000 and set(rep["parts_us_per_state"]) == {"x", "other"}
+    assert "clock_read_us" not in CpuBudget(parts=False).report()
