@@ -10,7 +10,7 @@ import numpy as np
 from pide.delay_state import OutletHistory
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Observation:
     """One published sample of the plant state.
 
@@ -39,6 +39,12 @@ class Observation:
     x: np.ndarray
     u: np.ndarray
     history: OutletHistory | None = None
+
+    def __init__(self, k: int, t: float, tau: np.ndarray, x: np.ndarray, u: np.ndarray,
+                 history: OutletHistory | None = None):
+        # one update of the instance dict instead of a frozen dataclass's six object.__setattr__ calls (a plant
+        # makes one observation per control period); assigning to a field afterwards still raises
+        self.__dict__.update(k=k, t=t, tau=tau, x=x, u=u, history=history)
 
     @property
     def delay_state(self):
