@@ -526,10 +526,11 @@ def _ones(size: int) -> np.ndarray:
     return v
 
 
-# the one-sum finiteness check of decode_state meets NaN, inf and values near 1e308 only in messages it then
-# refuses or re-checks value by value: NumPy's "invalid value" / "overflow" warnings there are not news
-warnings.filterwarnings("ignore", message=r"(invalid value|overflow) encountered in reduce", category=RuntimeWarning,
-                        module=r"services\.schema")
+# the one-dot-product finiteness check of decode_state (and the value-by-value one) meets NaN, inf and values near
+# 1e308 only in messages it then refuses or re-checks value by value: NumPy's "invalid value" / "overflow" warnings
+# there are not news
+warnings.filterwarnings("ignore", message=r"(invalid value|overflow) encountered in (reduce|dot)",
+                        category=RuntimeWarning, module=r"services\.schema")
 _PB_STATE = pb.State
 _GRID, _HISTORY = DelayStateKind.GRID, DelayStateKind.HISTORY
 _frombuffer = np.frombuffer
