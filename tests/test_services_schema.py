@@ -356,3 +356,17 @@ def test_the_state_encoder_writes_exactly_what_the_generated_serializer_writes(r
             ref.u = _f64(u)
             ref.u_shape.extend((m, m))
         assert schema.encode_state(run, seq, t, tau, x, delay, **kw) == ref.SerializeToString(), trial
+
+
+def test_the_table_varint_equals_the_byte_by_byte_varint(rng):
+    """The varint of the hand-written encoders (14-bit pairs and a cache of the high part) is the reference
+    loop's, at every length (1..10 bytes), for negative int64 values and for NumPy integers."""
+    edges = [0, 1, 0x7F, 0x80, 0x3FFF, 0x4000, (1 << 28) - 1, 1 << 28, (1 << 63) - 1, (1 << 64) - 1, -1, -2, -(1 << 63)]
+    edges += [(1 << k) + d for k in range(7, 64, 7) for d in (-1, 0, 1)]
+    bits = rng.integers(1, 64, size=20000)
+    vals = edges + [int(rng.integers(0, 1 << int(b))) * int(rng.choice([1, -1])) for b in bits]
+    for v in vals:
+        assert schema._varint(v) == schema._varint_reference(v), v
+    assert schema._varint(np.int64(300)) == schema._varint_reference(300)
+    assert schema._varint(np.uint64(1 << 40)) == schema._varint_reference(1 << 40)
+
