@@ -162,7 +162,8 @@ class Intake:
         """A RunMeta from the bus is the run's only when its plant instance holds a live token (item 7 of issue 25).
 
         One naming an instance with no live token waits (at most :data:`MAX_WAITING_METAS` per run) until that
-        token appears; a RunMeta without an instance (a version-2 plant) cannot be checked and is taken as before.
+        token appears. A RunMeta without an instance (a version-2 plant, which declares no token) cannot be checked:
+        it is taken only while no plant instance of the run holds a live token, and refused otherwise.
         """
         try:
             instance = schema.decode_meta(payload, run_id=run).instance
@@ -170,13 +171,21 @@ class Intake:
             self.reject(run, exc.reason, f"run metadata ignored: {exc}", kind="rejected_meta")
             return
         with self.lock:
-            held = not instance or instance in self.live_plants.get(run, set())
-            if not held:
+            live = sorted(self.live_plants.get(run, set()))
+            if not instance and live:
+                unchecked = live[0]
+            else:
+                unchecked = ""
+            held = instance in live if instance else not live
+            if not held and instance:
                 waiting = self.meta_waiting.setdefault(run, {})
                 if instance not in waiting and len(waiting) >= MAX_WAITING_METAS:
                     waiting.pop(next(iter(waiting)))
                 waiting[instance] = payload
-        if held:   # (one that waits is counted as rejected only if another is taken: accept_meta)
+        if unchecked:
+            self.reject(run, Reason.OTHER_INSTANCE, f"run metadata without a plant instance ignored: plant instance "
+                        f"{unchecked!r} of the run holds a live token", kind="rejected_meta")
+        elif held:   # (one that waits is counted as rejected only if another is taken: accept_meta)
             self.accept_meta(run, payload)
 
     def accept_meta(self, run: str, payload: bytes) -> None:

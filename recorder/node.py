@@ -174,10 +174,16 @@ class Recorder(Node):
         except ValueError as exc:      # a key outside the layout
             self._reject(key, data, t, Reason.NOT_A_PIDE_KEY, exc)
             return
-        if kind == "meta" and self.meta is None and self.require_live_plant and msg.instance \
-                and (NodeName.PLANT, msg.instance) not in self.peers.now:
-            self.peers.hold_meta(msg.instance, item)   # (counted as rejected only if it is never taken)
-            return
+        if kind == "meta" and self.meta is None and self.require_live_plant:
+            if msg.instance and (NodeName.PLANT, msg.instance) not in self.peers.now:
+                self.peers.hold_meta(msg.instance, item)   # (counted as rejected only if it is never taken)
+                return
+            live = sorted(i for node, i in self.peers.now if node == NodeName.PLANT)
+            if not msg.instance and live:   # a version-2 RunMeta cannot be the run's while a plant holds its token
+                self._reject(key, data, t, Reason.OTHER_INSTANCE, schema.SchemaError(
+                    f"run metadata without a plant instance, while plant instance {live[0]!r} of the run holds a "
+                    f"live token: not the run's", Reason.OTHER_INSTANCE))
+                return
         seq, send = schema.send_times(msg)
         try:
             self.mcap.write(key, type_name, data, log_time=t, publish_time=send or t, sequence=seq)

@@ -89,6 +89,20 @@ def test_the_first_valid_run_meta_wins_and_a_waiting_one_is_taken_with_its_token
     assert p.rejected[-1] == ("fleet/a", Reason.CONFLICTING.value, "rejected_meta") and ctx.meta.rate_hz == 200.0
 
 
+def test_a_run_meta_without_an_instance_is_refused_while_a_plant_of_the_run_holds_its_token():
+    """A version-2 RunMeta (no instance, no token to check) is the run's only where no plant of the run declares
+    one; while plant p1 holds its token it is refused (issue 25 item 7), and p1's own RunMeta is then taken."""
+    p = Parts(ControllerConfig(runs="fleet/*", backend="exact"))
+    p.intake.meta_from_bus("fleet/v2", _meta("fleet/v2"))                 # no plant token on the run: taken
+    assert p.intake.context("fleet/v2").meta is not None and not p.rejected
+    p.intake.on_plant_instance("fleet/a", "p1", True)
+    p.intake.meta_from_bus("fleet/a", _meta("fleet/a"))                   # p1 is alive: not the run's
+    assert p.intake.context("fleet/a").meta is None
+    assert p.rejected == [("fleet/a", Reason.OTHER_INSTANCE.value, "rejected_meta")]
+    p.intake.meta_from_bus("fleet/a", _meta("fleet/a", instance="p1"))
+    assert p.intake.context("fleet/a").meta.instance == "p1" and len(p.rejected) == 1
+
+
 def test_admission_asks_for_the_meta_then_admits_each_seq_once():
     p = Parts(ControllerConfig(runs="fleet/*", backend="exact"))
     obs = make_plant(SC).observe()
