@@ -50,11 +50,12 @@ class Mailbox:
         self._busy = False
         self.closed = False
 
-    def offer_raw(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """Keep ``payload`` as the newest raw state of ``key`` (the one it replaces is counted)."""
+    def offer_raw(self, key: str, payload: bytes, recv_ns: int, replaced: int = 0) -> None:
+        """Keep ``payload`` as the newest raw state of ``key`` (the one it replaces is counted, and ``replaced``
+        older ones its caller dropped unseen)."""
         with self._lock:
             prev = self._raw.get(key)
-            self._raw[key] = RawState(payload, recv_ns, 0 if prev is None else prev.replaced + 1)
+            self._raw[key] = RawState(payload, recv_ns, replaced + (0 if prev is None else prev.replaced + 1))
             self.wake.notify_all()
 
     def put(self, item: WorkItem) -> bool:

@@ -61,7 +61,9 @@ from controller.work import Answer, WorkItem
 from pide.delay_state import DelayStateKind, OutletHistory
 from services import keys, schema
 from services.budget import CpuBudget
-from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
+from services.deadline import deadline_ns, expired, state_age_ns
+from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role, RunMode
+from services.latest import LatestSubscriber
 from services.node import NOBODY_HINT_S, Node, NodeResult, run_node
 from services.rt_knobs import add_rt_args
 from services.session import add_session_args
@@ -81,6 +83,10 @@ GAIN_SOLVES_KEPT = 32
 LINGER_S = 0.1
 _VERDICT_REASON = {Verdict.STALE: Reason.STALE_SEQ, Verdict.DUPLICATE: Reason.DUPLICATE_SEQ,
                    Verdict.FUTURE: Reason.FUTURE_SEQ}
+
+
+#: run patterns: states the ring of the state subscriber holds (services.latest); the oldest is dropped past it
+STATE_RING = 4096
 
 
 #: RunMetas per run kept while their plant instance holds no live token (the oldest goes first)
@@ -128,7 +134,11 @@ class ControllerNode(Node):
     def start(self) -> None:
         """Declare the subscriptions and, for replicas, the replica token and its membership subscriber."""
         p = self.pattern
-        self.subscribe(keys.state(p), self._on_state, "state subscriber")
+        if self.use_worker:   # a ring the delivery thread fills without Python; the newest state per run kept
+            self._own(LatestSubscriber(self.session, keys.state(p), self._on_latest_state, capacity=STATE_RING,
+                                       name="controller-states", on_error=self._drain_error))
+        else:
+            self.subscribe(keys.state(p), self._on_state, "state subscriber")
         self.subscribe(keys.meta(p), self._on_meta, "meta subscriber")
         self.subscribe(keys.end(p, NodeName.PLANT), self._on_end, "end subscriber")
         self.watch_alive(p, self._on_alive)
@@ -366,6 +376,24 @@ class ControllerNode(Node):
                           f"replica {me} hands run {ctx.run} to {after} (members now {sorted(new)})", always=True)
 
     # ------------------------------------------------------------------ hot path
+    def _on_latest_state(self, smp, replaced: int) -> None:
+        self.mailbox.offer_raw(str(smp.key_expr), smp.payload.to_bytes(), self.clock(), replaced)
+
+    def _drain_error(self, exc: Exception) -> None:
+        self.note(None, LogLevel.ERROR, "callback_error", f"state drain failed: {exc!r}", reason=type(exc).__name__)
+
+    def _expired(self, it: WorkItem) -> bool:
+        """Whether a realtime state is past its deadline already (its answer would be shed): counted, dropped."""
+        meta = it.ctx.meta
+        if meta is None or meta.mode is not RunMode.REALTIME or meta.rate_hz <= 0:
+            return False
+        st = it.state
+        age = state_age_ns(st.send_mono_ns, st.send_wall_ns, it.recv_ns, self.clock(), self.wall_ns())
+        if not expired(0, age, deadline_ns(meta.rate_hz)):
+            return False
+        it.ctx.expired += 1
+        return True
+
     def _on_state(self, smp) -> None:
         t_recv = self.clock()
         payload = smp.payload.to_bytes()
@@ -479,6 +507,8 @@ class ControllerNode(Node):
                 assert gate is not None   # a work item passed its run's gate
                 if gate.superseded(it.state.seq, it.state.attempt):
                     it.ctx.skipped += 1
+                elif self._expired(it):
+                    continue
                 else:
                     fresh.append(it)
             items = fresh

@@ -62,6 +62,7 @@ class RunContext:
     answered: int = 0
     shadowed: int = 0
     skipped: int = 0
+    expired: int = 0      # states dropped past their deadline (services.deadline) before they were answered
 
     def __post_init__(self) -> None:
         if not self.control_key:
@@ -69,5 +70,5 @@ class RunContext:
 
     def counts(self) -> dict[str, int]:
         """The run's counters (its part of the controller's summary)."""
-        return {"received": self.received, "answered": self.answered, "skipped": self.skipped,
+        return {"received": self.received, "answered": self.answered, "skipped": self.skipped, "expired": self.expired,
                 "shadowed": self.shadowed, "resyncs": self.gate.resyncs if self.gate else 0}

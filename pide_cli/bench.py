@@ -72,6 +72,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     bench_fleet.add_fleet_args(fl, plants=100, rate=100.0, seconds=120.0)
     fl.add_argument("--replicas", type=int, default=1,
                     help="controller processes sharing the runs as replicas (default: %(default)s)")
+    fl.add_argument("--procs", type=int, default=1,
+                    help="fleet processes sharing the plants (default: %(default)s)")
+    fl.add_argument("--find-capacity", action="store_true",
+                    help="search the largest number of plants at --rate that holds the targets (p99 <= 2 ms, "
+                         "<= 1 %% misses, 0 lost): from --plants, doubling, then bisecting; each point --seconds")
+    fl.add_argument("--max-plants", type=int, default=1000,
+                    help="--find-capacity: the most plants tried (default: %(default)s)")
+    fl.add_argument("--max-points", type=int, default=8,
+                    help="--find-capacity: the most points run (default: %(default)s)")
     fo = sub.add_parser("failover", help="two routers, two controller replicas, one killed halfway")
     bench_fleet.add_fleet_args(fo, plants=20, rate=100.0, seconds=20.0)
     pong = sub.add_parser("pong", help="(internal) raw Zenoh echo for the latency floor")
@@ -251,6 +260,10 @@ def run(args) -> int:
         except ValueError as exc:
             print(f"pide bench {args.bench}: {exc}", file=sys.stderr)
             return 2
+        if args.bench == "fleet" and args.find_capacity:
+            cap = bench_fleet.find_capacity(args)
+            print(json.dumps(cap, sort_keys=True) if args.json else bench_fleet.format_capacity(cap))
+            return 0
         out = bench_fleet.fleet(args) if args.bench == "fleet" else bench_fleet.failover(args)
         print(json.dumps(out, sort_keys=True) if args.json else bench_fleet.format_result(out))
         return 0

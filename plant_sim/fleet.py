@@ -24,7 +24,9 @@ from pide.families import random_scenario
 from plant_sim.batch import BatchMember, UpwindBatch, batch_key
 from plant_sim.node import DEFAULT_MISS_BUDGET_PCT, PlantRun, PlantSettings
 from services import keys, schema
-from services.enums import NodeName, NodeStatus, RunMode
+from services.deadline import HOPS, ShedCounts, overloaded
+from services.enums import LogLevel, NodeName, NodeStatus, RunMode
+from services.latest import LatestSubscriber
 from services.node import Node, NodeResult
 
 __all__ = ["FleetNode", "TickGroup", "fleet_scenarios", "FLEET_QUIET_KINDS", "SUMMARY_GRACE_S", "SUMMARY_WAIT_MAX_S",
@@ -81,6 +83,8 @@ class TickGroup:
             if self.active[i]:
                 self.active[i] = r.realtime_publish(k, float(U[i]), self.batch.observe(i))
         return any(self.active)
+#: the least capacity of the fleet's control ring (8 per plant above it)
+CONTROL_RING_MIN = 256
 #: event kinds of the fleet's runs that are published (``pide/<prefix>/p<i>/event/plant``) and counted in the
 #: summary's ``events``, but not logged line by line
 FLEET_QUIET_KINDS = frozenset({"fallback_hold", "fallback_zero", "recovered"})
@@ -128,6 +132,9 @@ class FleetNode(Node):
         How long :meth:`serve` waits for a controller to serve every run first [s] (0: not at all).
     group_size : int, optional
         Plants per tick group (default :func:`group_size_for` the fleet's size).
+    first_index, width : int, optional
+        The number of the first plant (its run ``<prefix>/p<first_index>``) and the digits of the numbers: one
+        process's share of a fleet spread over several (default 0, and enough digits for this one).
     clock, log, bus :
         As for :class:`services.node.Node` (the clock's ``sleep`` paces the ticks).
     """
@@ -135,18 +142,21 @@ class FleetNode(Node):
 
     def __init__(self, session, scenarios, prefix: str = "fleet", rate_hz: float = 100.0, hold_s: float = 0.25, *,
                  wait_timeout_s: float = 0.0, group_size: int | None = None, clock=None, log=None, bus=None,
-                 miss_budget_pct: float = DEFAULT_MISS_BUDGET_PCT):
+                 miss_budget_pct: float = DEFAULT_MISS_BUDGET_PCT, first_index: int = 0, width: int | None = None):
         super().__init__(session, NodeName.PLANT, log=log, clock=clock, bus=bus)
         keys.check_run(prefix)
         group_size = group_size_for(len(scenarios)) if group_size is None else group_size
         if group_size < 1:
             raise ValueError(f"group size must be >= 1, got {group_size}")
-        width = max(3, len(str(len(scenarios) - 1)))
+        # first_index / width: this process's share of a fleet spread over processes (its plants' numbers)
+        width = max(3, len(str(first_index + len(scenarios) - 1))) if width is None else width
+        self.first_index = first_index
         self.settings = PlantSettings(mode=RunMode.REALTIME, rate_hz=rate_hz, hold_s=hold_s,
                                       miss_budget_pct=miss_budget_pct).validate()
         self.groups = self._group(scenarios, prefix, width, group_size)
         self.runs = sorted((r for g in self.groups for r in g.runs), key=lambda r: r.run)
         self.prefix = prefix
+        self._own_runs = frozenset(r.run for r in self.runs)
         self.wait_timeout_s = wait_timeout_s
         # one line per fallback of N runs floods a terminal: they stay on the bus, the summary counts them
         self.quiet_kinds = FLEET_QUIET_KINDS
@@ -166,16 +176,35 @@ class FleetNode(Node):
             for start in range(0, len(idx), group_size):
                 chunk = idx[start:start + group_size]
                 batch = UpwindBatch([scenarios[i] for i in chunk]) if key[0] != "single" else None
-                runs = [PlantRun(self, scenarios[i], f"{prefix}/p{i:0{width}d}", self.settings,
+                runs = [PlantRun(self, scenarios[i], f"{prefix}/p{self.first_index + i:0{width}d}", self.settings,
                                  plant=BatchMember(batch, j) if batch is not None else None)
                         for j, i in enumerate(chunk)]
+                for r in runs:
+                    r.record_hops = True
+                    r.subscribe_controls = False   # one ring subscriber for all (start): nothing queues
                 groups.append(TickGroup(runs, batch))
         return groups
 
     def start(self) -> None:
-        """Declare every run's entities and the subscriber of the controller's summaries."""
+        """Declare every run's entities, one control subscriber for all runs and the controllers' summaries'.
+
+        The controls come through a :class:`~services.latest.LatestSubscriber` (a bounded ring, the newest
+        control per run): a fleet busy with its ticks never makes the controls wait in Zenoh or the sockets.
+        """
         for r in self.runs:
             r.start()
+        by_run = {r.run: r for r in self.runs}
+
+        def on_control(smp, replaced: int) -> None:
+            r = by_run.get(keys.parse(str(smp.key_expr))[0])
+            if r is not None:
+                r.on_latest_control(smp, replaced)
+
+        self._own(LatestSubscriber(self.session, keys.control(f"{self.prefix}/*"), on_control,
+                                   capacity=max(CONTROL_RING_MIN, 8 * len(self.runs)), name="fleet-controls",
+                                   on_error=lambda exc: self.note(None, LogLevel.ERROR, "callback_error",
+                                                                  f"control drain failed: {exc!r}",
+                                                                  reason=type(exc).__name__)))
 
         def on_summary(smp):
             run = keys.parse(str(smp.key_expr))[0]
@@ -221,13 +250,30 @@ class FleetNode(Node):
         t_end = self.clock()
         with self._summaries_cond:
             while True:
-                have = len({run for run, _ in self.controller_summaries})
+                have = len({run for run, _ in self.controller_summaries if run in self._own_runs})
                 now = self.clock()
                 last = max(t_end, self._last_summary_ns)
                 remaining = min(last + SUMMARY_GRACE_S * 1e9, t_end + SUMMARY_WAIT_MAX_S * 1e9) - now
                 if have >= runs or remaining <= 0:
                     return dict(self.controller_summaries)
                 self._summaries_cond.wait(min(remaining / 1e9, 0.25))
+
+    def shed_counts(self, summaries: dict) -> ShedCounts:
+        """What the runs shed: controls at the plants (expired, replaced) and states at the controllers (from their
+        summaries' per-run counts; replicas each count their own)."""
+        shed = ShedCounts(controls_expired=sum(r.shed_controls for r in self.runs))
+        mine = {r.run for r in self.runs}
+        for (run, _), sm in summaries.items():
+            c = (sm.stats.get("runs") or {}).get(run) if run in mine else None
+            if isinstance(c, dict):
+                shed.states_expired += int(c.get("expired", 0))
+                shed.states_replaced += int(c.get("skipped", 0))
+        return shed
+
+    @staticmethod
+    def overloaded_runs(results) -> int:
+        """Runs that ended ``overloaded`` (their plant shed more than the budget of controls)."""
+        return sum(res.status is NodeStatus.OVERLOADED for res in results)
 
     def tick_all(self, stop: threading.Event | None = None) -> NodeResult:
         """Tick every group to its T (the groups' phases spread over the period); publish each run's summary."""
@@ -261,14 +307,16 @@ class FleetNode(Node):
                    for r in self.runs]
         diverged = [(r.run, res.reason) for r, res in zip(self.runs, results, strict=True)
                     if res.status is NodeStatus.DIVERGED]
-        late = [(r.run, res.reason) for r, res in zip(self.runs, results, strict=True) if res.status is NodeStatus.LATE]
+        late = [(r.run, res.reason) for r, res in zip(self.runs, results, strict=True)
+                if res.status in (NodeStatus.LATE, NodeStatus.OVERLOADED)]
         if diverged and status is NodeStatus.OK:
             status = NodeStatus.DIVERGED
             reason = f"{len(diverged)} of {N} runs diverged (e.g. {diverged[0][0]}: {diverged[0][1]})"
         elif late and status is NodeStatus.OK:
             status = NodeStatus.LATE
             reason = f"{len(late)} of {N} runs late (e.g. {late[0][0]}: {late[0][1]})"
-        summaries = self.wait_for_summaries(N)
+        # only this process's runs (with the fleet spread over processes, the others' summaries come too)
+        summaries = {k: v for k, v in self.wait_for_summaries(N).items() if k[0] in self._own_runs}
         lost: int | None = 0
         published = 0
         for r in self.runs:
@@ -291,10 +339,24 @@ class FleetNode(Node):
                              f"{len({run for run, _ in summaries})} of {N} runs")
         elif lost:
             problems.append(f"{lost} control(s) lost between the controller and the plants")
+        shed = self.shed_counts(summaries)
+        steps = sum(r.steps for r in self.runs)
+        misses = sum(r.deadline_misses for r in self.runs)
+        budget = self.settings.miss_budget_pct
+        # shedding past the budget is the cause of what followed (misses, then open-loop runs that diverged)
+        if status in (NodeStatus.OK, NodeStatus.LATE, NodeStatus.DIVERGED) and overloaded(misses, steps, budget) \
+                and overloaded(shed.total, steps, budget):
+            status = NodeStatus.OVERLOADED
+            reason = (f"overloaded: {shed.total} of {steps} states or controls shed past their deadline or for a "
+                      f"newer one (states expired {shed.states_expired}, replaced {shed.states_replaced}, controls "
+                      f"expired {shed.controls_expired}; budget {self.settings.miss_budget_pct:g} %, --miss-budget)"
+                      + (f"; {reason}" if reason else ""))
         return NodeResult(status, reason, problems=problems, summary={
             "plants": N, "rate_hz": self.settings.rate_hz, "wall_s": wall,
             "states": sum(r.steps + 1 for r in self.runs), "steps": sum(r.steps for r in self.runs),
             "rtt_us": self.histogram_stats("rtt"), "deadline_misses": sum(r.deadline_misses for r in self.runs),
+            "rtt_shed_us": self.histogram_stats("rtt_shed"),
+            "hops_us": {h: self.histogram_stats(f"hop/{h}") for h in HOPS},
             "fallbacks": sum(r.fallback.episodes for r in self.runs), "overruns": self.overruns,
             "controls_received": sum(r.controls_received for r in self.runs),
             "controls_published": published, "lost": lost,
@@ -303,6 +365,7 @@ class FleetNode(Node):
             "rejected_controls": sum(r.rejected for r in self.runs),
             "runs_ok": sum(res.status is NodeStatus.OK for res in results),
             "runs_diverged": sum(res.status is NodeStatus.DIVERGED for res in results),
+            "shed": shed.as_dict(), "runs_overloaded": self.overloaded_runs(results),
             "runs_late": len(late), "miss_budget_pct": self.settings.miss_budget_pct, "events": events,
             "final_x_norm_max": max(res.summary["final_x_norm"] for res in results) if results else None,
         })

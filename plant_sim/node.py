@@ -46,6 +46,7 @@ from plant_sim.fallback import Fallback, FallbackMode
 from plant_sim.realtime_inbox import SEND_TIMES_KEEP, ControlRoute, RealtimeInbox
 from services import keys, runtime, schema
 from services.budget import CpuBudget
+from services.deadline import HOPS, deadline_ns, hops_ns, overloaded
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role, RunMode
 from services.events import EventBook
 from services.node import Node, NodeResult, run_node
@@ -263,6 +264,9 @@ class PlantRun:
         self.node = node
         self.book = EventBook(clock=node.clock)   # events of this run (a fleet node hosts many runs)
         self.rtt_name = "rtt"                      # the node histogram the round trips go to
+        self.record_hops = False                   # also record each hop (histograms hop/<name>; services.deadline)
+        self.subscribe_controls = True             # False: its node hands it the controls (a fleet's one subscriber)
+        self.controls_replaced = 0                 # controls a newer one of the run replaced before they were decoded
         self.controls_received = 0                 # valid controls of this run, answering any seq
         self.sc = scenario
         self.run = keys.check_run(run)
@@ -290,7 +294,9 @@ class PlantRun:
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._ls: LockstepProgress | None = None
-        self._rt = RealtimeInbox()
+        # realtime: a control later than one period after its state is shed (services.deadline)
+        self._rt = RealtimeInbox(deadline_ns=deadline_ns(self.settings.rate_hz)
+                                 if self.settings.mode is RunMode.REALTIME else 0)
         self._controller_lost_at: int | None = None
         self._controller_seen = False
         self._episode_published = False       # whether the current fallback episode's events are on the bus
@@ -320,6 +326,11 @@ class PlantRun:
         return np.concatenate((self.applied[i:], self.applied[:i])).tolist()
 
     @property
+    def shed_controls(self) -> int:
+        """Controls received but not applied for being too old: past their deadline, or replaced unseen."""
+        return self._rt.expired + self.controls_replaced
+
+    @property
     def deadline_misses(self) -> int:
         """Realtime ticks without the control answering the previous state."""
         return self.fallback.total_misses
@@ -328,11 +339,12 @@ class PlantRun:
     def start(self) -> None:
         """Declare the control subscriber, the meta queryable and the state publisher, then the liveliness token."""
         run = self.run
-        self.node.subscribe(keys.control(run), self._on_control, "control subscriber")
+        if self.subscribe_controls:
+            self.node.subscribe(keys.control(run), self._on_control, "control subscriber")
         self.node.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), self.meta_payload), "meta queryable")
         if self.settings.mode is RunMode.LOCKSTEP:   # realtime falls back on its own; lockstep must notice
             self.node.watch_alive(run, self._on_alive)
-        self.node.publisher(keys.state(run))
+        self.node.publisher(keys.state(run), drop=self.settings.mode is RunMode.REALTIME)   # a late state: worthless
         self.node.declare_alive(run)
 
     def _on_alive(self, node: str, alive: bool, _key: str) -> None:
@@ -352,6 +364,13 @@ class PlantRun:
         else:
             self.rejected += 1
         self._note(LogLevel.WARNING, kind, text, reason=reason, seq=seq)
+
+    def on_latest_control(self, smp, replaced: int) -> None:
+        """A control from its node's :class:`~services.latest.LatestSubscriber`, which dropped ``replaced`` older
+        ones of the run unseen (received, and shed: they answered older states)."""
+        self.controls_received += replaced
+        self.controls_replaced += replaced
+        self._on_control(smp)
 
     def _on_control(self, smp) -> None:
         """Zenoh thread: validate a control, then hand it to the mode's logic (never applies anything invalid)."""
@@ -375,6 +394,14 @@ class PlantRun:
             self.gain_solve_steps += 1
         else:
             self.node.record(self.rtt_name, rtt_ns)
+        if self.record_hops:
+            self._record_hops(rtt_ns, ctrl)
+
+    def _record_hops(self, rtt_ns: int, ctrl) -> None:
+        hops = hops_ns(ctrl.state_send_mono_ns, ctrl.state_recv_mono_ns, ctrl.send_mono_ns, rtt_ns)
+        if hops is not None:
+            for name, v in zip(HOPS, hops, strict=True):
+                self.node.record(f"hop/{name}", max(0, v))
 
     def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False, attempt: int = 0) -> int:
         mark = self.budget.mark()
@@ -440,21 +467,27 @@ class PlantRun:
         missed more deadlines than ``settings.miss_budget_pct`` allows (``overruns``: the plant's own late ticks,
         default this run's).
         """
+        s = self.settings
         if self.diverged_at is not None and status is not NodeStatus.STOPPED:
             status, reason = NodeStatus.DIVERGED, self._diverged_reason()
         elif status is NodeStatus.OK:
             late = self.late_reason(overruns)
             if late:
                 status, reason = NodeStatus.LATE, late
+                shed = self.shed_controls
+                if overloaded(shed, self.steps, s.miss_budget_pct):
+                    status = NodeStatus.OVERLOADED
+                    reason = f"{shed} control(s) shed past their deadline; {late}"
         self.budget.stop()
         obs = self.plant.observe()
-        s = self.settings
         stats = {
             "mode": s.mode.value, "rate_hz": s.rate_hz if s.mode is RunMode.REALTIME else 0.0, "wall_s": wall,
             "steps_per_s": self.steps / wall if wall > 0 else 0.0, "rtt_us": self.node.histogram_stats(self.rtt_name),
             "rejected_controls": self.rejected, "stale_controls": self.stale,
             "gain_solve_steps": self.gain_solve_steps, "republished": self.republished, "overruns": self.overruns,
-            "controls_received": self.controls_received, "divergence_bound": self.bound,
+            "controls_received": self.controls_received, "controls_expired": self._rt.expired,
+            "controls_replaced": self.controls_replaced,
+            "rtt_shed_us": self.node.histogram_stats(self.rtt_name + "_shed"), "divergence_bound": self.bound,
             "diverged_at": self.diverged_at, "delay_state": self.delay_state.value, "cpu": self.budget.report(),
             "scenario": self.sc.name, "n": self.sc.n, "scheme": self.sc.scheme, "domain": self.sc.domain,
             "t_final": obs.t, "steps_planned": self.sc.steps,
@@ -561,6 +594,10 @@ class PlantRun:
             self._reject("stale_control", Reason.OLDER_SEQ,
                          f"control answering seq {ctrl.seq} arrived after {SEND_TIMES_KEEP} newer states or twice; "
                          f"ignored", published)
+        elif route is ControlRoute.EXPIRED:
+            self.node.record(self.rtt_name + "_shed", rtt)   # counted in _rt.expired, never applied
+            if self.record_hops:
+                self._record_hops(rtt, ctrl)
         else:
             self._record_rtt(rtt, ctrl)
 

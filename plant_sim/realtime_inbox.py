@@ -7,8 +7,11 @@ newest valid control (``newest``). This module decides what each arriving contro
 - an answer to a seq not published yet: refused (``future``), never applied;
 - an answer to a seq answered before, or to one older than the :data:`SEND_TIMES_KEEP` newest
   states: ignored (``stale``), never applied;
-- an answer to an older published seq that arrives late: it updates ``newest`` (the hold may use it)
-  and the round trip, but it is never the fresh control of a later tick;
+- an answer that arrives later than its deadline after its state was published (``deadline_ns``,
+  one control period: :mod:`services.deadline`): shed (``expired``), never applied, not even held;
+  counted in :attr:`RealtimeInbox.expired`;
+- an answer to an older published seq that arrives late but within its deadline: it updates
+  ``newest`` (the hold may use it) and the round trip, but it is never the fresh control of a later tick;
 - the answer to the newest published seq: the fresh control of the next tick.
 
 Time (``recv_ns``, ``sent_ns``) comes in as arguments; callers hold their own lock.
@@ -18,6 +21,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
+
+from services.deadline import expired
 
 __all__ = ["ControlRoute", "RealtimeInbox", "SEND_TIMES_KEEP"]
 
@@ -31,6 +36,7 @@ class ControlRoute(Enum):
     FRESH = "fresh"     # answers the newest published state: applied at the next tick
     LATE = "late"       # answers an older published state: only the hold may use it
     STALE = "stale"     # answered twice, or older than the states kept: ignored
+    EXPIRED = "expired"  # arrived past its deadline (one period after its state): shed, never applied
     FUTURE = "future"   # answers a state not published yet: refused
 
 
@@ -50,6 +56,10 @@ class RealtimeInbox:
         seq -> monotonic send time of the recent states [ns] (round trips of late answers too).
     last_rtt_ns : int
         Round trip of the latest answered state [ns] (-1 before the first).
+    deadline_ns : int
+        A control arriving later than this after its state's publication is shed [ns] (0: no deadline).
+    expired : int
+        Controls shed for arriving past their deadline.
     """
 
     published: int = -1
@@ -57,6 +67,8 @@ class RealtimeInbox:
     newest: tuple[int, int, float] | None = None
     send_times: dict[int, int] = field(default_factory=dict)
     last_rtt_ns: int = -1
+    deadline_ns: int = 0
+    expired: int = 0
 
     def on_published(self, seq: int, sent_ns: int, final: bool = False) -> None:
         """State ``seq`` went out at ``sent_ns``: answers to it are awaited (none after the final one)."""
@@ -80,6 +92,9 @@ class RealtimeInbox:
             return ControlRoute.STALE, -1
         rtt = recv_ns - sent
         self.last_rtt_ns = rtt
+        if self.deadline_ns > 0 and expired(sent, recv_ns, self.deadline_ns):
+            self.expired += 1
+            return ControlRoute.EXPIRED, rtt
         if self.newest is None or seq > self.newest[1]:
             self.newest = (recv_ns, seq, u)
         if seq == self.published:

@@ -30,6 +30,7 @@ class NodeStatus(StrEnum):
     PEER_LOST = "peer_lost"  # a node it depends on disappeared (its liveliness token went)
     DIVERGED = "diverged"    # the loop diverged: x non-finite or its norm past the stated bound
     LATE = "late"            # a realtime run that missed more deadlines than its budget (--miss-budget)
+    OVERLOADED = "overloaded"  # late because it shed more than its budget of old states/controls (services.deadline)
     ERROR = "error"          # failed (bad options, a backend that cannot serve, an exception)
 
 

@@ -201,15 +201,21 @@ class Node:
     #: 99.98 % of its deadlines (round trip p50 0.41 s) against 23 % express (7.4 ms): the batches wait
     express: bool = True
 
-    def publisher(self, key: str):
-        """The (cached) publisher of ``key``: reliable, blocking, and express unless :attr:`express` is off."""
+    def publisher(self, key: str, drop: bool = False):
+        """The (cached) publisher of ``key``: reliable, blocking, and express unless :attr:`express` is off.
+
+        ``drop`` (at its first call for ``key``): a message a late delivery makes worthless (a realtime state):
+        congestion control DROP (a full transmission queue drops it instead of blocking the caller and making
+        every later one wait behind it) at priority REAL_TIME.
+        """
         pub = self._pubs.get(key)
         if pub is None:
             with self._pub_lock:
                 pub = self._pubs.get(key)
                 if pub is None:
                     pub = self._own(self.session.declare_publisher(
-                        key, congestion_control=zenoh.CongestionControl.BLOCK, express=self.express,
+                        key, congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK,
+                        priority=zenoh.Priority.REAL_TIME if drop else zenoh.Priority.DEFAULT, express=self.express,
                         reliability=zenoh.Reliability.RELIABLE))
                     self._pubs[key] = pub
         return pub
@@ -595,8 +601,8 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
     log.info(f"{command} {result.status.value}" + (f": {result.reason}" if result.reason else ""))
     if result.status is NodeStatus.ERROR and result.reason:
         print(f"pide {command}: {result.reason}", file=sys.stderr)
-    elif result.status is NodeStatus.LATE:   # not ok (exit status 1): say how many deadlines and why, on its own line
-        print(f"pide {command}: run late: {result.reason}", file=sys.stderr)
+    elif result.status in (NodeStatus.LATE, NodeStatus.OVERLOADED):   # not ok (exit 1): how many deadlines and why
+        print(f"pide {command}: run {result.status.value}: {result.reason}", file=sys.stderr)
     for problem in result.problems:
         print(f"pide {command}: {problem}", file=sys.stderr)
     if print_json:

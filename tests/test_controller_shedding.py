@@ -16,6 +16,9 @@ from services import keys, schema
 
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
+#: slow enough that the newest state (10 ms in the mailbox) is within its deadline (services.deadline)
+RATE_SLOW = 20.0
+
 
 def _sample(key: str, payload: bytes):
     return SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda: payload))
@@ -32,7 +35,7 @@ def test_a_busy_worker_keeps_only_the_newest_state_of_each_run():
     try:
         for run in runs:
             node._accept_meta(run, stamped.encode_meta(run, sc.to_dict(), n=sc.n, control_period=sc.control_period,
-                                                      steps=sc.steps, mode="realtime", rate_hz=200.0))
+                                                      steps=sc.steps, mode="realtime", rate_hz=RATE_SLOW))
         node.start()
         with node._compute_lock:                # the worker is busy computing: states pile up behind it
             for seq in range(6):
@@ -54,7 +57,54 @@ def test_a_busy_worker_keeps_only_the_newest_state_of_each_run():
             seqs = [s for k, s in answered if k == keys.control(run)]
             assert seqs[-1] == 5                                   # the newest state is answered
             assert ctx.received == 6                               # every state is accounted for ...
-            assert ctx.answered + ctx.skipped == 6 and ctx.skipped >= 4   # ... as answered or skipped
+            # ... as answered, skipped or expired (the first may have waited past its deadline for the lock)
+            assert ctx.answered + ctx.skipped + ctx.expired == 6 and ctx.skipped >= 4
             assert seqs == sorted(seqs) and len(seqs) == ctx.answered
+    finally:
+        node.close()
+
+
+def _serving(runs, sc, rate_hz):
+    node = ControllerNode(peer(), ControllerConfig(runs="fleet/*", backend="exact"))
+    answered: list[tuple[str, int]] = []
+    node.put = lambda key, payload: answered.append((key, schema.decode_control(payload).seq))  # no bus needed
+    for run in runs:
+        node._accept_meta(run, stamped.encode_meta(run, sc.to_dict(), n=sc.n, control_period=sc.control_period,
+                                                  steps=sc.steps, mode="realtime", rate_hz=rate_hz))
+    node.start()
+    return node, answered
+
+
+def _wait(cond, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not cond():
+        time.sleep(0.005)
+    return cond()
+
+
+def test_a_state_past_its_deadline_is_not_answered_and_is_counted():
+    """200 Hz: a state older than 5 ms when the controller would answer it is dropped (its answer would be shed at
+    the plant) and counted ``expired``; a fresh one of the same run is answered."""
+    sc = load_scenario("paper-d2", T=0.2)
+    obs = make_plant(sc).observe()
+    run = "fleet/p000"
+    node, answered = _serving([run], sc, 200.0)
+    clocks = node.clocks
+    try:
+        def state(seq, age_ns):   # stamped on this host's clocks (the controller can tell its age), age_ns old
+            return _sample(keys.state(run), stamped.encode_state(
+                run, seq, seq * sc.control_period, obs.tau, obs.x, obs.u, u_applied=0.0, last_rtt_ns=-1,
+                send_mono_ns=clocks.mono_ns() - age_ns, send_wall_ns=clocks.wall_ns() - age_ns))
+
+        node._on_state(state(1, 30_000_000))          # published 30 ms ago: expired on arrival
+        assert _wait(lambda: node.runs[run].expired == 1)
+        node._on_state(state(2, 0))                   # fresh: answered
+        assert _wait(lambda: answered == [(keys.control(run), 2)])
+        with node._compute_lock:                      # fresh on arrival, but it waits 20 ms for the worker
+            node._on_state(state(3, 0))
+            time.sleep(0.02)
+        assert _wait(lambda: node.runs[run].expired == 2)
+        assert answered == [(keys.control(run), 2)]
+        assert node.runs[run].counts()["expired"] == 2 and node.runs[run].answered == 1
     finally:
         node.close()
