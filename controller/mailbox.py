@@ -58,6 +58,14 @@ class Mailbox:
             self._raw[key] = RawState(payload, recv_ns, replaced + (0 if prev is None else prev.replaced + 1))
             self.wake.notify_all()
 
+    def offer_raw_many(self, offers: list[tuple[str, bytes, int]], recv_ns: int) -> None:
+        """:meth:`offer_raw` of several ``(key, payload, replaced)`` that arrived together, with one wake-up."""
+        with self._lock:
+            for key, payload, replaced in offers:
+                prev = self._raw.get(key)
+                self._raw[key] = RawState(payload, recv_ns, replaced + (0 if prev is None else prev.replaced + 1))
+            self.wake.notify_all()
+
     def put(self, item: WorkItem) -> bool:
         """File an admitted state; return whether it replaced an older waiting state of its run.
 

@@ -52,7 +52,7 @@ import zenoh
 from controller.backends import available, make_backend
 from controller.backends.base import Backend, DecodedStateBackend
 from controller.config import DEFAULT_META_TIMEOUT_S, ControllerConfig
-from controller.mailbox import Mailbox
+from controller.mailbox import Mailbox, RawState
 from controller.options import add_guard_arg, add_tau_noise_arg, backend_options
 from controller.replicas import Membership, owner
 from controller.runs import RunContext
@@ -126,6 +126,8 @@ class ControllerNode(Node):
         self._tokens: set[str] = set()
         # replicas: run -> the newest admitted state of a run another replica owns (answered on a take-over)
         self._pending_unowned: dict[str, WorkItem] = {}
+        # replicas, run patterns: run -> the newest undecoded state of a run another replica owns
+        self._raw_unowned: dict[str, RawState] = {}
         # run -> plant instances holding a live token, and RunMetas of instances that held none when they came
         self._live_plants: dict[str, set[str]] = {}
         self._meta_waiting: dict[str, dict[str, bytes]] = {}
@@ -135,8 +137,8 @@ class ControllerNode(Node):
         """Declare the subscriptions and, for replicas, the replica token and its membership subscriber."""
         p = self.pattern
         if self.use_worker:   # a ring the delivery thread fills without Python; the newest state per run kept
-            self._own(LatestSubscriber(self.session, keys.state(p), self._on_latest_state, capacity=STATE_RING,
-                                       name="controller-states", on_error=self._drain_error))
+            self._own(LatestSubscriber(self.session, keys.state(p), self._on_latest_states, capacity=STATE_RING,
+                                       name="controller-states", on_error=self._drain_error, batch=True))
         else:
             self.subscribe(keys.state(p), self._on_state, "state subscriber")
         self.subscribe(keys.meta(p), self._on_meta, "meta subscriber")
@@ -369,6 +371,9 @@ class ControllerNode(Node):
                 self.note(ctx.run, LogLevel.WARNING, "replica_takeover",
                           f"replica {me} took over run {ctx.run} from {before} ({why})", always=True)
                 pending = self._pending_unowned.pop(ctx.run, None)
+                raw = self._raw_unowned.pop(ctx.run, None)
+                if raw is not None:   # the newest state that came while another replica owned the run
+                    pending = self._admit(ctx.run, raw.payload, raw.recv_ns, raw.replaced) or pending
                 if pending is not None:
                     self._submit(pending)
             elif before == me:
@@ -376,8 +381,10 @@ class ControllerNode(Node):
                           f"replica {me} hands run {ctx.run} to {after} (members now {sorted(new)})", always=True)
 
     # ------------------------------------------------------------------ hot path
-    def _on_latest_state(self, smp, replaced: int) -> None:
-        self.mailbox.offer_raw(str(smp.key_expr), smp.payload.to_bytes(), self.clock(), replaced)
+    def _on_latest_states(self, pairs) -> None:
+        now = self.clock()
+        self.mailbox.offer_raw_many([(str(smp.key_expr), smp.payload.to_bytes(), replaced) for smp, replaced in pairs],
+                                    now)
 
     def _drain_error(self, exc: Exception) -> None:
         self.note(None, LogLevel.ERROR, "callback_error", f"state drain failed: {exc!r}", reason=type(exc).__name__)
@@ -477,7 +484,11 @@ class ControllerNode(Node):
             try:
                 by_run = {it.ctx.run: it for it in queued}        # states queued by a takeover
                 for key, r in raw.items():
-                    item = self._admit(keys.parse(key)[0], r.payload, r.recv_ns, r.replaced)
+                    run = keys.parse(key)[0]
+                    if not self.owns(run):   # a replica decodes only its own runs' states (the rest: on a takeover)
+                        self._raw_unowned[run] = r
+                        continue
+                    item = self._admit(run, r.payload, r.recv_ns, r.replaced)
                     if item is not None:
                         prev = by_run.get(item.ctx.run)
                         if prev is None or item.newer_than(prev):

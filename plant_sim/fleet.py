@@ -182,6 +182,7 @@ class FleetNode(Node):
                 for r in runs:
                     r.record_hops = True
                     r.subscribe_controls = False   # one ring subscriber for all (start): nothing queues
+                    r.drop_late_states = True      # a state that cannot go now is worthless later
                 groups.append(TickGroup(runs, batch))
         return groups
 

@@ -266,6 +266,9 @@ class PlantRun:
         self.rtt_name = "rtt"                      # the node histogram the round trips go to
         self.record_hops = False                   # also record each hop (histograms hop/<name>; services.deadline)
         self.subscribe_controls = True             # False: its node hands it the controls (a fleet's one subscriber)
+        # realtime: states published with congestion control DROP (a full queue drops a state rather than making
+        # the plant and every later state wait; a recorder then misses it): a fleet's, not a recorded run's
+        self.drop_late_states = False
         self.controls_replaced = 0                 # controls a newer one of the run replaced before they were decoded
         self.controls_received = 0                 # valid controls of this run, answering any seq
         self.sc = scenario
@@ -344,7 +347,7 @@ class PlantRun:
         self.node.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), self.meta_payload), "meta queryable")
         if self.settings.mode is RunMode.LOCKSTEP:   # realtime falls back on its own; lockstep must notice
             self.node.watch_alive(run, self._on_alive)
-        self.node.publisher(keys.state(run), drop=self.settings.mode is RunMode.REALTIME)   # a late state: worthless
+        self.node.publisher(keys.state(run), drop=self.drop_late_states and self.settings.mode is RunMode.REALTIME)
         self.node.declare_alive(run)
 
     def _on_alive(self, node: str, alive: bool, _key: str) -> None:

@@ -42,13 +42,17 @@ class LatestSubscriber:
         The drain thread's name.
     on_error : callable, optional
         Called with an exception ``fn`` raised (default: re-raised, ending the thread).
+    batch : bool
+        Call ``fn(pairs)`` once per round with the list of ``(sample, replaced)`` instead (one hand-off, one
+        wake-up of whoever waits for them).
     """
 
-    def __init__(self, session, key_expr: str, fn: Callable[[zenoh.Sample, int], None], *,
-                 capacity: int = DEFAULT_CAPACITY, name: str = "latest", on_error=None):
+    def __init__(self, session, key_expr: str, fn: Callable[..., None], *,
+                 capacity: int = DEFAULT_CAPACITY, name: str = "latest", on_error=None, batch: bool = False):
         if capacity < 1:
             raise ValueError(f"a ring channel needs a capacity >= 1, got {capacity}")
         self.fn = fn
+        self.batch = batch
         self.on_error = on_error
         self.capacity = capacity
         self.drained = 0          # samples taken from the ring
@@ -76,6 +80,16 @@ class LatestSubscriber:
                 prev = newest.get(key)
                 newest[key] = (smp, 0 if prev is None else prev[1] + 1)
             self.drained += taken
+            if self.batch:
+                pairs = list(newest.values())
+                self.replaced += sum(r for _, r in pairs)
+                try:
+                    self.fn(pairs)
+                except Exception as exc:  # noqa: BLE001 - handed to on_error
+                    if self.on_error is None:
+                        raise
+                    self.on_error(exc)
+                continue
             for smp, replaced in newest.values():
                 self.replaced += replaced
                 if self._closed:
