@@ -23,15 +23,14 @@ from types import SimpleNamespace
 
 from pide_cli import bench_fleet
 
-TARGET_P99_US, TARGET_MISS = 2000.0, 0.01
+TARGET_P99_US, TARGET_MISS = bench_fleet.TARGET_P99_US, bench_fleet.TARGET_MISS
 
 
-def point(backend: str, plants: int, rate: float, seconds: float, replicas: int = 1) -> dict:
+def point(backend: str, plants: int, rate: float, seconds: float, replicas: int = 1, procs: int = 1) -> dict:
     args = SimpleNamespace(plants=plants, rate=rate, seconds=seconds, backend=backend, family="both", seed=0,
-                           hold=0.25, json=True, replicas=replicas)
+                           hold=0.25, json=True, replicas=replicas, procs=procs)
     r = bench_fleet.fleet(args)
-    r["holds"] = bool(r["rtt_us"]["p99"] is not None and r["rtt_us"]["p99"] <= TARGET_P99_US
-                      and r["miss_rate"] <= TARGET_MISS and r["lost"] == 0 and r["status"] == "ok")
+    r["holds"] = not bench_fleet.why_not(r)
     r["load"] = os.getloadavg()[0]
     print(f"{backend:14} {plants:4d} x {rate:5g} Hz  replicas {replicas}: p99 {r['rtt_us']['p99']:.4g} us, "
           f"misses {100 * r['miss_rate']:.3g} %, lost {r['lost']}  -> {'holds' if r['holds'] else 'misses'}"

@@ -217,11 +217,12 @@ def _compute_note(s: dict) -> str:
 
 def verdict(s: dict, interrupted: bool = False) -> str:
     """The word of the last line of a run that is not ok: ``stopped`` (Ctrl-C or SIGTERM), ``late`` (only the
-    miss budget was exceeded), else ``failed``."""
+    miss budget was exceeded: the plant ended ``late`` or ``overloaded``), else ``failed``."""
     if interrupted:
         return "stopped"
     abnormal = s.get("abnormal") or {}
-    if set(abnormal) == {"plant"} and s.get("status") == NodeStatus.LATE.value and s.get("lost") == 0:
+    if set(abnormal) == {"plant"} and s.get("status") in (NodeStatus.LATE.value, NodeStatus.OVERLOADED.value) \
+            and s.get("lost") == 0:
         return "late"
     return "failed"
 

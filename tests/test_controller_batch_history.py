@@ -36,6 +36,7 @@ def test_a_batch_of_history_states_gets_the_start_of_run_correction_of_each_stat
                                                       steps=sc.steps, mode="realtime", rate_hz=200.0,
                                                       delay_state="history", history_len=h.length,
                                                       history_dt=h.dt))
+        for run in runs:   # admitted after both runs' backends are built: not past their 5 ms deadline when computed
             payload = stamped.encode_state(run, 80, obs.t, obs.tau, obs.x, h, u_applied=0.3, last_rtt_ns=-1)
             items.append(node._admit(run, payload, time.monotonic_ns()))
         node._compute(items)                   # one batch: both runs share the exact backend
