@@ -404,7 +404,7 @@ class PlantRun:
         hops = hops_ns(ctrl.state_send_mono_ns, ctrl.state_recv_mono_ns, ctrl.send_mono_ns, rtt_ns)
         if hops is not None:
             for name, v in zip(HOPS, hops, strict=True):
-                self.node.record(f"hop/{name}", max(0, v))
+                self.node.record(f"hop/{name}", v)
 
     def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False, attempt: int = 0) -> int:
         mark = self.budget.mark()

@@ -74,12 +74,15 @@ def hops_ns(state_send_ns: int, state_recv_ns: int, control_send_ns: int, rtt_ns
 
     Returns ``(uplink, controller, downlink)``: the state's publication to its arrival at the controller,
     its arrival to the control's publication, and the rest (the control's way back and the plant's callback);
-    None when a stamp is missing.
+    None when a stamp is missing or the controller's stamps cannot be on the plant's clock (another host: a hop
+    negative or longer than the round trip).
     """
     if state_send_ns <= 0 or state_recv_ns <= 0 or control_send_ns <= 0:
         return None
     up = state_recv_ns - state_send_ns
     ctl = control_send_ns - state_recv_ns
+    if up < 0 or ctl < 0 or up + ctl > rtt_ns:
+        return None
     return up, ctl, rtt_ns - up - ctl
 
 

@@ -3,7 +3,7 @@
 import pytest
 
 from plant_sim.realtime_inbox import ControlRoute, RealtimeInbox
-from services.deadline import ShedCounts, deadline_ns, expired, overloaded, shares_clock
+from services.deadline import ShedCounts, deadline_ns, expired, hops_ns, overloaded, shares_clock, state_age_ns
 
 MS = 1_000_000
 
@@ -82,3 +82,19 @@ def test_without_a_deadline_the_inbox_keeps_its_old_routes():
     inbox.on_published(0, sent_ns=0)
     inbox.on_published(1, sent_ns=10 * MS)
     assert inbox.on_control(0, 0.5, recv_ns=10**10)[0] is ControlRoute.LATE
+
+
+def test_hops_split_a_round_trip_on_one_clock_only():
+    # state sent at 100, at the controller at 400, control sent at 900, back at 1500: 300 + 500 + 600
+    assert hops_ns(100, 400, 900, 1400) == (300, 500, 600)
+    assert hops_ns(0, 400, 900, 1400) is None                      # a stamp missing
+    assert hops_ns(10**12, 400, 900, 1400) is None                 # another host's clock: negative uplink
+    assert hops_ns(100, 400, 10**9, 1400) is None                  # hops longer than the round trip
+
+
+def test_a_state_is_aged_from_its_publication_only_on_a_shared_clock():
+    wall0 = 10**18
+    # same host: published at mono 1 000 000 (wall0 + 1 000 000), now mono 9 000 000: 8 ms old, whatever its arrival
+    assert state_age_ns(1_000_000, wall0 + 1_000_000, 8_500_000, 9_000_000, wall0 + 9_000_000) == 8_000_000
+    # another host (its monotonic clock hours ahead): only the time since its arrival counts
+    assert state_age_ns(5 * 3600 * 10**9, wall0 + 1_000_000, 8_500_000, 9_000_000, wall0 + 9_000_000) == 500_000
