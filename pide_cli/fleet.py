@@ -6,17 +6,26 @@ point. Prints a JSON summary: round-trip percentiles over all plants, states, de
 overruns and lost controls (from the controller's summaries; ``null`` when they did not all
 arrive, which is said on stderr). Exit status 0 when every run ended ok (none ``late``: over its
 ``--miss-budget`` of missed deadlines) and no control was lost.
+
+``--procs K`` spreads the plants over K processes (one Python interpreter each, so the fleet uses K cores):
+this process runs the first share and starts K - 1 copies of itself for the others (``--share J``), each
+with its own session (on the same endpoints: a child connects to what this one listens on and listens on an
+ephemeral port of the same host) and its own JSON summary line; the exit status is the worst of them.
 """
+
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 
 from pide.errors import InputError
 from plant_sim.fleet import FleetNode, fleet_scenarios
 from plant_sim.node import DEFAULT_HOLD_S, DEFAULT_MISS_BUDGET_PCT, DEFAULT_WAIT_TIMEOUT_S
 from services import keys
 from services.enums import Role
+from services.local import NODE_COMMAND
 from services.node import run_node
 from services.session import add_session_args
 
@@ -49,7 +58,32 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-timeout", type=float, default=DEFAULT_WAIT_TIMEOUT_S,
                         help="seconds to wait for a controller to serve every run, 0: do not wait "
                              "(default: %(default)s)")
+    parser.add_argument("--procs", type=int, default=1,
+                        help="processes the plants are spread over (one core each; default: %(default)s)")
+    parser.add_argument("--share", type=int, default=None, help=argparse.SUPPRESS)   # a child of --procs
     add_session_args(parser)
+
+
+def share_bounds(plants: int, procs: int, share: int) -> tuple[int, int]:
+    """Plant numbers ``[first, last)`` of share ``share`` of ``procs`` (as even as the division allows)."""
+    return plants * share // procs, plants * (share + 1) // procs
+
+
+def child_argv(argv: list[str], share: int) -> list[str]:
+    """The command line of share ``share``: the parent's, with its ``--listen`` endpoints turned into ``--connect``
+    (a child listens on an ephemeral port of the same host) and ``--share``."""
+    out: list[str] = []
+    it = iter(argv)
+    for a in it:
+        if a == "--listen":
+            ep = next(it, "")
+            out += ["--connect", ep, "--listen", ep.rsplit(":", 1)[0] + ":0"]
+        elif a.startswith("--listen="):
+            ep = a.split("=", 1)[1]
+            out += ["--connect", ep, "--listen", ep.rsplit(":", 1)[0] + ":0"]
+        else:
+            out.append(a)
+    return [*out, "--share", str(share)]
 
 
 def _prepare(args):
@@ -62,14 +96,36 @@ def _prepare(args):
     if not args.wait_timeout >= 0:
         raise InputError(f"--wait-timeout must be >= 0 s, got {args.wait_timeout}")
     keys.check_run(args.prefix)
-    return fleet_scenarios(args.plants, args.seed, args.family, T=args.T)
+    if not 1 <= args.procs <= min(64, args.plants):
+        raise InputError(f"--procs must be between 1 and the number of plants ({args.plants}, at most 64), "
+                         f"got {args.procs}")
+    share = 0 if args.share is None else args.share
+    if not 0 <= share < args.procs:
+        raise InputError(f"--share must be between 0 and --procs - 1, got {args.share}")
+    first, last = share_bounds(args.plants, args.procs, share)
+    return first, fleet_scenarios(args.plants, args.seed, args.family, T=args.T)[first:last]
 
 
-def _make(session, args, scenarios, bus) -> FleetNode:
+def _make(session, args, prepared, bus) -> FleetNode:
+    first, scenarios = prepared
     return FleetNode(session, scenarios, args.prefix, args.rate, args.hold, wait_timeout_s=args.wait_timeout,
-                     bus=bus, miss_budget_pct=args.miss_budget)
+                     bus=bus, miss_budget_pct=args.miss_budget, first_index=first,
+                     width=max(3, len(str(args.plants - 1))))
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide fleet``."""
-    return run_node("fleet", args, _prepare, _make, role=ROLE)
+    children: list[subprocess.Popen] = []
+    if args.procs > 1 and args.share is None and 1 <= args.procs <= min(64, args.plants):
+        argv = sys.argv[sys.argv.index("fleet") + 1:] if "fleet" in sys.argv else []
+        children = [subprocess.Popen([*NODE_COMMAND, "fleet", *child_argv(argv, j)]) for j in range(1, args.procs)]
+    try:
+        rc = run_node("fleet", args, _prepare, _make, role=ROLE)
+    finally:
+        for c in children:
+            try:
+                c.wait(timeout=max(60.0, 3 * args.T))
+            except subprocess.TimeoutExpired:
+                c.terminate()
+                c.wait(timeout=10)
+    return max([rc, *(c.returncode or 0 for c in children)])
