@@ -348,7 +348,7 @@ class FleetNode(Node):
         if status in (NodeStatus.OK, NodeStatus.LATE, NodeStatus.DIVERGED) and overloaded(misses, steps, budget) \
                 and overloaded(shed.total, steps, budget):
             status = NodeStatus.OVERLOADED
-            reason = (f"overloaded: {shed.total} of {steps} states or controls shed past their deadline or for a "
+            reason = (f"{shed.total} of {steps} states or controls shed past their deadline or for a "
                       f"newer one (states expired {shed.states_expired}, replaced {shed.states_replaced}, controls "
                       f"expired {shed.controls_expired}; budget {self.settings.miss_budget_pct:g} %, --miss-budget)"
                       + (f"; {reason}" if reason else ""))

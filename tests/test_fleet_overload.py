@@ -36,7 +36,7 @@ def test_an_overloaded_fleet_sheds_counts_and_says_overloaded(tmp_path):
     s = res.summary
     limit_us = deadline_ns(RATE_HZ) / 1e3
     assert res.status is NodeStatus.OVERLOADED, (res.status, res.reason)
-    assert "overloaded" in res.reason and "--miss-budget" in res.reason
+    assert "shed past their deadline" in res.reason and "--miss-budget" in res.reason
     assert s["deadline_misses"] > 0.01 * s["steps"]
     # every miss is accounted for: shed (and counted by where), or a state that never got an answer in time
     assert s["shed"]["total"] > 0.01 * s["steps"]
