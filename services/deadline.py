@@ -113,7 +113,8 @@ class ShedCounts:
     states_replaced : int
         States the controller never answered because a newer one of the run arrived first.
     controls_expired : int
-        Controls the plant received past their deadline and did not apply.
+        Controls the plant received and did not apply for being too old: past their deadline, or replaced by a
+        newer control of the run before it read them.
     """
 
     states_expired: int = 0
