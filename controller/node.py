@@ -390,9 +390,13 @@ class ControllerNode(Node):
         self.note(None, LogLevel.ERROR, "callback_error", f"state drain failed: {exc!r}", reason=type(exc).__name__)
 
     def _expired(self, it: WorkItem) -> bool:
-        """Whether a realtime state is past its deadline already (its answer would be shed): counted, dropped."""
+        """Whether a realtime state is past its deadline already (its answer would be shed): counted, dropped.
+
+        Run patterns only (the worker's batches, where a backlog of many runs builds up); one run is answered in
+        Zenoh's callback as it comes, and the plant sheds a late answer itself.
+        """
         meta = it.ctx.meta
-        if meta is None or meta.mode is not RunMode.REALTIME or meta.rate_hz <= 0:
+        if not self.use_worker or meta is None or meta.mode is not RunMode.REALTIME or meta.rate_hz <= 0:
             return False
         st = it.state
         age = state_age_ns(st.send_mono_ns, st.send_wall_ns, it.recv_ns, self.clock(), self.wall_ns())

@@ -480,7 +480,7 @@ class PlantRun:
                 shed = self.shed_controls
                 if overloaded(shed, self.steps, s.miss_budget_pct):
                     status = NodeStatus.OVERLOADED
-                    reason = f"{shed} control(s) shed past their deadline; {late}"
+                    reason = f"{late}; {shed} control(s) arrived past their deadline (one period) and were shed"
         self.budget.stop()
         obs = self.plant.observe()
         stats = {

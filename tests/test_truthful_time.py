@@ -155,7 +155,8 @@ def test_pide_up_past_its_rate_ends_late_with_exit_1_and_the_count(tmp_path):
               timeout=180)
     assert p.returncode == 1, p.stdout + p.stderr
     first = p.stdout.splitlines()[0]
-    assert first.endswith("status=late"), p.stdout
+    # late, or overloaded: every control that came arrived past its 10 us deadline and was shed (issue 24)
+    assert first.endswith(("status=late", "status=overloaded")), p.stdout
     misses = next(ln for ln in p.stdout.splitlines() if "deadline misses" in ln)
     n = int(misses.split()[2])
     assert n >= 90 and f"{n} of 100 (" in misses and "budget 1 %)" in misses, misses
@@ -166,6 +167,7 @@ def test_pide_up_past_its_rate_ends_late_with_exit_1_and_the_count(tmp_path):
     log = read_run(tmp_path / "lt.mcap")
     (plant,) = [schema.decode_summary(r.data) for r in log.of_kind("end")
                 if schema.decode_summary(r.data).node == "plant"]
-    assert plant.status is NodeStatus.LATE and plant.deadline_misses == n and plant.reason.startswith(f"{n} of 100")
+    assert plant.status in (NodeStatus.LATE, NodeStatus.OVERLOADED)
+    assert plant.deadline_misses == n and plant.reason.startswith(f"{n} of 100")
     rep = _pide("report", str(tmp_path / "lt.mcap"), "--json", timeout=60)
-    assert json.loads(rep.stdout)["status"] == "late"
+    assert json.loads(rep.stdout)["status"] == plant.status.value
