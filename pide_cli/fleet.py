@@ -60,7 +60,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "(default: %(default)s)")
     parser.add_argument("--procs", type=int, default=1,
                         help="processes the plants are spread over (one core each; default: %(default)s)")
-    parser.add_argument("--share", type=int, default=None, help=argparse.SUPPRESS)   # a child of --procs
+    parser.add_argument("--share", type=int, default=None, metavar="J",
+                        help="with --procs K: run only share J (0..K-1) of the plants and start no other process "
+                             "(what --procs gives its children; default: none, share 0 and start the others)")
     add_session_args(parser)
 
 

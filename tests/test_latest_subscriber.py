@@ -23,13 +23,13 @@ def test_a_busy_consumer_gets_the_newest_per_key_and_no_backlog():
     ls = LatestSubscriber(sub, "lt/*", fn, capacity=8, name="test-latest")
     # a plain subscriber of the same session sees each sample when it reaches the session, as the ring does
     arrived = []
-    tap = sub.declare_subscriber("lt/*", lambda smp: arrived.append(1))
+    tap = sub.declare_subscriber("lt/*", lambda smp: arrived.append(1) if smp.payload.to_bytes() != b"-1" else None)
     try:
-        pub.put("lt/a", b"-1")
-        wait_until(lambda: ls.drained >= 1, 10, "the first sample to reach the drain")
+        # (repeated until the subscriber's declaration has reached the publisher's session)
+        wait_until(lambda: pub.put("lt/a", b"-1") or ls.drained >= 1, 10, "the first sample to reach the drain")
         for i in range(300):
             pub.put(f"lt/{'abc'[i % 3]}", str(i).encode())
-        wait_until(lambda: len(arrived) == 301, 10, "every sample to reach the subscriber's session")
+        wait_until(lambda: len(arrived) == 300, 10, "every sample to reach the subscriber's session")
         gate.set()
         wait_until(lambda: {(k, v) for k, v, _ in got} >= {("lt/a", 297), ("lt/b", 298), ("lt/c", 299)}, 10,
                    "the newest sample of every key")
@@ -37,7 +37,7 @@ def test_a_busy_consumer_gets_the_newest_per_key_and_no_backlog():
         for key in ("lt/a", "lt/b", "lt/c"):
             vals = [v for k, v, _ in got if k == key]
             assert vals == sorted(vals)          # in order, newest last
-        assert ls.drained <= 1 + 8 * len(got)   # never more than a ring's worth per round
+        assert ls.drained <= 8 * len(got)       # never more than a ring's worth per round
         assert sum(r for *_, r in got) == ls.replaced
     finally:
         gate.set()
@@ -55,8 +55,7 @@ def test_batch_mode_hands_one_list_per_round():
     ls = LatestSubscriber(sub, "lb/*", lambda pairs: rounds.append([(str(s.key_expr), r) for s, r in pairs]),
                           capacity=64, batch=True)
     try:
-        pub.put("lb/x", b"1")
-        wait_until(lambda: rounds, 10, "a round")
+        wait_until(lambda: pub.put("lb/x", b"1") or rounds, 10, "a round")
         assert rounds[0] == [("lb/x", 0)]
     finally:
         ls.undeclare()
