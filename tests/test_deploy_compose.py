@@ -108,7 +108,9 @@ def test_deploy_commands_serve_runs_across_two_routers_and_a_replica_takes_over(
     # the values a user would set, small sizes; everything else keeps the files' defaults
     # (the kill below makes the moved runs miss deadlines until the other replica answers: a budget of 100 % keeps
     # that out of the fleet's status, which this test judges on the failover itself)
-    values = {"ROUTER_BIND": "127.0.0.1", "PLANTS_HOST": "127.0.0.1", "PLANTS": "4", "RATE": "100", "T": "1",
+    # 50 Hz: a 20 ms deadline (one period, services/deadline.py) — through two routers on a loaded 2-vCPU machine
+    # the round trip's p50 reached 11.5 ms, and a state past its deadline is dropped unanswered by the replicas
+    values = {"ROUTER_BIND": "127.0.0.1", "PLANTS_HOST": "127.0.0.1", "PLANTS": "4", "RATE": "50", "T": "1",
               "FAMILY": "D2", "HOLD": "1.0", "MISS_BUDGET": "100"}
     # endpoints of the two hosts, as the containers see them -> loopback ports of this machine
     endpoints = {
