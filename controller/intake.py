@@ -23,6 +23,7 @@ import threading
 from collections.abc import Callable
 
 from controller.config import ControllerConfig
+from controller.mailbox import RawState
 from controller.replicas import Membership, owner
 from controller.runs import RunContext
 from controller.seq_gate import SeqGate, Verdict
@@ -86,6 +87,8 @@ class Intake:
         self.changed = threading.Condition(self.lock)
         # replicas: run -> the newest admitted state of a run another replica owns (answered on a take-over)
         self.pending_unowned: dict[str, WorkItem] = {}
+        # replicas, run patterns: run -> the newest undecoded state of a run another replica owns
+        self.raw_unowned: dict[str, RawState] = {}
         # run -> plant instances holding a live token, and RunMetas of instances that held none when they came
         self.live_plants: dict[str, set[str]] = {}
         self.meta_waiting: dict[str, dict[str, bytes]] = {}
@@ -274,6 +277,9 @@ class Intake:
                 self.note(ctx.run, LogLevel.WARNING, "replica_takeover",
                           f"replica {me} took over run {ctx.run} from {before} ({why})", always=True)
                 pending = self.pending_unowned.pop(ctx.run, None)
+                raw = self.raw_unowned.pop(ctx.run, None)
+                if raw is not None:   # the newest state that came while another replica owned the run
+                    pending = self.admit(ctx.run, raw.payload, raw.recv_ns, raw.replaced) or pending
                 if pending is not None:
                     self.submit(pending)
             elif before == me:

@@ -60,6 +60,7 @@ from controller.work import WorkItem
 from services import keys, schema
 from services.budget import CpuBudget
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
+from services.latest import LatestSubscriber
 from services.node import NOBODY_HINT_S, Node, NodeResult, run_node
 from services.rt_knobs import add_rt_args
 from services.session import add_session_args
@@ -75,6 +76,8 @@ IDLE_GRACE_S = 1.0
 LINGER_S = 0.1
 #: a run's RunMeta is asked for at most this often [ns]
 META_ASK_EVERY_NS = 200_000_000
+#: run patterns: states the ring of the state subscriber holds (services.latest); the oldest is dropped past it
+STATE_RING = 4096
 
 
 class ControllerNode(Node):
@@ -118,7 +121,11 @@ class ControllerNode(Node):
     def start(self) -> None:
         """Declare the subscriptions and, for replicas, the replica token and its membership subscriber."""
         p, intake = self.pattern, self.intake
-        self.subscribe(keys.state(p), self._on_state, "state subscriber")
+        if self.use_worker:   # a ring the delivery thread fills without Python; the newest state per run kept
+            self._own(LatestSubscriber(self.session, keys.state(p), self._on_latest_states, capacity=STATE_RING,
+                                       name="controller-states", on_error=self._drain_error, batch=True))
+        else:
+            self.subscribe(keys.state(p), self._on_state, "state subscriber")
         self.subscribe(keys.meta(p), lambda smp: intake.meta_from_bus(keys.parse(str(smp.key_expr))[0],
                                                                       smp.payload.to_bytes()), "meta subscriber")
         self.subscribe(keys.end(p, NodeName.PLANT), lambda smp: intake.on_end(keys.parse(str(smp.key_expr))[0],
@@ -178,6 +185,14 @@ class ControllerNode(Node):
         self.note(run, LogLevel.WARNING, kind, text, reason=reason, seq=seq)
 
     # ------------------------------------------------------------------ hot path
+    def _on_latest_states(self, pairs) -> None:
+        now = self.clock()
+        self.mailbox.offer_raw_many([(str(smp.key_expr), smp.payload.to_bytes(), replaced) for smp, replaced in pairs],
+                                    now)
+
+    def _drain_error(self, exc: Exception) -> None:
+        self.note(None, LogLevel.ERROR, "callback_error", f"state drain failed: {exc!r}", reason=type(exc).__name__)
+
     def _on_state(self, smp) -> None:
         t_recv = self.clock()
         payload = smp.payload.to_bytes()
@@ -216,7 +231,11 @@ class ControllerNode(Node):
             try:
                 by_run = {it.ctx.run: it for it in queued}        # states queued by a takeover
                 for key, r in raw.items():
-                    item = self.intake.admit(keys.parse(key)[0], r.payload, r.recv_ns, r.replaced)
+                    run = keys.parse(key)[0]
+                    if not self.intake.owns(run):   # a replica decodes only its own runs' states (the rest: on a
+                        self.intake.raw_unowned[run] = r   # take-over)
+                        continue
+                    item = self.intake.admit(run, r.payload, r.recv_ns, r.replaced)
                     if item is not None:
                         prev = by_run.get(item.ctx.run)
                         if prev is None or item.newer_than(prev):

@@ -25,7 +25,8 @@ from controller.work import Answer, WorkItem
 from pide.delay_state import OutletHistory
 from services import keys, schema
 from services.budget import CpuBudget
-from services.enums import LogLevel, Reason
+from services.deadline import deadline_ns, expired, state_age_ns
+from services.enums import LogLevel, Reason, RunMode
 
 __all__ = ["GAIN_SOLVES_KEPT", "Responder"]
 
@@ -103,18 +104,34 @@ class Responder:
             done += self._publish(group, answers, name, shadow, b)
         return done
 
-    @staticmethod
-    def _fresh(items: list[WorkItem]) -> list[WorkItem]:
-        """A state admitted twice (a duplicate that arrived while the first was computed) is answered once."""
+    def _fresh(self, items: list[WorkItem]) -> list[WorkItem]:
+        """A state admitted twice (a duplicate that arrived while the first was computed) is answered once; a
+        realtime state already past its deadline is dropped and counted (:meth:`_expired`)."""
         fresh = []
         for it in items:
             gate = it.ctx.gate
             assert gate is not None   # a work item passed its run's gate
             if gate.superseded(it.state.seq, it.state.attempt):
                 it.ctx.skipped += 1
-            else:
+            elif not self._expired(it):
                 fresh.append(it)
         return fresh
+
+    def _expired(self, it: WorkItem) -> bool:
+        """Whether a realtime state is past its deadline already (its answer would be shed): counted, dropped.
+
+        Run patterns only (the worker's batches, where a backlog of many runs builds up); one run is answered in
+        Zenoh's callback as it comes, and the plant sheds a late answer itself.
+        """
+        meta = it.ctx.meta
+        if not self.config.use_worker or meta is None or meta.mode is not RunMode.REALTIME or meta.rate_hz <= 0:
+            return False
+        st = it.state
+        age = state_age_ns(st.send_mono_ns, st.send_wall_ns, it.recv_ns, self.clock(), self.wall_ns())
+        if not expired(0, age, deadline_ns(meta.rate_hz)):
+            return False
+        it.ctx.expired += 1
+        return True
 
     def _publish(self, group: list[WorkItem], answers: list[Answer], name: str, shadow: bool,
                  b: Backend) -> list[WorkItem]:

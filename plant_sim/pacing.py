@@ -186,6 +186,9 @@ class RealtimePacing(_RunParts):
     _episode_hold: tuple[int, float, int] | None
     _episode_published: bool
     _record_step: Callable[[float, Any], None]
+    rtt_name: str
+    record_hops: bool
+    _record_hops: Callable[[int, Any], None]
 
     def _realtime_on_control(self, t_recv: int, ctrl) -> None:
         """Realtime, on the Zenoh thread: route the control (:class:`~plant_sim.realtime_inbox.RealtimeInbox`)."""
@@ -199,6 +202,10 @@ class RealtimePacing(_RunParts):
             self._reject("stale_control", Reason.OLDER_SEQ,
                          f"control answering seq {ctrl.seq} arrived after {SEND_TIMES_KEEP} newer states or twice; "
                          f"ignored", published)
+        elif route is ControlRoute.EXPIRED:
+            self.node.record(self.rtt_name + "_shed", rtt)   # counted in _rt.expired, never applied
+            if self.record_hops:
+                self._record_hops(rtt, ctrl)
         else:
             self._record_rtt(rtt, ctrl)
 

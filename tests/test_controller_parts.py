@@ -106,15 +106,15 @@ def test_a_run_meta_without_an_instance_is_refused_while_a_plant_of_the_run_hold
 def test_admission_asks_for_the_meta_then_admits_each_seq_once():
     p = Parts(ControllerConfig(runs="fleet/*", backend="exact"))
     obs = make_plant(SC).observe()
-    assert p.intake.admit("fleet/a", _state("fleet/a", 0, obs), 1) is None
+    assert p.intake.admit("fleet/a", _state("fleet/a", 0, obs), p.clock.ns + 1) is None
     assert p.asked == ["fleet/a"] and p.rejected[-1] == ("fleet/a", Reason.NO_METADATA.value, "rejected_state")
     p.intake.accept_meta("fleet/a", _meta("fleet/a"))
-    item = p.intake.admit("fleet/a", _state("fleet/a", 3, obs), 2)
+    item = p.intake.admit("fleet/a", _state("fleet/a", 3, obs), p.clock.ns + 2)
     assert item is not None and item.state.seq == 3
     p.responder.compute([item])
     assert [(k, c.seq) for k, c in p.published] == [(keys.control("fleet/a"), 3)]
-    assert p.intake.admit("fleet/a", _state("fleet/a", 3, obs), 3) is None          # answered already
-    assert p.intake.admit("fleet/a", _state("fleet/a", 2, obs), 4) is None          # older than the answered
+    assert p.intake.admit("fleet/a", _state("fleet/a", 3, obs), p.clock.ns + 3) is None          # answered already
+    assert p.intake.admit("fleet/a", _state("fleet/a", 2, obs), p.clock.ns + 4) is None          # older than the answered
     assert [r[1] for r in p.rejected[-2:]] == [Reason.DUPLICATE_SEQ.value, Reason.STALE_SEQ.value]
     ctx = p.intake.context("fleet/a")
     assert (ctx.received, ctx.answered) == (4, 1)
@@ -146,7 +146,7 @@ def test_a_replica_keeps_the_newest_state_of_a_run_it_does_not_own_and_answers_i
     members = p.intake.membership
     members.update("a", True)
     members.update("b", True)
-    assert p.intake.admit(run, _state(run, 1, obs), 1) is None and not p.submitted    # b's run
+    assert p.intake.admit(run, _state(run, 1, obs), p.clock.ns + 1) is None and not p.submitted    # b's run
     members.update("b", False)                                                     # b went: a takes it over
     assert [it.state.seq for it in p.submitted] == [1] and (run, "replica_takeover") in p.notes
 
@@ -163,7 +163,7 @@ def test_the_responder_batches_runs_that_share_a_backend_bit_for_bit_and_sinks_w
     assert len({id(p.intake.context(r).backends["exact"]) for r in runs}) == 1      # one shared backend
     s = np.linspace(0, 1, SC.n + 1)
     bad_tau = 0.5 + 0.4 * np.sin(40 * s)          # tau' > 1 where tau < s: not in D, the exact law refuses it
-    items = [p.intake.admit(r, _state(r, 5, obs, tau=bad_tau if r == "fleet/b" else None), 1) for r in runs]
+    items = [p.intake.admit(r, _state(r, 5, obs, tau=bad_tau if r == "fleet/b" else None), p.clock.ns + 1) for r in runs]
     p.responder.compute(items)
     alone = make_backend("exact", n=SC.n).control(obs.tau, obs.x, obs.u)
     assert [(k, c.u) for k, c in p.published] == [(keys.control("fleet/a"), alone), (keys.control("fleet/c"), alone)]

@@ -125,7 +125,7 @@ def test_controller_rejects_malformed_and_out_of_domain_states_and_keeps_serving
     bus = Node(peer(listen=[ep(p_me)], connect=[ep(p_ctl)]), "plant", log=runtime.setup_logging("plant"))
     controls, events = queue.SimpleQueue(), queue.SimpleQueue()
     meta = stamped.encode_meta(run, sc.to_dict(), n=n, control_period=sc.control_period, steps=sc.steps,
-                               mode="lockstep", scheme=sc.scheme, domain=sc.domain)
+                               mode="lockstep", scheme=sc.scheme, domain=sc.domain, instance=bus.instance)
     try:
         bus.queryable(keys.meta(run), lambda q: q.reply(keys.meta(run), meta))
         bus.subscribe(keys.control(run), lambda smp: controls.put(schema.decode_control(smp.payload.to_bytes())))
