@@ -113,8 +113,8 @@ def test_admission_asks_for_the_meta_then_admits_each_seq_once():
     assert item is not None and item.state.seq == 3
     p.responder.compute([item])
     assert [(k, c.seq) for k, c in p.published] == [(keys.control("fleet/a"), 3)]
-    assert p.intake.admit("fleet/a", _state("fleet/a", 3, obs), p.clock.ns + 3) is None          # answered already
-    assert p.intake.admit("fleet/a", _state("fleet/a", 2, obs), p.clock.ns + 4) is None          # older than the answered
+    assert p.intake.admit("fleet/a", _state("fleet/a", 3, obs), p.clock.ns + 3) is None   # answered already
+    assert p.intake.admit("fleet/a", _state("fleet/a", 2, obs), p.clock.ns + 4) is None   # older than the answered
     assert [r[1] for r in p.rejected[-2:]] == [Reason.DUPLICATE_SEQ.value, Reason.STALE_SEQ.value]
     ctx = p.intake.context("fleet/a")
     assert (ctx.received, ctx.answered) == (4, 1)
@@ -163,7 +163,8 @@ def test_the_responder_batches_runs_that_share_a_backend_bit_for_bit_and_sinks_w
     assert len({id(p.intake.context(r).backends["exact"]) for r in runs}) == 1      # one shared backend
     s = np.linspace(0, 1, SC.n + 1)
     bad_tau = 0.5 + 0.4 * np.sin(40 * s)          # tau' > 1 where tau < s: not in D, the exact law refuses it
-    items = [p.intake.admit(r, _state(r, 5, obs, tau=bad_tau if r == "fleet/b" else None), p.clock.ns + 1) for r in runs]
+    items = [p.intake.admit(r, _state(r, 5, obs, tau=bad_tau if r == "fleet/b" else None), p.clock.ns + 1)
+             for r in runs]
     p.responder.compute(items)
     alone = make_backend("exact", n=SC.n).control(obs.tau, obs.x, obs.u)
     assert [(k, c.u) for k, c in p.published] == [(keys.control("fleet/a"), alone), (keys.control("fleet/c"), alone)]
