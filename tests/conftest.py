@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 
@@ -15,6 +17,14 @@ def make_scenario(tau: str, *, x0: str = "5*cos(4*arccos(s-0.2))", n: int = 20, 
     """A validated scenario with the paper's c and f unless given."""
     return Scenario(name="test", problem=Problem(c=c, f=f, tau=tau, x0=x0), n=n, T=T,
                     control_period=control_period, scheme=scheme, plant_cells=cells or n).validate()
+
+
+def documented_owner(members, run: str) -> str:
+    """The replica that serves ``run`` by the rule docs/SERVICE.md states (written without controller/replicas.py):
+    the highest first 8 bytes (big-endian) of BLAKE2b over ``member + "\\0" + run``, ties broken by name."""
+    def key(m: str) -> tuple[int, str]:
+        return int.from_bytes(hashlib.blake2b(f"{m}\0{run}".encode(), digest_size=8).digest()[:8], "big"), m
+    return max(members, key=key)
 
 
 def observed_order(errors) -> np.ndarray:

@@ -7,17 +7,18 @@ import pytest
 
 from controller.backends import Backend, BackendEvent, BackendTelemetry, available, make_backend
 from controller.learned import DEFAULT_CHECKPOINTS
+from pide.delay_state import OutletHistory
 
 S = np.linspace(0.0, 1.0, 21)
 TAUS = (0.5 * np.exp(-1.6 * S), 3 + 0.5 * np.cos(5 * np.arccos(S)), 0.7 * np.exp(-2.2 * S))
 
-
-def _shipped(name):
-    path = DEFAULT_CHECKPOINTS.get(name)
-    return path is not None and path.is_file() and (name == "gain-operator" or path.with_suffix(".onnx").is_file())
+# every registered backend: one whose checkpoint is missing fails here (make_backend raises), it is not skipped
+NAMES = available()
 
 
-NAMES = [n for n in available() if n in ("exact", "zero") or _shipped(n)]
+def test_every_learned_backend_ships_its_checkpoint():
+    missing = [name for name, path in DEFAULT_CHECKPOINTS.items() if not path.is_file()]
+    assert not missing and set(DEFAULT_CHECKPOINTS) <= set(NAMES), missing
 
 
 def _states(rng, B):
@@ -44,6 +45,38 @@ def test_protocol_and_batch_equals_loop(name):
     bad[2, 4] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         b.control_batch(tau, bad, u)
+
+
+def _histories(rng, B, dt=0.005, H=800):
+    """B outlet histories of a smooth y (the run long past its start), and the grids read from them here by
+    linear interpolation at the lags tau_i (1 - r_j) (the documented rule, written without pide.delay_state)."""
+    tau = np.stack([TAUS[b % len(TAUS)] for b in range(B)])
+    t = 5.0 + np.arange(B) * 0.75
+    times = t[:, None] - (H - 1 - np.arange(H))[None, :] * dt
+    y = np.sin(0.8 * times + np.arange(B)[:, None]) + 0.5 * np.cos(0.5 * times)
+    grid = np.stack([[np.interp(t[b] - tau[b, i] * (1 - S), times[b], y[b]) for i in range(21)] for b in range(B)])
+    return tau, rng.normal(size=(B, 21)) * 2, OutletHistory(y, dt, t=t), grid
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_an_outlet_history_is_answered_like_the_grid_it_holds(name):
+    b = make_backend(name, n=20)
+    tau, x, hist, grid = _histories(np.random.default_rng(4), 3)
+    batch = b.control_batch(tau, x, hist)
+    loop = np.array([b.control(tau[i], x[i], OutletHistory(hist.y[i], hist.dt, t=float(hist.t[i])))
+                     for i in range(3)])
+    on_grid = b.control_batch(tau, x, grid)
+    scale = 1 + np.abs(on_grid).max()
+    assert batch.shape == (3,) and np.isfinite(batch).all()
+    np.testing.assert_allclose(batch, loop, rtol=1e-5, atol=1e-6 * scale)
+    # a backend reads the history through the grid rule, or (exact, kernel operators) weighs the samples with
+    # the history law, which agrees with the grid law to discretisation error (measured: <= 6.8e-3 of the scale,
+    # exact 4.9e-4; a history read oldest-last is off by O(1))
+    assert np.abs(batch - on_grid).max() <= 1e-2 * scale, (batch, on_grid)
+    if name == "exact":
+        assert np.abs(batch - on_grid).max() <= 2e-3 * scale, (batch, on_grid)
+    if name == "zero":
+        assert not batch.any()
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -26,13 +26,14 @@ from test_up_compose import COMPOSE, _healthy, config_blocks, router_command
 
 from controller.backends import make_backend
 from controller.options import backend_options
-from controller.replicas import owner
 from pide.scenario import load_scenario
 from plant_sim.closed_loop import simulate
 from recorder.mcapfile import read_run
 from services import keys, schema
 from services.local import single_threaded_env
 from services.session import SessionOptions, open_session
+
+from conftest import documented_owner
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANTS = ROOT / "deploy" / "plants.yml"
@@ -141,7 +142,7 @@ def test_deploy_commands_serve_runs_across_two_routers_and_a_replica_takes_over(
     runs = [f"{prefix}/p{i:03d}" for i in range(4)]
     single = f"{prefix}/single"
     members = {"c1-a", "c1-b"}
-    moved = [r for r in runs if owner(members, r) == "c1-a"]
+    moved = [r for r in runs if documented_owner(members, r) == "c1-a"]
     assert 0 < len(moved) < len(runs)   # the default replica names split these runs between the two replicas
     controls: dict[str, list[float]] = defaultdict(list)
     lock = threading.Lock()

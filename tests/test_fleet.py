@@ -12,10 +12,11 @@ import pytest
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from controller.backends import make_backend
-from controller.replicas import owner
 from plant_sim.fleet import FleetNode, fleet_scenarios
 from services import keys, schema
 from services.enums import NodeStatus
+
+from conftest import documented_owner
 
 
 class _Watch:
@@ -89,7 +90,7 @@ def test_two_replicas_share_the_runs_and_one_takes_over_when_the_other_dies(tmp_
     fleet = FleetNode(peer(listen=[ep(p_fleet)], connect=[ep(p_a), ep(p_b)]), scenarios, "fleet", rate_hz=50.0,
                       hold_s=2.0, miss_budget_pct=100.0)
     watcher = peer(connect=[ep(p_fleet)])
-    moved = [r.run for r in fleet.runs if owner({"a", "b"}, r.run) == "a"]
+    moved = [r.run for r in fleet.runs if documented_owner({"a", "b"}, r.run) == "a"]
     assert 0 < len(moved) < 6   # the rendezvous hash splits these six runs between the two replicas
     t = {}
     try:
