@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import signal
 import time
 
 import numpy as np
 import pytest
+import zenoh
 from svc_util import ep, finish, peer, ports, spawn, wait_until
 
 from recorder.mcapfile import read_run
@@ -72,28 +74,49 @@ def test_a_replay_or_a_second_plant_on_a_live_run_id_is_refused_and_changes_noth
 @pytest.mark.slow
 def test_a_second_recorder_refuses_a_live_run_and_an_existing_file_stays_byte_for_byte(tmp_path):
     run = "live-b"
-    procs, eps, out = _live_run(tmp_path, run, T="5")
+    procs, eps, out = _live_run(tmp_path, run, T="60")    # ended below by a signal, once the joined copy has states
     existing = tmp_path / "old.mcap"
     existing.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 40)      # someone's file, not ours to replace
     digest = hashlib.sha256(existing.read_bytes()).hexdigest()
+    (p_watch,) = ports(1)
+    watcher = peer(listen=[ep(p_watch)], connect=eps)        # the joined recorder connects to it: it sees its token
+    seqs: list[int] = []
+    recorders: set[str] = set()                               # the live recorder tokens
     try:
+        watcher.declare_subscriber(keys.state(run), lambda smp: seqs.append(
+            schema.decode_state(smp.payload.to_bytes()).seq))
+        watcher.liveliness().declare_subscriber(keys.alive(run, NodeName.RECORDER), lambda smp: (
+            recorders.add if smp.kind == zenoh.SampleKind.PUT else recorders.discard)(str(smp.key_expr)), history=True)
+        wait_until(lambda: seqs and len(recorders) == 1, 30, "the run's first states and its recorder")
         connect = [a for e in eps for a in ("--connect", e)]
         second = spawn(["recorder", "--run", run, "--out", str(tmp_path / "second.mcap"), "--exit-on-end",
                         *connect], tmp_path / "rec2.log")
         onto = spawn(["recorder", "--run", "other", "--out", str(existing)], tmp_path / "rec3.log")
         joined = spawn(["recorder", "--run", run, "--join", "--out", str(tmp_path / "joined"), "--exit-on-end",
-                        *connect], tmp_path / "rec4.log")
+                        *connect, "--connect", ep(p_watch)], tmp_path / "rec4.log")
         assert finish(second, 30) == 2 and finish(onto, 30) == 2
         assert "already recorded by recorder instance" in (tmp_path / "rec2.log").read_text()
         assert "exists; not replaced" in (tmp_path / "rec3.log").read_text()
         assert not (tmp_path / "second.mcap").exists()                    # a refused recorder leaves no file
-        assert finish(procs["plant"], 60) == 0 and finish(procs["rec"], 30) == 0
+        # the joined recorder subscribes before it declares its token: 200 states after the token, it has them
+        # (the refused one's token came and went: live now are the first recorder's and the joined one's)
+        wait_until(lambda: len(recorders) == 2, 60, "the joined recorder's token")
+        joined_at = seqs[-1]
+        wait_until(lambda: seqs[-1] >= joined_at + 200, 60, "200 more states")
+        procs["plant"].send_signal(signal.SIGINT)                         # the run ends (stopped) for everyone
+        assert finish(procs["plant"], 60) == 1 and finish(procs["rec"], 30) == 0
         assert finish(joined, 30) == 0, (tmp_path / "rec4.log").read_text()[-1500:]
     finally:
+        watcher.close()
         _stop_all(procs)
     assert hashlib.sha256(existing.read_bytes()).hexdigest() == digest
+    plant = json.loads((tmp_path / "plant.log").read_text().strip().splitlines()[-1])
+    assert plant["status"] == "stopped"
+    last = plant["steps"]
     a, b = read_run(out), read_run(next((tmp_path / "joined").glob("*.mcap")))
-    assert len(a.states()) == 1001 and len(b.states()) > 100              # joined late, recorded its own copy
+    assert [s.seq for s in a.states()] == list(range(last + 1))
+    joined_seqs = [s.seq for s in b.states()]                          # joined late, recorded its own copy
+    assert 0 < joined_seqs[0] <= joined_at and joined_seqs == list(range(joined_seqs[0], last + 1))
 
 
 @pytest.mark.slow
