@@ -9,6 +9,7 @@ import datetime as dt
 import itertools
 import json
 import logging
+import signal
 import threading
 
 import pytest
@@ -99,7 +100,8 @@ def test_a_recorder_alone_says_within_5_s_what_it_waits_for(tmp_path):
 
 @pytest.mark.slow
 def test_any_start_order_completes_and_a_second_controller_is_refused_before_and_during_the_run(tmp_path):
-    """Controller first, then the plant, then (after the plant's waiting line) the recorder: the run completes.
+    """Controller first, then the plant, then (after the plant's waiting line) the recorder: the run goes, and
+    every node ends cleanly when the plant is stopped.
     A second controller is refused in one line before any plant exists, and a third while the run goes, neither
     with a callback_error line."""
     p_plant, p_ctl = ports(2)
@@ -123,7 +125,9 @@ def test_any_start_order_completes_and_a_second_controller_is_refused_before_and
         third = spawn(["controller", "--run", run, "--connect", ep(p_ctl)], tmp_path / "third.log")
         procs.append(third)
         assert finish(third, 60) == 2, (tmp_path / "third.log").read_text()
-        assert finish(plant, 180) == 0, (tmp_path / "plant.log").read_text()[-2000:]
+        assert plant.poll() is None, "the run ended before the third controller was refused"
+        plant.send_signal(signal.SIGINT)       # the run has shown what it is for: stopped now, not after its T
+        assert finish(plant, 60) == 1, (tmp_path / "plant.log").read_text()[-2000:]
         assert finish(ctl, 30) == 0 and finish(rec, 60) == 0
     finally:
         for p in procs:
@@ -137,8 +141,13 @@ def test_any_start_order_completes_and_a_second_controller_is_refused_before_and
         assert "(two controllers would both answer every state)" in refusal[0]
         assert "callback_error" not in text and "Traceback" not in text and "ERROR" not in text, text
         assert json.loads(text.strip().splitlines()[-1])["status"] == "error"
+    out = json.loads((tmp_path / "plant.log").read_text().strip().splitlines()[-1])
+    assert out["status"] == "stopped" and 0 < out["steps"] < 8000
     log = read_run(tmp_path / f"{run}.mcap")
-    assert log.complete and len(log.states()) == 8001 and len(log.controls()) == 8000
+    assert log.complete and [s.seq for s in log.states()] == list(range(out["steps"] + 1))
+    # every state answered once, in order (the answer to the last state may have come after the stop)
+    controls = [c.seq for c in log.controls()]
+    assert controls == list(range(len(controls))) and out["steps"] <= len(controls) <= out["steps"] + 1
 
 
 def test_the_waiting_line_does_not_say_none_are_alive_when_only_some_are_missing():
