@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
-import hashlib
+import os
 
-import numpy as np
-import pytest
+from services.local import THREAD_VARS
 
-from pide.problem import PAPER_C, PAPER_F, Problem
-from pide.scenario import Scenario
+# single-threaded BLAS / OpenMP / torch in the test process too, as in every node process the tests start
+# (services.local.single_threaded_env): the suite's arrays are small, and on 2 cores shared with the nodes a
+# second math thread only spins (measured: a tiny FNO training 31 s of CPU with the default, 19 s with one)
+for _var in THREAD_VARS:
+    os.environ.setdefault(_var, "1")
+
+# (so the imports below come after it)
+import hashlib  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from pide.problem import PAPER_C, PAPER_F, Problem  # noqa: E402
+from pide.scenario import Scenario  # noqa: E402
 
 
 def make_scenario(tau: str, *, x0: str = "5*cos(4*arccos(s-0.2))", n: int = 20, T: float = 1.0,
