@@ -27,6 +27,41 @@ def gains_dir(tmp_path_factory):
     return out
 
 
+OPERATOR_OVERRIDES = {
+    "deeponet": {"steps": 6, "eval_every": 3, "batch_size": 32, "warmup": 2, "model_args": {"readout": "odd"}},
+    "fno": {"steps": 6, "eval_every": 3, "batch_size": 32, "warmup": 2,
+            "model_args": {"readout": "odd", "width": 8, "head": 16}},
+}
+GAIN_EPOCHS = 4
+
+
+@pytest.fixture(scope="module")
+def trained(op_dir, tmp_path_factory):
+    """One full tiny training of each operator, made once for the module: ``kind -> (result, checkpoint)``.
+    The training, resume, schedule and evaluation tests all read these instead of training their own."""
+    from training.train_operator import train_operator
+
+    done: dict = {}
+
+    def get(kind: str):
+        if kind not in done:
+            ck = tmp_path_factory.mktemp(f"trained-{kind}") / "a.safetensors"
+            done[kind] = (train_operator(kind, op_dir, ck, overrides=OPERATOR_OVERRIDES[kind], progress=False,
+                                         val_per_class=1), ck)
+        return done[kind]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def gain_trained(gains_dir, tmp_path_factory):
+    """One full tiny training of the gain operator (``GAIN_EPOCHS`` epochs), shared by the module's tests."""
+    from training.train import train
+
+    return train("gain-operator", gains_dir, tmp_path_factory.mktemp("trained-gain") / "a.safetensors",
+                 overrides={"epochs": GAIN_EPOCHS}, progress=False)
+
+
 def test_split_is_by_pair_and_stratified():
     sp = split_pairs(50, 10, seed=0)
     assert len(sp) == 60
@@ -73,17 +108,15 @@ def test_noisy_batches_keep_the_true_labels(op_dir):
 
 @pytest.mark.parametrize("kind", ["deeponet", "fno"])
 @pytest.mark.slow
-def test_tiny_training_lowers_the_error_and_resumes(kind, op_dir, tmp_path):
+def test_tiny_training_lowers_the_error_and_resumes(kind, op_dir, trained, tmp_path):
     from controller.learned import load_checkpoint
     from training.train_operator import train_operator
 
-    ov = {"steps": 6, "eval_every": 3, "batch_size": 32, "warmup": 2, "model_args": {"readout": "odd"}}
-    if kind == "fno":
-        ov["model_args"].update({"width": 8, "head": 16})
-    full = train_operator(kind, op_dir, tmp_path / "a.safetensors", overrides=ov, progress=False, val_per_class=1)
+    ov = OPERATOR_OVERRIDES[kind]
+    full, ck_path = trained(kind)
     h = full["meta"]["history"]
     assert h[-1]["loss_value"] < h[0]["loss_value"] * 1.5 and np.isfinite(h[-1]["val_traj_p95"])
-    ck = load_checkpoint(tmp_path / "a.safetensors", kind)
+    ck = load_checkpoint(ck_path, kind)
     for key in ("model_args", "grid", "plant", "envelope", "training", "dataset", "code", "metrics", "history",
                 "probes"):
         assert key in ck.meta, key
@@ -98,29 +131,25 @@ def test_tiny_training_lowers_the_error_and_resumes(kind, op_dir, tmp_path):
 
 
 @pytest.mark.slow
-def test_gain_operator_training_and_resume(gains_dir, tmp_path):
+def test_gain_operator_training_and_resume(gains_dir, gain_trained, tmp_path):
     from training.train import train
 
-    full = train("gain-operator", gains_dir, tmp_path / "a.safetensors", overrides={"epochs": 4}, progress=False)
-    losses = [r["train_loss"] for r in full["meta"]["history"]]
-    assert losses[-1] < losses[0]
-    part = train("gain-operator", gains_dir, tmp_path / "b.safetensors", overrides={"epochs": 4}, progress=False,
-                 max_minutes=0.0)
+    losses = [r["train_loss"] for r in gain_trained["meta"]["history"]]
+    assert len(losses) == GAIN_EPOCHS and losses[-1] < losses[0]
+    part = train("gain-operator", gains_dir, tmp_path / "b.safetensors", overrides={"epochs": GAIN_EPOCHS},
+                 progress=False, max_minutes=0.0)
     assert part["meta"]["metrics"]["stopped_early"] and part["meta"]["metrics"]["epochs_run"] == 1
-    res = train("gain-operator", gains_dir, tmp_path / "b.safetensors", overrides={"epochs": 4}, progress=False,
-                resume=True)
+    res = train("gain-operator", gains_dir, tmp_path / "b.safetensors", overrides={"epochs": GAIN_EPOCHS},
+                progress=False, resume=True)
     np.testing.assert_allclose([r["train_loss"] for r in res["meta"]["history"]], losses, rtol=1e-5)
     assert not (tmp_path / "b.safetensors.state.pt").exists()
 
 
 @pytest.mark.slow
-def test_evaluation_prints_the_targets(op_dir, tmp_path):
+def test_evaluation_prints_the_targets(op_dir, trained, tmp_path):
     from training.evaluate import evaluate
-    from training.train_operator import train_operator
 
-    ck = tmp_path / "dn.safetensors"
-    train_operator("deeponet", op_dir, ck, overrides={"steps": 2, "eval_every": 2, "batch_size": 16, "warmup": 1},
-                   progress=False, val_per_class=1)
+    _, ck = trained("deeponet")
     torch.set_num_threads(1)
     res = evaluate(["deeponet-state"], checkpoints={"deeponet-state": ck}, data_dir=op_dir, T=1.0, per_class=1,
                    variants=["upwind", "upwind-late", "characteristics-history"],
@@ -144,19 +173,21 @@ def test_evaluation_prints_the_targets(op_dir, tmp_path):
 
 
 @pytest.mark.slow
-def test_both_trainers_follow_the_one_schedule(op_dir, gains_dir, tmp_path):
+def test_both_trainers_follow_the_one_schedule(trained, gain_trained):
     """The learning rate each trainer records is training.loop.lr of the step: cosine to 0 for the gain
     operator (epochs of ceil(samples / batch) steps), warm-up then cosine to min_lr_frac for the operators."""
     import math
 
     from training.loop import lr
-    from training.train import train
-    from training.train_operator import CONFIGS, train_operator
+    from training.train_operator import CONFIGS
 
-    g = train("gain-operator", gains_dir, tmp_path / "g.safetensors", overrides={"epochs": 3}, progress=False)
+    g, E = gain_trained, GAIN_EPOCHS
     per_epoch = math.ceil(g["meta"]["metrics"]["train_samples"] / 128)
-    assert [r["lr"] for r in g["meta"]["history"]] == [lr(e * per_epoch - 1, 2e-3, 3 * per_epoch) for e in (1, 2, 3)]
-    ov = {"steps": 4, "eval_every": 2, "batch_size": 16, "warmup": 2}
-    d = train_operator("deeponet", op_dir, tmp_path / "d.safetensors", overrides=ov, progress=False, val_per_class=1)
+    assert [r["lr"] for r in g["meta"]["history"]] == [lr(e * per_epoch - 1, 2e-3, E * per_epoch)
+                                                       for e in range(1, E + 1)]
+    ov = OPERATOR_OVERRIDES["deeponet"]
+    d, _ = trained("deeponet")
     cfg = CONFIGS["deeponet"]["cpu"]
-    assert [r["lr"] for r in d["meta"]["history"]] == [lr(s - 1, cfg["lr"], 4, 2, cfg["min_lr_frac"]) for s in (2, 4)]
+    steps = range(ov["eval_every"], ov["steps"] + 1, ov["eval_every"])          # the steps it records: 3, 6
+    assert [r["lr"] for r in d["meta"]["history"]] == [lr(s - 1, cfg["lr"], ov["steps"], ov["warmup"],
+                                                          cfg["min_lr_frac"]) for s in steps]
