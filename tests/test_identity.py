@@ -52,7 +52,7 @@ def test_a_replay_or_a_second_plant_on_a_live_run_id_is_refused_and_changes_noth
     r = spawn(["up", "--run", "base-a", "--T", "0.2", "--out", str(tmp_path / "up")], tmp_path / "up.log")
     assert finish(r, 120) == 0, (tmp_path / "up.log").read_text()[-1500:]
     base = next((tmp_path / "up").glob("base-a*.mcap"))
-    procs, eps, out = _live_run(tmp_path, run, T="6")
+    procs, eps, out = _live_run(tmp_path, run, T="60")    # stopped below by a signal, once both were refused
     try:
         connect = [a for e in eps for a in ("--connect", e)]
         rep = spawn(["replay", str(base), "--run", run, "--rate", "max", *connect], tmp_path / "replay.log")
@@ -62,13 +62,16 @@ def test_a_replay_or_a_second_plant_on_a_live_run_id_is_refused_and_changes_noth
             text = (tmp_path / f"{name}.log").read_text()
             refusal = [ln for ln in text.splitlines() if ln.startswith("pide ")]
             assert len(refusal) == 1 and "live plant" in refusal[0] and "Traceback" not in text, text
-        assert finish(procs["plant"], 60) == 0 and finish(procs["ctl"], 20) == 0 and finish(procs["rec"], 30) == 0
+        assert procs["plant"].poll() is None, "the live run ended before the second plant and the replay were refused"
+        procs["plant"].send_signal(signal.SIGINT)
+        assert finish(procs["plant"], 60) == 1 and finish(procs["ctl"], 20) == 0 and finish(procs["rec"], 30) == 0
     finally:
         _stop_all(procs)
     plant = json.loads((tmp_path / "plant.log").read_text().strip().splitlines()[-1])
-    assert plant["status"] == "ok" and plant["steps"] == 1200
-    log = read_run(out)
-    assert [s.seq for s in log.states()] == list(range(1201)) and log.summaries()["plant"].ok
+    assert plant["status"] == "stopped" and 0 < plant["steps"] < 12000
+    log = read_run(out)             # nothing of the replay or of the second plant entered the run's file
+    assert [s.seq for s in log.states()] == list(range(plant["steps"] + 1))
+    assert log.summaries()["plant"].status is NodeStatus.STOPPED
 
 
 @pytest.mark.slow
