@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import os
 
-from services.local import THREAD_VARS
+from pide_cli.local import THREAD_VARS
 
 # single-threaded BLAS / OpenMP / torch in the test process too, as in every node process the tests start
-# (services.local.single_threaded_env): the suite's arrays are small, and on 2 cores shared with the nodes a
+# (pide_cli.local.single_threaded_env): the suite's arrays are small, and on 2 cores shared with the nodes a
 # second math thread only spins (measured: a tiny FNO training 31 s of CPU with the default, 19 s with one)
 for _var in THREAD_VARS:
     os.environ.setdefault(_var, "1")
