@@ -13,29 +13,53 @@ leaves such a connection in the kernel, costing the process nothing, until its f
 it is wrapped by its descriptor number (no ``dup``, so it works at the descriptor limit too) and let go again
 without being closed.
 
+Deferred connections wait in the listening socket's queue of half-open connections, whose length is the
+socket's backlog; past it the kernel answers with SYN cookies and a connection completed that way is accepted
+at once. So the backlog is raised to the system's cap (``net.core.somaxconn``, 4096 here) as well.
+
 The kernel still hands an idle connection over when the deferral ends (:data:`DEFER_ACCEPT_S`), and a peer that
 sends a few bytes and then stalls is accepted at once; both are Zenoh's to time out.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 import socket
 import sys
+import threading
+import time
 
 #: how long the kernel keeps a connection that has sent nothing away from ``accept()`` [s]
 DEFER_ACCEPT_S = 3600
+#: how long :func:`defer_idle_accepts` waits for a session's listening sockets to appear [s]
+LISTENERS_WAIT_S = 2.0
+#: how often the descriptors are looked at while a session opens [s]
+POLL_S = 0.001
+
+
+def _backlog_cap() -> int:
+    """The system's cap on a listening socket's backlog (``net.core.somaxconn``; 4096 if unreadable)."""
+    try:
+        with open("/proc/sys/net/core/somaxconn") as f:
+            return max(128, min(int(f.read().strip()), 65535))
+    except (OSError, ValueError):
+        return 4096
+
+
+def _descriptors() -> list[int]:
+    """This process's open descriptors; at the descriptor limit (``listdir`` needs one) every number up to it."""
+    try:
+        return [int(name) for name in os.listdir("/proc/self/fd")]
+    except OSError:
+        import resource
+
+        return list(range(resource.getrlimit(resource.RLIMIT_NOFILE)[0]))
 
 
 def _listening_tcp_sockets() -> dict[int, int]:
-    """This process's listening TCP sockets: ``{descriptor: local port}`` (empty where /proc is missing)."""
+    """This process's listening TCP sockets: ``{descriptor: local port}``."""
     found: dict[int, int] = {}
-    try:
-        fds = [int(name) for name in os.listdir("/proc/self/fd")]
-    except OSError:
-        return found
-    for fd in fds:
+    for fd in _descriptors():
         try:
             sock = socket.socket(fileno=fd)
         except OSError:   # not a socket, or closed since the listing
@@ -58,35 +82,92 @@ def listening_snapshot() -> dict[int, int]:
     return _listening_tcp_sockets()
 
 
-def defer_idle_accepts(before: dict[int, int], seconds: int = DEFER_ACCEPT_S) -> list[int]:
-    """Set ``TCP_DEFER_ACCEPT`` on the listening TCP sockets opened since ``before``; return their ports.
+def _defer(fd: int, seconds: int, backlog: int) -> bool:
+    """``TCP_DEFER_ACCEPT`` and the largest backlog on the listening socket ``fd`` (not closed); whether it took."""
+    try:
+        sock = socket.socket(fileno=fd)
+    except OSError:
+        return False
+    try:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_DEFER_ACCEPT, int(seconds))
+        sock.listen(backlog)   # (on a listening socket: only its backlog changes)
+        return True
+    except OSError:
+        return False
+    finally:
+        sock.detach()
+
+
+class ListenerGuard:
+    """Defers idle connections on the listening sockets a session opens, from the moment they exist.
+
+    Zenoh binds a session's listeners inside ``zenoh.open``, which may then spend a while connecting out; a
+    thread watches this process's descriptors meanwhile (every :data:`POLL_S`) and sets ``TCP_DEFER_ACCEPT``
+    on each new listening TCP socket as soon as it appears, so the window in which an idle connection can still
+    be accepted is about one poll. Use it around the open::
+
+        with ListenerGuard(expect=1) as guard:
+            session = zenoh.open(config)
+        guard.ports   # the deferred listeners' ports
 
     Parameters
     ----------
-    before : dict of int to int
-        :func:`listening_snapshot` taken just before the session was opened.
+    expect : int
+        TCP/TLS listeners the session opens: after the open the thread waits for them at most ``wait_s``.
     seconds : int
         How long an idle connection is kept in the kernel [s].
+    wait_s : float
+        Longest wait after the open for the ``expect`` listeners [s].
+    """
 
-    Returns
-    -------
-    list of int
-        The local ports whose listening sockets now defer idle connections (empty off Linux).
+    def __init__(self, expect: int = 0, seconds: int = DEFER_ACCEPT_S, wait_s: float = LISTENERS_WAIT_S):
+        self.expect, self.seconds, self.wait_s = expect, seconds, wait_s
+        self.ports: list[int] = []
+        self._before: dict[int, int] = {}
+        self._done: dict[int, int] = {}
+        self._opened_at: float | None = None
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> ListenerGuard:
+        if sys.platform.startswith("linux") and hasattr(socket, "TCP_DEFER_ACCEPT"):
+            self._before = _listening_tcp_sockets()
+            self._thread = threading.Thread(target=self._watch, name="listen-guard", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._opened_at = time.monotonic()
+        if self._thread is not None:
+            self._thread.join()
+        self.ports = sorted(self._done.values())
+
+    def _watch(self) -> None:
+        backlog = _backlog_cap()
+        while True:
+            for fd, port in _listening_tcp_sockets().items():
+                if self._before.get(fd) != port and self._done.get(fd) != port and \
+                        _defer(fd, self.seconds, backlog):
+                    self._done[fd] = port
+            opened = self._opened_at
+            if opened is not None and (len(self._done) >= self.expect or time.monotonic() - opened > self.wait_s):
+                return
+            time.sleep(POLL_S)
+
+
+def defer_idle_accepts(before: dict[int, int], expect: int = 0, seconds: int = DEFER_ACCEPT_S,
+                       wait_s: float = LISTENERS_WAIT_S) -> list[int]:
+    """Set ``TCP_DEFER_ACCEPT`` (and the largest backlog) on the listening TCP sockets opened since ``before``.
+
+    The one-shot form of :class:`ListenerGuard`, for a session opened already: waits at most ``wait_s`` for
+    ``expect`` new listeners; returns the ports deferred (empty off Linux).
     """
     if not sys.platform.startswith("linux") or not hasattr(socket, "TCP_DEFER_ACCEPT"):
         return []
-    ports = []
-    for fd, port in _listening_tcp_sockets().items():
-        if before.get(fd) == port:
-            continue
-        try:
-            sock = socket.socket(fileno=fd)
-        except OSError:
-            continue
-        try:
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_DEFER_ACCEPT, int(seconds))
-                ports.append(port)
-        finally:
-            sock.detach()
-    return sorted(ports)
+    end = time.monotonic() + wait_s
+    while True:
+        new = {fd: port for fd, port in _listening_tcp_sockets().items() if before.get(fd) != port}
+        if len(new) >= expect or time.monotonic() >= end:
+            break
+        time.sleep(POLL_S)
+    backlog = _backlog_cap()
+    return sorted(port for fd, port in new.items() if _defer(fd, seconds, backlog))

@@ -394,11 +394,17 @@ def _open(config):
     """``zenoh.open(config)``, then keep idle connections to its new listening sockets out of Zenoh's accept loop."""
     import zenoh
 
-    from services.listen_guard import defer_idle_accepts, listening_snapshot
+    from services.listen_guard import ListenerGuard
 
-    before = listening_snapshot()
-    session = zenoh.open(config)
-    defer_idle_accepts(before)
+    try:
+        endpoints = json.loads(config.get_json("listen/endpoints"))
+        if isinstance(endpoints, dict):   # Zenoh's default: per mode
+            endpoints = endpoints.get(json.loads(config.get_json("mode")), [])
+    except Exception:  # noqa: BLE001 - a config without the key (or in another shape): nothing to wait for
+        endpoints = []
+    streams = sum(isinstance(ep, str) and ep.startswith(("tcp/", "tls/")) for ep in endpoints or [])
+    with ListenerGuard(expect=streams):
+        session = zenoh.open(config)
     return session
 
 
