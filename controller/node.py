@@ -122,8 +122,10 @@ class ControllerNode(Node):
         """Declare the subscriptions and, for replicas, the replica token and its membership subscriber."""
         p, intake = self.pattern, self.intake
         if self.use_worker:   # a ring the delivery thread fills without Python; the newest state per run kept
-            self._own(LatestSubscriber(self.session, keys.state(p), self._on_latest_states, capacity=STATE_RING,
-                                       name="controller-states", on_error=self._drain_error, batch=True))
+            self._own(LatestSubscriber(self.session, keys.state(p), lambda pairs: self.mailbox.offer_raw_many(
+                [(str(smp.key_expr), smp.payload.to_bytes(), replaced) for smp, replaced in pairs], self.clock()),
+                capacity=STATE_RING, name="controller-states", batch=True, on_error=lambda exc: self.note(
+                    None, LogLevel.ERROR, "callback_error", f"state drain failed: {exc!r}", reason=type(exc).__name__)))
         else:
             self.subscribe(keys.state(p), self._on_state, "state subscriber")
         self.subscribe(keys.meta(p), lambda smp: intake.meta_from_bus(keys.parse(str(smp.key_expr))[0],
@@ -185,14 +187,6 @@ class ControllerNode(Node):
         self.note(run, LogLevel.WARNING, kind, text, reason=reason, seq=seq)
 
     # ------------------------------------------------------------------ hot path
-    def _on_latest_states(self, pairs) -> None:
-        now = self.clock()
-        self.mailbox.offer_raw_many([(str(smp.key_expr), smp.payload.to_bytes(), replaced) for smp, replaced in pairs],
-                                    now)
-
-    def _drain_error(self, exc: Exception) -> None:
-        self.note(None, LogLevel.ERROR, "callback_error", f"state drain failed: {exc!r}", reason=type(exc).__name__)
-
     def _on_state(self, smp) -> None:
         t_recv = self.clock()
         payload = smp.payload.to_bytes()
@@ -261,10 +255,8 @@ class ControllerNode(Node):
             f"add --join (or use --replica NAME to share runs)", claim=True)
 
     def wait_meta(self, stop: threading.Event | None = None) -> bool:
-        """Single run: block until its RunMeta arrived and its backends are ready (False if stopped first).
-
-        Says once, after :data:`services.node.NOBODY_HINT_S`, what it waits for and what to start.
-        """
+        """Single run: block until its RunMeta arrived and its backends are ready (False if stopped first); says
+        once, after :data:`services.node.NOBODY_HINT_S`, what it waits for and what to start."""
         ctx = self.intake.context(self.pattern)
         t0 = self.clock()
         hinted = False

@@ -49,7 +49,7 @@ from plant_sim.settings import (
 )
 from services import keys, runtime, schema
 from services.budget import CpuBudget
-from services.deadline import HOPS, deadline_ns, hops_ns, overloaded
+from services.deadline import deadline_ns, overloaded
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role, RunMode
 from services.events import EventBook
 from services.node import Node, NodeResult
@@ -250,13 +250,6 @@ class PlantRun(LockstepPacing, RealtimePacing):
             self.rejected += 1
         self._note(LogLevel.WARNING, kind, text, reason=reason, seq=seq)
 
-    def on_latest_control(self, smp, replaced: int) -> None:
-        """A control from its node's :class:`~services.latest.LatestSubscriber`, which dropped ``replaced`` older
-        ones of the run unseen (received, and shed: they answered older states)."""
-        self.controls_received += replaced
-        self.controls_replaced += replaced
-        self._on_control(smp)
-
     def _on_control(self, smp) -> None:
         """Zenoh thread: validate a control, then hand it to the mode's logic (never applies anything invalid)."""
         t = self.node.clock()
@@ -281,12 +274,6 @@ class PlantRun(LockstepPacing, RealtimePacing):
             self.node.record(self.rtt_name, rtt_ns)
         if self.record_hops:
             self._record_hops(rtt_ns, ctrl)
-
-    def _record_hops(self, rtt_ns: int, ctrl) -> None:
-        hops = hops_ns(ctrl.state_send_mono_ns, ctrl.state_recv_mono_ns, ctrl.send_mono_ns, rtt_ns)
-        if hops is not None:
-            for name, v in zip(HOPS, hops, strict=True):
-                self.node.record(f"hop/{name}", v)
 
     def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False, attempt: int = 0) -> int:
         mark = self.budget.mark()

@@ -18,6 +18,7 @@ import numpy as np
 from plant_sim.fallback import FallbackMode
 from plant_sim.realtime_inbox import SEND_TIMES_KEEP, ControlRoute
 from services import keys
+from services.deadline import HOPS, hops_ns
 from services.enums import LogLevel, NodeStatus, Reason
 
 if TYPE_CHECKING:
@@ -188,7 +189,23 @@ class RealtimePacing(_RunParts):
     _record_step: Callable[[float, Any], None]
     rtt_name: str
     record_hops: bool
-    _record_hops: Callable[[int, Any], None]
+    controls_received: int
+    controls_replaced: int
+    _on_control: Callable[[Any], None]
+
+    def on_latest_control(self, smp, replaced: int) -> None:
+        """A control from its node's :class:`~services.latest.LatestSubscriber`, which dropped ``replaced`` older
+        ones of the run unseen (received, and shed: they answered older states)."""
+        self.controls_received += replaced
+        self.controls_replaced += replaced
+        self._on_control(smp)
+
+    def _record_hops(self, rtt_ns: int, ctrl) -> None:
+        """Each hop of a round trip (uplink, controller, downlink) into its histogram ``hop/<name>``."""
+        hops = hops_ns(ctrl.state_send_mono_ns, ctrl.state_recv_mono_ns, ctrl.send_mono_ns, rtt_ns)
+        if hops is not None:
+            for name, v in zip(HOPS, hops, strict=True):
+                self.node.record(f"hop/{name}", v)
 
     def _realtime_on_control(self, t_recv: int, ctrl) -> None:
         """Realtime, on the Zenoh thread: route the control (:class:`~plant_sim.realtime_inbox.RealtimeInbox`)."""

@@ -190,6 +190,19 @@ class RunPeers:
             self.plant.gone()
         return None
 
+    def meta_refusal(self, instance: str, item: tuple) -> str | None:
+        """Whether a RunMeta is the run's: None if it is; ``""`` if it is held until its plant instance's token
+        appears (:meth:`hold_meta`); else why not (one without an instance, a version-2 plant's, cannot be the
+        run's while a plant instance of the run holds its token)."""
+        if instance:
+            if (NodeName.PLANT, instance) in self.now:
+                return None
+            self.hold_meta(instance, item)   # (counted as rejected only if it is never taken)
+            return ""
+        live = sorted(i for node, i in self.now if node == NodeName.PLANT)
+        return (f"run metadata without a plant instance, while plant instance {live[0]!r} of the run holds a live "
+                f"token: not the run's") if live else None
+
     def hold_meta(self, instance: str, item: tuple) -> None:
         """Keep the RunMeta ``item`` of a plant ``instance`` without a live token (the oldest goes beyond
         :data:`MAX_WAITING_METAS`)."""

@@ -126,9 +126,7 @@ class Recorder(Node):
         self.meta: schema.MetaData | None = None
         self.summaries = SummaryBook()           # one per (node, instance): replicas each send their own
         self.peers = RunPeers(self.clock)        # (node, instance) alive on the run, the plant's loss
-        # item 7 of issue 25: with the bus's liveliness watched (start()), a RunMeta is the run's only when its plant
-        # instance holds a live token; one that came before its token waits in peers.metas
-        self.require_live_plant = False
+        self.require_live_plant = False   # (start(): a RunMeta is the run's only if its plant holds a token)
         self.other_runs = 0   # samples of runs nested under this run id, not recorded
         self.live = live
         self.tap = live.offer if live is not None else None   # called for every sample written
@@ -175,14 +173,10 @@ class Recorder(Node):
             self._reject(key, data, t, Reason.NOT_A_PIDE_KEY, exc)
             return
         if kind == "meta" and self.meta is None and self.require_live_plant:
-            if msg.instance and (NodeName.PLANT, msg.instance) not in self.peers.now:
-                self.peers.hold_meta(msg.instance, item)   # (counted as rejected only if it is never taken)
-                return
-            live = sorted(i for node, i in self.peers.now if node == NodeName.PLANT)
-            if not msg.instance and live:   # a version-2 RunMeta cannot be the run's while a plant holds its token
-                self._reject(key, data, t, Reason.OTHER_INSTANCE, schema.SchemaError(
-                    f"run metadata without a plant instance, while plant instance {live[0]!r} of the run holds a "
-                    f"live token: not the run's", Reason.OTHER_INSTANCE))
+            refusal = self.peers.meta_refusal(msg.instance, item)   # None: the run's; "": held for its token
+            if refusal:
+                self._reject(key, data, t, Reason.OTHER_INSTANCE, schema.SchemaError(refusal, Reason.OTHER_INSTANCE))
+            if refusal is not None:
                 return
         seq, send = schema.send_times(msg)
         try:

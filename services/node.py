@@ -157,9 +157,7 @@ class Node(Liveliness, CertificateWatch):
         return None
 
     def check_taken(self) -> NodeResult | None:
-        """:meth:`refuse_taken_run`, asked once: :func:`run_node` asks it before :meth:`start`, so a refused node
-        declares nothing (no subscription whose callbacks would run into its closing session); ``serve`` gets
-        the same answer."""
+        """:meth:`refuse_taken_run`, asked once (before :meth:`start`, so a refused node declares nothing)."""
         if not self._taken_checked:
             self._taken_checked = True
             self._taken_result = self.refuse_taken_run()
@@ -235,12 +233,8 @@ class Node(Liveliness, CertificateWatch):
     express: bool = True
 
     def publisher(self, key: str, drop: bool = False):
-        """The (cached) publisher of ``key``: reliable, blocking, and express unless :attr:`express` is off.
-
-        ``drop`` (at its first call for ``key``): a message a late delivery makes worthless (a realtime state):
-        congestion control DROP (a full transmission queue drops it instead of blocking the caller and making
-        every later one wait behind it) at priority REAL_TIME.
-        """
+        """The (cached) publisher of ``key``: reliable, blocking, express unless :attr:`express` is off; with ``drop``
+        (a realtime state, worthless late) congestion control DROP at priority REAL_TIME instead of blocking."""
         pub = self._pubs.get(key)
         if pub is None:
             with self._pub_lock:
