@@ -119,7 +119,11 @@ def test_a_second_recorder_refuses_a_live_run_and_an_existing_file_stays_byte_fo
     a, b = read_run(out), read_run(next((tmp_path / "joined").glob("*.mcap")))
     assert [s.seq for s in a.states()] == list(range(last + 1))
     joined_seqs = [s.seq for s in b.states()]                          # joined late, recorded its own copy
-    assert 0 < joined_seqs[0] <= joined_at and joined_seqs == list(range(joined_seqs[0], last + 1))
+    # every state from its token on (its subscription exists before its token; a state just before the token may
+    # still be routed to it or not while the subscription propagates)
+    assert 0 < joined_seqs[0] <= joined_at
+    assert [q for q in joined_seqs if q >= joined_at] == list(range(joined_at, last + 1))
+    assert joined_seqs == sorted(set(joined_seqs))
 
 
 @pytest.mark.slow
