@@ -9,7 +9,7 @@ outsider with no certificate (issue 25; docs/SECURITY.md has the figures).
 Both Zenoh's TCP and TLS links are opened by the connecting side speaking first (a Zenoh ``InitSyn`` or a TLS
 ``ClientHello``), so a connection that has sent nothing is not a Zenoh peer yet. Linux's ``TCP_DEFER_ACCEPT``
 leaves such a connection in the kernel, costing the process nothing, until its first bytes arrive;
-:func:`defer_idle_accepts` sets it on the listening sockets a session has just opened. The socket is Zenoh's:
+:class:`ListenerGuard` sets it on the listening sockets a session opens. The socket is Zenoh's:
 it is wrapped by its descriptor number (no ``dup``, so it works at the descriptor limit too) and let go again
 without being closed.
 
@@ -31,7 +31,7 @@ import time
 
 #: how long the kernel keeps a connection that has sent nothing away from ``accept()`` [s]
 DEFER_ACCEPT_S = 3600
-#: how long :func:`defer_idle_accepts` waits for a session's listening sockets to appear [s]
+#: how long :class:`ListenerGuard` waits, after the open, for a session's listening sockets to appear [s]
 LISTENERS_WAIT_S = 2.0
 #: how often the descriptors are looked at while a session opens [s]
 POLL_S = 0.001
@@ -73,13 +73,6 @@ def _listening_tcp_sockets() -> dict[int, int]:
         finally:
             sock.detach()   # the descriptor stays its owner's: never closed here
     return found
-
-
-def listening_snapshot() -> dict[int, int]:
-    """The listening TCP sockets of this process now, to pass to :func:`defer_idle_accepts` after a session opens."""
-    if not sys.platform.startswith("linux"):
-        return {}
-    return _listening_tcp_sockets()
 
 
 def _defer(fd: int, seconds: int, backlog: int) -> bool:
@@ -152,22 +145,3 @@ class ListenerGuard:
             if opened is not None and (len(self._done) >= self.expect or time.monotonic() - opened > self.wait_s):
                 return
             time.sleep(POLL_S)
-
-
-def defer_idle_accepts(before: dict[int, int], expect: int = 0, seconds: int = DEFER_ACCEPT_S,
-                       wait_s: float = LISTENERS_WAIT_S) -> list[int]:
-    """Set ``TCP_DEFER_ACCEPT`` (and the largest backlog) on the listening TCP sockets opened since ``before``.
-
-    The one-shot form of :class:`ListenerGuard`, for a session opened already: waits at most ``wait_s`` for
-    ``expect`` new listeners; returns the ports deferred (empty off Linux).
-    """
-    if not sys.platform.startswith("linux") or not hasattr(socket, "TCP_DEFER_ACCEPT"):
-        return []
-    end = time.monotonic() + wait_s
-    while True:
-        new = {fd: port for fd, port in _listening_tcp_sockets().items() if before.get(fd) != port}
-        if len(new) >= expect or time.monotonic() >= end:
-            break
-        time.sleep(POLL_S)
-    backlog = _backlog_cap()
-    return sorted(port for fd, port in new.items() if _defer(fd, seconds, backlog))
