@@ -119,11 +119,16 @@ def test_a_second_recorder_refuses_a_live_run_and_an_existing_file_stays_byte_fo
     a, b = read_run(out), read_run(next((tmp_path / "joined").glob("*.mcap")))
     assert [s.seq for s in a.states()] == list(range(last + 1))
     joined_seqs = [s.seq for s in b.states()]                          # joined late, recorded its own copy
-    # every state from its token on (its subscription exists before its token; a state just before the token may
-    # still be routed to it or not while the subscription propagates)
-    assert 0 < joined_seqs[0] <= joined_at
-    assert [q for q in joined_seqs if q >= joined_at] == list(range(joined_at, last + 1))
+    # Its subscription is declared before its token, but the two travel on different links (to the plant, to the
+    # watcher), and while the subscription propagates a state may reach it through another peer or not at all: a
+    # window of a few states at 200 Hz (seen: the first at the token + 1, a gap right after the first). Past that
+    # window it has every state, each once, and it says where it joined.
+    settled = joined_at + 10
+    assert 0 < joined_seqs[0] <= settled, (joined_seqs[0], joined_at)
+    assert [q for q in joined_seqs if q >= settled] == list(range(settled, last + 1))
     assert joined_seqs == sorted(set(joined_seqs))
+    counts = json.loads(b.metadata["pide.recorder"]["counts"])
+    assert counts["joined_at_seq"] == joined_seqs[0] and counts["lost_total"] is None
 
 
 @pytest.mark.slow

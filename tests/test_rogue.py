@@ -118,16 +118,19 @@ def _consumer_accepts_everything_in(path, run: str) -> dict:
 @pytest.mark.slow
 def test_a_run_under_a_rogue_peer_ends_ok_equal_to_the_in_process_loop(tmp_path):
     run = "rogue-a"
-    p_rec, p_ctl, p_plant = ports(3)
+    p_rec, p_ctl, p_plant, p_rogue = ports(4)
     out = tmp_path / "r.mcap"
     T = "4.0"
-    rec = spawn(["recorder", "--run", run, "--out", str(out), "--exit-on-end", "--listen", ep(p_rec)],
-                tmp_path / "rec.log")
-    ctl = spawn(["controller", "--run", run, "--exit-on-end", "--listen", ep(p_ctl), "--connect", ep(p_rec)],
-                tmp_path / "ctl.log")
+    # the rogue listens first and every node connects to it as it opens: its links are up before the plant's first
+    # step (a rogue that connected out would wait on its retry back-off, and a fast lockstep run can end before it)
+    rogue = peer(listen=[ep(p_rogue)])
+    rec = spawn(["recorder", "--run", run, "--out", str(out), "--exit-on-end", "--listen", ep(p_rec),
+                 "--connect", ep(p_rogue)], tmp_path / "rec.log")
+    ctl = spawn(["controller", "--run", run, "--exit-on-end", "--listen", ep(p_ctl), "--connect", ep(p_rec),
+                 "--connect", ep(p_rogue)], tmp_path / "ctl.log")
     plant = spawn(["plant", "--run", run, "--T", T, "--json", "--wait-for", "controller,recorder",
-                   "--listen", ep(p_plant), "--connect", ep(p_rec), "--connect", ep(p_ctl)], tmp_path / "plant.log")
-    rogue = peer(connect=[ep(p_rec), ep(p_ctl), ep(p_plant)])
+                   "--listen", ep(p_plant), "--connect", ep(p_rec), "--connect", ep(p_ctl), "--connect", ep(p_rogue)],
+                  tmp_path / "plant.log")
     cases = crafted(run)
     pubs = {key: rogue.declare_publisher(key) for key, _ in cases}
     stop = threading.Event()
@@ -142,8 +145,6 @@ def test_a_run_under_a_rogue_peer_ends_ok_equal_to_the_in_process_loop(tmp_path)
 
     try:
         wait_until(lambda: "mode=lockstep" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")
-        # the rogue's links to the three nodes are up (its connects are retried while a node starts listening):
-        # else a fast lockstep run can end before anything it sends reaches the recorder
         wait_until(lambda: len(list(rogue.info.peers_zid())) >= 3, 30, "the rogue linked to the three nodes")
         th = threading.Thread(target=attack, daemon=True)
         th.start()
