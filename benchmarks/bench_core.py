@@ -56,7 +56,7 @@ def bench_kernel(quick: bool) -> list[dict]:
             reps = (10 if quick else 50) if n <= 40 else (3 if quick else 10)
             t_prof = timed(lambda samples=samples: DelayProfile.from_samples(samples), reps)
             t_kern = timed(lambda prof=prof, n=n: solve_kernel(prof, n), reps)
-            t_gain = timed(lambda prof=prof, n=n: build_gains(prof, n), max(3, reps // 2))
+            t_gain = timed(lambda prof=prof, n=n: build_gains(solve_kernel(prof, n), n), max(3, reps // 2))
             rows.append({"domain": dom, "n": n, "profile_ms_p50": pct(t_prof, 50) * 1e3,
                          "kernel_ms_p50": pct(t_kern, 50) * 1e3, "kernel_ms_p90": pct(t_kern, 90) * 1e3,
                          "gains_total_ms_p50": pct(t_gain, 50) * 1e3})

@@ -27,10 +27,7 @@ import numpy as np
 
 from pide.delay import DelayProfile
 from pide.problem import paper_c, paper_f
-
-#: 2-point Gauss-Legendre nodes on [0, 1], weights 1/2 each (the one definition; gains and history_gains use it)
-GL2_NODES = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
-_GL_X = GL2_NODES
+from pide.quadrature import GL2_NODES
 
 
 @dataclass(frozen=True)
@@ -172,7 +169,7 @@ def _boundary_quadrature(prof: DelayProfile, N: int, c: Callable) -> dict:
     owner = np.repeat(np.arange(ks.size), npts)
     local = np.arange(bounds[-1]) - bounds[owner]
     width = ((1.0 - pa) / nsub)[owner]
-    p = pa[owner] + width * (local // 2 + _GL_X[local % 2])
+    p = pa[owner] + width * (local // 2 + GL2_NODES[local % 2])
     sp = np.minimum(sigma[owner] + prof.tau(p), p)
     cw = 0.5 * width * np.asarray(c(p), dtype=float)
     xi2 = np.asarray(c(pa), dtype=float) / (1.0 - prof.dtau(pa))

@@ -3,7 +3,9 @@
 Measurement noise can make samples non-positive or break the class condition
 ``tau' < 1 where tau(s) < s``. :func:`sanitize_tau` maps any samples to an admissible
 delay without NaN (what the learned backends are fed); :func:`admissible_tau` finds samples
-that the exact law's cubic-spline check accepts (what the exact law is fed). Pure NumPy.
+that the exact law's cubic-spline check accepts (what the exact law is fed); :func:`filtered_profile` is the
+profile of a noisy measurement after :func:`filter_tau` (what the exact law is fed with its delay filter on).
+Pure NumPy.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from pide.delay import DelayDomainError, DelayProfile
 #: Default positive floor for noisy delay samples, seconds.  Half the smallest
 #: value of tau(1) in the paper's D2 family (0.4 e^{-2.4} = 0.036).
 TAU_FLOOR = 0.018
+#: most smoothing passes of :func:`admissible_tau`
+ADMISSIBLE_PASSES = 50
 
 
 def sanitize_tau(tau, floor: float = TAU_FLOOR, min_slope: float = 0.5) -> np.ndarray:
@@ -96,7 +100,7 @@ def sanitize_tau_batch(tau, floor: float = TAU_FLOOR, min_slope: float = 0.5) ->
     return np.where(pos, np.maximum(s - gp, floor), tau)
 
 
-def admissible_tau(tau, max_passes: int = 50) -> tuple[np.ndarray, str]:
+def admissible_tau(tau, max_passes: int = ADMISSIBLE_PASSES) -> tuple[np.ndarray, str]:
     """Delay samples that the exact law accepts, for a (noisy) measurement.
 
     The exact law checks the not-a-knot cubic spline through the samples
@@ -123,26 +127,35 @@ def admissible_tau(tau, max_passes: int = 50) -> tuple[np.ndarray, str]:
     ValueError
         If no admissible samples were found within ``max_passes``.
     """
+    samples, _, how = _first_admissible(tau, max_passes)
+    return samples, how
+
+
+def _first_admissible(tau, max_passes: int) -> tuple[np.ndarray, DelayProfile, str]:
+    """The rule of :func:`admissible_tau`: the samples (shape (n+1,)), the profile the check built of them, and
+    how they were found."""
     t = np.asarray(tau, dtype=float)
 
-    def ok(v):
+    def profile_or_none(v: np.ndarray) -> DelayProfile | None:
         try:
-            DelayProfile.from_samples(v)
-            return True
+            return DelayProfile.from_samples(v)
         except DelayDomainError:
-            return False
+            return None
 
-    if np.isfinite(t).all() and ok(t):
-        return t.copy(), "raw"
+    prof = profile_or_none(t) if np.isfinite(t).all() else None
+    if prof is not None:
+        return t.copy(), prof, "raw"
     t = sanitize_tau(t)
-    if ok(t):
-        return t, "sanitized"
+    prof = profile_or_none(t)
+    if prof is not None:
+        return t, prof, "sanitized"
     for k in range(1, max_passes + 1):
         t = t.copy()
         t[1:-1] = 0.25 * t[:-2] + 0.5 * t[1:-1] + 0.25 * t[2:]
         t = sanitize_tau(t)
-        if ok(t):
-            return t, f"smoothed-{k}"
+        prof = profile_or_none(t)
+        if prof is not None:
+            return t, prof, f"smoothed-{k}"
     raise ValueError("no admissible delay found for the measured samples")
 
 
@@ -196,3 +209,26 @@ def filter_tau(tau, sigma: float = FILTER_SIGMA, floor: float = TAU_FLOOR, min_s
                 lo = mid
         t = make_smoothing_spline(s, t, lam=10.0 ** lo)(s)
     return sanitize_tau(t, floor, min_slope)
+
+
+def filtered_profile(tau, sigma: float = FILTER_SIGMA) -> DelayProfile:
+    """The delay profile of a noisy measurement: :func:`admissible_tau` of :func:`filter_tau`, one spline built.
+
+    Parameters
+    ----------
+    tau : array_like, shape (n+1,)
+        Measured delay on the grid ``s_i = i/n`` [time units].
+    sigma : float
+        Standard deviation of the measurement noise [time units], >= 0.
+
+    Returns
+    -------
+    DelayProfile
+        The profile of ``admissible_tau(filter_tau(tau, sigma=sigma))[0]``.
+
+    Raises
+    ------
+    ValueError
+        If no admissible samples were found (:func:`admissible_tau`).
+    """
+    return _first_admissible(filter_tau(tau, sigma=sigma), ADMISSIBLE_PASSES)[1]

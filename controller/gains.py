@@ -21,11 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.backstepping import GL2_NODES, Kernel, interpolate_triangle, solve_kernel
-from pide.delay import DelayProfile
-from pide.problem import paper_c, paper_f
-
-_GL_X = GL2_NODES
+from controller.backstepping import Kernel
+from pide.problem import paper_c
+from pide.quadrature import GL2_NODES
 
 
 @dataclass(frozen=True)
@@ -90,7 +88,7 @@ def _composite_gauss(breaks: np.ndarray, max_width: float) -> tuple[np.ndarray, 
     owner = np.repeat(np.arange(a.size), ns)
     k = np.arange(owner.size) - np.repeat(np.cumsum(ns) - ns, ns)
     left = a[owner] + w[owner] * k
-    nodes = (left[:, None] + w[owner][:, None] * _GL_X[None, :]).ravel()
+    nodes = (left[:, None] + w[owner][:, None] * GL2_NODES[None, :]).ravel()
     return nodes, np.repeat(0.5 * w[owner], 2)
 
 
@@ -121,23 +119,19 @@ def x_weights(kernel: Kernel, n: int) -> np.ndarray:
     return np.bincount(xi.ravel(), weights=(xw * (wq * k0)[:, None]).ravel(), minlength=n + 1)
 
 
-def build_gains(prof: DelayProfile, n: int, *, c: Callable | None = None, f: Callable | None = None,
-                kernel_n: int | None = None, kernel: Kernel | None = None) -> Gains:
-    """Build the gain arrays of the exact law for one delay profile.
+def build_gains(kernel: Kernel, n: int, *, c: Callable | None = None) -> Gains:
+    """Build the gain arrays of the exact law from a solved kernel.
 
     Parameters
     ----------
-    prof : DelayProfile
-        The delay's profile, as in :func:`controller.backstepping.solve_kernel`.
+    kernel : Kernel
+        The kernel of the delay (:func:`controller.backstepping.solve_kernel`, or a learned one), on any grid; the
+        delay's profile is ``kernel.profile``. A kernel grid finer than ``n`` gives a more accurate law for the
+        same sensor grid.
     n : int
         Published grid: x has shape (n+1,), u has shape (n+1, n+1).
-    c, f : callable, optional
-        Plant coefficients; default the paper's.
-    kernel_n : int, optional
-        Grid on which the kernel is solved (default ``n``); a multiple of ``n`` or any
-        larger grid gives a more accurate kernel for the same sensor grid.
-    kernel : Kernel, optional
-        A kernel already solved for this profile (then ``kernel_n`` is ignored).
+    c : callable, optional
+        ``c(s)``, the plant coefficient the kernel was solved with; default the paper's.
 
     Returns
     -------
@@ -147,9 +141,7 @@ def build_gains(prof: DelayProfile, n: int, *, c: Callable | None = None, f: Cal
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
     n = int(n)
     c = paper_c() if c is None else c
-    f = paper_f() if f is None else f
-    if kernel is None:
-        kernel = solve_kernel(prof, int(kernel_n or n), c=c, f=f)
+    prof = kernel.profile
     h = 1.0 / n
     q_star = prof.q_star
     breaks = np.unique(np.concatenate([np.linspace(0.0, 1.0, n + 1), [q_star]]))
@@ -169,11 +161,11 @@ def build_gains(prof: DelayProfile, n: int, *, c: Callable | None = None, f: Cal
     # term 3: int_0^1 c(q) int_0^{min(tau(q), q)} K(p,q) u_hat(q, p/tau(q)) dp dq
     mq = np.minimum(tq, q)
     nsub = n
-    frac = ((np.arange(nsub)[:, None] + _GL_X[None, :]) / nsub).ravel()  # (2 nsub,) on [0, 1]
+    frac = ((np.arange(nsub)[:, None] + GL2_NODES[None, :]) / nsub).ravel()  # (2 nsub,) on [0, 1]
     P = mq[:, None] * frac[None, :]  # (nq, 2 nsub)
     WP = (wq * cq * mq / nsub * 0.5)[:, None] * np.ones_like(frac)[None, :]
     Q = np.broadcast_to(q[:, None], P.shape)
-    kv = interpolate_triangle(kernel.K, P.ravel(), Q.ravel())
+    kv = kernel(P, Q).ravel()
     r_of_p = np.minimum(P.ravel() / np.broadcast_to(tq[:, None], P.shape).ravel(), 1.0)
     flat, wts = bilinear_stencil(n, Q.ravel(), r_of_p)
     W += np.bincount(flat.ravel(), weights=(wts * (WP.ravel() * kv)[:, None]).ravel(), minlength=W.size)

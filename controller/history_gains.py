@@ -45,13 +45,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.backstepping import GL2_NODES, Kernel, interpolate_triangle, solve_kernel
+from controller.backstepping import Kernel
 from controller.gains import x_weights
-from pide.delay import DelayProfile
 from pide.delay_state import lag_stencil  # noqa: F401  (the stencil spread() writes out)
-from pide.problem import paper_c, paper_f
+from pide.problem import paper_c
+from pide.quadrature import GL2_NODES
 
-_GL_X = GL2_NODES   # 2-point Gauss-Legendre nodes on [0, 1] (weights 1/2 each)
 #: default largest move of the single integral's lag over one q sub-interval, in samples
 LAG_STEP = 0.1
 #: 2-point Gauss sub-intervals of the double integral's outer variable q, per cell of the finer grid
@@ -154,7 +153,7 @@ def _partition(a: float, b: float, slope: Callable[[np.ndarray], np.ndarray], ma
 def _gauss(breaks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nodes and weights of 2-point Gauss on every interval of ``breaks``."""
     w = np.diff(breaks)
-    nodes = (breaks[:-1, None] + w[:, None] * _GL_X[None, :]).ravel()
+    nodes = (breaks[:-1, None] + w[:, None] * GL2_NODES[None, :]).ravel()
     return nodes, np.repeat(0.5 * w, 2)
 
 
@@ -195,16 +194,19 @@ def _inner_pieces(tq: np.ndarray, mq: np.ndarray, dt: float) -> tuple[np.ndarray
     return own[pos_w], left[pos_w], width[pos_w]
 
 
-def build_history_gains(prof: DelayProfile, n: int, dt: float, length: int, *, c: Callable | None = None,
-                        f: Callable | None = None, kernel_n: int | None = None, kernel: Kernel | None = None,
+def build_history_gains(kernel: Kernel, n: int, dt: float, length: int, *, c: Callable | None = None,
                         lag_step: float = LAG_STEP, max_width: float | None = None,
                         outer_cells: int = OUTER_CELLS) -> HistoryGains:
     """Build the weights of the exact law on ``x`` and on an outlet history of ``length`` samples every ``dt``.
 
+    No grid gains are built: ``w_x`` is :func:`controller.gains.x_weights` alone, the delay terms go straight
+    onto the samples.
+
     Parameters
     ----------
-    prof : DelayProfile
-        The delay's profile, as in :func:`controller.backstepping.solve_kernel`.
+    kernel : Kernel
+        The kernel of the delay (:func:`controller.backstepping.solve_kernel`, or a learned one), on any grid; the
+        delay's profile is ``kernel.profile``.
     n : int
         Published grid cells: ``x`` has shape (n+1,).
     dt : float
@@ -212,12 +214,8 @@ def build_history_gains(prof: DelayProfile, n: int, dt: float, length: int, *, c
     length : int
         H, the number of history samples; lags beyond ``(H-1) dt`` read the oldest sample (so H should be
         at least ``ceil(max tau / dt) + 1``, :func:`pide.delay_state.history_length`).
-    c, f : callable, optional
-        Plant coefficients; default the paper's.
-    kernel_n : int, optional
-        Grid of the kernel solve (default ``n``), as in :func:`controller.gains.build_gains`.
-    kernel : Kernel, optional
-        A kernel already solved for this profile (then ``kernel_n`` is ignored).
+    c : callable, optional
+        ``c(s)``, the plant coefficient the kernel was solved with; default the paper's.
     lag_step : float
         Largest move of the single integral's lag over one q sub-interval, in samples (smaller is finer).
     outer_cells : int
@@ -233,7 +231,7 @@ def build_history_gains(prof: DelayProfile, n: int, dt: float, length: int, *, c
     Raises
     ------
     ValueError
-        Bad ``n``, ``dt`` or ``length``; or (``DelayDomainError``) tau not in D.
+        Bad ``n``, ``dt`` or ``length``.
     """
     if int(n) != n or n < 2:
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
@@ -243,10 +241,7 @@ def build_history_gains(prof: DelayProfile, n: int, dt: float, length: int, *, c
         raise ValueError(f"history length must be an integer >= 2, got {length!r}")
     n, length, dt = int(n), int(length), float(dt)
     c = paper_c() if c is None else c
-    f = paper_f() if f is None else f
-    if kernel is None:
-        kernel = solve_kernel(prof, int(kernel_n or n), c=c, f=f)
-    w_x = x_weights(kernel, n)
+    prof = kernel.profile
     N = kernel.n
     h_max = 0.25 / max(n, N) if max_width is None else float(max_width)
     q_star = prof.q_star
@@ -282,12 +277,13 @@ def build_history_gains(prof: DelayProfile, n: int, dt: float, length: int, *, c
     tq = prof.tau(q3)
     mq = np.minimum(tq, q3)
     owner, left, width = _inner_pieces(tq, mq, dt)
-    lag = (left[:, None] + width[:, None] * _GL_X[None, :]).ravel()
+    lag = (left[:, None] + width[:, None] * GL2_NODES[None, :]).ravel()
     own = np.repeat(owner, 2)
     Q = q3[own]
     P = np.clip(tq[own] - lag, 0.0, Q)
-    wt = np.repeat(0.5 * width, 2) * (wq3 * np.asarray(c(q3), dtype=float))[own] * interpolate_triangle(kernel.K, P, Q)
+    wt = np.repeat(0.5 * width, 2) * (wq3 * np.asarray(c(q3), dtype=float))[own] * kernel(P, Q)
     spread(lag, wt)
 
-    return HistoryGains(w_x=w_x, w_h=w_h, dt=dt, domain=prof.domain, q_star=q_star, kernel=kernel,
+    # the x term: the grid law's w_x alone (no grid gains are built)
+    return HistoryGains(w_x=x_weights(kernel, n), w_h=w_h, dt=dt, domain=prof.domain, q_star=q_star, kernel=kernel,
                         nodes=int(q2.size + P.size), w_start=w_start)

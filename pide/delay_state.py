@@ -73,13 +73,10 @@ class OutletHistory:
         """Time covered, ``(H - 1) dt`` [time units]: lags up to this are readable."""
         return (self.length - 1) * self.dt
 
-    def validate(self, min_span: float = 0.0) -> "OutletHistory":
-        """Check shape, spacing, finiteness and span; raise ``ValueError`` naming what is wrong; return self.
+    def validate(self) -> "OutletHistory":
+        """Check shape, spacing and finiteness; raise ``ValueError`` naming what is wrong; return self.
 
-        Parameters
-        ----------
-        min_span : float
-            The longest lag a reader needs [time units] (``max tau``): the history must cover it.
+        Whether the history covers the lags a reader needs (its :attr:`span`) is the reader's check.
         """
         y = self.y
         if not isinstance(y, np.ndarray) or y.ndim not in (1, 2) or y.shape[-1] < 2:
@@ -92,9 +89,6 @@ class OutletHistory:
             raise ValueError(f"outlet history: y has {bad} non-finite value(s)")
         if self.t is not None and not np.isfinite(np.asarray(self.t, dtype=float)).all():
             raise ValueError(f"outlet history: its time t must be finite, got {self.t!r}")
-        if self.span + 1e-9 * self.dt < min_span:
-            raise ValueError(f"outlet history: {self.length} samples every {self.dt:g} cover {self.span:.6g}, "
-                             f"shorter than the longest delay {min_span:.6g}")
         return self
 
     def at_lags(self, lags: np.ndarray) -> np.ndarray:

@@ -47,6 +47,7 @@ import enum
 import numpy as np
 
 from pide.delay_state import DelayStateKind, OutletHistory, history_length
+from pide.quadrature import GL2_NODES
 from plant_sim import kernels
 from plant_sim.base import Observation, check_control, integral_matrix
 
@@ -60,9 +61,6 @@ class DelayedSource(str, enum.Enum):
 
     QUADRATURE = "quadrature"   #: composite Gauss against the history, the delayed time resolved to half a step
     HEUN = "heun"               #: the trapezoid of the two end points (the plant before issue 17, bit for bit)
-
-
-_GL_X = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
 
 
 class _Lag:
@@ -274,7 +272,7 @@ class CharacteristicsPlant:
         first = np.concatenate([[0], np.cumsum(parts)[:-1]])
         local = np.arange(cell.size) - first[cell - 1]
         width = dt / parts[cell - 1]
-        theta = ((local[:, None] + _GL_X[None, :]) * width[:, None]).ravel()
+        theta = ((local[:, None] + GL2_NODES[None, :]) * width[:, None]).ravel()
         cell = np.repeat(cell, 2)
         sq = s[cell - 1] + theta
         self._d_cell = cell

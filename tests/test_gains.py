@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from controller.backends import make_backend
+from controller.backstepping import solve_kernel
 from controller.gains import build_gains
 from pide.delay import DelayProfile
 from pide.expr import Expression
@@ -25,7 +26,7 @@ def test_U_converges_with_second_order(tau):
     prof = DelayProfile.from_callable(t)
     Us = []
     for n in (10, 20, 40, 80):
-        g = build_gains(prof, n)
+        g = build_gains(solve_kernel(prof, n), n)
         Us.append(g.control(*smooth_state(n, t)))
     diffs = np.abs(np.diff(Us))
     assert observed_order(diffs).min() > 1.7, (tau, Us)
@@ -36,7 +37,7 @@ def test_gain_terms_by_hand_for_D1():
     """With u = 1 the u-terms reduce to -int c(q) dq + int c(q) int_0^q K(p,q) dp dq."""
     t = DelayProfile.from_callable(Expression("3 + 0*s"))
     n = 80
-    g = build_gains(t, n)
+    g = build_gains(solve_kernel(t, n), n)
     s = np.linspace(0, 1, n + 1)
     # x-term with x = 1: int K(0, q) dq
     assert g.w_x.sum() == pytest.approx(np.trapezoid(g.kernel.K[0], s), rel=1e-12)

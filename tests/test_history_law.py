@@ -53,9 +53,9 @@ def test_history_law_and_grid_law_agree_as_both_are_refined(tau):
     for n, dt in [(10, 0.02), (20, 0.01), (40, 0.005), (80, 0.0025)]:
         s = np.linspace(0.0, 1.0, n + 1)
         H = history_length(prof.tau_max, dt)
-        U_hist = build_history_gains(prof, n, dt, H).control(smooth_x(n), samples(y_smooth, dt, H))
+        U_hist = build_history_gains(solve_kernel(prof, n), n, dt, H).control(smooth_x(n), samples(y_smooth, dt, H))
         u = y_smooth(-prof.tau(s)[:, None] * (1.0 - s[None, :]))
-        U_grid = build_gains(prof, n).control(smooth_x(n), u)
+        U_grid = build_gains(solve_kernel(prof, n), n).control(smooth_x(n), u)
         diffs.append(abs(U_hist - U_grid))
     assert observed_order(diffs).min() > 1.7, (tau, diffs)
     assert diffs[-1] < 2e-3 * max(1.0, abs(U_grid)), diffs
@@ -75,7 +75,7 @@ def test_closed_form_in_D1_with_f_zero(tau):
         errs = []
         for dt in (0.02, 0.01, 0.005, 0.0025):
             H = history_length(prof.tau_max, dt)
-            g = build_history_gains(prof, 20, dt, H, c=c, f=f)
+            g = build_history_gains(solve_kernel(prof, 20, c=c, f=f), 20, dt, H, c=c)
             assert np.abs(g.kernel.K).max() == 0.0
             errs.append(abs(g.control(np.zeros(21), samples(yfun, dt, H)) - ref))
         if exact:
@@ -117,7 +117,7 @@ def test_closed_form_kernel_in_D2(tau0, min_order):
     errs = []
     for n, dt in [(20, 0.01), (40, 0.005), (80, 0.0025), (160, 0.00125)]:
         H = history_length(prof.tau_max, dt)
-        g = build_history_gains(prof, n, dt, H, c=c, f=f)
+        g = build_history_gains(solve_kernel(prof, n, c=c, f=f), n, dt, H, c=c)
         errs.append(abs(g.control(xf(np.linspace(0, 1, n + 1)), samples(yf, dt, H)) - ref))
     assert observed_order(errs).mean() > min_order, errs
     assert errs[-1] < 1e-4 * abs(ref), errs
@@ -136,8 +136,8 @@ def test_quadrature_is_finer_than_the_history(tau, dt):
     for spacing in (dt, dt / 2):
         H = history_length(prof.tau_max, spacing)
         y = samples(yfun, spacing, H)
-        U[spacing, "default"] = build_history_gains(prof, 20, spacing, H, kernel=kernel).w_h @ y
-        U[spacing, "fine"] = build_history_gains(prof, 20, spacing, H, kernel=kernel, lag_step=0.05,
+        U[spacing, "default"] = build_history_gains(kernel, 20, spacing, H).w_h @ y
+        U[spacing, "fine"] = build_history_gains(kernel, 20, spacing, H, lag_step=0.05,
                                                  max_width=0.002).w_h @ y
     history_change = abs(U[dt, "fine"] - U[dt / 2, "fine"])
     for spacing in (dt, dt / 2):
@@ -148,8 +148,8 @@ def hat_weight(prof, kernel, dt, j, nq=1500, npp=121):
     """The law applied to one sample's hat function in time (lag j dt, half-width dt), by brute force: composite
     Gauss in q on nq uniform intervals, the trapezoid rule on npp points over the hat's support in p, with the
     same interpolated kernel; the single integral by the trapezoid rule on 2e5 points."""
-    from controller.history_gains import _GL_X
     from pide.problem import paper_c
+    from pide.quadrature import GL2_NODES as _GL_X
 
     c = paper_c()
     b = np.linspace(0.0, 1.0, nq + 1)
@@ -180,7 +180,7 @@ def test_each_weight_is_the_law_on_one_samples_hat(tau, lags):
     kernel = solve_kernel(prof, 20)
     dt = 0.01
     H = history_length(prof.tau_max, dt)
-    g = build_history_gains(prof, 20, dt, H, kernel=kernel)
+    g = build_history_gains(kernel, 20, dt, H)
     for j in lags:
         ref = hat_weight(prof, kernel, dt, j)
         assert abs(ref) > 0.03
@@ -195,7 +195,7 @@ def test_start_of_the_run_reads_zero_before_t0():
     c, f = Expression(f"{a}*(1-s)"), Expression("0*s*q", ("s", "q"))
     prof = DelayProfile.from_callable(Expression("3 + 0*s"))
     H = history_length(prof.tau_max, dt)
-    g = build_history_gains(prof, 20, dt, H, c=c, f=f)
+    g = build_history_gains(solve_kernel(prof, 20, c=c, f=f), 20, dt, H, c=c)
     y = np.zeros(H)
     y[H - 1 - m:] = 1.0
     t = m * dt
@@ -429,7 +429,7 @@ def test_grid_path_is_unchanged():
     sc = load_scenario("paper-d1")
     plant = make_plant(sc)
     b = make_backend("exact", n=sc.n)
-    g = build_gains(DelayProfile.from_samples(sc.tau_samples()), sc.n)
+    g = build_gains(solve_kernel(DelayProfile.from_samples(sc.tau_samples()), sc.n), sc.n)
     for _ in range(20):
         o = plant.observe()
         U = b.control(o.tau, o.x, o.u)

@@ -257,6 +257,7 @@ def generate_gains(out, d1: int, d2: int, seed: int = 0, n: int = 20, noisy_frac
     """
     from tqdm import tqdm
 
+    from controller.backstepping import solve_kernel
     from controller.delay_rules import admissible_tau, sanitize_tau
     from controller.gains import build_gains
     from pide.delay import DelayProfile
@@ -296,7 +297,7 @@ def generate_gains(out, d1: int, d2: int, seed: int = 0, n: int = 20, noisy_frac
             _, tau_text, _ = draw_pair(seed, cls, k)
             tau = tau_exact = np.asarray(Expression(tau_text, ("s",), "tau")(s), dtype=float)
             sp = split[(cls, k)]
-        g = build_gains(DelayProfile.from_samples(tau_exact), n, c=c, f=f)
+        g = build_gains(solve_kernel(DelayProfile.from_samples(tau_exact), n, c=c, f=f), n, c=c)
         rows[sp].append((gi, tau, g.w_x, g.W_u, 1 if g.domain == "D1" else 2, noisy))
         gi += 1
     shards = []

@@ -81,6 +81,7 @@ def kernel_envelope(data: dict, n: int, noise_sigma: float = 0.0, d2_rows: int =
     paper's D1 family (``d1_draws`` draws), where the predicted kernel is ``K1`` by construction. The gain bounds
     are those of the exact gains of these delays.
     """
+    from controller.backstepping import solve_kernel
     from controller.delay_rules import admissible_tau
     from controller.gains import build_gains
     from controller.learned import Envelope
@@ -95,7 +96,7 @@ def kernel_envelope(data: dict, n: int, noise_sigma: float = 0.0, d2_rows: int =
     taus += [np.asarray(Expression(random_tau_d1(rng).text)(s), dtype=float) for _ in range(d1_draws)]
     taus_all = np.stack(taus)
     # a filtered noisy measurement may fail the exact law's spline check: its gains are those of what the law uses
-    gains = [build_gains(DelayProfile.from_samples(admissible_tau(t)[0]), n) for t in taus_all]
+    gains = [build_gains(solve_kernel(DelayProfile.from_samples(admissible_tau(t)[0]), n), n) for t in taus_all]
     env = Envelope.of_delays(np.concatenate([data["tau_in"][tr], taus_all[len(taus) - d1_draws:]]),
                              np.stack([g.w_x for g in gains]), np.stack([g.W_u for g in gains]),
                              noise_sigma=noise_sigma)

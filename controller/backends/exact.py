@@ -12,13 +12,13 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import TypeVar, cast
+from typing import cast
 
 import numpy as np
 
 from controller.backends.base import BackendBase, BackendCapabilities, BackendTelemetry, check_batch, check_state
 from controller.backstepping import Kernel, solve_kernel
-from controller.delay_rules import admissible_tau, filter_tau
+from controller.delay_rules import filtered_profile
 from controller.gains import Gains, build_gains
 from controller.history_gains import HistoryGains, build_history_gains
 from pide.delay import DelayProfile
@@ -26,8 +26,6 @@ from pide.delay_state import OutletHistory
 
 #: the history weights' cache key: (tau's float64 bytes, spacing dt [time units], length H)
 HistoryKey = tuple[bytes, float, int]
-_K = TypeVar("_K")
-_V = TypeVar("_V")
 
 
 class ExactBackend(BackendBase):
@@ -80,15 +78,17 @@ class ExactBackend(BackendBase):
         self._slot: dict[bytes, int] = {}
         self._stacked = np.empty((0, self.n + 1 + (self.n + 1) ** 2))
 
-    def _remember(self, cache: OrderedDict[_K, _V], key: _K, value: _V) -> _V:
-        cache[key] = value
+    def _trim(self, cache: OrderedDict) -> None:
+        """Drop the least recently used entry of ``cache`` when it holds more than ``cache_size``."""
         if len(cache) > self.cache_size:
             cache.popitem(last=False)
-        return value
 
     def profile(self, tau: np.ndarray) -> DelayProfile:
         """The delay profile the law is built for from the measured samples ``tau`` (shape (n+1,)): the samples'
-        spline, after the delay filter when ``tau_noise > 0``.
+        spline, after the delay filter when ``tau_noise > 0`` (:func:`controller.delay_rules.filtered_profile`).
+
+        The one place where the backend turns samples into a :class:`~pide.delay.DelayProfile`; everything
+        below (:meth:`kernel`, the gains, the history weights) takes the profile or its kernel.
 
         Raises
         ------
@@ -96,13 +96,19 @@ class ExactBackend(BackendBase):
             If tau is not in D (the message names the condition and where).
         """
         if self.tau_noise > 0:
-            tau, _ = admissible_tau(filter_tau(tau, sigma=self.tau_noise))
+            return filtered_profile(tau, sigma=self.tau_noise)
         return DelayProfile.from_samples(tau)
 
     def kernel(self, prof: DelayProfile) -> Kernel:
         """The kernel of ``prof`` on the kernel grid (``kernel_n``, default ``n``): solved here; a learned backend
         predicts it instead (:mod:`controller.backends.kernel_deeponet`)."""
         return solve_kernel(prof, int(self.kernel_n or self.n), c=self.c, f=self.f)
+
+    def _kernel_of(self, tau: np.ndarray) -> Kernel:
+        """The one route from measured samples ``tau`` (shape (n+1,)) to a kernel: :meth:`profile`, then
+        :meth:`kernel`."""
+        prof = self.profile(tau)
+        return self.kernel(prof)
 
     def gains(self, tau: np.ndarray) -> Gains:
         """Gains for the delay samples ``tau`` (shape (n+1,)), from the cache or freshly built.
@@ -118,11 +124,13 @@ class ExactBackend(BackendBase):
             self._cache.move_to_end(key)
             return g
         t0 = time.perf_counter()
-        prof = self.profile(tau)
-        g = build_gains(prof, self.n, c=self.c, f=self.f, kernel=self.kernel(prof))
+        kernel = self._kernel_of(tau)
+        g = build_gains(kernel, self.n, c=self.c)
         self.last_solve_s = time.perf_counter() - t0
         self.solves += 1
-        return self._remember(self._cache, key, g)
+        self._cache[key] = g
+        self._trim(self._cache)
+        return g
 
     def history_gains(self, tau: np.ndarray, dt: float, length: int) -> HistoryGains:
         """History weights for the delay samples ``tau`` (shape (n+1,)) and a history of ``length`` samples
@@ -144,11 +152,13 @@ class ExactBackend(BackendBase):
     def _build_history_gains(self, tau, tau_key: bytes, key: HistoryKey, dt: float, length: int) -> HistoryGains:
         t0 = time.perf_counter()
         grid = self._cache.get(tau_key)
-        kernel = grid.kernel if grid is not None else self.kernel(self.profile(tau))
-        g = build_history_gains(kernel.profile, self.n, dt, length, c=self.c, f=self.f, kernel=kernel)
+        kernel = self._kernel_of(tau) if grid is None else grid.kernel
+        g = build_history_gains(kernel, self.n, dt, length, c=self.c)
         self.last_solve_s = time.perf_counter() - t0
         self.solves += 1
-        return self._remember(self._history_cache, key, g)
+        self._history_cache[key] = g
+        self._trim(self._history_cache)
+        return g
 
     def _check_history(self, tau, x, history: OutletHistory) -> tuple[np.ndarray, np.ndarray]:
         """``tau`` and ``x`` checked as :func:`check_state` does, the history against the longest delay.
@@ -157,7 +167,11 @@ class ExactBackend(BackendBase):
         a delay near the span the plant publishes): the history is then not refused for it, and lags beyond the
         span read the oldest sample (:func:`controller.history_gains.build_history_gains`)."""
         tau, x, _ = check_state(self.n, tau, x, self._no_grid)
-        history.validate(min_span=0.0 if self.tau_noise > 0 else float(tau.max()))
+        history.validate()
+        longest = float(tau.max())
+        if self.tau_noise == 0 and history.span + 1e-9 * history.dt < longest:
+            raise ValueError(f"outlet history: {history.length} samples every {history.dt:g} cover "
+                             f"{history.span:.6g}, shorter than the longest delay {longest:.6g}")
         if history.y.ndim != 1:
             raise ValueError(f"outlet history: expected y of shape (H,) for one state, got {history.y.shape}")
         return tau, x
