@@ -245,25 +245,23 @@ class ExactBackend(BackendBase):
             return np.array([self._history_control(tau[b], x[b], OutletHistory(y[b], u.dt, t=ts[b]))
                              for b in range(tau.shape[0])])
         tau, x, u = check_batch(self.n, tau, x, u)
-        rows = self._rows(tau)
-        B = tau.shape[0]
-        if rows is None:     # more distinct delays in one batch than the stack holds: one by one
-            return np.array([self.gains(tau[b]).control(x[b], u[b]) for b in range(B)])
-        # one gather of the stacked gains and one row-wise sum of products for the whole batch, summed exactly as
-        # Gains.control sums one state (bit for bit the same U per row)
-        xu = np.concatenate((x, u.reshape(B, -1)), axis=1)
-        return (self._stacked[rows] * xu).sum(axis=1)
+        xu = np.concatenate((x, u.reshape(tau.shape[0], -1)), axis=1)
+        # one row-wise sum of products for the whole batch, summed exactly as Gains.control sums one state (bit for
+        # bit the same U per row)
+        return (self._batch_weights(tau) * xu).sum(axis=1)
 
-    def _rows(self, tau: np.ndarray) -> np.ndarray | None:
-        """The stack rows of the delays ``tau`` (B, n+1), building and stacking the gains of new ones.
+    def _batch_weights(self, tau: np.ndarray) -> np.ndarray:
+        """The weights ``w_xu`` of the delays ``tau`` (B, n+1), shape (B, n+1 + (n+1)^2): one gather of the stacked
+        gains, the gains of new delays built and stacked first.
 
-        None when the batch has more distinct delays than the stack may hold (``cache_size``).
+        A batch with more distinct delays than the stack may hold (``cache_size``) takes each row's gains from
+        :meth:`gains` instead, one by one.
         """
         keys_ = [row.tobytes() for row in tau]
         new = {k for k in keys_ if k not in self._slot}
         if new:
             if len(set(keys_)) > self.cache_size:
-                return None
+                return np.stack([self.gains(row).w_xu for row in tau])
             if len(self._slot) + len(new) > self.cache_size:
                 self._slot.clear()          # start the stack afresh (never in the middle of a batch)
                 new = set(keys_)
@@ -273,7 +271,7 @@ class ExactBackend(BackendBase):
             if i is None:
                 i = self._stack(key, self.gains(tau[b]))
             rows[b] = i
-        return rows
+        return self._stacked[rows]
 
     def _stack(self, key: bytes, g: Gains) -> int:
         """Put ``g`` into the next row of the stack (grown by doubling up to ``cache_size`` rows)."""
