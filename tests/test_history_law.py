@@ -149,11 +149,11 @@ def hat_weight(prof, kernel, dt, j, nq=1500, npp=121):
     Gauss in q on nq uniform intervals, the trapezoid rule on npp points over the hat's support in p, with the
     same interpolated kernel; the single integral by the trapezoid rule on 2e5 points."""
     from pide.problem import paper_c
-    from pide.quadrature import GL2_NODES as _GL_X
+    from pide.quadrature import GL2_NODES
 
     c = paper_c()
     b = np.linspace(0.0, 1.0, nq + 1)
-    q = (b[:-1, None] + np.diff(b)[:, None] * _GL_X[None, :]).ravel()
+    q = (b[:-1, None] + np.diff(b)[:, None] * GL2_NODES[None, :]).ravel()
     wq = np.repeat(np.diff(b) / 2, 2)
     tq = prof.tau(q)
     m = np.minimum(tq, q)
