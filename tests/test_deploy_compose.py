@@ -101,6 +101,7 @@ def _replica_tokens(session, group: str) -> set[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_deploy_commands_serve_runs_across_two_routers_and_a_replica_takes_over(tmp_path):
     plants, controllers = compose_services(PLANTS), compose_services(CONTROLLERS)
     assert set(plants) == {"router", "fleet", "recorder", "plant"}

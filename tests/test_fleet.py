@@ -54,6 +54,7 @@ def _check_every_control_is_its_own_plants_exact_law(watch, fleet):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_one_controller_serves_a_fleet_through_a_run_pattern(tmp_path):
     p_fleet, p_ctl = ports(2)
     ctl = spawn(["controller", "--runs", "fleet/*", "--exit-on-end", "--listen", ep(p_ctl)], tmp_path / "ctl.log")
@@ -81,6 +82,7 @@ def test_one_controller_serves_a_fleet_through_a_run_pattern(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_two_replicas_share_the_runs_and_one_takes_over_when_the_other_dies(tmp_path):
     p_fleet, p_a, p_b = ports(3)
     common = ["controller", "--runs", "fleet/*", "--exit-on-end"]

@@ -18,6 +18,7 @@ STEPS = 1000
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_an_overloaded_fleet_sheds_counts_and_says_overloaded(tmp_path):
     p_fleet, p_ctl = ports(2)
     ctl = spawn(["controller", "--runs", "ovl/*", "--exit-on-end", "--listen", ep(p_ctl)], tmp_path / "ctl.log")

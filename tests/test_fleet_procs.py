@@ -29,6 +29,7 @@ def test_a_child_connects_to_what_its_parent_listens_on():
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_fleet_over_two_processes_is_served_and_summed(tmp_path):
     p_fleet, p_ctl = ports(2)
     ctl = spawn(["controller", "--runs", "fp/*", "--exit-on-end", "--listen", ep(p_ctl)], tmp_path / "ctl.log")

@@ -37,6 +37,7 @@ def _check_run(r: dict, K: int) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_plain_three_hosts_survive_a_replica_kill_and_a_cut_link(tmp_path):
     seconds, kill_at, cut_at, cut_s = 7.0, 1.0, 2.0, 2.0
     with topology.Topology() as net:
@@ -60,6 +61,7 @@ def test_plain_three_hosts_survive_a_replica_kill_and_a_cut_link(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_secure_three_hosts_run_over_tls_through_the_relays(tmp_path):
     seconds = 2.5
     with topology.Topology() as net:

@@ -75,6 +75,7 @@ def _round_trips(port: int, n: int) -> list[float]:
     return out
 
 
+@pytest.mark.realtime
 def test_relay_adds_the_delay_both_ways_and_keeps_the_bytes_whole_and_in_order():
     srv = _echo_server()
     stop, ready = threading.Event(), threading.Event()

@@ -82,6 +82,7 @@ def test_three_terminals_by_hand_then_a_replay_of_the_recording(tmp_path, local)
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_fleet_and_one_controller_for_all_its_runs(tmp_path, local):
     out = run_recipe("fleet", tmp_path, local)
     assert [c for c, _ in out] == [0, 0], "\n".join(o for _, o in out)

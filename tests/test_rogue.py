@@ -116,6 +116,7 @@ def _consumer_accepts_everything_in(path, run: str) -> dict:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_run_under_a_rogue_peer_ends_ok_equal_to_the_in_process_loop(tmp_path):
     run = "rogue-a"
     p_rec, p_ctl, p_plant, p_rogue = ports(4)
@@ -141,7 +142,7 @@ def test_a_run_under_a_rogue_peer_ends_ok_equal_to_the_in_process_loop(tmp_path)
             for key, payload in cases:
                 pubs[key].put(payload)
                 sent[0] += 1
-            time.sleep(0.005)
+            time.sleep(0.02)     # ~1150 crafted messages/s: every case dozens of times over the run
 
     try:
         wait_until(lambda: "mode=lockstep" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")

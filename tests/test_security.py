@@ -325,6 +325,7 @@ def test_pide_up_secure_runs_the_whole_system_and_equals_simulate(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_bench_latency_secure_measures_both_in_one_invocation():
     count = 30
     r = pide("bench", "latency", "--n", "8", "--count", str(count), "--secure", "--json", timeout=240)

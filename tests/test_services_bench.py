@@ -10,6 +10,7 @@ import pytest
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_bench_latency_reports_loop_raw_and_ratio():
     count = 150
     r = subprocess.run([sys.executable, "-m", "pide_cli", "bench", "latency", "--n", "8", "--count", str(count),

@@ -33,6 +33,7 @@ def _pide(*argv: str, timeout: float = 120.0, env: dict | None = None, cwd: Path
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_fleet_counts_its_fallbacks_in_the_summary_and_keeps_the_events_on_the_bus():
     """10 plants nobody serves: each falls back to U = 0 once. Not one line each on stderr, but a count in the
     JSON summary, and every event still on pide/lq/p<i>/event/plant."""

@@ -53,6 +53,7 @@ def test_a_miss_budget_outside_0_to_100_is_refused_in_one_line(bad):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_realtime_plant_nobody_answers_ends_late_with_the_count_and_exit_1():
     (port,) = ports(1)
     base = ["plant", "--mode", "realtime", "--rate", "200", "--T", "0.5", "--wait-for", "", "--json",
@@ -71,6 +72,7 @@ def test_a_realtime_plant_nobody_answers_ends_late_with_the_count_and_exit_1():
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_slow_controller_that_answers_every_other_state_makes_the_run_late():
     run = "late-half"
     p_plant, = ports(1)
@@ -149,6 +151,7 @@ def test_a_fleet_nobody_serves_ends_late_and_counts_its_late_runs():
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_pide_up_past_its_rate_ends_late_with_exit_1_and_the_count(tmp_path):
     """100 kHz (a 10 us period) is faster than any round trip between processes: every deadline is missed."""
     p = _pide("up", "--mode", "realtime", "--rate", "100000", "--T", "0.5", "--out", str(tmp_path), "--run", "lt",
