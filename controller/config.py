@@ -1,8 +1,8 @@
-"""What a controller node is told: its settings, checked once, the same from the command line and from code."""
+"""What a controller node is told: its settings, checked once, the same from the command line
+(:func:`pide_cli.controller.config_from_args`) and from code."""
 
 from __future__ import annotations
 
-import argparse
 import math
 from dataclasses import dataclass
 
@@ -96,12 +96,3 @@ class ControllerConfig:
         if self.cache_size < 1:
             raise ValueError(f"cache_size must be >= 1, got {self.cache_size}")
         return self
-
-    @classmethod
-    def from_args(cls, args: argparse.Namespace) -> "ControllerConfig":
-        """The validated settings of ``pide controller`` from its parsed options."""
-        return cls(runs=args.runs or args.run or "default", backend=args.backend, shadow=args.shadow,
-                   checkpoint=args.checkpoint, shadow_checkpoint=args.shadow_checkpoint, kernel_n=args.kernel_n,
-                   guard=args.guard, tau_noise=getattr(args, "tau_noise", None),
-                   meta_timeout_s=args.meta_timeout, replica=args.replica,
-                   group=args.replica_group, exit_on_end=args.exit_on_end, join=args.join).validate()

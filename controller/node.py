@@ -41,19 +41,15 @@ state), unless ``--join`` or replicas (``--replica NAME``): controllers of the s
 
 from __future__ import annotations
 
-import argparse
-import os
 import threading
 import time
 
 import zenoh
 
 from controller.backend_pool import BackendPool
-from controller.backends import available
-from controller.config import DEFAULT_META_TIMEOUT_S, ControllerConfig
+from controller.config import ControllerConfig
 from controller.intake import Intake
 from controller.mailbox import Mailbox
-from controller.options import add_guard_arg, add_tau_noise_arg
 from controller.responder import Responder
 from controller.runs import RunContext
 from controller.work import WorkItem
@@ -61,11 +57,9 @@ from services import keys, schema
 from services.budget import CpuBudget
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
 from services.latest import LatestSubscriber
-from services.node import NOBODY_HINT_S, Node, NodeResult, run_node
-from services.rt_knobs import add_rt_args
-from services.session import add_session_args
+from services.node import NOBODY_HINT_S, Node, NodeResult
 
-__all__ = ["ControllerNode", "configure", "run"]
+__all__ = ["ControllerNode", "ROLE"]
 
 #: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
 ROLE = Role.CONTROLLER
@@ -361,45 +355,3 @@ def _steps_by_law(contexts, name: str) -> dict[str, int]:
         for law, k in b.telemetry().steps_by_law.items():
             out[law] = out.get(law, 0) + k
     return out
-
-
-# ---------------------------------------------------------------------- command
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the controller's options."""
-    parser.add_argument("--backend", default="exact",
-                        help=f"backend applied: {', '.join(available())} (default: %(default)s)")
-    parser.add_argument("--shadow", default=os.environ.get("PIDE_SHADOW") or None,
-                        help="second backend computed on the same input, published on pide/<run>/shadow/<name> "
-                             "and never applied (env PIDE_SHADOW; default: none)")
-    parser.add_argument("--checkpoint", help="checkpoint of a learned --backend (default: the shipped one)")
-    parser.add_argument("--shadow-checkpoint", help="checkpoint of a learned --shadow (default: the shipped one)")
-    parser.add_argument("--kernel-n", type=int,
-                        help="exact backend: grid on which the kernel is solved (default: the run's n)")
-    add_guard_arg(parser)
-    add_tau_noise_arg(parser)
-    g = parser.add_mutually_exclusive_group()
-    g.add_argument("--run", default=None, help="run id to serve: key prefix pide/<run>/ (default: default)")
-    g.add_argument("--runs", default=None, metavar="PATTERN",
-                   help="serve every run matching PATTERN, with Zenoh wildcards: 'fleet/*' (default: one run)")
-    parser.add_argument("--replica", default=None, metavar="NAME",
-                        help="share the runs with other controllers of the same --replica-group by rendezvous "
-                             "hashing (default: serve every run alone)")
-    parser.add_argument("--replica-group", default="default", help="replica group (default: %(default)s)")
-    parser.add_argument("--join", action="store_true",
-                        help="serve the run even if another controller already does (default: refuse)")
-    parser.add_argument("--exit-on-end", action="store_true",
-                        help="exit when the run ends (the plant's end summary, or its liveliness token gone); "
-                             "with --runs, when every run seen has ended (default: serve until stopped)")
-    parser.add_argument("--meta-timeout", type=float, default=DEFAULT_META_TIMEOUT_S,
-                        help="seconds a run metadata query may take (default: %(default)s)")
-    add_session_args(parser)
-    add_rt_args(parser)
-
-
-def _make(session, args, config: ControllerConfig, bus) -> ControllerNode:
-    return ControllerNode(session, config, bus=bus)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Entry point of ``pide controller``."""
-    return run_node(NodeName.CONTROLLER, args, ControllerConfig.from_args, _make, role=ROLE)

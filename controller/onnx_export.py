@@ -1,6 +1,6 @@
 """Export a ``deeponet`` or ``fno`` checkpoint to ONNX, for the backends' ONNX Runtime path.
 
-    python -m controller.onnx_export controller/checkpoints/deeponet.safetensors   # writes deeponet.onnx beside it
+    python -m pide_cli.onnx_export controller/checkpoints/deeponet.safetensors   # writes deeponet.onnx beside it
 
 The graph is the checkpoint's network — the DeepONet in its folded form
 (:meth:`controller.nets.DeepONet.folded`), the FNO as it is — with input ``inp`` of shape
@@ -16,9 +16,7 @@ Needs torch and the ``onnx`` package (extras ``train`` and ``export``); running 
 
 from __future__ import annotations
 
-import argparse
 import io
-import sys
 import warnings
 from pathlib import Path
 
@@ -27,7 +25,7 @@ from controller.input_layout import INPUT_NAME, OUTPUT_NAME, input_shape
 from pide.errors import InputError
 from pide.paths import create_exclusive
 
-__all__ = ["export", "main"]
+__all__ = ["export"]
 
 
 def export(checkpoint, out=None, overwrite: bool = False) -> Path:
@@ -89,26 +87,3 @@ def export(checkpoint, out=None, overwrite: bool = False) -> Path:
     with create_exclusive(out, overwrite=overwrite, what="ONNX export") as fh:
         fh.write(body + file_hash_trailer(body))
     return out
-
-
-def main(argv=None) -> int:
-    """``python -m controller.onnx_export CHECKPOINT [--out FILE]``; exit status 0, or 2 with one line on stderr."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("checkpoint", help="a deeponet or fno checkpoint (.safetensors)")
-    ap.add_argument("--out", help="output .onnx (default: beside the checkpoint)")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing output (default: refuse it)")
-    args = ap.parse_args(argv)
-    try:
-        path = export(args.checkpoint, args.out, overwrite=args.overwrite)
-    except ImportError as exc:
-        print(f"onnx_export: {exc}; install the extras: pip install -e '.[train,export]'", file=sys.stderr)
-        return 2
-    except ValueError as exc:
-        print(f"onnx_export: {exc}", file=sys.stderr)
-        return 2
-    print(path)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -10,8 +10,7 @@ from controller.backends import GUARDS, LEARNED, REGISTRY, available
 from pide.errors import InputError
 from services import keys
 
-__all__ = ["backend_options", "accepted_options", "check_backend_flags", "add_guard_arg", "add_tau_noise_arg",
-           "TAU_NOISE_MAX"]
+__all__ = ["backend_options", "accepted_options", "check_backend_flags", "TAU_NOISE_MAX"]
 
 #: largest ``--tau-noise`` accepted [time units]
 TAU_NOISE_MAX = 1.0
@@ -136,19 +135,3 @@ def accepted_options(backend: str) -> set[str]:
     fn = getattr(importlib.import_module(module), factory)
     params = inspect.signature(fn).parameters.values()
     return {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
-
-
-def add_guard_arg(parser) -> None:
-    """``--guard LAW``: the runtime-assurance guard around a learned backend (same flag in every command)."""
-    parser.add_argument("--guard", choices=GUARDS, default=None,
-                        help="run a learned backend under the runtime-assurance guard: its U while the monitors hold "
-                             "(training envelope, bound and jump of U, decay of the state), this law when one fails, "
-                             "back with hysteresis (default: no guard)")
-
-
-def add_tau_noise_arg(parser) -> None:
-    """``--tau-noise SIGMA``: the delay filter for noisy delay samples (same flag in every command)."""
-    parser.add_argument("--tau-noise", type=float, default=None, metavar="SIGMA",
-                        help="standard deviation of the noise of the measured delay samples, s: exact, deeponet and "
-                             "deeponet-noisy then smooth them (a spline whose residual matches SIGMA) and project them "
-                             "onto the delay class before building the law (default: none; deeponet-noisy: 0.05)")

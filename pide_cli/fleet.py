@@ -22,12 +22,12 @@ import sys
 
 from pide.errors import InputError
 from pide_cli.local import NODE_COMMAND
+from pide_cli.node_command import run_node_command
+from pide_cli.session_args import add_session_args
 from plant_sim.fleet import FleetNode, fleet_scenarios
 from plant_sim.settings import DEFAULT_HOLD_S, DEFAULT_MISS_BUDGET_PCT, DEFAULT_WAIT_TIMEOUT_S
 from services import keys
 from services.enums import Role
-from services.node import run_node
-from services.session import add_session_args
 
 __all__ = ["configure", "run"]
 
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         argv = sys.argv[sys.argv.index("fleet") + 1:] if "fleet" in sys.argv else []
         children = [subprocess.Popen([*NODE_COMMAND, "fleet", *child_argv(argv, j)]) for j in range(1, args.procs)]
     try:
-        rc = run_node("fleet", args, _prepare, _make, role=ROLE)
+        rc = run_node_command("fleet", args, _prepare, _make, role=ROLE)
     finally:
         for c in children:
             try:

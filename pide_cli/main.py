@@ -1,7 +1,8 @@
 """The ``pide`` console script.
 
-Each sub-command lives in the module that owns it; this file only maps names to
-modules so that ``pide simulate`` never pays for importing torch or zenoh.
+Each sub-command's command line lives in its own module of this package (the core packages hold no
+argparse); this file only maps names to modules so that ``pide simulate`` never pays for importing
+torch or zenoh.
 A command module provides ``configure(parser)`` and ``run(args) -> int``.
 """
 
@@ -15,25 +16,26 @@ import os
 import sys
 import typing
 
-from pide.errors import PideError, error_line, input_options
+from pide.errors import PideError
+from pide_cli.error_lines import error_line, input_options
 from pide_cli.local import THREAD_VARS
 
 #: sub-command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("pide_cli.simulate", "run the closed loop in one process (no middleware)"),
     "plant": ("pide_cli.plant", "plant simulator node: publishes x and u on Zenoh"),
-    "controller": ("controller.node", "controller node: answers each state with U(t)"),
-    "recorder": ("recorder.node", "recorder node: logs every pide/** message to MCAP"),
+    "controller": ("pide_cli.controller", "controller node: answers each state with U(t)"),
+    "recorder": ("pide_cli.recorder", "recorder node: logs every pide/** message to MCAP"),
     "fleet": ("pide_cli.fleet", "N plants in one process, each its own realtime run, for one controller --runs"),
     "router": ("pide_cli.router", "a Zenoh router (for a mesh of routers between hosts)"),
     "up": ("pide_cli.up", "start plant, controller and recorder locally and summarise the run"),
-    "replay": ("recorder.replay", "replay an MCAP run onto the bus or offline through a backend"),
-    "report": ("recorder.report", "latency, state and control report of an MCAP run"),
+    "replay": ("pide_cli.replay", "replay an MCAP run onto the bus or offline through a backend"),
+    "report": ("pide_cli.report", "latency, state and control report of an MCAP run"),
     "bench": ("pide_cli.bench", "latency benchmarks"),
     "certs": ("pide_cli.certs", "make a CA and per-role certificates for secure mode (--tls DIR)"),
-    "dataset": ("training.dataset", "generate closed-loop training data under the exact law"),
-    "train": ("training.train", "train a learned backend"),
-    "evaluate": ("training.evaluate", "accuracy and closed-loop evaluation of a learned backend"),
+    "dataset": ("pide_cli.dataset", "generate closed-loop training data under the exact law"),
+    "train": ("pide_cli.train", "train a learned backend"),
+    "evaluate": ("pide_cli.evaluate", "accuracy and closed-loop evaluation of a learned backend"),
 }
 
 
@@ -194,7 +196,7 @@ def missing_module_line(module: str) -> str:
 
 def _one_line(exc: BaseException, args: argparse.Namespace | None = None) -> str:
     """The message of an exception on one line (an OSError as "<path>: <what>"; text that is not UTF-8 names
-    the input options, :func:`services.node.error_line`)."""
+    the input options, :func:`pide_cli.error_lines.error_line`)."""
     if isinstance(exc, FileNotFoundError) and exc.filename:
         return f"{exc.filename}: no such file"
     if isinstance(exc, OSError) and exc.strerror:

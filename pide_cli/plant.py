@@ -9,7 +9,10 @@ from __future__ import annotations
 import argparse
 import math
 
+from pide_cli.node_command import run_node_command
+from pide_cli.rt_args import add_rt_args
 from pide_cli.scenario_args import add_scenario_args, scenario_from_args
+from pide_cli.session_args import add_session_args
 from plant_sim.node import ROLE, PlantNode
 from plant_sim.settings import (
     DEFAULT_HOLD_S,
@@ -22,9 +25,6 @@ from plant_sim.settings import (
 )
 from services import keys
 from services.enums import NodeName, RunMode
-from services.node import run_node
-from services.rt_knobs import add_rt_args
-from services.session import add_session_args
 
 __all__ = ["add_run_args", "settings_from_args", "configure", "run"]
 
@@ -93,4 +93,4 @@ def _make(session, args, prepared, bus) -> PlantNode:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``pide plant``."""
-    return run_node(NodeName.PLANT, args, _prepare, _make, role=ROLE, print_json=args.json)
+    return run_node_command(NodeName.PLANT, args, _prepare, _make, role=ROLE, print_json=args.json)

@@ -20,9 +20,10 @@ import threading
 import time
 
 from pide.errors import PideError
+from pide_cli.session_args import add_session_args, options_from_args
 from services.node import EXIT_FAILED, EXIT_OK, EXIT_USAGE, stop_on_signals
 from services.peer_watch import PeerWatch
-from services.session import add_session_args, open_node_session, options_from_args
+from services.session import open_node_session
 
 #: seconds the router keeps routing after the run is over, for messages still in flight to other clients
 DRAIN_S = 0.3

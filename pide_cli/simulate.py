@@ -12,13 +12,15 @@ import numpy as np
 
 from controller.backends import available, make_backend
 from controller.backstepping import solve_kernel
-from controller.options import add_guard_arg, add_tau_noise_arg, backend_options
+from controller.options import backend_options
 from pide.delay import DelayProfile
 from pide.delay_state import OutletHistory
-from pide.errors import InputError, PideError, error_line
+from pide.errors import InputError, PideError
 from pide.jsonable import dumps as json_dumps
 from pide.norms import divergence_bound, l2_norm
 from pide.paths import create_exclusive, output_file
+from pide_cli.backend_args import add_guard_arg, add_tau_noise_arg
+from pide_cli.error_lines import error_line
 from pide_cli.scenario_args import add_scenario_args, scenario_from_args
 from pide_cli.warnings import settle_warnings
 from plant_sim import make_plant

@@ -25,9 +25,11 @@ import time
 from pathlib import Path
 
 from controller.backends import available, make_backend
-from controller.options import add_guard_arg, backend_options, check_backend_flags
-from pide.errors import PideError, error_line
+from controller.options import backend_options, check_backend_flags
+from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
+from pide_cli.backend_args import add_guard_arg
+from pide_cli.error_lines import error_line
 from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
 from pide_cli.plant import add_run_args, settings_from_args
 from pide_cli.scenario_args import add_scenario_args, scenario_from_args

@@ -30,12 +30,12 @@ that published on the run sent no summary.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import queue
 import sys
 import threading
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from pide.errors import InputError, PideError, RecordingError
@@ -45,17 +45,18 @@ from recorder.intake import RefusedSamples, RunPeers, SampleQueue, check_sample
 from recorder.mcapfile import McapLog, RejectedChannel
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeName, NodeStatus, Reason, Role
-from services.node import Node, NodeResult, run_node
-from services.rt_knobs import add_rt_args
-from services.session import add_session_args
+from services.node import Node, NodeResult
 from services.summary_book import SummaryBook
 
-__all__ = ["Recorder", "RecorderSettings", "output_path", "configure", "run"]
+__all__ = ["Recorder", "RecorderSettings", "RecorderOptions", "PreparedRecording", "output_path", "prepare_recording",
+           "make_recorder", "ROLE"]
 
 #: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
 ROLE = Role.RECORDER
 
 STOP_GRACE_S = 1.0   # after a stop signal, wait this long at most for the live nodes' summaries
+#: the defaults of ``pide recorder``: chunk size [bytes], priority lowered by, the end grace and flush interval [s]
+DEFAULT_CHUNK_SIZE, DEFAULT_NICE, DEFAULT_END_GRACE_S, DEFAULT_FLUSH_INTERVAL_S = 512 * 1024, 10, 3.0, 1.0
 #: the nodes whose messages the recorder counts against their summaries
 _PRODUCERS = (NodeName.PLANT, NodeName.CONTROLLER)
 
@@ -83,8 +84,8 @@ class RecorderSettings:
         Stop after this long, 0: no limit [s].
     """
 
-    def __init__(self, exit_on_end: bool = False, end_grace_s: float = 3.0, flush_interval_s: float = 1.0,
-                 max_duration_s: float = 0.0):
+    def __init__(self, exit_on_end: bool = False, end_grace_s: float = DEFAULT_END_GRACE_S,
+                 flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S, max_duration_s: float = 0.0):
         self.exit_on_end = exit_on_end
         self.end_grace_s = end_grace_s
         self.flush_interval_s = flush_interval_s
@@ -112,7 +113,7 @@ class Recorder(Node):
         The Foxglove live view fed with every sample written (and whose derived channels are written here).
     """
 
-    def __init__(self, session, run: str, path: Path, chunk_size: int = 512 * 1024, *, log=None, clock=None,
+    def __init__(self, session, run: str, path: Path, chunk_size: int = DEFAULT_CHUNK_SIZE, *, log=None, clock=None,
                  settings: RecorderSettings | None = None, file=None, overwrite: bool = False, join: bool = False,
                  live=None, bus=None):
         super().__init__(session, NodeName.RECORDER, log=log, clock=clock, bus=bus)
@@ -429,48 +430,51 @@ def _shown_lost(c: dict) -> str:
     return f"{c['lost_total']}{events}"
 
 
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the recorder's options."""
-    parser.add_argument("--out", default="runs/",
-                        help="output directory (file <run>.mcap, or <run>-2.mcap, ... if that exists) or a .mcap "
-                             "path that must not exist (default: %(default)s)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --out FILE.mcap (default: refuse)")
-    parser.add_argument("--run", default="default", help="run id to record (default: %(default)s)")
-    parser.add_argument("--join", action="store_true",
-                        help="record the run even if another recorder already does (default: refuse)")
-    parser.add_argument("--exit-on-end", action="store_true",
-                        help="finish the file when the run ends (the plant's end plus the other nodes' summaries, "
-                             "or the plant gone) (default: record until stopped)")
-    parser.add_argument("--end-grace", type=float, default=3.0,
-                        help="seconds to wait after the plant's end for the other nodes' summaries "
-                             "(default: %(default)s)")
-    parser.add_argument("--flush-interval", type=float, default=1.0,
-                        help="close the current chunk at least this often [s]: bounds the loss on SIGKILL "
-                             "(default: %(default)s)")
-    parser.add_argument("--chunk-size", type=int, default=512 * 1024,
-                        help="uncompressed chunk size [bytes] (default: %(default)s)")
-    parser.add_argument("--max-duration", type=float, default=0.0,
-                        help="stop after this many seconds, 0: no limit (default: %(default)s)")
-    parser.add_argument("--nice", type=int, default=10,
-                        help="lower the recorder's CPU priority by this much (os.nice), so that on a small machine "
-                             "the plant-controller loop gets the CPU first; it queues and loses nothing, 0: off "
-                             "(default: %(default)s)")
-    parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
-                        help="serve the run live to Foxglove over WebSocket on PORT (8765 when given without a port; "
-                             "0: any free port), with derived channels, also written to the MCAP (docs/FOXGLOVE.md; "
-                             "default: off)")
-    parser.add_argument("--foxglove-host", default="127.0.0.1",
-                        help="address the live view binds (default: %(default)s)")
-    parser.add_argument("--foxglove-insecure-view", action="store_true",
-                        help="with --tls: serve the live view anyway, on loopback only, to clients without a "
-                             "certificate (the Foxglove WebSocket takes no token; default: --foxglove with --tls "
-                             "is refused)")
-    add_session_args(parser)
-    add_rt_args(parser)
+@dataclass
+class RecorderOptions:
+    """What ``pide recorder`` is told (:func:`pide_cli.recorder.options_from_args`), checked by
+    :func:`prepare_recording`.
+
+    Attributes
+    ----------
+    run : str
+        Run id to record.
+    out : str
+        Output directory (``<run>.mcap``, or ``<run>-2.mcap``, ... when that exists) or a ``.mcap`` path.
+    overwrite : bool
+        Replace an existing ``out`` file (only for a ``.mcap`` path).
+    join : bool
+        Record the run even if another recorder already does.
+    chunk_size : int
+        Uncompressed chunk size [bytes].
+    nice : int
+        Lower the process's CPU priority by this much (0: off).
+    foxglove_port : int or None
+        Serve the run live to Foxglove on this port (0: any free one; None: no live view).
+    foxglove_host : str
+        Address the live view binds.
+    foxglove_insecure_view : bool
+        In secure mode, serve the live view anyway (loopback only).
+    secure : bool
+        The session is in secure mode (``--tls``).
+    settings : RecorderSettings
+        How the recorder ends and flushes.
+    """
+
+    run: str = "default"
+    out: str = "runs/"
+    overwrite: bool = False
+    join: bool = False
+    chunk_size: int = DEFAULT_CHUNK_SIZE
+    nice: int = DEFAULT_NICE
+    foxglove_port: int | None = None
+    foxglove_host: str = "127.0.0.1"
+    foxglove_insecure_view: bool = False
+    secure: bool = False
+    settings: RecorderSettings = field(default_factory=RecorderSettings)
 
 
-class _Prepared:
+class PreparedRecording:
     """The recorder's output, created before the session opens (so a bad path costs no bus), and its settings."""
 
     def __init__(self, path: Path, file, settings: RecorderSettings):
@@ -486,58 +490,69 @@ class _Prepared:
             pass
 
 
-def _prepare(args) -> _Prepared:
-    keys.check_run(args.run)
-    if not args.flush_interval > 0 or args.chunk_size < 1024:
+def prepare_recording(opts: RecorderOptions) -> PreparedRecording:
+    """Check the options and create the output file (before the session opens: a bad path costs no bus).
+
+    Raises
+    ------
+    pide.errors.InputError
+        The option that is wrong, or an output that cannot be created.
+    """
+    keys.check_run(opts.run)
+    settings = opts.settings
+    if not settings.flush_interval_s > 0 or opts.chunk_size < 1024:
         raise InputError(f"--flush-interval must be > 0 s and --chunk-size >= 1024 bytes, "
-                         f"got {args.flush_interval} and {args.chunk_size}")
-    if args.end_grace < 0 or args.max_duration < 0:
-        raise InputError(f"--end-grace and --max-duration must be >= 0 s, got {args.end_grace} and "
-                         f"{args.max_duration}")
-    if args.foxglove is not None:
+                         f"got {settings.flush_interval_s} and {opts.chunk_size}")
+    if settings.end_grace_s < 0 or settings.max_duration_s < 0:
+        raise InputError(f"--end-grace and --max-duration must be >= 0 s, got {settings.end_grace_s} and "
+                         f"{settings.max_duration_s}")
+    if opts.foxglove_port is not None:
         from recorder.foxglove.live import check_sdk  # only this option needs the Foxglove SDK
 
         check_sdk()
-        if not 0 <= args.foxglove <= 65535:
-            raise InputError(f"--foxglove PORT must be in 0..65535, got {args.foxglove}")
+        if not 0 <= opts.foxglove_port <= 65535:
+            raise InputError(f"--foxglove PORT must be in 0..65535, got {opts.foxglove_port}")
         from recorder.foxglove.live import check_secure_view
 
-        warning = check_secure_view(bool(getattr(args, "tls", None)), args.foxglove_host,
-                                    bool(getattr(args, "foxglove_insecure_view", False)))
+        warning = check_secure_view(opts.secure, opts.foxglove_host, opts.foxglove_insecure_view)
         if warning:
             print(f"pide recorder: {warning}", file=sys.stderr)
-    elif getattr(args, "foxglove_insecure_view", False):
+    elif opts.foxglove_insecure_view:
         raise InputError("--foxglove-insecure-view needs --foxglove")
-    settings = RecorderSettings(args.exit_on_end, args.end_grace, args.flush_interval, args.max_duration)
-    target = output_path(args.out, args.run)
-    if Path(args.out).suffix == ".mcap":
-        return _Prepared(target, create_exclusive(target, overwrite=args.overwrite, what="recording",
-                                                  take_empty=True), settings)
-    if args.overwrite:
+    target = output_path(opts.out, opts.run)
+    if Path(opts.out).suffix == ".mcap":
+        return PreparedRecording(target, create_exclusive(target, overwrite=opts.overwrite, what="recording",
+                                                          take_empty=True), settings)
+    if opts.overwrite:
         raise InputError("--overwrite applies to an --out FILE.mcap; a directory gets a new file name instead")
-    directory = output_dir(args.out, "output directory")
+    directory = output_dir(opts.out, "output directory")
     path, fh = create_unique(directory, target.stem, ".mcap", what="recording")
-    return _Prepared(path, fh, settings)
+    return PreparedRecording(path, fh, settings)
 
 
-def _make(session, args, prepared: _Prepared, bus):
-    if args.nice > 0:
+def make_recorder(session, opts: RecorderOptions, prepared: PreparedRecording, bus=None) -> Recorder:
+    """The recorder of ``opts`` writing ``prepared``'s file, after lowering its priority and starting its live view.
+
+    ``prepared`` is discarded (its empty file removed) when the recorder cannot be made.
+    """
+    if opts.nice > 0:
         # before any thread starts (the live view's): on Linux a thread inherits the niceness it starts with
         try:
-            os.nice(args.nice)
+            os.nice(opts.nice)
         except OSError as exc:
-            print(f"pide recorder: could not lower the priority (--nice {args.nice}): {exc}", file=sys.stderr)
+            print(f"pide recorder: could not lower the priority (--nice {opts.nice}): {exc}", file=sys.stderr)
     live = None
     try:
-        if args.foxglove is not None:
+        if opts.foxglove_port is not None:
             from recorder.foxglove.live import LiveViewError, start_live_view
 
             try:
-                live = start_live_view(args.foxglove, args.foxglove_host, name=f"pide {args.run}", run=args.run)
+                live = start_live_view(opts.foxglove_port, opts.foxglove_host, name=f"pide {opts.run}",
+                                       run=opts.run)
             except LiveViewError as exc:
                 raise InputError(str(exc)) from None
-        rec = Recorder(session, args.run, prepared.path, args.chunk_size, settings=prepared.settings,
-                       file=prepared.file, join=args.join, live=live, bus=bus)
+        rec = Recorder(session, opts.run, prepared.path, opts.chunk_size, settings=prepared.settings,
+                       file=prepared.file, join=opts.join, live=live, bus=bus)
     except (PideError, ValueError, OSError):
         prepared.discard()
         if live is not None:
@@ -547,18 +562,3 @@ def _make(session, args, prepared: _Prepared, bus):
         rec.log.info(f"live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
                      f"layout docs/foxglove/pide-layout.json)")
     return rec
-
-
-def run(args: argparse.Namespace) -> int:
-    """Entry point of ``pide recorder``."""
-    prepared: list[_Prepared] = []
-
-    def prepare(a):
-        p = _prepare(a)
-        prepared.append(p)
-        return p
-
-    code = run_node(NodeName.RECORDER, args, prepare, _make, role=ROLE)
-    if code == 2 and prepared:
-        prepared[0].discard()    # the session did not open: leave no empty file behind
-    return code

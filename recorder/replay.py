@@ -25,51 +25,30 @@ nothing readable is an error (exit status 2).
 
 from __future__ import annotations
 
-import argparse
 import math
 import queue
 import sys
 import threading
 import time
 
-from controller.backends import available, make_backend
+from controller.backends import make_backend
 from controller.options import backend_options
 from pide.errors import InputError, PideError
 from pide.jsonable import dumps as json_dumps
 from recorder.compare import control_difference
-from recorder.mcapfile import read_run
+from recorder.mcapfile import RunLog, read_run
 from services import keys, runtime, schema
 from services.enums import LogLevel, NodeName, NodeStatus, Role, RunMode
-from services.node import Node, NodeResult, run_node
-from services.session import add_session_args
+from services.node import Node, NodeResult
 
-__all__ = ["ReplayNode", "offline", "configure", "run"]
+__all__ = ["ReplayNode", "offline", "prepare_replay", "replay_offline", "ROLE", "DEFAULT_WAIT_TIMEOUT_S",
+           "DEFAULT_ANSWER_TIMEOUT_S"]
 
 #: the certificate role of this command in secure mode (``--tls``) unless ``--tls-role`` says otherwise
 ROLE = Role.PLANT
 
 DEFAULT_WAIT_TIMEOUT_S = 30.0
 DEFAULT_ANSWER_TIMEOUT_S = 2.0
-
-
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the options of ``pide replay``."""
-    parser.add_argument("mcap", help="recorded run (.mcap)")
-    parser.add_argument("--offline", action="store_true", help="evaluate --backend on the states, no middleware")
-    parser.add_argument("--backend", default="exact",
-                        help=f"offline: backend to evaluate: {', '.join(available())} (default: %(default)s)")
-    parser.add_argument("--checkpoint", help="offline: checkpoint of a learned backend (default: the shipped one)")
-    parser.add_argument("--rate", default="original",
-                        help="bus: 'original' timing, 'max', or a rate in Hz (default: %(default)s)")
-    parser.add_argument("--run", default=None, help="bus: run id of the replay (default: <original>-replay)")
-    parser.add_argument("--wait-for", default="controller",
-                        help="bus: nodes to wait for before publishing, '' for none (default: %(default)s)")
-    parser.add_argument("--wait-timeout", type=float, default=DEFAULT_WAIT_TIMEOUT_S,
-                        help="bus: seconds to wait for the --wait-for nodes (default: %(default)s)")
-    parser.add_argument("--answer-timeout", type=float, default=DEFAULT_ANSWER_TIMEOUT_S,
-                        help="bus: seconds to wait for the last answers after the last state (default: %(default)s)")
-    parser.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
-    add_session_args(parser)
 
 
 def _readable(log) -> tuple[list, schema.MetaData]:
@@ -251,41 +230,66 @@ def _print_human(out: dict, log, offline_mode: bool) -> None:
         print(f"  vs recorded shadow {sb}: max |dU| = {_num(d['max_abs_diff'])}, rms = {_num(d['rms_diff'])}")
 
 
-def _prepare(args):
-    for flag, v in (("--wait-timeout", args.wait_timeout), ("--answer-timeout", args.answer_timeout)):
+def prepare_replay(mcap: str, *, run: str | None = None, rate: str = "original", wait_for: str = "controller",
+                   wait_timeout_s: float = DEFAULT_WAIT_TIMEOUT_S,
+                   answer_timeout_s: float = DEFAULT_ANSWER_TIMEOUT_S) -> tuple[RunLog, str, list[str]]:
+    """Check a bus replay's options and read its recording (before any session opens).
+
+    Parameters
+    ----------
+    mcap : str
+        The recorded run.
+    run : str, optional
+        Run id of the replay (default: ``<original>-replay``).
+    rate : str
+        ``"original"`` timing, ``"max"``, or a rate in Hz.
+    wait_for : str
+        Comma-separated nodes to wait for before publishing, ``""`` for none.
+    wait_timeout_s, answer_timeout_s : float
+        How long to wait for the ``wait_for`` nodes, and for the last answers after the last state [s].
+
+    Returns
+    -------
+    tuple
+        The recording, the replay's run id and the nodes to wait for.
+
+    Raises
+    ------
+    pide.errors.InputError
+        The option that is wrong, or a recording without what a replay needs.
+    """
+    for flag, v in (("--wait-timeout", wait_timeout_s), ("--answer-timeout", answer_timeout_s)):
         if not (v >= 0 and math.isfinite(v)):     # NaN would wait for ever (every comparison with it is false)
             raise InputError(f"{flag} must be a finite number of seconds >= 0, got {v}")
-    log = read_run(args.mcap)
+    log = read_run(mcap)
     _, meta = _readable(log)
-    run = keys.check_run(args.run or f"{meta.run_id}-replay")
-    if args.rate not in ("original", "max"):
+    replay_run = keys.check_run(run or f"{meta.run_id}-replay")
+    if rate not in ("original", "max"):
         try:
-            rate = float(args.rate)
+            hz = float(rate)
         except ValueError:
-            raise InputError(f"--rate must be 'original', 'max' or a number of Hz, got {args.rate!r}") from None
-        if not rate > 0:
-            raise InputError(f"--rate must be > 0 Hz, got {rate}")
-    wait = [keys.check_chunk(w.strip(), "node name") for w in args.wait_for.split(",") if w.strip()]
-    return log, run, wait
+            raise InputError(f"--rate must be 'original', 'max' or a number of Hz, got {rate!r}") from None
+        if not hz > 0:
+            raise InputError(f"--rate must be > 0 Hz, got {hz}")
+    wait = [keys.check_chunk(w.strip(), "node name") for w in wait_for.split(",") if w.strip()]
+    return log, replay_run, wait
 
 
-def _make(session, args, prepared, bus) -> ReplayNode:
-    log, run, wait = prepared
-    return ReplayNode(session, log, run, args.rate, wait, args.wait_timeout, args.answer_timeout, bus=bus,
-                      human=not args.json)
+def replay_offline(mcap: str, backend: str, checkpoint: str | None = None, *, as_json: bool = False) -> int:
+    """``pide replay --offline``: evaluate ``backend`` on the recorded states and print the comparison.
 
-
-def run(args: argparse.Namespace) -> int:
-    """Entry point of ``pide replay``."""
-    if not args.offline:
-        return run_node("replay", args, _prepare, _make, role=ROLE, print_json=args.json)
+    Returns
+    -------
+    int
+        The exit status: 0, or 2 with one line on stderr when the file or the backend is unusable.
+    """
     try:
-        log = read_run(args.mcap)
-        out = offline(log, args.backend, args.checkpoint)
+        log = read_run(mcap)
+        out = offline(log, backend, checkpoint)
     except (PideError, ValueError, OSError) as exc:
         print(f"pide replay: {exc}", file=sys.stderr)
         return 2
-    if args.json:
+    if as_json:
         print(json_dumps(out, sort_keys=True))
     else:
         _print_human(out, log, offline_mode=True)

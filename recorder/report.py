@@ -21,7 +21,6 @@ With a shadow backend recorded, ``U.png`` has a second panel: applied − shadow
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -43,16 +42,6 @@ from services.enums import NodeName
 PLOT_LIMIT = 1e300
 #: the plots ``pide report --plot`` writes, in order: name -> what it shows
 PLOTS = {"latency": "round trip histogram", "x_norm": "||x(t)||", "U": "U(t) per backend, applied - shadow"}
-
-
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Add the options of ``pide report``."""
-    parser.add_argument("mcap", help="recorded run (.mcap)")
-    parser.add_argument("--plot", metavar="DIR",
-                        help="write <run>.latency.png, <run>.x_norm.png and <run>.U.png into DIR (default: none)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace plots of this run already in DIR (default: refuse, nothing is written)")
-    parser.add_argument("--json", action="store_true", help="print the report as one JSON object on stdout")
 
 
 def finite_or_none(obj):
@@ -384,29 +373,46 @@ def format_report(rep: dict) -> str:
     return "\n".join(out)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Entry point of ``pide report``: exit 0 with a report, 2 when the file is unreadable or holds nothing."""
+def print_report(mcap: str, *, plot_dir: str | None = None, overwrite: bool = False, as_json: bool = False) -> int:
+    """``pide report``: print the report of a recording (and write its plots into ``plot_dir``).
+
+    Parameters
+    ----------
+    mcap : str
+        The recorded run.
+    plot_dir : str, optional
+        Directory for the plots :data:`PLOTS` (default: none).
+    overwrite : bool
+        Replace plots of this run already in ``plot_dir``.
+    as_json : bool
+        Print the report as one JSON object instead of the text.
+
+    Returns
+    -------
+    int
+        The exit status: 0 with a report, 2 when the file is unreadable or holds nothing.
+    """
     try:
-        log = read_run(args.mcap)
+        log = read_run(mcap)
     except (PideError, OSError) as exc:
         print(f"pide report: {exc}", file=sys.stderr)
         return 2
     rep = build_report(log)
     if not log.records:
         why = log.error or "it holds no messages"
-        print(f"pide report: {args.mcap}: nothing could be read: {why}", file=sys.stderr)
+        print(f"pide report: {mcap}: nothing could be read: {why}", file=sys.stderr)
         return 2
-    if args.plot:
+    if plot_dir:
         notes: list[str] = []
         try:
-            rep["plots"] = plot(log, args.plot, overwrite=getattr(args, "overwrite", False), notes=notes)
+            rep["plots"] = plot(log, plot_dir, overwrite=overwrite, notes=notes)
         except PideError as exc:
             print(f"pide report: {exc}", file=sys.stderr)
             return 2
         rep["plot_notes"] = notes
         for line in notes:
             print(f"pide report: {line}", file=sys.stderr)
-    if args.json:
+    if as_json:
         print(json.dumps(rep, sort_keys=True, allow_nan=False))
     else:
         print(format_report(rep))

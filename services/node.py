@@ -10,8 +10,9 @@ with everything it needs (its session, its clock, its settings), then
 4. :meth:`Node.close` undeclares everything in reverse order and closes the session.
 
 :func:`run_node` drives these steps for every node command (plant, fleet, controller, recorder,
-replay): logging, validation of the options before any session is opened, signal handling,
-one-line errors with exit status 2, and the exit status from the node's status.
+replay), given its checked options as typed values (:func:`pide_cli.node_command.run_node_command`
+checks the command line first, before any session is opened): logging, signal handling, the
+realtime knobs, one-line errors with exit status 2, and the exit status from the node's status.
 
 What the base class owns, so that no node repeats it:
 
@@ -37,7 +38,6 @@ What the base class owns, so that no node repeats it:
 
 from __future__ import annotations
 
-import argparse
 import logging
 import signal
 import sys
@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from pide.errors import PideError, error_line
+from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
 from services import keys, metrics, rt_knobs, runtime, schema
 from services.cert_watch import CertificateWatch
@@ -57,7 +57,7 @@ from services.clock import Clock, as_clock
 from services.enums import LogLevel, NodeStatus
 from services.events import EventBook, LineBudget
 from services.liveliness import NOBODY_HINT_S, Liveliness, undeclare
-from services.session import SessionOptions, open_node_session, options_from_args
+from services.session import SessionOptions, open_node_session
 
 __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "NOBODY_HINT_S", "Node", "NodeResult", "run_node",
            "stop_on_signals"]
@@ -358,27 +358,24 @@ def stop_on_signals() -> threading.Event:
     return ev
 
 
-def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_node: Callable, *,
-             role: str | None = None, print_json: bool = True) -> int:
-    """The entry point of a node command: prepare, open the session, then the node's lifecycle.
+def run_node(command: str, bus: SessionOptions, make_node: Callable[[zenoh.Session, SessionOptions], Node | NodeResult],
+             *, knobs: rt_knobs.RtKnobs | None = None, print_json: bool = True) -> int:
+    """The lifecycle of a node command once its options are checked: open the session, then the node's steps.
 
     Parameters
     ----------
     command : str
         The verb (``plant``, ``controller``, ``recorder``, ...): logger name and message prefix.
-    args : argparse.Namespace
-        Parsed options, including the session options of :func:`services.session.add_session_args`.
-    prepare : callable
-        ``prepare(args) -> object``: validates the options and builds what does not need the bus
-        (scenario, backends, files). A :class:`~pide.errors.PideError`, ``ValueError`` or
-        ``OSError`` here is bad input: one line on stderr and exit status 2, before any session
-        is opened.
+    bus : SessionOptions
+        The validated session options (:func:`services.session.open_node_session` opens the session).
     make_node : callable
-        ``make_node(session, args, prepared, bus) -> Node``: the node, which owns the session from
+        ``make_node(session, options in effect) -> Node``: the node, which owns the session from
         then on; :func:`run_node` then calls ``start()``, ``serve(stop)`` and ``close()``. It may
         return a :class:`NodeResult` instead when it refuses to serve (its status gives the exit code).
-    role : str, optional
-        The certificate role of secure mode when ``--tls-role`` is not given (default: ``command``).
+        A :class:`~pide.errors.PideError`, ``ValueError`` or ``OSError`` it raises is bad input: one
+        line on stderr and exit status 2.
+    knobs : RtKnobs, optional
+        The realtime knobs, applied before the session opens (None: the command has none).
     print_json : bool
         Print the result's summary as one JSON line on stdout.
 
@@ -388,25 +385,18 @@ def run_node(command: str, args: argparse.Namespace, prepare: Callable, make_nod
         0 when the node's status is ``ok``, 1 when the run failed, 2 for bad input.
     """
     log = runtime.setup_logging(command)
-    try:
-        prepared = prepare(args)
-        opts = options_from_args(args, default_role=role or command)
-        knobs = rt_knobs.knobs_from_args(args) if hasattr(args, "fifo") else None
-    except (PideError, ValueError, OSError) as exc:
-        print(f"pide {command}: {error_line(exc, args)}", file=sys.stderr)
-        return EXIT_USAGE
     stop = stop_on_signals()
     # before the session opens: on Linux affinity and scheduling policy are per thread, and Zenoh's runtime
     # threads (where the callbacks, the hot path, run) inherit them only from the thread that creates them
     applied = rt_knobs.apply(knobs, log) if knobs is not None and knobs.any() else {}
     try:
-        session, opts = open_node_session(opts)
+        session, opts = open_node_session(bus)
     except PideError as exc:
         print(f"pide {command}: {exc}", file=sys.stderr)
         return EXIT_USAGE
     log.info(f"Zenoh session {opts.describe()}")
     try:
-        node = make_node(session, args, prepared, opts)
+        node = make_node(session, opts)
     except (PideError, ValueError, OSError) as exc:
         session.close()
         print(f"pide {command}: {exc}", file=sys.stderr)

@@ -255,7 +255,7 @@ def test_training_side_outputs_are_refused_when_they_exist_before_any_work(tmp_p
 def test_the_onnx_export_refuses_an_existing_file(tmp_path, capsys):
     from controller.backends.onnx_operator import onnx_path_for
     from controller.learned import DEFAULT_CHECKPOINTS
-    from controller.onnx_export import main as export_main
+    from pide_cli.onnx_export import main as export_main
 
     ck = tmp_path / DEFAULT_CHECKPOINTS["deeponet-state"].name
     ck.write_bytes(DEFAULT_CHECKPOINTS["deeponet-state"].read_bytes())
@@ -272,7 +272,7 @@ def test_the_onnx_export_replaces_a_file_only_with_overwrite(tmp_path):
     pytest.importorskip("torch")
     from controller.backends.onnx_operator import onnx_path_for
     from controller.learned import DEFAULT_CHECKPOINTS
-    from controller.onnx_export import main as export_main
+    from pide_cli.onnx_export import main as export_main
 
     ck = tmp_path / DEFAULT_CHECKPOINTS["deeponet-state"].name
     ck.write_bytes(DEFAULT_CHECKPOINTS["deeponet-state"].read_bytes())

@@ -362,7 +362,7 @@ def test_each_command_uses_its_own_role_unless_told_otherwise(certs):
     import importlib
 
     from pide_cli.main import COMMANDS, build_parser
-    from services.session import options_from_args
+    from pide_cli.session_args import options_from_args
 
     def role(*argv):
         argv = [*argv, "--tls", str(certs)]

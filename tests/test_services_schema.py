@@ -12,10 +12,11 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from pide.delay_state import DelayStateKind, OutletHistory
 from pide.scenario import load_scenario
+from pide_cli.session_args import add_session_args, options_from_args
 from services import keys, schema
 from services import pide_pb2 as pb
 from services.enums import Reason
-from services.session import SessionOptions, add_session_args, make_config, options_from_args
+from services.session import SessionOptions, make_config
 
 import stamped  # noqa: E402  (tests/ is on sys.path)
 

@@ -49,7 +49,6 @@ error is computed on the exact loops' states every 2nd (D1) / 5th (D2) control s
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import dataclass
@@ -58,12 +57,10 @@ from pathlib import Path
 import numpy as np
 
 from controller.learned import model_kind
-from pide.errors import InputError
 
 __all__ = ["NOISE_SIGMA", "DEFAULT_MODELS", "DEFAULT_RUNS", "ERROR_STRIDES", "state_error", "regime", "Evaluation",
            "load", "describe", "score_u_along_exact_loops", "run_closed_loops", "measure_cost", "evaluate", "merge",
-           "targets",
-           "format_tables", "make_plots", "checkpoint_args", "write_results", "configure", "run"]
+           "targets", "format_tables", "make_plots", "write_results"]
 
 NOISE_SIGMA = 0.05
 DEFAULT_MODELS = ("deeponet", "deeponet-noisy", "deeponet-state", "fno", "deeponet-state-noisy", "fno-noisy",
@@ -623,44 +620,6 @@ def make_plots(series: dict, out: Path, res: dict) -> list[str]:
     return files
 
 
-# --------------------------------------------------------------------------- CLI
-def configure(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``pide evaluate``."""
-    parser.add_argument("--data", type=Path, default=Path("data/op"),
-                        help="operator data set with the held-out test pairs (pide dataset --operator; "
-                             "default: %(default)s)")
-    parser.add_argument("--models", default=",".join(DEFAULT_MODELS),
-                        help="comma-separated learned backends (default: %(default)s)")
-    parser.add_argument("--checkpoint", action="append", default=[], metavar="MODEL=PATH",
-                        help="use this checkpoint for MODEL (repeatable; default: the shipped ones)")
-    parser.add_argument("--variants",
-                        help="comma-separated plant variants (default: "
-                             "upwind,upwind-late,characteristics,characteristics-history)")
-    parser.add_argument("--no-guard", action="store_true", help="skip the guarded runs")
-    parser.add_argument("--T", type=float, default=15.0, help="closed-loop horizon, s (default: %(default)s)")
-    parser.add_argument("--pairs", type=int, help="at most this many held-out pairs per class (default: all)")
-    parser.add_argument("--plots", type=Path, help="directory for the Fig. 5 reproduction (default: no plots)")
-    parser.add_argument("--json", action="store_true", help="print JSON instead of the tables")
-    parser.add_argument("--out", type=Path, help="also write the JSON results to this file (default: none)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --out file (default: refuse it before evaluating)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--merge", nargs="+", type=Path, metavar="JSON",
-                        help="merge the --out files of evaluations of different models instead of evaluating "
-                             "(default: evaluate)")
-
-
-def checkpoint_args(items: list[str]) -> dict:
-    """``--checkpoint MODEL=PATH`` options as ``{model: path}``; ValueError naming a malformed one."""
-    cks = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"--checkpoint {item!r}: expected MODEL=PATH")
-        k, v = item.split("=", 1)
-        cks[k] = v
-    return cks
-
-
 def write_results(res: dict, out: Path | None, as_json: bool, overwrite: bool = False) -> None:
     """Write the JSON results to ``out`` (if given; an existing file only with ``overwrite``) and print them,
     or the tables."""
@@ -671,20 +630,3 @@ def write_results(res: dict, out: Path | None, as_json: bool, overwrite: bool = 
         with create_exclusive(out, overwrite=overwrite, what="results file") as fh:
             fh.write(text.encode())
     print(text if as_json else res["table"])
-
-
-def run(args: argparse.Namespace) -> int:
-    """Evaluate (or merge earlier results) and print the tables (or JSON)."""
-    if args.out and args.out.exists() and not args.overwrite:
-        raise InputError(f"{args.out}: the results file exists; not replaced (choose another --out, or --overwrite "
-                         "to replace it)")
-    if args.merge:
-        res = merge([json.loads(Path(p).read_text()) for p in args.merge])
-    else:
-        res = evaluate([m for m in args.models.split(",") if m], checkpoints=checkpoint_args(args.checkpoint),
-                       data_dir=args.data, T=args.T, per_class=args.pairs,
-                       variants=args.variants.split(",") if args.variants else None,
-                       runs=[r for r in DEFAULT_RUNS if not (args.no_guard and r[2])], plots=args.plots,
-                       progress=not args.quiet and not args.json)
-    write_results(res, args.out, args.json, overwrite=args.overwrite)
-    return 0
