@@ -533,7 +533,21 @@ def prepare_recording(opts: RecorderOptions) -> PreparedRecording:
 def make_recorder(session, opts: RecorderOptions, prepared: PreparedRecording, bus=None) -> Recorder:
     """The recorder of ``opts`` writing ``prepared``'s file, after lowering its priority and starting its live view.
 
-    ``prepared`` is discarded (its empty file removed) when the recorder cannot be made.
+    Parameters
+    ----------
+    session : zenoh.Session
+        The open session; the recorder owns it from now on.
+    opts : RecorderOptions
+        What the recorder is told (checked by :func:`prepare_recording`).
+    prepared : PreparedRecording
+        Its output, discarded (the empty file removed) when the recorder cannot be made.
+    bus : SessionOptions, optional
+        How the session was opened (for the hints of its waits).
+
+    Returns
+    -------
+    Recorder
+        The recorder, not started yet.
     """
     if opts.nice > 0:
         # before any thread starts (the live view's): on Linux a thread inherits the niceness it starts with
