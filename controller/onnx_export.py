@@ -17,6 +17,7 @@ Needs torch and the ``onnx`` package (extras ``train`` and ``export``); running 
 from __future__ import annotations
 
 import io
+import sys
 import warnings
 from pathlib import Path
 
@@ -87,3 +88,8 @@ def export(checkpoint, out=None, overwrite: bool = False) -> Path:
     with create_exclusive(out, overwrite=overwrite, what="ONNX export") as fh:
         fh.write(body + file_hash_trailer(body))
     return out
+
+
+if __name__ == "__main__":   # the command line is pide_cli's (the core parses none); older hints name this module
+    print("onnx_export: run python -m pide_cli.onnx_export CHECKPOINT [--out FILE] [--overwrite]", file=sys.stderr)
+    sys.exit(2)
