@@ -34,6 +34,7 @@ import zenoh
 from pide.scenario import load_scenario
 from pide_cli import bench_fleet
 from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env
+from pide_cli.session_args import session_argv
 from plant_sim.node import PlantNode, PlantSettings
 from services import keys, runtime, schema
 from services.budget import PARTS_ENV, CpuBudget
@@ -204,7 +205,7 @@ def loop_latency(n: int, count: int, rate: float, ports: list[int], backend: str
     if cpu_parts:
         env[PARTS_ENV] = "1"
     ctl = subprocess.Popen([*NODE_COMMAND, "controller", "--run", run, "--backend", backend,
-                            "--exit-on-end", *ctl_opts.to_args()], stdout=subprocess.PIPE,
+                            "--exit-on-end", *session_argv(ctl_opts)], stdout=subprocess.PIPE,
                            stderr=subprocess.DEVNULL, env=env, text=True)
     log = runtime.setup_logging("bench-plant", level="WARNING")
     settings = PlantSettings(mode=RunMode.REALTIME if rate > 0 else RunMode.LOCKSTEP, rate_hz=rate or 1.0,

@@ -7,7 +7,7 @@ import os
 
 from services.rt_knobs import RtKnobs
 
-__all__ = ["add_rt_args", "knobs_from_args"]
+__all__ = ["add_rt_args", "knobs_from_args", "knob_argv"]
 
 
 def add_rt_args(parser: argparse.ArgumentParser) -> None:
@@ -40,3 +40,17 @@ def knobs_from_args(args: argparse.Namespace) -> RtKnobs:
     if not 0 <= args.fifo <= 99:
         raise ValueError(f"--fifo must be a priority 1..99 (0: off), got {args.fifo}")
     return RtKnobs(cpus=cpus, fifo_priority=args.fifo, mlockall=args.mlockall, gc_freeze=args.gc_freeze)
+
+
+def knob_argv(knobs: RtKnobs) -> list[str]:
+    """The command-line options that reproduce ``knobs`` (for spawning nodes)."""
+    out = []
+    if knobs.cpus:
+        out += ["--cpus", ",".join(str(c) for c in knobs.cpus)]
+    if knobs.fifo_priority:
+        out += ["--fifo", str(knobs.fifo_priority)]
+    if knobs.mlockall:
+        out.append("--mlockall")
+    if knobs.gc_freeze:
+        out.append("--gc-freeze")
+    return out

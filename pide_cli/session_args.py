@@ -13,7 +13,7 @@ import os
 from pide.errors import InputError
 from services.session import DEFAULT_CONNECT_TIMEOUT_S, SessionOptions
 
-__all__ = ["add_session_args", "options_from_args"]
+__all__ = ["add_session_args", "options_from_args", "session_argv"]
 
 
 def _env_list(name: str) -> list[str]:
@@ -94,3 +94,30 @@ def options_from_args(args: argparse.Namespace, default_role: str | None = None)
         tls_allow_ca_bundle=bool(getattr(args, "tls_allow_ca_bundle", False)),
         connect_timeout_s=float(timeout) if args.zenoh_mode == "client" else 0.0,
     ).validate()
+
+
+def session_argv(opts: SessionOptions) -> list[str]:
+    """The command-line options that reproduce ``opts`` (for spawning nodes): :func:`options_from_args` of
+    them gives ``opts`` back."""
+    out = ["--zenoh-mode", opts.mode]
+    for ep in opts.listen:
+        out += ["--listen", ep]
+    for ep in opts.connect:
+        out += ["--connect", ep]
+    if opts.config_file:
+        out += ["--zenoh-config", opts.config_file]
+    if opts.multicast_scouting:
+        out.append("--multicast-scouting")
+    if opts.tls_dir:
+        out += ["--tls", opts.tls_dir, "--tls-role", str(opts.tls_role)]
+    if opts.tls_acl:
+        out += ["--tls-acl", opts.tls_acl]
+    if opts.tls_allow_loose_keys:
+        out.append("--tls-allow-loose-keys")
+    if opts.tls_allow_other_owner:
+        out.append("--tls-allow-other-owner")
+    if opts.tls_allow_ca_bundle:
+        out.append("--tls-allow-ca-bundle")
+    if opts.connect_timeout_s:
+        out += ["--connect-timeout", repr(opts.connect_timeout_s)]
+    return out

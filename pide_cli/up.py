@@ -32,6 +32,7 @@ from pide_cli.backend_args import add_guard_arg
 from pide_cli.error_lines import error_line
 from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
 from pide_cli.plant import add_run_args, settings_from_args
+from pide_cli.rt_args import knob_argv
 from pide_cli.scenario_args import add_scenario_args, scenario_from_args
 from pide_cli.warnings import settle_warnings
 from recorder.accounting import loss
@@ -117,7 +118,7 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
                     "--wait-for", "controller,recorder", "--wait-timeout", repr(UP_WAIT_TIMEOUT_S),
                     "--listen", ep["plant"],
                     "--connect", ep["recorder"], "--connect", ep["controller"]]
-    knobs = RtKnobs(cpus=[], fifo_priority=args.fifo, mlockall=args.mlockall, gc_freeze=args.gc_freeze).to_args()
+    knobs = knob_argv(RtKnobs(cpus=[], fifo_priority=args.fifo, mlockall=args.mlockall, gc_freeze=args.gc_freeze))
     ctl += knobs + (["--cpus", "1"] if args.pin and (os.cpu_count() or 1) > 1 else [])
     plant += knobs + (["--cpus", "0"] if args.pin else [])
     for flag in ("scheme", "n", "T", "control_period", "dt", "plant_cells", "sensor"):

@@ -45,18 +45,6 @@ class RtKnobs:
         """True when some knob is on."""
         return bool(self.cpus or self.fifo_priority or self.mlockall or self.gc_freeze)
 
-    def to_args(self) -> list[str]:
-        """The command-line options that reproduce these knobs."""
-        out = []
-        if self.cpus:
-            out += ["--cpus", ",".join(str(c) for c in self.cpus)]
-        if self.fifo_priority:
-            out += ["--fifo", str(self.fifo_priority)]
-        if self.mlockall:
-            out.append("--mlockall")
-        if self.gc_freeze:
-            out.append("--gc-freeze")
-        return out
 
 
 def apply(knobs: RtKnobs, log: logging.Logger) -> dict[str, str]:

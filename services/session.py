@@ -243,30 +243,6 @@ class SessionOptions:
             return f" with --connect {self.connect[0]} (where this node is connected)"
         return ""
 
-    def to_args(self) -> list[str]:
-        """Command-line options that reproduce these settings (for spawning nodes)."""
-        out = ["--zenoh-mode", self.mode]
-        for ep in self.listen:
-            out += ["--listen", ep]
-        for ep in self.connect:
-            out += ["--connect", ep]
-        if self.config_file:
-            out += ["--zenoh-config", self.config_file]
-        if self.multicast_scouting:
-            out.append("--multicast-scouting")
-        if self.tls_dir:
-            out += ["--tls", self.tls_dir, "--tls-role", str(self.tls_role)]
-        if self.tls_acl:
-            out += ["--tls-acl", self.tls_acl]
-        if self.tls_allow_loose_keys:
-            out.append("--tls-allow-loose-keys")
-        if self.tls_allow_other_owner:
-            out.append("--tls-allow-other-owner")
-        if self.tls_allow_ca_bundle:
-            out.append("--tls-allow-ca-bundle")
-        if self.connect_timeout_s:
-            out += ["--connect-timeout", repr(self.connect_timeout_s)]
-        return out
 
 
 def make_config(opts: SessionOptions):

@@ -12,7 +12,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from pide.delay_state import DelayStateKind, OutletHistory
 from pide.scenario import load_scenario
-from pide_cli.session_args import add_session_args, options_from_args
+from pide_cli.session_args import add_session_args, options_from_args, session_argv
 from services import keys, schema
 from services import pide_pb2 as pb
 from services.enums import Reason
@@ -328,7 +328,7 @@ def test_session_options_validation_and_config(tmp_path):
     p = argparse.ArgumentParser()
     add_session_args(p)
     o = SessionOptions(listen=["tcp/127.0.0.1:1"], connect=["tcp/127.0.0.1:2", "tcp/127.0.0.1:3"])
-    assert options_from_args(p.parse_args(o.to_args())) == o
+    assert options_from_args(p.parse_args(session_argv(o))) == o
 
 
 def test_the_state_encoder_writes_exactly_what_the_generated_serializer_writes(rng):
