@@ -2,7 +2,7 @@
 run through ONNX Runtime, without torch.
 
 The network is the checkpoint's, exported to ONNX beside it (``NAME.onnx`` for ``NAME.safetensors``,
-made by ``python -m controller.onnx_export CHECKPOINT``, extra ``export``): the DeepONet in its
+made by ``python -m pide_cli.onnx_export CHECKPOINT``, extra ``export``): the DeepONet in its
 exactly equivalent folded form (:meth:`controller.nets.DeepONet.folded`), the FNO as it is, both
 with a dynamic batch axis. The export is used only if
 
@@ -77,7 +77,7 @@ def check_file_hash(path: Path, recorded: str | None, data: bytes | None = None)
         data = read_checkpoint_bytes(path, "ONNX export")
     if not recorded:
         raise CheckpointError(f"{path}: no {ONNX_FILE_HASH_KEY} entry; export it again "
-                              f"(python -m controller.onnx_export)")
+                              f"(python -m pide_cli.onnx_export)")
     size = len(file_hash_trailer(b""))            # fixed: the key and a 64-digit hex value
     body = data[:-size]
     if len(data) <= size or data[-size:] != file_hash_trailer(body) or hashlib.sha256(body).hexdigest() != recorded:
@@ -109,7 +109,7 @@ def open_onnx(ck, path=None, threads: int = 1):
     except ImportError:
         raise CheckpointError("onnxruntime is not installed (pip install onnxruntime)") from None
     if not path.exists():
-        raise CheckpointError(f"{path}: no ONNX export of {ck.path} (python -m controller.onnx_export {ck.path})")
+        raise CheckpointError(f"{path}: no ONNX export of {ck.path} (python -m pide_cli.onnx_export {ck.path})")
     data = read_checkpoint_bytes(path, "ONNX export")   # read once: the bytes checked are the bytes loaded
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads)
