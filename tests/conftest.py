@@ -48,15 +48,3 @@ def observed_order(errors) -> np.ndarray:
 def rng():
     return np.random.default_rng(12345)
 
-
-def pytest_collection_modifyitems(config, items):
-    """Group the tests for ``pytest -n 2 --dist loadgroup``: each file is one group (its module fixtures are
-    built once), and every test marked ``realtime`` joins the one group ``realtime``, so that no two tests paced
-    by the wall clock ever run at the same time (each may still share the machine with one other worker).
-
-    Without xdist the marks change nothing."""
-    for item in items:
-        if item.get_closest_marker("xdist_group") is not None:
-            continue
-        group = "realtime" if item.get_closest_marker("realtime") is not None else item.nodeid.split("::", 1)[0]
-        item.add_marker(pytest.mark.xdist_group(group))

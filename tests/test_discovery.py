@@ -59,7 +59,6 @@ def test_three_nodes_with_no_endpoint_flags_complete_a_run_in_either_order(tmp_p
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_a_node_that_finds_nobody_says_so_within_5_s_and_keeps_waiting(tmp_path):
     (port,) = ports(1)
     p = spawn(["controller", "--run", "lonely"], tmp_path / "ctl.log", env={"PIDE_LOCAL_PORT": str(port)})

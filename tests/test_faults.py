@@ -36,7 +36,6 @@ def _last_json(path: Path) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
     """Realtime at 200 Hz: SIGSTOP the controller for 0.6 s (hold 0.25 s): hold -> zero -> recovered after
     SIGCONT, then 1 s of random bytes on every key of the run and of valid states of another run on the state
@@ -117,7 +116,6 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_router_restart_with_every_node_a_client_recovers(tmp_path):
     """Nodes in client mode through ``pide router``, served without --exit-on-end; the router is killed and
     restarted on the same port: the clients reconnect, the plant recovers from U = 0 and the recorder records
@@ -184,7 +182,6 @@ def test_router_restart_with_every_node_a_client_recovers(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_no_message_from_another_role_stops_a_secure_run(tmp_path):
     """Secure mode: sessions holding the viewer and the recorder certificates put every forgery of the plain-bus
     test (and the ones the fuzzing found) on the run's keys; the access-control policy drops them, so the

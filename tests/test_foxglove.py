@@ -398,7 +398,6 @@ async def _watch(port: int, deadline: float) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_live_view_of_a_pide_up_run_decodes_with_the_advertised_schemas(tmp_path):
     port = free_ports(1)[0]
     run = "live"

@@ -46,7 +46,6 @@ def _stop_all(procs):
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_a_replay_or_a_second_plant_on_a_live_run_id_is_refused_and_changes_nothing(tmp_path):
     run = "live-a"
     # a recording to replay: any valid file of another run will do
@@ -76,7 +75,6 @@ def test_a_replay_or_a_second_plant_on_a_live_run_id_is_refused_and_changes_noth
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_a_second_recorder_refuses_a_live_run_and_an_existing_file_stays_byte_for_byte(tmp_path):
     run = "live-b"
     procs, eps, out = _live_run(tmp_path, run, T="60")    # ended below by a signal, once the joined copy has states
@@ -134,7 +132,6 @@ def test_a_second_recorder_refuses_a_live_run_and_an_existing_file_stays_byte_fo
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_an_end_of_run_from_another_plant_instance_ends_nothing(tmp_path):
     """A forged end/plant (valid, from another instance id) neither stops the controller nor enters the file."""
     run = "live-c"

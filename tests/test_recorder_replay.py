@@ -23,7 +23,6 @@ def recorded(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_replay_on_the_bus_is_answered_by_a_live_controller(recorded, tmp_path):
     (port,) = ports(1)
     ctl = spawn(["controller", "--run", "again", "--exit-on-end", "--listen", ep(port)], tmp_path / "ctl.log")

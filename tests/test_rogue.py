@@ -116,7 +116,6 @@ def _consumer_accepts_everything_in(path, run: str) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_a_run_under_a_rogue_peer_ends_ok_equal_to_the_in_process_loop(tmp_path):
     run = "rogue-a"
     p_rec, p_ctl, p_plant, p_rogue = ports(4)

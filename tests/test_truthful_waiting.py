@@ -80,7 +80,6 @@ def _stamp(line: str) -> dt.datetime:
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_a_recorder_alone_says_within_5_s_what_it_waits_for(tmp_path):
     (port,) = ports(1)
     log = tmp_path / "rec.log"
@@ -100,7 +99,6 @@ def test_a_recorder_alone_says_within_5_s_what_it_waits_for(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_any_start_order_completes_and_a_second_controller_is_refused_before_and_during_the_run(tmp_path):
     """Controller first, then the plant, then (after the plant's waiting line) the recorder: the run goes, and
     every node ends cleanly when the plant is stopped.

@@ -93,13 +93,15 @@ class Batch:
 def chebyshev_matrix(points: np.ndarray, terms: int) -> np.ndarray:
     """``T_k(points)`` for ``k < terms``, shape (..., terms), points in [-1, 1]."""
     p = np.clip(points, -1.0, 1.0)
-    out = np.empty(p.shape + (terms,))
-    out[..., 0] = 1.0
+    # the recurrence runs over contiguous (terms, ...) planes, then the term axis is moved last (one copy): the
+    # same products as writing the strided last axis, several times faster for the samplers' (B, n+1, n+1) points
+    out = np.empty((terms,) + p.shape)
+    out[0] = 1.0
     if terms > 1:
-        out[..., 1] = p
+        out[1] = p
     for k in range(2, terms):
-        out[..., k] = 2 * p * out[..., k - 1] - out[..., k - 2]
-    return out
+        out[k] = 2 * p * out[k - 1] - out[k - 2]
+    return np.ascontiguousarray(np.moveaxis(out, 0, -1))
 
 
 def random_series(rng: np.random.Generator, rows: int, terms: int) -> np.ndarray:
