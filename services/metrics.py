@@ -27,19 +27,79 @@ def new_histogram() -> HdrHistogram:
 def hist_stats(h: HdrHistogram, scale: float = 1e-3) -> dict:
     """p50/p90/p99/p99.9/max/mean/count of a histogram in ``scale`` units (default ns -> us).
 
-    Returns ``{"count": 0}`` for an empty histogram.
+    The same numbers as HdrHistogram's ``get_value_at_percentile`` and ``get_mean_value`` (tested against them),
+    found from one cumulative sum of the counts instead of their pure-Python walks over every bucket: those take
+    about 0.1 s a histogram (some 50 000 buckets for 1 ns .. 60 s at 3 digits), and a fleet's end-of-run summaries
+    made dozens of them per run one after the other (seconds for 10 plants). Returns ``{"count": 0}`` for an empty
+    histogram.
     """
-    if h.get_total_count() == 0:
+    total = h.get_total_count()
+    if total == 0:
         return {"count": 0}
+    counts = np.frombuffer(h.counts, dtype=np.int64)[:h.counts_len]
+    cumulative = np.cumsum(counts)
+
+    def at_percentile(pct: float) -> int:
+        # the first bucket whose running count reaches the target, as get_value_at_percentile walks to it
+        index = int(np.searchsorted(cumulative, h.get_target_count_at_percentile(pct), side="left"))
+        if index >= h.counts_len:
+            return 0
+        return h.get_highest_equivalent_value(h.get_value_from_index(index))
+
+    # get_mean_value: each recorded bucket's count times the middle of its range (sums of exact integers)
+    index = np.flatnonzero(counts)
+    middle = _middle_of_range(h, _highest_equivalent(h, _value_from_index(h, index)))
+    n = counts[index]
+    if int(n.sum()) * int(middle.max()) < 2**62:
+        weighted = int(np.dot(n, middle))
+    else:                                   # past int64: Python integers
+        weighted = sum(int(c) * int(m) for c, m in zip(n.tolist(), middle.tolist(), strict=True))
     return {
-        "count": int(h.get_total_count()),
-        "p50": h.get_value_at_percentile(50) * scale,
-        "p90": h.get_value_at_percentile(90) * scale,
-        "p99": h.get_value_at_percentile(99) * scale,
-        "p99.9": h.get_value_at_percentile(99.9) * scale,
+        "count": int(total),
+        "p50": at_percentile(50) * scale,
+        "p90": at_percentile(90) * scale,
+        "p99": at_percentile(99) * scale,
+        "p99.9": at_percentile(99.9) * scale,
         "max": h.get_max_value() * scale,
-        "mean": h.get_mean_value() * scale,
+        "mean": float(weighted) / total * scale,
     }
+
+
+def _bucket_of(h: HdrHistogram, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """HdrHistogram's ``_get_bucket_index`` and ``_get_sub_bucket_index``, vectorised (int64 values < 2^53)."""
+    pow2ceiling = np.frexp((value | h.sub_bucket_mask).astype(np.float64))[1]     # 64 - clz
+    bucket = pow2ceiling.astype(np.int64) - h.unit_magnitude - (h.sub_bucket_half_count_magnitude + 1)
+    return bucket, value >> (bucket + h.unit_magnitude)
+
+
+def _value_from_index(h: HdrHistogram, index: np.ndarray) -> np.ndarray:
+    """HdrHistogram's ``get_value_from_index``, vectorised: the lowest value counted at each index."""
+    bucket = (index >> h.sub_bucket_half_count_magnitude) - 1
+    sub = (index & (h.sub_bucket_half_count - 1)) + h.sub_bucket_half_count
+    first = bucket < 0
+    sub = np.where(first, sub - h.sub_bucket_half_count, sub)
+    bucket = np.where(first, 0, bucket)
+    return sub << (bucket + h.unit_magnitude)
+
+
+def _range_of(h: HdrHistogram, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lowest equivalent value of each value and the size of its range (HdrHistogram's rules)."""
+    bucket, sub = _bucket_of(h, value)
+    lowest = sub << (bucket + h.unit_magnitude)
+    size = np.left_shift(1, h.unit_magnitude + bucket + (sub >= h.sub_bucket_count))
+    return lowest, size
+
+
+def _highest_equivalent(h: HdrHistogram, value: np.ndarray) -> np.ndarray:
+    """HdrHistogram's ``get_highest_equivalent_value``, vectorised."""
+    lowest, size = _range_of(h, value)
+    return lowest + size - 1
+
+
+def _middle_of_range(h: HdrHistogram, value: np.ndarray) -> np.ndarray:
+    """HdrHistogram's ``_hdr_median_equiv_value``, vectorised."""
+    lowest, size = _range_of(h, value)
+    return lowest + (size >> 1)
 
 
 class BatchRecorder:
