@@ -21,6 +21,7 @@ from services.node import Node
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_forged_messages_stop_nothing_and_a_killed_plant_is_noticed_within_2_s(tmp_path):
     run = "rob-a"
     p_rec, p_ctl, p_plant = ports(3)
