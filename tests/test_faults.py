@@ -201,6 +201,11 @@ def test_no_message_from_another_role_stops_a_secure_run(tmp_path):
                    "--miss-budget", "100",
                    "--wait-for", "controller,recorder", "--listen", tep["plant"], "--connect", tep["rec"],
                    "--connect", tep["ctl"], *tls], tmp_path / "plant.log")
+    # the attackers connect once all three listen: a connect refused earlier waits on Zenoh's retry back-off
+    # (1, 2, 4 s), and on a loaded machine the 3 s run could end before the viewer is linked
+    for name in ("rec", "ctl", "plant"):
+        wait_until(lambda name=name: "listening on" in (tmp_path / f"{name}.log").read_text(), 60,
+                   f"the {name} node to listen")
     attackers = []
     seen: list[float] = []
     try:
