@@ -19,7 +19,7 @@ from controller.backends import make_backend
 from controller.options import backend_options
 from pide.scenario import load_scenario
 from pide_testkit import stamped
-from pide_testkit.bus import finish, ports, spawn
+from pide_testkit.bus import finish, ports, spawn, wait_until
 from plant_sim.closed_loop import simulate
 from plant_sim.node import PlantNode, PlantSettings
 from recorder.mcapfile import read_run
@@ -123,9 +123,14 @@ def spoof_probe(tmp: Path, certs: Path | None, T: float = 0.5) -> dict:
                      PlantSettings(timeout_s=10.0), log=runtime.setup_logging("plant", "WARNING"))
     spoofers = []
     try:
-        node.start()
+        # the spoofers (their state subscribers declared at once) are linked to the plant's session before the
+        # plant starts: the declarations a new link carries reach the plant ahead of its first state
         spoofers = [Spoofer(opts(role, connect=[ep["plant"], ep["ctl"], ep["rec"]]), run)
                     for role in ("viewer", "recorder")]
+        plant_zid = str(node.session.info.zid())
+        wait_until(lambda: all(plant_zid in {str(z) for z in sp.session.info.peers_zid()} for sp in spoofers), 30,
+                   "the spoofers linked to the plant")
+        node.start()
         missing = node.wait_for(run, ["controller", "recorder"], 60)
         assert not missing, (missing, (tmp / f"{run}.ctl.log").read_text(), (tmp / f"{run}.rec.log").read_text())
         res = node.run_loop()
