@@ -116,6 +116,7 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_router_restart_with_every_node_a_client_recovers(tmp_path):
     """Nodes in client mode through ``pide router``, served without --exit-on-end; the router is killed and
     restarted on the same port: the clients reconnect, the plant recovers from U = 0 and the recorder records
