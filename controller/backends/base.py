@@ -8,6 +8,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from pide.delay_state import OutletHistory
+
 
 @dataclass
 class BackendTelemetry:
@@ -150,7 +152,12 @@ class BackendBase:
     def control_batch(self, tau, x, u) -> np.ndarray:
         """``control`` of every row; see :class:`Backend`."""
         tau, x, u = check_batch(self.n, tau, x, u)
-        return np.array([self.control(tau[b], x[b], u[b]) for b in range(tau.shape[0])], dtype=float)
+        rows = range(tau.shape[0])
+        if isinstance(u, OutletHistory):
+            ts = [None] * len(rows) if u.t is None else np.broadcast_to(np.asarray(u.t, dtype=float), (len(rows),))
+            return np.array([self.control(tau[b], x[b], OutletHistory(u.y[b], u.dt, t=ts[b])) for b in rows],
+                            dtype=float)
+        return np.array([self.control(tau[b], x[b], u[b]) for b in rows], dtype=float)
 
 
 _add = np.add.reduce
@@ -179,8 +186,10 @@ def check_state(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return tau, x, u
 
 
-def check_batch(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`check_state` for a batch: ``tau (B, n+1)``, ``x (B, n+1)``, ``u (B, n+1, n+1)``, float64.
+def check_batch(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray | OutletHistory]:
+    """:func:`check_state` for a batch: ``tau (B, n+1)``, ``x (B, n+1)``, float64, and the delay state: the grid
+    ``u (B, n+1, n+1)`` (float64) or an :class:`~pide.delay_state.OutletHistory` with ``y`` of shape (B, H) (its
+    spacing and values checked by :meth:`~pide.delay_state.OutletHistory.validate`).
 
     Raises
     ------
@@ -189,14 +198,23 @@ def check_batch(n: int, tau, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     tau = np.asarray(tau, dtype=float)
     x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    for name, arr, tail in (("tau", tau, (n + 1,)), ("x", x, (n + 1,)), ("u", u, (n + 1, n + 1))):
+    history = u if isinstance(u, OutletHistory) else None
+    tails: tuple[tuple[int, ...], ...]
+    if history is not None:
+        history.validate()
+        grid = history.y
+        tails = ((n + 1,), (n + 1,), (history.length,))
+    else:
+        grid = u = np.asarray(u, dtype=float)
+        tails = ((n + 1,), (n + 1,), (n + 1, n + 1))
+    named = (("tau", tau), ("x", x), ("history y" if history is not None else "u", grid))
+    for (name, arr), tail in zip(named, tails, strict=True):
         if arr.ndim != len(tail) + 1 or arr.shape[1:] != tail:
             raise ValueError(f"{name}: expected shape (B, {', '.join(map(str, tail))}) for n = {n}, got {arr.shape}")
-    if not tau.shape[0] == x.shape[0] == u.shape[0]:
-        raise ValueError(f"batch sizes differ: tau {tau.shape[0]}, x {x.shape[0]}, u {u.shape[0]}")
-    if not math.isfinite(tau.sum() + x.sum() + u.sum()):
-        for name, arr in (("tau", tau), ("x", x), ("u", u)):
+    if not tau.shape[0] == x.shape[0] == grid.shape[0]:
+        raise ValueError(f"batch sizes differ: tau {tau.shape[0]}, x {x.shape[0]}, {named[2][0]} {grid.shape[0]}")
+    if not math.isfinite(tau.sum() + x.sum() + grid.sum()):
+        for name, arr in named:
             if not np.isfinite(arr).all():
                 idx = tuple(int(v) for v in np.argwhere(~np.isfinite(arr))[0])
                 raise ValueError(f"{name}: non-finite value {arr[idx]} at index {idx}")

@@ -12,7 +12,7 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import cast
+from typing import cast, overload
 
 import numpy as np
 
@@ -24,8 +24,9 @@ from controller.history_gains import HistoryGains, build_history_gains
 from pide.delay import DelayProfile
 from pide.delay_state import OutletHistory
 
-#: the history weights' cache key: (tau's float64 bytes, spacing dt [time units], length H)
-HistoryKey = tuple[bytes, float, int]
+#: a law's cache key: the delay samples' float64 bytes, and None (the grid gains) or the history's spacing dt [time
+#: units] and length H (the history weights)
+LawKey = tuple[bytes, tuple[float, int] | None]
 
 
 class ExactBackend(BackendBase):
@@ -54,6 +55,13 @@ class ExactBackend(BackendBase):
         Number of gain builds so far (grid gains and history weights).
     last_solve_s : float
         Wall time of the last gain build (kernel + gains), seconds.
+
+    Notes
+    -----
+    Every law goes through :meth:`_law`: the cache of its form, or the one build (:meth:`profile`, :meth:`kernel`,
+    then the grid gains or the history weights). The grid gains' weights ``w_xu`` are also kept as rows of one
+    matrix (a row per cached delay, freed when the delay leaves the cache), so a batch gathers its rows' weights
+    in one indexing.
     """
 
     name = "exact"
@@ -69,19 +77,16 @@ class ExactBackend(BackendBase):
             raise ValueError(f"tau_noise must be a number >= 0 [time units], got {tau_noise!r}")
         self.tau_noise = float(tau_noise)
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict[bytes, Gains] = OrderedDict()
-        self._history_cache: OrderedDict[HistoryKey, HistoryGains] = OrderedDict()
+        #: the grid gains (key (tau bytes, None)) and the history weights (key (tau bytes, (dt, H))), LRU each
+        self._grid: OrderedDict[LawKey, Gains] = OrderedDict()
+        self._histories: OrderedDict[LawKey, HistoryGains] = OrderedDict()
         self._no_grid = np.zeros((self.n + 1, self.n + 1))
         self.solves = 0
         self.last_solve_s = 0.0
-        # the grid gains of the delays seen in batches, stacked: row i holds one delay's w_x and W_u (flattened)
-        self._slot: dict[bytes, int] = {}
+        # the cached grid gains' w_xu as rows of one matrix (grown by doubling up to cache_size rows)
+        self._row: dict[bytes, int] = {}
+        self._free: list[int] = []
         self._stacked = np.empty((0, self.n + 1 + (self.n + 1) ** 2))
-
-    def _trim(self, cache: OrderedDict) -> None:
-        """Drop the least recently used entry of ``cache`` when it holds more than ``cache_size``."""
-        if len(cache) > self.cache_size:
-            cache.popitem(last=False)
 
     def profile(self, tau: np.ndarray) -> DelayProfile:
         """The delay profile the law is built for from the measured samples ``tau`` (shape (n+1,)): the samples'
@@ -104,12 +109,6 @@ class ExactBackend(BackendBase):
         predicts it instead (:mod:`controller.backends.kernel_deeponet`)."""
         return solve_kernel(prof, int(self.kernel_n or self.n), c=self.c, f=self.f)
 
-    def _kernel_of(self, tau: np.ndarray) -> Kernel:
-        """The one route from measured samples ``tau`` (shape (n+1,)) to a kernel: :meth:`profile`, then
-        :meth:`kernel`."""
-        prof = self.profile(tau)
-        return self.kernel(prof)
-
     def gains(self, tau: np.ndarray) -> Gains:
         """Gains for the delay samples ``tau`` (shape (n+1,)), from the cache or freshly built.
 
@@ -118,19 +117,7 @@ class ExactBackend(BackendBase):
         ValueError
             If tau is not in D (the message names the condition and where).
         """
-        key = np.ascontiguousarray(tau, dtype=float).tobytes()
-        g = self._cache.get(key)
-        if g is not None:
-            self._cache.move_to_end(key)
-            return g
-        t0 = time.perf_counter()
-        kernel = self._kernel_of(tau)
-        g = build_gains(kernel, self.n, c=self.c)
-        self.last_solve_s = time.perf_counter() - t0
-        self.solves += 1
-        self._cache[key] = g
-        self._trim(self._cache)
-        return g
+        return self._law(np.ascontiguousarray(tau, dtype=float), None)
 
     def history_gains(self, tau: np.ndarray, dt: float, length: int) -> HistoryGains:
         """History weights for the delay samples ``tau`` (shape (n+1,)) and a history of ``length`` samples
@@ -141,59 +128,87 @@ class ExactBackend(BackendBase):
         ValueError
             If tau is not in D (the message names the condition and where).
         """
-        tau_key = np.ascontiguousarray(tau, dtype=float).tobytes()
-        key: HistoryKey = (tau_key, float(dt), int(length))
-        g = self._history_cache.get(key)
-        if g is not None:
-            self._history_cache.move_to_end(key)
-            return g
-        return self._build_history_gains(tau, tau_key, key, dt, length)
+        return self._law(np.ascontiguousarray(tau, dtype=float), (float(dt), int(length)), short_ok=True)
 
-    def _build_history_gains(self, tau, tau_key: bytes, key: HistoryKey, dt: float, length: int) -> HistoryGains:
+    @overload
+    def _law(self, tau: np.ndarray, spacing: None, short_ok: bool = False) -> Gains: ...
+
+    @overload
+    def _law(self, tau: np.ndarray, spacing: tuple[float, int], short_ok: bool = False) -> HistoryGains: ...
+
+    @overload
+    def _law(self, tau: np.ndarray, spacing: tuple[float, int] | None,
+             short_ok: bool = False) -> Gains | HistoryGains: ...
+
+    def _law(self, tau: np.ndarray, spacing: tuple[float, int] | None, short_ok: bool = False) -> Gains | HistoryGains:
+        """The law of the delay samples ``tau`` (float64, shape (n+1,)): the grid gains (``spacing`` None) or the
+        history weights for ``spacing = (dt, H)``; from its cache, or built, cached and returned.
+
+        A history shorter than the longest delay is refused here, once per delay, unless ``short_ok`` or the delay
+        filter is on (a noisy sample may reach past the span the plant publishes): lags beyond the span then read
+        the oldest sample (:func:`controller.history_gains.build_history_gains`).
+
+        Raises
+        ------
+        ValueError
+            If tau is not in D, or (history) the history does not cover the longest delay.
+        """
+        key: LawKey = (tau.tobytes(), spacing)
+        cache: OrderedDict = self._grid if spacing is None else self._histories
+        law = cache.get(key)
+        if law is not None:
+            cache.move_to_end(key)
+            return law
+        if spacing is not None and self.tau_noise == 0 and not short_ok:
+            dt, length = spacing
+            if (length - 1) * dt + 1e-9 * dt < float(tau.max()):
+                raise ValueError(f"outlet history: {length} samples every {dt:g} cover {(length - 1) * dt:.6g}, "
+                                 f"shorter than the longest delay {float(tau.max()):.6g}")
         t0 = time.perf_counter()
-        grid = self._cache.get(tau_key)
-        kernel = self._kernel_of(tau) if grid is None else grid.kernel
-        g = build_history_gains(kernel, self.n, dt, length, c=self.c)
+        grid = self._grid.get((key[0], None))
+        kernel = self.kernel(self.profile(tau)) if grid is None else grid.kernel
+        law = (build_history_gains(kernel, self.n, spacing[0], spacing[1], c=self.c) if spacing is not None
+               else build_gains(kernel, self.n, c=self.c))
         self.last_solve_s = time.perf_counter() - t0
         self.solves += 1
-        self._history_cache[key] = g
-        self._trim(self._history_cache)
-        return g
+        cache[key] = law
+        if spacing is None:
+            # a row of the stacked weights: a freed one, or the next (the matrix grown by doubling up to
+            # cache_size + 1 rows: one more than the cache keeps, for the entry just added)
+            i = self._free.pop() if self._free else len(self._row)
+            if i >= self._stacked.shape[0]:
+                grow = min(self.cache_size + 1, max(8, 2 * self._stacked.shape[0]))
+                self._stacked = np.concatenate([self._stacked, np.empty((grow - self._stacked.shape[0],
+                                                                         self._stacked.shape[1]))])
+            self._stacked[i] = cast(Gains, law).w_xu
+            self._row[key[0]] = i
+        if len(cache) > self.cache_size:
+            evicted, _ = cache.popitem(last=False)
+            if spacing is None:
+                self._free.append(self._row.pop(evicted[0]))
+        return law
 
     def _check_history(self, tau, x, history: OutletHistory) -> tuple[np.ndarray, np.ndarray]:
-        """``tau`` and ``x`` checked as :func:`check_state` does, the history against the longest delay.
-
-        With the delay filter on (``tau_noise > 0``) a measured delay may reach past the history's span (noise on
-        a delay near the span the plant publishes): the history is then not refused for it, and lags beyond the
-        span read the oldest sample (:func:`controller.history_gains.build_history_gains`)."""
+        """``tau`` and ``x`` checked as :func:`check_state` does, the history's shape, spacing and values."""
         tau, x, _ = check_state(self.n, tau, x, self._no_grid)
         history.validate()
-        longest = float(tau.max())
-        if self.tau_noise == 0 and history.span + 1e-9 * history.dt < longest:
-            raise ValueError(f"outlet history: {history.length} samples every {history.dt:g} cover "
-                             f"{history.span:.6g}, shorter than the longest delay {longest:.6g}")
         if history.y.ndim != 1:
             raise ValueError(f"outlet history: expected y of shape (H,) for one state, got {history.y.shape}")
         return tau, x
 
     def _history_control(self, tau, x, history: OutletHistory) -> float:
-        """U from a history: the checks of :meth:`_check_history`, with the per-delay ones (spacing, span) done
-        once when the weights are built and only shapes and finiteness on every step."""
+        """U from a history: shapes and finiteness checked on every step (all of :meth:`_check_history` when one
+        fails, or when the weights are new), the span once when the weights are built."""
         tau = np.asarray(tau, dtype=float)
         x = np.asarray(x, dtype=float)
         y = history.y
         n1 = self.n + 1
         if (tau.shape != (n1,) or x.shape != (n1,) or not isinstance(y, np.ndarray) or y.ndim != 1
-                or not math.isfinite(tau.sum() + x.sum() + y.sum())):
+                or not math.isfinite(tau.sum() + x.sum() + y.sum())
+                or (tau.tobytes(), (history.dt, y.shape[0])) not in self._histories):
             tau, x = self._check_history(tau, x, history)  # raises, naming what is wrong
-        key: HistoryKey = (tau.tobytes(), history.dt, y.shape[0])
-        g = self._history_cache.get(key)
-        if g is None:
-            tau, x = self._check_history(tau, x, history)
-            g = self._build_history_gains(tau, key[0], key, float(history.dt), y.shape[0])
-        else:
-            self._history_cache.move_to_end(key)
-        return g.control(x, y, cast(float | None, history.t))   # one state's history: t is a scalar
+        law = self._law(tau, (float(history.dt), y.shape[0]))
+        return law.control(x, y, cast(float | None, history.t))   # one state's history: t is a scalar
 
     def control(self, tau, x, u) -> float:
         """U for one sampled state; ``u`` the grid or an :class:`~pide.delay_state.OutletHistory` of shape (H,).
@@ -211,78 +226,50 @@ class ExactBackend(BackendBase):
         The grid state's ``xu`` (x and u in one view) meets the stacked weights in one sum; the same U as
         :meth:`control`, bit for bit.
         """
+        # the cache looked up here first, as :meth:`_law` does, for the 0.2 us its call costs a state
         history = state.history
         if history is not None:
-            # shapes and finiteness checked by the codec; the weights' per-delay checks ran when they were built
+            # shapes and finiteness checked by the codec; the weights' per-delay checks run when they are built
             y = history.y
-            hkey: HistoryKey = (state.tau.tobytes(), history.dt, y.shape[0])
-            hg = self._history_cache.get(hkey)
+            hkey: LawKey = (state.tau.tobytes(), (history.dt, y.shape[0]))
+            hg = self._histories.get(hkey)
             if hg is None:
-                return self._history_control(state.tau, state.x, history)
-            self._history_cache.move_to_end(hkey)
+                hg = self._law(state.tau, (history.dt, y.shape[0]))
+            else:
+                self._histories.move_to_end(hkey)
             return hg.control(state.x, y, cast(float | None, history.t))
-        key = state.tau.tobytes()
-        g = self._cache.get(key)
+        key: LawKey = (state.tau.tobytes(), None)
+        g = self._grid.get(key)
         if g is None:
-            g = self.gains(state.tau)
+            g = self._law(state.tau, None)
         else:
-            self._cache.move_to_end(key)
+            self._grid.move_to_end(key)
         return g.control_xu(state.xu)
 
     def control_batch(self, tau, x, u) -> np.ndarray:
         """U for B states (rows), shape (B,); gains per row's delay from the cache.
 
-        ``u`` is the grid (B, n+1, n+1) or an :class:`~pide.delay_state.OutletHistory` with ``y`` of shape (B, H).
+        ``u`` is the grid (B, n+1, n+1) or an :class:`~pide.delay_state.OutletHistory` with ``y`` of shape (B, H)
+        (and ``t`` None, a scalar or shape (B,)).
         """
-        if isinstance(u, OutletHistory):
-            tau = np.asarray(tau, dtype=float)
-            x = np.asarray(x, dtype=float)
-            y = u.y
-            if tau.ndim != 2 or x.ndim != 2 or y.ndim != 2 or not tau.shape[0] == x.shape[0] == y.shape[0]:
-                raise ValueError(f"batch: expected tau (B, {self.n + 1}), x (B, {self.n + 1}) and a history y (B, H), "
-                                 f"got {tau.shape}, {x.shape}, {y.shape}")
-            ts = [None] * tau.shape[0] if u.t is None else np.broadcast_to(np.asarray(u.t, dtype=float), tau.shape[:1])
-            return np.array([self._history_control(tau[b], x[b], OutletHistory(y[b], u.dt, t=ts[b]))
-                             for b in range(tau.shape[0])])
         tau, x, u = check_batch(self.n, tau, x, u)
-        xu = np.concatenate((x, u.reshape(tau.shape[0], -1)), axis=1)
+        rows = range(tau.shape[0])
+        spacing = (float(u.dt), u.length) if isinstance(u, OutletHistory) else None
+        # every row's law, from the cache or built (the newest last: with no more distinct delays than the cache
+        # holds, none of this batch's leaves the cache before the weights are gathered below)
+        laws = [self._law(tau[b], spacing) for b in rows]
+        if isinstance(u, OutletHistory):
+            ts = [None] * len(rows) if u.t is None else np.broadcast_to(np.asarray(u.t, dtype=float), (len(rows),))
+            return np.array([cast(HistoryGains, laws[b]).control(x[b], u.y[b], ts[b]) for b in rows])
+        xu = np.concatenate((x, u.reshape(len(rows), -1)), axis=1)
+        tau_keys = [row.tobytes() for row in tau]
+        if len(set(tau_keys)) > self.cache_size:
+            weights = np.stack([cast(Gains, law).w_xu for law in laws])    # more delays than the stack keeps
+        else:
+            weights = self._stacked[[self._row[k] for k in tau_keys]]
         # one row-wise sum of products for the whole batch, summed exactly as Gains.control sums one state (bit for
         # bit the same U per row)
-        return (self._batch_weights(tau) * xu).sum(axis=1)
-
-    def _batch_weights(self, tau: np.ndarray) -> np.ndarray:
-        """The weights ``w_xu`` of the delays ``tau`` (B, n+1), shape (B, n+1 + (n+1)^2): one gather of the stacked
-        gains, the gains of new delays built and stacked first.
-
-        A batch with more distinct delays than the stack may hold (``cache_size``) takes each row's gains from
-        :meth:`gains` instead, one by one.
-        """
-        keys_ = [row.tobytes() for row in tau]
-        new = {k for k in keys_ if k not in self._slot}
-        if new:
-            if len(set(keys_)) > self.cache_size:
-                return np.stack([self.gains(row).w_xu for row in tau])
-            if len(self._slot) + len(new) > self.cache_size:
-                self._slot.clear()          # start the stack afresh (never in the middle of a batch)
-                new = set(keys_)
-        rows = np.empty(len(keys_), dtype=np.intp)
-        for b, key in enumerate(keys_):
-            i = self._slot.get(key)
-            if i is None:
-                i = self._stack(key, self.gains(tau[b]))
-            rows[b] = i
-        return self._stacked[rows]
-
-    def _stack(self, key: bytes, g: Gains) -> int:
-        """Put ``g`` into the next row of the stack (grown by doubling up to ``cache_size`` rows)."""
-        i = len(self._slot)
-        if i >= self._stacked.shape[0]:
-            grow = min(self.cache_size, max(8, 2 * self._stacked.shape[0]))
-            self._stacked = np.concatenate([self._stacked, np.empty((grow - self._stacked.shape[0],
-                                                                     self._stacked.shape[1]))])
-        self._stacked[i] = g.w_xu
-        self._slot[key] = i
-        return i
+        return (weights * xu).sum(axis=1)
 
     def telemetry(self) -> BackendTelemetry:
         """Gain builds so far and the wall time of the last one."""
