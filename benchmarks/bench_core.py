@@ -24,6 +24,7 @@ from controller.gains import build_gains
 from pide.delay import DelayProfile
 from pide.scenario import load_scenario
 from plant_sim.closed_loop import simulate
+from services.schema import decode_state, encode_state
 
 PRESETS = {"D1": "paper-d1", "D2": "paper-d2"}
 
@@ -75,7 +76,11 @@ def bench_step(quick: bool) -> list[dict]:
         reps = 2000 if quick else 20000
         t_b = timed(lambda b=b, tau=tau, x=x, u=u: b.control(tau, x, u), reps, warmup=100)
         t_g = timed(lambda g=g, x=x, u=u: g.control(x, u), reps, warmup=100)
+        # the controller node's call: a state as the codec decodes it (checked there), cached weights
+        st = decode_state(encode_state("bench", 1, 0.1, tau, x, u, send_mono_ns=1, send_wall_ns=1))
+        t_d = timed(lambda b=b, st=st: b.control_decoded(st), reps, warmup=100)
         rows.append({"n": n, "backend_us_p50": pct(t_b, 50) * 1e6, "backend_us_p99": pct(t_b, 99) * 1e6,
+                     "decoded_us_p50": pct(t_d, 50) * 1e6, "decoded_us_p99": pct(t_d, 99) * 1e6,
                      "dot_us_p50": pct(t_g, 50) * 1e6, "dot_us_p99": pct(t_g, 99) * 1e6})
     return rows
 
@@ -121,10 +126,12 @@ def main() -> int:
     for r in res["kernel"]:
         print(f"| {r['domain']} | {r['n']} | {r['profile_ms_p50']:.2f} | {r['kernel_ms_p50']:.2f} | "
               f"{r['kernel_ms_p90']:.2f} | {r['gains_total_ms_p50']:.2f} |")
-    print("\n| n | exact backend U step p50 / p99 (us) | bare dot product p50 / p99 (us) |")
-    print("|---|---|---|")
+    print("\n| n | exact backend U step p50 / p99 (us) | decoded state p50 / p99 (us) "
+          "| bare dot product p50 / p99 (us) |")
+    print("|---|---|---|---|")
     for r in res["step"]:
         print(f"| {r['n']} | {r['backend_us_p50']:.1f} / {r['backend_us_p99']:.1f} | "
+              f"{r['decoded_us_p50']:.1f} / {r['decoded_us_p99']:.1f} | "
               f"{r['dot_us_p50']:.1f} / {r['dot_us_p99']:.1f} |")
     print("\n| class | ds (n) | control steps (plant steps) | T = 16 cached gains (s) | re-solve every step (s) "
           "| speed-up | ||x(16)||/||x0|| |")

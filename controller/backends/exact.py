@@ -24,9 +24,9 @@ from controller.history_gains import HistoryGains, build_history_gains
 from pide.delay import DelayProfile
 from pide.delay_state import OutletHistory
 
-#: a law's cache key: the delay samples' float64 bytes, and None (the grid gains) or the history's spacing dt [time
-#: units] and length H (the history weights)
-LawKey = tuple[bytes, tuple[float, int] | None]
+#: the history weights' cache key: the delay samples' float64 bytes, the history's spacing dt [time units] and
+#: length H (the grid gains are keyed by the bytes alone)
+HistoryKey = tuple[bytes, tuple[float, int]]
 
 
 class ExactBackend(BackendBase):
@@ -78,8 +78,8 @@ class ExactBackend(BackendBase):
         self.tau_noise = float(tau_noise)
         self.cache_size = int(cache_size)
         #: the grid gains (key (tau bytes, None)) and the history weights (key (tau bytes, (dt, H))), LRU each
-        self._grid: OrderedDict[LawKey, Gains] = OrderedDict()
-        self._histories: OrderedDict[LawKey, HistoryGains] = OrderedDict()
+        self._grid: OrderedDict[bytes, Gains] = OrderedDict()
+        self._histories: OrderedDict[HistoryKey, HistoryGains] = OrderedDict()
         self._no_grid = np.zeros((self.n + 1, self.n + 1))
         self.solves = 0
         self.last_solve_s = 0.0
@@ -153,7 +153,8 @@ class ExactBackend(BackendBase):
         ValueError
             If tau is not in D, or (history) the history does not cover the longest delay.
         """
-        key: LawKey = (tau.tobytes(), spacing)
+        tau_b = tau.tobytes()
+        key: bytes | HistoryKey = tau_b if spacing is None else (tau_b, spacing)
         cache: OrderedDict = self._grid if spacing is None else self._histories
         law = cache.get(key)
         if law is not None:
@@ -165,7 +166,7 @@ class ExactBackend(BackendBase):
                 raise ValueError(f"outlet history: {length} samples every {dt:g} cover {(length - 1) * dt:.6g}, "
                                  f"shorter than the longest delay {float(tau.max()):.6g}")
         t0 = time.perf_counter()
-        grid = self._grid.get((key[0], None))
+        grid = self._grid.get(tau_b)
         kernel = self.kernel(self.profile(tau)) if grid is None else grid.kernel
         law = (build_history_gains(kernel, self.n, spacing[0], spacing[1], c=self.c) if spacing is not None
                else build_gains(kernel, self.n, c=self.c))
@@ -181,11 +182,11 @@ class ExactBackend(BackendBase):
                 self._stacked = np.concatenate([self._stacked, np.empty((grow - self._stacked.shape[0],
                                                                          self._stacked.shape[1]))])
             self._stacked[i] = cast(Gains, law).w_xu
-            self._row[key[0]] = i
+            self._row[tau_b] = i
         if len(cache) > self.cache_size:
             evicted, _ = cache.popitem(last=False)
             if spacing is None:
-                self._free.append(self._row.pop(evicted[0]))
+                self._free.append(self._row.pop(evicted))
         return law
 
     def _check_history(self, tau, x, history: OutletHistory) -> tuple[np.ndarray, np.ndarray]:
@@ -231,14 +232,14 @@ class ExactBackend(BackendBase):
         if history is not None:
             # shapes and finiteness checked by the codec; the weights' per-delay checks run when they are built
             y = history.y
-            hkey: LawKey = (state.tau.tobytes(), (history.dt, y.shape[0]))
+            hkey: HistoryKey = (state.tau.tobytes(), (history.dt, y.shape[0]))
             hg = self._histories.get(hkey)
             if hg is None:
                 hg = self._law(state.tau, (history.dt, y.shape[0]))
             else:
                 self._histories.move_to_end(hkey)
             return hg.control(state.x, y, cast(float | None, history.t))
-        key: LawKey = (state.tau.tobytes(), None)
+        key = state.tau.tobytes()
         g = self._grid.get(key)
         if g is None:
             g = self._law(state.tau, None)
