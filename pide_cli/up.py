@@ -426,6 +426,10 @@ def run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _on_term)
+    # SIGINT too, also when it came ignored (a job started with `&` from a script, `nohup`): Python then installs no
+    # handler of its own, and a `kill -INT` would leave the run and its nodes going; the nodes honour it the same way
+    # (services.node.STOP_SIGNALS)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     procs: dict[str, subprocess.Popen] = {}
     failed_early: list[str] = []
     interrupted = False

@@ -85,11 +85,19 @@ def test_the_recorder_and_pide_up_say_one_message_count(tmp_path):
             in log), log
 
 
+def _sigint_as(disposition):
+    """``preexec_fn``: the child starts with SIGINT's disposition set to ``disposition``."""
+    return lambda: signal.signal(signal.SIGINT, disposition)
+
+
 @pytest.mark.slow
-def test_ctrl_c_on_pide_up_is_stopped_not_failed(tmp_path):
+@pytest.mark.parametrize("inherited", [signal.SIG_DFL, signal.SIG_IGN], ids=["default", "ignored"])
+def test_ctrl_c_on_pide_up_is_stopped_not_failed(tmp_path, inherited):
+    """Ctrl-C (SIGINT) stops the run, also when ``pide up`` was started with SIGINT ignored, as a job started with
+    ``&`` from a script or under ``nohup`` is (where Python installs no handler of its own)."""
     proc = subprocess.Popen([sys.executable, "-m", "pide_cli", "up", "--T", "300", "--out", str(tmp_path),
                              "--run", "cc"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=single_threaded_env())
+                            env=single_threaded_env(), preexec_fn=_sigint_as(inherited))
     try:
         wait_until(lambda: (tmp_path / "cc.plant.log").exists()
                    and "mode=lockstep" in (tmp_path / "cc.plant.log").read_text(), 90, "the run to start")
