@@ -53,15 +53,19 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
                    "--miss-budget", "100",
                    "--json", "--wait-for", "controller,recorder", "--listen", ep(p_plant), "--connect", ep(p_rec),
                    "--connect", ep(p_ctl)], tmp_path / "plant.log")
-    flooder = peer(connect=[ep(p_rec), ep(p_ctl), ep(p_plant)])
+    flooder = None
     rng = np.random.default_rng(3)
     try:
         wait_until(lambda: "mode=realtime" in (tmp_path / "plant.log").read_text(), 60, "the plant to start")
+        # the flooder connects once the three nodes listen: a connect refused earlier is retried on Zenoh's back-off,
+        # which can come after this 4 s run (then no flood message reaches that node)
+        flooder = peer(connect=[ep(p_rec), ep(p_ctl), ep(p_plant)])
         time.sleep(0.5)
         ctl.send_signal(signal.SIGSTOP)
         time.sleep(0.6)
         ctl.send_signal(signal.SIGCONT)
         time.sleep(0.4)
+        wait_until(lambda: len(list(flooder.info.peers_zid())) >= 3, 10, "the flooder linked to the three nodes")
         targets = [keys.state(run), keys.control(run), keys.meta(run), keys.end(run, "plant"),
                    keys.end(run, "controller"), keys.event(run, "plant")]
         junk = [rng.bytes(int(k)) for k in rng.integers(1, 400, size=64)]
@@ -83,7 +87,8 @@ def test_stopped_controller_then_a_flood_change_nothing_applied(tmp_path):
         assert finish(ctl, 20) == 0, (tmp_path / "ctl.log").read_text()[-2000:]
         assert finish(rec, 30) == 0, (tmp_path / "rec.log").read_text()[-2000:]
     finally:
-        flooder.close()
+        if flooder is not None:
+            flooder.close()
         for p in (plant, ctl, rec):
             if p.poll() is None:
                 p.send_signal(signal.SIGCONT)
