@@ -77,13 +77,14 @@ class ExactBackend(BackendBase):
             raise ValueError(f"tau_noise must be a number >= 0 [time units], got {tau_noise!r}")
         self.tau_noise = float(tau_noise)
         self.cache_size = int(cache_size)
-        #: the grid gains (key (tau bytes, None)) and the history weights (key (tau bytes, (dt, H))), LRU each
+        #: the grid gains (keyed by the delay's bytes) and the history weights (key (tau bytes, (dt, H))), LRU each
         self._grid: OrderedDict[bytes, Gains] = OrderedDict()
         self._histories: OrderedDict[HistoryKey, HistoryGains] = OrderedDict()
         self._no_grid = np.zeros((self.n + 1, self.n + 1))
         self.solves = 0
         self.last_solve_s = 0.0
-        # the cached grid gains' w_xu as rows of one matrix (grown by doubling up to cache_size rows)
+        # the cached grid gains' w_xu as rows of one matrix (grown by doubling up to cache_size + 1 rows), with the
+        # row of each cached delay and the rows freed by the delays that left the cache
         self._row: dict[bytes, int] = {}
         self._free: list[int] = []
         self._stacked = np.empty((0, self.n + 1 + (self.n + 1) ** 2))
