@@ -11,7 +11,6 @@ Pure NumPy.
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import make_smoothing_spline
 
 from pide.delay import DelayDomainError, DelayProfile
 
@@ -198,6 +197,9 @@ def filter_tau(tau, sigma: float = FILTER_SIGMA, floor: float = TAU_FLOOR, min_s
     if not (np.isfinite(sigma) and sigma >= 0):
         raise ValueError(f"delay filter: sigma must be a number >= 0, got {sigma!r}")
     if sigma > 0 and t.size >= 5:
+        # imported here: scipy.interpolate costs ~0.4 s of a node's start, and only a noisy delay needs it
+        from scipy.interpolate import make_smoothing_spline
+
         s = np.linspace(0.0, 1.0, t.size)
         lo, hi = -12.0, 3.0
         for _ in range(_FILTER_STEPS):

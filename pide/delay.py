@@ -11,9 +11,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from pide.errors import InputError
+from pide.spline import UniformCubicSpline
 
 #: points of the fine grid on which a profile is checked and inverted.
 CHECK_POINTS = 2049
@@ -75,13 +75,12 @@ class DelayProfile:
         if bad.any():
             i = int(np.argmax(bad))
             raise DelayDomainError(f"{name}: tau is not finite at s = {s[i]:.4g} ({vals[i]})")
-        spline = CubicSpline(s, vals)
-        d = spline.derivative()
+        d = UniformCubicSpline(vals).derivative
 
         def tau_fn(x, _t=tau):
             return np.asarray(_t(np.asarray(x, dtype=float)), dtype=float)
 
-        return cls._build(tau_fn, lambda x, _d=d: _d(np.asarray(x, dtype=float)), s, vals, name)
+        return cls._build(tau_fn, d, s, vals, name)
 
     @classmethod
     def from_samples(cls, samples: np.ndarray, name: str = "tau") -> "DelayProfile":
@@ -103,15 +102,13 @@ class DelayProfile:
             raise DelayDomainError(f"{name}: sample {i} (s = {i / (samples.size - 1):.4g}) is not finite "
                                    f"({samples[i]})")
         grid = np.linspace(0.0, 1.0, samples.size)
-        spline = CubicSpline(grid, samples)
-        d = spline.derivative()
+        spline = UniformCubicSpline(samples)
         s = np.linspace(0.0, 1.0, CHECK_POINTS)
         # the grid values themselves must be checked too (the spline passes through them)
         if samples.min() <= 0:
             i = int(np.argmin(samples))
             raise DelayDomainError(f"{name}: tau(s) > 0 fails at s = {grid[i]:.4g} (sample {i} = {samples[i]:.6g})")
-        return cls._build(lambda x, _s=spline: _s(np.asarray(x, dtype=float)),
-                          lambda x, _d=d: _d(np.asarray(x, dtype=float)), s, spline(s), name)
+        return cls._build(spline, spline.derivative, s, spline(s), name)
 
     @classmethod
     def _build(cls, tau_fn, dtau_fn, s, vals, name) -> "DelayProfile":
