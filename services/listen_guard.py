@@ -18,7 +18,8 @@ socket's backlog; past it the kernel answers with SYN cookies and a connection c
 at once. So the backlog is raised to the system's cap (``net.core.somaxconn``, 4096 here) as well.
 
 The kernel still hands an idle connection over when the deferral ends (:data:`DEFER_ACCEPT_S`), and a peer that
-sends a few bytes and then stalls is accepted at once; both are Zenoh's to time out.
+sends a few bytes and then stalls is accepted at once; both are Zenoh's to time out, and on TLS listeners
+:mod:`services.handshake_valve` bounds how many such handshakes may be pending at once.
 """
 
 from __future__ import annotations
@@ -75,6 +76,29 @@ def _listening_tcp_sockets() -> dict[int, int]:
     return found
 
 
+def accepted_sockets(ports: set[int]) -> list[tuple[int, tuple[str, int]]]:
+    """This process's connected TCP sockets whose local port is one of ``ports`` (those its listeners accepted):
+    ``[(local port, (peer host, peer port)), ...]``."""
+    found: list[tuple[int, tuple[str, int]]] = []
+    for fd in _descriptors():
+        try:
+            sock = socket.socket(fileno=fd)
+        except OSError:
+            continue
+        try:
+            if (sock.family in (socket.AF_INET, socket.AF_INET6) and sock.type == socket.SOCK_STREAM
+                    and not sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN)):
+                local = sock.getsockname()[1]
+                if local in ports:
+                    peer = sock.getpeername()
+                    found.append((local, (str(peer[0]), int(peer[1]))))
+        except OSError:   # not connected (any more)
+            pass
+        finally:
+            sock.detach()
+    return found
+
+
 def _defer(fd: int, seconds: int, backlog: int) -> bool:
     """``TCP_DEFER_ACCEPT`` and the largest backlog on the listening socket ``fd`` (not closed); whether it took."""
     try:
@@ -101,7 +125,8 @@ class ListenerGuard:
 
         with ListenerGuard(expect=1) as guard:
             session = zenoh.open(config)
-        guard.ports   # the deferred listeners' ports
+        guard.ports       # the deferred listeners' ports
+        guard.listeners   # and their descriptors: {descriptor: port}
 
     Parameters
     ----------
@@ -116,6 +141,7 @@ class ListenerGuard:
     def __init__(self, expect: int = 0, seconds: int = DEFER_ACCEPT_S, wait_s: float = LISTENERS_WAIT_S):
         self.expect, self.seconds, self.wait_s = expect, seconds, wait_s
         self.ports: list[int] = []
+        self.listeners: dict[int, int] = {}
         self._before: dict[int, int] = {}
         self._done: dict[int, int] = {}
         self._opened_at: float | None = None
@@ -133,6 +159,7 @@ class ListenerGuard:
         if self._thread is not None:
             self._thread.join()
         self.ports = sorted(self._done.values())
+        self.listeners = dict(self._done)
 
     def _watch(self) -> None:
         backlog = _backlog_cap()

@@ -249,6 +249,7 @@ def make_config(opts: SessionOptions):
     """Return a ``zenoh.Config`` for ``opts`` (validated first)."""
     import zenoh
 
+    from services.handshake_valve import PENDING_HIGH
     from services.rt_knobs import raise_open_file_limit
 
     opts.validate()
@@ -257,16 +258,16 @@ def make_config(opts: SessionOptions):
             and "open-files" not in _warned:
         _warned.add("open-files")
         print(f"pide: warning: this process may open only {files} files (hard limit, not raised: no "
-              f"CAP_SYS_RESOURCE); connections that stall their handshake on its listening port can use them up and "
-              f"cut the node off "
-              f"(raise it: ulimit -Hn, LimitNOFILE=, docker --ulimit nofile=; docs/SECURITY.md)", file=sys.stderr)
+              f"CAP_SYS_RESOURCE): little room for peers beside the up to {PENDING_HIGH} unfinished handshakes "
+              f"a TLS port may hold (raise it: ulimit -Hn, LimitNOFILE=, docker --ulimit nofile=; docs/SECURITY.md)",
+              file=sys.stderr)
     cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
     cfg.insert_json5("mode", json.dumps(opts.mode))
     for key, value in TRANSPORT_LIMITS.items():   # every mode, also over a --zenoh-config file
         cfg.insert_json5(key, json.dumps(value))
     if opts.listen or opts.tls_dir is not None:
         # (secure mode without --listen: listen nowhere, instead of Zenoh's default tcp/[::]:0)
-        cfg.insert_json5("listen/endpoints", json.dumps(opts.listen))
+        cfg.insert_json5("listen/endpoints", json.dumps([_with_handshake_timeout(ep) for ep in opts.listen]))
     if opts.connect:
         cfg.insert_json5("connect/endpoints", json.dumps(opts.connect))
     if opts.mode == "client" and opts.connect_timeout_s > 0:
@@ -279,6 +280,16 @@ def make_config(opts: SessionOptions):
         files = opts.role_files()
         security.apply(cfg, files, security.load_policy(opts.tls_acl))
     return cfg
+
+
+def _with_handshake_timeout(endpoint: str) -> str:
+    """A ``tls/`` listen endpoint with pide's TLS handshake timeout in its config part (unless it sets one)."""
+    from services.handshake_valve import TLS_HANDSHAKE_TIMEOUT_MS
+
+    if not endpoint.startswith("tls/") or "tls_handshake_timeout_ms" in endpoint:
+        return endpoint
+    sep = ";" if "#" in endpoint else "#"
+    return f"{endpoint}{sep}tls_handshake_timeout_ms={TLS_HANDSHAKE_TIMEOUT_MS}"
 
 
 def open_session(opts: SessionOptions):
@@ -299,9 +310,21 @@ def _open(config):
     except Exception:  # noqa: BLE001 - a config without the key (or in another shape): nothing to wait for
         endpoints = []
     streams = sum(isinstance(ep, str) and ep.startswith(("tcp/", "tls/")) for ep in endpoints or [])
-    with ListenerGuard(expect=streams):
+    with ListenerGuard(expect=streams) as guard:
         session = zenoh.open(config)
+    tls_ports = {_endpoint_port(ep) for ep in endpoints or [] if isinstance(ep, str) and ep.startswith("tls/")}
+    tls_listeners = {fd: port for fd, port in guard.listeners.items() if port in tls_ports or 0 in tls_ports}
+    if tls_listeners:
+        from services.handshake_valve import HandshakeValve
+
+        HandshakeValve(session, tls_listeners).start()
     return session
+
+
+def _endpoint_port(endpoint: str) -> int:
+    """The port of a ``proto/host:port[#config]`` endpoint (-1 if it has none)."""
+    m = _ENDPOINT.match(endpoint)
+    return int(m["port"]) if m is not None else -1
 
 
 def _zenoh_reason(exc: Exception) -> str:

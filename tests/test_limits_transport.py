@@ -250,3 +250,172 @@ def test_connections_that_never_speak_cost_a_node_no_descriptor():
         node.close()
     # 40 client ends + the peer's own listener, its link and the node's end of it; without the guard also 40 more
     assert 40 <= grown <= 50, grown
+
+
+# ----------------------------------------------------------------------------- connections that speak and stall
+
+#: the first bytes of a TLS record that promises 512 more, which never come
+_STALL = b"\x16\x03\x01\x02\x00"
+
+
+def _stall_flood(port: int, count: int, seconds: float) -> list[socket.socket]:
+    """Open up to ``count`` connections to ``port`` within ``seconds``, each sending :data:`_STALL` and stalling;
+    connections the listener does not complete (a paused one drops the SYNs) are given up after 0.2 s."""
+    held: list[socket.socket] = []
+    end = time.monotonic() + seconds
+    while len(held) < count and time.monotonic() < end:
+        try:
+            s = socket.create_connection(("127.0.0.1", port), timeout=0.2)
+        except OSError:
+            continue
+        try:
+            s.sendall(_STALL)
+        except OSError:
+            s.close()
+            continue
+        held.append(s)
+    return held
+
+
+def _descriptors_of(pid: int) -> int:
+    try:
+        return len(os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return 0
+
+
+@pytest.mark.skipif(not PINNED, reason="this process cannot start a child pinned at a hard limit of 1024")
+@pytest.mark.slow
+def test_a_secure_run_completes_while_stalled_handshakes_are_opened_at_ulimit_1024(tmp_path):
+    """`ulimit -n 1024` (no CAP_SYS_RESOURCE): an outsider opens 1100 connections to each of the recorder's and the
+    controller's TLS ports, each sending the first bytes of a TLS record and stalling; then the plant connects.
+
+    Without ``services.handshake_valve`` the nodes' descriptors fill to 1024 and never drain (Zenoh's accept loop
+    is stuck on the limit's error) and the plant times out. With it, each node holds at most about
+    ``PENDING_HIGH`` of them, says so in one line, and the run (lockstep, 200 steps) completes and is recorded.
+    """
+    from services.handshake_valve import PENDING_HIGH
+
+    certs = tmp_path / "pki"
+    security.generate(certs, days=2)
+    run, out = "stall1", tmp_path / "stall1.mcap"
+    p_rec, p_ctl, p_plant = ports(3)
+    tls = lambda p: f"tls/127.0.0.1:{p}"  # noqa: E731
+    own = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (max(own[0], min(own[1], 8192)), own[1]))
+    if resource.getrlimit(resource.RLIMIT_NOFILE)[0] < 2400:
+        pytest.skip("this test process cannot hold 2200 connections")
+    procs, held = [], []
+    peak = {"rec": 0, "ctl": 0}
+    try:
+        procs.append(_node(["recorder", "--run", run, "--tls", str(certs), "--listen", tls(p_rec), "--out", str(out),
+                            "--exit-on-end"], "pinned"))
+        procs.append(_node(["controller", "--run", run, "--tls", str(certs), "--listen", tls(p_ctl),
+                            "--connect", tls(p_rec), "--exit-on-end"], "pinned"))
+        wait_until(lambda: _listening(p_rec) and _listening(p_ctl), 60, "the recorder and controller listening")
+        for port in (p_rec, p_ctl):
+            held += _stall_flood(port, 1100, 6.0)
+            peak["rec"] = max(peak["rec"], _descriptors_of(procs[0].pid))
+            peak["ctl"] = max(peak["ctl"], _descriptors_of(procs[1].pid))
+        plant = _node(["plant", "--run", run, "--tls", str(certs), "--listen", tls(p_plant), "--connect",
+                       tls(p_rec), "--connect", tls(p_ctl), "--T", "1.0", "--wait-timeout", "60"], "pinned")
+        procs.append(plant)
+        out_p, err_p = plant.communicate(timeout=150)
+        assert plant.returncode == 0, err_p[-2000:]
+        errs = []
+        for p in procs[:2]:
+            p.wait(timeout=60)
+            errs.append(p.stderr.read())
+            assert p.returncode == 0, errs[-1][-2000:]
+    finally:
+        for s in held:
+            s.close()
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    from recorder.mcapfile import read_run
+
+    assert len(read_run(out).states()) == 201
+    # the outsider got some connections in, and no node came near its limit of 1024 descriptors
+    assert len(held) >= PENDING_HIGH, len(held)
+    assert max(peak.values()) < 4 * PENDING_HIGH, peak
+    paused = [ln for e in errs for ln in e.splitlines() if "without a finished handshake" in ln]
+    assert paused and all("new connections paused" in ln for ln in paused), errs
+
+
+def test_a_paused_listener_completes_no_connection_and_an_open_one_does():
+    """The valve's socket filter: while attached, a connect to the listening port does not complete (the SYNs are
+    dropped); a connection made before stays usable; once detached, connects complete again."""
+    from services.handshake_valve import close_listener, open_listener
+
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    try:
+        before = socket.create_connection(("127.0.0.1", port), timeout=2)
+        conn, _ = srv.accept()
+        assert close_listener(srv.fileno(), port)
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", port), timeout=0.5)
+        before.sendall(b"still up")
+        assert conn.recv(16) == b"still up"
+        assert open_listener(srv.fileno(), port)
+        after = socket.create_connection(("127.0.0.1", port), timeout=2)
+        after.close()
+        assert not close_listener(srv.fileno(), port + 1)   # not the socket it was told: left alone
+        before.close()
+        conn.close()
+    finally:
+        srv.close()
+
+
+def test_the_valve_counts_and_resets_what_is_queued_on_a_listener_and_nothing_else():
+    """A burst the kernel has completed but nobody accepted is counted (``TCP_INFO`` of the listener) and shed:
+    each queued peer gets a reset, the connection accepted before stays up, and the queue is empty after."""
+    from services.handshake_valve import queued, shed_queued
+
+    srv = socket.create_server(("127.0.0.1", 0), backlog=64)
+    port = srv.getsockname()[1]
+    try:
+        kept = socket.create_connection(("127.0.0.1", port), timeout=2)
+        conn, _ = srv.accept()
+        burst = [socket.create_connection(("127.0.0.1", port), timeout=2) for _ in range(5)]
+        for s in burst:
+            s.sendall(_STALL)
+        wait_until(lambda: queued(srv.fileno()) == 5, 5, "five queued connections")
+        assert shed_queued(srv.fileno(), port + 1) == 0      # not the socket it was told: left alone
+        assert shed_queued(srv.fileno(), port) == 5
+        assert queued(srv.fileno()) == 0
+        for s in burst:
+            s.settimeout(2)
+            with pytest.raises(ConnectionResetError):
+                s.recv(1)
+            s.close()
+        kept.sendall(b"up")
+        assert conn.recv(2) == b"up"
+        kept.close()
+        conn.close()
+    finally:
+        srv.close()
+
+
+def test_the_valve_rule_pauses_at_high_and_resumes_at_low_only():
+    from services.handshake_valve import ValveRule
+
+    rule = ValveRule(high=4, low=1)
+    acts = [rule.step(n) for n in (0, 3, 4, 5, 3, 2, 1, 0, 4)]
+    assert acts == [None, None, True, None, None, None, False, None, True]
+    with pytest.raises(ValueError, match="low < high"):
+        ValveRule(high=2, low=2)
+
+
+def test_tls_listen_endpoints_get_the_handshake_timeout_and_others_do_not(tmp_path):
+    from services.handshake_valve import TLS_HANDSHAKE_TIMEOUT_MS
+
+    certs = tmp_path / "pki"
+    security.generate(certs, days=2)
+    cfg = json.loads(str(make_config(SessionOptions(listen=["tls/127.0.0.1:7448"], tls_dir=str(certs),
+                                                    tls_role="recorder"))))
+    assert cfg["listen"]["endpoints"] == [f"tls/127.0.0.1:7448#tls_handshake_timeout_ms={TLS_HANDSHAKE_TIMEOUT_MS}"]
+    cfg = json.loads(str(make_config(SessionOptions(listen=["tcp/127.0.0.1:7447"]))))
+    assert cfg["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
