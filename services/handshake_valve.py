@@ -16,7 +16,7 @@ socket filter (``SO_ATTACH_FILTER``, "drop every packet": the kernel then drops 
 that port, and connecting peers retry) and resets what is already queued (the kernel completes a burst faster
 than Zenoh accepts it); when the pending count is back to :data:`PENDING_LOW` it removes the filter. Links
 already up are separate sockets and never see the filter. So the descriptors an outsider can hold are bounded
-by about ``PENDING_HIGH`` (measured: 1100 stallers a port, peaks of 80 to 105 descriptors a node), the node
+by about ``PENDING_HIGH`` (measured: 1100 stallers a port, peaks of 61 to 107 descriptors a node), the node
 never reaches its limit through its listeners, and a peer with a certificate gets in once the pending ones
 have timed out (at most ``PENDING_HIGH`` × 0.1 s behind them, plus its own connection retries).
 """
@@ -269,48 +269,59 @@ class HandshakeValve:
         While open, the count is the descriptors this process holds beyond its links and its descriptors at the
         start (listing them takes a few µs; looking at each socket would let a burst in meanwhile), plus the
         connections queued on the listeners for Zenoh to accept (a burst is completed by the kernel faster than
-        Zenoh accepts: counting only what it has accepted, the queue would follow unseen); when that
-        reaches ``high``, or cannot be taken, the listeners close at once, what is queued on them is shed, and
-        the accepted sockets that are not links are counted exactly: a false alarm (other files) opens them
-        again. While closed, the exact count decides; one that cannot be taken keeps them closed.
+        Zenoh accepts: counting only what it has accepted, the queue would follow unseen). When that reaches
+        ``high``, or cannot be taken, the listeners close at once and the accepted sockets that are not links
+        are counted exactly, with the queue: confirmed, what is queued is reset and the pause begins; a false
+        alarm (other files) opens them again, nothing reset, and the descriptors counted at the start are
+        taken anew. While closed, the exact count decides; one that cannot be taken keeps them closed.
         """
         if not self.rule.closed:
             fds = _open_descriptors()
-            backlog = sum(queued(fd) for fd in self.listeners)
             rough = self.rule.high if fds is None else \
-                fds - len(list(self.session.info.links())) - self._base + backlog
+                fds - len(list(self.session.info.links())) - self._base + self._queued()
             if rough < self.rule.high:
                 return
+            self._close()
+            n = self._pending_or_none()
+            if n is not None and n < self.rule.high:   # a false alarm: the extra descriptors are not connections
+                if fds is not None:
+                    self._base = fds - len(list(self.session.info.links())) - n
+                self._open()
+                return
             self.rule.closed = True
-            self._close_and_shed()
-            n = self._pending_or_none()
-            if n is None or n >= self.rule.high:
-                self.pauses += 1
-                self.max_pending = max(self.max_pending, n or 0)
-                self._say(n)
-                return
-            self.rule.closed = False   # a false alarm: the extra descriptors are not connections
-        else:
-            self._close_and_shed()
-            n = self._pending_or_none()
-            if n is None:
-                return
-            self.max_pending = max(self.max_pending, n)
-            self.rule.step(n)
-            if self.rule.closed:
-                return
+            self._shed()
+            self.pauses += 1
+            self.max_pending = max(self.max_pending, n or 0)
+            self._say(n)
+            return
+        self._shed()
+        n = self._pending_or_none()
+        if n is None:
+            return
+        self.max_pending = max(self.max_pending, n)
+        if self.rule.step(n) is False:
+            self._open()
+
+    def _queued(self) -> int:
+        return sum(queued(fd) for fd in self.listeners)
+
+    def _close(self) -> None:
+        for fd, port in self.listeners.items():
+            close_listener(fd, port)
+
+    def _open(self) -> None:
         for fd, port in self.listeners.items():
             open_listener(fd, port)
 
-    def _close_and_shed(self) -> None:
+    def _shed(self) -> None:
         for fd, port in self.listeners.items():
-            close_listener(fd, port)
             self.shed += shed_queued(fd, port)
 
     def _pending_or_none(self) -> int | None:
+        """Pending handshakes: accepted and not a link, or queued; None when there is no descriptor to look."""
         try:
-            return self.pending()
-        except OSError:   # no descriptor left to look with
+            return self.pending() + self._queued()
+        except OSError:
             return None
 
     def _say(self, n: int | None) -> None:
@@ -339,6 +350,5 @@ class HandshakeValve:
         try:
             self.check()
         except Exception:  # noqa: BLE001 - the watch must never take its node down; the listeners open again
-            for fd, port in self.listeners.items():
-                open_listener(fd, port)
+            self._open()
             self.rule.closed = False

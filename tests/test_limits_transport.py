@@ -399,6 +399,69 @@ def test_the_valve_counts_and_resets_what_is_queued_on_a_listener_and_nothing_el
         srv.close()
 
 
+class _NoLinks:
+    """What :class:`services.handshake_valve.HandshakeValve` asks of a session, for a listener with no peers."""
+
+    class info:   # noqa: N801 - the attribute path of zenoh.Session
+        @staticmethod
+        def links():
+            return []
+
+    @staticmethod
+    def is_closed():
+        return False
+
+
+def test_the_valve_takes_other_files_for_a_false_alarm_and_a_burst_for_a_pause():
+    """Files opened beside the listener trip the quick count but not the exact one: the listener stays open and
+    nothing queued is reset. A burst of stalled connections past ``high`` closes it, resets the queue, says so
+    once, and the listener opens again only when the pending ones are down to ``low``."""
+    from services.handshake_valve import HandshakeValve, ValveRule
+
+    srv = socket.create_server(("127.0.0.1", 0), backlog=64)
+    port = srv.getsockname()[1]
+    lines: list[str] = []
+    valve = HandshakeValve(_NoLinks(), {srv.fileno(): port}, rule=ValveRule(high=8, low=2), say=lines.append)
+    files = [open(os.devnull) for _ in range(12)]
+    burst: list[socket.socket] = []
+    try:
+        early = socket.create_connection(("127.0.0.1", port), timeout=2)
+        valve.check()
+        assert not valve.rule.closed and valve.shed == 0 and not lines
+        early.sendall(b"up")   # queued, not reset
+        conn, _ = srv.accept()
+        assert conn.recv(2) == b"up"
+        conn.close()
+        early.close()
+        valve.check()          # the files are part of the base now
+        assert not valve.rule.closed
+        burst = [socket.create_connection(("127.0.0.1", port), timeout=2) for _ in range(10)]
+        for s in burst:
+            s.sendall(_STALL)
+        wait_until(lambda: _queued(srv) == 10, 5, "ten queued")
+        valve.check()
+        assert valve.rule.closed and valve.shed == 10 and valve.pauses == 1
+        assert len(lines) == 1 and "10 connections without a finished handshake" in lines[0], lines
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", port), timeout=0.3)
+        valve.check()          # nothing pending any more: open again
+        assert not valve.rule.closed
+        socket.create_connection(("127.0.0.1", port), timeout=2).close()
+    finally:
+        for f in files:
+            f.close()
+        for s in burst:
+            s.close()
+        srv.close()
+        valve._watch.close()
+
+
+def _queued(srv: socket.socket) -> int:
+    from services.handshake_valve import queued
+
+    return queued(srv.fileno())
+
+
 def test_the_valve_rule_pauses_at_high_and_resumes_at_low_only():
     from services.handshake_valve import ValveRule
 
