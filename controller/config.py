@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 from controller.options import check_backend_flags
 from services import keys
+from services.enums import NodeName
 
 __all__ = ["ControllerConfig", "DEFAULT_META_TIMEOUT_S", "CACHE_SIZE"]
 
@@ -52,6 +53,9 @@ class ControllerConfig:
         is refused, since two controllers would both answer every state).
     cache_size : int
         Gains kept per backend that caches them.
+    wait_for : tuple of str
+        Nodes of a run (``recorder``, ``plant``) that this controller must see alive before it declares that it
+        serves the run (``--wait-for``; :mod:`controller.serve_gate` says why).
     """
 
     runs: str = "default"
@@ -69,6 +73,7 @@ class ControllerConfig:
     exit_on_end: bool = False
     join: bool = False
     cache_size: int = CACHE_SIZE
+    wait_for: tuple[str, ...] = ()
 
     @property
     def single(self) -> bool:
@@ -93,6 +98,9 @@ class ControllerConfig:
         if self.replica is not None:
             keys.check_chunk(self.replica, "replica name")
         keys.check_chunk(self.group, "replica group")
+        for node in self.wait_for:
+            if node not in (NodeName.PLANT, NodeName.RECORDER):
+                raise ValueError(f"--wait-for: {node!r} is not a node a controller can wait for (plant, recorder)")
         if self.cache_size < 1:
             raise ValueError(f"cache_size must be >= 1, got {self.cache_size}")
         return self

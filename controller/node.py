@@ -52,6 +52,7 @@ from controller.intake import Intake
 from controller.mailbox import Mailbox
 from controller.responder import Responder
 from controller.runs import RunContext
+from controller.serve_gate import ServeGate
 from controller.work import WorkItem
 from services import keys, schema
 from services.budget import CpuBudget
@@ -104,7 +105,7 @@ class ControllerNode(Node):
         self.backends = BackendPool(config, self.clock, self.log, note=self.note, solved=self.responder.solved,
                                     compute_lock=self.responder.compute_lock)
         self._worker: threading.Thread | None = None
-        self._tokens: set[str] = set()
+        self.gate = ServeGate(config.wait_for, self.declare_alive, say=self.log.info)
 
     @property
     def runs(self) -> dict[str, RunContext]:
@@ -131,6 +132,7 @@ class ControllerNode(Node):
                          if node == NodeName.PLANT else None)
         self.watch_alive(p, lambda node, alive, key: intake.on_plant_instance(*keys.parse_alive(key)[::2], alive)
                          if node == NodeName.PLANT else None, per_instance=True)
+        self.watch_alive(p, lambda node, alive, key: self.gate.peer(keys.parse_alive(key)[0], node, alive))
         if self.config.replica and intake.membership is not None:
             g, me, members = self.config.group, self.config.replica, intake.membership
             self._own(self.session.liveliness().declare_token(keys.replica(g, me)))
@@ -172,9 +174,8 @@ class ControllerNode(Node):
         self.backends.build(ctx, meta)
         expected = meta.steps / meta.rate_hz if meta.rate_hz > 0 else meta.steps * 1e-3
         self.warn_if_certificates_expire(ctx.run, expected)
-        if not ctx.error and ctx.run not in self._tokens:
-            self._tokens.add(ctx.run)
-            self.declare_alive(ctx.run)   # "a controller serves this run": the plant waits for it
+        if not ctx.error:
+            self.gate.accepted(ctx.run)   # "a controller serves this run": the plant waits for it
 
     def _reject(self, run: str, reason: Reason, text: str, seq: int = 0, kind: str = "rejected_state") -> None:
         self.rejected += 1

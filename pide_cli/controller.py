@@ -49,6 +49,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "with --runs, when every run seen has ended (default: serve until stopped)")
     parser.add_argument("--meta-timeout", type=float, default=DEFAULT_META_TIMEOUT_S,
                         help="seconds a run metadata query may take (default: %(default)s)")
+    parser.add_argument("--wait-for", default="",
+                        help="comma-separated nodes of the run (recorder, plant) to see alive before declaring "
+                             "that this controller serves it, so that no control is put before they are reached "
+                             "(pide up: recorder; default: none)")
     add_session_args(parser)
     add_rt_args(parser)
 
@@ -59,7 +63,8 @@ def config_from_args(args: argparse.Namespace) -> ControllerConfig:
                             checkpoint=args.checkpoint, shadow_checkpoint=args.shadow_checkpoint,
                             kernel_n=args.kernel_n, guard=args.guard, tau_noise=args.tau_noise,
                             meta_timeout_s=args.meta_timeout, replica=args.replica, group=args.replica_group,
-                            exit_on_end=args.exit_on_end, join=args.join).validate()
+                            exit_on_end=args.exit_on_end, join=args.join,
+                            wait_for=tuple(n.strip() for n in args.wait_for.split(",") if n.strip())).validate()
 
 
 def _make(session, args, config: ControllerConfig, bus) -> ControllerNode:

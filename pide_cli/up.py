@@ -98,7 +98,7 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
     common = ["--run", run, "--zenoh-mode", "peer"] + (["--tls", str(certs)] if certs is not None else [])
     rec = base + ["recorder", *common, "--out", str(output_path(str(out), run)), "--exit-on-end",
                   "--listen", ep["recorder"]]
-    ctl = base + ["controller", *common, "--backend", args.backend, "--exit-on-end",
+    ctl = base + ["controller", *common, "--backend", args.backend, "--exit-on-end", "--wait-for", "recorder",
                   "--listen", ep["controller"], "--connect", ep["recorder"]]
     if getattr(args, "foxglove", None) is not None:
         rec += ["--foxglove", str(args.foxglove)]
