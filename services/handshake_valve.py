@@ -16,7 +16,7 @@ socket filter (``SO_ATTACH_FILTER``, "drop every packet": the kernel then drops 
 that port, and connecting peers retry) and resets what is already queued (the kernel completes a burst faster
 than Zenoh accepts it); when the pending count is back to :data:`PENDING_LOW` it removes the filter. Links
 already up are separate sockets and never see the filter. So the descriptors an outsider can hold are bounded
-by about ``PENDING_HIGH`` (measured: 1100 stallers a port, peaks of 61 to 107 descriptors a node), the node
+by about ``PENDING_HIGH`` (measured: 1100 stallers a port, peaks of 61 to 119 descriptors a node), the node
 never reaches its limit through its listeners, and a peer with a certificate gets in once the pending ones
 have timed out (at most ``PENDING_HIGH`` × 0.1 s behind them, plus its own connection retries).
 """
@@ -270,10 +270,12 @@ class HandshakeValve:
         start (listing them takes a few µs; looking at each socket would let a burst in meanwhile), plus the
         connections queued on the listeners for Zenoh to accept (a burst is completed by the kernel faster than
         Zenoh accepts: counting only what it has accepted, the queue would follow unseen). When that reaches
-        ``high``, or cannot be taken, the listeners close at once and the accepted sockets that are not links
-        are counted exactly, with the queue: confirmed, what is queued is reset and the pause begins; a false
-        alarm (other files) opens them again, nothing reset, and the descriptors counted at the start are
-        taken anew. While closed, the exact count decides; one that cannot be taken keeps them closed.
+        ``high``, or cannot be taken, the accepted sockets that are not links are counted exactly, with the
+        queue: confirmed, the listeners close, what is queued is reset and the pause begins; a false alarm
+        (other files, or connections of this process's own clients) changes nothing but the descriptors
+        counted at the start, taken anew (closing while counting would drop the SYNs of peers that are
+        connecting, a second's retry each). While closed, the exact count decides; one that cannot be taken
+        keeps them closed.
         """
         if not self.rule.closed:
             fds = _open_descriptors()
@@ -281,14 +283,13 @@ class HandshakeValve:
                 fds - len(list(self.session.info.links())) - self._base + self._queued()
             if rough < self.rule.high:
                 return
-            self._close()
             n = self._pending_or_none()
             if n is not None and n < self.rule.high:   # a false alarm: the extra descriptors are not connections
                 if fds is not None:
                     self._base = fds - len(list(self.session.info.links())) - n
-                self._open()
                 return
             self.rule.closed = True
+            self._close()
             self._shed()
             self.pauses += 1
             self.max_pending = max(self.max_pending, n or 0)
