@@ -31,10 +31,11 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
-from services.listen_guard import accepted_sockets
+from services.listen_guard import accepted_sockets, borrowed
 
 #: Zenoh's TLS handshake timeout that pide writes into its TLS listening endpoints [ms] (Zenoh's default: 10 000)
 TLS_HANDSHAKE_TIMEOUT_MS = 2000
@@ -69,29 +70,32 @@ _DROP_ALL = (_SockFilter * 1)(_SockFilter(0x06, 0, 0, 0))   # BPF_RET | BPF_K, 0
 _DROP_ALL_PROG = _SockFprog(1, ctypes.cast(_DROP_ALL, ctypes.POINTER(_SockFilter)))
 
 
-def _set_filter(fd: int, port: int, attach: bool) -> bool:
-    """Attach the drop-all filter to, or detach any filter from, ``fd`` if it is still a listening TCP socket on
-    ``port`` (a descriptor closed with its session may have been reused); whether it took.
+@contextmanager
+def _listener(fd: int, port: int) -> Iterator[socket.socket | None]:
+    """``fd`` borrowed (:func:`services.listen_guard.borrowed`) if it is still a listening TCP socket on ``port``
+    (a descriptor closed with its session may have been reused), else None."""
+    with borrowed(fd) as sock:
+        try:
+            ok = (sock is not None and sock.type == socket.SOCK_STREAM
+                  and sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN) and sock.getsockname()[1] == port)
+        except OSError:
+            ok = False
+        yield sock if ok else None
 
-    The descriptor is wrapped, not duplicated, and let go again without being closed (it is Zenoh's).
-    """
-    try:
-        sock = socket.socket(fileno=fd)
-    except OSError:
-        return False
-    try:
-        if not (sock.type == socket.SOCK_STREAM and sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN)
-                and sock.getsockname()[1] == port):
+
+def _set_filter(fd: int, port: int, attach: bool) -> bool:
+    """Attach the drop-all filter to, or detach any filter from, the listener ``fd`` on ``port``; whether it took."""
+    with _listener(fd, port) as sock:
+        if sock is None:
             return False
-        if attach:
-            sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, bytes(_DROP_ALL_PROG))
-        else:
-            sock.setsockopt(socket.SOL_SOCKET, _SO_DETACH_FILTER, 0)
-        return True
-    except OSError:   # (detach: no filter attached)
-        return False
-    finally:
-        sock.detach()
+        try:
+            if attach:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, bytes(_DROP_ALL_PROG))
+            else:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_DETACH_FILTER, 0)
+            return True
+        except OSError:   # (detach: no filter attached)
+            return False
 
 
 def shed_queued(fd: int, port: int, most: int = 4096) -> int:
@@ -102,13 +106,9 @@ def shed_queued(fd: int, port: int, most: int = 4096) -> int:
     the kernel's pace, faster than Zenoh accepts) would still be accepted one by one. A peer with a certificate
     whose connection is shed this way retries, as for a dropped SYN.
     """
-    try:
-        sock = socket.socket(fileno=fd)
-    except OSError:
-        return 0
     shed = 0
-    try:
-        if not (sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN) and sock.getsockname()[1] == port):
+    with _listener(fd, port) as sock:
+        if sock is None:
             return 0
         ready = select.poll()
         ready.register(fd, select.POLLIN)
@@ -120,13 +120,12 @@ def shed_queued(fd: int, port: int, most: int = 4096) -> int:
             except OSError:   # (BlockingIOError: the queue is empty; EMFILE: nothing more can be taken now)
                 break
             with conn:
-                conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, _LINGER_RESET)
+                try:
+                    conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, _LINGER_RESET)
+                except OSError:
+                    pass   # (reset by its peer already: closed all the same)
             shed += 1
-        return shed
-    except OSError:
-        return shed
-    finally:
-        sock.detach()
+    return shed
 
 
 def queued(fd: int) -> int:
@@ -136,17 +135,12 @@ def queued(fd: int) -> int:
     Connections that have sent nothing are not among them (``TCP_DEFER_ACCEPT`` keeps them in the kernel's
     queue of half-open ones, see :mod:`services.listen_guard`).
     """
-    try:
-        sock = socket.socket(fileno=fd)
-    except OSError:
-        return 0
-    try:
-        info = sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, _TCP_INFO_BYTES)
-        return int(struct.unpack_from("I", info, _TCPI_UNACKED)[0]) if info[0] == _TCP_LISTEN else 0
-    except (OSError, struct.error, IndexError):
-        return 0
-    finally:
-        sock.detach()
+    with borrowed(fd) as sock:
+        try:
+            info = sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, _TCP_INFO_BYTES) if sock else b""
+            return int(struct.unpack_from("I", info, _TCPI_UNACKED)[0]) if info[:1] == bytes([_TCP_LISTEN]) else 0
+        except (OSError, struct.error):
+            return 0
 
 
 def close_listener(fd: int, port: int) -> bool:

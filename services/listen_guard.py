@@ -29,6 +29,8 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 #: how long the kernel keeps a connection that has sent nothing away from ``accept()`` [s]
 DEFER_ACCEPT_S = 3600
@@ -47,6 +49,21 @@ def _backlog_cap() -> int:
         return 4096
 
 
+@contextmanager
+def borrowed(fd: int) -> Iterator[socket.socket | None]:
+    """The socket of descriptor ``fd``, wrapped by its number (no ``dup``: it works at the descriptor limit too)
+    and let go again without being closed, since it is its owner's (Zenoh's); None if ``fd`` is no socket."""
+    try:
+        sock = socket.socket(fileno=fd)
+    except OSError:
+        yield None
+        return
+    try:
+        yield sock
+    finally:
+        sock.detach()
+
+
 def _descriptors() -> list[int]:
     """This process's open descriptors; at the descriptor limit (``listdir`` needs one) every number up to it."""
     try:
@@ -61,18 +78,14 @@ def _listening_tcp_sockets() -> dict[int, int]:
     """This process's listening TCP sockets: ``{descriptor: local port}``."""
     found: dict[int, int] = {}
     for fd in _descriptors():
-        try:
-            sock = socket.socket(fileno=fd)
-        except OSError:   # not a socket, or closed since the listing
-            continue
-        try:
-            if (sock.family in (socket.AF_INET, socket.AF_INET6) and sock.type == socket.SOCK_STREAM
-                    and sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN)):
-                found[fd] = sock.getsockname()[1]
-        except OSError:
-            pass
-        finally:
-            sock.detach()   # the descriptor stays its owner's: never closed here
+        with borrowed(fd) as sock:   # (None: not a socket, or closed since the listing)
+            try:
+                if (sock is not None and sock.family in (socket.AF_INET, socket.AF_INET6)
+                        and sock.type == socket.SOCK_STREAM
+                        and sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN)):
+                    found[fd] = sock.getsockname()[1]
+            except OSError:
+                pass
     return found
 
 
@@ -81,38 +94,31 @@ def accepted_sockets(ports: set[int]) -> list[tuple[int, tuple[str, int]]]:
     ``[(local port, (peer host, peer port)), ...]``."""
     found: list[tuple[int, tuple[str, int]]] = []
     for fd in _descriptors():
-        try:
-            sock = socket.socket(fileno=fd)
-        except OSError:
-            continue
-        try:
-            if (sock.family in (socket.AF_INET, socket.AF_INET6) and sock.type == socket.SOCK_STREAM
-                    and not sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN)):
-                local = sock.getsockname()[1]
-                if local in ports:
-                    peer = sock.getpeername()
-                    found.append((local, (str(peer[0]), int(peer[1]))))
-        except OSError:   # not connected (any more)
-            pass
-        finally:
-            sock.detach()
+        with borrowed(fd) as sock:
+            try:
+                if (sock is not None and sock.family in (socket.AF_INET, socket.AF_INET6)
+                        and sock.type == socket.SOCK_STREAM
+                        and not sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN)):
+                    local = sock.getsockname()[1]
+                    if local in ports:
+                        peer = sock.getpeername()
+                        found.append((local, (str(peer[0]), int(peer[1]))))
+            except OSError:   # not connected (any more)
+                pass
     return found
 
 
 def _defer(fd: int, seconds: int, backlog: int) -> bool:
     """``TCP_DEFER_ACCEPT`` and the largest backlog on the listening socket ``fd`` (not closed); whether it took."""
-    try:
-        sock = socket.socket(fileno=fd)
-    except OSError:
-        return False
-    try:
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_DEFER_ACCEPT, int(seconds))
-        sock.listen(backlog)   # (on a listening socket: only its backlog changes)
-        return True
-    except OSError:
-        return False
-    finally:
-        sock.detach()
+    with borrowed(fd) as sock:
+        try:
+            if sock is None:
+                return False
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_DEFER_ACCEPT, int(seconds))
+            sock.listen(backlog)   # (on a listening socket: only its backlog changes)
+            return True
+        except OSError:
+            return False
 
 
 class ListenerGuard:

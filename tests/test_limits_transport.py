@@ -169,27 +169,51 @@ def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1
     """
     if hard == "1024" and not PINNED:
         pytest.skip("this process cannot start a child pinned at a hard limit of 1024")
+    own = resource.getrlimit(resource.RLIMIT_NOFILE)
+    limits = "pinned" if hard == "1024" else (1024, own[1])
+
+    def hold_idle(node_ports, procs):
+        held = [socket.create_connection(("127.0.0.1", port), timeout=5) for port in node_ports for _ in range(1100)]
+        time.sleep(1.0)
+        return held
+
+    held, errs, out = _secure_run_beside(tmp_path, "idle1", limits, hold_idle)
+    for err in errs:
+        assert (hard == "1024") == ("may open only 1024 files" in err), err[-2000:]
+    from recorder.mcapfile import read_run
+
+    log = read_run(out)
+    assert held == 2200
+    assert len(log.states()) == 201, len(log.states())
+
+
+def _secure_run_beside(tmp_path, run: str, limits, outsider) -> tuple[int, list[str], object]:
+    """A secure lockstep run (200 steps) with an outsider at the recorder's and the controller's TLS ports.
+
+    The recorder and the controller start (``limits`` as for :func:`_node`); once both listen,
+    ``outsider((rec port, ctl port), procs)`` opens its connections and returns them; then the plant connects.
+    Asserts that every node exits 0; returns (connections the outsider held, the recorder's and the controller's
+    stderr, the recording's path). The outsider's connections are closed and every node is reaped at the end.
+    """
     certs = tmp_path / "pki"
     security.generate(certs, days=2)
-    run, out = "idle1", tmp_path / "idle1.mcap"
+    out = tmp_path / f"{run}.mcap"
     p_rec, p_ctl, p_plant = ports(3)
     tls = lambda p: f"tls/127.0.0.1:{p}"  # noqa: E731
     own = resource.getrlimit(resource.RLIMIT_NOFILE)
-    limits = "pinned" if hard == "1024" else (1024, own[1])
     resource.setrlimit(resource.RLIMIT_NOFILE, (max(own[0], min(own[1], 8192)), own[1]))
     if resource.getrlimit(resource.RLIMIT_NOFILE)[0] < 2400:
         pytest.skip("this test process cannot hold 2200 connections")
-    procs, held = [], []
+    procs: list[subprocess.Popen] = []
+    held: list[socket.socket] = []
+    errs: list[str] = []
     try:
         procs.append(_node(["recorder", "--run", run, "--tls", str(certs), "--listen", tls(p_rec), "--out", str(out),
                             "--exit-on-end"], limits))
         procs.append(_node(["controller", "--run", run, "--tls", str(certs), "--listen", tls(p_ctl),
                             "--connect", tls(p_rec), "--exit-on-end"], limits))
         wait_until(lambda: _listening(p_rec) and _listening(p_ctl), 60, "the recorder and controller listening")
-        for port in (p_rec, p_ctl):
-            for _ in range(1100):
-                held.append(socket.create_connection(("127.0.0.1", port), timeout=5))
-        time.sleep(1.0)
+        held += outsider((p_rec, p_ctl), procs)
         plant = _node(["plant", "--run", run, "--tls", str(certs), "--listen", tls(p_plant), "--connect",
                        tls(p_rec), "--connect", tls(p_ctl), "--T", "1.0", "--wait-timeout", "60"], limits)
         procs.append(plant)
@@ -197,9 +221,8 @@ def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1
         assert plant.returncode == 0, err_p[-2000:]
         for p in procs[:2]:
             p.wait(timeout=60)
-            err = p.stderr.read()
-            assert p.returncode == 0, err[-2000:]
-            assert (hard == "1024") == ("may open only 1024 files" in err), err[-2000:]
+            errs.append(p.stderr.read())
+            assert p.returncode == 0, errs[-1][-2000:]
     finally:
         for s in held:
             s.close()
@@ -207,11 +230,7 @@ def test_a_secure_run_completes_while_1100_idle_connections_are_held_at_ulimit_1
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    from recorder.mcapfile import read_run
-
-    log = read_run(out)
-    assert len(held) == 2200
-    assert len(log.states()) == 201, len(log.states())
+    return len(held), errs, out
 
 
 # ----------------------------------------------------------------------------- connections that never speak
@@ -296,49 +315,22 @@ def test_a_secure_run_completes_while_stalled_handshakes_are_opened_at_ulimit_10
     """
     from services.handshake_valve import PENDING_HIGH
 
-    certs = tmp_path / "pki"
-    security.generate(certs, days=2)
-    run, out = "stall1", tmp_path / "stall1.mcap"
-    p_rec, p_ctl, p_plant = ports(3)
-    tls = lambda p: f"tls/127.0.0.1:{p}"  # noqa: E731
-    own = resource.getrlimit(resource.RLIMIT_NOFILE)
-    resource.setrlimit(resource.RLIMIT_NOFILE, (max(own[0], min(own[1], 8192)), own[1]))
-    if resource.getrlimit(resource.RLIMIT_NOFILE)[0] < 2400:
-        pytest.skip("this test process cannot hold 2200 connections")
-    procs, held = [], []
     peak = {"rec": 0, "ctl": 0}
-    try:
-        procs.append(_node(["recorder", "--run", run, "--tls", str(certs), "--listen", tls(p_rec), "--out", str(out),
-                            "--exit-on-end"], "pinned"))
-        procs.append(_node(["controller", "--run", run, "--tls", str(certs), "--listen", tls(p_ctl),
-                            "--connect", tls(p_rec), "--exit-on-end"], "pinned"))
-        wait_until(lambda: _listening(p_rec) and _listening(p_ctl), 60, "the recorder and controller listening")
-        for port in (p_rec, p_ctl):
+
+    def stall(node_ports, procs):
+        held = []
+        for port in node_ports:
             held += _stall_flood(port, 1100, 6.0)
             peak["rec"] = max(peak["rec"], _descriptors_of(procs[0].pid))
             peak["ctl"] = max(peak["ctl"], _descriptors_of(procs[1].pid))
-        plant = _node(["plant", "--run", run, "--tls", str(certs), "--listen", tls(p_plant), "--connect",
-                       tls(p_rec), "--connect", tls(p_ctl), "--T", "1.0", "--wait-timeout", "60"], "pinned")
-        procs.append(plant)
-        out_p, err_p = plant.communicate(timeout=150)
-        assert plant.returncode == 0, err_p[-2000:]
-        errs = []
-        for p in procs[:2]:
-            p.wait(timeout=60)
-            errs.append(p.stderr.read())
-            assert p.returncode == 0, errs[-1][-2000:]
-    finally:
-        for s in held:
-            s.close()
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        return held
+
+    held, errs, out = _secure_run_beside(tmp_path, "stall1", "pinned", stall)
     from recorder.mcapfile import read_run
 
     assert len(read_run(out).states()) == 201
     # the outsider got some connections in, and no node came near its limit of 1024 descriptors
-    assert len(held) >= PENDING_HIGH, len(held)
+    assert held >= PENDING_HIGH, held
     assert max(peak.values()) < 4 * PENDING_HIGH, peak
     paused = [ln for e in errs for ln in e.splitlines() if "without a finished handshake" in ln]
     assert paused and all("new connections paused" in ln for ln in paused), errs
