@@ -23,6 +23,9 @@ COPY controller ./controller
 COPY recorder ./recorder
 COPY training ./training
 COPY pide_cli ./pide_cli
+# the compiled hot path's shared header: the C modules build where the image has a compiler; without one the install
+# goes on and the nodes run the Python references (docs/BENCHMARKS.md, "The compiled hot path")
+COPY native ./native
 # the shipped checkpoints (controller/checkpoints/*) and the access-control policy are package data
 RUN if [ -n "$EXTRAS" ]; then \
         pip install --extra-index-url https://download.pytorch.org/whl/cpu ".[$EXTRAS]"; \

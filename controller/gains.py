@@ -24,6 +24,7 @@ import numpy as np
 from controller.backstepping import Kernel
 from pide.problem import paper_c
 from pide.quadrature import GL2_NODES
+from pide.sums import weighted_sum, weighted_sum_at
 
 
 @dataclass(frozen=True)
@@ -70,11 +71,14 @@ class Gains:
         return self.control_xu(np.concatenate((x, u.ravel())))
 
     def control_xu(self, xu: np.ndarray) -> float:
-        """``U`` for the state ``[x, u.ravel()]``, shape (n+1 + (n+1)^2,)."""
-        return float(_add_reduce(_multiply(self.w_xu, xu)))     # ndarray.sum's pairwise sum, with fewer calls
+        """``U`` for the state ``[x, u.ravel()]``, shape (n+1 + (n+1)^2,) float64 (a pairwise sum: pide.sums)."""
+        return weighted_sum(self.w_xu, xu)
 
-
-_add_reduce, _multiply = np.add.reduce, np.multiply
+    def control_state(self, state) -> float:
+        """``U`` for a decoded grid State (:class:`services.schema.StateData`): its ``[x, u.ravel()]`` read where
+        it lies (:meth:`~services.schema.StateData.xu_values`), without making an array of it."""
+        values, start = state.xu_values()
+        return weighted_sum_at(self.w_xu, values, start)
 
 
 def _composite_gauss(breaks: np.ndarray, max_width: float) -> tuple[np.ndarray, np.ndarray]:

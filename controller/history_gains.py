@@ -50,6 +50,7 @@ from controller.gains import x_weights
 from pide.delay_state import lag_stencil  # noqa: F401  (the stencil spread() writes out)
 from pide.problem import paper_c
 from pide.quadrature import GL2_NODES
+from pide.sums import weighted_sum, weighted_sum_at
 
 #: default largest move of the single integral's lag over one q sub-interval, in samples
 LAG_STEP = 0.1
@@ -111,15 +112,30 @@ class HistoryGains:
         With the state's time ``t`` [time units] known and within the history's span, the nodes that reach
         across the start of the run read 0 there (``- w_start[m] y[H-1-m]`` for ``t = m dt``).
         """
-        U = float(self.w_x @ x + self.w_h @ y)
+        U = weighted_sum(self.w_x, x) + weighted_sum(self.w_h, y)     # pairwise sums (pide.sums)
         if t is None:
             return U
         m = start_index(t, self.dt, self.w_h.size)
         return U if m is None else U - float(self.w_start[m] * y[-1 - m])
 
+    def control_state(self, state, t: float | None) -> float:
+        """:meth:`control` of a decoded history State (:class:`services.schema.StateData`) whose history ends at
+        time ``t`` (or None): ``x`` and ``y`` read where they lie (:meth:`~services.schema.StateData.history_values`),
+        the same bits as :meth:`control` of them."""
+        values, x_at, y_at = state.history_values()
+        U = weighted_sum_at(self.w_x, values, x_at) + weighted_sum_at(self.w_h, values, y_at)
+        if t is None:
+            return U
+        m = start_index(t, self.dt, self.w_h.size)
+        return U if m is None else U - float(self.w_start[m] * state.history.y[-1 - m])
+
     def control_batch(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """U for B states: ``x`` shape (B, n+1), ``y`` shape (B, H); returns shape (B,)."""
-        return x @ self.w_x + y @ self.w_h
+        """U for B states: ``x`` shape (B, n+1), ``y`` shape (B, H); returns shape (B,), each row summed as
+        :meth:`control` sums one state."""
+        return _add_reduce(_multiply(x, self.w_x), axis=1) + _add_reduce(_multiply(y, self.w_h), axis=1)
+
+
+_add_reduce, _multiply = np.add.reduce, np.multiply
 
 
 def start_index(t: float, dt: float, length: int) -> int | None:

@@ -26,8 +26,12 @@ def l2_norm(x: np.ndarray) -> np.ndarray | float:
         ``sqrt(sum_i w_i x_i^2)``; a float for one profile.
     """
     x = np.asarray(x, dtype=float)
-    out = np.sqrt((x**2) @ trapezoid_weights(x.shape[-1] - 1))
+    # NumPy's pairwise sum of w_i x_i^2 per profile: what pide.sums.weighted_square_sum gives for one
+    out = np.sqrt(_add_reduce(_multiply(x * x, trapezoid_weights(x.shape[-1] - 1)), axis=-1))
     return float(out) if out.ndim == 0 else out
+
+
+_add_reduce, _multiply = np.add.reduce, np.multiply
 
 
 #: a loop diverged when ||x|| grows past this multiple of max(||x0||, 1) (or is not finite)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import subprocess
 import sys
@@ -31,6 +32,7 @@ from pathlib import Path
 
 import zenoh
 
+from pide import native
 from pide.scenario import load_scenario
 from pide_cli import bench_fleet
 from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env
@@ -326,12 +328,13 @@ def run(args) -> int:
                          if loop_s is not None and raw_s is not None else ""),
                       file=sys.stderr)
     out = {"count": args.count, "rate_hz": args.rate, "backend": args.backend, "secure": bool(args.secure),
-           "compare_shm": bool(args.compare_shm), "results": results}
+           "compare_shm": bool(args.compare_shm), "hot_path": hot_path(), "results": results}
     if args.json:
         print(json.dumps(out, sort_keys=True))
         return 0
     print(f"round trip plant -> controller -> plant vs raw Zenoh ping-pong, {args.count} round trips each, "
-          + (f"paced at {args.rate} Hz" if args.rate > 0 else "back to back (lockstep)") + ", loopback peer mode")
+          + (f"paced at {args.rate} Hz" if args.rate > 0 else "back to back (lockstep)") + ", loopback peer mode; "
+          + "hot path: " + ", ".join(f"{what} {how}" for what, how in out["hot_path"].items()))
     hdr = f"{'n':>4} {'bytes':>6} | {'':10} {'p50':>7} {'p90':>7} {'p99':>7} {'p99.9':>7} {'max':>8} [us]"
     print(hdr)
     for r in results:
@@ -359,6 +362,20 @@ def run(args) -> int:
             print(f"{'':>4} {'':>6} | pide's own work per round trip [us]: {own:.1f} (decode+validate, step+observe, "
                   f"law, encode of both nodes; budget {OWN_WORK_BUDGET_US:g})")
     return 0
+
+
+#: the compiled modules of the hot path (pide.native), by what they do
+NATIVE_MODULES = {"wire codec": "services._wire_native", "weighted sums": "pide._sums_native",
+                  "upwind step": "plant_sim._upwind_native"}
+
+
+def hot_path() -> dict[str, str]:
+    """``{what: "compiled" | "reference (not built)" | "reference (PIDE_NATIVE=0)"}`` for each compiled module, as
+    this process (and the nodes it starts, which inherit its environment) finds them."""
+    off = os.environ.get(native.NATIVE_ENV) == "0"
+    return {what: f"reference ({native.NATIVE_ENV}=0)" if off else
+            "compiled" if native.load(name) is not None else "reference (not built)"
+            for what, name in NATIVE_MODULES.items()}
 
 
 #: issue 24's budget of pide's own CPU per round trip at n = 20 (everything but the two puts and Zenoh's work) [us]

@@ -46,6 +46,7 @@ import enum
 
 import numpy as np
 
+from pide import native
 from pide.delay_state import DelayStateKind, OutletHistory, history_length
 from pide.quadrature import GL2_NODES
 from plant_sim import kernels
@@ -101,6 +102,8 @@ class _Lag:
         # t_k - lag < 0 must read 0 (the jump at t = 0); those entries, for each such k
         self._zero_at = {int(k): np.flatnonzero((self.m == k) & (self.th > 0.0))
                          for k in np.unique(self.m[self.th > 0.0])}
+        #: the same, for the compiled step (read-only use)
+        self.zero_by_step = self._zero_at
 
     def zero_at(self, k: int) -> np.ndarray:
         """The entries that read exactly 0 at step ``k`` though the zeros do not give it (mostly none)."""
@@ -124,6 +127,8 @@ class _Lag:
 
 
 _take, _multiply = np.take, np.multiply
+_char_native = native.load("plant_sim._characteristics_native")
+_native_step = _char_native.step if _char_native is not None else None
 _NO_ENTRIES = np.zeros(0, dtype=np.intp)
 
 
@@ -224,9 +229,11 @@ class CharacteristicsPlant:
         self._pad = max([int(lag.m.max(initial=0)) + 2 for lag in lags] + [self.history_length])
         for lag in lags:
             lag.bind(self._pad)
-        #: the quadrature substep runs in the compiled loops of plant_sim.kernels (numba installed and not off)
-        self._kernels = kernels.load() if self.delayed_source is DelayedSource.QUADRATURE else None
-        self.compiled = self._kernels is not None
+        quadrature = self.delayed_source is DelayedSource.QUADRATURE
+        #: the quadrature substep runs compiled: in C (plant_sim/_characteristics_native.c, pide.native) where
+        #: built, else in the loops of plant_sim.kernels (numba installed and not off); the same bits either way
+        self._kernels = kernels.load() if quadrature and _native_step is None else None
+        self.compiled = quadrature and (_native_step is not None or self._kernels is not None)
         self.reset()
 
     def reset(self) -> None:
@@ -234,6 +241,7 @@ class CharacteristicsPlant:
         self.k = 0
         self.j = 0  # plant step index
         self.xs = np.asarray(self.scenario.problem.x0(self.s_plant), dtype=float).copy()
+        self._pred: np.ndarray | None = None       # the compiled step's scratch predictor
         self._ybuf = np.zeros(self._pad + self._capacity)
         self.y = self._ybuf[self._pad:]     # y[j] = y(j dt); a view after the zeros of the times before 0
         self.y[0] = self.xs[-1]
@@ -308,7 +316,10 @@ class CharacteristicsPlant:
         U = check_control(U)
         dt, half_dt, A, c, heun = self.dt, 0.5 * self.dt, self._A, self._c, self.delayed_source is DelayedSource.HEUN
         if self.compiled and not heun:
-            self._step_compiled(U)
+            if self._kernels is None and _native_step is not None:
+                self._step_native(U)
+            else:
+                self._step_compiled(U)
             return
         delay = self._delay.padded
         for _ in range(self.substeps):
@@ -359,6 +370,20 @@ class CharacteristicsPlant:
             self.xs = new
             self.y[j + 1] = new[-1]
             self.j = j + 1
+        self.k += 1
+
+    def _step_native(self, U: float) -> None:
+        """:meth:`step` (quadrature) as one compiled call for the whole control period (the two products of each
+        substep still NumPy's ``A.dot``): the same operations in the same order, bit for bit (tested)."""
+        while self.j + self.substeps >= self.y.size:
+            self._grow()
+        dl, ql = self._delay, self._d_lag
+        assert _native_step is not None
+        if self._pred is None:
+            self._pred = np.empty_like(self.xs)
+        self.j = _native_step(self.xs, self._pred, U, self._A.dot, self._c, self._ybuf, self.j, self._pad,
+                              self.substeps, self.dt, 0.5 * self.dt, dl.i0, dl.i1, dl.w0, dl.w1, dl.zero_by_step,
+                              ql.i0, ql.i1, ql.w0, ql.w1, ql.zero_by_step, self._d_weight, self._d_cell)
         self.k += 1
 
     def step_reference(self, U: float) -> None:

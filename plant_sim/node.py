@@ -38,6 +38,7 @@ import numpy as np
 
 from pide.delay_state import DelayStateKind
 from pide.norms import divergence_bound, is_diverged, l2_norm, trapezoid_weights
+from pide.sums import weighted_square_sum
 from plant_sim import make_plant
 from plant_sim.fallback import Fallback
 from plant_sim.pacing import LockstepPacing, LockstepProgress, RealtimePacing
@@ -159,12 +160,12 @@ class PlantRun(LockstepPacing, RealtimePacing):
         self.state_key = keys.state(self.run)
         self.settings = (settings or PlantSettings()).validate()
         self.plant = make_plant(scenario) if plant is None else plant
+        self._observe_live = getattr(self.plant, "observe_live", self.plant.observe)   # encoded at once: no copies
         # a fixed float64 ring (step k at k % APPLIED_KEEP), not a deque of Python floats: 8 bytes per step
         # instead of 32, allocated at the start, so the plant's memory does not grow over a long run
         self.applied = np.zeros(APPLIED_KEEP)
         self.steps = 0
-        self.rejected = 0
-        self.stale = 0
+        self.rejected = self.stale = 0
         self.gain_solve_steps = 0
         self.overruns = 0
         self.republished = 0
@@ -293,7 +294,7 @@ class PlantRun(LockstepPacing, RealtimePacing):
         """Step the plant under ``U``; return the new observation (its ``||x||`` checked against the bound)."""
         mark = self.budget.mark()
         self.plant.step(U)
-        obs = self.plant.observe()
+        obs = self._observe_live()
         self._record_step(U, obs)
         self.budget.lap("step+observe", mark)
         return obs
@@ -303,7 +304,7 @@ class PlantRun(LockstepPacing, RealtimePacing):
         self.applied[self.steps % APPLIED_KEEP] = U
         self.steps += 1
         x = obs.x
-        xn = math.sqrt(float(np.dot(self._norm_w, x * x)))     # NaN or inf when x is not finite
+        xn = math.sqrt(weighted_square_sum(self._norm_w, x))     # NaN or inf when x is not finite
         if is_diverged(xn, self.bound):
             if self.diverged_at is None:
                 self.diverged_at = obs.t

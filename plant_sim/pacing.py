@@ -38,6 +38,7 @@ class _RunParts:
     node: Node
     sc: Any
     plant: Any
+    _observe_live: Callable[[], Any]
     settings: PlantSettings
     run: str
     diverged_at: float | None
@@ -266,7 +267,7 @@ class RealtimePacing(_RunParts):
         U = self.realtime_choose(k)
         mark = self.budget.mark()
         self.plant.step(U)
-        obs = self.plant.observe()
+        obs = self._observe_live()
         self.budget.lap("step+observe", mark)
         return self.realtime_publish(k, U, obs)
 

@@ -25,6 +25,7 @@ from enum import Enum
 
 import numpy as np
 
+from pide import native
 from plant_sim.base import Observation, check_control, integral_matrix
 
 
@@ -66,6 +67,8 @@ class UpwindPlant:
         self.n = sc.n
         self.s = sc.grid()
         self.tau = sc.tau_samples()
+        self._tau_seen = self.tau.copy()
+        self._tau_seen.flags.writeable = False
         self.dt = sc.plant_dt()
         self.substeps = sc.substeps()
         self.control_period = sc.control_period
@@ -111,6 +114,15 @@ class UpwindPlant:
         """The state at the current sample time (arrays are copies)."""
         return Observation(self.k, self.t, self.tau.copy(), self.x.copy(), self.u.copy())
 
+    def observe_live(self) -> Observation:
+        """The state at the current sample time as the plant's own arrays, not copies: valid until the next
+        :meth:`step` or :meth:`reset`, and never to be written.
+
+        For a caller that encodes the state at once (the plant node publishes every observation as it is made):
+        it spares two copies per control period. Everything else takes :meth:`observe`.
+        """
+        return Observation(self.k, self.t, self._tau_seen, self.x, self.u)   # tau: read-only, never changed
+
     def step(self, U: float) -> None:
         """Hold ``U`` on the boundary for one control period and advance.
 
@@ -120,15 +132,21 @@ class UpwindPlant:
             If ``U`` is not finite (the state is left unchanged).
         """
         U = check_control(U)
+        before = self.convention is UpwindConvention.PAPER
+        if _native_step is not None:    # compiled (pide.native): the same operations, in one call, in place
+            _native_step(self.x, self.u, self._B, self._dtc, self._mu_flat, U, self.substeps, before)
+            self.k += 1
+            return
         u, B, dtc = self.u, self._B, self._dtc
         flat = u.reshape(-1)       # a view: u is C-contiguous
         head, tail, diff, mu = flat[:-1], flat[1:], self._diff, self._mu_flat
         x = self.x
-        before = self.convention is UpwindConvention.PAPER
         for _ in range(self.substeps):
             if before:
                 x[0] = U
-            x = B @ x + dtc * u[:, 0]
+            # B @ x as NumPy's pairwise sum of each row's products (a BLAS product sums in an order of its own,
+            # which the compiled step could not repeat)
+            x = _add_reduce(_multiply(B, x), axis=1) + dtc * u[:, 0]
             x[0] = U
             # u[:, :-1] += mu * (u[:, 1:] - u[:, :-1]), the same operations on each entry (bit for bit)
             _subtract(tail, head, out=diff)
@@ -147,7 +165,7 @@ class UpwindPlant:
         for _ in range(self.substeps):
             if before:
                 x[0] = U
-            x = B @ x + dtc * u[:, 0]
+            x = (B * x).sum(axis=1) + dtc * u[:, 0]
             x[0] = U
             u[:, :-1] += mu * (u[:, 1:] - u[:, :-1])
             u[:, -1] = x[-1]
@@ -155,4 +173,6 @@ class UpwindPlant:
         self.k += 1
 
 
-_subtract, _multiply, _add = np.subtract, np.multiply, np.add
+_subtract, _multiply, _add, _add_reduce = np.subtract, np.multiply, np.add, np.add.reduce
+_upwind_native = native.load("plant_sim._upwind_native")
+_native_step = _upwind_native.step if _upwind_native is not None else None

@@ -32,12 +32,13 @@ import struct
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 
+from pide import native
 from pide.delay_state import DelayStateKind, OutletHistory
 from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
@@ -57,6 +58,13 @@ __all__ = [
 SCHEMA_VERSION = 3
 #: schema versions a reader accepts (live and recorded): 2's payloads parse with version 3's schema
 READABLE_VERSIONS = frozenset({2, 3})
+#: the readable versions as the compiled parser takes them (bit v set for version v)
+_VERSION_BITS = sum(1 << v for v in READABLE_VERSIONS)
+#: the compiled State and Control codec (pide.native), None where the Python reference runs
+_native = native.load("services._wire_native")
+if _native is not None:
+    _parse_state, _pack_state = _native.parse_state, _native.pack_state
+    _parse_control, _pack_control = _native.parse_control, _native.pack_control
 #: longest text fields accepted in events and summaries [characters]
 MAX_TEXT = 4096
 MAX_REASON = 200
@@ -224,6 +232,29 @@ class StateData:
     #: grid: ``[x, u.ravel()]`` as one read-only view (the exact law's weights meet it in one sum); None otherwise
     xu: np.ndarray | None = None
 
+    def xu_values(self) -> tuple[np.ndarray | bytes, int]:
+        """Where the grid state's ``[x, u.ravel()]`` is: a float64 vector (or raw float64 bytes) and the index of
+        ``x[0]`` in it; the values run on to its end. A law reads them in place (one weighted sum)."""
+        assert self.xu is not None, "xu_values is for grid states"
+        return self.xu, 0
+
+    def history_values(self) -> tuple[np.ndarray | bytes, int, int]:
+        """Where a history state's ``x`` and ``y`` are: float64 values (a vector, or raw float64 bytes) and the
+        indices of ``x[0]`` and of ``y[0]`` in them (n+1 and H values on)."""
+        assert self.history is not None, "history_values is for history states"
+        return np.concatenate((self.x, self.history.y)), 0, self.n + 1
+
+    def history_form(self) -> tuple[float, int, float | None] | None:
+        """``(dt, H, t)`` of the outlet history (spacing, samples, time of the newest sample), None for a grid
+        state."""
+        h = self.history
+        return None if h is None else (float(h.dt), h.length, cast(float | None, h.t))
+
+    @property
+    def tau_bytes(self) -> bytes:
+        """``tau``'s float64 bytes (a backend's cache key of its gains per delay profile)."""
+        return self.tau.tobytes()
+
     @property
     def delay(self) -> np.ndarray | OutletHistory:
         """The delay state a backend takes as its third argument: the grid ``u`` or the :class:`OutletHistory`."""
@@ -274,6 +305,27 @@ def encode_state(run_id: str, seq: int, t: float, tau: np.ndarray, x: np.ndarray
     ValueError
         If the shapes are inconsistent or a time is negative.
     """
+    if _native is not None:
+        m = getattr(x, "size", 0)
+        head = _state_layout(run_id, m)[0] if m >= 2 else b""
+        if isinstance(u, OutletHistory):
+            packed = _pack_state(head, seq, t, tau, x, None, u.y, u.dt, send_mono_ns, send_wall_ns, u_applied,
+                                 last_rtt_ns, final, attempt)
+        else:
+            packed = _pack_state(head, seq, t, tau, x, u, None, 0.0, send_mono_ns, send_wall_ns, u_applied,
+                                 last_rtt_ns, final, attempt)
+        if packed is not None:
+            return packed
+    return encode_state_reference(run_id, seq, t, tau, x, u, send_mono_ns=send_mono_ns, send_wall_ns=send_wall_ns,
+                                  u_applied=u_applied, last_rtt_ns=last_rtt_ns, final=final, attempt=attempt)
+
+
+def encode_state_reference(run_id: str, seq: int, t: float, tau: np.ndarray, x: np.ndarray,
+                           u: np.ndarray | OutletHistory | None, *, send_mono_ns: int, send_wall_ns: int,
+                           u_applied: float = 0.0, last_rtt_ns: int = -1, final: bool = False,
+                           attempt: int = 0) -> bytes:
+    """:func:`encode_state` in Python (what the compiled codec must equal byte for byte; it takes what that
+    codec leaves: other dtypes, lists, and the arguments it refuses)."""
     tau = _ascontiguous(tau, _F8)
     x = _ascontiguous(x, _F8)
     if x.ndim != 1 or x.size < 2:
@@ -412,15 +464,22 @@ def _state_layout(run_id: str, m: int) -> tuple[bytes, ...]:
 
 
 def _rms(x: np.ndarray) -> float:
-    """``sqrt(mean(x^2))`` without overflow for |x| up to the float64 limit (a diverging plant's state)."""
-    ss = float(x.dot(x))
+    """``sqrt(mean(x^2))`` without overflow for |x| up to the float64 limit (a diverging plant's state).
+
+    The squares are summed by NumPy's pairwise sum (``np.add.reduce``), which the compiled codec repeats
+    operation for operation; BLAS's dot product sums in an order of its own.
+    """
+    ss = float(_add_reduce(_multiply(x, x)))
     if math.isfinite(ss):
         return math.sqrt(ss / x.size)
     scale = float(np.max(np.abs(x)))
     if not math.isfinite(scale):
         return math.inf
     y = x / scale
-    return scale * math.sqrt(float(np.dot(y, y)) / x.size)
+    return scale * math.sqrt(float(_add_reduce(_multiply(y, y))) / x.size)
+
+
+_multiply = np.multiply
 
 
 def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = None,
@@ -449,6 +508,119 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
     SchemaError
         Not a State, wrong version / run / size / delay form, a negative time, or a non-finite value.
     """
+    if type(payload) is not bytes:
+        payload = bytes(payload)
+    if len(payload) > _MAX_STATE:
+        _check_size(payload, "State", "state")
+    if meta is not None and n is None:
+        n = meta.n
+    if _native is not None:
+        if meta is None:
+            got = _parse_state(payload, run_id, -1 if n is None else n, 0, 0, 0.0, _VERSION_BITS)
+        elif meta.delay_state is _HISTORY:
+            got = _parse_state(payload, run_id, -1 if n is None else n, 2, meta.history_len, meta.history_dt,
+                               _VERSION_BITS)
+        else:
+            got = _parse_state(payload, run_id, -1 if n is None else n, 1, 0, 0.0, _VERSION_BITS)
+        if got is not None:
+            return _state_from_native(got)
+    return decode_state_reference(payload, run_id=run_id, n=n, meta=meta)
+
+
+class _Lazy:
+    """A StateData array made from the decoded buffer on first use, then kept in the instance (each NumPy view
+    costs a few microseconds on a cold cache; a backend uses two or three of the five)."""
+
+    def __init__(self, make: Callable[["_WireState"], Any]):
+        self.make = make
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None) -> Any:
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.make(obj)
+        return value
+
+
+def _every(st: "_WireState") -> np.ndarray:
+    return _frombuffer(st.buffer, _F8)
+
+
+def _part(start: int, stop: int | None):
+    """A lazy view of the buffer's values ``[start (n+1) : stop (n+1)]`` (to the end for None): one NumPy call."""
+    def make(st: "_WireState") -> np.ndarray:
+        m = st.n + 1
+        count = -1 if stop is None else (stop - start) * m
+        return _frombuffer(st.buffer, _F8, count, 8 * start * m)
+    return make
+
+
+def _tau_bytes(st: "_WireState") -> bytes:
+    return _part(0, 1)(st).tobytes()
+
+
+def _grid(st: "_WireState") -> np.ndarray:
+    return _part(2, None)(st).reshape(st.n + 1, st.n + 1)
+
+
+def _history(st: "_WireState") -> OutletHistory:
+    return OutletHistory(_part(2, None)(st), st.history_dt, t=st.t)
+
+
+class _WireState(StateData):
+    """A :class:`StateData` read by the compiled parser: the same fields, its arrays read-only views of one buffer
+    (``tau``, ``x``, then the grid or the history, float64) made when first read.
+
+    The parser gives its instance dict (:func:`_state_from_native`): no dataclass ``__init__`` runs.
+    """
+
+    buffer: bytes   # tau, x and the delay state, float64 LE
+    is_history: bool
+    history_dt: float
+
+    every = _Lazy(_every)
+    tau_bytes = _Lazy(_tau_bytes)   # (set by the parser: its copy of tau's bytes)
+    tau = _Lazy(_part(0, 1))
+    x = _Lazy(_part(1, 2))
+    u = _Lazy(_grid)
+    xu = _Lazy(_part(1, None))
+    history = _Lazy(_history)
+
+    @property
+    def delay_kind(self) -> DelayStateKind:
+        """Which form the delay state has."""
+        return DelayStateKind.HISTORY if self.is_history else DelayStateKind.GRID
+
+    def xu_values(self) -> tuple[bytes, int]:
+        """The parser's buffer and the index of ``x[0]`` in its float64 values (grid states)."""
+        return self.buffer, self.n + 1
+
+    def history_values(self) -> tuple[bytes, int, int]:
+        """The parser's buffer and the indices of ``x[0]`` and ``y[0]`` in its float64 values (history states)."""
+        return self.buffer, self.n + 1, 2 * self.n + 2
+
+    def history_form(self) -> tuple[float, int, float | None] | None:
+        """``(dt, H, t)`` of the history (its newest sample at the state's time), None for a grid state."""
+        if not self.is_history:
+            return None
+        return self.history_dt, len(self.buffer) // 8 - 2 * self.n - 2, self.t
+
+
+def _state_from_native(fields: dict) -> StateData:
+    st = _new_object(_WireState)
+    st.__dict__ = fields
+    return st
+
+
+_new_object = object.__new__
+
+
+def decode_state_reference(payload: bytes, *, run_id: str | None = None, n: int | None = None,
+                           meta: "MetaData | None" = None) -> StateData:
+    """:func:`decode_state` with the generated parser and the checks in Python: what the compiled parser must
+    equal, and what reads (or refuses, naming why) every payload that parser leaves."""
     if type(payload) is not bytes:
         payload = bytes(payload)
     if len(payload) > _MAX_STATE:
@@ -529,7 +701,7 @@ def _ones(size: int) -> np.ndarray:
 # the one-dot-product finiteness check of decode_state (and the value-by-value one) meets NaN, inf and values near
 # 1e308 only in messages it then refuses or re-checks value by value: NumPy's "invalid value" / "overflow" warnings
 # there are not news
-warnings.filterwarnings("ignore", message=r"(invalid value|overflow) encountered in (reduce|dot)",
+warnings.filterwarnings("ignore", message=r"(invalid value|overflow) encountered in (reduce|dot|scalar add)",
                         category=RuntimeWarning, module=r"services\.schema")
 _PB_STATE = pb.State
 _GRID, _HISTORY = DelayStateKind.GRID, DelayStateKind.HISTORY
@@ -630,6 +802,27 @@ def encode_control(run_id: str, seq: int, u: float, backend: str, *, send_mono_n
     ``state_send_mono_ns`` echoes the state's send time, ``state_recv_mono_ns`` is when it arrived.
     """
     latency = state_recv_mono_ns - state_send_mono_ns if state_recv_mono_ns and state_send_mono_ns else 0
+    if _native is not None:
+        packed = _pack_control(SCHEMA_VERSION, run_id, seq, u, backend, compute_ns, send_mono_ns, send_wall_ns,
+                               state_send_mono_ns, t, shadow, gain_solve_ns, state_recv_mono_ns, latency)
+        if packed is not None:
+            return packed
+    return _encode_control_pb(run_id, seq, u, backend, compute_ns, send_mono_ns, send_wall_ns, state_send_mono_ns,
+                              t, shadow, gain_solve_ns, state_recv_mono_ns, latency)
+
+
+def encode_control_reference(run_id: str, seq: int, u: float, backend: str, *, send_mono_ns: int,
+                             send_wall_ns: int, compute_ns: int = 0, state_send_mono_ns: int = 0,
+                             state_recv_mono_ns: int = 0, t: float = 0.0, shadow: bool = False,
+                             gain_solve_ns: int = 0) -> bytes:
+    """:func:`encode_control` by the generated serializer alone (what the compiled codec must equal)."""
+    latency = state_recv_mono_ns - state_send_mono_ns if state_recv_mono_ns and state_send_mono_ns else 0
+    return _encode_control_pb(run_id, seq, u, backend, compute_ns, send_mono_ns, send_wall_ns, state_send_mono_ns,
+                              t, shadow, gain_solve_ns, state_recv_mono_ns, latency)
+
+
+def _encode_control_pb(run_id, seq, u, backend, compute_ns, send_mono_ns, send_wall_ns, state_send_mono_ns, t,
+                       shadow, gain_solve_ns, state_recv_mono_ns, latency) -> bytes:
     # the generated (upb) serializer: with its keyword constructor, faster than writing the fields in Python
     return _PB_CONTROL_NEW(
         schema_version=SCHEMA_VERSION, run_id=run_id, seq=int(seq), u=float(u), backend=backend,
@@ -652,6 +845,23 @@ def decode_control(payload: bytes, *, run_id: str | None = None, require_finite:
         Not a Control, wrong version or run, an invalid backend name, a negative time, a
         non-finite ``t`` or (``require_finite``, what the plant requires) a non-finite U.
     """
+    if type(payload) is not bytes:
+        payload = bytes(payload)
+    if len(payload) > _MAX_CONTROL:
+        _check_size(payload, "Control", "control")
+    if _native is not None:
+        got = _parse_control(payload, run_id, require_finite, _VERSION_BITS)
+        if got is not None and got["backend"] in _GOOD_BACKENDS:
+            ctrl = _new_object(ControlData)
+            ctrl.__dict__ = got      # the fields, checked (no dataclass __init__ on the hot path)
+            return ctrl
+    return decode_control_reference(payload, run_id=run_id, require_finite=require_finite)
+
+
+def decode_control_reference(payload: bytes, *, run_id: str | None = None,
+                             require_finite: bool = True) -> ControlData:
+    """:func:`decode_control` with the generated parser and the checks in Python (what the compiled parser must
+    equal; it reads or refuses what that parser leaves, and it is the first to see a new backend's name)."""
     if type(payload) is not bytes:
         payload = bytes(payload)
     if len(payload) > _MAX_CONTROL:

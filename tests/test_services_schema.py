@@ -348,8 +348,8 @@ def test_the_state_encoder_writes_exactly_what_the_generated_serializer_writes(r
         delay = OutletHistory(rng.normal(size=int(rng.integers(2, 30))), 0.005) if trial % 3 == 0 else u
         ref = pb.State(schema_version=3, run_id=run, seq=seq, t=t, n=n, tau=_f64(tau), x=_f64(x),
                        send_mono_ns=kw["send_mono_ns"], send_wall_ns=kw["send_wall_ns"], u_applied=kw["u_applied"],
-                       x_rms=math.sqrt(float(np.dot(x, x)) / m), last_rtt_ns=kw["last_rtt_ns"], final=kw["final"],
-                       attempt=kw["attempt"])
+                       x_rms=math.sqrt(float(np.add.reduce(x * x)) / m), last_rtt_ns=kw["last_rtt_ns"],
+                       final=kw["final"], attempt=kw["attempt"])
         if isinstance(delay, OutletHistory):
             ref.history, ref.history_dt = _f64(delay.y), delay.dt
             ref.history_t0 = t - (delay.y.size - 1) * delay.dt

@@ -229,24 +229,24 @@ class ExactBackend(BackendBase):
         :meth:`control`, bit for bit.
         """
         # the cache looked up here first, as :meth:`_law` does, for the 0.2 us its call costs a state
-        history = state.history
-        if history is not None:
+        form = state.history_form()
+        if form is not None:
             # shapes and finiteness checked by the codec; the weights' per-delay checks run when they are built
-            y = history.y
-            hkey: HistoryKey = (state.tau.tobytes(), (history.dt, y.shape[0]))
+            spacing = form[:2]
+            hkey: HistoryKey = (state.tau_bytes, spacing)
             hg = self._histories.get(hkey)
             if hg is None:
-                hg = self._law(state.tau, (history.dt, y.shape[0]))
+                hg = self._law(state.tau, spacing)
             else:
                 self._histories.move_to_end(hkey)
-            return hg.control(state.x, y, cast(float | None, history.t))
-        key = state.tau.tobytes()
+            return cast(HistoryGains, hg).control_state(state, form[2])
+        key = state.tau_bytes
         g = self._grid.get(key)
         if g is None:
             g = self._law(state.tau, None)
         else:
             self._grid.move_to_end(key)
-        return g.control_xu(state.xu)
+        return g.control_state(state)
 
     def control_batch(self, tau, x, u) -> np.ndarray:
         """U for B states (rows), shape (B,); gains per row's delay from the cache.

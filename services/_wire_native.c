@@ -1,0 +1,847 @@
+/* services._wire_native: the State and Control messages of pide's wire, read and written in C.
+ *
+ * The compiled half of services/schema.py's hot path. Each function does what the generated
+ * protobuf code and schema.py's checks do together for the canonical message, and nothing more:
+ *
+ * - parse_state / parse_control return the decoded fields only when the payload is plain (every field
+ *   at most once, with its declared wire type, no unknown field, varints that fit their field) and
+ *   passes every check of decode_state / decode_control. Anything else returns None, and schema.py
+ *   then takes its reference path (the generated parser and the checks in Python), which decodes the
+ *   unusual message or raises the error that names what is wrong. So the fast path can refuse a valid
+ *   message (it is then read the slow way) but never accepts one the reference refuses.
+ * - pack_state / pack_control write the bytes the reference writes (fields in number order, proto3
+ *   defaults omitted, -0.0 written), or return None for an argument they do not take (a list, a
+ *   float32 array, a negative seq, an int beyond 64 bits), which the reference then handles or refuses.
+ *
+ * The tests hold every function to its reference bit for bit (tests/test_wire_native.py).
+ * Little-endian hosts only, as the wire's float64 arrays are little-endian.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#include "pairwise.h"
+
+#if !defined(__BYTE_ORDER__) || __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
+#error "services._wire_native reads float64 arrays in place: little-endian hosts only"
+#endif
+
+#define EXP_MASK 0x7FF0000000000000ULL
+
+/* ------------------------------------------------------------------------------------------ reading */
+
+typedef struct {
+    const uint8_t *p;
+    const uint8_t *end;
+} reader;
+
+/* one base-128 varint of at most 10 bytes whose value fits 64 bits; 0 when there is none */
+static inline int
+read_varint(reader *r, uint64_t *out)
+{
+    uint64_t v = 0;
+    for (int i = 0; i < 10; i++) {
+        if (r->p >= r->end) {
+            return 0;
+        }
+        uint8_t b = *r->p++;
+        if (i == 9 && b > 1) {
+            return 0;
+        }
+        v |= (uint64_t)(b & 0x7F) << (7 * i);
+        if (!(b & 0x80)) {
+            *out = v;
+            return 1;
+        }
+    }
+    return 0;
+}
+
+static inline int
+read_fixed64(reader *r, uint64_t *out)
+{
+    if (r->end - r->p < 8) {
+        return 0;
+    }
+    memcpy(out, r->p, 8);
+    r->p += 8;
+    return 1;
+}
+
+static inline int
+read_len(reader *r, const uint8_t **data, Py_ssize_t *len)
+{
+    uint64_t n;
+    if (!read_varint(r, &n) || n > (uint64_t)(r->end - r->p)) {
+        return 0;
+    }
+    *data = r->p;
+    *len = (Py_ssize_t)n;
+    r->p += n;
+    return 1;
+}
+
+static inline double
+as_double(uint64_t bits)
+{
+    double d;
+    memcpy(&d, &bits, 8);
+    return d;
+}
+
+static inline int
+all_finite(const uint8_t *data, Py_ssize_t count)
+{
+    uint64_t bits;
+    for (Py_ssize_t i = 0; i < count; i++) {
+        memcpy(&bits, data + 8 * i, 8);
+        if ((bits & EXP_MASK) == EXP_MASK) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* the str of a string field: ``expected`` itself when the bytes are its UTF-8, NULL (no error set)
+ * when they differ from it or are not valid UTF-8 */
+static PyObject *
+string_field(const uint8_t *data, Py_ssize_t len, PyObject *expected)
+{
+    if (expected != Py_None) {
+        Py_ssize_t elen;
+        const char *e = PyUnicode_AsUTF8AndSize(expected, &elen);
+        if (e == NULL) {
+            PyErr_Clear();
+            return NULL;
+        }
+        if (elen != len || memcmp(e, data, (size_t)len) != 0) {
+            return NULL;
+        }
+        Py_INCREF(expected);
+        return expected;
+    }
+    PyObject *s = PyUnicode_DecodeUTF8((const char *)data, len, "strict");
+    if (s == NULL) {
+        PyErr_Clear();
+    }
+    return s;
+}
+
+/* one field of a message: its number, wire type and value; 0 at the end or on what the fast path leaves */
+typedef struct {
+    uint32_t number;
+    uint64_t value;          /* varint or fixed64 bits */
+    const uint8_t *data;     /* length-delimited */
+    Py_ssize_t len;
+} field;
+
+enum { WT_VARINT = 0, WT_FIXED64 = 1, WT_LEN = 2 };
+
+/* the next field, checked against ``types`` (wire type per field number, -1: not a field of the message)
+ * and against ``seen`` (each field once): 1 read, 0 at the end, -1 left to the reference */
+static inline int
+next_field(reader *r, const signed char *types, uint32_t count, uint64_t *seen, field *f)
+{
+    if (r->p >= r->end) {
+        return 0;
+    }
+    uint64_t tag;
+    if (!read_varint(r, &tag) || tag > 0xFFFFFFFFu) {
+        return -1;
+    }
+    uint32_t number = (uint32_t)(tag >> 3), wt = (uint32_t)(tag & 7);
+    if (number == 0 || number >= count || types[number] != (signed char)wt) {
+        return -1;
+    }
+    uint64_t bit = 1ULL << number;
+    if (*seen & bit) {
+        return -1;
+    }
+    *seen |= bit;
+    f->number = number;
+    switch (wt) {
+    case WT_VARINT:
+        return read_varint(r, &f->value) ? 1 : -1;
+    case WT_FIXED64:
+        return read_fixed64(r, &f->value) ? 1 : -1;
+    default:
+        return read_len(r, &f->data, &f->len) ? 1 : -1;
+    }
+}
+
+/* ------------------------------------------------------------------------------------------ State */
+
+/* wire types of pide.v1.State's fields 1..19 (pide.proto) */
+static const signed char STATE_TYPES[20] = {
+    -1,
+    WT_VARINT,   /* 1 schema_version */
+    WT_LEN,      /* 2 run_id */
+    WT_VARINT,   /* 3 seq */
+    WT_FIXED64,  /* 4 t */
+    WT_VARINT,   /* 5 n */
+    WT_LEN,      /* 6 tau */
+    WT_LEN,      /* 7 x */
+    WT_LEN,      /* 8 u */
+    WT_LEN,      /* 9 u_shape (packed) */
+    WT_VARINT,   /* 10 send_mono_ns */
+    WT_VARINT,   /* 11 send_wall_ns */
+    WT_FIXED64,  /* 12 u_applied */
+    WT_FIXED64,  /* 13 x_rms */
+    WT_VARINT,   /* 14 last_rtt_ns */
+    WT_VARINT,   /* 15 final */
+    WT_VARINT,   /* 16 attempt */
+    WT_LEN,      /* 17 history */
+    WT_FIXED64,  /* 18 history_dt */
+    WT_FIXED64,  /* 19 history_t0 */
+};
+
+enum { FORM_ANY = 0, FORM_GRID = 1, FORM_HISTORY = 2 };
+
+/* the instance-dict keys of a decoded State, in the order parse_state fills them (interned at import) */
+#define STATE_KEYS 16
+static const char *const STATE_KEY_NAMES[STATE_KEYS] = {
+    "run_id", "seq", "t", "n", "buffer", "is_history", "send_mono_ns", "send_wall_ns", "u_applied", "x_rms",
+    "last_rtt_ns", "final", "attempt", "history_dt", "schema_version", "tau_bytes",
+};
+static PyObject *state_keys[STATE_KEYS];
+static PyObject *key_u, *key_xu, *key_history;
+
+static PyObject *
+parse_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "parse_state(payload, run_id, n, form, history_len, history_dt, versions)");
+        return NULL;
+    }
+    if (!PyBytes_CheckExact(args[0])) {
+        Py_RETURN_NONE;
+    }
+    PyObject *want_run = args[1];
+    long want_n = PyLong_AsLong(args[2]);
+    long form = PyLong_AsLong(args[3]);
+    long want_hist_len = PyLong_AsLong(args[4]);
+    double want_hist_dt = PyFloat_AsDouble(args[5]);
+    unsigned long versions = PyLong_AsUnsignedLong(args[6]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+
+    reader r = {(const uint8_t *)PyBytes_AS_STRING(args[0]),
+                (const uint8_t *)PyBytes_AS_STRING(args[0]) + PyBytes_GET_SIZE(args[0])};
+    uint64_t seen = 0, sv = 0, seq = 0, nn = 0, mono = 0, wall = 0, rtt = 0, fin = 0, attempt = 0;
+    uint64_t t_bits = 0, ua_bits = 0, rms_bits = 0, hdt_bits = 0, ht0_bits = 0;
+    const uint8_t *run = NULL, *tau = NULL, *x = NULL, *u = NULL, *shape = NULL, *hist = NULL;
+    Py_ssize_t run_len = 0, tau_len = 0, x_len = 0, u_len = 0, shape_len = 0, hist_len = 0;
+    field f;
+    int got;
+    while ((got = next_field(&r, STATE_TYPES, 20, &seen, &f)) == 1) {
+        switch (f.number) {
+        case 1: sv = f.value; break;
+        case 2: run = f.data; run_len = f.len; break;
+        case 3: seq = f.value; break;
+        case 4: t_bits = f.value; break;
+        case 5: nn = f.value; break;
+        case 6: tau = f.data; tau_len = f.len; break;
+        case 7: x = f.data; x_len = f.len; break;
+        case 8: u = f.data; u_len = f.len; break;
+        case 9: shape = f.data; shape_len = f.len; break;
+        case 10: mono = f.value; break;
+        case 11: wall = f.value; break;
+        case 12: ua_bits = f.value; break;
+        case 13: rms_bits = f.value; break;
+        case 14: rtt = f.value; break;
+        case 15: fin = f.value; break;
+        case 16: attempt = f.value; break;
+        case 17: hist = f.data; hist_len = f.len; break;
+        case 18: hdt_bits = f.value; break;
+        case 19: ht0_bits = f.value; break;
+        }
+    }
+    if (got < 0 || sv > 0xFFFFFFFFu || nn > 0xFFFFFFFFu || attempt > 0xFFFFFFFFu || fin > 1) {
+        Py_RETURN_NONE;
+    }
+    /* the checks of decode_state, in its order */
+    if (sv >= 8 * sizeof(unsigned long) || !((versions >> sv) & 1) || nn < 1 || (want_n >= 0 && nn != (uint64_t)want_n)
+        || nn > 1000000) {
+        Py_RETURN_NONE;
+    }
+    Py_ssize_t m = (Py_ssize_t)nn + 1;
+    if (tau_len != 8 * m || x_len != 8 * m) {
+        Py_RETURN_NONE;
+    }
+    double t = as_double(t_bits), u_applied = as_double(ua_bits), x_rms = as_double(rms_bits);
+    double hdt = as_double(hdt_bits), ht0 = as_double(ht0_bits);
+    const uint8_t *delay;
+    Py_ssize_t delay_len;
+    int is_history = hist_len > 0;
+    if (is_history) {
+        if (u_len || shape_len || (hist_len & 7) || hist_len < 16 || !(isfinite(hdt) && hdt > 0)) {
+            Py_RETURN_NONE;
+        }
+        if (form == FORM_GRID
+            || (form == FORM_HISTORY && (hist_len != 8 * want_hist_len || hdt != want_hist_dt))) {
+            Py_RETURN_NONE;
+        }
+        if (!isfinite(ht0)) {
+            Py_RETURN_NONE;
+        }
+        delay = hist;
+        delay_len = hist_len;
+    }
+    else {
+        if (u_len != 8 * m * m || form == FORM_HISTORY) {
+            Py_RETURN_NONE;
+        }
+        /* u_shape: exactly the two packed varints m, m */
+        reader sr = {shape, shape + shape_len};
+        uint64_t d0, d1;
+        if (shape == NULL || !read_varint(&sr, &d0) || !read_varint(&sr, &d1) || sr.p != sr.end
+            || d0 != (uint64_t)m || d1 != (uint64_t)m) {
+            Py_RETURN_NONE;
+        }
+        delay = u;
+        delay_len = u_len;
+    }
+    if (!isfinite(t) || !isfinite(u_applied) || !isfinite(x_rms) || (int64_t)mono < 0 || (int64_t)wall < 0
+        || (int64_t)rtt < -1) {
+        Py_RETURN_NONE;
+    }
+    if (!all_finite(tau, m) || !all_finite(x, m) || !all_finite(delay, delay_len / 8)) {
+        Py_RETURN_NONE;
+    }
+    PyObject *run_id = string_field(run ? run : (const uint8_t *)"", run_len, want_run);
+    if (run_id == NULL) {
+        Py_RETURN_NONE;
+    }
+    /* tau, x and the delay state as one buffer (the reader's float64 views share it) */
+    PyObject *every = PyBytes_FromStringAndSize(NULL, 16 * m + delay_len);
+    if (every == NULL) {
+        Py_DECREF(run_id);
+        return NULL;
+    }
+    char *dst = PyBytes_AS_STRING(every);
+    memcpy(dst, tau, (size_t)(8 * m));
+    memcpy(dst + 8 * m, x, (size_t)(8 * m));
+    memcpy(dst + 16 * m, delay, (size_t)delay_len);
+
+    /* the fields as the instance dict of a decoded State (services.schema._WireState) */
+    PyObject *out = PyDict_New();
+    if (out == NULL) {
+        Py_DECREF(run_id);
+        Py_DECREF(every);
+        return NULL;
+    }
+    PyObject *values[STATE_KEYS] = {
+        run_id,
+        PyLong_FromUnsignedLongLong(seq),
+        PyFloat_FromDouble(t),
+        PyLong_FromUnsignedLongLong(nn),
+        every,
+        PyBool_FromLong(is_history),
+        PyLong_FromLongLong((long long)(int64_t)mono),
+        PyLong_FromLongLong((long long)(int64_t)wall),
+        PyFloat_FromDouble(u_applied),
+        PyFloat_FromDouble(x_rms),
+        PyLong_FromLongLong((long long)(int64_t)rtt),
+        PyBool_FromLong((long)fin),
+        PyLong_FromUnsignedLongLong(attempt),
+        PyFloat_FromDouble(hdt),
+        PyLong_FromUnsignedLongLong(sv),
+        PyBytes_FromStringAndSize((const char *)tau, 8 * m),
+    };
+    int failed = 0;
+    for (int i = 0; i < STATE_KEYS; i++) {
+        if (values[i] == NULL || PyDict_SetItem(out, state_keys[i], values[i]) < 0) {
+            failed = 1;
+        }
+        Py_XDECREF(values[i]);
+    }
+    /* the delay state it does not carry */
+    if (!failed) {
+        if (is_history) {
+            failed = PyDict_SetItem(out, key_u, Py_None) < 0 || PyDict_SetItem(out, key_xu, Py_None) < 0;
+        }
+        else {
+            failed = PyDict_SetItem(out, key_history, Py_None) < 0;
+        }
+    }
+    if (failed) {
+        Py_DECREF(out);
+        return NULL;
+    }
+    return out;
+}
+
+/* ------------------------------------------------------------------------------------------ writing */
+
+typedef struct {
+    uint8_t *p;
+} writer;
+
+static inline void
+put_varint(writer *w, uint64_t v)
+{
+    while (v >= 0x80) {
+        *w->p++ = (uint8_t)(v | 0x80);
+        v >>= 7;
+    }
+    *w->p++ = (uint8_t)v;
+}
+
+static inline void
+put_bytes(writer *w, const void *data, size_t len)
+{
+    memcpy(w->p, data, len);
+    w->p += len;
+}
+
+/* a field's tag: number << 3 | wire type, as a varint */
+static inline void
+put_tag(writer *w, uint32_t number, uint32_t wt)
+{
+    put_varint(w, ((uint64_t)number << 3) | wt);
+}
+
+/* a varint field, omitted when 0 (proto3) */
+static inline void
+put_varint_field(writer *w, uint32_t number, uint64_t v)
+{
+    if (v) {
+        put_tag(w, number, WT_VARINT);
+        put_varint(w, v);
+    }
+}
+
+/* a double field, omitted when its bits are those of +0.0 (-0.0 is written) */
+static inline void
+put_double_field(writer *w, uint32_t number, double d)
+{
+    uint64_t bits;
+    memcpy(&bits, &d, 8);
+    if (bits) {
+        put_tag(w, number, WT_FIXED64);
+        put_bytes(w, &bits, 8);
+    }
+}
+
+static inline void
+put_len_field(writer *w, uint32_t number, const void *data, Py_ssize_t len)
+{
+    if (len) {
+        put_tag(w, number, WT_LEN);
+        put_varint(w, (uint64_t)len);
+        put_bytes(w, data, (size_t)len);
+    }
+}
+
+/* a float64 vector argument: a C-contiguous buffer of doubles with ``ndim`` dimensions (shape checked by the
+ * caller); 0 (no error set) when it is something else */
+static int
+vector_arg(PyObject *obj, int ndim, Py_buffer *view)
+{
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    const char *fmt = view->format;
+    int ok = view->itemsize == 8 && view->ndim == ndim && fmt != NULL
+             && (strcmp(fmt, "d") == 0 || strcmp(fmt, "<d") == 0 || strcmp(fmt, "=d") == 0);
+    if (!ok) {
+        PyBuffer_Release(view);
+    }
+    return ok;
+}
+
+/* sqrt(mean(x^2)) as schema._rms computes it (NumPy's pairwise sum; rescaled when the sum overflows) */
+static double
+rms(const double *x, Py_ssize_t m)
+{
+    double ss = pide_pairwise_dot(x, x, m);
+    if (isfinite(ss)) {
+        return sqrt(ss / (double)m);
+    }
+    double scale = 0.0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        double a = fabs(x[i]);
+        if (isnan(a)) {
+            return INFINITY;   /* NumPy's max propagates NaN, and the reference returns inf then */
+        }
+        if (a > scale) {
+            scale = a;
+        }
+    }
+    if (!isfinite(scale)) {
+        return INFINITY;
+    }
+    double y_buf[256];
+    double *y = m <= 256 ? y_buf : PyMem_Malloc((size_t)m * sizeof(double));
+    if (y == NULL) {
+        return NAN;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        y[i] = x[i] / scale;
+    }
+    double r = scale * sqrt(pide_pairwise_dot(y, y, m) / (double)m);
+    if (y != y_buf) {
+        PyMem_Free(y);
+    }
+    return r;
+}
+
+static int
+as_i64(PyObject *obj, int64_t *out)
+{
+    if (!PyLong_Check(obj)) {
+        return 0;
+    }
+    int overflow;
+    long long v = PyLong_AsLongLongAndOverflow(obj, &overflow);
+    if (overflow || (v == -1 && PyErr_Occurred())) {
+        PyErr_Clear();
+        return 0;
+    }
+    *out = (int64_t)v;
+    return 1;
+}
+
+static int
+as_f64(PyObject *obj, double *out)
+{
+    if (PyFloat_Check(obj)) {
+        *out = PyFloat_AS_DOUBLE(obj);
+        return 1;
+    }
+    if (PyLong_Check(obj)) {
+        double d = PyLong_AsDouble(obj);
+        if (d == -1.0 && PyErr_Occurred()) {
+            PyErr_Clear();
+            return 0;
+        }
+        *out = d;
+        return 1;
+    }
+    return 0;
+}
+
+static PyObject *
+pack_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    if (nargs != 14) {
+        PyErr_SetString(PyExc_TypeError, "pack_state(head, seq, t, tau, x, u, history, history_dt, send_mono_ns, "
+                                         "send_wall_ns, u_applied, last_rtt_ns, final, attempt)");
+        return NULL;
+    }
+    PyObject *head = args[0];
+    int64_t seq, mono, wall, rtt, attempt;
+    double t, hdt, u_applied;
+    if (!PyBytes_CheckExact(head) || !as_i64(args[1], &seq) || !as_f64(args[2], &t) || !as_f64(args[7], &hdt)
+        || !as_i64(args[8], &mono) || !as_i64(args[9], &wall) || !as_f64(args[10], &u_applied)
+        || !as_i64(args[11], &rtt) || !as_i64(args[13], &attempt) || !PyBool_Check(args[12])) {
+        Py_RETURN_NONE;
+    }
+    if (seq < 0 || mono < 0 || wall < 0 || attempt < 0 || attempt > 0xFFFFFFFFLL) {
+        Py_RETURN_NONE;
+    }
+    int final = args[12] == Py_True;
+    Py_buffer tau, x, delay;
+    if (!vector_arg(args[3], 1, &tau)) {
+        Py_RETURN_NONE;
+    }
+    if (!vector_arg(args[4], 1, &x)) {
+        PyBuffer_Release(&tau);
+        Py_RETURN_NONE;
+    }
+    int is_history = args[6] != Py_None;
+    Py_ssize_t m = x.len / 8;
+    int ok = m >= 2 && tau.len == x.len;
+    if (ok) {
+        ok = is_history ? vector_arg(args[6], 1, &delay) : vector_arg(args[5], 2, &delay);
+        if (ok) {
+            ok = is_history ? delay.len >= 16
+                            : (delay.shape[0] == m && delay.shape[1] == m);
+            if (!ok) {
+                PyBuffer_Release(&delay);
+            }
+        }
+    }
+    if (!ok) {
+        PyBuffer_Release(&tau);
+        PyBuffer_Release(&x);
+        Py_RETURN_NONE;
+    }
+    Py_ssize_t H = delay.len / 8;
+    /* head + seq + t + n + tau + x + (u + u_shape | history) + the scalars: a bound on the size */
+    Py_ssize_t cap = PyBytes_GET_SIZE(head) + 11 + 9 + 11 + 2 * (11 + 8 * m) + 11 + delay.len + 2 * 11 + 11
+                     + 7 * 12 + 3 * 10;
+    PyObject *out = PyBytes_FromStringAndSize(NULL, cap);
+    if (out == NULL) {
+        PyBuffer_Release(&tau);
+        PyBuffer_Release(&x);
+        PyBuffer_Release(&delay);
+        return NULL;
+    }
+    writer w = {(uint8_t *)PyBytes_AS_STRING(out)};
+    put_bytes(&w, PyBytes_AS_STRING(head), (size_t)PyBytes_GET_SIZE(head));
+    put_varint_field(&w, 3, (uint64_t)seq);
+    put_double_field(&w, 4, t);
+    put_varint_field(&w, 5, (uint64_t)(m - 1));
+    put_len_field(&w, 6, tau.buf, tau.len);
+    put_len_field(&w, 7, x.buf, x.len);
+    if (!is_history) {
+        put_len_field(&w, 8, delay.buf, delay.len);
+        uint8_t shape[22];
+        writer sw = {shape};
+        put_varint(&sw, (uint64_t)m);
+        put_varint(&sw, (uint64_t)m);
+        put_len_field(&w, 9, shape, sw.p - shape);
+    }
+    put_varint_field(&w, 10, (uint64_t)mono);
+    put_varint_field(&w, 11, (uint64_t)wall);
+    put_double_field(&w, 12, u_applied);
+    put_double_field(&w, 13, rms((const double *)x.buf, m));
+    put_varint_field(&w, 14, (uint64_t)rtt);
+    put_varint_field(&w, 15, (uint64_t)final);
+    put_varint_field(&w, 16, (uint64_t)attempt);
+    if (is_history) {
+        put_len_field(&w, 17, delay.buf, delay.len);
+        put_double_field(&w, 18, hdt);
+        put_double_field(&w, 19, t - (double)(H - 1) * hdt);
+    }
+    PyBuffer_Release(&tau);
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&delay);
+    Py_ssize_t size = (Py_ssize_t)(w.p - (uint8_t *)PyBytes_AS_STRING(out));
+    if (_PyBytes_Resize(&out, size) < 0) {
+        return NULL;
+    }
+    return out;
+}
+
+/* ------------------------------------------------------------------------------------------ Control */
+
+/* wire types of pide.v1.Control's fields 1..14 */
+static const signed char CONTROL_TYPES[15] = {
+    -1,
+    WT_VARINT,   /* 1 schema_version */
+    WT_LEN,      /* 2 run_id */
+    WT_VARINT,   /* 3 seq */
+    WT_FIXED64,  /* 4 u */
+    WT_LEN,      /* 5 backend */
+    WT_VARINT,   /* 6 compute_ns */
+    WT_VARINT,   /* 7 send_mono_ns */
+    WT_VARINT,   /* 8 send_wall_ns */
+    WT_VARINT,   /* 9 state_send_mono_ns */
+    WT_FIXED64,  /* 10 t */
+    WT_VARINT,   /* 11 shadow */
+    WT_VARINT,   /* 12 gain_solve_ns */
+    WT_VARINT,   /* 13 state_recv_mono_ns */
+    WT_VARINT,   /* 14 state_latency_ns */
+};
+
+/* the instance-dict keys of a services.schema.ControlData, in its field order (interned at import) */
+#define CONTROL_KEYS 13
+static const char *const CONTROL_KEY_NAMES[CONTROL_KEYS] = {
+    "run_id", "seq", "u", "backend", "compute_ns", "send_mono_ns", "send_wall_ns", "state_send_mono_ns", "t",
+    "shadow", "gain_solve_ns", "state_recv_mono_ns", "state_latency_ns",
+};
+static PyObject *control_keys[CONTROL_KEYS];
+
+static PyObject *
+parse_control(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "parse_control(payload, run_id, require_finite, versions)");
+        return NULL;
+    }
+    if (!PyBytes_CheckExact(args[0])) {
+        Py_RETURN_NONE;
+    }
+    PyObject *want_run = args[1];
+    int require_finite = PyObject_IsTrue(args[2]);
+    unsigned long versions = PyLong_AsUnsignedLong(args[3]);
+    if (require_finite < 0 || PyErr_Occurred()) {
+        return NULL;
+    }
+    reader r = {(const uint8_t *)PyBytes_AS_STRING(args[0]),
+                (const uint8_t *)PyBytes_AS_STRING(args[0]) + PyBytes_GET_SIZE(args[0])};
+    uint64_t seen = 0, v[15] = {0};
+    const uint8_t *run = NULL, *backend = NULL;
+    Py_ssize_t run_len = 0, backend_len = 0;
+    field f;
+    int got;
+    while ((got = next_field(&r, CONTROL_TYPES, 15, &seen, &f)) == 1) {
+        if (f.number == 2) {
+            run = f.data;
+            run_len = f.len;
+        }
+        else if (f.number == 5) {
+            backend = f.data;
+            backend_len = f.len;
+        }
+        else {
+            v[f.number] = f.value;
+        }
+    }
+    uint64_t sv = v[1];
+    double u = as_double(v[4]), t = as_double(v[10]);
+    if (got < 0 || sv > 0xFFFFFFFFu || v[11] > 1 || sv >= 8 * sizeof(unsigned long) || !((versions >> sv) & 1)
+        || (require_finite && !isfinite(u)) || !isfinite(t)) {
+        Py_RETURN_NONE;
+    }
+    /* compute_ns, send_mono_ns, send_wall_ns, state_send_mono_ns, gain_solve_ns, state_recv_mono_ns >= 0 */
+    if ((int64_t)v[6] < 0 || (int64_t)v[7] < 0 || (int64_t)v[8] < 0 || (int64_t)v[9] < 0 || (int64_t)v[12] < 0
+        || (int64_t)v[13] < 0) {
+        Py_RETURN_NONE;
+    }
+    PyObject *run_id = string_field(run ? run : (const uint8_t *)"", run_len, want_run);
+    if (run_id == NULL) {
+        Py_RETURN_NONE;
+    }
+    PyObject *name = string_field(backend ? backend : (const uint8_t *)"", backend_len, Py_None);
+    if (name == NULL) {
+        Py_DECREF(run_id);
+        Py_RETURN_NONE;
+    }
+    /* the fields as the instance dict of a services.schema.ControlData */
+    PyObject *out = PyDict_New();
+    if (out == NULL) {
+        Py_DECREF(run_id);
+        Py_DECREF(name);
+        return NULL;
+    }
+    PyObject *values[CONTROL_KEYS] = {
+        run_id,
+        PyLong_FromUnsignedLongLong(v[3]),
+        PyFloat_FromDouble(u),
+        name,
+        PyLong_FromLongLong((long long)(int64_t)v[6]),
+        PyLong_FromLongLong((long long)(int64_t)v[7]),
+        PyLong_FromLongLong((long long)(int64_t)v[8]),
+        PyLong_FromLongLong((long long)(int64_t)v[9]),
+        PyFloat_FromDouble(t),
+        PyBool_FromLong((long)v[11]),
+        PyLong_FromLongLong((long long)(int64_t)v[12]),
+        PyLong_FromLongLong((long long)(int64_t)v[13]),
+        PyLong_FromLongLong((long long)(int64_t)v[14]),
+    };
+    int failed = 0;
+    for (int i = 0; i < CONTROL_KEYS; i++) {
+        if (values[i] == NULL || PyDict_SetItem(out, control_keys[i], values[i]) < 0) {
+            failed = 1;
+        }
+        Py_XDECREF(values[i]);
+    }
+    if (failed) {
+        Py_DECREF(out);
+        return NULL;
+    }
+    return out;
+}
+
+static PyObject *
+pack_control(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    if (nargs != 14) {
+        PyErr_SetString(PyExc_TypeError, "pack_control(schema_version, run_id, seq, u, backend, compute_ns, "
+                                         "send_mono_ns, send_wall_ns, state_send_mono_ns, t, shadow, "
+                                         "gain_solve_ns, state_recv_mono_ns, state_latency_ns)");
+        return NULL;
+    }
+    int64_t sv, seq, compute, mono, wall, state_send, gain, recv, latency;
+    double u, t;
+    if (!as_i64(args[0], &sv) || !PyUnicode_CheckExact(args[1]) || !as_i64(args[2], &seq) || !as_f64(args[3], &u)
+        || !PyUnicode_CheckExact(args[4]) || !as_i64(args[5], &compute) || !as_i64(args[6], &mono)
+        || !as_i64(args[7], &wall) || !as_i64(args[8], &state_send) || !as_f64(args[9], &t)
+        || !PyBool_Check(args[10]) || !as_i64(args[11], &gain) || !as_i64(args[12], &recv)
+        || !as_i64(args[13], &latency) || seq < 0 || sv < 0 || sv > 0xFFFFFFFFLL) {
+        Py_RETURN_NONE;
+    }
+    Py_ssize_t run_len, backend_len;
+    const char *run = PyUnicode_AsUTF8AndSize(args[1], &run_len);
+    const char *backend = run ? PyUnicode_AsUTF8AndSize(args[4], &backend_len) : NULL;
+    if (backend == NULL) {
+        PyErr_Clear();     /* a lone surrogate: the reference refuses it */
+        Py_RETURN_NONE;
+    }
+    Py_ssize_t cap = run_len + backend_len + 2 * 11 + 12 * 11 + 2 * 9;
+    PyObject *out = PyBytes_FromStringAndSize(NULL, cap);
+    if (out == NULL) {
+        return NULL;
+    }
+    writer w = {(uint8_t *)PyBytes_AS_STRING(out)};
+    put_varint_field(&w, 1, (uint64_t)sv);
+    put_len_field(&w, 2, run, run_len);
+    put_varint_field(&w, 3, (uint64_t)seq);
+    put_double_field(&w, 4, u);
+    put_len_field(&w, 5, backend, backend_len);
+    put_varint_field(&w, 6, (uint64_t)compute);
+    put_varint_field(&w, 7, (uint64_t)mono);
+    put_varint_field(&w, 8, (uint64_t)wall);
+    put_varint_field(&w, 9, (uint64_t)state_send);
+    put_double_field(&w, 10, t);
+    put_varint_field(&w, 11, (uint64_t)(args[10] == Py_True));
+    put_varint_field(&w, 12, (uint64_t)gain);
+    put_varint_field(&w, 13, (uint64_t)recv);
+    put_varint_field(&w, 14, (uint64_t)latency);
+    Py_ssize_t size = (Py_ssize_t)(w.p - (uint8_t *)PyBytes_AS_STRING(out));
+    if (_PyBytes_Resize(&out, size) < 0) {
+        return NULL;
+    }
+    return out;
+}
+
+/* ------------------------------------------------------------------------------------------ module */
+
+static PyMethodDef methods[] = {
+    {"parse_state", (PyCFunction)(void (*)(void))parse_state, METH_FASTCALL,
+     "parse_state(payload, run_id, n, form, history_len, history_dt, versions) -> tuple or None\n\n"
+     "The fields of a plain, valid State as a dict (run_id, seq, t, n, send_mono_ns, ..., schema_version; "
+     "buffer: tau, x and the delay state's float64 bytes in one bytes object; tau_bytes; is_history, history_dt; "
+     "u and xu or history None); None for anything else."},
+    {"pack_state", (PyCFunction)(void (*)(void))pack_state, METH_FASTCALL,
+     "pack_state(head, seq, t, tau, x, u, history, history_dt, send_mono_ns, send_wall_ns, u_applied, "
+     "last_rtt_ns, final, attempt) -> bytes or None"},
+    {"parse_control", (PyCFunction)(void (*)(void))parse_control, METH_FASTCALL,
+     "parse_control(payload, run_id, require_finite, versions) -> dict or None: the fields of a plain, valid "
+     "Control (ControlData's instance dict); None for anything else"},
+    {"pack_control", (PyCFunction)(void (*)(void))pack_control, METH_FASTCALL,
+     "pack_control(schema_version, run_id, seq, u, backend, compute_ns, send_mono_ns, send_wall_ns, "
+     "state_send_mono_ns, t, shadow, gain_solve_ns, state_recv_mono_ns, state_latency_ns) -> bytes or None"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "services._wire_native",
+    "pide's State and Control codec in C (the reference is services/schema.py; see the source's header).", -1,
+    methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC
+PyInit__wire_native(void)
+{
+    for (int i = 0; i < STATE_KEYS; i++) {
+        state_keys[i] = PyUnicode_InternFromString(STATE_KEY_NAMES[i]);
+        if (state_keys[i] == NULL) {
+            return NULL;
+        }
+    }
+    for (int i = 0; i < CONTROL_KEYS; i++) {
+        control_keys[i] = PyUnicode_InternFromString(CONTROL_KEY_NAMES[i]);
+        if (control_keys[i] == NULL) {
+            return NULL;
+        }
+    }
+    key_u = PyUnicode_InternFromString("u");
+    key_xu = PyUnicode_InternFromString("xu");
+    key_history = PyUnicode_InternFromString("history");
+    if (key_u == NULL || key_xu == NULL || key_history == NULL) {
+        return NULL;
+    }
+    return PyModule_Create(&module_def);
+}
