@@ -122,8 +122,8 @@ class HistoryGains:
         """:meth:`control` of a decoded history State (:class:`services.schema.StateData`) whose history ends at
         time ``t`` (or None): ``x`` and ``y`` read where they lie (:meth:`~services.schema.StateData.history_values`),
         the same bits as :meth:`control` of them."""
-        values, x_at, y_at = state.history_values()
-        U = weighted_sum_at(self.w_x, values, x_at) + weighted_sum_at(self.w_h, values, y_at)
+        xv, x_at, yv, y_at = state.history_values()
+        U = weighted_sum_at(self.w_x, xv, x_at) + weighted_sum_at(self.w_h, yv, y_at)
         if t is None:
             return U
         m = start_index(t, self.dt, self.w_h.size)

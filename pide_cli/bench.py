@@ -366,7 +366,8 @@ def run(args) -> int:
 
 #: the compiled modules of the hot path (pide.native), by what they do
 NATIVE_MODULES = {"wire codec": "services._wire_native", "weighted sums": "pide._sums_native",
-                  "upwind step": "plant_sim._upwind_native"}
+                  "upwind step": "plant_sim._upwind_native",
+                  "characteristics step": "plant_sim._characteristics_native"}
 
 
 def hot_path() -> dict[str, str]:

@@ -56,6 +56,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="lower the recorder's CPU priority by this much (os.nice), so that on a small machine "
                              "the plant-controller loop gets the CPU first; it queues and loses nothing, 0: off "
                              "(default: %(default)s)")
+    parser.add_argument("--idle", action="store_true",
+                        help="run at Linux's SCHED_IDLE (no privilege needed): only on CPU time the loop leaves, so "
+                             "a realtime loop on a small machine is never preempted by the recorder; what waits is "
+                             "queued (64 MiB) and what that bound drops is counted as lost (pide up --mode realtime "
+                             "sets it; default: off)")
     parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                         help="serve the run live to Foxglove over WebSocket on PORT (8765 when given without a port; "
                              "0: any free port), with derived channels, also written to the MCAP (docs/FOXGLOVE.md; "
@@ -73,7 +78,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def options_from_args(args: argparse.Namespace) -> RecorderOptions:
     """The recorder's options from its parsed ones (checked by :func:`recorder.node.prepare_recording`)."""
     return RecorderOptions(run=args.run, out=args.out, overwrite=args.overwrite, join=args.join,
-                           chunk_size=args.chunk_size, nice=args.nice, foxglove_port=args.foxglove,
+                           chunk_size=args.chunk_size, nice=args.nice, idle=args.idle, foxglove_port=args.foxglove,
                            foxglove_host=args.foxglove_host, foxglove_insecure_view=args.foxglove_insecure_view,
                            secure=bool(args.tls),
                            settings=RecorderSettings(args.exit_on_end, args.end_grace, args.flush_interval,

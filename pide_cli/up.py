@@ -80,6 +80,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--gc-freeze", action="store_true",
                    help="plant and controller freeze their start-up objects out of the garbage collector "
                         "(default: off)")
+    g.add_argument("--recorder-niced", action="store_true",
+                   help="realtime: keep the recorder at its niceness instead of SCHED_IDLE (pide recorder --idle, "
+                        "no privilege needed: the default with --mode realtime, so that the recorder never takes the "
+                        "CPU from the loop; it queues, and counts what its bound drops)")
     parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                         help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default when given: 8765; "
                              "0: a free port) through the recorder (docs/FOXGLOVE.md)")
@@ -100,6 +104,8 @@ def node_commands(args: argparse.Namespace, run: str, ports: list[int], out: Pat
                   "--listen", ep["recorder"]]
     ctl = base + ["controller", *common, "--backend", args.backend, "--exit-on-end", "--wait-for", "recorder",
                   "--listen", ep["controller"], "--connect", ep["recorder"]]
+    if args.mode == "realtime" and not args.recorder_niced:
+        rec += ["--idle"]        # the recorder only on the CPU the realtime loop leaves (docs/BENCHMARKS.md)
     if getattr(args, "foxglove", None) is not None:
         rec += ["--foxglove", str(args.foxglove)]
         if getattr(args, "foxglove_insecure_view", False):

@@ -61,6 +61,15 @@ DEFAULT_CHUNK_SIZE, DEFAULT_NICE, DEFAULT_END_GRACE_S, DEFAULT_FLUSH_INTERVAL_S 
 _PRODUCERS = (NodeName.PLANT, NodeName.CONTROLLER)
 
 
+def _run_when_idle() -> None:
+    """This thread, and every thread it starts, at ``SCHED_IDLE`` (Linux; any process may lower itself to it)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError) as exc:   # not Linux, or a kernel without it
+        print(f"pide recorder: could not run at SCHED_IDLE (--idle): {exc}; it runs at its niceness",
+              file=sys.stderr)
+
+
 def output_path(out: str, run: str) -> Path:
     """``out`` itself if it ends in .mcap, else ``out/<run>.mcap`` (``/`` in a run id becomes ``.``)."""
     p = Path(out)
@@ -449,6 +458,10 @@ class RecorderOptions:
         Uncompressed chunk size [bytes].
     nice : int
         Lower the process's CPU priority by this much (0: off).
+    idle : bool
+        Run at Linux's ``SCHED_IDLE`` (no privilege needed): the recorder then takes only CPU time that the loop
+        leaves; what waits is queued (bounded: :data:`recorder.intake.QUEUE_LIMIT_BYTES`), and what the bound
+        drops is counted and reported as lost.
     foxglove_port : int or None
         Serve the run live to Foxglove on this port (0: any free one; None: no live view).
     foxglove_host : str
@@ -467,6 +480,7 @@ class RecorderOptions:
     join: bool = False
     chunk_size: int = DEFAULT_CHUNK_SIZE
     nice: int = DEFAULT_NICE
+    idle: bool = False
     foxglove_port: int | None = None
     foxglove_host: str = "127.0.0.1"
     foxglove_insecure_view: bool = False
@@ -555,6 +569,8 @@ def make_recorder(session, opts: RecorderOptions, prepared: PreparedRecording, b
             os.nice(opts.nice)
         except OSError as exc:
             print(f"pide recorder: could not lower the priority (--nice {opts.nice}): {exc}", file=sys.stderr)
+    if opts.idle:
+        _run_when_idle()
     live = None
     try:
         if opts.foxglove_port is not None:

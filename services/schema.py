@@ -238,11 +238,11 @@ class StateData:
         assert self.xu is not None, "xu_values is for grid states"
         return self.xu, 0
 
-    def history_values(self) -> tuple[np.ndarray | bytes, int, int]:
-        """Where a history state's ``x`` and ``y`` are: float64 values (a vector, or raw float64 bytes) and the
-        indices of ``x[0]`` and of ``y[0]`` in them (n+1 and H values on)."""
+    def history_values(self) -> tuple[np.ndarray | bytes, int, np.ndarray | bytes, int]:
+        """Where a history state's ``x`` and ``y`` are: ``(x values, index of x[0], y values, index of y[0])``, the
+        values float64 vectors or raw float64 bytes (n+1 and H values from those indices on)."""
         assert self.history is not None, "history_values is for history states"
-        return np.concatenate((self.x, self.history.y)), 0, self.n + 1
+        return self.x, 0, self.history.y, 0
 
     def history_form(self) -> tuple[float, int, float | None] | None:
         """``(dt, H, t)`` of the outlet history (spacing, samples, time of the newest sample), None for a grid
@@ -597,9 +597,10 @@ class _WireState(StateData):
         """The parser's buffer and the index of ``x[0]`` in its float64 values (grid states)."""
         return self.buffer, self.n + 1
 
-    def history_values(self) -> tuple[bytes, int, int]:
-        """The parser's buffer and the indices of ``x[0]`` and ``y[0]`` in its float64 values (history states)."""
-        return self.buffer, self.n + 1, 2 * self.n + 2
+    def history_values(self) -> tuple[bytes, int, bytes, int]:
+        """The parser's buffer twice, with the indices of ``x[0]`` and of ``y[0]`` in its float64 values (history
+        states)."""
+        return self.buffer, self.n + 1, self.buffer, 2 * self.n + 2
 
     def history_form(self) -> tuple[float, int, float | None] | None:
         """``(dt, H, t)`` of the history (its newest sample at the state's time), None for a grid state."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import time
 
@@ -156,3 +157,28 @@ def test_sigkilled_recorder_leaves_a_file_readable_to_its_last_chunk(tmp_path):
             err = exc
     assert err is not None, "a killed recorder's file has no footer; the stream reader must say so"
     assert got == len(log.records)
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux's")
+def test_an_idle_recorder_runs_at_sched_idle_and_pide_up_asks_for_it_in_realtime_only(tmp_path):
+    """`pide recorder --idle` puts the process (and the threads it starts after) at SCHED_IDLE, which any process may
+    do; `pide up` asks for it in realtime mode, where the recorder must not take the CPU from the loop."""
+    import argparse
+    import subprocess
+    import sys
+
+    from pide_cli import up
+
+    code = ("import os, threading; from recorder.node import _run_when_idle; _run_when_idle(); "
+            "seen = []; t = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0))); t.start(); "
+            "t.join(); print(os.sched_getscheduler(0) == os.SCHED_IDLE, seen == [os.SCHED_IDLE])")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["True", "True"]
+    p = argparse.ArgumentParser()
+    up.configure(p)
+    for argv, idle in ((["--mode", "realtime"], True), (["--mode", "lockstep"], False),
+                       (["--mode", "realtime", "--recorder-niced"], False)):
+        cmds = up.node_commands(p.parse_args(argv), "r", [7001, 7002, 7003], tmp_path)
+        assert ("--idle" in cmds["recorder"]) is idle, argv
+        assert "--idle" not in cmds["plant"] and "--idle" not in cmds["controller"]
