@@ -205,6 +205,8 @@ class CharacteristicsPlant:
         self.s_plant = np.linspace(0.0, 1.0, self.M + 1)
         self.s = sc.grid()
         self.tau = sc.tau_samples()
+        self._tau_seen = self.tau.copy()        # (observe_live's: read-only, never changed)
+        self._tau_seen.flags.writeable = False
         self._A = integral_matrix(sc.problem.f, self.s_plant)
         self._c = np.asarray(sc.problem.c(self.s_plant), dtype=float)
         tau_plant = np.asarray(sc.problem.tau(self.s_plant), dtype=float)
@@ -250,6 +252,18 @@ class CharacteristicsPlant:
     def t(self) -> float:
         """Current time ``k * control_period``."""
         return self.k * self.control_period
+
+    def observe_live(self) -> Observation:
+        """:meth:`observe` for a caller that encodes the state at once (the plant node): with the history delay
+        state, the history is a view of the plant's own buffer (valid until the next :meth:`step`, never to be
+        written) and ``tau`` a read-only array, not copies. ``x`` is made as :meth:`observe` makes it."""
+        if self.delay_state is not DelayStateKind.HISTORY:
+            return self.observe()
+        x = self._Ax @ self.xs if self.sensor == "average" else self.xs[:: self.stride].copy()
+        H = self.history_length
+        end = self._pad + self.j + 1
+        hist = OutletHistory(self._ybuf[end - H: end], self.dt, t=self.j * self.dt)
+        return Observation(self.k, self.t, self._tau_seen, x, _NO_GRID, history=hist)
 
     def observe(self) -> Observation:
         """The state on the published grid, point-sampled or averaged per ``sensor`` (copies).

@@ -26,6 +26,7 @@ from pide.delay_state import OutletHistory
 from pide.scenario import load_scenario
 from pide_cli.bench import NATIVE_MODULES, hot_path
 from plant_sim import upwind
+from plant_sim.characteristics import CharacteristicsPlant
 from plant_sim.upwind import UpwindConvention, UpwindPlant
 from services import keys, schema
 
@@ -135,6 +136,35 @@ def test_the_compiled_upwind_step_is_the_numpy_step_bit_for_bit(name, n, convent
         assert _same(a.x, c.x) and _same(a.u, c.u), k
 
 
+char_c = native.load("plant_sim._characteristics_native")
+
+
+@pytest.mark.skipif(char_c is None, reason="plant_sim._characteristics_native is not built")
+@pytest.mark.parametrize("name,over", [("paper-d1", {"delay_state": "history"}), ("paper-d2", {}),
+                                       ("paper-d2", {"delay_state": "history", "sensor": "average"})])
+def test_the_compiled_characteristics_step_is_the_numpy_step_and_numbas_bit_for_bit(name, over, rng):
+    """From t = 0 (lags reaching before the start, the jump at t = 0 read as 0) to past the run's end (the history
+    buffer grows): the C step, the NumPy step and, where numba is installed, numba's loops."""
+    from plant_sim import kernels
+
+    sc = load_scenario(name, n=20, T=2.0, scheme="characteristics", **over)
+    compiled, numpy_path = CharacteristicsPlant(sc), CharacteristicsPlant(sc)
+    assert compiled.compiled and compiled._kernels is None          # the C step, not numba
+    numpy_path.compiled = False
+    numba_path = None
+    if kernels.load() is not None:
+        numba_path = CharacteristicsPlant(sc)
+        numba_path._kernels = kernels.load()
+    for k in range(sc.steps + 30):
+        U = float(rng.normal())
+        for p in (compiled, numpy_path) + ((numba_path,) if numba_path is not None else ()):
+            p.step(U)
+        a, b = compiled.observe(), numpy_path.observe()
+        assert _same(a.x, b.x) and _same(compiled.y[:compiled.j + 1], numpy_path.y[:numpy_path.j + 1]), k
+        if numba_path is not None:
+            assert _same(compiled.xs, numba_path.xs), k
+
+
 def test_observe_live_is_the_plants_own_state_and_observe_a_copy():
     p = UpwindPlant(load_scenario("paper-d2", n=8))
     p.step(0.5)
@@ -145,6 +175,18 @@ def test_observe_live_is_the_plants_own_state_and_observe_a_copy():
         live.tau[0] = 1.0                         # the tau a live observation shows is read-only
     p.step(0.25)
     assert not _same(live.x, copy.x)              # live: valid until the next step only
+
+
+def test_the_characteristics_plants_live_observation_is_its_observation_without_copies():
+    for over in ({"delay_state": "history"}, {"delay_state": "history", "sensor": "average"}, {}):
+        p = CharacteristicsPlant(load_scenario("paper-d1", n=20, T=1.0, scheme="characteristics", **over))
+        for k in range(30):
+            p.step(0.1 * k)
+        live, copy = p.observe_live(), p.observe()
+        assert _same(live.x, copy.x) and _same(live.u, copy.u) and _same(live.tau, copy.tau), over
+        if live.history is not None:
+            assert np.shares_memory(live.history.y, p._ybuf) and not np.shares_memory(copy.history.y, p._ybuf)
+            assert _same(live.history.y, copy.history.y) and live.history.t == copy.history.t
 
 
 # ----------------------------------------------------------------------------- the State codec
