@@ -13,22 +13,13 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "buffers.h"
 #include "pairwise.h"
 
 static int
 doubles(PyObject *obj, Py_buffer *view)
 {
-    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-        return 0;
-    }
-    const char *fmt = view->format;
-    if (view->itemsize != 8 || view->ndim != 1 || fmt == NULL
-        || !(strcmp(fmt, "d") == 0 || strcmp(fmt, "<d") == 0 || strcmp(fmt, "=d") == 0)) {
-        PyBuffer_Release(view);
-        PyErr_SetString(PyExc_TypeError, "the weighted sums take two contiguous float64 vectors");
-        return 0;
-    }
-    return 1;
+    return pide_get_array(obj, 'd', 1, 0, 0, view);
 }
 
 /* both vectors of one length, or an error */

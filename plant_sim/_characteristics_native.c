@@ -17,30 +17,27 @@
 #include <Python.h>
 #include <string.h>
 
+#include "buffers.h"
+
 enum { X, PRED, C, YPAD, D_I0, D_I1, D_W0, D_W1, Q_I0, Q_I1, Q_W0, Q_W1, Q_WEIGHT, Q_CELL, N_BUFS };
 
 static int
 get(PyObject *obj, int writable, char kind, Py_buffer *view)
 {
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0) {
-        return 0;
+    return pide_get_array(obj, kind, 1, writable, 0, view);
+}
+
+/* entries ``zb`` (int64, those inside [0, n)) of ``lag`` set to 0, and ``zb`` released */
+static void
+zero_lags(double *lag, Py_ssize_t n, Py_buffer *zb)
+{
+    const int64_t *z = zb->buf;
+    for (Py_ssize_t i = 0; i < zb->len / 8; i++) {
+        if (z[i] >= 0 && z[i] < n) {
+            lag[z[i]] = 0.0;
+        }
     }
-    const char *f = view->format;
-    int ok = view->itemsize == 8 && f != NULL && view->ndim == 1;
-    if (ok && kind == 'd') {
-        ok = strcmp(f, "d") == 0 || strcmp(f, "<d") == 0 || strcmp(f, "=d") == 0;
-    }
-    else if (ok) {   /* 'q': a 64-bit signed index (NumPy's intp here) */
-        ok = strcmp(f, "l") == 0 || strcmp(f, "q") == 0 || strcmp(f, "<q") == 0 || strcmp(f, "=q") == 0
-             || strcmp(f, "<l") == 0 || strcmp(f, "=l") == 0;
-    }
-    if (!ok) {
-        PyBuffer_Release(view);
-        PyErr_SetString(PyExc_TypeError, "characteristics step: contiguous 1-D float64 arrays and int64 indices");
-        return 0;
-    }
-    return 1;
+    PyBuffer_Release(zb);
 }
 
 /* the entries of a lag set that read 0 at step k (an int64 array in ``zero``, or none) */
@@ -186,13 +183,7 @@ step(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
             lag[i] = dw0[i] * ypad[di0[i] + j] + dw1[i] * ypad[di1[i] + j];
         }
         if (has) {
-            const int64_t *z = zb.buf;
-            for (Py_ssize_t i = 0; i < zb.len / 8; i++) {
-                if (z[i] >= 0 && z[i] < m) {
-                    lag[z[i]] = 0.0;
-                }
-            }
-            PyBuffer_Release(&zb);
+            zero_lags(lag, m, &zb);
         }
         pred[0] = U;
         for (Py_ssize_t i = 1; i < m; i++) {
@@ -211,13 +202,7 @@ step(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
             qlag[i] = qw0[i] * ypad[qi0[i] + j] + qw1[i] * ypad[qi1[i] + j];
         }
         if (has) {
-            const int64_t *z = zb.buf;
-            for (Py_ssize_t i = 0; i < zb.len / 8; i++) {
-                if (z[i] >= 0 && z[i] < nodes) {
-                    qlag[z[i]] = 0.0;
-                }
-            }
-            PyBuffer_Release(&zb);
+            zero_lags(qlag, nodes, &zb);
         }
         for (Py_ssize_t i = 0; i < m; i++) {
             D[i] = 0.0;

@@ -17,23 +17,13 @@
 #include <Python.h>
 #include <string.h>
 
+#include "buffers.h"
 #include "pairwise.h"
 
 static int
 doubles(PyObject *obj, int writable, Py_buffer *view)
 {
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0) {
-        return 0;
-    }
-    const char *fmt = view->format;
-    if (view->itemsize != 8 || fmt == NULL
-        || !(strcmp(fmt, "d") == 0 || strcmp(fmt, "<d") == 0 || strcmp(fmt, "=d") == 0)) {
-        PyBuffer_Release(view);
-        PyErr_SetString(PyExc_TypeError, "step takes contiguous float64 arrays");
-        return 0;
-    }
-    return 1;
+    return pide_get_array(obj, 'd', -1, writable, 0, view);
 }
 
 static void

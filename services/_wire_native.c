@@ -22,6 +22,7 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "buffers.h"
 #include "pairwise.h"
 
 #if !defined(__BYTE_ORDER__) || __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
@@ -437,22 +438,12 @@ put_len_field(writer *w, uint32_t number, const void *data, Py_ssize_t len)
     }
 }
 
-/* a float64 vector argument: a C-contiguous buffer of doubles with ``ndim`` dimensions (shape checked by the
- * caller); 0 (no error set) when it is something else */
+/* a float64 array argument with ``ndim`` dimensions (shape checked by the caller); 0 (no error set) when it is
+ * something else, which the caller leaves to the Python reference */
 static int
 vector_arg(PyObject *obj, int ndim, Py_buffer *view)
 {
-    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-        PyErr_Clear();
-        return 0;
-    }
-    const char *fmt = view->format;
-    int ok = view->itemsize == 8 && view->ndim == ndim && fmt != NULL
-             && (strcmp(fmt, "d") == 0 || strcmp(fmt, "<d") == 0 || strcmp(fmt, "=d") == 0);
-    if (!ok) {
-        PyBuffer_Release(view);
-    }
-    return ok;
+    return pide_get_array(obj, 'd', ndim, 0, 1, view);
 }
 
 /* sqrt(mean(x^2)) as schema._rms computes it (NumPy's pairwise sum; rescaled when the sum overflows) */
