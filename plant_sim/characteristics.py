@@ -100,14 +100,12 @@ class _Lag:
         self.w0, self.w1 = self._w01[:size], self._w01[size:]
         # the one case the zeros do not give: m == k with th > 0 reads y[0] at weight 1 - th, where the time
         # t_k - lag < 0 must read 0 (the jump at t = 0); those entries, for each such k
-        self._zero_at = {int(k): np.flatnonzero((self.m == k) & (self.th > 0.0))
-                         for k in np.unique(self.m[self.th > 0.0])}
-        #: the same, for the compiled step (read-only use)
-        self.zero_by_step = self._zero_at
+        self.zero_by_step = {int(k): np.flatnonzero((self.m == k) & (self.th > 0.0))
+                             for k in np.unique(self.m[self.th > 0.0])}
 
     def zero_at(self, k: int) -> np.ndarray:
         """The entries that read exactly 0 at step ``k`` though the zeros do not give it (mostly none)."""
-        return self._zero_at.get(k, _NO_ENTRIES)
+        return self.zero_by_step.get(k, _NO_ENTRIES)
 
     def padded(self, ypad: np.ndarray, k: int) -> np.ndarray:
         """``self(y, k)`` bit for bit, read from ``ypad`` (``y`` after the ``pad`` zeros of :meth:`bind`).
@@ -120,7 +118,7 @@ class _Lag:
         _take(ypad[k:], self._idx, out=buf)
         _multiply(buf, self._w01, out=buf)
         out = buf[:size] + buf[size:]
-        zero = self._zero_at.get(k)
+        zero = self.zero_by_step.get(k)
         if zero is not None:
             out[zero] = 0.0
         return out

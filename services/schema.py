@@ -44,6 +44,7 @@ from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
 from pide.jsonable import loads_strict
 from pide.scenario import MAX_HISTORY_LEN, MAX_N, Scenario
+from pide.sums import weighted_sum
 from services import keys
 from services import pide_pb2 as pb
 from services.enums import LogLevel, NodeStatus, Reason, RunMode
@@ -469,17 +470,14 @@ def _rms(x: np.ndarray) -> float:
     The squares are summed by NumPy's pairwise sum (``np.add.reduce``), which the compiled codec repeats
     operation for operation; BLAS's dot product sums in an order of its own.
     """
-    ss = float(_add_reduce(_multiply(x, x)))
+    ss = weighted_sum(x, x)
     if math.isfinite(ss):
         return math.sqrt(ss / x.size)
     scale = float(np.max(np.abs(x)))
     if not math.isfinite(scale):
         return math.inf
     y = x / scale
-    return scale * math.sqrt(float(_add_reduce(_multiply(y, y))) / x.size)
-
-
-_multiply = np.multiply
+    return scale * math.sqrt(weighted_sum(y, y) / x.size)
 
 
 def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = None,
@@ -544,10 +542,6 @@ class _Lazy:
         return value
 
 
-def _every(st: "_WireState") -> np.ndarray:
-    return _frombuffer(st.buffer, _F8)
-
-
 def _part(start: int, stop: int | None):
     """A lazy view of the buffer's values ``[start (n+1) : stop (n+1)]`` (to the end for None): one NumPy call."""
     def make(st: "_WireState") -> np.ndarray:
@@ -580,7 +574,6 @@ class _WireState(StateData):
     is_history: bool
     history_dt: float
 
-    every = _Lazy(_every)
     tau_bytes = _Lazy(_tau_bytes)   # (set by the parser: its copy of tau's bytes)
     tau = _Lazy(_part(0, 1))
     x = _Lazy(_part(1, 2))
