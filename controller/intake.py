@@ -234,6 +234,13 @@ class Intake:
             self.reject(run, exc.reason, f"state rejected: {exc}")
             return None
         self.budget.lap("decode+validate", t)
+        return self.admit_state(ctx, st, t_recv)
+
+    def admit_state(self, ctx: RunContext, st: schema.StateData, t_recv: int) -> WorkItem | None:
+        """:meth:`admit` of a state already decoded and checked against ``ctx``'s metadata (and counted as
+        received): the run's checks and its seq gate; the item to answer, or None (refused, dropped or final,
+        each said and counted here)."""
+        run = ctx.run
         if st.final or ctx.ended:
             return None
         if ctx.meta is None:

@@ -18,9 +18,11 @@ state per run), :class:`~controller.work.WorkItem` / :class:`~controller.work.An
 computed and what comes back). :class:`ControllerNode` wires them to the bus.
 
 Hot path: with one run the state is decoded, answered and its control published in the Zenoh
-callback itself (no thread hand-off). With a run pattern the Zenoh callback only keeps the
-newest raw state of each run and a worker thread decodes, admits and computes all that arrived
-together at once: every backend evaluates the states of the runs it serves as one batch.
+callback itself (no thread hand-off), through the express lane where it applies
+(:mod:`controller.express`). With a run pattern the states wait in a ring that keeps the newest
+raw state of each run, and the ring's drain thread decodes, admits and computes all that waited
+together at once (:mod:`controller.rounds`): every backend evaluates the states of the runs it
+serves as one batch.
 
 A run's backends are built for the grid of its ``RunMeta`` (received on ``pide/<run>/meta`` or
 fetched from the plant's queryable), with the same options as ``pide simulate``; backends without
@@ -48,9 +50,11 @@ import zenoh
 
 from controller.backend_pool import BackendPool
 from controller.config import ControllerConfig
+from controller.express import ExpressLane, open_lane
 from controller.intake import Intake
 from controller.mailbox import Mailbox
 from controller.responder import Responder
+from controller.rounds import Rounds
 from controller.runs import RunContext
 from controller.serve_gate import ServeGate
 from controller.work import WorkItem
@@ -104,7 +108,11 @@ class ControllerNode(Node):
                                    lock=self.intake.lock)
         self.backends = BackendPool(config, self.clock, self.log, note=self.note, solved=self.responder.solved,
                                     compute_lock=self.responder.compute_lock)
+        self.rounds = Rounds(self.intake, self.responder, self.mailbox, clock=self.clock, record=self.record,
+                             note=self.note)
         self._worker: threading.Thread | None = None
+        #: the one-run express lane (controller.express), set when the run's backends are built and it applies
+        self.lane: ExpressLane | None = None
         self.gate = ServeGate(config.wait_for, self.declare_alive, say=self.log.info)
 
     @property
@@ -117,9 +125,8 @@ class ControllerNode(Node):
         """Declare the subscriptions and, for replicas, the replica token and its membership subscriber."""
         p, intake = self.pattern, self.intake
         if self.use_worker:   # a ring the delivery thread fills without Python; the newest state per run kept
-            self._own(LatestSubscriber(self.session, keys.state(p), lambda pairs: self.mailbox.offer_raw_many(
-                [(str(smp.key_expr), smp.payload.to_bytes(), replaced) for smp, replaced in pairs], self.clock()),
-                capacity=STATE_RING, name="controller-states", batch=True, on_error=lambda exc: self.note(
+            self._own(LatestSubscriber(self.session, keys.state(p), self.rounds.drained, capacity=STATE_RING,
+                                       name="controller-states", batch=True, on_error=lambda exc: self.note(
                     None, LogLevel.ERROR, "callback_error", f"state drain failed: {exc!r}", reason=type(exc).__name__)))
         else:
             self.subscribe(keys.state(p), self._on_state, "state subscriber")
@@ -144,7 +151,7 @@ class ControllerNode(Node):
                 keys.replica(g), zenoh.handlers.Callback(self.guarded(on_member, "replica members"),
                                                          indirect=False), history=True))
         if self.use_worker:
-            self._worker = threading.Thread(target=self._work, name="controller-worker", daemon=True)
+            self._worker = threading.Thread(target=self.rounds.work, name="controller-worker", daemon=True)
             self._worker.start()
 
     def close(self) -> None:
@@ -175,6 +182,9 @@ class ControllerNode(Node):
         expected = meta.steps / meta.rate_hz if meta.rate_hz > 0 else meta.steps * 1e-3
         self.warn_if_certificates_expire(ctx.run, expected)
         if not ctx.error:
+            self.lane = open_lane(ctx, self.config, intake=self.intake, responder=self.responder, mailbox=self.mailbox,
+                                  publish=self.put, record=self.record, clock=self.clock, wall_ns=self.wall_ns,
+                                  budget=self.budget)
             self.gate.accepted(ctx.run)   # "a controller serves this run": the plant waits for it
 
     def _reject(self, run: str, reason: Reason, text: str, seq: int = 0, kind: str = "rejected_state") -> None:
@@ -189,6 +199,9 @@ class ControllerNode(Node):
             # only keep the newest state of each run here: the worker decodes, so a backlog never builds up in
             # Zenoh's delivery thread when the worker falls behind; a replaced state is counted as skipped
             self.mailbox.offer_raw(str(smp.key_expr), payload, t_recv)
+            return
+        if self.lane is not None:
+            self.lane.offer(payload, t_recv, self._submit)
             return
         item = self.intake.admit(self.pattern if self.single else keys.parse(str(smp.key_expr))[0], payload, t_recv)
         if item is not None:
@@ -209,32 +222,6 @@ class ControllerNode(Node):
         except BaseException:
             self.mailbox.release()
             raise
-
-    def _work(self) -> None:
-        """Worker thread (run patterns): decode what arrived, then compute every run's newest state as one batch."""
-        while True:
-            got = self.mailbox.take_all(0.5)
-            if got is None:
-                return
-            raw, queued = got
-            try:
-                by_run = {it.ctx.run: it for it in queued}        # states queued by a takeover
-                for key, r in raw.items():
-                    run = keys.parse(key)[0]
-                    if not self.intake.owns(run):   # a replica decodes only its own runs' states (the rest: on a
-                        self.intake.raw_unowned[run] = r   # take-over)
-                        continue
-                    item = self.intake.admit(run, r.payload, r.recv_ns, r.replaced)
-                    if item is not None:
-                        prev = by_run.get(item.ctx.run)
-                        if prev is None or item.newer_than(prev):
-                            by_run[item.ctx.run] = item
-                if by_run:
-                    self.record("batch_size", len(by_run))
-                    self.responder.compute(list(by_run.values()))
-            except Exception as exc:  # noqa: BLE001 - keep serving the other runs
-                self.note(None, LogLevel.ERROR, "callback_error", f"computing controls failed: {exc!r}",
-                          reason=type(exc).__name__)
 
     # ------------------------------------------------------------------ serving and ending
     refuse_before_start = True   # refused before its subscriptions exist: no callback runs into the closing session
@@ -334,7 +321,8 @@ def _summary(node: ControllerNode) -> dict:
         "backend": cfg.backend, "shadow": cfg.shadow, "replica": cfg.replica,
         "received": sum(c.received for c in runs), "answered": sum(c.answered for c in runs),
         "skipped": sum(c.skipped for c in runs), "shadowed": sum(c.shadowed for c in runs),
-        "rejected": node.rejected, "gain_solves": node.responder.gain_solves,
+        "rejected": node.rejected, "express_answered": node.lane.answered if node.lane is not None else 0,
+        "gain_solves": node.responder.gain_solves,
         "gain_solve_count": node.responder.gain_solve_count,
         "compute_us": {k.split("/", 1)[1]: node.histogram_stats(k) for k in list(node.histograms)
                        if k.startswith("compute/")},

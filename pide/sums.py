@@ -14,7 +14,7 @@ import numpy as np
 
 from pide import native
 
-__all__ = ["weighted_square_sum", "weighted_sum", "weighted_sum_at"]
+__all__ = ["weighted_square_sum", "weighted_sum", "weighted_sum_at", "reference_sums"]
 
 _add_reduce, _multiply = np.add.reduce, np.multiply
 _F8 = np.dtype("<f8")
@@ -23,8 +23,6 @@ _compiled = native.load("pide._sums_native")
 
 def weighted_sum(w: np.ndarray, v: np.ndarray) -> float:
     """``sum_k w_k v_k`` for float64 vectors of one length, shape (K,), summed pairwise."""
-    if _compiled is not None:
-        return _compiled.weighted_sum(w, v)
     return float(_add_reduce(_multiply(w, v)))
 
 
@@ -37,8 +35,6 @@ def weighted_sum_at(w: np.ndarray, values: np.ndarray | bytes, start: int) -> fl
     ValueError
         If ``values`` holds fewer than ``start + K`` values.
     """
-    if _compiled is not None:
-        return _compiled.weighted_sum(w, values, start)
     v = values if isinstance(values, np.ndarray) else np.frombuffer(values, dtype=_F8)
     if start < 0 or start + w.size > v.size:
         raise ValueError(f"weighted sum: {w.size} weights for values {start}.. of {v.size}")
@@ -48,6 +44,15 @@ def weighted_sum_at(w: np.ndarray, values: np.ndarray | bytes, start: int) -> fl
 def weighted_square_sum(w: np.ndarray, x: np.ndarray) -> float:
     """``sum_i w_i x_i^2`` of one profile, shape (n+1,), summed as ``np.add.reduce(x * x * w)`` sums (and so
     as :func:`pide.norms.l2_norm` sums each profile). NaN or inf when ``x`` is not finite."""
-    if _compiled is not None:
-        return _compiled.weighted_sum_sq(w, x)
     return float(_add_reduce(_multiply(x * x, w)))
+
+
+#: the three sums in NumPy, whatever is built (what the compiled ones must equal)
+reference_sums = (weighted_sum, weighted_sum_at, weighted_square_sum)
+
+if _compiled is not None:
+    # the compiled functions themselves, not wrappers: a sum is then one call on the hot path (a Python frame on a
+    # cold cache costs about as much as the sum)
+    weighted_sum = _compiled.weighted_sum            # noqa: F811
+    weighted_sum_at = _compiled.weighted_sum         # noqa: F811
+    weighted_square_sum = _compiled.weighted_sum_sq  # noqa: F811

@@ -382,7 +382,7 @@ def hot_path() -> dict[str, str]:
 #: issue 24's budget of pide's own CPU per round trip at n = 20 (everything but the two puts and Zenoh's work) [us]
 OWN_WORK_BUDGET_US = 30.0
 #: the parts that make up pide's own work per round trip (a law part is named ``law/<backend>``)
-OWN_PARTS = ("decode+validate", "encode", "step+observe")
+OWN_PARTS = ("decode+validate", "decode+law", "encode", "step+observe")
 
 
 def _own_work_us(cpu_parts: dict) -> float | None:

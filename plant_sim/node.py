@@ -37,7 +37,7 @@ import time
 import numpy as np
 
 from pide.delay_state import DelayStateKind
-from pide.norms import divergence_bound, is_diverged, l2_norm, trapezoid_weights
+from pide.norms import divergence_bound, l2_norm, trapezoid_weights
 from pide.sums import weighted_square_sum
 from plant_sim import make_plant
 from plant_sim.fallback import Fallback
@@ -303,9 +303,8 @@ class PlantRun(LockstepPacing, RealtimePacing):
         """A control period under ``U`` is done and ``obs`` is the new state: keep U, check ``||x||``."""
         self.applied[self.steps % APPLIED_KEEP] = U
         self.steps += 1
-        x = obs.x
-        xn = math.sqrt(weighted_square_sum(self._norm_w, x))     # NaN or inf when x is not finite
-        if is_diverged(xn, self.bound):
+        xn = math.sqrt(weighted_square_sum(self._norm_w, obs.x))     # NaN or inf when x is not finite
+        if not xn <= self.bound:       # pide.norms.is_diverged, inline on the hot path (also True for NaN)
             if self.diverged_at is None:
                 self.diverged_at = obs.t
         else:

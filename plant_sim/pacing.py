@@ -114,12 +114,12 @@ class LockstepPacing(_RunParts):
                                  f"control answers seq {ctrl.seq}, which was not published yet (waiting for {k})", k)
                 return
             rtt = t_recv - ls.t_send
-            self._record_rtt(rtt, ctrl)
             obs = self._apply(ctrl.u)  # finite: decode_control rejected anything else
             k += 1
             final = k == self.sc.steps or self.diverged_at is not None
             t = self._publish_state(obs, ctrl.u, rtt, final=final)
             ls.k, ls.t_send, ls.t_first, ls.attempt, ls.obs, ls.u_prev, ls.rtt_ns = k, t, t, 0, obs, ctrl.u, rtt
+            self._record_rtt(rtt, ctrl)   # after the next state is out: bookkeeping off the loop's critical path
             if final:
                 ls.status = NodeStatus.OK
                 self._cond.notify_all()

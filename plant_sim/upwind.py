@@ -22,6 +22,7 @@ Two stepping conventions (:class:`UpwindConvention`) discretise the same equatio
 from __future__ import annotations
 
 from enum import Enum
+from math import isfinite as _isfinite
 
 import numpy as np
 
@@ -121,7 +122,8 @@ class UpwindPlant:
         For a caller that encodes the state at once (the plant node publishes every observation as it is made):
         it spares two copies per control period. Everything else takes :meth:`observe`.
         """
-        return Observation(self.k, self.t, self._tau_seen, self.x, self.u)   # tau: read-only, never changed
+        k = self.k      # t inline (not the property): one call less per period
+        return Observation(k, k * self.control_period, self._tau_seen, self.x, self.u)   # tau: read-only, never changed
 
     def step(self, U: float) -> None:
         """Hold ``U`` on the boundary for one control period and advance.
@@ -131,7 +133,8 @@ class UpwindPlant:
         ValueError
             If ``U`` is not finite (the state is left unchanged).
         """
-        U = check_control(U)
+        if type(U) is not float or not _isfinite(U):    # (the common case, a finite float, without a call)
+            U = check_control(U)
         before = self.convention is UpwindConvention.PAPER
         if _native_step is not None:    # compiled (pide.native): the same operations, in one call, in place
             _native_step(self.x, self.u, self._B, self._dtc, self._mu_flat, U, self.substeps, before)

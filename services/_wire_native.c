@@ -21,6 +21,7 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#include <time.h>
 
 #include "buffers.h"
 #include "pairwise.h"
@@ -209,12 +210,41 @@ static const char *const STATE_KEY_NAMES[STATE_KEYS] = {
 static PyObject *state_keys[STATE_KEYS];
 static PyObject *key_u, *key_xu, *key_history;
 
+/* sum_i w[i] * v[at + i] over the float64 values v of ``buf`` (``count`` of them), pairwise as pide.sums; 0 when
+ * w is not a float64 vector, the values do not reach, or they are not 8-byte aligned (the caller then leaves the
+ * sum to the law) */
+static int
+dot_at(PyObject *w_obj, Py_ssize_t at, const char *buf, Py_ssize_t count, double *out)
+{
+    Py_buffer w;
+    if (!pide_get_array(w_obj, 'd', 1, 0, 1, &w)) {
+        return 0;
+    }
+    Py_ssize_t k = w.len / 8;
+    const char *v = buf + 8 * at;
+    int ok = at >= 0 && at <= count - k && ((uintptr_t)v & 7) == 0;
+    if (ok) {
+        *out = pide_pairwise_dot((const double *)w.buf, (const double *)v, k);
+    }
+    PyBuffer_Release(&w);
+    return ok;
+}
+
+static int64_t
+monotonic_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
+}
+
 static PyObject *
 parse_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)module;
-    if (nargs != 7) {
-        PyErr_SetString(PyExc_TypeError, "parse_state(payload, run_id, n, form, history_len, history_dt, versions)");
+    if (nargs != 7 && nargs != 12) {
+        PyErr_SetString(PyExc_TypeError, "parse_state(payload, run_id, n, form, history_len, history_dt, versions"
+                        "[, tau, w1, at1, w2, at2])");
         return NULL;
     }
     if (!PyBytes_CheckExact(args[0])) {
@@ -373,7 +403,31 @@ parse_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         Py_DECREF(out);
         return NULL;
     }
-    return out;
+    if (nargs == 7) {
+        return out;
+    }
+    /* (fields, sum, ns): the law's sum when its weights are for this state's delay (their tau, byte for byte) and
+     * fit its values, else (fields, None, 0) */
+    double d1 = 0.0, d2 = 0.0;
+    int64_t t0 = 0, t1 = 0;
+    int ok = 0;
+    if (PyBytes_CheckExact(args[7]) && PyBytes_GET_SIZE(args[7]) == 8 * m
+        && memcmp(PyBytes_AS_STRING(args[7]), tau, (size_t)(8 * m)) == 0) {
+        Py_ssize_t a1 = PyLong_AsSsize_t(args[9]), a2 = PyLong_AsSsize_t(args[11]);
+        if (PyErr_Occurred()) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        Py_ssize_t count = 2 * m + delay_len / 8;
+        t0 = monotonic_ns();
+        ok = dot_at(args[8], a1, dst, count, &d1) && (args[10] == Py_None || dot_at(args[10], a2, dst, count, &d2));
+        t1 = monotonic_ns();
+    }
+    if (!ok) {
+        return Py_BuildValue("(NOi)", out, Py_None, 0);
+    }
+    /* Python's weighted_sum(w1, ...) [+ weighted_sum(w2, ...)]: one rounding per addition, as there */
+    return Py_BuildValue("(NdL)", out, args[10] == Py_None ? d1 : d1 + d2, (long long)(t1 - t0 > 0 ? t1 - t0 : 1));
 }
 
 /* ------------------------------------------------------------------------------------------ writing */
@@ -794,7 +848,10 @@ static PyMethodDef methods[] = {
      "parse_state(payload, run_id, n, form, history_len, history_dt, versions) -> tuple or None\n\n"
      "The fields of a plain, valid State as a dict (run_id, seq, t, n, send_mono_ns, ..., schema_version; "
      "buffer: tau, x and the delay state's float64 bytes in one bytes object; tau_bytes; is_history, history_dt; "
-     "u and xu or history None); None for anything else."},
+     "u and xu or history None); None for anything else.\n\n"
+     "parse_state(..., versions, tau, w1, at1, w2, at2) -> (dict, sum, ns) or None: also, when tau (bytes) is the "
+     "state's tau byte for byte, sum = weighted_sum(w1, buffer, at1) [+ weighted_sum(w2, buffer, at2) unless w2 is "
+     "None] and the monotonic ns it took; (dict, None, 0) when the weights are for another tau or do not fit."},
     {"pack_state", (PyCFunction)(void (*)(void))pack_state, METH_FASTCALL,
      "pack_state(head, seq, t, tau, x, u, history, history_dt, send_mono_ns, send_wall_ns, u_applied, "
      "last_rtt_ns, final, attempt) -> bytes or None"},

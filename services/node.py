@@ -118,6 +118,7 @@ class Node(Liveliness, CertificateWatch):
         self.log = log or runtime.setup_logging(self.name)
         self.clocks = as_clock(clock)
         self.clock = self.clocks.mono_ns          # the monotonic clock [ns], the one most code reads
+        self.wall_ns: Callable[[], int] = self.clocks.wall_ns   # the node's Unix time [ns]
         self.bus = bus
         self.instance = keys.new_instance()
         self.events = EventBook(clock=self.clock)
@@ -191,10 +192,6 @@ class Node(Liveliness, CertificateWatch):
         if not others and claim:
             others = self._claims_elsewhere(run)
         return NodeResult(NodeStatus.ERROR, refusal(others[0])) if others else None
-
-    def wall_ns(self) -> int:
-        """The node's Unix time [ns]."""
-        return self.clocks.wall_ns()
 
     # ------------------------------------------------------------------ declarations
     def _own(self, entity):

@@ -308,7 +308,8 @@ def encode_state(run_id: str, seq: int, t: float, tau: np.ndarray, x: np.ndarray
     """
     if _native is not None:
         m = getattr(x, "size", 0)
-        head = _state_layout(run_id, m)[0] if m >= 2 else b""
+        lay = _LAYOUTS.get((run_id, m))       # (_state_layout's cache, read here: a call less per state)
+        head = (lay if lay is not None else _state_layout(run_id, m))[0] if m >= 2 else b""
         if isinstance(u, OutletHistory):
             packed = _pack_state(head, seq, t, tau, x, None, u.y, u.dt, send_mono_ns, send_wall_ns, u_applied,
                                  last_rtt_ns, final, attempt)
@@ -523,6 +524,53 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
         if got is not None:
             return _state_from_native(got)
     return decode_state_reference(payload, run_id=run_id, n=n, meta=meta)
+
+
+def decode_state_summed(payload: bytes, meta: "MetaData", run_id: str, tau: bytes, w1: np.ndarray, at1: int,
+                        w2: np.ndarray | None = None, at2: int = 0) -> tuple[StateData, float | None, int]:
+    """:func:`decode_state` with a law's weighted sum of the state's values done in the same compiled call.
+
+    The values are the float64 numbers ``tau, x`` and the delay state (the grid ``u`` row by row, or the history
+    ``y``) in wire order, indexed from 0; the sum is ``w1 . values[at1 : at1 + len(w1)]`` (plus the same of ``w2``
+    at ``at2``), added as :func:`pide.sums.weighted_sum` adds, so it equals the law's own sum bit for bit.
+
+    Parameters
+    ----------
+    payload : bytes
+    meta : MetaData
+        The run's metadata (as :func:`decode_state`'s ``meta``).
+    run_id : str
+        The run the state must be of.
+    tau : bytes
+        The delay samples the weights are for, float64 LE (8 (n+1) bytes): the sum is made only for a state whose
+        ``tau`` is these bytes.
+    w1, w2 : ndarray, shape (k,), float64
+        The weights (``w2`` None: one sum).
+    at1, at2 : int
+        Index of the first value each weight meets.
+
+    Returns
+    -------
+    (StateData, float or None, int)
+        The state as :func:`decode_state` returns it; the sum, or None where it was not made (another ``tau``,
+        weights that do not fit, a message the compiled parser leaves to the reference, no compiled codec); the
+        monotonic time the sum took [ns] (0 when not made).
+
+    Raises
+    ------
+    SchemaError
+        As :func:`decode_state`.
+    """
+    if _native is not None and type(payload) is bytes and len(payload) <= _MAX_STATE:
+        hist = meta.delay_state is _HISTORY
+        got = _parse_state(payload, run_id, meta.n, 2 if hist else 1, meta.history_len if hist else 0,
+                           meta.history_dt if hist else 0.0, _VERSION_BITS, tau, w1, at1, w2, at2)
+        if got is not None:
+            fields, dot, dot_ns = got
+            st = _new_object(_WireState)
+            st.__dict__ = fields       # (_state_from_native, inline: a call less per state)
+            return st, dot, dot_ns
+    return decode_state(payload, run_id=run_id, meta=meta), None, 0
 
 
 class _Lazy:

@@ -79,6 +79,14 @@ TRANSPORT_LIMITS: dict[str, int] = {
     "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES,
 }
 
+#: messages from this size on go through Zenoh's shared memory between the processes of one host [bytes]; smaller
+#: ones over the link (Zenoh's default is 3 KiB). Measured on the project's 2-vCPU VM (docs/BENCHMARKS.md, "Zenoh
+#: shared memory"): a fleet of 20 plants at 100 Hz with its 4 KB states in shared memory fell, one run in two, into
+#: a mode with twice the round trip (p99 2.4-2.9 ms against 0.8 ms over the link every time), while an 83 KB state
+#: (n = 100) crosses faster in shared memory. A --zenoh-config file is taken as it is for this key.
+SHM_MESSAGE_MIN_BYTES = 64 * 1024
+SHM_THRESHOLD_KEY = "transport/shared_memory/transport_optimization/message_size_threshold"
+
 #: ``proto/host:port`` (host a name, an IPv4 address or a bracketed IPv6 one), optional ``#metadata``
 _ENDPOINT = re.compile(r"^(?P<proto>tcp|udp|tls|quic|ws)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.\-]*)"
                        r":(?P<port>[0-9]{1,5})(?:#.*)?$")
@@ -262,6 +270,8 @@ def make_config(opts: SessionOptions):
               f"a TLS port may hold (raise it: ulimit -Hn, LimitNOFILE=, docker --ulimit nofile=; docs/SECURITY.md)",
               file=sys.stderr)
     cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    if not opts.config_file:
+        cfg.insert_json5(SHM_THRESHOLD_KEY, json.dumps(SHM_MESSAGE_MIN_BYTES))
     cfg.insert_json5("mode", json.dumps(opts.mode))
     for key, value in TRANSPORT_LIMITS.items():   # every mode, also over a --zenoh-config file
         cfg.insert_json5(key, json.dumps(value))

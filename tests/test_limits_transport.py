@@ -11,6 +11,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import queue
 import resource
 import socket
 import subprocess
@@ -22,7 +23,14 @@ import zenoh
 from svc_util import ports, wait_until
 
 from services import schema, security
-from services.session import MAX_MESSAGE_BYTES, TRANSPORT_LIMITS, SessionOptions, make_config, open_session
+from services.session import (
+    MAX_MESSAGE_BYTES,
+    SHM_MESSAGE_MIN_BYTES,
+    TRANSPORT_LIMITS,
+    SessionOptions,
+    make_config,
+    open_session,
+)
 
 
 def _may_raise_hard_limit() -> bool:
@@ -474,3 +482,42 @@ def test_tls_listen_endpoints_get_the_handshake_timeout_and_others_do_not(tmp_pa
     assert cfg["listen"]["endpoints"] == [f"tls/127.0.0.1:7448#tls_handshake_timeout_ms={TLS_HANDSHAKE_TIMEOUT_MS}"]
     cfg = json.loads(str(make_config(SessionOptions(listen=["tcp/127.0.0.1:7447"]))))
     assert cfg["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
+
+
+def _shm_delivery(config_file, sizes=(4000, 100_000), rounds=20) -> dict[int, bool]:
+    """Whether the last put of each size reached the other session (loopback tcp, one host) in shared memory (Zenoh
+    sets its shared memory up lazily: the first puts cross over the link)."""
+    p, = ports(1)
+    rx = zenoh.open(make_config(SessionOptions(listen=[f"tcp/127.0.0.1:{p}"], config_file=config_file)))
+    tx = zenoh.open(make_config(SessionOptions(connect=[f"tcp/127.0.0.1:{p}"], config_file=config_file)))
+    try:
+        got: queue.SimpleQueue = queue.SimpleQueue()
+        rx.declare_subscriber("pide-test/shm", lambda smp: got.put((len(smp.payload.to_bytes()),
+                                                                     smp.payload.as_shm() is not None)))
+        pub = tx.declare_publisher("pide-test/shm")
+        time.sleep(0.3)
+        seen: dict[int, bool] = {}
+        for _ in range(rounds):
+            for size in sizes:
+                pub.put(bytes(size))
+            for _ in sizes:
+                size, shm = got.get(timeout=5)
+                seen[size] = shm
+            time.sleep(0.05)
+        return seen
+    finally:
+        tx.close()
+        rx.close()
+
+
+def test_a_small_state_crosses_over_the_link_and_a_large_one_in_shared_memory(tmp_path):
+    """pide's threshold (services.session.SHM_MESSAGE_MIN_BYTES): a 4 kB put (the n = 20 State) goes over the link,
+    a 100 kB one in shared memory; with a --zenoh-config file the file decides (here Zenoh's default, 3 KiB)."""
+    assert 4000 < SHM_MESSAGE_MIN_BYTES < 100_000
+    default = tmp_path / "empty.json5"
+    default.write_text("{}")
+    zenohs = _shm_delivery(str(default))
+    if not zenohs[100_000]:
+        pytest.skip("no shared memory between the sessions of this host (e.g. no /dev/shm)")
+    assert zenohs[4000]                       # Zenoh's own threshold: the small one in shared memory too
+    assert _shm_delivery(None) == {4000: False, 100_000: True}

@@ -9,6 +9,7 @@ where ``PIDE_REQUIRE_NATIVE=1`` makes a missing module a failure.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import struct
@@ -22,7 +23,7 @@ from hypothesis import strategies as st
 
 from pide import native, norms
 from pide import sums as pide_sums
-from pide.delay_state import OutletHistory
+from pide.delay_state import DelayStateKind, OutletHistory
 from pide.scenario import load_scenario
 from pide_cli.bench import NATIVE_MODULES, hot_path
 from plant_sim import upwind
@@ -338,6 +339,48 @@ def test_the_state_parser_checks_the_runs_form_of_delay_state():
     assert wire.parse_state(hist, None, 3, 2, 9, 0.02, VERSIONS) is None          # another spacing
     assert wire.parse_state(hist, None, 3, 1, 0, 0.0, VERSIONS) is None           # the run publishes grids
     assert wire.parse_state(grid, None, 3, 0, 0, 0.0, 1 << 2) is None             # version 3 not readable
+
+
+_SC = load_scenario("paper-d2")
+_RUN_META = schema.decode_meta(schema.encode_meta("r", _SC.to_dict(), n=_SC.n, control_period=_SC.control_period,
+                                                  steps=_SC.steps, mode="lockstep", start_wall_ns=1,
+                                                  scheme=_SC.scheme, domain=_SC.domain))
+
+
+@needs["wire"]
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(state_args(), st.integers(0, 2**32 - 1))
+def test_the_summed_parse_is_the_decoded_state_and_the_laws_sum_of_it_bit_for_bit(args, seed):
+    """decode_state_summed: the state decode_state reads, and ``w1 . v[at1:] (+ w2 . v[at2:])`` of its values as
+    pide.sums adds them (the law's own order); no sum for another tau or weights that reach past the values."""
+    packed = schema.encode_state(**args)
+    ref = schema.decode_state_reference(packed, run_id=args["run_id"])
+    values = np.frombuffer(ref.tau.tobytes() + ref.x.tobytes() + (ref.u if ref.history is None else ref.history.y)
+                           .tobytes(), dtype="<f8")
+    hist = ref.history is not None
+    # a real RunMeta, then the grid and the delay-state form of this state
+    meta = dataclasses.replace(_RUN_META, n=ref.n, delay_state=DelayStateKind.HISTORY if hist else DelayStateKind.GRID,
+                               history_len=ref.history.y.size if hist else 0,
+                               history_dt=ref.history.dt if hist else 0.0)
+    g = np.random.default_rng(seed)
+    m = ref.n + 1
+    at1 = int(g.integers(0, values.size))
+    w1 = g.standard_normal(int(g.integers(0, values.size - at1 + 1)))
+    two = bool(g.integers(0, 2))
+    at2 = int(g.integers(0, values.size))
+    w2 = g.standard_normal(int(g.integers(0, values.size - at2 + 1))) if two else None
+    with np.errstate(all="ignore"):
+        want = pide_sums.reference_sums[1](w1, values, at1)
+        if w2 is not None:
+            want = want + pide_sums.reference_sums[1](w2, values, at2)
+    st_, U, ns = schema.decode_state_summed(packed, meta, args["run_id"], ref.tau.tobytes(), w1, at1, w2, at2)
+    assert _state_fields(st_) == _state_fields(ref)
+    assert U is not None and _same(U, want) and ns >= 1
+    other = (ref.tau + 1.0).tobytes() if np.all(np.isfinite(ref.tau + 1.0)) else b"\0" * (8 * m)
+    if other != ref.tau.tobytes():
+        assert schema.decode_state_summed(packed, meta, args["run_id"], other, w1, at1, w2, at2)[1:] == (None, 0)
+    too_long = np.ones(values.size - at1 + 1)
+    assert schema.decode_state_summed(packed, meta, args["run_id"], ref.tau.tobytes(), too_long, at1)[1:] == (None, 0)
 
 
 # ----------------------------------------------------------------------------- the Control codec

@@ -114,6 +114,43 @@ class DecodedStateBackend(Backend, Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class LawSum:
+    """A law that is a weighted sum of a decoded State's values, in the form the compiled parser sums in place
+    (:func:`services.schema.decode_state_summed`): ``U = w1 . v[at1 : at1 + len(w1)] (+ w2 . v[at2 : ...])`` with
+    ``v`` the state's float64 values ``tau, x``, then the delay state, in wire order.
+
+    Attributes
+    ----------
+    tau : bytes
+        The delay samples the weights are for (float64 LE, 8 (n+1) bytes).
+    spacing : (float, int) or None
+        The history's ``(dt [time units], H)`` the weights are for; None: weights of the grid state.
+    w1, w2 : ndarray, shape (k,)
+        The weights (``w2`` None: one sum).
+    at1, at2 : int
+        Index in ``v`` of the value each weight vector starts at.
+    start_weights : ndarray, shape (H,), or None
+        History weights only: the law's correction at the start of a run (a state whose history reaches back
+        across t = 0 is answered by the law itself, not by the sum).
+    """
+
+    tau: bytes
+    spacing: tuple[float, int] | None
+    w1: np.ndarray
+    at1: int
+    w2: np.ndarray | None = None
+    at2: int = 0
+    start_weights: np.ndarray | None = None
+
+
+class SummedLawBackend(DecodedStateBackend, Protocol):
+    """A backend whose U for the delay it answered last is a :class:`LawSum` (the exact law)."""
+
+    def law_sum(self, spacing: tuple[float, int] | None) -> LawSum | None:  # pragma: no cover
+        ...
+
+
 class BackendBase:
     """Defaults of the protocol: empty telemetry, an event queue, ``control_batch`` as a loop.
 

@@ -16,7 +16,14 @@ from typing import cast, overload
 
 import numpy as np
 
-from controller.backends.base import BackendBase, BackendCapabilities, BackendTelemetry, check_batch, check_state
+from controller.backends.base import (
+    BackendBase,
+    BackendCapabilities,
+    BackendTelemetry,
+    LawSum,
+    check_batch,
+    check_state,
+)
 from controller.backstepping import Kernel, solve_kernel
 from controller.delay_rules import filtered_profile
 from controller.gains import Gains, build_gains
@@ -247,6 +254,24 @@ class ExactBackend(BackendBase):
         else:
             self._grid.move_to_end(key)
         return g.control_state(state)
+
+    def law_sum(self, spacing: tuple[float, int] | None) -> LawSum | None:
+        """The law of the delay answered last, for the grid state (``spacing`` None) or the history of ``spacing =
+        (dt, H)``, as a :class:`~controller.backends.base.LawSum`; None before the first law of that form.
+
+        The same weights :meth:`control_decoded` sums: the grid ``w_xu`` from ``x[0]`` on, or the history's ``w_x``
+        from ``x[0]`` and ``w_h`` from ``y[0]`` (x and y follow the n+1 delay samples on the wire).
+        """
+        m = self.n + 1
+        if spacing is None:
+            if not self._grid:
+                return None
+            tau_b, g = next(reversed(self._grid.items()))
+            return LawSum(tau_b, None, g.w_xu, m)
+        for (tau_b, sp), hg in reversed(self._histories.items()):
+            if sp == spacing:
+                return LawSum(tau_b, sp, hg.w_x, m, hg.w_h, 2 * m, hg.w_start)
+        return None
 
     def control_batch(self, tau, x, u) -> np.ndarray:
         """U for B states (rows), shape (B,); gains per row's delay from the cache.

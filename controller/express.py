@@ -1,0 +1,147 @@
+"""The controller's express lane: one run's state decoded and answered by the exact law in one compiled call.
+
+With one run (``--run R``), no shadow, no replicas and no worker, and an applied backend whose law is a weighted
+sum of the state's values (:class:`~controller.backends.base.SummedLawBackend`: the exact law), the lane hands the
+weights of the delay it answered last to the parser (:func:`services.schema.decode_state_summed`), which returns
+the decoded state and ``U`` from the same call. The state then passes the intake's own checks and seq gate
+(:meth:`~controller.intake.Intake.admit_state`), and its Control is encoded and published as the responder
+publishes it, so an express answer is the full path's answer bit for bit (tests/test_express.py); only the Python
+between the decode and the encode is gone (the mailbox, the responder's grouping, the backend's cache lookup).
+
+A state the lane cannot answer goes on to the full path unchanged: another delay (the weights are then built
+there, and the lane takes the new ones), a history that reaches back across ``t = 0`` (the law's start
+correction), a non-finite sum (refused there with its reason), or no compiled codec. One thread answers at a time:
+the lane holds the mailbox's claim, and what other threads filed meanwhile is computed before it lets go.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import cast
+
+from controller.backends.base import LawSum, SummedLawBackend
+from controller.config import ControllerConfig
+from controller.history_gains import start_index
+from controller.intake import Intake
+from controller.mailbox import Mailbox
+from controller.responder import Responder
+from controller.runs import RunContext
+from services import schema
+from services.budget import CpuBudget
+
+__all__ = ["ExpressLane", "open_lane"]
+
+
+def open_lane(ctx: RunContext, config: ControllerConfig, **parts) -> ExpressLane | None:
+    """The express lane of run ``ctx`` (its backends built) where it applies: one run, no shadow, no replicas, no
+    worker, and an applied backend that offers its law as a :class:`LawSum`; else None. ``parts``: as for
+    :class:`ExpressLane`."""
+    b = ctx.backends.get(config.backend)
+    if (not config.single or config.shadow or config.replica or config.use_worker or b is None
+            or not callable(getattr(b, "law_sum", None))):
+        return None
+    return ExpressLane(ctx, cast(SummedLawBackend, b), config.backend, **parts)
+
+
+class ExpressLane:
+    """The express answer of one run's states (see the module docstring).
+
+    Parameters
+    ----------
+    ctx : RunContext
+        The run, its metadata accepted and its backends built.
+    backend : SummedLawBackend
+        The applied backend (named ``name``).
+    name : str
+        Its name, as the Control carries it.
+    intake, responder, mailbox :
+        The controller's: the checks and the gate, the full path, the claim on computing.
+    publish : callable
+        ``publish(key, payload)``: the node's counted put.
+    record : callable
+        ``record(name, ns)``: the node's histograms (``compute/<name>``: the sum's own time).
+    clock, wall_ns : callable
+        Monotonic and Unix clocks [ns] (the Control's send times).
+    budget : CpuBudget
+        The node's CPU split (``decode+law`` for a state summed in the parse).
+    """
+
+    def __init__(self, ctx: RunContext, backend: SummedLawBackend, name: str, *, intake: Intake,
+                 responder: Responder, mailbox: Mailbox, publish: Callable[[str, bytes], None],
+                 record: Callable[[str, int], None], clock: Callable[[], int], wall_ns: Callable[[], int],
+                 budget: CpuBudget):
+        meta = ctx.meta
+        assert meta is not None   # built once the run's metadata is accepted
+        self.ctx, self.backend, self.name, self.meta = ctx, backend, name, meta
+        self.intake, self.responder, self.mailbox = intake, responder, mailbox
+        self.publish, self.record, self.clock, self.wall_ns, self.budget = publish, record, clock, wall_ns, budget
+        self.spacing = (meta.history_dt, meta.history_len) if meta.delay_state is schema._HISTORY else None
+        self.compute_key = f"compute/{name}"
+        self.law: LawSum | None = backend.law_sum(self.spacing)
+        #: states answered here (the rest of the run's went the full path)
+        self.answered = 0
+
+    def offer(self, payload: bytes, t_recv: int, submit: Callable) -> None:
+        """Answer one state received at ``t_recv`` [ns]; when another thread is computing, it is admitted and
+        filed for that thread (``submit``, the full path's hand-over)."""
+        mb = self.mailbox
+        if not mb.claim():
+            item = self.intake.admit(self.ctx.run, payload, t_recv)
+            if item is not None:
+                submit(item)
+            return
+        try:
+            self._answer(payload, t_recv)
+            while True:     # what other threads filed while this one held the claim (take() lets it go)
+                items = mb.take()
+                if not items:
+                    return
+                self.responder.compute(items)
+        except BaseException:
+            mb.release()
+            raise
+
+    def _answer(self, payload: bytes, t_recv: int) -> None:
+        ctx, law, budget = self.ctx, self.law, self.budget
+        if law is None:
+            item = self.intake.admit(ctx.run, payload, t_recv)
+            if item is not None:
+                self._full(item)
+            return
+        ctx.received += 1
+        t = budget.mark()
+        try:
+            st, U, sum_ns = schema.decode_state_summed(payload, self.meta, ctx.run, law.tau, law.w1, law.at1,
+                                                       law.w2, law.at2)
+        except schema.SchemaError as exc:
+            self.intake.reject(ctx.run, exc.reason, f"state rejected: {exc}")
+            return
+        budget.lap("decode+validate" if U is None else "decode+law", t)
+        item = self.intake.admit_state(ctx, st, t_recv)
+        if item is None:
+            return
+        if U is None or not math.isfinite(U) or (law.spacing is not None
+                                                 and start_index(st.t, law.spacing[0], law.spacing[1]) is not None):
+            self._full(item)
+            return
+        t = budget.mark()
+        out = schema.encode_control(ctx.run, st.seq, U, self.name, compute_ns=sum_ns,
+                                    state_send_mono_ns=st.send_mono_ns, state_recv_mono_ns=t_recv, t=st.t,
+                                    send_mono_ns=self.clock(), send_wall_ns=self.wall_ns())
+        t = budget.lap("encode", t)
+        self.publish(ctx.control_key, out)
+        budget.lap("put", t)
+        budget.count()
+        gate = ctx.gate
+        assert gate is not None   # the state passed its run's gate
+        with self.intake.lock:
+            gate.answered(st.seq, st.attempt, t_recv, st.send_mono_ns)
+        ctx.answered += 1
+        self.answered += 1
+        self.record(self.compute_key, sum_ns)
+
+    def _full(self, item) -> None:
+        """The full path for an admitted state, then the weights of the delay it answered."""
+        self.responder.compute([item])
+        self.law = self.backend.law_sum(self.spacing)
