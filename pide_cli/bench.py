@@ -69,8 +69,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                      help="grid: the scenario's plant with the u grid; history: the characteristics plant with the "
                           "outlet history (default: %(default)s)")
     lat.add_argument("--compare-shm", action="store_true",
-                     help="also measure both with Zenoh shared memory switched off, back to back with the default "
-                          "(which moves messages >= 3 KB through shared memory between processes of one host)")
+                     help="also measure both with Zenoh shared memory switched off, back to back with pide's default "
+                          "(which moves messages >= 64 KiB through shared memory between processes of one host)")
     fl = sub.add_parser("fleet", help="N plants at a rate against a pide controller --runs process")
     bench_fleet.add_fleet_args(fl, plants=100, rate=100.0, seconds=120.0)
     fl.add_argument("--replicas", type=int, default=1,
@@ -121,8 +121,8 @@ def run_pong(args) -> int:
     return 0
 
 
-#: Zenoh config of the ``--compare-shm`` runs: shared memory (and with it Zenoh's implicit SHM transport of
-#: messages >= 3 KB between processes of one host, on by default) switched off
+#: Zenoh config of the ``--compare-shm`` runs: shared memory (and with it the implicit transport through it of
+#: messages >= services.session.SHM_MESSAGE_MIN_BYTES between processes of one host, on by default) switched off
 NO_SHM_CONFIG = '{ transport: { shared_memory: { enabled: false } } }\n'
 
 

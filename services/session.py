@@ -81,9 +81,10 @@ TRANSPORT_LIMITS: dict[str, int] = {
 
 #: messages from this size on go through Zenoh's shared memory between the processes of one host [bytes]; smaller
 #: ones over the link (Zenoh's default is 3 KiB). Measured on the project's 2-vCPU VM (docs/BENCHMARKS.md, "Zenoh
-#: shared memory"): a fleet of 20 plants at 100 Hz with its 4 KB states in shared memory fell, one run in two, into
-#: a mode with twice the round trip (p99 2.4-2.9 ms against 0.8 ms over the link every time), while an 83 KB state
-#: (n = 100) crosses faster in shared memory. A --zenoh-config file is taken as it is for this key.
+#: shared memory"): a fleet of 20 plants at 100 Hz with its 4 kB states in shared memory fell in most runs into a
+#: mode with about twice the round trip (p99 2.4-2.9 ms in 4 runs of 6, 1.1-1.7 ms in the others; 0.8-1.4 ms in
+#: each of 3 runs with shared memory off), while an 83 kB state (n = 100) crosses faster in shared memory.
+#: A --zenoh-config file is taken as it is for this key.
 SHM_MESSAGE_MIN_BYTES = 64 * 1024
 SHM_THRESHOLD_KEY = "transport/shared_memory/transport_optimization/message_size_threshold"
 

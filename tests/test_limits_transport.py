@@ -484,9 +484,10 @@ def test_tls_listen_endpoints_get_the_handshake_timeout_and_others_do_not(tmp_pa
     assert cfg["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
 
 
-def _shm_delivery(config_file, sizes=(4000, 100_000), rounds=20) -> dict[int, bool]:
-    """Whether the last put of each size reached the other session (loopback tcp, one host) in shared memory (Zenoh
-    sets its shared memory up lazily: the first puts cross over the link)."""
+def _shm_delivery(config_file, small=4000, large=100_000, limit_s=10.0) -> dict[int, bool] | None:
+    """Whether a put of each size reached the other session (loopback tcp, one host) in shared memory, read in the
+    first round after a large put came through it (Zenoh sets its shared memory up lazily: the first puts cross over
+    the link); None when none had within ``limit_s`` (no shared memory here)."""
     p, = ports(1)
     rx = zenoh.open(make_config(SessionOptions(listen=[f"tcp/127.0.0.1:{p}"], config_file=config_file)))
     tx = zenoh.open(make_config(SessionOptions(connect=[f"tcp/127.0.0.1:{p}"], config_file=config_file)))
@@ -496,15 +497,17 @@ def _shm_delivery(config_file, sizes=(4000, 100_000), rounds=20) -> dict[int, bo
                                                                      smp.payload.as_shm() is not None)))
         pub = tx.declare_publisher("pide-test/shm")
         time.sleep(0.3)
-        seen: dict[int, bool] = {}
-        for _ in range(rounds):
-            for size in sizes:
-                pub.put(bytes(size))
-            for _ in sizes:
-                size, shm = got.get(timeout=5)
-                seen[size] = shm
-            time.sleep(0.05)
-        return seen
+        up = False
+        end = time.monotonic() + limit_s
+        while time.monotonic() < end:
+            pub.put(bytes(large))
+            pub.put(bytes(small))
+            seen = dict(got.get(timeout=5) for _ in range(2))
+            if up:
+                return seen
+            up = seen[large]
+            time.sleep(0.02)
+        return None
     finally:
         tx.close()
         rx.close()
@@ -517,7 +520,7 @@ def test_a_small_state_crosses_over_the_link_and_a_large_one_in_shared_memory(tm
     default = tmp_path / "empty.json5"
     default.write_text("{}")
     zenohs = _shm_delivery(str(default))
-    if not zenohs[100_000]:
+    if zenohs is None:
         pytest.skip("no shared memory between the sessions of this host (e.g. no /dev/shm)")
-    assert zenohs[4000]                       # Zenoh's own threshold: the small one in shared memory too
+    assert zenohs == {4000: True, 100_000: True}          # Zenoh's own threshold: the small one in it too
     assert _shm_delivery(None) == {4000: False, 100_000: True}

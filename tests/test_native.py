@@ -1,10 +1,11 @@
 """The compiled hot path (pide.native) equals the Python reference it replaces, bit for bit, and reads hostile
 payloads no less strictly.
 
-Three C modules: ``services._wire_native`` (State and Control), ``pide._sums_native`` (NumPy's pairwise sums of
-products) and ``plant_sim._upwind_native`` (one control period of the upwind plant). Each test compares a compiled
-result with the reference's on the same input; a test of a module that is not built is skipped, except in CI,
-where ``PIDE_REQUIRE_NATIVE=1`` makes a missing module a failure.
+Four C modules: ``services._wire_native`` (State and Control; a State read with a law's sum of its values),
+``pide._sums_native`` (NumPy's pairwise sums of products), ``plant_sim._upwind_native`` (one control period of the
+upwind plant) and ``plant_sim._characteristics_native`` (the exact-transport plant's substeps). Each test compares a
+compiled result with the reference's on the same input; a test of a module that is not built is skipped, except in
+CI, where ``PIDE_REQUIRE_NATIVE=1`` makes a missing module a failure.
 """
 
 from __future__ import annotations
