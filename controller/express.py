@@ -27,6 +27,8 @@ from controller.intake import Intake
 from controller.mailbox import Mailbox
 from controller.responder import Responder
 from controller.runs import RunContext
+from controller.work import WorkItem
+from pide.delay_state import DelayStateKind
 from services import schema
 from services.budget import CpuBudget
 
@@ -76,7 +78,7 @@ class ExpressLane:
         self.ctx, self.backend, self.name, self.meta = ctx, backend, name, meta
         self.intake, self.responder, self.mailbox = intake, responder, mailbox
         self.publish, self.record, self.clock, self.wall_ns, self.budget = publish, record, clock, wall_ns, budget
-        self.spacing = (meta.history_dt, meta.history_len) if meta.delay_state is schema._HISTORY else None
+        self.spacing = (meta.history_dt, meta.history_len) if meta.delay_state is DelayStateKind.HISTORY else None
         self.compute_key = f"compute/{name}"
         self.law: LawSum | None = backend.law_sum(self.spacing)
         #: states answered here (the rest of the run's went the full path)
@@ -103,6 +105,7 @@ class ExpressLane:
             raise
 
     def _answer(self, payload: bytes, t_recv: int) -> None:
+        """One state, this thread holding the claim: summed in the parse and published here, or the full path's."""
         ctx, law, budget = self.ctx, self.law, self.budget
         if law is None:
             item = self.intake.admit(ctx.run, payload, t_recv)
@@ -141,7 +144,7 @@ class ExpressLane:
         self.answered += 1
         self.record(self.compute_key, sum_ns)
 
-    def _full(self, item) -> None:
+    def _full(self, item: WorkItem) -> None:
         """The full path for an admitted state, then the weights of the delay it answered."""
         self.responder.compute([item])
         self.law = self.backend.law_sum(self.spacing)

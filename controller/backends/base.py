@@ -130,9 +130,11 @@ class LawSum:
         The weights (``w2`` None: one sum).
     at1, at2 : int
         Index in ``v`` of the value each weight vector starts at.
-    start_weights : ndarray, shape (H,), or None
-        History weights only: the law's correction at the start of a run (a state whose history reaches back
-        across t = 0 is answered by the law itself, not by the sum).
+
+    Notes
+    -----
+    A history law also corrects the states whose history reaches back across t = 0
+    (:func:`controller.history_gains.start_index`); those are the law's to answer, not the sum's.
     """
 
     tau: bytes
@@ -141,7 +143,6 @@ class LawSum:
     at1: int
     w2: np.ndarray | None = None
     at2: int = 0
-    start_weights: np.ndarray | None = None
 
 
 class SummedLawBackend(DecodedStateBackend, Protocol):

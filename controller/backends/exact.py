@@ -270,7 +270,7 @@ class ExactBackend(BackendBase):
             return LawSum(tau_b, None, g.w_xu, m)
         for (tau_b, sp), hg in reversed(self._histories.items()):
             if sp == spacing:
-                return LawSum(tau_b, sp, hg.w_x, m, hg.w_h, 2 * m, hg.w_start)
+                return LawSum(tau_b, sp, hg.w_x, m, hg.w_h, 2 * m)
         return None
 
     def control_batch(self, tau, x, u) -> np.ndarray:
