@@ -43,14 +43,10 @@ class Rounds:
         self.clock, self.record, self.note = clock, record, note
 
     def drained(self, pairs) -> None:
-        """The state ring's drain thread: ``(sample, replaced)`` of each run that waited, computed as one round."""
+        """The state ring's drain thread: ``(sample, replaced)`` of each run that waited (one per key: the ring's
+        drain kept the newest), computed as one round."""
         now = self.clock()
-        raw: dict[str, RawState] = {}
-        for smp, replaced in pairs:
-            key = str(smp.key_expr)
-            prev = raw.get(key)
-            raw[key] = RawState(smp.payload.to_bytes(), now, replaced + (0 if prev is None else prev.replaced + 1))
-        self.round(raw, [])
+        self.round({str(smp.key_expr): RawState(smp.payload.to_bytes(), now, replaced) for smp, replaced in pairs}, [])
 
     def work(self) -> None:
         """Worker thread: what reached the mailbox (take-overs, raw states offered by hand), until it closes."""
