@@ -2,11 +2,14 @@
 
 With one run (``--run R``), no shadow, no replicas and no worker, and an applied backend whose law is a weighted
 sum of the state's values (:class:`~controller.backends.base.SummedLawBackend`: the exact law), the lane hands the
-weights of the delay it answered last to the parser (:func:`services.schema.decode_state_summed`), which returns
-the decoded state and ``U`` from the same call. The state then passes the intake's own checks and seq gate
-(:meth:`~controller.intake.Intake.admit_state`), and its Control is encoded and published as the responder
-publishes it, so an express answer is the full path's answer bit for bit (tests/test_express.py); only the Python
-between the decode and the encode is gone (the mailbox, the responder's grouping, the backend's cache lookup).
+weights of the delay it answered last to the codec. Its one call (:func:`services.schema.answer_state`) checks the
+state, makes the sum over its values and writes the Control that answers it with U = the sum, building no decoded
+state; the state's seq, attempt, flag and send time then pass the intake's own checks and seq gate
+(:meth:`~controller.intake.Intake.admit_fields`), and the Control is published if they do. A state that call
+leaves is decoded with the sum (:func:`~services.schema.decode_state_summed`), checked the same way and its
+Control encoded apart. Either way an express answer is the full path's answer bit for bit (tests/test_express.py);
+only the Python between the decode and the encode is gone (the decoded state, the mailbox, the responder's
+grouping, the backend's cache lookup).
 
 A state the lane cannot answer goes on to the full path unchanged: another delay (the weights are then built
 there, and the lane takes the new ones), a history that reaches back across ``t = 0`` (the law's start
@@ -32,7 +35,10 @@ from pide.delay_state import DelayStateKind
 from services import schema
 from services.budget import CpuBudget
 
-__all__ = ["ExpressLane", "open_lane"]
+__all__ = ["ExpressLane", "open_lane", "ANSWER_PART"]
+
+#: the CPU part of a state answered in one call (services.budget): decode, checks, the law's sum, the gate, the encode
+ANSWER_PART = "decode+law+encode"
 
 
 def open_lane(ctx: RunContext, config: ControllerConfig, **parts) -> ExpressLane | None:
@@ -66,7 +72,8 @@ class ExpressLane:
     clock, wall_ns : callable
         Monotonic and Unix clocks [ns] (the Control's send times).
     budget : CpuBudget
-        The node's CPU split (``decode+law`` for a state summed in the parse).
+        The node's CPU split (:data:`ANSWER_PART` for a state answered in one call, ``decode+law`` and ``encode``
+        for one summed in the parse and encoded apart).
     """
 
     def __init__(self, ctx: RunContext, backend: SummedLawBackend, name: str, *, intake: Intake,
@@ -114,6 +121,23 @@ class ExpressLane:
             return
         ctx.received += 1
         t = budget.mark()
+        got = schema.answer_state(payload, self.meta, ctx.run, law.tau, law.w1, law.at1, law.w2, law.at2, self.name,
+                                  t_recv, self.clock, self.wall_ns)
+        if got is not None:
+            seq, attempt, t_state, send_mono, final, U, sum_ns, out = got
+            if law.spacing is None or start_index(t_state, law.spacing[0], law.spacing[1]) is None:
+                answer = self.intake.admit_fields(ctx, seq, attempt, final, send_mono, t_recv)
+                t = budget.lap(ANSWER_PART, t)
+                if answer:
+                    self._sent(out, t, seq, attempt, t_recv, send_mono, sum_ns)
+                return
+        self._summed(payload, t_recv, t)
+
+    def _summed(self, payload: bytes, t_recv: int, t: int) -> None:
+        """A state the one call did not answer: decoded with the sum, checked, then answered here or the full
+        path's (``t``: the budget's mark at the start)."""
+        ctx, law, budget = self.ctx, self.law, self.budget
+        assert law is not None
         try:
             st, U, sum_ns = schema.decode_state_summed(payload, self.meta, ctx.run, law.tau, law.w1, law.at1,
                                                        law.w2, law.at2)
@@ -121,9 +145,9 @@ class ExpressLane:
             self.intake.reject(ctx.run, exc.reason, f"state rejected: {exc}")
             return
         budget.lap("decode+validate" if U is None else "decode+law", t)
-        item = self.intake.admit_state(ctx, st, t_recv)
-        if item is None:
+        if not self.intake.admit_fields(ctx, st.seq, st.attempt, st.final, st.send_mono_ns, t_recv):
             return
+        item = WorkItem(ctx, st, t_recv)      # (one run, no replicas: this controller owns it)
         if U is None or not math.isfinite(U) or (law.spacing is not None
                                                  and start_index(st.t, law.spacing[0], law.spacing[1]) is not None):
             self._full(item)
@@ -133,13 +157,19 @@ class ExpressLane:
                                     state_send_mono_ns=st.send_mono_ns, state_recv_mono_ns=t_recv, t=st.t,
                                     send_mono_ns=self.clock(), send_wall_ns=self.wall_ns())
         t = budget.lap("encode", t)
+        self._sent(out, t, st.seq, st.attempt, t_recv, st.send_mono_ns, sum_ns)
+
+    def _sent(self, out: bytes, t: int, seq: int, attempt: int, t_recv: int, send_mono: int, sum_ns: int) -> None:
+        """Publish the Control ``out`` answering state ``seq`` (``attempt``, sent at ``send_mono`` [ns], received at
+        ``t_recv`` [ns]; its sum took ``sum_ns``) and count it (``t``: the budget's clock before the put)."""
+        ctx, budget = self.ctx, self.budget
         self.publish(ctx.control_key, out)
         budget.lap("put", t)
         budget.count()
         gate = ctx.gate
         assert gate is not None   # the state passed its run's gate
         with self.intake.lock:
-            gate.answered(st.seq, st.attempt, t_recv, st.send_mono_ns)
+            gate.answered(seq, attempt, t_recv, send_mono)
         ctx.answered += 1
         self.answered += 1
         self.record(self.compute_key, sum_ns)

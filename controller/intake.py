@@ -234,36 +234,39 @@ class Intake:
             self.reject(run, exc.reason, f"state rejected: {exc}")
             return None
         self.budget.lap("decode+validate", t)
-        return self.admit_state(ctx, st, t_recv)
-
-    def admit_state(self, ctx: RunContext, st: schema.StateData, t_recv: int) -> WorkItem | None:
-        """:meth:`admit` of a state already decoded and checked against ``ctx``'s metadata (and counted as
-        received): the run's checks and its seq gate; the item to answer, or None (refused, dropped or final,
-        each said and counted here)."""
-        run = ctx.run
-        if st.final or ctx.ended:
-            return None
-        if ctx.meta is None:
-            self.ask_meta(ctx)
-            self.reject(run, Reason.NO_METADATA, f"state seq {st.seq} rejected: no run metadata on "
-                        f"{keys.meta(run)} yet", seq=st.seq)
-            return None
-        if ctx.error:
-            self.reject(run, Reason.BACKEND_ERROR, f"state seq {st.seq} rejected: {ctx.error}", seq=st.seq)
-            return None
-        with self.lock:
-            gate = ctx.gate
-            assert gate is not None   # built with ctx.meta, under this lock
-            verdict = gate.check(st.seq, st.attempt, t_recv, st.send_mono_ns)
-        if verdict is not Verdict.ANSWER:
-            self.reject(run, _VERDICT_REASON[verdict], f"state seq {st.seq} (attempt {st.attempt}) dropped: "
-                        f"{verdict.value} (newest answered seq {gate.last_seq})", seq=st.seq, kind="dropped_state")
+        if not self.admit_fields(ctx, st.seq, st.attempt, st.final, st.send_mono_ns, t_recv):
             return None
         item = WorkItem(ctx, st, t_recv)
         if not self.owns(run):
             self.pending_unowned[run] = item
             return None
         return item
+
+    def admit_fields(self, ctx: RunContext, seq: int, attempt: int, final: bool, send_mono_ns: int,
+                     t_recv: int) -> bool:
+        """The run's checks and its seq gate for a state of ``seq`` (its ``attempt``, ``final`` flag and send time
+        [ns]) received at ``t_recv`` [ns]: whether to answer it (else it was refused, dropped or final, each said and
+        counted here). Ownership among replicas is the caller's (:meth:`admit`)."""
+        run = ctx.run
+        if final or ctx.ended:
+            return False
+        if ctx.meta is None:
+            self.ask_meta(ctx)
+            self.reject(run, Reason.NO_METADATA, f"state seq {seq} rejected: no run metadata on "
+                        f"{keys.meta(run)} yet", seq=seq)
+            return False
+        if ctx.error:
+            self.reject(run, Reason.BACKEND_ERROR, f"state seq {seq} rejected: {ctx.error}", seq=seq)
+            return False
+        with self.lock:
+            gate = ctx.gate
+            assert gate is not None   # built with ctx.meta, under this lock
+            verdict = gate.check(seq, attempt, t_recv, send_mono_ns)
+        if verdict is not Verdict.ANSWER:
+            self.reject(run, _VERDICT_REASON[verdict], f"state seq {seq} (attempt {attempt}) dropped: "
+                        f"{verdict.value} (newest answered seq {gate.last_seq})", seq=seq, kind="dropped_state")
+            return False
+        return True
 
     # ------------------------------------------------------------------ replicas
     def owns(self, run: str) -> bool:

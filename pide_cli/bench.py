@@ -359,15 +359,16 @@ def run(args) -> int:
                   + (f" (each part includes ~1 thread-clock read of {clock:.2f} us)" if clock is not None else ""))
         own = _own_work_us(r.get("cpu_parts") or {})
         if own is not None:
-            print(f"{'':>4} {'':>6} | pide's own work per round trip [us]: {own:.1f} (decode+validate, step+observe, "
-                  f"law, encode of both nodes; budget {OWN_WORK_BUDGET_US:g})")
+            print(f"{'':>4} {'':>6} | pide's own work per round trip [us]: {own:.1f} (every part but the puts, "
+                  f"both nodes: decode, checks, step, law, encode; budget {OWN_WORK_BUDGET_US:g})")
     return 0
 
 
 #: the compiled modules of the hot path (pide.native), by what they do
 NATIVE_MODULES = {"wire codec": "services._wire_native", "weighted sums": "pide._sums_native",
                   "upwind step": "plant_sim._upwind_native",
-                  "characteristics step": "plant_sim._characteristics_native"}
+                  "characteristics step": "plant_sim._characteristics_native",
+                  "lockstep step": "plant_sim._lockstep_native"}
 
 
 def hot_path() -> dict[str, str]:
@@ -381,8 +382,10 @@ def hot_path() -> dict[str, str]:
 
 #: issue 24's budget of pide's own CPU per round trip at n = 20 (everything but the two puts and Zenoh's work) [us]
 OWN_WORK_BUDGET_US = 30.0
-#: the parts that make up pide's own work per round trip (a law part is named ``law/<backend>``)
-OWN_PARTS = ("decode+validate", "decode+law", "encode", "step+observe")
+#: the parts that make up pide's own work per round trip (a law part is named ``law/<backend>``): the full paths'
+#: parts, the controller's express lane (``decode+law``; ``decode+law+encode`` in one call) and the plant's lockstep
+#: lane (``decode+step+encode``)
+OWN_PARTS = ("decode+validate", "decode+law", "encode", "step+observe", "decode+step+encode", "decode+law+encode")
 
 
 def _own_work_us(cpu_parts: dict) -> float | None:

@@ -19,38 +19,12 @@
 
 #include "buffers.h"
 #include "pairwise.h"
+#include "upwind.h"
 
 static int
 doubles(PyObject *obj, int writable, Py_buffer *view)
 {
     return pide_get_array(obj, 'd', -1, writable, 0, view);
-}
-
-static void
-substep(double *x, double *u, const double *B, const double *dtc, const double *mu, double U, int before,
-        Py_ssize_t m, double *y)
-{
-    Py_ssize_t cells = m * m;
-    if (before) {
-        x[0] = U;
-    }
-    for (Py_ssize_t i = 0; i < m; i++) {
-        y[i] = pide_pairwise_dot(B + i * m, x, m);
-    }
-    for (Py_ssize_t i = 0; i < m; i++) {
-        double s = dtc[i] * u[i * m];
-        x[i] = y[i] + s;
-    }
-    x[0] = U;
-    for (Py_ssize_t p = 0; p < cells - 1; p++) {
-        double d = u[p + 1] - u[p];
-        d = d * mu[p];
-        u[p] = u[p] + d;
-    }
-    double last = x[m - 1];
-    for (Py_ssize_t i = 0; i < m; i++) {
-        u[i * m + m - 1] = last;
-    }
 }
 
 static PyObject *
@@ -92,7 +66,7 @@ step(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         }
         else {
             for (long k = 0; k < substeps; k++) {
-                substep(b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, U, before, m, y);
+                pide_upwind_substep(b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, U, before, m, y);
             }
             if (y != y_buf) {
                 PyMem_Free(y);

@@ -41,8 +41,10 @@ from pide.norms import divergence_bound, l2_norm, trapezoid_weights
 from pide.sums import weighted_square_sum
 from plant_sim import make_plant
 from plant_sim.fallback import Fallback
+from plant_sim.lockstep_lane import LockstepLane
 from plant_sim.pacing import LockstepPacing, LockstepProgress, RealtimePacing
 from plant_sim.realtime_inbox import RealtimeInbox
+from plant_sim.run_stats import run_stats
 from plant_sim.settings import (
     DEFAULT_LINGER_S,
     DEFAULT_WAIT_TIMEOUT_S,
@@ -181,6 +183,8 @@ class PlantRun(LockstepPacing, RealtimePacing):
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._ls: LockstepProgress | None = None
+        #: the lockstep lane (plant_sim.lockstep_lane), opened when a lockstep run starts where it applies
+        self.lane: LockstepLane | None = None
         # realtime: a control later than one period after its state is shed (services.deadline)
         self._rt = RealtimeInbox(deadline_ns=deadline_ns(self.settings.rate_hz)
                                  if self.settings.mode is RunMode.REALTIME else 0)
@@ -252,11 +256,16 @@ class PlantRun(LockstepPacing, RealtimePacing):
         self._note(LogLevel.WARNING, kind, text, reason=reason, seq=seq)
 
     def _on_control(self, smp) -> None:
-        """Zenoh thread: validate a control, then hand it to the mode's logic (never applies anything invalid)."""
+        """Zenoh thread: validate a control, then hand it to the mode's logic (never applies anything invalid); in
+        lockstep the lane (:mod:`plant_sim.lockstep_lane`) takes what it can first."""
         t = self.node.clock()
         mark = self.budget.mark()
+        payload = smp.payload.to_bytes()
+        lane = self.lane
+        if lane is not None and lane.offer(payload, t, mark):
+            return
         try:
-            ctrl = schema.decode_control(smp.payload.to_bytes(), run_id=self.run)
+            ctrl = schema.decode_control(payload, run_id=self.run)
         except schema.SchemaError as exc:
             self._reject("rejected_control", exc.reason, f"control rejected, not applied: {exc}", -1)
             return
@@ -268,13 +277,17 @@ class PlantRun(LockstepPacing, RealtimePacing):
             self._realtime_on_control(t, ctrl)
 
     def _record_rtt(self, rtt_ns: int, ctrl) -> None:
-        # a step whose control re-solved gains (new tau) is counted apart, as a solve, not as latency
-        if ctrl.gain_solve_ns > 0:
+        self.record_rtt(rtt_ns, ctrl.gain_solve_ns)
+        if self.record_hops:
+            self._record_hops(rtt_ns, ctrl)
+
+    def record_rtt(self, rtt_ns: int, gain_solve_ns: int) -> None:
+        """A round trip of ``rtt_ns`` [ns] whose control took ``gain_solve_ns`` [ns] to re-solve gains: a step that
+        re-solved (a new tau) is counted apart, as a solve, not as latency."""
+        if gain_solve_ns > 0:
             self.gain_solve_steps += 1
         else:
             self.node.record(self.rtt_name, rtt_ns)
-        if self.record_hops:
-            self._record_hops(rtt_ns, ctrl)
 
     def _publish_state(self, obs, u_prev: float, last_rtt: int, final: bool = False, attempt: int = 0) -> int:
         mark = self.budget.mark()
@@ -351,20 +364,7 @@ class PlantRun(LockstepPacing, RealtimePacing):
                     status = NodeStatus.OVERLOADED
                     reason = f"{late}; {shed} control(s) arrived past their deadline (one period) and were shed"
         self.budget.stop()
-        obs = self.plant.observe()
-        stats = {
-            "mode": s.mode.value, "rate_hz": s.rate_hz if s.mode is RunMode.REALTIME else 0.0, "wall_s": wall,
-            "steps_per_s": self.steps / wall if wall > 0 else 0.0, "rtt_us": self.node.histogram_stats(self.rtt_name),
-            "rejected_controls": self.rejected, "stale_controls": self.stale,
-            "gain_solve_steps": self.gain_solve_steps, "republished": self.republished, "overruns": self.overruns,
-            "controls_received": self.controls_received, "controls_expired": self._rt.expired,
-            "controls_replaced": self.controls_replaced,
-            "rtt_shed_us": self.node.histogram_stats(self.rtt_name + "_shed"), "divergence_bound": self.bound,
-            "diverged_at": self.diverged_at, "delay_state": self.delay_state.value, "cpu": self.budget.report(),
-            "scenario": self.sc.name, "n": self.sc.n, "scheme": self.sc.scheme, "domain": self.sc.domain,
-            "t_final": obs.t, "steps_planned": self.sc.steps,
-            "miss_budget_pct": s.miss_budget_pct if s.mode is RunMode.REALTIME else None,
-        }
+        stats = run_stats(self, wall)
         self.node.end(self.run, status, reason, steps=self.steps, deadline_misses=self.deadline_misses,
                       fallbacks=self.fallback.episodes, final_x_norm=self.last_norm,
                       stats={**stats, "events": self.book.summary()})
@@ -372,6 +372,7 @@ class PlantRun(LockstepPacing, RealtimePacing):
                    "final_x_norm": self.last_norm, "published": self.node.published_in(self.run), **stats,
                    "events": self.book.summary()}
         return NodeResult(status, reason, summary)
+
 
 class PlantNode(Node):
     """The plant node: one :class:`PlantRun` on its own Zenoh session.

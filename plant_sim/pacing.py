@@ -11,11 +11,12 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from plant_sim.fallback import FallbackMode
+from plant_sim.lockstep_lane import open_lane
 from plant_sim.realtime_inbox import SEND_TIMES_KEEP, ControlRoute
 from services import keys
 from services.deadline import HOPS, hops_ns
@@ -23,6 +24,7 @@ from services.enums import LogLevel, NodeStatus, Reason
 
 if TYPE_CHECKING:
     from plant_sim.fallback import Fallback
+    from plant_sim.lockstep_lane import LaneRun, LockstepLane
     from plant_sim.realtime_inbox import RealtimeInbox
     from plant_sim.settings import PlantSettings
     from services.budget import CpuBudget
@@ -64,8 +66,9 @@ class LockstepProgress:
         Monotonic time of the first publication of state k [ns].
     attempt : int
         Publications of state k so far minus one.
-    obs : Observation
-        State k (republished as is).
+    obs : Observation or None
+        State k (republished as is); None: the plant's live state (:mod:`plant_sim.lockstep_lane` keeps no
+        Observation).
     u_prev : float
         Control applied over the previous period (``State.u_applied``).
     rtt_ns : int
@@ -77,7 +80,7 @@ class LockstepProgress:
     k: int
     t_send: int
     t_first: int
-    obs: object
+    obs: object | None
     u_prev: float
     attempt: int = 0
     rtt_ns: int = -1
@@ -90,6 +93,7 @@ class LockstepPacing(_RunParts):
     ended ``peer_lost`` when the controller's token stays away (a part of :class:`plant_sim.node.PlantRun`)."""
 
     _ls: LockstepProgress | None
+    lane: LockstepLane | None
     controller_watch: PeerWatch
     republished: int
     _apply: Callable[[float], Any]
@@ -120,9 +124,20 @@ class LockstepPacing(_RunParts):
             t = self._publish_state(obs, ctrl.u, rtt, final=final)
             ls.k, ls.t_send, ls.t_first, ls.attempt, ls.obs, ls.u_prev, ls.rtt_ns = k, t, t, 0, obs, ctrl.u, rtt
             self._record_rtt(rtt, ctrl)   # after the next state is out: bookkeeping off the loop's critical path
+            if self.lane is not None:
+                self.lane.backend = ctrl.backend    # a name the full path accepted: the lane takes its controls
             if final:
                 ls.status = NodeStatus.OK
                 self._cond.notify_all()
+
+    def _lockstep_begin(self, u0: float) -> LockstepProgress:
+        """Open the lane (where it applies), publish state 0 (``u_applied`` = ``u0``) and await its control (the
+        caller holds the run's lock)."""
+        self.lane = open_lane(cast("LaneRun", self))
+        obs = self.plant.observe()
+        t = self._publish_state(obs, u0, -1)
+        self._ls = ls = LockstepProgress(k=0, t_send=t, t_first=t, obs=obs, u_prev=u0)
+        return ls
 
     def _lockstep(self, stop) -> tuple[NodeStatus, str]:
         s = self.settings
@@ -133,9 +148,7 @@ class LockstepPacing(_RunParts):
         timeout_ns = int(s.timeout_s * 1e9)
         republish_ns = int(s.republish_s * 1e9) if s.republish_s > 0 else None
         with self._cond:
-            obs = self.plant.observe()
-            t = self._publish_state(obs, u0, -1)
-            self._ls = ls = LockstepProgress(k=0, t_send=t, t_first=t, obs=obs, u_prev=u0)
+            ls = self._lockstep_begin(u0)
             while ls.status is None:
                 now = self.node.clock()
                 k = ls.k
@@ -160,7 +173,8 @@ class LockstepPacing(_RunParts):
                     self._note(LogLevel.WARNING, "republish",
                                f"no control for seq {k} after {(now - ls.t_first) / 1e9:.2f} s: publishing state {k} "
                                f"again (attempt {ls.attempt})", seq=k, always=True)
-                    ls.t_send = self._publish_state(ls.obs, ls.u_prev, ls.rtt_ns, attempt=ls.attempt)
+                    obs = ls.obs if ls.obs is not None else self._observe_live()    # (the lane keeps none)
+                    ls.t_send = self._publish_state(obs, ls.u_prev, ls.rtt_ns, attempt=ls.attempt)
                 else:
                     deadlines = [ls.t_first + timeout_ns]
                     if republish_ns is not None:

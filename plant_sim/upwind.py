@@ -91,6 +91,8 @@ class UpwindPlant:
         mu_flat[n1 - 1::n1] = 0.0
         self._mu_flat = mu_flat[:-1].copy()
         self._diff = np.empty(n1 * n1 - 1)
+        self.x = np.empty(n1)
+        self.u = np.empty((n1, n1))
         self.reset()
 
     def reset(self) -> None:
@@ -101,8 +103,8 @@ class UpwindPlant:
         at ``t = 0`` too.
         """
         self.k = 0
-        self.x = np.asarray(self.scenario.problem.x0(self.s), dtype=float).copy()
-        self.u = np.zeros((self.n + 1, self.n + 1))
+        self.x[:] = np.asarray(self.scenario.problem.x0(self.s), dtype=float)   # in place: see compiled_step_parts
+        self.u[:] = 0.0
         if self.convention is UpwindConvention.CONSISTENT_LATE:
             self.u[:, -1] = self.x[-1]
 
@@ -124,6 +126,24 @@ class UpwindPlant:
         """
         k = self.k      # t inline (not the property): one call less per period
         return Observation(k, k * self.control_period, self._tau_seen, self.x, self.u)   # tau: read-only, never changed
+
+    def compiled_step_parts(self) -> tuple | None:
+        """What the compiled step takes, for a caller that steps this plant in compiled code exactly as
+        :meth:`step` does (the plant node's lockstep lane, :mod:`plant_sim.lockstep_lane`), or None where the
+        compiled step is not built.
+
+        Returns
+        -------
+        (x, u, B, dtc, mu, substeps, before) or None
+            x (n+1,) and u (n+1, n+1), the plant's own arrays (written in place by the step); B (n+1, n+1), dtc
+            (n+1,), mu ((n+1)^2 - 1,) the step's operators; ``substeps`` per control period; ``before``: the
+            ``PAPER`` convention. The arrays stay the plant's for its life (:meth:`reset` writes them in place), and a
+            caller that steps them adds 1 to :attr:`k` per control period.
+        """
+        if _native_step is None:
+            return None
+        return (self.x, self.u, self._B, self._dtc, self._mu_flat, self.substeps,
+                self.convention is UpwindConvention.PAPER)
 
     def step(self, U: float) -> None:
         """Hold ``U`` on the boundary for one control period and advance.

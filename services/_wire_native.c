@@ -25,86 +25,9 @@
 
 #include "buffers.h"
 #include "pairwise.h"
+#include "wire.h"      /* the reading and writing helpers, shared with plant_sim._lockstep_native */
 
-#if !defined(__BYTE_ORDER__) || __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
-#error "services._wire_native reads float64 arrays in place: little-endian hosts only"
-#endif
-
-#define EXP_MASK 0x7FF0000000000000ULL
-
-/* ------------------------------------------------------------------------------------------ reading */
-
-typedef struct {
-    const uint8_t *p;
-    const uint8_t *end;
-} reader;
-
-/* one base-128 varint of at most 10 bytes whose value fits 64 bits; 0 when there is none */
-static inline int
-read_varint(reader *r, uint64_t *out)
-{
-    uint64_t v = 0;
-    for (int i = 0; i < 10; i++) {
-        if (r->p >= r->end) {
-            return 0;
-        }
-        uint8_t b = *r->p++;
-        if (i == 9 && b > 1) {
-            return 0;
-        }
-        v |= (uint64_t)(b & 0x7F) << (7 * i);
-        if (!(b & 0x80)) {
-            *out = v;
-            return 1;
-        }
-    }
-    return 0;
-}
-
-static inline int
-read_fixed64(reader *r, uint64_t *out)
-{
-    if (r->end - r->p < 8) {
-        return 0;
-    }
-    memcpy(out, r->p, 8);
-    r->p += 8;
-    return 1;
-}
-
-static inline int
-read_len(reader *r, const uint8_t **data, Py_ssize_t *len)
-{
-    uint64_t n;
-    if (!read_varint(r, &n) || n > (uint64_t)(r->end - r->p)) {
-        return 0;
-    }
-    *data = r->p;
-    *len = (Py_ssize_t)n;
-    r->p += n;
-    return 1;
-}
-
-static inline double
-as_double(uint64_t bits)
-{
-    double d;
-    memcpy(&d, &bits, 8);
-    return d;
-}
-
-static inline int
-all_finite(const uint8_t *data, Py_ssize_t count)
-{
-    uint64_t bits;
-    for (Py_ssize_t i = 0; i < count; i++) {
-        memcpy(&bits, data + 8 * i, 8);
-        if ((bits & EXP_MASK) == EXP_MASK) {
-            return 0;
-        }
-    }
-    return 1;
-}
+/* ------------------------------------------------------------------------------------------ arguments */
 
 /* the str of a string field: ``expected`` itself when the bytes are its UTF-8, NULL (no error set)
  * when they differ from it or are not valid UTF-8 */
@@ -131,47 +54,49 @@ string_field(const uint8_t *data, Py_ssize_t len, PyObject *expected)
     return s;
 }
 
-/* one field of a message: its number, wire type and value; 0 at the end or on what the fast path leaves */
-typedef struct {
-    uint32_t number;
-    uint64_t value;          /* varint or fixed64 bits */
-    const uint8_t *data;     /* length-delimited */
-    Py_ssize_t len;
-} field;
-
-enum { WT_VARINT = 0, WT_FIXED64 = 1, WT_LEN = 2 };
-
-/* the next field, checked against ``types`` (wire type per field number, -1: not a field of the message)
- * and against ``seen`` (each field once): 1 read, 0 at the end, -1 left to the reference */
-static inline int
-next_field(reader *r, const signed char *types, uint32_t count, uint64_t *seen, field *f)
+/* a float64 array argument with ``ndim`` dimensions (shape checked by the caller); 0 (no error set) when it is
+ * something else, which the caller leaves to the Python reference */
+static int
+vector_arg(PyObject *obj, int ndim, Py_buffer *view)
 {
-    if (r->p >= r->end) {
+    return pide_get_array(obj, 'd', ndim, 0, 1, view);
+}
+
+static int
+as_i64(PyObject *obj, int64_t *out)
+{
+    if (!PyLong_Check(obj)) {
         return 0;
     }
-    uint64_t tag;
-    if (!read_varint(r, &tag) || tag > 0xFFFFFFFFu) {
-        return -1;
+    int overflow;
+    long long v = PyLong_AsLongLongAndOverflow(obj, &overflow);
+    if (overflow || (v == -1 && PyErr_Occurred())) {
+        PyErr_Clear();
+        return 0;
     }
-    uint32_t number = (uint32_t)(tag >> 3), wt = (uint32_t)(tag & 7);
-    if (number == 0 || number >= count || types[number] != (signed char)wt) {
-        return -1;
-    }
-    uint64_t bit = 1ULL << number;
-    if (*seen & bit) {
-        return -1;
-    }
-    *seen |= bit;
-    f->number = number;
-    switch (wt) {
-    case WT_VARINT:
-        return read_varint(r, &f->value) ? 1 : -1;
-    case WT_FIXED64:
-        return read_fixed64(r, &f->value) ? 1 : -1;
-    default:
-        return read_len(r, &f->data, &f->len) ? 1 : -1;
-    }
+    *out = (int64_t)v;
+    return 1;
 }
+
+static int
+as_f64(PyObject *obj, double *out)
+{
+    if (PyFloat_Check(obj)) {
+        *out = PyFloat_AS_DOUBLE(obj);
+        return 1;
+    }
+    if (PyLong_Check(obj)) {
+        double d = PyLong_AsDouble(obj);
+        if (d == -1.0 && PyErr_Occurred()) {
+            PyErr_Clear();
+            return 0;
+        }
+        *out = d;
+        return 1;
+    }
+    return 0;
+}
+
 
 /* ------------------------------------------------------------------------------------------ State */
 
@@ -238,35 +163,28 @@ monotonic_ns(void)
     return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
 }
 
-static PyObject *
-parse_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
-{
-    (void)module;
-    if (nargs != 7 && nargs != 12) {
-        PyErr_SetString(PyExc_TypeError, "parse_state(payload, run_id, n, form, history_len, history_dt, versions"
-                        "[, tau, w1, at1, w2, at2])");
-        return NULL;
-    }
-    if (!PyBytes_CheckExact(args[0])) {
-        Py_RETURN_NONE;
-    }
-    PyObject *want_run = args[1];
-    long want_n = PyLong_AsLong(args[2]);
-    long form = PyLong_AsLong(args[3]);
-    long want_hist_len = PyLong_AsLong(args[4]);
-    double want_hist_dt = PyFloat_AsDouble(args[5]);
-    unsigned long versions = PyLong_AsUnsignedLong(args[6]);
-    if (PyErr_Occurred()) {
-        return NULL;
-    }
+/* what a plain State holds (see read_state) */
+typedef struct {
+    uint64_t sv, seq, nn, mono, wall, rtt, fin, attempt;
+    double t, u_applied, x_rms, hdt;
+    const uint8_t *run, *tau, *x, *delay;
+    Py_ssize_t run_len, m, delay_len;
+    int is_history;
+} state_view;
 
-    reader r = {(const uint8_t *)PyBytes_AS_STRING(args[0]),
-                (const uint8_t *)PyBytes_AS_STRING(args[0]) + PyBytes_GET_SIZE(args[0])};
+/* 1 when the payload is a plain State that passes decode_state's checks (of n ``want_n``, -1: any; of the delay
+ * state's ``form``, with ``want_hist_len`` samples ``want_hist_dt`` apart for FORM_HISTORY; of a schema version in
+ * ``versions``), its fields in ``s``; 0 for anything else. The run id is the caller's to check. */
+static int
+read_state(const uint8_t *data, Py_ssize_t len, long want_n, long form, long want_hist_len, double want_hist_dt,
+           unsigned long versions, state_view *s)
+{
+    reader r = {data, data + len};
     uint64_t seen = 0, sv = 0, seq = 0, nn = 0, mono = 0, wall = 0, rtt = 0, fin = 0, attempt = 0;
     uint64_t t_bits = 0, ua_bits = 0, rms_bits = 0, hdt_bits = 0, ht0_bits = 0;
     const uint8_t *run = NULL, *tau = NULL, *x = NULL, *u = NULL, *shape = NULL, *hist = NULL;
     Py_ssize_t run_len = 0, tau_len = 0, x_len = 0, u_len = 0, shape_len = 0, hist_len = 0;
-    field f;
+    field f = {0, 0, NULL, 0};
     int got;
     while ((got = next_field(&r, STATE_TYPES, 20, &seen, &f)) == 1) {
         switch (f.number) {
@@ -292,16 +210,16 @@ parse_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         }
     }
     if (got < 0 || sv > 0xFFFFFFFFu || nn > 0xFFFFFFFFu || attempt > 0xFFFFFFFFu || fin > 1) {
-        Py_RETURN_NONE;
+        return 0;
     }
     /* the checks of decode_state, in its order */
     if (sv >= 8 * sizeof(unsigned long) || !((versions >> sv) & 1) || nn < 1 || (want_n >= 0 && nn != (uint64_t)want_n)
         || nn > 1000000) {
-        Py_RETURN_NONE;
+        return 0;
     }
     Py_ssize_t m = (Py_ssize_t)nn + 1;
     if (tau_len != 8 * m || x_len != 8 * m) {
-        Py_RETURN_NONE;
+        return 0;
     }
     double t = as_double(t_bits), u_applied = as_double(ua_bits), x_rms = as_double(rms_bits);
     double hdt = as_double(hdt_bits), ht0 = as_double(ht0_bits);
@@ -310,40 +228,96 @@ parse_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     int is_history = hist_len > 0;
     if (is_history) {
         if (u_len || shape_len || (hist_len & 7) || hist_len < 16 || !(isfinite(hdt) && hdt > 0)) {
-            Py_RETURN_NONE;
+            return 0;
         }
         if (form == FORM_GRID
             || (form == FORM_HISTORY && (hist_len != 8 * want_hist_len || hdt != want_hist_dt))) {
-            Py_RETURN_NONE;
+            return 0;
         }
         if (!isfinite(ht0)) {
-            Py_RETURN_NONE;
+            return 0;
         }
         delay = hist;
         delay_len = hist_len;
     }
     else {
         if (u_len != 8 * m * m || form == FORM_HISTORY) {
-            Py_RETURN_NONE;
+            return 0;
         }
         /* u_shape: exactly the two packed varints m, m */
         reader sr = {shape, shape + shape_len};
         uint64_t d0, d1;
         if (shape == NULL || !read_varint(&sr, &d0) || !read_varint(&sr, &d1) || sr.p != sr.end
             || d0 != (uint64_t)m || d1 != (uint64_t)m) {
-            Py_RETURN_NONE;
+            return 0;
         }
         delay = u;
         delay_len = u_len;
     }
     if (!isfinite(t) || !isfinite(u_applied) || !isfinite(x_rms) || (int64_t)mono < 0 || (int64_t)wall < 0
         || (int64_t)rtt < -1) {
-        Py_RETURN_NONE;
+        return 0;
     }
     if (!all_finite(tau, m) || !all_finite(x, m) || !all_finite(delay, delay_len / 8)) {
+        return 0;
+    }
+    s->sv = sv;
+    s->seq = seq;
+    s->nn = nn;
+    s->mono = mono;
+    s->wall = wall;
+    s->rtt = rtt;
+    s->fin = fin;
+    s->attempt = attempt;
+    s->t = t;
+    s->u_applied = u_applied;
+    s->x_rms = x_rms;
+    s->hdt = hdt;
+    s->run = run ? run : (const uint8_t *)"";
+    s->run_len = run_len;
+    s->tau = tau;
+    s->x = x;
+    s->delay = delay;
+    s->m = m;
+    s->delay_len = delay_len;
+    s->is_history = is_history;
+    return 1;
+}
+
+static PyObject *
+parse_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    if (nargs != 7 && nargs != 12) {
+        PyErr_SetString(PyExc_TypeError, "parse_state(payload, run_id, n, form, history_len, history_dt, versions"
+                        "[, tau, w1, at1, w2, at2])");
+        return NULL;
+    }
+    if (!PyBytes_CheckExact(args[0])) {
         Py_RETURN_NONE;
     }
-    PyObject *run_id = string_field(run ? run : (const uint8_t *)"", run_len, want_run);
+    PyObject *want_run = args[1];
+    long want_n = PyLong_AsLong(args[2]);
+    long form = PyLong_AsLong(args[3]);
+    long want_hist_len = PyLong_AsLong(args[4]);
+    double want_hist_dt = PyFloat_AsDouble(args[5]);
+    unsigned long versions = PyLong_AsUnsignedLong(args[6]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+
+    state_view sv_;
+    if (!read_state((const uint8_t *)PyBytes_AS_STRING(args[0]), PyBytes_GET_SIZE(args[0]), want_n, form,
+                    want_hist_len, want_hist_dt, versions, &sv_)) {
+        Py_RETURN_NONE;
+    }
+    const uint8_t *run = sv_.run, *tau = sv_.tau, *x = sv_.x, *delay = sv_.delay;
+    Py_ssize_t run_len = sv_.run_len, m = sv_.m, delay_len = sv_.delay_len;
+    uint64_t sv = sv_.sv, seq = sv_.seq, nn = sv_.nn, mono = sv_.mono, wall = sv_.wall, rtt = sv_.rtt;
+    uint64_t fin = sv_.fin, attempt = sv_.attempt;
+    double t = sv_.t, u_applied = sv_.u_applied, x_rms = sv_.x_rms, hdt = sv_.hdt;
+    int is_history = sv_.is_history;
+    PyObject *run_id = string_field(run, run_len, want_run);
     if (run_id == NULL) {
         Py_RETURN_NONE;
     }
@@ -430,147 +404,6 @@ parse_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     return Py_BuildValue("(NdL)", out, args[10] == Py_None ? d1 : d1 + d2, (long long)(t1 - t0 > 0 ? t1 - t0 : 1));
 }
 
-/* ------------------------------------------------------------------------------------------ writing */
-
-typedef struct {
-    uint8_t *p;
-} writer;
-
-static inline void
-put_varint(writer *w, uint64_t v)
-{
-    while (v >= 0x80) {
-        *w->p++ = (uint8_t)(v | 0x80);
-        v >>= 7;
-    }
-    *w->p++ = (uint8_t)v;
-}
-
-static inline void
-put_bytes(writer *w, const void *data, size_t len)
-{
-    memcpy(w->p, data, len);
-    w->p += len;
-}
-
-/* a field's tag: number << 3 | wire type, as a varint */
-static inline void
-put_tag(writer *w, uint32_t number, uint32_t wt)
-{
-    put_varint(w, ((uint64_t)number << 3) | wt);
-}
-
-/* a varint field, omitted when 0 (proto3) */
-static inline void
-put_varint_field(writer *w, uint32_t number, uint64_t v)
-{
-    if (v) {
-        put_tag(w, number, WT_VARINT);
-        put_varint(w, v);
-    }
-}
-
-/* a double field, omitted when its bits are those of +0.0 (-0.0 is written) */
-static inline void
-put_double_field(writer *w, uint32_t number, double d)
-{
-    uint64_t bits;
-    memcpy(&bits, &d, 8);
-    if (bits) {
-        put_tag(w, number, WT_FIXED64);
-        put_bytes(w, &bits, 8);
-    }
-}
-
-static inline void
-put_len_field(writer *w, uint32_t number, const void *data, Py_ssize_t len)
-{
-    if (len) {
-        put_tag(w, number, WT_LEN);
-        put_varint(w, (uint64_t)len);
-        put_bytes(w, data, (size_t)len);
-    }
-}
-
-/* a float64 array argument with ``ndim`` dimensions (shape checked by the caller); 0 (no error set) when it is
- * something else, which the caller leaves to the Python reference */
-static int
-vector_arg(PyObject *obj, int ndim, Py_buffer *view)
-{
-    return pide_get_array(obj, 'd', ndim, 0, 1, view);
-}
-
-/* sqrt(mean(x^2)) as schema._rms computes it (NumPy's pairwise sum; rescaled when the sum overflows) */
-static double
-rms(const double *x, Py_ssize_t m)
-{
-    double ss = pide_pairwise_dot(x, x, m);
-    if (isfinite(ss)) {
-        return sqrt(ss / (double)m);
-    }
-    double scale = 0.0;
-    for (Py_ssize_t i = 0; i < m; i++) {
-        double a = fabs(x[i]);
-        if (isnan(a)) {
-            return INFINITY;   /* NumPy's max propagates NaN, and the reference returns inf then */
-        }
-        if (a > scale) {
-            scale = a;
-        }
-    }
-    if (!isfinite(scale)) {
-        return INFINITY;
-    }
-    double y_buf[256];
-    double *y = m <= 256 ? y_buf : PyMem_Malloc((size_t)m * sizeof(double));
-    if (y == NULL) {
-        return NAN;
-    }
-    for (Py_ssize_t i = 0; i < m; i++) {
-        y[i] = x[i] / scale;
-    }
-    double r = scale * sqrt(pide_pairwise_dot(y, y, m) / (double)m);
-    if (y != y_buf) {
-        PyMem_Free(y);
-    }
-    return r;
-}
-
-static int
-as_i64(PyObject *obj, int64_t *out)
-{
-    if (!PyLong_Check(obj)) {
-        return 0;
-    }
-    int overflow;
-    long long v = PyLong_AsLongLongAndOverflow(obj, &overflow);
-    if (overflow || (v == -1 && PyErr_Occurred())) {
-        PyErr_Clear();
-        return 0;
-    }
-    *out = (int64_t)v;
-    return 1;
-}
-
-static int
-as_f64(PyObject *obj, double *out)
-{
-    if (PyFloat_Check(obj)) {
-        *out = PyFloat_AS_DOUBLE(obj);
-        return 1;
-    }
-    if (PyLong_Check(obj)) {
-        double d = PyLong_AsDouble(obj);
-        if (d == -1.0 && PyErr_Occurred()) {
-            PyErr_Clear();
-            return 0;
-        }
-        *out = d;
-        return 1;
-    }
-    return 0;
-}
-
 static PyObject *
 pack_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -618,74 +451,29 @@ pack_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         PyBuffer_Release(&x);
         Py_RETURN_NONE;
     }
-    Py_ssize_t H = delay.len / 8;
-    /* head + seq + t + n + tau + x + (u + u_shape | history) + the scalars: a bound on the size */
-    Py_ssize_t cap = PyBytes_GET_SIZE(head) + 11 + 9 + 11 + 2 * (11 + 8 * m) + 11 + delay.len + 2 * 11 + 11
-                     + 7 * 12 + 3 * 10;
-    PyObject *out = PyBytes_FromStringAndSize(NULL, cap);
+    pide_state st = {seq, mono, wall, rtt, attempt, t, hdt, u_applied, final, is_history,
+                     (const double *)tau.buf, (const double *)x.buf, m, delay.buf, delay.len};
+    Py_ssize_t head_len = PyBytes_GET_SIZE(head);
+    PyObject *out = PyBytes_FromStringAndSize(NULL, pide_state_cap(head_len, &st));
     if (out == NULL) {
         PyBuffer_Release(&tau);
         PyBuffer_Release(&x);
         PyBuffer_Release(&delay);
         return NULL;
     }
-    writer w = {(uint8_t *)PyBytes_AS_STRING(out)};
-    put_bytes(&w, PyBytes_AS_STRING(head), (size_t)PyBytes_GET_SIZE(head));
-    put_varint_field(&w, 3, (uint64_t)seq);
-    put_double_field(&w, 4, t);
-    put_varint_field(&w, 5, (uint64_t)(m - 1));
-    put_len_field(&w, 6, tau.buf, tau.len);
-    put_len_field(&w, 7, x.buf, x.len);
-    if (!is_history) {
-        put_len_field(&w, 8, delay.buf, delay.len);
-        uint8_t shape[22];
-        writer sw = {shape};
-        put_varint(&sw, (uint64_t)m);
-        put_varint(&sw, (uint64_t)m);
-        put_len_field(&w, 9, shape, sw.p - shape);
-    }
-    put_varint_field(&w, 10, (uint64_t)mono);
-    put_varint_field(&w, 11, (uint64_t)wall);
-    put_double_field(&w, 12, u_applied);
-    put_double_field(&w, 13, rms((const double *)x.buf, m));
-    put_varint_field(&w, 14, (uint64_t)rtt);
-    put_varint_field(&w, 15, (uint64_t)final);
-    put_varint_field(&w, 16, (uint64_t)attempt);
-    if (is_history) {
-        put_len_field(&w, 17, delay.buf, delay.len);
-        put_double_field(&w, 18, hdt);
-        put_double_field(&w, 19, t - (double)(H - 1) * hdt);
-    }
+    uint8_t *start = (uint8_t *)PyBytes_AS_STRING(out);
+    memcpy(start, PyBytes_AS_STRING(head), (size_t)head_len);
+    uint8_t *end = pide_write_state(start + head_len, &st);
     PyBuffer_Release(&tau);
     PyBuffer_Release(&x);
     PyBuffer_Release(&delay);
-    Py_ssize_t size = (Py_ssize_t)(w.p - (uint8_t *)PyBytes_AS_STRING(out));
-    if (_PyBytes_Resize(&out, size) < 0) {
+    if (_PyBytes_Resize(&out, (Py_ssize_t)(end - start)) < 0) {
         return NULL;
     }
     return out;
 }
 
 /* ------------------------------------------------------------------------------------------ Control */
-
-/* wire types of pide.v1.Control's fields 1..14 */
-static const signed char CONTROL_TYPES[15] = {
-    -1,
-    WT_VARINT,   /* 1 schema_version */
-    WT_LEN,      /* 2 run_id */
-    WT_VARINT,   /* 3 seq */
-    WT_FIXED64,  /* 4 u */
-    WT_LEN,      /* 5 backend */
-    WT_VARINT,   /* 6 compute_ns */
-    WT_VARINT,   /* 7 send_mono_ns */
-    WT_VARINT,   /* 8 send_wall_ns */
-    WT_VARINT,   /* 9 state_send_mono_ns */
-    WT_FIXED64,  /* 10 t */
-    WT_VARINT,   /* 11 shadow */
-    WT_VARINT,   /* 12 gain_solve_ns */
-    WT_VARINT,   /* 13 state_recv_mono_ns */
-    WT_VARINT,   /* 14 state_latency_ns */
-};
 
 /* the instance-dict keys of a services.schema.ControlData, in its field order (interned at import) */
 #define CONTROL_KEYS 13
@@ -712,37 +500,15 @@ parse_control(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     if (require_finite < 0 || PyErr_Occurred()) {
         return NULL;
     }
-    reader r = {(const uint8_t *)PyBytes_AS_STRING(args[0]),
-                (const uint8_t *)PyBytes_AS_STRING(args[0]) + PyBytes_GET_SIZE(args[0])};
-    uint64_t seen = 0, v[15] = {0};
-    const uint8_t *run = NULL, *backend = NULL;
-    Py_ssize_t run_len = 0, backend_len = 0;
-    field f;
-    int got;
-    while ((got = next_field(&r, CONTROL_TYPES, 15, &seen, &f)) == 1) {
-        if (f.number == 2) {
-            run = f.data;
-            run_len = f.len;
-        }
-        else if (f.number == 5) {
-            backend = f.data;
-            backend_len = f.len;
-        }
-        else {
-            v[f.number] = f.value;
-        }
+    pide_control c;
+    if (!pide_read_control((const uint8_t *)PyBytes_AS_STRING(args[0]), PyBytes_GET_SIZE(args[0]), versions,
+                           require_finite, &c)) {
+        Py_RETURN_NONE;
     }
-    uint64_t sv = v[1];
+    const uint64_t *v = c.v;
+    const uint8_t *run = c.run, *backend = c.backend;
+    Py_ssize_t run_len = c.run_len, backend_len = c.backend_len;
     double u = as_double(v[4]), t = as_double(v[10]);
-    if (got < 0 || sv > 0xFFFFFFFFu || v[11] > 1 || sv >= 8 * sizeof(unsigned long) || !((versions >> sv) & 1)
-        || (require_finite && !isfinite(u)) || !isfinite(t)) {
-        Py_RETURN_NONE;
-    }
-    /* compute_ns, send_mono_ns, send_wall_ns, state_send_mono_ns, gain_solve_ns, state_recv_mono_ns >= 0 */
-    if ((int64_t)v[6] < 0 || (int64_t)v[7] < 0 || (int64_t)v[8] < 0 || (int64_t)v[9] < 0 || (int64_t)v[12] < 0
-        || (int64_t)v[13] < 0) {
-        Py_RETURN_NONE;
-    }
     PyObject *run_id = string_field(run ? run : (const uint8_t *)"", run_len, want_run);
     if (run_id == NULL) {
         Py_RETURN_NONE;
@@ -788,6 +554,39 @@ parse_control(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     return out;
 }
 
+/* a Control's bytes, fields in number order (proto3 defaults omitted), as the generated serializer writes them */
+static PyObject *
+control_bytes(int64_t sv, const char *run, Py_ssize_t run_len, int64_t seq, double u, const char *backend,
+              Py_ssize_t backend_len, int64_t compute, int64_t mono, int64_t wall, int64_t state_send, double t,
+              int shadow, int64_t gain, int64_t recv, int64_t latency)
+{
+    Py_ssize_t cap = run_len + backend_len + 2 * 11 + 12 * 11 + 2 * 9;
+    PyObject *out = PyBytes_FromStringAndSize(NULL, cap);
+    if (out == NULL) {
+        return NULL;
+    }
+    writer w = {(uint8_t *)PyBytes_AS_STRING(out)};
+    put_varint_field(&w, 1, (uint64_t)sv);
+    put_len_field(&w, 2, run, run_len);
+    put_varint_field(&w, 3, (uint64_t)seq);
+    put_double_field(&w, 4, u);
+    put_len_field(&w, 5, backend, backend_len);
+    put_varint_field(&w, 6, (uint64_t)compute);
+    put_varint_field(&w, 7, (uint64_t)mono);
+    put_varint_field(&w, 8, (uint64_t)wall);
+    put_varint_field(&w, 9, (uint64_t)state_send);
+    put_double_field(&w, 10, t);
+    put_varint_field(&w, 11, (uint64_t)(shadow != 0));
+    put_varint_field(&w, 12, (uint64_t)gain);
+    put_varint_field(&w, 13, (uint64_t)recv);
+    put_varint_field(&w, 14, (uint64_t)latency);
+    Py_ssize_t size = (Py_ssize_t)(w.p - (uint8_t *)PyBytes_AS_STRING(out));
+    if (_PyBytes_Resize(&out, size) < 0) {
+        return NULL;
+    }
+    return out;
+}
+
 static PyObject *
 pack_control(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -814,31 +613,116 @@ pack_control(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         PyErr_Clear();     /* a lone surrogate: the reference refuses it */
         Py_RETURN_NONE;
     }
-    Py_ssize_t cap = run_len + backend_len + 2 * 11 + 12 * 11 + 2 * 9;
-    PyObject *out = PyBytes_FromStringAndSize(NULL, cap);
-    if (out == NULL) {
+    return control_bytes(sv, run, run_len, seq, u, backend, backend_len, compute, mono, wall, state_send, t,
+                         args[10] == Py_True, gain, recv, latency);
+}
+
+/* ------------------------------------------------------------------------------------------ a State answered */
+
+/* a clock's reading [ns]: a non-negative int, else -1 with an error set */
+static int64_t
+read_clock(PyObject *clock)
+{
+    PyObject *r = PyObject_CallNoArgs(clock);
+    if (r == NULL) {
+        return -1;
+    }
+    long long v = PyLong_Check(r) ? PyLong_AsLongLong(r) : -1;
+    Py_DECREF(r);
+    if (v < 0 && !PyErr_Occurred()) {
+        PyErr_SetString(PyExc_ValueError, "a clock gave no non-negative int of ns");
+    }
+    return v < 0 ? -1 : (int64_t)v;
+}
+
+/* answer_state(payload, run_id, n, form, history_len, history_dt, versions, tau, w1, at1, w2, at2, schema_version,
+ * backend, recv_mono_ns, clock, wall) -> (seq, attempt, t, send_mono_ns, final, U, sum_ns, control) or None
+ *
+ * parse_state's 12-argument form for a caller that answers the state with the sum alone (the controller's express
+ * lane): the same checks, the sum over the same values, but no decoded fields are built; instead the Control
+ * answering the state with U = the sum is written as encode_control writes it (compute_ns = the sum's ns, send
+ * times read from ``clock`` and ``wall`` after the sum, state_recv_mono_ns = ``recv_mono_ns``). None, for the
+ * caller's full path, wherever parse_state would not give a finite sum: a payload it leaves to the reference, a
+ * state of another run or delay, weights that do not fit, a sum that is not finite. */
+static PyObject *
+answer_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)module;
+    if (nargs != 17) {
+        PyErr_SetString(PyExc_TypeError, "answer_state(payload, run_id, n, form, history_len, history_dt, versions, "
+                        "tau, w1, at1, w2, at2, schema_version, backend, recv_mono_ns, clock, wall)");
         return NULL;
     }
-    writer w = {(uint8_t *)PyBytes_AS_STRING(out)};
-    put_varint_field(&w, 1, (uint64_t)sv);
-    put_len_field(&w, 2, run, run_len);
-    put_varint_field(&w, 3, (uint64_t)seq);
-    put_double_field(&w, 4, u);
-    put_len_field(&w, 5, backend, backend_len);
-    put_varint_field(&w, 6, (uint64_t)compute);
-    put_varint_field(&w, 7, (uint64_t)mono);
-    put_varint_field(&w, 8, (uint64_t)wall);
-    put_varint_field(&w, 9, (uint64_t)state_send);
-    put_double_field(&w, 10, t);
-    put_varint_field(&w, 11, (uint64_t)(args[10] == Py_True));
-    put_varint_field(&w, 12, (uint64_t)gain);
-    put_varint_field(&w, 13, (uint64_t)recv);
-    put_varint_field(&w, 14, (uint64_t)latency);
-    Py_ssize_t size = (Py_ssize_t)(w.p - (uint8_t *)PyBytes_AS_STRING(out));
-    if (_PyBytes_Resize(&out, size) < 0) {
+    if (!PyBytes_CheckExact(args[0]) || !PyUnicode_CheckExact(args[1]) || !PyBytes_CheckExact(args[7])
+        || !PyUnicode_CheckExact(args[13])) {
+        Py_RETURN_NONE;
+    }
+    long want_n = PyLong_AsLong(args[2]);
+    long form = PyLong_AsLong(args[3]);
+    long want_hist_len = PyLong_AsLong(args[4]);
+    double want_hist_dt = PyFloat_AsDouble(args[5]);
+    unsigned long versions = PyLong_AsUnsignedLong(args[6]);
+    Py_ssize_t a1 = PyLong_AsSsize_t(args[9]), a2 = PyLong_AsSsize_t(args[11]);
+    long long sv = PyLong_AsLongLong(args[12]), recv = PyLong_AsLongLong(args[14]);
+    if (PyErr_Occurred()) {
         return NULL;
     }
-    return out;
+    if (sv < 0 || sv > 0xFFFFFFFFLL || recv < 0) {
+        Py_RETURN_NONE;
+    }
+    state_view st;
+    if (!read_state((const uint8_t *)PyBytes_AS_STRING(args[0]), PyBytes_GET_SIZE(args[0]), want_n, form,
+                    want_hist_len, want_hist_dt, versions, &st)) {
+        Py_RETURN_NONE;
+    }
+    Py_ssize_t run_len, backend_len, m = st.m;
+    const char *run = PyUnicode_AsUTF8AndSize(args[1], &run_len);
+    const char *backend = run ? PyUnicode_AsUTF8AndSize(args[13], &backend_len) : NULL;
+    if (backend == NULL) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    if (st.run_len != run_len || memcmp(st.run, run, (size_t)run_len) != 0 || PyBytes_GET_SIZE(args[7]) != 8 * m
+        || memcmp(PyBytes_AS_STRING(args[7]), st.tau, (size_t)(8 * m)) != 0) {
+        Py_RETURN_NONE;
+    }
+    /* the values tau, x, delay state, aligned and in one piece (as parse_state's buffer) */
+    Py_ssize_t count = 2 * m + st.delay_len / 8;
+    double v_buf[4096];
+    double *v = count <= 4096 ? v_buf : PyMem_Malloc((size_t)count * sizeof(double));
+    if (v == NULL) {
+        return PyErr_NoMemory();
+    }
+    memcpy(v, st.tau, (size_t)(8 * m));
+    memcpy(v + m, st.x, (size_t)(8 * m));
+    memcpy(v + 2 * m, st.delay, (size_t)st.delay_len);
+    double d1 = 0.0, d2 = 0.0;
+    int64_t t0 = monotonic_ns();
+    int ok = dot_at(args[8], a1, (const char *)v, count, &d1)
+             && (args[10] == Py_None || dot_at(args[10], a2, (const char *)v, count, &d2));
+    int64_t t1 = monotonic_ns();
+    if (v != v_buf) {
+        PyMem_Free(v);
+    }
+    double U = args[10] == Py_None ? d1 : d1 + d2;    /* one rounding per addition, as weighted_sum's */
+    if (!ok || !isfinite(U)) {
+        Py_RETURN_NONE;
+    }
+    int64_t sum_ns = t1 - t0 > 0 ? t1 - t0 : 1;
+    int64_t mono = read_clock(args[15]);
+    int64_t wall = mono < 0 ? -1 : read_clock(args[16]);
+    if (wall < 0) {
+        return NULL;
+    }
+    int64_t state_send = (int64_t)st.mono;
+    int64_t latency = recv && state_send ? recv - state_send : 0;
+    PyObject *control = control_bytes(sv, run, run_len, (int64_t)st.seq, U, backend, backend_len, sum_ns, mono, wall,
+                                      state_send, st.t, 0, 0, recv, latency);
+    if (control == NULL) {
+        return NULL;
+    }
+    return Py_BuildValue("(KKdLNdLN)", (unsigned long long)st.seq, (unsigned long long)st.attempt, st.t,
+                         (long long)state_send, PyBool_FromLong((long)st.fin), U, (long long)sum_ns, control);
 }
 
 /* ------------------------------------------------------------------------------------------ module */
@@ -858,6 +742,11 @@ static PyMethodDef methods[] = {
     {"parse_control", (PyCFunction)(void (*)(void))parse_control, METH_FASTCALL,
      "parse_control(payload, run_id, require_finite, versions) -> dict or None: the fields of a plain, valid "
      "Control (ControlData's instance dict); None for anything else"},
+    {"answer_state", (PyCFunction)(void (*)(void))answer_state, METH_FASTCALL,
+     "answer_state(payload, run_id, n, form, history_len, history_dt, versions, tau, w1, at1, w2, at2, "
+     "schema_version, backend, recv_mono_ns, clock, wall) -> (seq, attempt, t, send_mono_ns, final, U, sum_ns, "
+     "control) or None: a State summed as parse_state's 12-argument form sums it, and the Control answering it "
+     "with U = the sum, encoded; None where that form would give no finite sum"},
     {"pack_control", (PyCFunction)(void (*)(void))pack_control, METH_FASTCALL,
      "pack_control(schema_version, run_id, seq, u, backend, compute_ns, send_mono_ns, send_wall_ns, "
      "state_send_mono_ns, t, shadow, gain_solve_ns, state_recv_mono_ns, state_latency_ns) -> bytes or None"},

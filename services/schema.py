@@ -50,22 +50,23 @@ from services import pide_pb2 as pb
 from services.enums import LogLevel, NodeStatus, Reason, RunMode
 
 __all__ = [
-    "SCHEMA_VERSION", "READABLE_VERSIONS", "SchemaError", "StateData", "ControlData", "MetaData", "EventData",
-    "SummaryData", "encode_state", "decode_state", "encode_control", "decode_control", "encode_meta",
-    "decode_meta", "encode_event", "decode_event", "encode_summary", "decode_summary", "decode_any",
-    "DECODERS", "file_descriptor_set",
+    "SCHEMA_VERSION", "READABLE_VERSIONS", "READABLE_VERSION_BITS", "MAX_PAYLOAD", "state_head", "SchemaError",
+    "StateData", "ControlData", "MetaData", "EventData", "SummaryData", "encode_state", "decode_state",
+    "encode_control", "decode_control", "answer_state", "encode_meta", "decode_meta", "encode_event", "decode_event",
+    "encode_summary", "decode_summary", "decode_any", "DECODERS", "file_descriptor_set",
 ]
 
 SCHEMA_VERSION = 3
 #: schema versions a reader accepts (live and recorded): 2's payloads parse with version 3's schema
 READABLE_VERSIONS = frozenset({2, 3})
-#: the readable versions as the compiled parser takes them (bit v set for version v)
-_VERSION_BITS = sum(1 << v for v in READABLE_VERSIONS)
+#: the readable versions as the compiled parsers take them (bit v set for version v)
+READABLE_VERSION_BITS = _VERSION_BITS = sum(1 << v for v in READABLE_VERSIONS)
 #: the compiled State and Control codec (pide.native), None where the Python reference runs
 _native = native.load("services._wire_native")
 if _native is not None:
     _parse_state, _pack_state = _native.parse_state, _native.pack_state
     _parse_control, _pack_control = _native.parse_control, _native.pack_control
+    _answer_state = _native.answer_state
 #: longest text fields accepted in events and summaries [characters]
 MAX_TEXT = 4096
 MAX_REASON = 200
@@ -465,6 +466,12 @@ def _state_layout(run_id: str, m: int) -> tuple[bytes, ...]:
     return lay
 
 
+def state_head(run_id: str, m: int) -> bytes:
+    """The first bytes of every State of run ``run_id`` with ``m`` = n + 1 grid points: its schema version and run
+    id, encoded (what a compiled writer of States puts first; :func:`encode_state` writes the same)."""
+    return _state_layout(run_id, m)[0]
+
+
 def _rms(x: np.ndarray) -> float:
     """``sqrt(mean(x^2))`` without overflow for |x| up to the float64 limit (a diverging plant's state).
 
@@ -571,6 +578,39 @@ def decode_state_summed(payload: bytes, meta: "MetaData", run_id: str, tau: byte
             st.__dict__ = fields       # (_state_from_native, inline: a call less per state)
             return st, dot, dot_ns
     return decode_state(payload, run_id=run_id, meta=meta), None, 0
+
+
+def answer_state(payload: bytes, meta: "MetaData", run_id: str, tau: bytes, w1: np.ndarray, at1: int,
+                 w2: np.ndarray | None, at2: int, backend: str, recv_mono_ns: int, clock: Callable[[], int],
+                 wall_ns: Callable[[], int]) -> tuple[int, int, float, int, bool, float, int, bytes] | None:
+    """A State summed as :func:`decode_state_summed` sums it, and the Control answering it with U = the sum, both in
+    one compiled call; no decoded state is built.
+
+    Parameters
+    ----------
+    payload, meta, run_id, tau, w1, at1, w2, at2 :
+        As for :func:`decode_state_summed`.
+    backend : str
+        The Control's backend name.
+    recv_mono_ns : int
+        When the state arrived (monotonic, ns): the Control's ``state_recv_mono_ns``.
+    clock, wall_ns : callable
+        The sender's monotonic and Unix clocks [ns], read after the sum for the Control's send times.
+
+    Returns
+    -------
+    (seq, attempt, t, send_mono_ns, final, U, sum_ns, control) or None
+        The state's seq, attempt, time [time units], send time [ns] and ``final`` flag, the sum, the monotonic ns it
+        took, and the Control as :func:`encode_control` writes it (``compute_ns`` = the sum's ns); None wherever
+        :func:`decode_state_summed` would give no finite sum (the caller then takes that path, which reads the state
+        again, or refuses it with its reason), and where the compiled codec is not built.
+    """
+    if _native is None or type(payload) is not bytes or len(payload) > _MAX_STATE:
+        return None
+    hist = meta.delay_state is _HISTORY
+    return _answer_state(payload, run_id, meta.n, 2 if hist else 1, meta.history_len if hist else 0,
+                         meta.history_dt if hist else 0.0, _VERSION_BITS, tau, w1, at1, w2, at2, SCHEMA_VERSION,
+                         backend, recv_mono_ns, clock, wall_ns)
 
 
 class _Lazy:

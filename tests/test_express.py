@@ -16,6 +16,7 @@ from svc_util import peer
 from controller.config import ControllerConfig
 from controller.node import ControllerNode
 from pide.scenario import load_scenario
+from pide_testkit.clocks import Ticks
 from plant_sim import make_plant
 from services import keys, schema
 from services.enums import Reason
@@ -23,17 +24,6 @@ from services.enums import Reason
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
 RUN = "lane-a"
-
-
-class Ticks:
-    """An injected monotonic clock: 1 ms a reading (both nodes read it the same way)."""
-
-    def __init__(self):
-        self.ns = 10**12
-
-    def __call__(self) -> int:
-        self.ns += 1_000_000
-        return self.ns
 
 
 def _sample(payload: bytes):
@@ -44,7 +34,8 @@ class Served:
     """A single-run controller node fed by hand: its Controls (decoded) and refusals in lists."""
 
     def __init__(self, sc, meta: bytes, lane: bool):
-        self.node = ControllerNode(peer(), ControllerConfig(runs=RUN, backend="exact"), clock=Ticks())
+        self.ticks = Ticks()
+        self.node = ControllerNode(peer(), ControllerConfig(runs=RUN, backend="exact"), clock=self.ticks)
         self.controls: list[schema.ControlData] = []
         self.refused: list[str] = []
         node = self.node
@@ -95,7 +86,10 @@ def _pair(sc, **meta_kw):
 
 
 def _both(lane: Served, full: Served, payload: bytes) -> schema.ControlData | None:
-    """Offer one state to both nodes: both answer it (with the same Control) or neither does."""
+    """Offer one state to both nodes: both answer it (with the same Control) or neither does. Both clocks start the
+    state at the same reading: the lane reads the clock once for a state it sums even when the gate then drops it,
+    which the full path does not."""
+    lane.ticks.ns = full.ticks.ns = max(lane.ticks.ns, full.ticks.ns)
     a, b = lane.offer(payload), full.offer(payload)
     assert (a is None) == (b is None)
     if a is not None:

@@ -1,11 +1,12 @@
 """The compiled hot path (pide.native) equals the Python reference it replaces, bit for bit, and reads hostile
 payloads no less strictly.
 
-Four C modules: ``services._wire_native`` (State and Control; a State read with a law's sum of its values),
-``pide._sums_native`` (NumPy's pairwise sums of products), ``plant_sim._upwind_native`` (one control period of the
-upwind plant) and ``plant_sim._characteristics_native`` (the exact-transport plant's substeps). Each test compares a
-compiled result with the reference's on the same input; a test of a module that is not built is skipped, except in
-CI, where ``PIDE_REQUIRE_NATIVE=1`` makes a missing module a failure.
+Four C modules here: ``services._wire_native`` (State and Control; a State read with a law's sum of its values, and
+answered), ``pide._sums_native`` (NumPy's pairwise sums of products), ``plant_sim._upwind_native`` (one control period
+of the upwind plant) and ``plant_sim._characteristics_native`` (the exact-transport plant's substeps); the fifth,
+``plant_sim._lockstep_native`` (the plant node's lockstep step), is held to the node's full path in
+tests/test_lockstep_lane.py. Each test compares a compiled result with the reference's on the same input; a test of a
+module that is not built is skipped, except in CI, where ``PIDE_REQUIRE_NATIVE=1`` makes a missing module a failure.
 """
 
 from __future__ import annotations
@@ -382,6 +383,27 @@ def test_the_summed_parse_is_the_decoded_state_and_the_laws_sum_of_it_bit_for_bi
         assert schema.decode_state_summed(packed, meta, args["run_id"], other, w1, at1, w2, at2)[1:] == (None, 0)
     too_long = np.ones(values.size - at1 + 1)
     assert schema.decode_state_summed(packed, meta, args["run_id"], ref.tau.tobytes(), too_long, at1)[1:] == (None, 0)
+    # answer_state: the same sum, and the Control encode_control writes for it, or None where there is no finite sum
+    reads = iter(range(7 * 10**12, 8 * 10**12, 10**6))
+    got = schema.answer_state(packed, meta, args["run_id"], ref.tau.tobytes(), w1, at1, w2, at2, "exact",
+                              5 * 10**12, reads.__next__, lambda: 6 * 10**18)
+    if not math.isfinite(U):
+        assert got is None
+        return
+    assert got is not None
+    seq, attempt, t, send_mono, final, U2, ns2, control = got
+    assert (seq, attempt, send_mono, final) == (ref.seq, ref.attempt, ref.send_mono_ns, ref.final)
+    assert _same(t, ref.t) and _same(U2, U) and ns2 >= 1
+    assert control == schema.encode_control_reference(
+        args["run_id"], ref.seq, U, "exact", compute_ns=ns2, send_mono_ns=7 * 10**12, send_wall_ns=6 * 10**18,
+        state_send_mono_ns=ref.send_mono_ns, state_recv_mono_ns=5 * 10**12, t=ref.t)
+    if other != ref.tau.tobytes():
+        assert schema.answer_state(packed, meta, args["run_id"], other, w1, at1, w2, at2, "exact", 1, reads.__next__,
+                                   reads.__next__) is None
+    assert schema.answer_state(packed, meta, args["run_id"] + "x", ref.tau.tobytes(), w1, at1, w2, at2, "exact", 1,
+                               reads.__next__, reads.__next__) is None
+    assert schema.answer_state(packed, meta, args["run_id"], ref.tau.tobytes(), too_long, at1, None, 0, "exact", 1,
+                               reads.__next__, reads.__next__) is None
 
 
 # ----------------------------------------------------------------------------- the Control codec
