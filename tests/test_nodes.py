@@ -196,7 +196,7 @@ def test_nodes_refuse_bad_options_with_a_clear_message(args, message):
 def test_lockstep_survives_a_controller_restart_and_still_equals_simulate(tmp_path):
     run = "ls-restart"
     p_c1, p_c2, p_plant = ports(3)
-    T = 8.0  # 1600 steps: about a second or more of run to kill the controller in
+    T = 16.0  # 3200 steps: most of a second or more of run to kill the controller in (lockstep: 3700-4400 steps/s)
     ctl_args = ["controller", "--run", run, "--backend", "exact", "--exit-on-end"]
     c1 = spawn(ctl_args + ["--listen", ep(p_c1)], tmp_path / "c1.log")
     plant = spawn(["plant", "--run", run, "--scenario", "paper-d2", "--T", str(T), "--timeout", "30",
