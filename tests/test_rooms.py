@@ -103,7 +103,8 @@ def test_the_keys_the_router_and_the_claims_use_round_trip():
 #: the node modules and their parts: each class readable in one sitting, each function on a screen or two
 NODE_MODULES = ("services/node.py", "services/liveliness.py", "services/cert_watch.py",
                 "controller/node.py", "controller/intake.py", "controller/responder.py", "controller/backend_pool.py",
-                "plant_sim/node.py", "plant_sim/pacing.py", "recorder/node.py", "recorder/intake.py")
+                "controller/express.py", "controller/rounds.py", "plant_sim/node.py", "plant_sim/pacing.py",
+                "plant_sim/lockstep_lane.py", "recorder/node.py", "recorder/intake.py")
 MAX_CLASS_LINES, MAX_FUNCTION_LINES = 250, 80
 
 
