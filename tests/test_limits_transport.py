@@ -228,7 +228,16 @@ def _secure_run_beside(tmp_path, run: str, limits, outsider) -> tuple[int, list[
         out_p, err_p = plant.communicate(timeout=150)
         assert plant.returncode == 0, err_p[-2000:]
         for p in procs[:2]:
-            p.wait(timeout=60)
+            # the recorder runs niced (+10), so on a machine kept busy by other tests its end of run may get little
+            # CPU: it overran a 60-s wait twice in busy runs of the whole suite, never alone; on a timeout, its
+            # stderr says where it was
+            try:
+                p.wait(timeout=150)
+            except subprocess.TimeoutExpired:
+                p.kill()     # (then its output can be read: say where it was stuck)
+                _, err = p.communicate(timeout=10)
+                raise AssertionError(f"{p.args[3]} did not exit within 150 s of the plant's end; its stderr:\n"
+                                     f"{err[-3000:]}") from None
             errs.append(p.stderr.read())
             assert p.returncode == 0, errs[-1][-2000:]
     finally:
