@@ -10,6 +10,8 @@ import signal
 import socket
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 
 #: BLAS/OpenMP pool sizes pinned to 1 for latency-bound commands: each step is one small
 #: matrix-vector product, where worker threads only add wake-up time (measured: controller compute
@@ -56,3 +58,50 @@ def stop_process(proc: subprocess.Popen, grace: float) -> int:
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.wait()
+
+
+def wait_while_progressing(proc: subprocess.Popen, progress: Callable[[], int], stall_s: float,
+                           limit_s: float) -> int:
+    """Wait for ``proc`` to exit for as long as ``progress()`` (e.g. the bytes it has written) keeps growing; once it
+    has not grown for ``stall_s`` seconds, or ``limit_s`` seconds have passed, SIGTERM it, then SIGKILL it 5 s later.
+
+    For a node that finishes its work after the others (the recorder drains its queue and closes its file): a slow
+    one that still writes is waited for, a stuck one is not. Returns the exit code.
+    """
+    start = last_change = time.monotonic()
+    seen = progress()
+    while True:
+        try:
+            return proc.wait(timeout=0.25)
+        except subprocess.TimeoutExpired:
+            pass
+        now = time.monotonic()
+        got = progress()
+        if got != seen:
+            seen, last_change = got, now
+        if now - last_change > stall_s or now - start > limit_s:
+            return stop_process(proc, 0)
+
+
+def lift_idle(pid: int) -> int:
+    """Move every thread of process ``pid`` that runs at ``SCHED_IDLE`` back to ``SCHED_OTHER`` (its niceness
+    kept): for a recorder that yielded the CPU to a realtime loop that has ended. Linux lets only a process with
+    ``CAP_SYS_NICE`` (or a raised ``RLIMIT_NICE``) leave ``SCHED_IDLE``; elsewhere this does nothing.
+
+    Returns the number of threads moved.
+    """
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except (OSError, ValueError):
+        return 0
+    moved = 0
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_IDLE:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                moved += 1
+        except PermissionError:
+            return moved      # not permitted: no other thread will be either
+        except (OSError, AttributeError):
+            continue          # a thread that exited meanwhile; no sched_* on this platform
+    return moved

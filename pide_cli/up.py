@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from controller.backends import available, make_backend
@@ -30,7 +31,14 @@ from pide.errors import PideError
 from pide.jsonable import dumps as json_dumps
 from pide_cli.backend_args import add_guard_arg
 from pide_cli.error_lines import error_line
-from pide_cli.local import NODE_COMMAND, free_ports, single_threaded_env, stop_process
+from pide_cli.local import (
+    NODE_COMMAND,
+    free_ports,
+    lift_idle,
+    single_threaded_env,
+    stop_process,
+    wait_while_progressing,
+)
 from pide_cli.plant import add_run_args, settings_from_args
 from pide_cli.rt_args import knob_argv
 from pide_cli.scenario_args import add_scenario_args, scenario_from_args
@@ -361,8 +369,18 @@ def announce_live_view(log: Path, procs: dict, timeout_s: float = 20.0) -> None:
         time.sleep(0.05)
 
 
-def wait_for_the_run(procs: dict, budget_s: float) -> tuple[dict[str, int], list[str]]:
-    """Phase 3: wait for the plant to end (a node that dies first stops the run); return exit codes, early deaths."""
+#: after the run, how long the recorder may go without writing before it is stopped, and how long it may take in all
+#: to drain its queue and close its file [s]
+RECORDER_STALL_S, RECORDER_LIMIT_S = 30.0, 300.0
+
+
+def wait_for_the_run(procs: dict, budget_s: float, recorder_output: Callable[[], int] = lambda: 0
+                     ) -> tuple[dict[str, int], list[str]]:
+    """Phase 3: wait for the plant to end (a node that dies first stops the run); return exit codes, early deaths.
+
+    Then the recorder, which may still be writing what it queued: it leaves ``SCHED_IDLE`` where that is permitted
+    (the loop it yielded to is over) and is waited for as long as ``recorder_output()`` (the bytes of its file and
+    log) keeps growing, at most :data:`RECORDER_LIMIT_S`."""
     codes: dict[str, int] = {}
     failed_early: list[str] = []
     deadline = time.monotonic() + budget_s
@@ -376,7 +394,9 @@ def wait_for_the_run(procs: dict, budget_s: float) -> tuple[dict[str, int], list
         time.sleep(0.05)
     codes["plant"] = stop_process(procs["plant"], max(1.0, deadline - time.monotonic()))
     codes["controller"] = stop_process(procs["controller"], 15)
-    codes["recorder"] = stop_process(procs["recorder"], 30)
+    if procs["recorder"].poll() is None:
+        lift_idle(procs["recorder"].pid)
+    codes["recorder"] = wait_while_progressing(procs["recorder"], recorder_output, RECORDER_STALL_S, RECORDER_LIMIT_S)
     return codes, failed_early
 
 
@@ -449,7 +469,12 @@ def run(args: argparse.Namespace) -> int:
         if args.foxglove is not None:
             announce_live_view(logs["recorder"], procs)
         budget = 120 + sc.steps * (1.0 / settings.rate_hz if settings.mode is RunMode.REALTIME else 0.02)
-        codes, failed_early = wait_for_the_run(procs, budget)
+        mcap_path = output_path(str(out), run_id)
+
+        def written() -> int:
+            return sum(p.stat().st_size for p in (mcap_path, logs["recorder"]) if p.exists())
+
+        codes, failed_early = wait_for_the_run(procs, budget, written)
     except KeyboardInterrupt:
         interrupted = True
         stop_started(procs)
