@@ -257,6 +257,23 @@ static const signed char CONTROL_TYPES[15] = {
     WT_VARINT,   /* 14 state_latency_ns */
 };
 
+/* a clock's reading [ns] for a message's send time: ``clock()`` (the node's own, injected or the system's), a
+ * non-negative int; -1 with an error set otherwise */
+static int64_t
+pide_read_clock(PyObject *clock)
+{
+    PyObject *r = PyObject_CallNoArgs(clock);
+    if (r == NULL) {
+        return -1;
+    }
+    long long v = PyLong_Check(r) ? PyLong_AsLongLong(r) : -1;
+    Py_DECREF(r);
+    if (v < 0 && !PyErr_Occurred()) {
+        PyErr_SetString(PyExc_ValueError, "a clock gave no non-negative int of ns");
+    }
+    return v < 0 ? -1 : (int64_t)v;
+}
+
 /* ------------------------------------------------------------------------------------------ the two messages' cores */
 
 /* the fields of a plain Control (see the module header of services/_wire_native.c): the varints and fixed64 bits by

@@ -141,25 +141,6 @@ Stepper_init(Stepper *self, PyObject *args, PyObject *kwds)
     return 0;
 }
 
-/* a clock's reading [ns]: a non-negative int, else -1 with an error set */
-static int64_t
-read_clock(PyObject *clock, const char *which)
-{
-    PyObject *r = PyObject_CallNoArgs(clock);
-    if (r == NULL) {
-        return -1;
-    }
-    long long v = PyLong_Check(r) ? PyLong_AsLongLong(r) : -1;
-    Py_DECREF(r);
-    if (v < 0) {
-        if (!PyErr_Occurred()) {
-            PyErr_Format(PyExc_ValueError, "the %s clock gave no non-negative int of ns", which);
-        }
-        return -1;
-    }
-    return (int64_t)v;
-}
-
 static PyObject *
 Stepper_advance(Stepper *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -225,12 +206,12 @@ Stepper_advance(Stepper *self, PyObject *const *args, Py_ssize_t nargs)
     double xn = sqrt(pide_pairwise_dot(y, self->w.buf, m));
     st.final = k + 1 == self->steps || diverged || !(xn <= self->bound);
     /* 4. the State */
-    st.mono = read_clock(self->clock, "monotonic");
+    st.mono = pide_read_clock(self->clock);
     if (st.mono < 0) {
         Py_DECREF(out);
         return NULL;
     }
-    st.wall = read_clock(self->wall, "wall");
+    st.wall = pide_read_clock(self->wall);
     if (st.wall < 0) {
         Py_DECREF(out);
         return NULL;

@@ -619,22 +619,6 @@ pack_control(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
 
 /* ------------------------------------------------------------------------------------------ a State answered */
 
-/* a clock's reading [ns]: a non-negative int, else -1 with an error set */
-static int64_t
-read_clock(PyObject *clock)
-{
-    PyObject *r = PyObject_CallNoArgs(clock);
-    if (r == NULL) {
-        return -1;
-    }
-    long long v = PyLong_Check(r) ? PyLong_AsLongLong(r) : -1;
-    Py_DECREF(r);
-    if (v < 0 && !PyErr_Occurred()) {
-        PyErr_SetString(PyExc_ValueError, "a clock gave no non-negative int of ns");
-    }
-    return v < 0 ? -1 : (int64_t)v;
-}
-
 /* answer_state(payload, run_id, n, form, history_len, history_dt, versions, tau, w1, at1, w2, at2, schema_version,
  * backend, recv_mono_ns, clock, wall) -> (seq, attempt, t, send_mono_ns, final, U, sum_ns, control) or None
  *
@@ -709,8 +693,8 @@ answer_state(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         Py_RETURN_NONE;
     }
     int64_t sum_ns = t1 - t0 > 0 ? t1 - t0 : 1;
-    int64_t mono = read_clock(args[15]);
-    int64_t wall = mono < 0 ? -1 : read_clock(args[16]);
+    int64_t mono = pide_read_clock(args[15]);
+    int64_t wall = mono < 0 ? -1 : pide_read_clock(args[16]);
     if (wall < 0) {
         return NULL;
     }
