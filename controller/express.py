@@ -102,14 +102,10 @@ class ExpressLane:
             return
         try:
             self._answer(payload, t_recv)
-            while True:     # what other threads filed while this one held the claim (take() lets it go)
-                items = mb.take()
-                if not items:
-                    return
-                self.responder.compute(items)
         except BaseException:
             mb.release()
             raise
+        mb.drain(self.responder.compute)    # what other threads filed while this one held the claim
 
     def _answer(self, payload: bytes, t_recv: int) -> None:
         """One state, this thread holding the claim: summed in the parse and published here, or the full path's."""
@@ -125,7 +121,7 @@ class ExpressLane:
                                   t_recv, self.clock, self.wall_ns)
         if got is not None:
             seq, attempt, t_state, send_mono, final, U, sum_ns, out = got
-            if law.spacing is None or start_index(t_state, law.spacing[0], law.spacing[1]) is None:
+            if not _in_start_window(law, t_state):
                 answer = self.intake.admit_fields(ctx, seq, attempt, final, send_mono, t_recv)
                 t = budget.lap(ANSWER_PART, t)
                 if answer:
@@ -148,8 +144,7 @@ class ExpressLane:
         if not self.intake.admit_fields(ctx, st.seq, st.attempt, st.final, st.send_mono_ns, t_recv):
             return
         item = WorkItem(ctx, st, t_recv)      # (one run, no replicas: this controller owns it)
-        if U is None or not math.isfinite(U) or (law.spacing is not None
-                                                 and start_index(st.t, law.spacing[0], law.spacing[1]) is not None):
+        if U is None or not math.isfinite(U) or _in_start_window(law, st.t):
             self._full(item)
             return
         t = budget.mark()
@@ -178,3 +173,8 @@ class ExpressLane:
         """The full path for an admitted state, then the weights of the delay it answered."""
         self.responder.compute([item])
         self.law = self.backend.law_sum(self.spacing)
+
+
+def _in_start_window(law: LawSum, t: float) -> bool:
+    """Whether a history state at time ``t`` reaches back across t = 0 (the law's start correction: not a sum)."""
+    return law.spacing is not None and start_index(t, law.spacing[0], law.spacing[1]) is not None

@@ -102,6 +102,19 @@ class Mailbox:
         with self._lock:
             self._busy = False
 
+    def drain(self, compute) -> None:
+        """With the claim held: hand what waits to ``compute(items)`` until nothing does (which lets the claim go;
+        an exception lets it go too, and is raised)."""
+        try:
+            while True:
+                items = self.take()
+                if not items:
+                    return
+                compute(items)
+        except BaseException:
+            self.release()
+            raise
+
     def take_all(self, timeout: float) -> tuple[dict[str, RawState], list[WorkItem]] | None:
         """Worker: wait up to ``timeout`` s for anything, then take the raw states and the admitted ones.
 

@@ -213,15 +213,7 @@ class ControllerNode(Node):
             item.ctx.skipped += 1
         if self.use_worker or not self.mailbox.claim():
             return
-        try:
-            while True:
-                items = self.mailbox.take()
-                if not items:
-                    return
-                self.responder.compute(items)
-        except BaseException:
-            self.mailbox.release()
-            raise
+        self.mailbox.drain(self.responder.compute)
 
     # ------------------------------------------------------------------ serving and ending
     refuse_before_start = True   # refused before its subscriptions exist: no callback runs into the closing session

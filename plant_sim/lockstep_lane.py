@@ -50,11 +50,10 @@ class LaneRun(Protocol):
     _cond: threading.Condition
     _ls: Any
     diverged_at: float | None
-    steps: int
-    applied: np.ndarray
     controls_received: int
-    last_norm: float
     last_state_payload: bytes
+
+    def record_step(self, U: float, t: float, xn: float) -> None: ...
 
     def record_rtt(self, rtt_ns: int, gain_solve_ns: int) -> None: ...
 
@@ -119,18 +118,11 @@ class LockstepLane:
             budget = run.budget
             mark = budget.lap(PART, mark)
             run.plant.k = k1 = k + 1
-            steps = run.steps
-            run.applied[steps % len(run.applied)] = U
-            run.steps = steps + 1
             run.node.put(run.state_key, out)
             budget.lap("put", mark)
             budget.count()
             run.controls_received += 1
-            if not xn <= run.bound:     # as PlantRun._record_step (True for NaN too)
-                if run.diverged_at is None:
-                    run.diverged_at = k1 * run.sc.control_period
-            else:
-                run.last_norm = xn
+            run.record_step(U, k1 * run.sc.control_period, xn)    # (the full path's bookkeeping, after the put)
             run.last_state_payload = out
             ls.k, ls.t_send, ls.t_first, ls.attempt, ls.obs, ls.u_prev, ls.rtt_ns = k1, t_send, t_send, 0, None, U, rtt
             run.record_rtt(rtt, gain_ns)

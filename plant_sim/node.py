@@ -308,18 +308,18 @@ class PlantRun(LockstepPacing, RealtimePacing):
         mark = self.budget.mark()
         self.plant.step(U)
         obs = self._observe_live()
-        self._record_step(U, obs)
+        self.record_step(U, obs.t, math.sqrt(weighted_square_sum(self._norm_w, obs.x)))   # NaN or inf if x is not
         self.budget.lap("step+observe", mark)
         return obs
 
-    def _record_step(self, U: float, obs) -> None:
-        """A control period under ``U`` is done and ``obs`` is the new state: keep U, check ``||x||``."""
+    def record_step(self, U: float, t: float, xn: float) -> None:
+        """A control period under ``U`` is done, the plant at time ``t`` with ``||x||`` = ``xn`` (NaN or inf when x
+        is not finite): keep U, check ``xn`` against the divergence bound."""
         self.applied[self.steps % APPLIED_KEEP] = U
         self.steps += 1
-        xn = math.sqrt(weighted_square_sum(self._norm_w, obs.x))     # NaN or inf when x is not finite
         if not xn <= self.bound:       # pide.norms.is_diverged, inline on the hot path (also True for NaN)
             if self.diverged_at is None:
-                self.diverged_at = obs.t
+                self.diverged_at = t
         else:
             self.last_norm = xn
 

@@ -8,6 +8,7 @@ run's thread). They use the run's state (``node``, ``plant``, ``settings``, ``fa
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,6 +16,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from pide.sums import weighted_square_sum
 from plant_sim.fallback import FallbackMode
 from plant_sim.lockstep_lane import open_lane
 from plant_sim.realtime_inbox import SEND_TIMES_KEEP, ControlRoute
@@ -201,7 +203,8 @@ class RealtimePacing(_RunParts):
     overruns: int
     _episode_hold: tuple[int, float, int] | None
     _episode_published: bool
-    _record_step: Callable[[float, Any], None]
+    _norm_w: np.ndarray
+    record_step: Callable[[float, float, float], None]
     rtt_name: str
     record_hops: bool
     controls_received: int
@@ -268,7 +271,7 @@ class RealtimePacing(_RunParts):
 
         Returns False when the run is over at this tick (its last step, or the loop diverged).
         """
-        self._record_step(U, obs)
+        self.record_step(U, obs.t, math.sqrt(weighted_square_sum(self._norm_w, obs.x)))
         last = k == self.sc.steps or self.diverged_at is not None
         self._publish_realtime(obs, U, final=last)
         return not last
