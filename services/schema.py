@@ -60,7 +60,7 @@ SCHEMA_VERSION = 3
 #: schema versions a reader accepts (live and recorded): 2's payloads parse with version 3's schema
 READABLE_VERSIONS = frozenset({2, 3})
 #: the readable versions as the compiled parsers take them (bit v set for version v)
-READABLE_VERSION_BITS = _VERSION_BITS = sum(1 << v for v in READABLE_VERSIONS)
+READABLE_VERSION_BITS = sum(1 << v for v in READABLE_VERSIONS)
 #: the compiled State and Control codec (pide.native), None where the Python reference runs
 _native = native.load("services._wire_native")
 if _native is not None:
@@ -522,12 +522,12 @@ def decode_state(payload: bytes, *, run_id: str | None = None, n: int | None = N
         n = meta.n
     if _native is not None:
         if meta is None:
-            got = _parse_state(payload, run_id, -1 if n is None else n, 0, 0, 0.0, _VERSION_BITS)
+            got = _parse_state(payload, run_id, -1 if n is None else n, 0, 0, 0.0, READABLE_VERSION_BITS)
         elif meta.delay_state is _HISTORY:
             got = _parse_state(payload, run_id, -1 if n is None else n, 2, meta.history_len, meta.history_dt,
-                               _VERSION_BITS)
+                               READABLE_VERSION_BITS)
         else:
-            got = _parse_state(payload, run_id, -1 if n is None else n, 1, 0, 0.0, _VERSION_BITS)
+            got = _parse_state(payload, run_id, -1 if n is None else n, 1, 0, 0.0, READABLE_VERSION_BITS)
         if got is not None:
             return _state_from_native(got)
     return decode_state_reference(payload, run_id=run_id, n=n, meta=meta)
@@ -571,7 +571,7 @@ def decode_state_summed(payload: bytes, meta: "MetaData", run_id: str, tau: byte
     if _native is not None and type(payload) is bytes and len(payload) <= _MAX_STATE:
         hist = meta.delay_state is _HISTORY
         got = _parse_state(payload, run_id, meta.n, 2 if hist else 1, meta.history_len if hist else 0,
-                           meta.history_dt if hist else 0.0, _VERSION_BITS, tau, w1, at1, w2, at2)
+                           meta.history_dt if hist else 0.0, READABLE_VERSION_BITS, tau, w1, at1, w2, at2)
         if got is not None:
             fields, dot, dot_ns = got
             st = _new_object(_WireState)
@@ -609,7 +609,7 @@ def answer_state(payload: bytes, meta: "MetaData", run_id: str, tau: bytes, w1: 
         return None
     hist = meta.delay_state is _HISTORY
     return _answer_state(payload, run_id, meta.n, 2 if hist else 1, meta.history_len if hist else 0,
-                         meta.history_dt if hist else 0.0, _VERSION_BITS, tau, w1, at1, w2, at2, SCHEMA_VERSION,
+                         meta.history_dt if hist else 0.0, READABLE_VERSION_BITS, tau, w1, at1, w2, at2, SCHEMA_VERSION,
                          backend, recv_mono_ns, clock, wall_ns)
 
 
@@ -932,7 +932,7 @@ def decode_control(payload: bytes, *, run_id: str | None = None, require_finite:
     if len(payload) > _MAX_CONTROL:
         _check_size(payload, "Control", "control")
     if _native is not None:
-        got = _parse_control(payload, run_id, require_finite, _VERSION_BITS)
+        got = _parse_control(payload, run_id, require_finite, READABLE_VERSION_BITS)
         if got is not None and got["backend"] in _GOOD_BACKENDS:
             ctrl = _new_object(ControlData)
             ctrl.__dict__ = got      # the fields, checked (no dataclass __init__ on the hot path)
