@@ -13,6 +13,7 @@ from controller.node import ControllerNode
 from pide.scenario import load_scenario
 from plant_sim import make_plant
 from services import keys, schema
+from services.clock import Clock
 
 import stamped  # noqa: E402  (tests/ is on sys.path)
 
@@ -66,8 +67,8 @@ def test_a_busy_worker_keeps_only_the_newest_state_of_each_run():
         node.close()
 
 
-def _serving(runs, sc, rate_hz):
-    node = ControllerNode(peer(), ControllerConfig(runs="fleet/*", backend="exact"))
+def _serving(runs, sc, rate_hz, clock=None):
+    node = ControllerNode(peer(), ControllerConfig(runs="fleet/*", backend="exact"), clock=clock)
     answered: list[tuple[str, int]] = []
     node.responder.publish = lambda key, payload: answered.append(  # no bus needed
         (key, schema.decode_control(payload).seq))
@@ -88,12 +89,14 @@ def _wait(cond, timeout=10.0):
 
 def test_a_state_past_its_deadline_is_not_answered_and_is_counted():
     """200 Hz: a state older than 5 ms when the controller would answer it is dropped (its answer would be shed at
-    the plant) and counted ``expired``; a fresh one of the same run is answered."""
+    the plant) and counted ``expired``; a fresh one of the same run is answered. The node's clocks are injected and
+    move only when the test moves them, so a state's age is the test's, not the scheduler's."""
     sc = load_scenario("paper-d2", T=0.2)
     obs = make_plant(sc).observe()
     run = "fleet/p000"
-    node, answered = _serving([run], sc, 200.0)
-    clocks = node.clocks
+    now = [10**12]
+    clocks = Clock(mono_ns=lambda: now[0], wall_ns=lambda: 17 * 10**17 + now[0])
+    node, answered = _serving([run], sc, 200.0, clock=clocks)
     try:
         def state(seq, age_ns):   # stamped on this host's clocks (the controller can tell its age), age_ns old
             return _sample(keys.state(run), stamped.encode_state(
@@ -106,7 +109,7 @@ def test_a_state_past_its_deadline_is_not_answered_and_is_counted():
         assert _wait(lambda: answered == [(keys.control(run), 2)])
         with node.responder.compute_lock:             # fresh on arrival, but it waits 20 ms for the worker
             node._on_state(state(3, 0))
-            time.sleep(0.02)
+            now[0] += 20_000_000
         assert _wait(lambda: node.runs[run].expired == 2)
         assert answered == [(keys.control(run), 2)]
         assert node.runs[run].counts()["expired"] == 2 and node.runs[run].answered == 1
